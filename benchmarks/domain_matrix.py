@@ -1,0 +1,96 @@
+"""Domain-shift matrix of the scripted expert: expert for omega i run in omega j.
+
+For each domain type and i, j in {0, 2, 4, 6, 8} (all four stages at that omega),
+``--episodes`` randomized episodes over the paper's source sequences; reports the mean
+stages completed (0..4). The diagonal is the matched expert's success.
+
+  python benchmarks/domain_matrix.py --episodes 32 --out benchmarks/results
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from experts.scripted import expert_action
+
+SOURCE_SEQUENCES = (
+    "puck-door-button-drawer", "puck-drawer-door-button", "drawer-puck-door-button",
+    "drawer-door-puck-button", "button-puck-door-drawer", "button-door-puck-drawer",
+)
+OMEGAS = (0.0, 2.0, 4.0, 6.0, 8.0)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--episodes", type=int, default=32, help="episodes per (domain, i, j) cell")
+    p.add_argument("--out", default="benchmarks/results")
+    args = p.parse_args()
+    env = envs.MultiStageEnv()
+    cfg = env.config
+    cells = list(itertools.product(range(3), range(len(OMEGAS)), range(len(OMEGAS))))
+    lanes = [(d, i, j, e) for d, i, j in cells for e in range(args.episodes)]
+    seqs = [envs.parse_sequence(SOURCE_SEQUENCES[e % len(SOURCE_SEQUENCES)]) for *_, e in lanes]
+    params = envs.EnvParams(
+        sequence=jnp.asarray(seqs, jnp.int32),
+        domain=jnp.asarray([d for d, *_ in lanes], jnp.int32),
+        omega=jnp.asarray([[OMEGAS[j]] * 4 for _, _, j, _ in lanes], jnp.float32))
+    expert_omega = jnp.asarray([[OMEGAS[i]] * 4 for _, i, _, _ in lanes], jnp.float32)
+    n = len(lanes)
+
+    @jax.jit
+    def run(keys):
+        s = jax.vmap(env.reset_with_params)(keys, params)
+
+        def act(state, om):
+            task = state.pipeline_state.task
+            task = task.replace(params=task.params.replace(omega=om))
+            return expert_action(state.obs, task, cfg)
+
+        def body(s, _):
+            a = jax.vmap(act)(s, expert_omega)
+            return jax.vmap(env.step)(s, a), None
+
+        s, _ = jax.lax.scan(body, s, None, length=cfg.episode_length)
+        return s.pipeline_state.task
+
+    t0 = time.perf_counter()
+    task = jax.block_until_ready(run(jax.random.split(jax.random.PRNGKey(0), n)))
+    wall = time.perf_counter() - t0
+    completed = np.asarray(task.completed).sum(-1)
+    success = np.asarray(task.success).sum(-1)
+    out = {"device": jax.devices()[0].device_kind, "episodes_per_cell": args.episodes,
+           "lanes": n, "wall_s_incl_compile": wall, "omegas": OMEGAS, "matrices": {}}
+    lines = [f"card: {out['device']}; {args.episodes} episodes per cell, {n} lanes x "
+             f"{cfg.episode_length} steps in {wall:.1f} s (incl. compile)"]
+    for d, name in enumerate(envs.DOMAINS):
+        mat = np.zeros((5, 5))
+        suc = np.zeros((5, 5))
+        for i, j in itertools.product(range(5), range(5)):
+            idx = [k for k, (dd, ii, jj, _) in enumerate(lanes) if (dd, ii, jj) == (d, i, j)]
+            mat[i, j] = completed[idx].mean()
+            suc[i, j] = success[idx].mean()
+        out["matrices"][name] = {"stages_completed": mat.tolist(), "stages_reached": suc.tolist()}
+        lines += ["", f"{name}: mean stages completed (rows: expert omega, cols: domain omega)",
+                  "| expert \\ env | " + " | ".join(f"{o:g}" for o in OMEGAS) + " |",
+                  "|---|" + "---:|" * 5]
+        for i in range(5):
+            lines.append(f"| {OMEGAS[i]:g} | " + " | ".join(f"{mat[i, j]:.2f}" for j in range(5)) + " |")
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "domain_matrix.json"), "w") as f:
+        json.dump(out, f, indent=1)
+    with open(os.path.join(args.out, "domain_matrix.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

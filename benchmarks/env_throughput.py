@@ -1,0 +1,143 @@
+"""Env steps per second of the batched MJX env under random actions.
+
+Every lane draws its own sequence, domain and omega (per-lane domains), actions are
+uniform in [-1, 1]; the env steps inside ``jit(lax.scan(vmap(step)))``. Next to it, in
+the same run, the single-thread C MuJoCo rate of the same MJCF and physics settings.
+
+  python benchmarks/env_throughput.py --batch 1024 4096 16384 32768 --out results/
+
+Writes ``env_throughput.json`` and ``env_throughput.md`` (table) into --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+import envs
+
+
+def random_params(key: jax.Array, n: int) -> envs.EnvParams:
+    k1, k2, k3 = jax.random.split(key, 3)
+    seq = jax.vmap(lambda k: jax.random.permutation(k, 4))(jax.random.split(k1, n))
+    dom = jax.random.randint(k2, (n,), 0, 3)
+    omega = jax.random.choice(k3, jnp.arange(0.0, 9.0, 2.0), (n, 4))
+    return envs.EnvParams(sequence=seq.astype(jnp.int32), domain=dom.astype(jnp.int32),
+                          omega=omega.astype(jnp.float32))
+
+
+def mjx_rate(env: envs.MultiStageEnv, batch: int, steps: int, repeats: int) -> dict:
+    params = random_params(jax.random.PRNGKey(1), batch)
+    reset = jax.jit(jax.vmap(env.reset_with_params))
+
+    @jax.jit
+    def rollout(state, key):
+        def body(carry, _):
+            s, k = carry
+            k, sub = jax.random.split(k)
+            a = jax.random.uniform(sub, (batch, envs.ACTION_SIZE), minval=-1.0, maxval=1.0)
+            return (jax.vmap(env.step)(s, a), k), None
+
+        (state, _), _ = jax.lax.scan(body, (state, key), None, length=steps)
+        return state
+
+    state = reset(jax.random.split(jax.random.PRNGKey(0), batch), params)
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(rollout(state, jax.random.PRNGKey(2)))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(rollout(out, jax.random.PRNGKey(3 + r)))
+        times.append(time.perf_counter() - t0)
+    best = min(times)
+    nonfinite = float(jnp.mean(out.pipeline_state.task.nonfinite))
+    return dict(batch=batch, steps=steps, compile_and_first_s=compile_s, best_s=best,
+                env_steps_per_s=batch * steps / best,
+                physics_steps_per_s=batch * steps * env.config.n_substeps / best,
+                nonfinite_fraction=nonfinite)
+
+
+def c_mujoco_rate(config: envs.EnvConfig, steps: int) -> float:
+    """Single-thread C MuJoCo env steps/s: mocap moves by random actions, same substeps."""
+    env = envs.MultiStageEnv(config=config)
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(env._qpos0)
+    mujoco.mj_forward(m, d)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (steps, 4))
+    low, high = np.asarray(config.hand_low), np.asarray(config.hand_high)
+    hid = env._ids.mocap_hand
+    t0 = time.perf_counter()
+    for a in actions:
+        d.mocap_pos[hid] = np.clip(d.mocap_pos[hid] + a[:3] * config.action_scale, low, high)
+        d.ctrl[:] = (a[3], -a[3])
+        for _ in range(config.n_substeps):
+            mujoco.mj_step(m, d)
+    return steps / (time.perf_counter() - t0)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--batch", type=int, nargs="+", default=[1024, 4096, 16384, 32768])
+    p.add_argument("--steps", type=int, default=100, help="env steps per timed rollout")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--iterations", type=int, default=None, help="override solver iterations")
+    p.add_argument("--substeps", type=int, default=None,
+                   help="override physics steps per env step (timestep scales to keep 12.5 ms)")
+    p.add_argument("--out", default="benchmarks/results")
+    args = p.parse_args()
+    if any(b < 1 for b in args.batch) or args.steps < 1 or args.repeats < 1:
+        p.error("--batch, --steps and --repeats must be >= 1")
+
+    base = envs.default_config()
+    overrides = {}
+    if args.iterations:
+        overrides["solver_iterations"] = args.iterations
+    if args.substeps:
+        overrides.update(n_substeps=args.substeps, timestep=base.dt / args.substeps)
+    config = envs.EnvConfig(**{**base.__dict__, **overrides})
+    env = envs.MultiStageEnv(config=config)
+    device = jax.devices()[0]
+    c_rate = c_mujoco_rate(config, 5000)
+    rows = []
+    for b in args.batch:
+        r = mjx_rate(env, b, args.steps, args.repeats)
+        r["ratio_to_c_mujoco"] = r["env_steps_per_s"] / c_rate
+        rows.append(r)
+        print(json.dumps(r), flush=True)
+    record = dict(
+        device=str(device), device_kind=getattr(device, "device_kind", "?"),
+        jax=jax.__version__, mujoco=mujoco.__version__, env_version=envs.ENV_VERSION,
+        host=platform.node(), timestep=config.timestep, n_substeps=config.n_substeps,
+        solver_iterations=config.solver_iterations, ls_iterations=config.ls_iterations,
+        c_mujoco_env_steps_per_s=c_rate, results=rows,
+    )
+    os.makedirs(args.out, exist_ok=True)
+    tag = f"it{config.solver_iterations}_sub{config.n_substeps}"
+    with open(os.path.join(args.out, f"env_throughput_{tag}.json"), "w") as f:
+        json.dump(record, f, indent=1)
+    lines = [f"card: {record['device_kind']}; physics {config.n_substeps} x "
+             f"{config.timestep * 1000:.3f} ms, Newton {config.solver_iterations} iterations; "
+             f"C MuJoCo single thread: {c_rate:,.0f} env steps/s", "",
+             "| batch | env steps/s | physics steps/s | ratio to C MuJoCo | compile+first (s) |",
+             "|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['batch']} | {r['env_steps_per_s']:,.0f} | {r['physics_steps_per_s']:,.0f} "
+                     f"| {r['ratio_to_c_mujoco']:.1f} | {r['compile_and_first_s']:.1f} |")
+    with open(os.path.join(args.out, f"env_throughput_{tag}.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""duskill_mjx: skill models, diffusion, losses, SAC and the data pipeline."""

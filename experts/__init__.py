@@ -1,0 +1,1 @@
+"""Scripted experts and on-device dataset generation."""

@@ -1,0 +1,1 @@
+"""Entry points: the CLI, pretraining, few-shot adaptation, online RL, experiments."""

@@ -1,0 +1,186 @@
+"""The ``duskill-mjx`` command line.
+
+Subcommands:
+  quickstart  the README's main job: the scripted expert runs one episode in each
+              domain, prints per-stage results and writes a picture of the scene.
+  render      a PNG of the scene of a task after reset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+
+def _enable_compilation_cache() -> None:
+    """JAX's persistent compilation cache: MJX compiles take 20-100 s on a CPU."""
+    import jax
+
+    cache = os.environ.get("DUSKILL_MJX_CACHE",
+                           os.path.join(os.path.expanduser("~"), ".cache", "duskill_mjx", "jax"))
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def _check_output(path: str, overwrite: bool) -> None:
+    if os.path.exists(path) and not overwrite:
+        raise SystemExit(f"error: {path} exists; pass --overwrite to replace it")
+
+
+def _parse_task(args) -> "object":
+    import envs
+
+    try:
+        return [envs.make_params(args.sequence, d, args.omega) for d in args.domains]
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+
+
+def cmd_quickstart(args) -> int:
+    params_list = _parse_task(args)
+    png = os.path.join(args.out, "scene.png")
+    _check_output(png, args.overwrite)
+    _enable_compilation_cache()
+    import jax
+    import numpy as np
+
+    import envs
+    from envs.render import render_frames, save_png, tile
+    from experts.scripted import make_expert
+
+    env = envs.make(args.sequence, args.domains[0], args.omega)
+    expert = make_expert(env.config)
+    max_steps = args.max_steps or env.episode_length
+
+    def episode(key, params):
+        """Runs the expert until the lane is done; one lane (batch 1 is fastest on a CPU)."""
+        s0 = env.reset_with_params(key, params)
+
+        def cond(s):
+            return (s.done == 0) & (s.pipeline_state.task.t < max_steps)
+
+        def body(s):
+            return env.step(s, expert(s))
+
+        return s0, jax.lax.while_loop(cond, body, s0)
+
+    run = jax.jit(episode)
+    print(f"scene: {envs.ENV_VERSION}, control period {env.dt * 1000:.1f} ms "
+          f"({env.config.n_substeps} x {env.config.timestep * 1000:.2f} ms physics steps), "
+          f"sequence {args.sequence}, omega {envs.parse_omega(args.omega)}")
+    print("compiling the episode (the first run on a CPU takes about a minute) ...", flush=True)
+    firsts, lasts = [], []
+    header = f"{'domain':8s} {'stage':5s} {'sub-task':8s} {'success':7s} {'counted':7s} " \
+             f"{'steps':>6s} {'budget':>6s} {'energy':>7s}"
+    rows = []
+    key = jax.random.PRNGKey(args.seed)
+    for name, params in zip(args.domains, params_list):
+        t0 = time.time()
+        first, last = jax.block_until_ready(run(key, params))
+        wall = time.time() - t0
+        task = last.pipeline_state.task
+        seq = np.asarray(params.sequence)
+        for k in range(4):
+            rows.append(f"{name:8s} {k:5d} {envs.SUBTASKS[seq[k]]:8s} "
+                        f"{str(bool(task.success[k])):7s} {str(bool(task.completed[k])):7s} "
+                        f"{int(task.steps[k]):6d} {int(task.budgets[k]):6d} "
+                        f"{float(task.energy[k]):7.3f}")
+        rows.append(f"{name:8s} stages completed {int(last.metrics['stages_completed'])}/4 in "
+                    f"{int(task.t)} steps ({wall:.1f} s wall)")
+        print(rows[-1], flush=True)
+        firsts.append(first)
+        lasts.append(last)
+    print()
+    print(header)
+    print("\n".join(rows))
+    frames = render_frames(env, firsts[:1] + lasts, height=args.height, width=args.width)
+    save_png(tile(frames, columns=len(frames)), png, overwrite=args.overwrite)
+    print(f"\nwrote {png}: the scene at reset, then at the end of each domain's episode "
+          f"({', '.join(args.domains)})")
+    return 0
+
+
+def cmd_render(args) -> int:
+    params_list = _parse_task(args)
+    _check_output(args.out, args.overwrite)
+    _enable_compilation_cache()
+    import jax
+
+    import envs
+    from envs.render import render_frames, save_png, tile
+
+    env = envs.MultiStageEnv(params_list[0])
+    keys = jax.random.split(jax.random.PRNGKey(args.seed), args.layouts)
+    reset = jax.jit(env.reset)
+    states = [reset(k) for k in keys]
+    frames = render_frames(env, states, camera=args.camera, height=args.height, width=args.width)
+    save_png(tile(frames, columns=min(len(frames), 3)), args.out, overwrite=args.overwrite)
+    print(f"wrote {args.out} ({args.layouts} layout(s), camera {args.camera})")
+    return 0
+
+
+def _add_task_args(p: argparse.ArgumentParser, domains_default: list[str]) -> None:
+    p.add_argument("--sequence", default="puck-drawer-button-door",
+                   help="order of the sub-tasks puck, drawer, button, door (default %(default)s)")
+    p.add_argument("--domains", nargs="+", default=domains_default,
+                   help="domain types among speed, energy, wind (default %(default)s)")
+    p.add_argument("--omega", default="4",
+                   help="omega in [0, 8] for all stages, or one per stage as 'a-b-c-d' "
+                        "(default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the layout")
+    p.add_argument("--height", type=int, default=360)
+    p.add_argument("--width", type=int, default=480)
+    p.add_argument("--overwrite", action="store_true", help="replace existing output files")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="duskill-mjx",
+        description="DuSkill (offline skill diffusion) on multi-stage Meta-World in MJX.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    q = sub.add_parser("quickstart", help="expert episodes in each domain, results and a picture",
+                       description=cmd_quickstart.__doc__ or "The README's main job: the scripted "
+                       "expert runs one episode per domain; prints per-stage results and writes "
+                       "OUT/scene.png.")
+    _add_task_args(q, ["speed", "energy", "wind"])
+    q.add_argument("--out", default="out/quickstart", help="output folder (default %(default)s)")
+    q.add_argument("--max-steps", type=int, default=0,
+                   help="cap on env steps per episode (default: the episode length)")
+    q.set_defaults(func=cmd_quickstart)
+
+    r = sub.add_parser("render", help="PNG of the scene after reset",
+                       description="Writes a PNG of the scene of a task after reset (one tile "
+                       "per random layout). Offscreen: MUJOCO_GL=osmesa on a CPU machine "
+                       "(Debian package libosmesa6), egl on a GPU machine.")
+    _add_task_args(r, ["speed"])
+    r.add_argument("--out", default="out/scene.png", help="PNG path (default %(default)s)")
+    r.add_argument("--layouts", type=int, default=1, help="number of random layouts to tile")
+    r.add_argument("--camera", default="front", choices=["front", "top"])
+    r.set_defaults(func=cmd_render)
+    return parser
+
+
+def _headless_gl() -> None:
+    """MuJoCo reads its GL backend at import: choose a headless one before that."""
+    if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+        os.environ["MUJOCO_GL"] = "osmesa"
+    if os.environ.get("MUJOCO_GL") == "osmesa":
+        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+
+def main(argv=None) -> int:
+    _headless_gl()
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "layouts", 1) < 1:
+        parser.error(f"--layouts must be >= 1, got {args.layouts}")
+    if getattr(args, "max_steps", 0) < 0:
+        parser.error(f"--max-steps must be >= 0, got {args.max_steps}")
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
