@@ -85,7 +85,9 @@ class EnvConfig:
     success_door: float = 0.08  # Meta-World door-open: |dx| of the handle to its goal
     button_travel: float = 0.05  # cap travel to its fully pressed position
     door_goal_angle: float = -1.2  # rad; the door's goal is its handle at this angle
-    speed_tolerance: float = 0.0  # fraction over the cap tolerated before a breach
+    speed_tolerance: float = 0.15  # fraction over the cap tolerated before a breach
+    speed_grace_steps: int = 5  # first steps of a stage not checked (the previous stage's
+    # objects may still push the hand, e.g. a swinging door)
     domain: dom.DomainConfig = dom.DomainConfig()
 
     def __post_init__(self):
@@ -342,6 +344,7 @@ class MultiStageEnv(Env):
         energy = task.stage_energy + jnp.sum(jnp.square(a[:3] - task.prev_action[:3])) * active
         cap = dom.speed_cap(dcfg, omega_k) * (1.0 + cfg.speed_tolerance)
         speed_breach = task.speed_breach | (active & (params.domain == dom.SPEED)
+                                            & (stage_step > cfg.speed_grace_steps)
                                             & (hand_speed > cap))
         within = ~(((params.domain == dom.SPEED) & speed_breach)
                    | ((params.domain == dom.ENERGY)

@@ -62,3 +62,42 @@ def tile(frames: Sequence[np.ndarray], columns: Optional[int] = None) -> np.ndar
         r, col = divmod(i, columns)
         out[r * h:(r + 1) * h, col * w:(col + 1) * w] = f
     return out
+
+
+def schematic_frame(env, state, height: int = 360, width: int = 480) -> np.ndarray:
+    """A top-down schematic (PIL only, no GL) of one lane: the fallback picture.
+
+    Table in brown, puck blue with its goal region green, drawer handle and button cap
+    dark, door panel and handle, hand as a yellow dot; x to the right, y up.
+    """
+    from PIL import Image, ImageDraw
+
+    from envs.multistage import OBS_SLICES
+
+    obs = np.asarray(state.obs)
+    task = state.pipeline_state.task
+    img = Image.new("RGB", (width, height), (200, 205, 215))
+    draw = ImageDraw.Draw(img)
+    x0, x1, y0, y1 = -0.65, 0.65, 0.30, 1.10
+    sx = lambda x: (x - x0) / (x1 - x0) * width
+    sy = lambda y: height - (y - y0) / (y1 - y0) * height
+
+    def disc(p, r, fill):
+        draw.ellipse([sx(p[0] - r), sy(p[1] + r), sx(p[0] + r), sy(p[1] - r)], fill=fill)
+
+    draw.rectangle([sx(-0.65), sy(1.10), sx(0.65), sy(0.30)], fill=(150, 115, 85))
+    goal = np.asarray(task.layout.puck_goal)
+    disc(goal, 0.07, (60, 170, 60))
+    disc(obs[OBS_SLICES["puck_pos"]], 0.035, (30, 70, 220))
+    for name, color in (("drawer_handle_pos", (40, 40, 40)), ("button_cap_pos", (220, 30, 30))):
+        p = obs[OBS_SLICES[name]]
+        draw.rectangle([sx(p[0] - 0.05), sy(p[1] + 0.012), sx(p[0] + 0.05), sy(p[1] - 0.012)],
+                       fill=color)
+    hinge = np.asarray(task.layout.door_base)
+    handle = obs[OBS_SLICES["door_handle_pos"]]
+    draw.line([sx(hinge[0]), sy(hinge[1]), sx(handle[0]), sy(handle[1])], fill=(120, 80, 40),
+              width=6)
+    disc(handle, 0.012, (40, 40, 40))
+    disc(obs[OBS_SLICES["hand"]], 0.02, (250, 220, 0))
+    draw.text((6, 6), "schematic (no GL backend for MuJoCo's renderer)", fill=(0, 0, 0))
+    return np.asarray(img)

@@ -38,6 +38,18 @@ def _parse_task(args) -> "object":
         raise SystemExit(f"error: {e}") from None
 
 
+def _pictures(env, states, camera, args):
+    """Rendered frames, or top-down schematics where no GL backend can render."""
+    from envs.render import render_frames, schematic_frame
+
+    try:
+        return render_frames(env, states, camera=camera, height=args.height,
+                             width=args.width), "rendered"
+    except RuntimeError as e:
+        print(f"note: {e}\nnote: drawing a top-down schematic instead")
+        return [schematic_frame(env, s, args.height, args.width) for s in states], "schematic"
+
+
 def cmd_quickstart(args) -> int:
     params_list = _parse_task(args)
     png = os.path.join(args.out, "scene.png")
@@ -47,7 +59,7 @@ def cmd_quickstart(args) -> int:
     import numpy as np
 
     import envs
-    from envs.render import render_frames, save_png, tile
+    from envs.render import save_png, tile
     from experts.scripted import make_expert
 
     env = envs.make(args.sequence, args.domains[0], args.omega)
@@ -95,10 +107,10 @@ def cmd_quickstart(args) -> int:
     print()
     print(header)
     print("\n".join(rows))
-    frames = render_frames(env, firsts[:1] + lasts, height=args.height, width=args.width)
+    frames, kind = _pictures(env, firsts[:1] + lasts, "front", args)
     save_png(tile(frames, columns=len(frames)), png, overwrite=args.overwrite)
-    print(f"\nwrote {png}: the scene at reset, then at the end of each domain's episode "
-          f"({', '.join(args.domains)})")
+    print(f"\nwrote {png} ({kind}): the scene at reset, then at the end of each domain's "
+          f"episode ({', '.join(args.domains)})")
     return 0
 
 
@@ -109,15 +121,15 @@ def cmd_render(args) -> int:
     import jax
 
     import envs
-    from envs.render import render_frames, save_png, tile
+    from envs.render import save_png, tile
 
     env = envs.MultiStageEnv(params_list[0])
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.layouts)
     reset = jax.jit(env.reset)
     states = [reset(k) for k in keys]
-    frames = render_frames(env, states, camera=args.camera, height=args.height, width=args.width)
+    frames, kind = _pictures(env, states, args.camera, args)
     save_png(tile(frames, columns=min(len(frames), 3)), args.out, overwrite=args.overwrite)
-    print(f"wrote {args.out} ({args.layouts} layout(s), camera {args.camera})")
+    print(f"wrote {args.out} ({kind}; {args.layouts} layout(s), camera {args.camera})")
     return 0
 
 
@@ -164,9 +176,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _headless_gl() -> None:
-    """MuJoCo reads its GL backend at import: choose a headless one before that."""
+    """MuJoCo reads its GL backend at import: choose a headless one before that.
+
+    Only a backend whose library is present: ``import mujoco`` itself fails when
+    MUJOCO_GL names a missing one. With none, pictures fall back to a schematic.
+    """
+    import ctypes.util
+
     if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
-        os.environ["MUJOCO_GL"] = "osmesa"
+        if ctypes.util.find_library("OSMesa"):
+            os.environ["MUJOCO_GL"] = "osmesa"
+        elif ctypes.util.find_library("EGL"):
+            os.environ["MUJOCO_GL"] = "egl"
     if os.environ.get("MUJOCO_GL") == "osmesa":
         os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 

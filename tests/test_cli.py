@@ -1,0 +1,40 @@
+"""CLI behaviour that needs no compile: help, bad input, refusing to overwrite."""
+
+import subprocess
+import sys
+
+import pytest
+
+from train import cli
+
+
+def test_help_for_each_command(capsys):
+    for argv in (["--help"], ["quickstart", "--help"], ["render", "--help"]):
+        with pytest.raises(SystemExit) as e:
+            cli.main(argv)
+        assert e.value.code == 0
+    assert "render" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["quickstart", "--domains", "gravity"], "unknown domain 'gravity'"),
+    (["quickstart", "--omega", "9"], "outside"),
+    (["render", "--sequence", "puck-puck-door-drawer"], "repeats"),
+])
+def test_bad_input_is_a_clear_error(argv, match):
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv)
+    assert match in str(e.value)
+
+
+def test_existing_output_is_not_overwritten(tmp_path):
+    out = tmp_path / "scene.png"
+    out.write_bytes(b"keep")
+    with pytest.raises(SystemExit) as e:
+        cli.main(["render", "--out", str(out)])
+    assert "exists" in str(e.value) and out.read_bytes() == b"keep"
+
+
+def test_console_script_entry():
+    r = subprocess.run([sys.executable, "-m", "train.cli", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "quickstart" in r.stdout
