@@ -4,6 +4,7 @@ Subcommands:
   quickstart  the README's main job: the scripted expert runs one episode in each
               domain, prints per-stage results and writes a picture of the scene.
   render      a PNG of the scene of a task after reset.
+  datasets    the paper's expert datasets (all domains and levels by default).
 """
 
 from __future__ import annotations
@@ -133,6 +134,46 @@ def cmd_render(args) -> int:
     return 0
 
 
+def cmd_datasets(args) -> int:
+    from experts.datasets import SuiteRequest, check_output_root
+
+    try:
+        request = SuiteRequest(domains=tuple(args.domains), levels=tuple(args.levels),
+                               splits=tuple(args.splits),
+                               train_per_config=args.train_per_config,
+                               fewshot_per_config=args.fewshot_per_config, seed=args.seed,
+                               max_steps=args.max_steps or None)
+        check_output_root(args.out, args.overwrite)
+    except (ValueError, FileExistsError) as e:
+        raise SystemExit(f"error: {e}") from None
+    _enable_compilation_cache()
+    import jax
+
+    from experts.datasets import generate_suite, plan
+
+    jobs = plan(request)
+    n_eps = sum(j.per_config * len(j.configs) for j in jobs)
+    print(f"{len(jobs)} datasets, {n_eps} expert episodes on {jax.devices()[0].device_kind}; "
+          "compiling first (a minute or more) ...", flush=True)
+    t0 = time.time()
+    try:
+        manifest = generate_suite(args.out, request, overwrite=args.overwrite,
+                                  log=lambda m: print(m, flush=True))
+    except RuntimeError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    wall = time.time() - t0
+    print(f"\n{'dataset':48s} {'traj':>5s} {'tries':>6s} {'failed':>6s} {'success':>7s} "
+          f"{'T':>5s} {'MB':>7s}")
+    for e in manifest["datasets"]:
+        size = os.path.getsize(os.path.join(args.out, e["file"])) / 2**20
+        print(f"{e['file']:48s} {e['trajectories']:5d} {e['attempts']:6d} {e['failed']:6d} "
+              f"{e['success_rate']:7.1%} {e['shape']['T']:5d} {size:7.1f}")
+    print(f"\nwrote {len(manifest['datasets'])} datasets and manifest.json to {args.out} "
+          f"in {wall:.1f} s")
+    return 0
+
+
 def _add_task_args(p: argparse.ArgumentParser, domains_default: list[str]) -> None:
     p.add_argument("--sequence", default="puck-drawer-button-door",
                    help="order of the sub-tasks puck, drawer, button, door (default %(default)s)")
@@ -172,6 +213,30 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--layouts", type=int, default=1, help="number of random layouts to tile")
     r.add_argument("--camera", default="front", choices=["front", "top"])
     r.set_defaults(func=cmd_render)
+
+    from envs.tasks import DOMAINS
+    from experts.suite import LEVELS, SPLITS
+
+    d = sub.add_parser("datasets", help="generate the paper's expert datasets",
+                       description="Generates the expert datasets of the paper's appendix "
+                       "(training sets: 20 trajectories per source configuration; few-shot "
+                       "sets: 3 per target configuration) in one jitted call per round, "
+                       "replacing failed episodes with fresh seeds, and writes one .npz per "
+                       "dataset plus manifest.json. Use a GPU for the full suite; on a CPU "
+                       "shrink it, e.g. --domains speed --levels source --train-per-config 1 "
+                       "--fewshot-per-config 1.")
+    d.add_argument("--domains", nargs="+", default=list(DOMAINS), help="default: all")
+    d.add_argument("--levels", nargs="+", default=list(LEVELS), help="default: all")
+    d.add_argument("--splits", nargs="+", default=list(SPLITS), help="default: both")
+    d.add_argument("--train-per-config", type=int, default=20,
+                   help="trajectories per source configuration (default %(default)s)")
+    d.add_argument("--fewshot-per-config", type=int, default=3,
+                   help="trajectories per target configuration (default %(default)s)")
+    d.add_argument("--max-steps", type=int, default=0, help="episode cap (default: env's)")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--out", default="out/datasets", help="output folder (default %(default)s)")
+    d.add_argument("--overwrite", action="store_true", help="write into a non-empty folder")
+    d.set_defaults(func=cmd_datasets)
     return parser
 
 

@@ -1,0 +1,60 @@
+"""Wall time of the full dataset suite (all domains, levels and splits) on the device.
+
+Runs the suite twice in one process: the first run includes compilation, the second
+(fresh seeds, same shapes) is the time after compilation. Reports env steps per second
+during generation (valid expert steps, and lane-steps actually simulated).
+
+  python benchmarks/datasets.py --out benchmarks/results
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import tempfile
+import time
+
+import jax
+
+from experts.datasets import SuiteRequest, generate_suite
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="benchmarks/results")
+    p.add_argument("--keep", default="", help="folder to keep the second run's datasets in")
+    args = p.parse_args()
+    runs = []
+    for seed in (0, 1):
+        root = args.keep if (args.keep and seed == 1) else tempfile.mkdtemp(prefix="suite")
+        t0 = time.perf_counter()
+        manifest = generate_suite(root, SuiteRequest(seed=seed), overwrite=True)
+        wall = time.perf_counter() - t0
+        rounds = manifest["generator"]["timings"]["rounds"]
+        gen = sum(r["wall_s"] for r in rounds)
+        valid_steps = sum(r["valid_env_steps"] for r in rounds)
+        lane_steps = sum(r["lanes"] * r["longest_episode"] for r in rounds)
+        runs.append(dict(seed=seed, wall_s=wall, device_s=gen, rounds=len(rounds),
+                         episodes=sum(r["lanes"] for r in rounds),
+                         valid_env_steps=valid_steps, simulated_lane_steps=lane_steps,
+                         valid_steps_per_s=valid_steps / gen, lane_steps_per_s=lane_steps / gen,
+                         datasets=len(manifest["datasets"]),
+                         success_rate=min(e["success_rate"] for e in manifest["datasets"])))
+        print(json.dumps(runs[-1]), flush=True)
+        if root != args.keep:
+            shutil.rmtree(root)
+    record = dict(device=jax.devices()[0].device_kind, runs=runs)
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "datasets.json"), "w") as f:
+        json.dump(record, f, indent=1)
+    first, second = runs
+    print(f"card: {record['device']}; full suite {first['wall_s']:.1f} s including compilation, "
+          f"{second['wall_s']:.1f} s after it ({second['device_s']:.1f} s on the device); "
+          f"{second['valid_steps_per_s']:,.0f} valid env steps/s, "
+          f"{second['lane_steps_per_s']:,.0f} simulated lane-steps/s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,226 @@
+"""The paper's whole dataset suite, generated on the device and written to disk.
+
+:func:`generate_suite` plans every requested dataset (domain x level x split, with the
+configurations of :mod:`experts.suite`), runs all their episodes as lanes of one jitted
+call (:func:`experts.generate.make_collector`), keeps the episodes in which the matched
+expert completed all four stages, replaces the failed ones with fresh seeds in further
+rounds until every count is met, and writes one ``.npz`` per dataset plus the manifest
+(:mod:`experts.dataset_format`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from typing import Callable, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from envs.tasks import DOMAINS, parse_domain, parse_sequence
+from experts import dataset_format as fmt
+from experts import suite
+from experts.generate import CollectorConfig, make_collector
+
+
+@dataclasses.dataclass(frozen=True)
+class SuiteRequest:
+    """What to generate. Counts default to the paper's 20 (train) and 3 (few-shot)."""
+
+    domains: tuple[str, ...] = DOMAINS
+    levels: tuple[str, ...] = suite.LEVELS
+    splits: tuple[str, ...] = suite.SPLITS
+    train_per_config: int = suite.TRAJECTORIES_PER_CONFIG["train"]
+    fewshot_per_config: int = suite.TRAJECTORIES_PER_CONFIG["fewshot"]
+    seed: int = 0
+    max_rounds: int = 20  # replacement rounds before giving up on a configuration
+    max_steps: Optional[int] = None  # None: the env's episode length
+
+    def __post_init__(self):
+        for d in self.domains:
+            parse_domain(d)
+        for lv in self.levels:
+            suite.parse_level(lv)
+        for sp in self.splits:
+            suite.parse_split(sp)
+        if not (self.domains and self.levels and self.splits):
+            raise ValueError("SuiteRequest needs at least one domain, level and split")
+        if self.train_per_config < 1 or self.fewshot_per_config < 1:
+            raise ValueError("per-config counts must be >= 1, got "
+                             f"{self.train_per_config} and {self.fewshot_per_config}")
+        if self.max_rounds < 1:
+            raise ValueError(f"max_rounds must be >= 1, got {self.max_rounds}")
+        if not 0 <= self.seed < 2**31:
+            raise ValueError(f"seed must be in [0, 2**31), got {self.seed}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """One dataset: its file and the configurations (with counts) it holds."""
+
+    domain: str
+    level: str
+    split: str
+    configs: tuple[suite.TaskConfig, ...]
+    per_config: int
+
+    @property
+    def file(self) -> str:
+        config = self.configs[0] if self.split == "fewshot" else None
+        return fmt.dataset_path(self.domain, self.level, self.split, config)
+
+
+def plan(request: SuiteRequest) -> list[Job]:
+    """The datasets of a request: one train set per level, one few-shot set per target."""
+    jobs = []
+    for domain in request.domains:
+        for level in request.levels:
+            for split in request.splits:
+                configs = suite.configs(level, split)
+                if split == "train":
+                    jobs.append(Job(domain, level, split, configs, request.train_per_config))
+                else:
+                    jobs += [Job(domain, level, split, (c,), request.fewshot_per_config)
+                             for c in configs]
+    return jobs
+
+
+@dataclasses.dataclass
+class _Slot:
+    """Progress of one (job, config): kept trajectories and attempts so far."""
+
+    job: int
+    config: suite.TaskConfig
+    needed: int
+    kept: list = dataclasses.field(default_factory=list)
+    attempts: int = 0
+
+
+def _bucket(n: int, first: int) -> int:
+    """Lanes of a replacement round: the smallest of first, first / 2, first / 4, ... (and
+    at least 16) that holds n, so that replacement rounds reuse few compiled shapes."""
+    b = first
+    while b > 16 and -(-b // 2) >= n:
+        b = -(-b // 2)
+    return max(b, n)
+
+
+def _trajectories(rows: list[dict], domain_id: int) -> fmt.Trajectories:
+    """Stacks kept lanes (host numpy) into Trajectories trimmed to their longest episode."""
+    t = max(int(r["lengths"]) for r in rows)
+    stack = lambda name, end: np.stack([r[name][:end] for r in rows])
+    valid = stack("valid", t)
+    stage = np.where(valid, stack("stage", t), fmt.ALL_DONE).astype(np.int8)
+    subtask = np.where(valid, stack("subtask", t), fmt.NO_SUBTASK).astype(np.int8)
+    return fmt.Trajectories(
+        observations=stack("observations", t + 1).astype(np.float32),
+        actions=np.where(valid[..., None], stack("actions", t), 0).astype(np.float32),
+        rewards=np.where(valid, stack("rewards", t), 0).astype(np.float32),
+        valid=valid, stage=stage, subtask=subtask,
+        omega=np.where(valid, stack("omega", t), 0).astype(np.float32),
+        lengths=np.array([r["lengths"] for r in rows], np.int32),
+        sequence=np.array([r["sequence"] for r in rows], np.int8),
+        config_omega=np.array([r["config_omega"] for r in rows], np.float32),
+        domain=np.full(len(rows), domain_id, np.int8),
+        seeds=np.array([r["seed"] for r in rows], np.uint32),
+        stages_completed=np.array([r["stages_completed"] for r in rows], np.int8),
+    )
+
+
+def check_output_root(root: str, overwrite: bool) -> None:
+    """Refuses a non-empty output folder unless ``overwrite`` (before any work)."""
+    if os.path.isfile(root):
+        raise FileExistsError(f"output {root} is a file, not a folder")
+    if os.path.isdir(root) and os.listdir(root) and not overwrite:
+        raise FileExistsError(f"output folder {root} is not empty; pass overwrite=True "
+                              "(CLI: --overwrite) to write into it")
+
+
+def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
+                   overwrite: bool = False, env: Optional[envs.MultiStageEnv] = None,
+                   collector_config: CollectorConfig = CollectorConfig(),
+                   log: Callable[[str], None] = print) -> dict:
+    """Generates, writes and returns the manifest of the requested datasets.
+
+    Raises:
+      FileExistsError: ``root`` is not empty and ``overwrite`` is False.
+      RuntimeError: some configuration did not reach its count within ``max_rounds``
+        (the datasets that did are written first, and the manifest lists them).
+    """
+    check_output_root(root, overwrite)
+    env = env or envs.MultiStageEnv()
+    cfg = dataclasses.replace(collector_config, max_steps=request.max_steps
+                              or collector_config.max_steps)
+    collect = make_collector(env, cfg)
+    jobs = plan(request)
+    slots = [_Slot(j, c, job.per_config) for j, job in enumerate(jobs) for c in job.configs]
+    next_seed = request.seed * 10_000_000
+    timings = {"rounds": []}
+    t_start = time.perf_counter()
+    for rnd in range(request.max_rounds):
+        lanes = [(i, s) for i, s in enumerate(slots) for _ in range(s.needed - len(s.kept))]
+        if not lanes:
+            break
+        n = len(lanes) if rnd == 0 else _bucket(len(lanes), first_round)
+        first_round = n if rnd == 0 else first_round
+        lane_slots = [lanes[min(k, len(lanes) - 1)][0] for k in range(n)]
+        seeds = np.arange(next_seed, next_seed + n, dtype=np.int64) % 2**32
+        next_seed += n
+        params = envs.EnvParams(
+            sequence=jnp.asarray([parse_sequence(slots[i].config.sequence) for i in lane_slots],
+                                 jnp.int32),
+            domain=jnp.asarray([parse_domain(jobs[slots[i].job].domain) for i in lane_slots],
+                               jnp.int32),
+            omega=jnp.asarray([slots[i].config.omega for i in lane_slots], jnp.float32))
+        keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, jnp.uint32))
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(collect(keys, params, params.omega))
+        wall = time.perf_counter() - t0
+        t_max = int(jnp.max(out.lengths))
+        host = jax.device_get(jax.tree.map(lambda x: x[:, :t_max + 1] if x.ndim > 1 else x, out))
+        ok = (host.stages_completed == 4) & ~host.nonfinite
+        used = 0
+        for k in range(len(lanes)):  # padding lanes beyond len(lanes) are dropped
+            slot = slots[lane_slots[k]]
+            slot.attempts += 1
+            if ok[k] and len(slot.kept) < slot.needed:
+                used += 1
+                slot.kept.append(dict(
+                    observations=host.observations[k], actions=host.actions[k],
+                    rewards=host.rewards[k], valid=host.valid[k], stage=host.stage[k],
+                    subtask=host.subtask[k], omega=host.omega[k], lengths=host.lengths[k],
+                    sequence=parse_sequence(slot.config.sequence), config_omega=slot.config.omega,
+                    seed=int(seeds[k]), stages_completed=host.stages_completed[k]))
+        steps = int(np.sum(host.lengths[:len(lanes)]))
+        timings["rounds"].append(dict(lanes=n, wall_s=wall, longest_episode=t_max,
+                                      valid_env_steps=steps, kept=used))
+        log(f"round {rnd + 1}: {len(lanes)} episodes ({n} lanes) in {wall:.1f} s, "
+            f"{used} kept, {len(lanes) - used} to replace; longest episode {t_max} steps")
+    timings["generation_s"] = time.perf_counter() - t_start
+
+    entries, missing = [], []
+    for j, job in enumerate(jobs):
+        js = [s for s in slots if s.job == j]
+        if any(len(s.kept) < s.needed for s in js):
+            missing += [f"{job.domain}/{job.level}/{s.config.name}: {len(s.kept)}/{s.needed} "
+                        f"after {s.attempts} episodes" for s in js if len(s.kept) < s.needed]
+            continue
+        traj = _trajectories([r for s in js for r in s.kept], parse_domain(job.domain))
+        sha = fmt.save_npz(os.path.join(root, job.file), traj, overwrite=overwrite)
+        attempts = sum(s.attempts for s in js)
+        entries.append(fmt.dataset_entry(
+            job.file, job.domain, job.level, job.split, job.configs, traj, sha,
+            requested=job.per_config * len(job.configs), attempts=attempts,
+            failed=attempts - traj.num_trajectories,
+            success_rate=traj.num_trajectories / max(attempts, 1)))
+    generator = dict(request=dataclasses.asdict(request), device=jax.devices()[0].device_kind,
+                     timings=timings, incomplete=missing)
+    manifest = fmt.new_manifest(generator, entries)
+    fmt.write_manifest(root, manifest, overwrite=True)
+    if missing:
+        raise RuntimeError("these configurations did not reach their counts (their datasets "
+                           "were not written): " + "; ".join(missing))
+    return manifest

@@ -1,0 +1,142 @@
+"""On-device generation of expert trajectories: many lanes in one jitted program.
+
+:func:`make_collector` returns ``collect(keys, params, expert_omega) -> Rollout``: every
+lane resets with its own params, the scripted expert acts, and the per-step record
+(observations, actions, rewards, stage, ...) is written into fixed-size device buffers.
+The episode loop is a ``lax.while_loop`` over chunks of ``lax.scan`` that stops once every
+lane is done, so a batch whose slowest lane needs 1,500 steps does not run 3,000.
+
+Lanes are vectorized with ``jax.lax.map(..., batch_size=lanes_per_call)``: all lanes in
+one ``vmap`` on a GPU; one lane at a time on a CPU, where MJX under ``vmap`` is about
+20 times slower per lane than a single lane.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs import MultiStageEnv
+from envs.tasks import EnvParams
+from experts.scripted import ExpertConfig, expert_action
+
+
+@struct.dataclass
+class Rollout:
+    """Device record of a batch of expert episodes (B lanes, T = max_steps).
+
+    Attributes:
+      observations: (B, T + 1, 80) float32, obs_0 .. obs_T.
+      actions: (B, T, 4) float32.
+      rewards: (B, T) float32.
+      valid: (B, T) bool, the step belongs to the episode (a prefix).
+      stage: (B, T) int8, active stage before the step (4 = all stages over).
+      subtask: (B, T) int8, sub-task id of that stage, -1 when none.
+      omega: (B, T) float32, omega of that stage.
+      lengths: (B,) int32, valid steps.
+      stages_completed: (B,) int8, the episode's achieved reward (0..4).
+      nonfinite: (B,) bool, the physics went non-finite.
+    """
+
+    observations: jax.Array
+    actions: jax.Array
+    rewards: jax.Array
+    valid: jax.Array
+    stage: jax.Array
+    subtask: jax.Array
+    omega: jax.Array
+    lengths: jax.Array
+    stages_completed: jax.Array
+    nonfinite: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectorConfig:
+    max_steps: Optional[int] = None  # None: the env's episode length
+    chunk: int = 100  # env steps per scan chunk between "all done?" checks
+    lanes_per_call: Optional[int] = None  # lax.map batch size; None: all (GPU) or 1 (CPU)
+
+
+def make_collector(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),
+                   expert_cfg: ExpertConfig = ExpertConfig()):
+    """Returns a jitted ``collect(keys (B, 2), params (B lanes), expert_omega (B, 4))``.
+
+    ``expert_omega`` is the omega the expert believes in (equal to ``params.omega`` for
+    the matched expert; anything else for the domain-shift matrix).
+    """
+    max_steps = cfg.max_steps or env.episode_length
+    chunk = min(cfg.chunk, max_steps)
+    n_chunks = -(-max_steps // chunk)
+    horizon = n_chunks * chunk
+    if chunk < 1:
+        raise ValueError(f"CollectorConfig.chunk must be >= 1, got {cfg.chunk}")
+
+    def one_lane(key, params, expert_omega):
+        s0 = env.reset_with_params(key, params)
+        obs_buf = jnp.zeros((horizon + 1, s0.obs.shape[-1]), jnp.float32).at[0].set(s0.obs)
+        act_buf = jnp.zeros((horizon, 4), jnp.float32)
+        rew_buf = jnp.zeros((horizon,), jnp.float32)
+        valid_buf = jnp.zeros((horizon,), bool)
+        stage_buf = jnp.zeros((horizon,), jnp.int8)
+        sub_buf = jnp.full((horizon,), -1, jnp.int8)
+        om_buf = jnp.zeros((horizon,), jnp.float32)
+
+        def step(carry, _):
+            s, alive = carry
+            task = s.pipeline_state.task
+            k = jnp.minimum(task.stage, 3)
+            belief = task.replace(params=task.params.replace(omega=expert_omega))
+            a = expert_action(s.obs, belief, env.config, expert_cfg)
+            s2 = env.step(s, a)
+            rec = (s2.obs, a, s2.reward, alive, task.stage.astype(jnp.int8),
+                   jnp.where(task.stage < 4, task.params.sequence[k], -1).astype(jnp.int8),
+                   task.params.omega[k])
+            alive = alive & (s2.done == 0)
+            # A finished lane stops moving: it keeps its final state.
+            s2 = jax.tree.map(lambda new, old: jnp.where(rec[3], new, old), s2, s)
+            return (s2, alive), rec
+
+        def chunk_body(carry):
+            i, s, alive, bufs = carry
+            (s, alive), rec = jax.lax.scan(step, (s, alive), None, length=chunk)
+            obs_b, act_b, rew_b, val_b, st_b, sub_b, om_b = bufs
+            start = i * chunk
+            bufs = (jax.lax.dynamic_update_slice_in_dim(obs_b, rec[0], start + 1, 0),
+                    jax.lax.dynamic_update_slice_in_dim(act_b, rec[1], start, 0),
+                    jax.lax.dynamic_update_slice_in_dim(rew_b, rec[2], start, 0),
+                    jax.lax.dynamic_update_slice_in_dim(val_b, rec[3], start, 0),
+                    jax.lax.dynamic_update_slice_in_dim(st_b, rec[4], start, 0),
+                    jax.lax.dynamic_update_slice_in_dim(sub_b, rec[5], start, 0),
+                    jax.lax.dynamic_update_slice_in_dim(om_b, rec[6], start, 0))
+            return i + 1, s, alive, bufs
+
+        def cond(carry):
+            i, _, alive, _ = carry
+            return (i < n_chunks) & alive
+
+        bufs = (obs_buf, act_buf, rew_buf, valid_buf, stage_buf, sub_buf, om_buf)
+        _, s, _, bufs = jax.lax.while_loop(cond, chunk_body, (0, s0, jnp.bool_(True), bufs))
+        obs_b, act_b, rew_b, val_b, st_b, sub_b, om_b = bufs
+        val_b = val_b & (jnp.arange(horizon) < max_steps)
+        # Zero the rows after the episode so that padding is deterministic.
+        length = jnp.sum(val_b).astype(jnp.int32)
+        obs_b = jnp.where((jnp.arange(horizon + 1) <= length)[:, None], obs_b, 0.0)
+        return Rollout(
+            observations=obs_b[:max_steps + 1], actions=act_b[:max_steps],
+            rewards=rew_b[:max_steps], valid=val_b[:max_steps], stage=st_b[:max_steps],
+            subtask=sub_b[:max_steps], omega=om_b[:max_steps], lengths=length,
+            stages_completed=s.metrics["stages_completed"].astype(jnp.int8),
+            nonfinite=s.pipeline_state.task.nonfinite)
+
+    @jax.jit
+    def collect(keys: jax.Array, params: EnvParams, expert_omega: jax.Array) -> Rollout:
+        n = keys.shape[0]
+        batch = cfg.lanes_per_call or (n if jax.default_backend() != "cpu" else 1)
+        return jax.lax.map(lambda x: one_lane(*x), (keys, params, expert_omega),
+                           batch_size=min(batch, n))
+
+    return collect

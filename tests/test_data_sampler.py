@@ -1,0 +1,112 @@
+"""The skill-window sampler on synthetic device data (CPU, no MJX)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from duskill_mjx import data
+from experts import dataset_format as df
+
+LENGTHS = (3, 10, 1, 7, 0)
+H = 5
+
+
+def make_traj(lengths) -> df.Trajectories:
+    """Self-consistent trajectories with obs[i, t, :2] = actions[i, t, :2] = (i, t)."""
+    lengths = np.asarray(lengths, np.int32)
+    n, t_max = len(lengths), int(lengths.max())
+    seq = np.asarray([2, 0, 3, 1], np.int8)
+    om = np.asarray([2.0, 0.0, 6.0, 8.0], np.float32)
+    t = np.arange(t_max)
+    valid = t[None, :] < lengths[:, None]
+    stage = np.where(valid, np.minimum(4 * t[None, :] // np.maximum(lengths[:, None], 1), 3), 4)
+    obs = np.zeros((n, t_max + 1, envs.OBS_SIZE), np.float32)
+    obs[:, :, 0] = np.arange(n)[:, None]
+    obs[:, :, 1] = np.arange(t_max + 1)[None, :]
+    obs[np.arange(t_max + 1)[None, :] > lengths[:, None]] = -1.0
+    actions = np.zeros((n, t_max, envs.ACTION_SIZE), np.float32)
+    actions[:, :, 0] = np.arange(n)[:, None]
+    actions[:, :, 1] = t[None, :]
+    actions[~valid] = -1.0
+    return df.Trajectories(
+        observations=obs, actions=actions, rewards=np.zeros((n, t_max), np.float32),
+        valid=valid, stage=stage.astype(np.int8),
+        subtask=np.where(stage < 4, seq[np.minimum(stage, 3)], -1).astype(np.int8),
+        omega=np.where(valid, om[np.minimum(stage, 3)], 0.0).astype(np.float32),
+        lengths=lengths, sequence=np.tile(seq, (n, 1)), config_omega=np.tile(om, (n, 1)),
+        domain=np.zeros(n, np.int8), seeds=np.arange(n, dtype=np.uint32),
+        stages_completed=np.full(n, 4, np.int8),
+    ).validate()
+
+
+@pytest.fixture(scope="module")
+def dataset():
+    return data.to_device(make_traj(LENGTHS))
+
+
+def test_to_device_dtypes(dataset):
+    assert dataset.observations.shape == (5, 11, 80) and dataset.observations.dtype == jnp.float32
+    assert dataset.subtask.dtype == jnp.int32 and dataset.stage.dtype == jnp.int32
+    assert dataset.valid.dtype == jnp.bool_ and dataset.lengths.dtype == jnp.int32
+
+
+def test_shapes_and_windows_inside_episodes(dataset):
+    sample = jax.jit(data.make_window_sampler(dataset, H, 4096))
+    w = sample(jax.random.PRNGKey(0))
+    assert w.obs.shape == (4096, H, 80) and w.actions.shape == (4096, H, 4)
+    assert w.omega.shape == w.subtask.shape == (4096, H)
+    assert w.traj.shape == w.start.shape == (4096,)
+    traj, start = np.asarray(w.traj), np.asarray(w.start)
+    lengths = np.asarray(LENGTHS)
+    assert (start >= 0).all() and (start + H <= lengths[traj]).all()
+    steps = start[:, None] + np.arange(H)
+    np.testing.assert_array_equal(np.asarray(dataset.valid)[traj[:, None], steps], True)
+    # Gathered values are exactly those of (traj, start + k).
+    np.testing.assert_array_equal(np.asarray(w.obs[..., 0]), np.broadcast_to(traj[:, None], steps.shape))
+    np.testing.assert_array_equal(np.asarray(w.obs[..., 1]), steps)
+    np.testing.assert_array_equal(np.asarray(w.actions[..., :2]), np.stack(
+        [np.broadcast_to(traj[:, None], steps.shape), steps], -1))
+    np.testing.assert_array_equal(np.asarray(w.subtask), np.asarray(dataset.subtask)[traj[:, None], steps])
+    np.testing.assert_array_equal(np.asarray(w.omega), np.asarray(dataset.omega)[traj[:, None], steps])
+
+
+def test_short_trajectories_never_drawn_and_windows_uniform(dataset):
+    sample = jax.jit(data.make_window_sampler(dataset, H, 8192))
+    w = sample(jax.random.PRNGKey(1))
+    traj, start = np.asarray(w.traj), np.asarray(w.start)
+    assert set(np.unique(traj)) == {1, 3}  # lengths 3, 1 and 0 have no 5-step window
+    # 6 windows in trajectory 1, 3 in trajectory 3: each of the 9 windows equally likely.
+    assert abs((traj == 1).mean() - 6 / 9) < 0.03
+    assert set(np.unique(start[traj == 1])) == set(range(6))
+    assert set(np.unique(start[traj == 3])) == set(range(3))
+
+
+def test_deterministic_per_key_and_same_under_jit(dataset):
+    sample = data.make_window_sampler(dataset, H, 64)
+    jitted = jax.jit(sample)
+    a, b = sample(jax.random.PRNGKey(3)), jitted(jax.random.PRNGKey(3))
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    c = jitted(jax.random.PRNGKey(3))
+    np.testing.assert_array_equal(np.asarray(b.obs), np.asarray(c.obs))
+    d = jitted(jax.random.PRNGKey(4))
+    assert not np.array_equal(np.asarray(b.start), np.asarray(d.start)) or not np.array_equal(
+        np.asarray(b.traj), np.asarray(d.traj))
+
+
+def test_horizon_one_covers_every_valid_step(dataset):
+    w = jax.jit(data.make_window_sampler(dataset, 1, 4096))(jax.random.PRNGKey(5))
+    pairs = set(zip(np.asarray(w.traj).tolist(), np.asarray(w.start).tolist()))
+    assert pairs == {(i, t) for i, n in enumerate(LENGTHS) for t in range(n)}
+
+
+@pytest.mark.parametrize("horizon, batch, match", [
+    (0, 8, "horizon must be an int >= 1, got 0"),
+    (2, 0, "batch_size must be an int >= 1, got 0"),
+    (11, 8, r"no trajectory has at least horizon=11 valid steps \(N=5, longest episode 10 steps\)"),
+])
+def test_construction_errors(dataset, horizon, batch, match):
+    with pytest.raises(ValueError, match=match):
+        data.make_window_sampler(dataset, horizon, batch)

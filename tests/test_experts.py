@@ -1,0 +1,96 @@
+"""CPU tests of the scripted expert and on-device generation (short horizons)."""
+
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from experts import dataset_format as fmt
+from experts.datasets import SuiteRequest, check_output_root, generate_suite, plan
+from experts.generate import CollectorConfig, make_collector
+from experts import suite
+
+HORIZON = 150
+COLLECTOR = CollectorConfig(max_steps=HORIZON, chunk=50)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return envs.MultiStageEnv()
+
+
+@pytest.fixture(scope="module")
+def collect(env):
+    return make_collector(env, COLLECTOR)
+
+
+def _params(domains, omega=8.0, sequence="drawer-puck-button-door"):
+    return envs.stack_params([envs.make_params(sequence, d, omega) for d in domains])
+
+
+def test_expert_completes_a_stage_in_each_domain(collect):
+    """The drawer is closest to the start: the matched expert closes it in every domain."""
+    params = _params(envs.DOMAINS)
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    out = jax.device_get(collect(keys, params, params.omega))
+    # Stage 0 ended within the horizon and the expert moved on to the puck.
+    assert np.all(out.stage[:, -1] >= 1), out.stage[:, -1]
+    assert np.all(out.valid.all(axis=1))  # no lane ended early (three stages to go)
+    # The reward of a completed stage includes its +1.
+    assert np.all(out.rewards.max(axis=1) > 0.9)
+    assert out.observations.shape == (3, HORIZON + 1, envs.OBS_SIZE)
+    np.testing.assert_array_equal(out.subtask[:, 0], [1, 1, 1])  # drawer first
+
+
+def test_generation_is_deterministic_per_seed(collect):
+    params = _params(["wind", "energy", "speed"], omega=6.0)
+    keys = jax.random.split(jax.random.PRNGKey(7), 3)
+    a = jax.device_get(collect(keys, params, params.omega))
+    b = jax.device_get(collect(keys, params, params.omega))
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    c = jax.device_get(collect(jax.random.split(jax.random.PRNGKey(8), 3), params, params.omega))
+    assert not np.array_equal(a.observations, c.observations)
+
+
+def test_plan_covers_the_appendix():
+    jobs = plan(SuiteRequest())
+    assert len(jobs) == 3 * (4 + 3 + 3 + 9 + 9)  # per domain: 4 train sets, 24 few-shot sets
+    train = [j for j in jobs if j.split == "train" and j.domain == "speed"]
+    assert [len(j.configs) for j in train] == [6, 6, 12, 12]
+    assert all(j.per_config == 20 for j in train)
+    few = [j for j in jobs if j.split == "fewshot"]
+    assert all(j.per_config == 3 and len(j.configs) == 1 for j in few)
+    assert jobs[0].file == "speed/source/train.npz"
+    assert suite.configs("level2", "train")[9].omega == (0.0, 4.0, 4.0, 2.0)
+
+
+def test_bad_requests_raise(tmp_path):
+    with pytest.raises(ValueError, match="unknown domain 'gravity'"):
+        SuiteRequest(domains=("gravity",))
+    with pytest.raises(ValueError, match="unknown level 'level9'"):
+        SuiteRequest(levels=("level9",))
+    with pytest.raises(ValueError, match="per-config"):
+        SuiteRequest(train_per_config=0)
+    (tmp_path / "x").write_text("keep")
+    with pytest.raises(FileExistsError, match="not empty"):
+        check_output_root(str(tmp_path), overwrite=False)
+
+
+def test_failed_configs_are_retried_then_reported(tmp_path, env):
+    """Episodes capped below what four stages need all fail: the generator replaces them
+    round after round, then reports the configuration; nothing half-made is written."""
+    req = SuiteRequest(domains=("speed",), levels=("source",), splits=("fewshot",),
+                       fewshot_per_config=1, max_rounds=2, max_steps=HORIZON)
+    with pytest.raises(RuntimeError, match="did not reach their counts"):
+        generate_suite(str(tmp_path), req, env=env, collector_config=COLLECTOR,
+                       log=lambda m: None)
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["datasets"] == []
+    assert len(manifest["generator"]["incomplete"]) == 3
+    assert len(manifest["generator"]["timings"]["rounds"]) == 2
+    assert not os.path.exists(tmp_path / fmt.dataset_path("speed", "source", "fewshot",
+                                                          suite.configs("source", "fewshot")[0]))
