@@ -242,13 +242,14 @@ class MultiStageEnv(Env):
         keys = jax.random.split(rng, 6)
         u = lambda k, lo, hi: jax.random.uniform(k, (len(lo),), minval=jnp.asarray(lo),
                                                  maxval=jnp.asarray(hi))
-        puck_xy = u(keys[0], (0.31, 0.54), (0.39, 0.60))
-        goal_xy = jnp.stack([puck_xy[0], 0.0]) + u(keys[1], (-0.03, 0.80), (0.03, 0.84))
+        xy0 = lambda k, r: jnp.concatenate([u(k, *r), jnp.zeros(1)])
+        puck_xy = u(keys[0], *LAYOUT_RANGES["puck"])
+        goal_xy = jnp.stack([puck_xy[0], 0.0]) + u(keys[1], *LAYOUT_RANGES["puck_goal"])
         layout = Layout(
             puck_goal=jnp.concatenate([goal_xy, jnp.zeros(1)]),
-            drawer_base=jnp.concatenate([u(keys[2], (0.08, 0.88), (0.16, 0.92)), jnp.zeros(1)]),
-            button_base=jnp.concatenate([u(keys[3], (-0.11, 0.91), (-0.03, 0.95)), jnp.zeros(1)]),
-            door_base=jnp.concatenate([u(keys[4], (-0.48, 0.88), (-0.42, 0.92)), jnp.zeros(1)]),
+            drawer_base=xy0(keys[2], LAYOUT_RANGES["drawer_base"]),
+            button_base=xy0(keys[3], LAYOUT_RANGES["button_base"]),
+            door_base=xy0(keys[4], LAYOUT_RANGES["door_base"]),
         )
         qpos = self._qpos0.at[ids.puck_qadr].set(puck_xy)
         qpos = qpos.at[ids.drawer_qadr].set(cfg.drawer_open)
@@ -339,7 +340,7 @@ class MultiStageEnv(Env):
         hand_speed = jnp.linalg.norm(frame[0:3] - task.prev_frame[0:3]) / cfg.dt
 
         # Stage machine.
-        reached = self._reached(geo)[sub_k] & active
+        reached = geo["reached"][sub_k] & active
         stage_step = task.stage_step + active.astype(jnp.int32)
         energy = task.stage_energy + jnp.sum(jnp.square(a[:3] - task.prev_action[:3])) * active
         cap = dom.speed_cap(dcfg, omega_k) * (1.0 + cfg.speed_tolerance)
@@ -454,10 +455,6 @@ class MultiStageEnv(Env):
         return dict(hand=hand, goals=goals, contacts=contacts, progress=progress,
                     strokes=strokes, reached=reached)
 
-    def _reached(self, geo: dict[str, jax.Array]) -> jax.Array:
-        """(4,) bool by sub-task id: the sub-task's Meta-World success condition holds."""
-        return geo["reached"]
-
     def _potential(self, geo: dict[str, jax.Array], sub: jax.Array) -> jax.Array:
         """Shaping potential of sub-task ``sub`` in [0, 1]: 0.5 reach + 0.5 progress."""
         dist = jnp.linalg.norm(geo["contacts"][sub] - geo["hand"])
@@ -495,6 +492,16 @@ class MultiStageEnv(Env):
             m[f"stage{i}_budget"] = task.budgets[i].astype(jnp.float32)
         return m
 
+
+# Layout randomization at reset: uniform (x, y) between the two corners, world frame;
+# the puck goal's x is relative to the puck's, its y absolute.
+LAYOUT_RANGES = {
+    "puck": ((0.31, 0.54), (0.39, 0.60)),
+    "puck_goal": ((-0.03, 0.80), (0.03, 0.84)),
+    "drawer_base": ((0.08, 0.88), (0.16, 0.92)),
+    "button_base": ((-0.11, 0.91), (-0.03, 0.95)),
+    "door_base": ((-0.48, 0.88), (-0.42, 0.92)),
+}
 
 # Door geometry in the door body's frame (must match assets/multistage.xml).
 DOOR_HANDLE_LOCAL = (0.22, -0.05)

@@ -38,6 +38,43 @@ def render_frames(env, states: Sequence, camera: str = "front", height: int = 48
     return frames
 
 
+def render_trajectory(env, qpos: np.ndarray, mocap_pos: np.ndarray, camera: str = "front",
+                      height: int = 360, width: int = 480) -> list[np.ndarray]:
+    """RGB frames of a recorded lane: qpos (F, nq) and mocap_pos (F, nmocap, 3)."""
+    import mujoco
+
+    model = env.mj_model
+    data = mujoco.MjData(model)
+    try:
+        renderer = mujoco.Renderer(model, height, width)
+    except Exception as e:
+        raise RuntimeError(f"cannot create an offscreen GL context ({e}); see envs.render") from e
+    frames = []
+    with renderer:
+        for q, m in zip(qpos, mocap_pos):
+            data.qpos[:] = q
+            data.mocap_pos[:] = m
+            mujoco.mj_forward(model, data)
+            renderer.update_scene(data, camera=camera)
+            frames.append(renderer.render().copy())
+    return frames
+
+
+def save_gif(frames: Sequence[np.ndarray], path: str, fps: float = 20.0,
+             overwrite: bool = False) -> str:
+    """Writes frames as an animated GIF atomically; refuses to replace a file unless asked."""
+    from PIL import Image
+
+    if os.path.exists(path) and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True (CLI: --overwrite) to replace it")
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp-{os.getpid()}.gif"
+    images = [Image.fromarray(f) for f in frames]
+    images[0].save(tmp, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    os.replace(tmp, path)
+    return path
+
+
 def save_png(frame: np.ndarray, path: str, overwrite: bool = False) -> str:
     """Writes an RGB frame as PNG atomically; refuses to replace a file unless asked."""
     from PIL import Image

@@ -118,6 +118,10 @@ def cmd_quickstart(args) -> int:
 def cmd_render(args) -> int:
     params_list = _parse_task(args)
     _check_output(args.out, args.overwrite)
+    if args.video:
+        if not args.video.endswith(".gif"):
+            raise SystemExit(f"error: --video writes a GIF; give a path ending in .gif, got {args.video}")
+        _check_output(args.video, args.overwrite)
     _enable_compilation_cache()
     import jax
 
@@ -131,7 +135,47 @@ def cmd_render(args) -> int:
     frames, kind = _pictures(env, states, args.camera, args)
     save_png(tile(frames, columns=min(len(frames), 3)), args.out, overwrite=args.overwrite)
     print(f"wrote {args.out} ({kind}; {args.layouts} layout(s), camera {args.camera})")
+    if args.video:
+        _expert_video(env, params_list[0], keys[0], args)
     return 0
+
+
+def _expert_video(env, params, key, args) -> None:
+    """An expert episode of the first layout as a GIF (one frame every --frame-every steps)."""
+    import jax
+    import numpy as np
+
+    from envs.render import render_trajectory, save_gif
+    from experts.scripted import make_expert
+
+    expert = make_expert(env.config)
+    every = args.frame_every
+    n_frames = env.episode_length // every
+
+    @jax.jit
+    def record(key, params):
+        def frame(s, _):
+            def step(s, _):
+                return jax.lax.cond(s.done > 0, lambda s: s, lambda s: env.step(s, expert(s)),
+                                    s), None
+            s, _ = jax.lax.scan(step, s, None, length=every)
+            d = s.pipeline_state.data
+            return s, (d.qpos, d.mocap_pos, s.done, s.metrics["stages_completed"])
+
+        s0 = env.reset_with_params(key, params)
+        _, rec = jax.lax.scan(frame, s0, None, length=n_frames)
+        return s0.pipeline_state.data, rec
+
+    print("running the expert episode for the video ...", flush=True)
+    d0, (qpos, mocap, done, completed) = jax.device_get(record(key, params))
+    end = int(np.argmax(done > 0)) + 1 if np.any(done > 0) else len(done)
+    qpos = np.concatenate([d0.qpos[None], qpos[:end]])
+    mocap = np.concatenate([d0.mocap_pos[None], mocap[:end]])
+    frames = render_trajectory(env, qpos, mocap, camera=args.camera, height=args.height,
+                               width=args.width)
+    save_gif(frames, args.video, fps=args.fps, overwrite=args.overwrite)
+    print(f"wrote {args.video}: {len(frames)} frames, every {every} env steps; the expert "
+          f"completed {int(completed[end - 1])}/4 stages")
 
 
 def cmd_datasets(args) -> int:
@@ -212,6 +256,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="out/scene.png", help="PNG path (default %(default)s)")
     r.add_argument("--layouts", type=int, default=1, help="number of random layouts to tile")
     r.add_argument("--camera", default="front", choices=["front", "top"])
+    r.add_argument("--video", default="", help="also write an expert episode as a GIF here")
+    r.add_argument("--frame-every", type=int, default=10, help="env steps per video frame")
+    r.add_argument("--fps", type=float, default=20.0, help="video frames per second")
     r.set_defaults(func=cmd_render)
 
     from envs.tasks import DOMAINS
@@ -263,6 +310,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if getattr(args, "layouts", 1) < 1:
         parser.error(f"--layouts must be >= 1, got {args.layouts}")
+    if getattr(args, "frame_every", 1) < 1 or getattr(args, "fps", 1.0) <= 0:
+        parser.error("--frame-every must be >= 1 and --fps > 0")
     if getattr(args, "max_steps", 0) < 0:
         parser.error(f"--max-steps must be >= 0, got {args.max_steps}")
     return args.func(args)
