@@ -58,6 +58,18 @@ def _lift(target: jax.Array, hand: jax.Array, clear_z: float, near: float,
     return target.at[2].set(z)
 
 
+def _push_along_y(hand: jax.Array, part: jax.Array, push_y: jax.Array, cfg: ExpertConfig, *,
+                  dz: float, standoff: float, x_tol: float, y_clear: float) -> jax.Array:
+    """Waypoint that lines the hand up ``standoff`` in front (-y) of ``part``, ``dz`` below
+    it, then pushes along +y to ``push_y`` once aligned within ``x_tol`` (and 2 cm in z)."""
+    z = part[2] + dz
+    front = jnp.array([part[0], part[1] - standoff, z])
+    aligned = ((jnp.abs(hand[0] - part[0]) < x_tol) & (jnp.abs(hand[2] - z) < 0.02)
+               & (hand[1] < part[1] - y_clear))
+    push = jnp.array([part[0], push_y, z])
+    return jnp.where(aligned, push, _lift(front, hand, cfg.clear_z, 0.01, 0.05))
+
+
 def _rot(theta: jax.Array, v) -> jax.Array:
     c, s = jnp.cos(theta), jnp.sin(theta)
     return jnp.array([c * v[0] - s * v[1], s * v[0] + c * v[1]])
@@ -79,25 +91,17 @@ def waypoints(obs: jax.Array, cfg: ExpertConfig) -> jax.Array:
     push = jnp.concatenate([puck[:2] - 0.02 * d, jnp.array([0.02])])
     w_puck = jnp.where(pushing, push, _lift(behind, hand, cfg.clear_z, 0.01, 0.05))
 
-    # drawer: line up in front of the handle, push it in past its closed position.
+    # drawer: line up in front of the handle, push it in past its closed position. The
+    # fingertips ride 2.5 cm below the handle's axis so that their straight part, not
+    # their rounded end, meets it.
     handle, dgoal = obs[OBS_SLICES["drawer_handle_pos"]], obs[OBS_SLICES["drawer_goal"]]
-    # The fingertips ride 2.5 cm below the handle's axis so that their straight part,
-    # not their rounded end, meets it.
-    z = handle[2] - 0.025
-    front = jnp.array([handle[0], handle[1] - 0.045, z])
-    aligned = ((jnp.abs(hand[0] - handle[0]) < 0.03) & (jnp.abs(hand[2] - z) < 0.02)
-               & (hand[1] < handle[1] - 0.015))
-    push = jnp.array([handle[0], dgoal[1] - 0.02, z])
-    w_drawer = jnp.where(aligned, push, _lift(front, hand, cfg.clear_z, 0.01, 0.05))
+    w_drawer = _push_along_y(hand, handle, dgoal[1] - 0.02, cfg, dz=-0.025, standoff=0.045,
+                             x_tol=0.03, y_clear=0.015)
 
     # button: line up in front of the cap, press it to its goal.
     cap, bgoal = obs[OBS_SLICES["button_cap_pos"]], obs[OBS_SLICES["button_goal"]]
-    z = cap[2] - 0.02
-    front = jnp.array([cap[0], cap[1] - 0.05, z])
-    aligned = ((jnp.abs(hand[0] - cap[0]) < 0.015) & (jnp.abs(hand[2] - z) < 0.02)
-               & (hand[1] < cap[1] - 0.005))
-    push = jnp.array([cap[0], bgoal[1], z])
-    w_button = jnp.where(aligned, push, _lift(front, hand, cfg.clear_z, 0.01, 0.05))
+    w_button = _push_along_y(hand, cap, bgoal[1], cfg, dz=-0.02, standoff=0.05, x_tol=0.015,
+                             y_clear=0.005)
 
     # door: come down into the gap behind the handle, then pull it round the hinge.
     dh, q = obs[OBS_SLICES["door_handle_pos"]], obs[OBS_SLICES["door_quat"]]
