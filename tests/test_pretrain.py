@@ -1,0 +1,67 @@
+"""Pretraining loop: chunks under jit, seeds under vmap, checkpoint and exact resume."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from duskill_mjx.config import DuSkillConfig
+from duskill_mjx.data import DeviceDataset
+from train.pretrain import PretrainConfig, pretrain
+
+TINY = DuSkillConfig(hidden=16, depth=2, horizon=4, latent_rho=4, latent_sigma=4,
+                     batch_size=8, diffusion_steps=5, obs_size=6, action_size=2, num_steps=12)
+
+
+def _dataset(n=6, t=20):
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(n, t + 1, TINY.obs_size)).astype(np.float32)
+    omega = np.repeat(rng.choice([0.0, 4.0, 8.0], size=(n, 1)), t, axis=1).astype(np.float32)
+    actions = np.tanh(obs[:, :-1, :TINY.action_size] + omega[..., None] / 8).astype(np.float32)
+    lengths = np.full(n, t, np.int32)
+    return DeviceDataset(observations=jnp.asarray(obs), actions=jnp.asarray(actions),
+                         valid=jnp.ones((n, t), bool), omega=jnp.asarray(omega),
+                         subtask=jnp.zeros((n, t), jnp.int32), stage=jnp.zeros((n, t), jnp.int32),
+                         lengths=jnp.asarray(lengths))
+
+
+def _leaves(state):
+    return [np.asarray(x) for x in jax.tree.leaves(state.params)]
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    data = _dataset()
+    cfg = PretrainConfig(chunk=4, seeds=2)
+    full, logs = pretrain(TINY, data, cfg, log=lambda m: None)
+    assert [r["step"] for r in logs] == [4, 8, 12]
+    assert np.asarray(full.step).tolist() == [12, 12]
+    # Two seeds train to different parameters.
+    assert not np.allclose(_leaves(full)[0][0], _leaves(full)[0][1])
+
+    ckpt = dict(checkpoint_dir=str(tmp_path / "ckpt"))
+    part, _ = pretrain(TINY, data, PretrainConfig(chunk=4, seeds=2, **ckpt), log=lambda m: None,
+                       stop_after_chunks=2)  # "killed" after step 8
+    assert np.asarray(part.step).tolist() == [8, 8]
+    msgs = []
+    resumed, logs = pretrain(TINY, data, PretrainConfig(chunk=4, seeds=2, **ckpt), log=msgs.append)
+    assert any("resumed from step 8" in m for m in msgs)
+    assert [r["step"] for r in logs] == [12]
+    for a, b in zip(_leaves(full), _leaves(resumed)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_checkpoint_of_another_config_is_refused(tmp_path):
+    data = _dataset()
+    ckpt = str(tmp_path / "ckpt")
+    pretrain(TINY, data, PretrainConfig(chunk=4, checkpoint_dir=ckpt), log=lambda m: None,
+             stop_after_chunks=1)
+    other = DuSkillConfig(**{**TINY.__dict__, "lr": 3e-4})
+    with pytest.raises(ValueError, match="another model config"):
+        pretrain(other, data, PretrainConfig(chunk=4, checkpoint_dir=ckpt), log=lambda m: None)
+
+
+def test_bad_schedule_raises():
+    with pytest.raises(ValueError, match="chunk"):
+        PretrainConfig(chunk=0)
+    with pytest.raises(ValueError, match="multiple"):
+        pretrain(TINY, _dataset(), PretrainConfig(steps=10, chunk=4), log=lambda m: None)
