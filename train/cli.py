@@ -5,6 +5,7 @@ Subcommands:
               domain, prints per-stage results and writes a picture of the scene.
   render      a PNG of the scene of a task after reset.
   datasets    the paper's expert datasets (all domains and levels by default).
+  pretrain    DuSkill pretraining on a level's training set (resumes a checkpoint).
 """
 
 from __future__ import annotations
@@ -218,6 +219,52 @@ def cmd_datasets(args) -> int:
     return 0
 
 
+def cmd_pretrain(args) -> int:
+    import json
+
+    from duskill_mjx.config import DuSkillConfig
+
+    try:
+        overrides = {k: v for k, v in (("batch_size", args.batch_size), ("lr", args.lr)) if v}
+        model_cfg = DuSkillConfig(**overrides)
+        from train.pretrain import PretrainConfig
+
+        cfg = PretrainConfig(steps=args.steps or None, chunk=args.chunk, seeds=args.seeds,
+                             seed=args.seed, checkpoint_dir=os.path.join(args.out, "checkpoints"))
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    if os.path.isdir(args.out) and os.listdir(args.out) and not os.path.isdir(cfg.checkpoint_dir):
+        raise SystemExit(f"error: {args.out} is not empty and holds no checkpoints; choose a new "
+                         "folder (an existing run's folder is resumed)")
+    _enable_compilation_cache()
+    from duskill_mjx.data import to_device
+    from experts.dataset_format import load_dataset
+    from train.pretrain import pretrain
+
+    try:
+        traj = load_dataset(args.data, args.domain, args.level, "train")
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"error: {e}") from None
+    print(f"{traj.num_trajectories} trajectories ({int(traj.lengths.sum())} steps) of "
+          f"{args.domain}/{args.level}; {cfg.seeds} seed(s), "
+          f"{cfg.steps or model_cfg.num_steps} steps in chunks of {cfg.chunk}", flush=True)
+    try:
+        state, logs = pretrain(model_cfg, to_device(traj), cfg, log=lambda m: print(m, flush=True))
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    log_path = os.path.join(args.out, "log.json")
+    if os.path.exists(log_path):  # a resumed run extends the earlier log
+        with open(log_path) as f:
+            earlier = json.load(f)
+        logs = [r for r in earlier if r["step"] < (logs[0]["step"] if logs else 1 << 62)] + logs
+    tmp = f"{log_path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(logs, f)
+    os.replace(tmp, log_path)
+    print(f"checkpoints in {cfg.checkpoint_dir}; log in {log_path}")
+    return 0
+
+
 def _add_task_args(p: argparse.ArgumentParser, domains_default: list[str]) -> None:
     p.add_argument("--sequence", default="puck-drawer-button-door",
                    help="order of the sub-tasks puck, drawer, button, door (default %(default)s)")
@@ -284,6 +331,23 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="out/datasets", help="output folder (default %(default)s)")
     d.add_argument("--overwrite", action="store_true", help="write into a non-empty folder")
     d.set_defaults(func=cmd_datasets)
+
+    t = sub.add_parser("pretrain", help="pretrain DuSkill on a level's training set",
+                       description="Pretrains DuSkill (the paper's defaults: 1e5 steps, batch "
+                       "128, lr 1e-3) on DATA/{domain}/{level}/train.npz, N seeds vmapped in "
+                       "one program, logging and checkpointing every --chunk steps. Running it "
+                       "again on the same --out resumes the latest checkpoint.")
+    t.add_argument("--data", required=True, help="dataset folder (from `duskill-mjx datasets`)")
+    t.add_argument("--domain", default="speed", choices=list(DOMAINS))
+    t.add_argument("--level", default="source", choices=list(LEVELS))
+    t.add_argument("--steps", type=int, default=0, help="update steps (default: 1e5)")
+    t.add_argument("--chunk", type=int, default=1000, help="steps per jitted chunk")
+    t.add_argument("--seeds", type=int, default=1, help="seeds trained side by side")
+    t.add_argument("--seed", type=int, default=0, help="first seed")
+    t.add_argument("--batch-size", type=int, default=0, help="default: 128")
+    t.add_argument("--lr", type=float, default=0.0, help="default: 1e-3")
+    t.add_argument("--out", default="out/pretrain", help="run folder (default %(default)s)")
+    t.set_defaults(func=cmd_pretrain)
     return parser
 
 

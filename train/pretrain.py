@@ -106,7 +106,7 @@ def pretrain(model_config: DuSkillConfig, dataset: DeviceDataset,
 
     With ``checkpoint_dir`` set, the state, the step and both configs are saved every
     ``checkpoint_every`` chunks, and an existing checkpoint there is resumed (its
-    configs must match this run's). ``stop_after_chunks`` ends the call early, as a kill
+    configs must match this run's, but for ``steps``: a finished run can be extended). ``stop_after_chunks`` ends the call early, as a kill
     would (for tests of resuming).
     """
     import orbax.checkpoint as ocp
@@ -117,8 +117,10 @@ def pretrain(model_config: DuSkillConfig, dataset: DeviceDataset,
     init, run_chunk = make_pretrain(model_config, dataset, config)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(config.seed, config.seed + config.seeds))
     state = init(keys)
-    meta = {"model": dataclasses.asdict(model_config), "pretrain": dataclasses.asdict(config),
-            "steps": steps}
+    # The run's identity: everything but the number of steps, so a finished run can be
+    # extended (no schedule depends on the total).
+    schedule = {k: v for k, v in dataclasses.asdict(config).items() if k != "steps"}
+    meta = {"model": dataclasses.asdict(model_config), "pretrain": schedule, "steps": steps}
     manager = _manager(config.checkpoint_dir, config) if config.checkpoint_dir else None
     if manager is not None and manager.latest_step() is not None:
         latest = manager.latest_step()
