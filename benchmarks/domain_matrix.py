@@ -20,13 +20,39 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from experts.scripted import expert_action
+from experts.generate import make_episode_runner
 
 SOURCE_SEQUENCES = (
     "puck-door-button-drawer", "puck-drawer-door-button", "drawer-puck-door-button",
     "drawer-door-puck-button", "button-puck-door-drawer", "button-door-puck-drawer",
 )
 OMEGAS = (0.0, 2.0, 4.0, 6.0, 8.0)
+
+
+def heatmap(matrices: dict, path: str, device: str, cell: int = 56) -> None:
+    """One heat map per domain (rows: expert omega, columns: domain omega), 0..4 stages."""
+    from PIL import Image, ImageDraw
+
+    n = len(OMEGAS)
+    pad, top = 40, 40
+    width = len(matrices) * (n * cell + 2 * pad)
+    img = Image.new("RGB", (width, n * cell + top + pad + 20), "white")
+    draw = ImageDraw.Draw(img)
+    for m_i, (name, mat) in enumerate(matrices.items()):
+        x0 = m_i * (n * cell + 2 * pad) + pad
+        draw.text((x0, 8), f"{name}: stages completed", fill="black")
+        for i, j in itertools.product(range(n), range(n)):
+            v = float(mat[i, j]) / 4.0
+            color = (int(255 * (1 - v)), int(90 + 140 * v), int(255 * (1 - v) * 0.6 + 60 * v))
+            box = [x0 + j * cell, top + i * cell, x0 + (j + 1) * cell - 2, top + (i + 1) * cell - 2]
+            draw.rectangle(box, fill=color)
+            draw.text((box[0] + 12, box[1] + cell // 2 - 6), f"{mat[i, j]:.2f}", fill="black")
+        for k, o in enumerate(OMEGAS):
+            draw.text((x0 + k * cell + cell // 2 - 4, top + n * cell + 2), f"{o:g}", fill="black")
+            draw.text((x0 - 14, top + k * cell + cell // 2 - 6), f"{o:g}", fill="black")
+        draw.text((x0, top + n * cell + 16), "domain omega ->  (rows: expert omega)", fill="black")
+    draw.text((4, img.height - 12), device, fill="gray")
+    img.save(path)
 
 
 def main():
@@ -46,24 +72,10 @@ def main():
     expert_omega = jnp.asarray([[OMEGAS[i]] * 4 for _, i, _, _ in lanes], jnp.float32)
     n = len(lanes)
 
-    @jax.jit
-    def run(keys):
-        s = jax.vmap(env.reset_with_params)(keys, params)
-
-        def act(state, om):
-            task = state.pipeline_state.task
-            task = task.replace(params=task.params.replace(omega=om))
-            return expert_action(state.obs, task, cfg)
-
-        def body(s, _):
-            a = jax.vmap(act)(s, expert_omega)
-            return jax.vmap(env.step)(s, a), None
-
-        s, _ = jax.lax.scan(body, s, None, length=cfg.episode_length)
-        return s.pipeline_state.task
-
+    run = make_episode_runner(env)
     t0 = time.perf_counter()
-    task = jax.block_until_ready(run(jax.random.split(jax.random.PRNGKey(0), n)))
+    task = jax.block_until_ready(run(jax.random.split(jax.random.PRNGKey(0), n), params,
+                                     expert_omega))
     wall = time.perf_counter() - t0
     completed = np.asarray(task.completed).sum(-1)
     success = np.asarray(task.success).sum(-1)
@@ -85,6 +97,8 @@ def main():
         for i in range(5):
             lines.append(f"| {OMEGAS[i]:g} | " + " | ".join(f"{mat[i, j]:.2f}" for j in range(5)) + " |")
     os.makedirs(args.out, exist_ok=True)
+    heatmap({n: np.asarray(m["stages_completed"]) for n, m in out["matrices"].items()},
+            os.path.join(args.out, "domain_matrix.png"), out["device"])
     with open(os.path.join(args.out, "domain_matrix.json"), "w") as f:
         json.dump(out, f, indent=1)
     with open(os.path.join(args.out, "domain_matrix.md"), "w") as f:

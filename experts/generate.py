@@ -140,3 +140,40 @@ def make_collector(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),
                            batch_size=min(batch, n))
 
     return collect
+
+
+def make_episode_runner(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),
+                        expert_cfg: ExpertConfig = ExpertConfig()):
+    """Like :func:`make_collector` but keeps only each lane's final ``TaskState``.
+
+    For evaluations over many episodes (acceptance, the domain-shift matrix) where the
+    per-step record is not needed: no (B, T, ...) buffers, and the loop still stops once
+    every lane is done. Returns jitted ``run(keys, params, expert_omega) -> TaskState``.
+    """
+    max_steps = cfg.max_steps or env.episode_length
+    chunk = min(cfg.chunk, max_steps)
+
+    def one_lane(key, params, expert_omega):
+        def step(s, _):
+            task = s.pipeline_state.task
+            belief = task.replace(params=task.params.replace(omega=expert_omega))
+            s2 = env.step(s, expert_action(s.obs, belief, env.config, expert_cfg))
+            return jax.tree.map(lambda new, old: jnp.where(s.done == 0, new, old), s2, s), None
+
+        def cond(s):
+            return (s.done == 0) & (s.pipeline_state.task.t < max_steps)
+
+        def body(s):
+            return jax.lax.scan(step, s, None, length=chunk)[0]
+
+        s = jax.lax.while_loop(cond, body, env.reset_with_params(key, params))
+        return s.pipeline_state.task
+
+    @jax.jit
+    def run(keys: jax.Array, params: EnvParams, expert_omega: jax.Array):
+        n = keys.shape[0]
+        batch = cfg.lanes_per_call or (n if jax.default_backend() != "cpu" else 1)
+        return jax.lax.map(lambda x: one_lane(*x), (keys, params, expert_omega),
+                           batch_size=min(batch, n))
+
+    return run

@@ -94,3 +94,15 @@ def test_failed_configs_are_retried_then_reported(tmp_path, env):
     assert len(manifest["generator"]["timings"]["rounds"]) == 2
     assert not os.path.exists(tmp_path / fmt.dataset_path("speed", "source", "fewshot",
                                                           suite.configs("source", "fewshot")[0]))
+
+
+def test_episode_runner_agrees_with_collector(env, collect):
+    from experts.generate import make_episode_runner
+
+    run = make_episode_runner(env, COLLECTOR)
+    params = _params(envs.DOMAINS)
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    task = jax.device_get(run(keys, params, params.omega))
+    out = jax.device_get(collect(keys, params, params.omega))
+    np.testing.assert_array_equal(task.completed.sum(-1), out.stages_completed)
+    np.testing.assert_array_equal(task.t, out.lengths)
