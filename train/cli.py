@@ -208,11 +208,11 @@ def cmd_datasets(args) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     wall = time.time() - t0
-    print(f"\n{'dataset':48s} {'traj':>5s} {'tries':>6s} {'failed':>6s} {'success':>7s} "
+    print(f"\n{'dataset':58s} {'traj':>5s} {'tries':>6s} {'failed':>6s} {'success':>7s} "
           f"{'T':>5s} {'MB':>7s}")
     for e in manifest["datasets"]:
         size = os.path.getsize(os.path.join(args.out, e["file"])) / 2**20
-        print(f"{e['file']:48s} {e['trajectories']:5d} {e['attempts']:6d} {e['failed']:6d} "
+        print(f"{e['file']:58s} {e['trajectories']:5d} {e['attempts']:6d} {e['failed']:6d} "
               f"{e['success_rate']:7.1%} {e['shape']['T']:5d} {size:7.1f}")
     print(f"\nwrote {len(manifest['datasets'])} datasets and manifest.json to {args.out} "
           f"in {wall:.1f} s")
