@@ -19,6 +19,7 @@ from duskill_mjx.duskill import DuSkill
 from duskill_mjx.fewshot import FewShot
 from envs import MultiStageEnv
 from envs.tasks import EnvParams
+from experts.generate import map_lanes, step_unless_done
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,9 +62,7 @@ def make_evaluator(env: MultiStageEnv, model: DuSkill, fewshot: FewShot,
             z_sigma = jnp.where(pick, new_sigma[0], z_sigma)
             a = model.decode(skill, s.obs[None], z_rho[None], z_sigma[None], k_dec,
                              steps=eval_config.sample_steps)[0]
-            s2 = env.step(s, a)
-            s2 = jax.tree.map(lambda new, old: jnp.where(s.done == 0, new, old), s2, s)
-            return (s2, (z_rho, z_sigma), key), None
+            return (step_unless_done(env, s, a), (z_rho, z_sigma), key), None
 
         def cond(carry):
             s = carry[0]
@@ -77,9 +76,7 @@ def make_evaluator(env: MultiStageEnv, model: DuSkill, fewshot: FewShot,
 
     @jax.jit
     def evaluate(skill_params, policy_params, keys: jax.Array, params: EnvParams):
-        n = keys.shape[0]
-        batch = eval_config.lanes_per_call or (n if jax.default_backend() != "cpu" else 1)
-        return jax.lax.map(lambda x: one_lane(skill_params, policy_params, *x), (keys, params),
-                           batch_size=min(batch, n))
+        return map_lanes(lambda key, p: one_lane(skill_params, policy_params, key, p),
+                         (keys, params), eval_config.lanes_per_call)
 
     return evaluate

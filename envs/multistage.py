@@ -36,7 +36,7 @@ from flax import struct
 from mujoco import mjx
 
 from envs import domains as dom
-from envs.tasks import NUM_STAGES, SUBTASKS, EnvParams, check_params, make_params
+from envs.tasks import NUM_STAGES, EnvParams, check_params, make_params
 
 ASSET_PATH = os.path.join(os.path.dirname(__file__), "assets", "multistage.xml")
 ENV_VERSION = "multistage-v1"

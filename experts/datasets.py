@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
-from typing import Callable, Optional, Sequence
+from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -160,12 +160,13 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
     next_seed = request.seed * 10_000_000
     timings = {"rounds": []}
     t_start = time.perf_counter()
+    first_round: Optional[int] = None  # lanes of round 1; later rounds use fractions of it
     for rnd in range(request.max_rounds):
         lanes = [(i, s) for i, s in enumerate(slots) for _ in range(s.needed - len(s.kept))]
         if not lanes:
             break
-        n = len(lanes) if rnd == 0 else _bucket(len(lanes), first_round)
-        first_round = n if rnd == 0 else first_round
+        n = len(lanes) if first_round is None else _bucket(len(lanes), first_round)
+        first_round = first_round or n
         lane_slots = [lanes[min(k, len(lanes) - 1)][0] for k in range(n)]
         seeds = np.arange(next_seed, next_seed + n, dtype=np.int64) % 2**32
         next_seed += n

@@ -60,6 +60,36 @@ class CollectorConfig:
     chunk: int = 100  # env steps per scan chunk between "all done?" checks
     lanes_per_call: Optional[int] = None  # lax.map batch size; None: all (GPU) or 1 (CPU)
 
+    def __post_init__(self):
+        if self.chunk < 1:
+            raise ValueError(f"CollectorConfig.chunk must be >= 1, got {self.chunk}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"CollectorConfig.max_steps must be >= 1, got {self.max_steps}")
+
+
+def map_lanes(one_lane, xs, lanes_per_call: Optional[int] = None):
+    """``one_lane`` over the leading axis of the pytree ``xs``: in one ``vmap`` on a GPU,
+    one lane at a time on a CPU (where MJX under vmap is ~20x slower per lane), or in
+    batches of ``lanes_per_call``."""
+    n = jax.tree.leaves(xs)[0].shape[0]
+    batch = lanes_per_call or (n if jax.default_backend() != "cpu" else 1)
+    return jax.lax.map(lambda x: one_lane(*x), xs, batch_size=min(batch, n))
+
+
+def step_unless_done(env: MultiStageEnv, state, action):
+    """``env.step``, except that a lane whose episode is over keeps its final state."""
+    nxt = env.step(state, action)
+    return jax.tree.map(lambda new, old: jnp.where(state.done == 0, new, old), nxt, state)
+
+
+def expert_step(env: MultiStageEnv, state, expert_omega: jax.Array,
+                expert_cfg: ExpertConfig = ExpertConfig()):
+    """One step of the expert believing in ``expert_omega`` (4,); returns (state, action)."""
+    task = state.pipeline_state.task
+    belief = task.replace(params=task.params.replace(omega=expert_omega))
+    action = expert_action(state.obs, belief, env.config, expert_cfg)
+    return step_unless_done(env, state, action), action
+
 
 def make_collector(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),
                    expert_cfg: ExpertConfig = ExpertConfig()):
@@ -72,8 +102,6 @@ def make_collector(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),
     chunk = min(cfg.chunk, max_steps)
     n_chunks = -(-max_steps // chunk)
     horizon = n_chunks * chunk
-    if chunk < 1:
-        raise ValueError(f"CollectorConfig.chunk must be >= 1, got {cfg.chunk}")
 
     def one_lane(key, params, expert_omega):
         s0 = env.reset_with_params(key, params)
@@ -85,24 +113,18 @@ def make_collector(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),
         sub_buf = jnp.full((horizon,), -1, jnp.int8)
         om_buf = jnp.zeros((horizon,), jnp.float32)
 
-        def step(carry, _):
-            s, alive = carry
+        def step(s, _):
             task = s.pipeline_state.task
             k = jnp.minimum(task.stage, 3)
-            belief = task.replace(params=task.params.replace(omega=expert_omega))
-            a = expert_action(s.obs, belief, env.config, expert_cfg)
-            s2 = env.step(s, a)
-            rec = (s2.obs, a, s2.reward, alive, task.stage.astype(jnp.int8),
+            s2, a = expert_step(env, s, expert_omega, expert_cfg)
+            rec = (s2.obs, a, s2.reward, s.done == 0, task.stage.astype(jnp.int8),
                    jnp.where(task.stage < 4, task.params.sequence[k], -1).astype(jnp.int8),
                    task.params.omega[k])
-            alive = alive & (s2.done == 0)
-            # A finished lane stops moving: it keeps its final state.
-            s2 = jax.tree.map(lambda new, old: jnp.where(rec[3], new, old), s2, s)
-            return (s2, alive), rec
+            return s2, rec
 
         def chunk_body(carry):
-            i, s, alive, bufs = carry
-            (s, alive), rec = jax.lax.scan(step, (s, alive), None, length=chunk)
+            i, s, bufs = carry
+            s, rec = jax.lax.scan(step, s, None, length=chunk)
             obs_b, act_b, rew_b, val_b, st_b, sub_b, om_b = bufs
             start = i * chunk
             bufs = (jax.lax.dynamic_update_slice_in_dim(obs_b, rec[0], start + 1, 0),
@@ -112,14 +134,14 @@ def make_collector(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),
                     jax.lax.dynamic_update_slice_in_dim(st_b, rec[4], start, 0),
                     jax.lax.dynamic_update_slice_in_dim(sub_b, rec[5], start, 0),
                     jax.lax.dynamic_update_slice_in_dim(om_b, rec[6], start, 0))
-            return i + 1, s, alive, bufs
+            return i + 1, s, bufs
 
         def cond(carry):
-            i, _, alive, _ = carry
-            return (i < n_chunks) & alive
+            i, s, _ = carry
+            return (i < n_chunks) & (s.done == 0)
 
         bufs = (obs_buf, act_buf, rew_buf, valid_buf, stage_buf, sub_buf, om_buf)
-        _, s, _, bufs = jax.lax.while_loop(cond, chunk_body, (0, s0, jnp.bool_(True), bufs))
+        _, s, bufs = jax.lax.while_loop(cond, chunk_body, (0, s0, bufs))
         obs_b, act_b, rew_b, val_b, st_b, sub_b, om_b = bufs
         val_b = val_b & (jnp.arange(horizon) < max_steps)
         # Zero the rows after the episode so that padding is deterministic.
@@ -134,10 +156,7 @@ def make_collector(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),
 
     @jax.jit
     def collect(keys: jax.Array, params: EnvParams, expert_omega: jax.Array) -> Rollout:
-        n = keys.shape[0]
-        batch = cfg.lanes_per_call or (n if jax.default_backend() != "cpu" else 1)
-        return jax.lax.map(lambda x: one_lane(*x), (keys, params, expert_omega),
-                           batch_size=min(batch, n))
+        return map_lanes(one_lane, (keys, params, expert_omega), cfg.lanes_per_call)
 
     return collect
 
@@ -155,10 +174,7 @@ def make_episode_runner(env: MultiStageEnv, cfg: CollectorConfig = CollectorConf
 
     def one_lane(key, params, expert_omega):
         def step(s, _):
-            task = s.pipeline_state.task
-            belief = task.replace(params=task.params.replace(omega=expert_omega))
-            s2 = env.step(s, expert_action(s.obs, belief, env.config, expert_cfg))
-            return jax.tree.map(lambda new, old: jnp.where(s.done == 0, new, old), s2, s), None
+            return expert_step(env, s, expert_omega, expert_cfg)[0], None
 
         def cond(s):
             return (s.done == 0) & (s.pipeline_state.task.t < max_steps)
@@ -171,9 +187,6 @@ def make_episode_runner(env: MultiStageEnv, cfg: CollectorConfig = CollectorConf
 
     @jax.jit
     def run(keys: jax.Array, params: EnvParams, expert_omega: jax.Array):
-        n = keys.shape[0]
-        batch = cfg.lanes_per_call or (n if jax.default_backend() != "cpu" else 1)
-        return jax.lax.map(lambda x: one_lane(*x), (keys, params, expert_omega),
-                           batch_size=min(batch, n))
+        return map_lanes(one_lane, (keys, params, expert_omega), cfg.lanes_per_call)
 
     return run
