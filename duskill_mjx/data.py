@@ -49,6 +49,8 @@ class Window:
       actions: (B, h, 4) float32, actions a_t..a_{t+h-1}.
       omega: (B, h) float32, omega of the active stage at each step.
       subtask: (B, h) int32, sub-task id of the active stage (-1 when none).
+      next_obs: (B, 80) float32, the state s_{t+h} after the window (FIST's target state;
+        obs_T exists for every episode, so it is always valid).
       traj: (B,) int32, trajectory index into the dataset.
       start: (B,) int32, first step t of the window.
     """
@@ -57,6 +59,7 @@ class Window:
     actions: jax.Array
     omega: jax.Array
     subtask: jax.Array
+    next_obs: jax.Array
     traj: jax.Array
     start: jax.Array
 
@@ -124,6 +127,7 @@ def make_window_sampler(dataset: DeviceDataset, horizon: int, batch_size: int
             actions=dataset.actions[rows, steps],
             omega=dataset.omega[rows, steps],
             subtask=dataset.subtask[rows, steps],
+            next_obs=dataset.observations[traj, start + horizon],
             traj=traj,
             start=start,
         )

@@ -35,7 +35,7 @@ def synthetic_windows(key, n, cfg):
     act = jnp.tanh(obs @ W + (omega[:, None, None] / OMEGA_MAX - 0.5) * 2.0 * c)
     zeros = jnp.zeros((n,), jnp.int32)
     return Window(obs=obs, actions=act, omega=jnp.broadcast_to(omega[:, None], (n, h)),
-                  subtask=jnp.zeros((n, h), jnp.int32), traj=zeros, start=zeros)
+                  subtask=jnp.zeros((n, h), jnp.int32), next_obs=obs[:, -1], traj=zeros, start=zeros)
 
 
 @pytest.fixture(scope="module")

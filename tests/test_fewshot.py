@@ -18,7 +18,7 @@ def _window(key):
     obs = jax.random.normal(k1, (CFG.batch_size, CFG.horizon, CFG.obs_size))
     actions = jnp.tanh(obs[..., :2] * 2.0 + 0.5)
     return Window(obs=obs, actions=actions, omega=jnp.full(obs.shape[:2], 4.0),
-                  subtask=jnp.zeros(obs.shape[:2], jnp.int32),
+                  subtask=jnp.zeros(obs.shape[:2], jnp.int32), next_obs=obs[:, -1],
                   traj=jnp.zeros(CFG.batch_size, jnp.int32),
                   start=jnp.zeros(CFG.batch_size, jnp.int32))
 

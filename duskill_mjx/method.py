@@ -1,0 +1,67 @@
+"""The one interface every few-shot method implements (DuSkill, its baselines, ablations).
+
+A :class:`Method` is a bundle of pure, jittable functions. The shared drivers use nothing
+else: :mod:`train.pretrain` (offline pretraining on a level's source datasets),
+:mod:`duskill_mjx.fewshot` (``make_fewshot_trainer``: fine-tuning on a target's few-shot
+set) and :mod:`duskill_mjx.evaluate` (``make_method_evaluator``: MJX rollouts). So a
+method differs from another only in its own file, where the paper says it differs.
+
+Three parameter sets flow through a method:
+
+* ``params``: everything pretraining learns (encoders, priors, decoders, ...).
+* ``policy``: what few-shot imitation fine-tunes, built by ``init_policy(params, demos)``
+  (DuSkill: the high-level policy, started from the priors; the "*" baselines: the
+  policy and their decoder). The pretrained ``params`` are read, never changed, by the
+  few-shot step.
+* ``carry``: a lane's controller memory during an episode (the current skill latent,
+  the step within the skill, ...), built by ``init_carry()``.
+
+Shapes: S = observation size (80), A = action size (4), h = ``horizon``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple, Optional, Tuple
+
+import jax
+
+Params = Any
+Metrics = dict
+
+
+class Method(NamedTuple):
+    """Pure functions of one method (see the module docstring).
+
+    Attributes:
+      name: the method's table name, e.g. "DuSkill", "SPiRL-c*".
+      config: the method's frozen config dataclass (saved with checkpoints; must have
+        ``batch_size``, ``lr``, ``num_steps`` and ``horizon`` fields).
+      horizon: h, env steps per skill (1 for flat policies such as BC). Training windows
+        have h steps.
+      init(key) -> params.
+      pretrain_loss(params, window: data.Window, key) -> (scalar loss, metrics dict of
+        scalars). Window arrays are (B, h, ...), plus ``next_obs`` (B, S) = s_{t+h}.
+      init_policy(params, demos: data.DeviceDataset | None) -> policy. ``demos`` is the
+        few-shot set (FIST* may store it for retrieval); most methods ignore it.
+      fewshot_loss(policy, params, window, key) -> (scalar loss, metrics). Gradients are
+        taken with respect to ``policy`` only.
+      init_carry() -> carry: per-lane controller memory at an episode's start (a pytree of
+        fixed-shape arrays).
+      act(params, policy, obs (S,), t () int32 env steps since reset, carry, key) ->
+        (action (A,) in [-1, 1], carry). One lane, one env step; the evaluator vmaps it.
+      fewshot_lr: Adam learning rate of the few-shot step (None: ``config.lr``).
+    """
+
+    name: str
+    config: Any
+    horizon: int
+    init: Callable[[jax.Array], Params]
+    pretrain_loss: Callable[..., Tuple[jax.Array, Metrics]]
+    init_policy: Callable[..., Params]
+    fewshot_loss: Callable[..., Tuple[jax.Array, Metrics]]
+    init_carry: Callable[[], Any]
+    act: Callable[..., Tuple[jax.Array, Any]]
+    fewshot_lr: Optional[float] = None
+
+
+__all__ = ["Method", "Params"]

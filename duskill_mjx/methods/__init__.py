@@ -1,0 +1,47 @@
+"""Registry of the few-shot methods: name -> factory returning a :class:`Method`.
+
+Keys are the lower-case names of the paper's tables. Each factory lives in its own file
+of this package; modules are imported on first use, so a method's file costs nothing
+until it is asked for.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from duskill_mjx.method import Method
+
+# name -> (module in this package, factory name, keyword arguments)
+_REGISTRY = {
+    "duskill": ("duskill", "make_duskill_method", {}),
+}
+
+
+def register(name: str, module: str, factory: str, **kwargs) -> None:
+    """Adds a method (used by this package's files; names are unique)."""
+    if name in _REGISTRY:
+        raise ValueError(f"method {name!r} is already registered")
+    _REGISTRY[name] = (module, factory, kwargs)
+
+
+def method_names() -> tuple[str, ...]:
+    return tuple(_REGISTRY)
+
+
+def make_method(name: str, config=None, **overrides) -> Method:
+    """The Method called ``name`` (case-insensitive), built with ``config`` (None: its
+    paper defaults) and factory keyword ``overrides``.
+
+    Raises:
+      ValueError: an unknown name (the message lists the known ones).
+    """
+    key = name.lower()
+    if key not in _REGISTRY:
+        raise ValueError(f"unknown method {name!r}; known: {', '.join(_REGISTRY)}")
+    module, factory, kwargs = _REGISTRY[key]
+    fn = getattr(importlib.import_module(f"duskill_mjx.methods.{module}"), factory)
+    args = () if config is None else (config,)
+    return fn(*args, **{**kwargs, **overrides})
+
+
+__all__ = ["Method", "make_method", "method_names", "register"]

@@ -1,0 +1,50 @@
+"""DuSkill as a :class:`duskill_mjx.method.Method` (the model is :mod:`duskill_mjx.duskill`).
+
+Pretraining: Algorithm 1's loss (L_DHVAE + L_prior). Few-shot: the high-level policy
+pi_rho(z_rho | s) pi_sigma(z_sigma | z_rho), started from the priors, fine-tuned with
+L_rec through the frozen guided decoder (:mod:`duskill_mjx.fewshot`). Acting: every h
+steps the policy picks (z_rho, z_sigma) from s_t; every step the decoder samples a_t.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from duskill_mjx.config import DuSkillConfig
+from duskill_mjx.duskill import make_duskill
+from duskill_mjx.fewshot import make_fewshot
+from duskill_mjx.method import Method
+
+
+def make_duskill_method(config: DuSkillConfig = DuSkillConfig(), *, name: str = "DuSkill",
+                        sample_steps=None, fewshot_lr=None) -> Method:
+    """DuSkill's Method. ``sample_steps`` (static) overrides the decoder's sampler steps at
+    evaluation (None: ``config.sample_steps``, the full K-step DDPM by default)."""
+    model = make_duskill(config)
+    fs = make_fewshot(config, model, lr=fewshot_lr)
+    h = config.horizon
+
+    def pretrain_loss(params, window, key):
+        return model.loss(params, window, key)
+
+    def init_policy(params, demos=None):
+        return fs.init_policy(params)
+
+    def init_carry():
+        return (jnp.zeros(config.latent_rho), jnp.zeros(config.latent_sigma))
+
+    def act(params, policy, obs, t, carry, key):
+        k_pi, k_dec = jax.random.split(key)
+        new_rho, new_sigma = fs.act_latents(policy, params, obs[None], k_pi)
+        pick = (t % h) == 0
+        z_rho = jnp.where(pick, new_rho[0], carry[0])
+        z_sigma = jnp.where(pick, new_sigma[0], carry[1])
+        a = model.decode(params, obs[None], z_rho[None], z_sigma[None], k_dec,
+                         steps=sample_steps)[0]
+        return a, (z_rho, z_sigma)
+
+    return Method(name=name, config=config, horizon=h, init=model.init,
+                  pretrain_loss=pretrain_loss, init_policy=init_policy,
+                  fewshot_loss=fs.loss, init_carry=init_carry, act=act,
+                  fewshot_lr=fewshot_lr)
