@@ -9,7 +9,8 @@ method differs from another only in its own file, where the paper says it differ
 Three parameter sets flow through a method:
 
 * ``params``: everything pretraining learns (encoders, priors, decoders, ...).
-* ``policy``: what few-shot imitation fine-tunes, built by ``init_policy(params, demos)``
+* ``policy``: what few-shot imitation fine-tunes, built by
+  ``init_policy(params, demos, source)``
   (DuSkill: the high-level policy, started from the priors; the "*" baselines: the
   policy and their decoder). The pretrained ``params`` are read, never changed, by the
   few-shot step.
@@ -41,8 +42,12 @@ class Method(NamedTuple):
       init(key) -> params.
       pretrain_loss(params, window: data.Window, key) -> (scalar loss, metrics dict of
         scalars). Window arrays are (B, h, ...), plus ``next_obs`` (B, S) = s_{t+h}.
-      init_policy(params, demos: data.DeviceDataset | None) -> policy. ``demos`` is the
-        few-shot set (FIST* may store it for retrieval); most methods ignore it.
+      init_policy(params, demos, source) -> policy. ``demos`` is the few-shot set and
+        ``source`` the pretraining set (data.DeviceDataset or None each): FIST* keeps a
+        retrieval bank from one of them; most methods ignore both. Keep what a policy
+        stores small (<= ~20k states): evaluation copies params and policy per lane.
+        Gradients of the few-shot loss are taken with respect to the whole policy, so
+        non-trainable arrays in it (a bank) get zero updates.
       fewshot_loss(policy, params, window, key) -> (scalar loss, metrics). Gradients are
         taken with respect to ``policy`` only.
       init_carry() -> carry: per-lane controller memory at an episode's start (a pytree of

@@ -14,7 +14,18 @@ from duskill_mjx.method import Method
 # name -> (module in this package, factory name, keyword arguments)
 _REGISTRY = {
     "duskill": ("duskill", "make_duskill_method", {}),
+    "bc": ("bc", "make_bc_method", {}),
+    "spirl": ("spirl", "make_spirl_method", {"closed_loop": False, "finetune_decoder": False}),
+    "spirl*": ("spirl", "make_spirl_method", {"closed_loop": False, "finetune_decoder": True}),
+    "spirl-c": ("spirl", "make_spirl_method", {"closed_loop": True, "finetune_decoder": False}),
+    "spirl-c*": ("spirl", "make_spirl_method", {"closed_loop": True, "finetune_decoder": True}),
+    "fist*": ("fist", "make_fist_method", {}),
+    "du": ("ablations", "make_du_method", {}),
+    "hdu": ("ablations", "make_hdu_method", {}),
 }
+# Table 1's columns in the paper's order, and Table 3's ablations.
+TABLE1_METHODS = ("bc", "spirl", "spirl*", "spirl-c", "spirl-c*", "fist*", "duskill")
+TABLE3_METHODS = ("du", "hdu", "duskill")
 
 
 def register(name: str, module: str, factory: str, **kwargs) -> None:
@@ -44,4 +55,4 @@ def make_method(name: str, config=None, **overrides) -> Method:
     return fn(*args, **{**kwargs, **overrides})
 
 
-__all__ = ["Method", "make_method", "method_names", "register"]
+__all__ = ["TABLE1_METHODS", "TABLE3_METHODS", "Method", "make_method", "method_names", "register"]

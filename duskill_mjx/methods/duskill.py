@@ -28,7 +28,7 @@ def make_duskill_method(config: DuSkillConfig = DuSkillConfig(), *, name: str = 
     def pretrain_loss(params, window, key):
         return model.loss(params, window, key)
 
-    def init_policy(params, demos=None):
+    def init_policy(params, demos=None, source=None):
         return fs.init_policy(params)
 
     def init_carry():
