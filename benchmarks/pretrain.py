@@ -20,7 +20,7 @@ import numpy as np
 
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DeviceDataset
-from train.pretrain import PretrainConfig, make_pretrain
+from train.pretrain import PretrainConfig, make_pretrain, run_keys
 
 
 def synthetic(n: int = 120, t: int = 1000) -> DeviceDataset:
@@ -45,8 +45,9 @@ def main():
     data = synthetic()
     rows = []
     for seeds in args.seeds:
-        init, run_chunk = make_pretrain(cfg, data, PretrainConfig(chunk=args.chunk, seeds=seeds))
-        state = init(jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds)))
+        pcfg = PretrainConfig(chunk=args.chunk, seeds=seeds)
+        init, run_chunk = make_pretrain(cfg, data, pcfg)
+        state = init(*run_keys(pcfg))
         t0 = time.perf_counter()
         state, _ = jax.block_until_ready(run_chunk(state))
         first = time.perf_counter() - t0

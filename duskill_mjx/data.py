@@ -7,6 +7,7 @@ end, and every valid window of the dataset is equally likely.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable
 
 import jax
@@ -111,28 +112,104 @@ def make_window_sampler(dataset: DeviceDataset, horizon: int, batch_size: int
         longest = int(lengths.max()) if lengths.size else 0
         raise ValueError(f"make_window_sampler: no trajectory has at least horizon={horizon} "
                          f"valid steps (N={lengths.size}, longest episode {longest} steps)")
-    logits = jnp.asarray(np.where(counts > 0, np.log(np.maximum(counts, 1)), -np.inf),
-                         jnp.float32)
-    num_windows = jnp.asarray(counts, jnp.int32)
-    offsets = jnp.arange(horizon, dtype=jnp.int32)
+    logits, num_windows = _window_tables(counts)
 
     def sample(key: jax.Array) -> Window:
-        k_traj, k_start = jax.random.split(key)
-        traj = jax.random.categorical(k_traj, logits, shape=(batch_size,)).astype(jnp.int32)
-        start = jax.random.randint(k_start, (batch_size,), 0, num_windows[traj], dtype=jnp.int32)
-        rows = traj[:, None]  # (B, 1)
-        steps = start[:, None] + offsets  # (B, h)
-        return Window(
-            obs=dataset.observations[rows, steps],
-            actions=dataset.actions[rows, steps],
-            omega=dataset.omega[rows, steps],
-            subtask=dataset.subtask[rows, steps],
-            next_obs=dataset.observations[traj, start + horizon],
-            traj=traj,
-            start=start,
-        )
+        return _gather_windows(dataset, logits, num_windows, key, horizon, batch_size)
 
     return sample
 
 
-__all__ = ["DeviceDataset", "Window", "make_window_sampler", "to_device", "window_counts"]
+def _window_tables(counts: np.ndarray) -> tuple[jax.Array, jax.Array]:
+    """(logits, num_windows) of shape counts.shape: log window count (-inf where none)."""
+    logits = np.where(counts > 0, np.log(np.maximum(counts, 1)), -np.inf)
+    return jnp.asarray(logits, jnp.float32), jnp.asarray(counts, jnp.int32)
+
+
+def _gather_windows(dataset: DeviceDataset, logits, num_windows, key, horizon: int,
+                    batch_size: int, index=None) -> Window:
+    """``batch_size`` uniform windows of one dataset (logits / num_windows: (N,)).
+
+    With ``index``, ``dataset``'s leaves carry a leading dataset axis and the windows come
+    from dataset ``index``; indexing all axes at once keeps a vmapped sampler from copying
+    whole datasets per run.
+    """
+    k_traj, k_start = jax.random.split(key)
+    traj = jax.random.categorical(k_traj, logits, shape=(batch_size,)).astype(jnp.int32)
+    start = jax.random.randint(k_start, (batch_size,), 0, num_windows[traj], dtype=jnp.int32)
+    rows = traj[:, None]  # (B, 1)
+    steps = start[:, None] + jnp.arange(horizon, dtype=jnp.int32)  # (B, h)
+    pre = () if index is None else (index,)
+    return Window(
+        obs=dataset.observations[pre + (rows, steps)],
+        actions=dataset.actions[pre + (rows, steps)],
+        omega=dataset.omega[pre + (rows, steps)],
+        subtask=dataset.subtask[pre + (rows, steps)],
+        next_obs=dataset.observations[pre + (traj, start + horizon)],
+        traj=traj,
+        start=start,
+    )
+
+
+@struct.dataclass
+class DatasetStack:
+    """D datasets padded to one shape, so that vmapped runs can each sample their own.
+
+    Attributes:
+      data: a DeviceDataset whose leaves have a leading D axis: (D, N, T+1, 80), ...;
+        padding trajectories have length 0 and no windows.
+      logits: (D, N) float32, log of each trajectory's window count (-inf: none).
+      num_windows: (D, N) int32.
+      horizon: the window length the tables were built for (static).
+    """
+
+    data: DeviceDataset
+    logits: jax.Array
+    num_windows: jax.Array
+    horizon: int = struct.field(pytree_node=False)
+
+    def sample(self, index: jax.Array, key: jax.Array, batch_size: int) -> Window:
+        """``batch_size`` windows of dataset ``index`` (an int32 scalar; vmappable)."""
+        return _gather_windows(self.data, self.logits[index], self.num_windows[index], key,
+                               self.horizon, batch_size, index=index)
+
+
+def stack_datasets(parts, horizon: int) -> DatasetStack:
+    """Stacks Trajectories (or DeviceDatasets) into a :class:`DatasetStack`.
+
+    Each part is padded to the largest N and T (padding: zeros, valid False, length 0).
+
+    Raises:
+      ValueError: no parts, or a part with no window of ``horizon`` steps.
+    """
+    if not parts:
+        raise ValueError("stack_datasets needs at least one dataset")
+    host = []
+    for i, p in enumerate(parts):
+        d = p if isinstance(p, DeviceDataset) else to_device(p)
+        d = {f.name: np.asarray(getattr(d, f.name)) for f in dataclasses.fields(DeviceDataset)}
+        if window_counts(d["lengths"], horizon).sum() == 0:
+            raise ValueError(f"stack_datasets: dataset {i} has no window of horizon={horizon} "
+                             f"steps (longest episode {int(d['lengths'].max(initial=0))})")
+        host.append(d)
+    n = max(d["lengths"].shape[0] for d in host)
+    t = max(d["actions"].shape[1] for d in host)
+    padded = []
+    for d in host:
+        out = {}
+        for name, x in d.items():
+            widths = [(0, n - x.shape[0])] + [(0, 0)] * (x.ndim - 1)
+            if x.ndim >= 2:  # time axis: T + 1 for observations, T otherwise
+                widths[1] = (0, t - d["actions"].shape[1])
+            fill = -1 if name == "subtask" else 0
+            out[name] = np.pad(x, widths, constant_values=np.asarray(fill, x.dtype))
+        padded.append(out)
+    data = DeviceDataset(**{k: jnp.asarray(np.stack([p[k] for p in padded]))
+                            for k in padded[0]})
+    counts = np.stack([window_counts(p["lengths"], horizon) for p in padded])
+    logits, num_windows = _window_tables(counts)
+    return DatasetStack(data=data, logits=logits, num_windows=num_windows, horizon=horizon)
+
+
+__all__ = ["DatasetStack", "DeviceDataset", "Window", "make_window_sampler", "stack_datasets",
+           "to_device", "window_counts"]

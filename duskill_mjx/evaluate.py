@@ -1,9 +1,16 @@
-"""Batched evaluation of a skill policy in the MJX environment (Table 1's protocol).
+"""Batched evaluation of a method's policy in the MJX environment (Table 1's protocol).
 
-Every h env steps the high-level policy picks (z_rho, z_sigma) from the current state;
-at every step the frozen guided diffusion decoder turns (s_t, z_rho, z_sigma) into the
-action. Lanes run as in :mod:`experts.generate` (vmap on a GPU, one at a time on a
-CPU) and the loop stops once every lane's episode is over.
+Every lane resets with its own task parameters and runs the method's ``act`` at every
+env step (a skill method picks its latents every h steps and decodes every step) until
+its episode is over. The result is the final ``TaskState`` of each lane;
+``completed.sum(-1)`` is the paper's achieved reward (0..4).
+
+Lanes are grouped by *run* (one pretrained + fine-tuned policy): the runs' parameters
+have a leading R axis and each run plays E episodes with its own parameters shared by
+those E lanes, so a step reads each run's weights once, not once per lane. Runs go
+through :func:`experts.generate.map_lanes` (all in one vmap on a GPU, one at a time on
+a CPU; sharded over the local devices) and a run's episodes through a plain lax.map on
+the run's device.
 """
 
 from __future__ import annotations
@@ -14,9 +21,7 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 
-from duskill_mjx.config import DuSkillConfig
-from duskill_mjx.duskill import DuSkill
-from duskill_mjx.fewshot import FewShot
+from duskill_mjx.method import Method
 from envs import MultiStageEnv
 from envs.tasks import EnvParams
 from experts.generate import map_lanes, step_unless_done
@@ -26,43 +31,53 @@ from experts.generate import map_lanes, step_unless_done
 class EvalConfig:
     max_steps: Optional[int] = None  # None: the env's episode length
     chunk: int = 50  # env steps per scan chunk between "all done?" checks
-    lanes_per_call: Optional[int] = None  # lax.map batch; None: all (GPU) or 1 (CPU)
-    sample_steps: Optional[int] = None  # decoder steps; None: DuSkillConfig's (full K)
+    lanes_per_call: Optional[int] = None  # lax.map batch of runs and of episodes;
+    #   None: all (GPU) or 1 (CPU)
 
     def __post_init__(self):
         if self.chunk < 1:
             raise ValueError(f"EvalConfig.chunk must be >= 1, got {self.chunk}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"EvalConfig.max_steps must be >= 1, got {self.max_steps}")
+        if self.lanes_per_call is not None and self.lanes_per_call < 1:
+            raise ValueError(f"EvalConfig.lanes_per_call must be >= 1, got "
+                             f"{self.lanes_per_call}")
 
 
-def make_evaluator(env: MultiStageEnv, model: DuSkill, fewshot: FewShot,
-                   config: DuSkillConfig, eval_config: EvalConfig = EvalConfig()):
-    """Returns jitted ``evaluate(skill_params, policy_params, keys (B, 2), params (B lanes))``
-    -> final ``TaskState`` per lane (``completed.sum(-1)`` is the achieved reward)."""
-    if config.obs_size != env.observation_size or config.action_size != env.action_size:
-        raise ValueError(f"model sizes (obs {config.obs_size}, action {config.action_size}) do "
-                         f"not match the env ({env.observation_size}, {env.action_size})")
+def make_method_evaluator(env: MultiStageEnv, method: Method,
+                          eval_config: EvalConfig = EvalConfig()):
+    """Returns jitted ``evaluate(params, policy, keys, env_params) -> TaskState``.
+
+    Args of ``evaluate``:
+      params: the method's pretrained parameters, leading axis R (runs).
+      policy: the fine-tuned policies, leading axis R.
+      keys: (R, E, 2) PRNG keys, one per episode.
+      env_params: EnvParams with leading axes (R, E): each episode's task.
+    Returns:
+      the final TaskState of every episode, leaves (R, E, ...).
+
+    Raises (at construction):
+      ValueError: the method's observation or action size differs from the env's.
+    """
+    cfg = method.config
+    sizes = (getattr(cfg, "obs_size", env.observation_size),
+             getattr(cfg, "action_size", env.action_size))
+    if sizes != (env.observation_size, env.action_size):
+        raise ValueError(f"{method.name}'s sizes (obs {sizes[0]}, action {sizes[1]}) do not "
+                         f"match the env ({env.observation_size}, {env.action_size})")
     max_steps = eval_config.max_steps or env.episode_length
     chunk = min(eval_config.chunk, max_steps)
-    h = config.horizon
 
-    def one_lane(skill, policy, key, params):
+    def one_episode(params, policy, key, task: EnvParams):
         k_reset, key = jax.random.split(key)
-        s0 = env.reset_with_params(k_reset, params)
-        z0 = jnp.zeros(config.latent_rho), jnp.zeros(config.latent_sigma)
+        s0 = env.reset_with_params(k_reset, task)
 
         def step(carry, _):
-            s, (z_rho, z_sigma), key = carry
-            key, k_pi, k_dec = jax.random.split(key, 3)
-            t = s.pipeline_state.task.t
-            new_rho, new_sigma = fewshot.act_latents(policy, skill, s.obs[None], k_pi)
-            pick = (t % h) == 0
-            z_rho = jnp.where(pick, new_rho[0], z_rho)
-            z_sigma = jnp.where(pick, new_sigma[0], z_sigma)
-            a = model.decode(skill, s.obs[None], z_rho[None], z_sigma[None], k_dec,
-                             steps=eval_config.sample_steps)[0]
-            return (step_unless_done(env, s, a), (z_rho, z_sigma), key), None
+            s, memory, key = carry
+            key, k_act = jax.random.split(key)
+            a, memory = method.act(params, policy, s.obs, s.pipeline_state.task.t, memory,
+                                   k_act)
+            return (step_unless_done(env, s, a), memory, key), None
 
         def cond(carry):
             s = carry[0]
@@ -71,12 +86,23 @@ def make_evaluator(env: MultiStageEnv, model: DuSkill, fewshot: FewShot,
         def body(carry):
             return jax.lax.scan(step, carry, None, length=chunk)[0]
 
-        s, _, _ = jax.lax.while_loop(cond, body, (s0, z0, key))
+        s, _, _ = jax.lax.while_loop(cond, body, (s0, method.init_carry(), key))
         return s.pipeline_state.task
 
+    def one_run(params, policy, keys, tasks):
+        # A run's episodes stay on the device of their run (map_lanes shards the runs),
+        # so this inner map is a plain lax.map: one vmap on a GPU, one lane on a CPU.
+        n = keys.shape[0]
+        batch = eval_config.lanes_per_call or (n if jax.default_backend() != "cpu" else 1)
+        return jax.lax.map(lambda x: one_episode(params, policy, *x), (keys, tasks),
+                           batch_size=min(batch, n))
+
     @jax.jit
-    def evaluate(skill_params, policy_params, keys: jax.Array, params: EnvParams):
-        return map_lanes(lambda key, p: one_lane(skill_params, policy_params, key, p),
-                         (keys, params), eval_config.lanes_per_call)
+    def evaluate(params, policy, keys: jax.Array, env_params: EnvParams):
+        return map_lanes(one_run, (params, policy, keys, env_params),
+                         eval_config.lanes_per_call)
 
     return evaluate
+
+
+__all__ = ["EvalConfig", "make_method_evaluator"]

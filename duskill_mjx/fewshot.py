@@ -6,10 +6,14 @@ Learning"). Its loss is L_rec of the paper: the guided decoder's noise-predictio
 on the target's actions, with (z_rho, z_sigma) drawn from the policy at the window's
 first state (reparameterized, so the gradient reaches the policy). The skill model's
 parameters are an argument that is never updated and sits behind ``stop_gradient``.
+
+:func:`make_fewshot_trainer` is the shared driver: it fine-tunes any Method's policy on
+its few-shot set, many runs in one jitted program.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, NamedTuple, Optional
 
 import jax
@@ -18,7 +22,9 @@ import optax
 
 from duskill_mjx import diffusion
 from duskill_mjx.config import DuSkillConfig
+from duskill_mjx.data import DatasetStack
 from duskill_mjx.duskill import DuSkill, make_duskill
+from duskill_mjx.method import Method
 
 Params = Any
 
@@ -85,3 +91,67 @@ def make_fewshot(config: DuSkillConfig, model: Optional[DuSkill] = None,
         return optax.apply_updates(policy_params, updates), opt_state, metrics
 
     return FewShot(init_policy, tx.init, act_latents, loss, update)
+
+
+@dataclasses.dataclass(frozen=True)
+class FewShotConfig:
+    """Schedule of few-shot fine-tuning (shared by every method).
+
+    The paper gives no few-shot schedule; ours: 2,000 Adam steps of the pretraining batch
+    size (128 windows) on the target's 3 demonstrations (about 3-9k windows), i.e. some
+    30-90 passes over them.
+    """
+
+    steps: int = 2000  # ours (see above)
+    batch_size: int = 128  # paper: batch size 128 (pretraining's; used here too)
+    lr: Optional[float] = None  # None: the method's fewshot_lr, else its pretraining lr
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"FewShotConfig.{name} must be an int >= 1, got {v!r}")
+        if self.lr is not None and not self.lr > 0:
+            raise ValueError(f"FewShotConfig.lr must be > 0 or None, got {self.lr!r}")
+
+
+def make_fewshot_trainer(method: Method, demos: DatasetStack,
+                         config: FewShotConfig = FewShotConfig()):
+    """Few-shot fine-tuning of R runs in one jitted program.
+
+    Returns ``train(params, policy, demo_index, keys) -> (policy, metrics)``:
+      params: the method's pretrained parameters, leading axis R (read, never changed).
+      policy: the runs' initial policies (``method.init_policy``), leading axis R.
+      demo_index: (R,) int32, each run's few-shot set in ``demos``.
+      keys: (R, 2) PRNG keys.
+      policy out: fine-tuned, leading axis R; metrics: the loss's metrics averaged over
+        the first and the last 10% of the steps, as ``first_<name>`` / ``last_<name>``.
+    """
+    if demos.horizon != method.horizon:
+        raise ValueError(f"few-shot sets were stacked for horizon {demos.horizon}, "
+                         f"{method.name} needs {method.horizon}")
+    lr = config.lr or method.fewshot_lr or method.config.lr
+    tx = optax.adam(lr)
+    tenth = max(config.steps // 10, 1)
+
+    def train_one(params, policy, demo_index, key):
+        params = jax.lax.stop_gradient(params)
+
+        def body(carry, _):
+            policy, opt_state, key = carry
+            key, k_batch, k_loss = jax.random.split(key, 3)
+            window = demos.sample(demo_index, k_batch, config.batch_size)
+            (_, metrics), grads = jax.value_and_grad(method.fewshot_loss, has_aux=True)(
+                policy, params, window, k_loss)
+            updates, opt_state = tx.update(grads, opt_state, policy)
+            return (optax.apply_updates(policy, updates), opt_state, key), metrics
+
+        (policy, _, _), metrics = jax.lax.scan(body, (policy, tx.init(policy), key), None,
+                                               length=config.steps)
+        out = {}
+        for name, m in metrics.items():
+            out[f"first_{name}"] = jnp.mean(m[:tenth])
+            out[f"last_{name}"] = jnp.mean(m[-tenth:])
+        return policy, out
+
+    return jax.jit(jax.vmap(train_one))

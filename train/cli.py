@@ -6,6 +6,10 @@ Subcommands:
   render      a PNG of the scene of a task after reset.
   datasets    the paper's expert datasets (all domains and levels by default).
   pretrain    DuSkill pretraining on a level's training set (resumes a checkpoint).
+  fewshot     fine-tune a pretraining run's policies on one target's few-shot set.
+  evaluate    evaluate a few-shot folder's policies in the MJX env.
+  table1      the few-shot imitation table (Table 1; Table 3 with the ablations).
+  embeddings  figure and linear probes of a pretrained DuSkill's z_rho / z_sigma.
 """
 
 from __future__ import annotations
@@ -265,6 +269,81 @@ def cmd_pretrain(args) -> int:
     return 0
 
 
+def cmd_table1(args) -> int:
+    """Few-shot tables (Table 1, and Table 3 with --methods du hdu duskill)."""
+    from duskill_mjx.fewshot import FewShotConfig
+
+    try:
+        from train.tables import TableConfig
+
+        overrides = []
+        if args.sample_steps:
+            overrides = [(m, {"sample_steps": args.sample_steps}) for m in args.methods
+                         if m.lower() in ("duskill", "du", "hdu")]
+        cfg = TableConfig(data=args.data, out=args.out, methods=tuple(args.methods),
+                          domains=tuple(args.domains), levels=tuple(args.levels),
+                          seeds=args.seeds, episodes=args.episodes,
+                          pretrain_steps=args.pretrain_steps or None, chunk=args.chunk,
+                          fewshot=FewShotConfig(steps=args.fewshot_steps),
+                          max_steps=args.max_steps or None, seed=args.seed,
+                          method_overrides=tuple(overrides))
+        from experts.dataset_format import read_manifest
+        read_manifest(cfg.data)
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"error: {e}") from None
+    _enable_compilation_cache()
+    from train.tables import run_table
+
+    t0 = time.time()
+    run_table(cfg, log=lambda m: print(m, flush=True))
+    with open(os.path.join(cfg.out, "table1.md")) as f:
+        print(f.read())
+    print(f"wrote {cfg.out}/table1.md, table1.csv, table1.json in {time.time() - t0:.1f} s")
+    return 0
+
+
+def cmd_fewshot(args) -> int:
+    """Few-shot fine-tuning of a pretraining run's seeds on one target."""
+    from duskill_mjx.fewshot import FewShotConfig
+
+    try:
+        cfg = FewShotConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr or None)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    _enable_compilation_cache()
+    from train.adapt import fewshot_run
+
+    try:
+        fewshot_run(args.checkpoint, args.data, args.domain, args.level, args.target, args.out,
+                    cfg, seed=args.seed, log=lambda m: print(m, flush=True))
+    except (ValueError, FileNotFoundError, FileExistsError) as e:
+        raise SystemExit(f"error: {e}") from None
+    print(f"policies in {args.out}/policy; record in {args.out}/fewshot.json")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    """Evaluates a `duskill-mjx fewshot` folder on its target in the MJX env."""
+    _enable_compilation_cache()
+    import json
+
+    from train.adapt import evaluate_run
+
+    try:
+        out = evaluate_run(args.fewshot, args.episodes, args.max_steps or None, args.seed,
+                           log=lambda m: print(m, flush=True))
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"error: {e}") from None
+    if args.out:
+        _check_output(args.out, args.overwrite)
+        tmp = f"{args.out}.tmp-{os.getpid()}"
+        with open(tmp, "w") as f:
+            json.dump(out, f, indent=1)
+        os.replace(tmp, args.out)
+        print(f"wrote {args.out}")
+    return 0
+
+
 def _add_task_args(p: argparse.ArgumentParser, domains_default: list[str]) -> None:
     p.add_argument("--sequence", default="puck-drawer-button-door",
                    help="order of the sub-tasks puck, drawer, button, door (default %(default)s)")
@@ -348,6 +427,66 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--lr", type=float, default=0.0, help="default: 1e-3")
     t.add_argument("--out", default="out/pretrain", help="run folder (default %(default)s)")
     t.set_defaults(func=cmd_pretrain)
+
+    f = sub.add_parser("fewshot", help="fine-tune a pretraining run on a target's few-shot set",
+                       description="Initializes each seed's high-level policy from the priors "
+                       "of a `duskill-mjx pretrain` run and fine-tunes it (decoder frozen) on "
+                       "DATA/{domain}/{level}/fewshot/{target}.npz.")
+    f.add_argument("--checkpoint", required=True,
+                   help="the pretraining run's checkpoint folder (PRETRAIN_OUT/checkpoints)")
+    f.add_argument("--data", required=True, help="dataset folder")
+    f.add_argument("--domain", default="speed", choices=list(DOMAINS))
+    f.add_argument("--level", default="source", choices=list(LEVELS))
+    f.add_argument("--target", required=True,
+                   help="target configuration, e.g. puck-button-drawer-door_4-4-4-4")
+    f.add_argument("--steps", type=int, default=2000, help="Adam steps (default 2000)")
+    f.add_argument("--batch-size", type=int, default=128)
+    f.add_argument("--lr", type=float, default=0.0, help="default: the method's lr")
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--out", default="out/fewshot", help="output folder (default %(default)s)")
+    f.set_defaults(func=cmd_fewshot)
+
+    e = sub.add_parser("evaluate", help="evaluate few-shot policies in the MJX env",
+                       description="Runs --episodes randomized episodes per seed of a "
+                       "`duskill-mjx fewshot` folder's policies on its target; prints the mean "
+                       "stages completed (0-4) and its std over seeds, as Table 1.")
+    e.add_argument("--fewshot", required=True, help="a `duskill-mjx fewshot` output folder")
+    e.add_argument("--episodes", type=int, default=10, help="episodes per seed")
+    e.add_argument("--max-steps", type=int, default=0, help="episode cap (default: env's)")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--out", default="", help="also write the result as JSON here")
+    e.add_argument("--overwrite", action="store_true")
+    e.set_defaults(func=cmd_evaluate)
+
+    from duskill_mjx.methods import method_names
+
+    tb = sub.add_parser("table1", help="few-shot imitation table (the paper's Table 1 / 3)",
+                        description="For every method, domain and level: pretrain on the "
+                        "level's source datasets (all cells' seeds vmapped in one program), "
+                        "fine-tune on each target's few-shot set, evaluate in MJX; writes "
+                        "OUT/table1.{md,csv,json} beside the paper's numbers. Finished cells "
+                        "are cached in OUT/cells and skipped on a rerun.")
+    tb.add_argument("--data", required=True, help="dataset folder (from `duskill-mjx datasets`)")
+    tb.add_argument("--out", default="out/table1", help="output folder (default %(default)s)")
+    tb.add_argument("--methods", nargs="+", default=["duskill"],
+                    help=f"of {', '.join(method_names())} (default duskill)")
+    tb.add_argument("--domains", nargs="+", default=list(DOMAINS), help="default: all")
+    tb.add_argument("--levels", nargs="+", default=list(LEVELS), help="default: all")
+    tb.add_argument("--seeds", type=int, default=3, help="seeds per cell (default 3)")
+    tb.add_argument("--episodes", type=int, default=10,
+                    help="evaluation episodes per target and seed (default 10)")
+    tb.add_argument("--pretrain-steps", type=int, default=0, help="default: 1e5")
+    tb.add_argument("--chunk", type=int, default=5000, help="pretraining steps per chunk")
+    tb.add_argument("--fewshot-steps", type=int, default=2000, help="default 2000")
+    tb.add_argument("--max-steps", type=int, default=0, help="evaluation episode cap")
+    tb.add_argument("--sample-steps", type=int, default=0,
+                    help="diffusion sampler steps at evaluation (default: the full K)")
+    tb.add_argument("--seed", type=int, default=0)
+    tb.set_defaults(func=cmd_table1)
+
+    from train.embeddings import add_embeddings_parser
+
+    add_embeddings_parser(sub)
     return parser
 
 

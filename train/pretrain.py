@@ -1,8 +1,11 @@
-"""Pretraining of DuSkill inside jit: chunks of ``lax.scan``, N seeds under ``vmap``.
+"""Pretraining of any Method inside jit: chunks of ``lax.scan``, runs under ``vmap``.
 
-``make_pretrain(model_config, dataset, config)`` returns ``(init, run_chunk)``:
-``init(keys (S, 2)) -> TrainingState`` and ``run_chunk(state) -> (state, metrics)``,
-which advances every seed by ``config.chunk`` update steps without leaving the device.
+A *run* is one (dataset, seed) pair. ``make_pretrain(method, data, config)`` returns
+``(init, run_chunk)``: ``init(keys (R, 2), data_index (R,)) -> TrainingState`` and
+``run_chunk(state) -> (state, metrics)``, which advances every run by ``config.chunk``
+Adam steps on ``method.pretrain_loss`` without leaving the device. ``data`` is one
+DeviceDataset or a :class:`~duskill_mjx.data.DatasetStack` of several (Table 1 trains
+every (domain, level) cell's runs in one program).
 :func:`pretrain` drives the chunks from the host, logging and checkpointing (orbax) at
 chunk edges only; a run stopped part way resumes from its latest checkpoint and ends
 with the same parameters as one never stopped (same device and program).
@@ -21,9 +24,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+import optax
+
 from duskill_mjx.config import DuSkillConfig
-from duskill_mjx.data import DeviceDataset, make_window_sampler
-from duskill_mjx.duskill import make_duskill, make_update
+from duskill_mjx.data import DatasetStack, stack_datasets
+from duskill_mjx.method import Method
+from duskill_mjx.methods import make_method
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,8 +38,8 @@ class PretrainConfig:
 
     steps: Optional[int] = None  # None: DuSkillConfig.num_steps (the paper's 1e5)
     chunk: int = 1000  # update steps per jitted lax.scan; logs/checkpoints at its edges
-    seeds: int = 1  # seeds trained side by side under vmap
-    seed: int = 0  # first seed; the run trains seed, seed + 1, ...
+    seeds: int = 1  # seeds per dataset, trained side by side under vmap
+    seed: int = 0  # first seed; runs train seed, seed + 1, ... (the same seeds per dataset)
     checkpoint_dir: Optional[str] = None  # None: no checkpoints
     checkpoint_every: int = 1  # chunks between checkpoints
     max_to_keep: int = 2
@@ -48,39 +54,69 @@ class PretrainConfig:
 
 @struct.dataclass
 class TrainingState:
-    """Everything a run carries; leading axis = seed.
+    """Everything the runs carry; leading axis = run (R = datasets x seeds).
 
     Attributes:
-      params: model parameters, (S, ...) per leaf.
-      opt_state: optax state, (S, ...) per leaf.
-      step: (S,) int32, update steps done.
-      key: (S, 2) uint32, the PRNG key the next step splits.
+      params: model parameters, (R, ...) per leaf.
+      opt_state: optax state, (R, ...) per leaf.
+      step: (R,) int32, update steps done.
+      key: (R, 2) uint32, the PRNG key the next step splits.
+      data_index: (R,) int32, the dataset of the stack each run trains on.
     """
 
     params: Any
     opt_state: Any
     step: jax.Array
     key: jax.Array
+    data_index: jax.Array
 
 
-def make_pretrain(model_config: DuSkillConfig, dataset: DeviceDataset,
-                  config: PretrainConfig = PretrainConfig()):
-    """Pure ``init(keys)`` and ``run_chunk(state)`` for ``config.seeds`` seeds (see module doc)."""
-    model = make_duskill(model_config)
-    init_opt, update = make_update(model_config)
-    sample = make_window_sampler(dataset, model_config.horizon, model_config.batch_size)
+def as_method(model) -> Method:
+    """A Method as given, or DuSkill's Method for a DuSkillConfig."""
+    if isinstance(model, Method):
+        return model
+    if isinstance(model, DuSkillConfig):
+        return make_method("duskill", model)
+    raise TypeError(f"expected a Method or a DuSkillConfig, got {type(model).__name__}")
 
-    def init_one(key):
+
+def as_stack(data, horizon: int) -> DatasetStack:
+    """A DatasetStack of one DeviceDataset, or the stack as given (its horizon checked)."""
+    if isinstance(data, DatasetStack):
+        if data.horizon != horizon:
+            raise ValueError(f"dataset stack was built for horizon {data.horizon}, the method "
+                             f"needs {horizon}")
+        return data
+    return stack_datasets([data], horizon)
+
+
+def make_pretrain(method, data, config: PretrainConfig = PretrainConfig()):
+    """Pure ``init(keys, data_index)`` and ``run_chunk(state)`` (see the module doc).
+
+    ``method``: a Method (or a DuSkillConfig for DuSkill); ``data``: a DeviceDataset or a
+    DatasetStack. ``run_chunk`` donates its input state.
+    """
+    method = as_method(method)
+    stack = as_stack(data, method.horizon)
+    cfg = method.config
+    tx = optax.adam(cfg.lr)
+
+    def init_one(key, data_index):
         k_init, k_run = jax.random.split(key)
-        params = model.init(k_init)
-        return TrainingState(params=params, opt_state=init_opt(params),
-                             step=jnp.int32(0), key=k_run)
+        params = method.init(k_init)
+        return TrainingState(params=params, opt_state=tx.init(params), step=jnp.int32(0),
+                             key=k_run, data_index=jnp.int32(data_index))
 
     def chunk_one(state: TrainingState):
         def body(s: TrainingState, _):
             key, k_batch, k_loss = jax.random.split(s.key, 3)
-            params, opt_state, metrics = update(s.params, s.opt_state, sample(k_batch), k_loss)
-            return TrainingState(params, opt_state, s.step + 1, key), metrics
+            window = stack.sample(s.data_index, k_batch, cfg.batch_size)
+            (_, metrics), grads = jax.value_and_grad(method.pretrain_loss, has_aux=True)(
+                s.params, window, k_loss)
+            updates, opt_state = tx.update(grads, s.opt_state, s.params)
+            params = optax.apply_updates(s.params, updates)
+            metrics = {**metrics, "grad_norm": optax.tree.norm(grads)}
+            return TrainingState(params, opt_state, s.step + 1, key, s.data_index), metrics
 
         state, metrics = jax.lax.scan(body, state, None, length=config.chunk)
         return state, jax.tree.map(jnp.mean, metrics)
@@ -88,6 +124,14 @@ def make_pretrain(model_config: DuSkillConfig, dataset: DeviceDataset,
     init = jax.jit(jax.vmap(init_one))
     run_chunk = jax.jit(jax.vmap(chunk_one), donate_argnums=0)
     return init, run_chunk
+
+
+def run_keys(config: PretrainConfig, num_datasets: int = 1) -> tuple[jax.Array, jax.Array]:
+    """(keys (R, 2), data_index (R,)) of the runs: dataset-major, ``config.seeds`` each; the
+    seeds are the same for every dataset, so a run equals a single-dataset run's."""
+    seeds = jnp.tile(jnp.arange(config.seed, config.seed + config.seeds), num_datasets)
+    index = jnp.repeat(jnp.arange(num_datasets, dtype=jnp.int32), config.seeds)
+    return jax.vmap(jax.random.PRNGKey)(seeds), index
 
 
 def _manager(directory: str, config: PretrainConfig):
@@ -98,11 +142,13 @@ def _manager(directory: str, config: PretrainConfig):
         options=ocp.CheckpointManagerOptions(max_to_keep=config.max_to_keep, create=True))
 
 
-def pretrain(model_config: DuSkillConfig, dataset: DeviceDataset,
-             config: PretrainConfig = PretrainConfig(), *,
+def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
              log: Callable[[str], None] = print,
              stop_after_chunks: Optional[int] = None) -> tuple[TrainingState, list[dict]]:
-    """Trains ``config.seeds`` seeds for ``steps`` update steps; returns state and logs.
+    """Trains every run (datasets x ``config.seeds``) for ``steps`` update steps.
+
+    ``method``: a Method or a DuSkillConfig; ``data``: a DeviceDataset or DatasetStack.
+    Returns the final TrainingState (leading axis = run) and the chunk logs.
 
     With ``checkpoint_dir`` set, the state, the step and both configs are saved every
     ``checkpoint_every`` chunks, and an existing checkpoint there is resumed (its
@@ -111,24 +157,26 @@ def pretrain(model_config: DuSkillConfig, dataset: DeviceDataset,
     """
     import orbax.checkpoint as ocp
 
-    steps = config.steps or model_config.num_steps
+    method = as_method(method)
+    stack = as_stack(data, method.horizon)
+    steps = config.steps or method.config.num_steps
     if steps % config.chunk:
         raise ValueError(f"steps {steps} is not a multiple of PretrainConfig.chunk {config.chunk}")
-    init, run_chunk = make_pretrain(model_config, dataset, config)
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(config.seed, config.seed + config.seeds))
-    state = init(keys)
+    init, run_chunk = make_pretrain(method, stack, config)
+    state = init(*run_keys(config, stack.logits.shape[0]))
     # The run's identity: everything but the number of steps, so a finished run can be
     # extended (no schedule depends on the total).
     schedule = {k: v for k, v in dataclasses.asdict(config).items() if k != "steps"}
-    meta = {"model": dataclasses.asdict(model_config), "pretrain": schedule, "steps": steps}
+    meta = {"model": {"method": method.name, **dataclasses.asdict(method.config)},
+            "pretrain": schedule, "datasets": int(stack.logits.shape[0]), "steps": steps}
     manager = _manager(config.checkpoint_dir, config) if config.checkpoint_dir else None
     if manager is not None and manager.latest_step() is not None:
         latest = manager.latest_step()
         restored = manager.restore(latest, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(state), meta=ocp.args.JsonRestore()))
         saved = restored.meta
-        for part in ("model", "pretrain"):
-            if json.dumps(saved[part], sort_keys=True, default=str) != json.dumps(
+        for part in ("model", "pretrain", "datasets"):
+            if json.dumps(saved.get(part), sort_keys=True, default=str) != json.dumps(
                     json.loads(json.dumps(meta[part], default=str)), sort_keys=True):
                 raise ValueError(f"checkpoint in {config.checkpoint_dir} was made with another "
                                  f"{part} config; use a new checkpoint_dir")
@@ -155,3 +203,46 @@ def pretrain(model_config: DuSkillConfig, dataset: DeviceDataset,
         manager.wait_until_finished()
         manager.close()
     return state, logs
+
+
+def method_from_meta(model_meta: dict) -> Method:
+    """Rebuilds the Method a checkpoint was trained with from its saved ``model`` meta."""
+    fields = dict(model_meta)
+    name = fields.pop("method")
+    default = make_method(name)
+    config_type = type(default.config)
+    known = {f.name for f in dataclasses.fields(config_type)}
+    return make_method(name, config_type(**{k: v for k, v in fields.items() if k in known}))
+
+
+def load_pretrained(checkpoint_dir: str):
+    """The latest checkpoint of a :func:`pretrain` run.
+
+    Returns:
+      (method, params with a leading run axis R = datasets x seeds, meta dict).
+    Raises:
+      FileNotFoundError: no checkpoint in ``checkpoint_dir``.
+    """
+    import orbax.checkpoint as ocp
+
+    if not os.path.isdir(checkpoint_dir):
+        raise FileNotFoundError(f"no checkpoint folder {checkpoint_dir}")
+    manager = ocp.CheckpointManager(os.path.abspath(checkpoint_dir))
+    step = manager.latest_step()
+    if step is None:
+        raise FileNotFoundError(f"no checkpoint in {checkpoint_dir}")
+    meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
+    method = method_from_meta(meta["model"])
+    runs = int(meta.get("datasets", 1)) * int(meta["pretrain"]["seeds"])
+    tx = optax.adam(method.config.lr)
+
+    def init_one(key):
+        params = method.init(key)
+        return TrainingState(params=params, opt_state=tx.init(params), step=jnp.int32(0),
+                             key=key, data_index=jnp.int32(0))
+
+    abstract = jax.eval_shape(jax.vmap(init_one), jax.random.split(jax.random.PRNGKey(0), runs))
+    state = manager.restore(step, args=ocp.args.Composite(
+        state=ocp.args.StandardRestore(abstract))).state
+    manager.close()
+    return method, state.params, meta

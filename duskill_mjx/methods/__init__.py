@@ -23,8 +23,8 @@ _REGISTRY = {
     "du": ("ablations", "make_du_method", {}),
     "hdu": ("ablations", "make_hdu_method", {}),
 }
-# Table 1's columns in the paper's order, and Table 3's ablations.
-TABLE1_METHODS = ("bc", "spirl", "spirl*", "spirl-c", "spirl-c*", "fist*", "duskill")
+# Table 1's columns in the paper's order (it has no plain SPiRL column), and Table 3's.
+TABLE1_METHODS = ("bc", "spirl*", "spirl-c", "spirl-c*", "fist*", "duskill")
 TABLE3_METHODS = ("du", "hdu", "duskill")
 
 

@@ -1,0 +1,337 @@
+"""Few-shot imitation tables (the paper's Tables 1 and 3): pretrain, fine-tune, evaluate.
+
+A *cell* is (method, domain, level). For each method, every missing cell is computed in
+one pass of three jitted programs:
+
+1. pretraining: one run per (cell, seed) on the level's source (train) datasets, all
+   runs vmapped (:mod:`train.pretrain`);
+2. few-shot fine-tuning: one run per (cell, target configuration, seed) on that
+   target's 3-trajectory set, from the cell's pretrained run of that seed
+   (:func:`duskill_mjx.fewshot.make_fewshot_trainer`);
+3. evaluation: ``episodes`` randomized episodes per few-shot run in the target's
+   configuration (:func:`duskill_mjx.evaluate.make_method_evaluator`).
+
+A cell's score per seed is the mean stages completed (0..4) over its targets and
+episodes; the table shows the mean and the (population) std over seeds, as Table 1.
+Finished cells are cached as ``cells/<method>/<domain>_<level>.json`` under the output
+folder and skipped on a rerun (delete one to recompute it); pretrained parameters are
+kept under ``models/`` for the embedding figure and online RL.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from duskill_mjx.data import stack_datasets, to_device
+from duskill_mjx.evaluate import EvalConfig, make_method_evaluator
+from duskill_mjx.fewshot import FewShotConfig, make_fewshot_trainer
+from duskill_mjx.methods import TABLE1_METHODS, make_method, method_names
+from envs.tasks import DOMAINS, parse_domain
+from experts import suite
+from experts.dataset_format import load_dataset, read_manifest
+from train import paper_results
+from train.pretrain import PretrainConfig, pretrain
+
+CELL_FORMAT = "duskill-mjx-cell-v1"
+
+
+@dataclasses.dataclass(frozen=True)
+class TableConfig:
+    """What a table run computes. Defaults: the paper's protocol (3 seeds, 1e5 steps)."""
+
+    data: str  # dataset root (``duskill-mjx datasets``)
+    out: str  # output folder: cells/, models/, table files
+    methods: tuple[str, ...] = ("duskill",)
+    domains: tuple[str, ...] = DOMAINS
+    levels: tuple[str, ...] = suite.LEVELS
+    seeds: int = 3  # paper: 3 random seeds
+    episodes: int = 10  # ours: evaluation episodes per (target, seed): 30 per cell and seed
+    pretrain_steps: Optional[int] = None  # None: the method's num_steps (paper: 1e5)
+    chunk: int = 5000  # pretraining steps per jitted chunk (logging at its edges)
+    fewshot: FewShotConfig = FewShotConfig()
+    max_steps: Optional[int] = None  # evaluation episode cap; None: the env's 3000
+    seed: int = 0
+    method_overrides: tuple = ()  # ((method, {factory kwargs}), ...), e.g. sample_steps
+    embeddings: bool = True  # DuSkill: embedding figure + probes per non-source cell
+
+    def __post_init__(self):
+        known = method_names()
+        for m in self.methods:
+            if m.lower() not in known:
+                raise ValueError(f"unknown method {m!r}; known: {', '.join(known)}")
+        for d in self.domains:
+            parse_domain(d)
+        for lv in self.levels:
+            suite.parse_level(lv)
+        if not (self.methods and self.domains and self.levels):
+            raise ValueError("TableConfig needs at least one method, domain and level")
+        for name in ("seeds", "episodes", "chunk"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TableConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.pretrain_steps is not None and self.pretrain_steps < 1:
+            raise ValueError(f"TableConfig.pretrain_steps must be >= 1, got "
+                             f"{self.pretrain_steps}")
+
+
+def cell_path(out: str, method: str, domain: str, level: str) -> str:
+    return os.path.join(out, "cells", method.lower(), f"{domain}_{level}.json")
+
+
+def _atomic_json(path: str, obj) -> None:
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(tmp, path)
+
+
+def load_cell(out: str, method: str, domain: str, level: str) -> Optional[dict]:
+    """The cached cell, or None. A corrupt or foreign file raises ValueError naming it."""
+    path = cell_path(out, method, domain, level)
+    if not os.path.exists(path):
+        return None
+    try:
+        with open(path) as f:
+            cell = json.load(f)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON ({e}); delete it to recompute the cell")
+    if cell.get("format") != CELL_FORMAT:
+        raise ValueError(f"{path} is not a {CELL_FORMAT} cell; delete it to recompute")
+    return cell
+
+
+def _save_params(path: str, params) -> None:
+    import orbax.checkpoint as ocp
+
+    if os.path.exists(path):  # a recomputed cell replaces its own models only
+        import shutil
+        shutil.rmtree(path)
+    with ocp.StandardCheckpointer() as ckpt:
+        ckpt.save(os.path.abspath(path), params)
+
+
+def _method(name: str, cfg: TableConfig):
+    overrides = dict(cfg.method_overrides).get(name, {})
+    return make_method(name, **overrides)
+
+
+def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
+               log: Callable[[str], None] = print) -> list[dict]:
+    """Computes ``cells`` ((domain, level) pairs) of one method; returns the cell records."""
+    method = _method(name, cfg)
+    env = envs.MultiStageEnv()
+    device = jax.devices()[0].device_kind
+    seeds = cfg.seeds
+
+    # --- 1. pretraining: one run per (cell, seed) ------------------------------------
+    t0 = time.perf_counter()
+    train_sets = [load_dataset(cfg.data, d, lv, "train") for d, lv in cells]
+    stack = stack_datasets(train_sets, method.horizon)
+    steps = cfg.pretrain_steps or method.config.num_steps
+    chunk = min(cfg.chunk, steps)
+    if steps % chunk:
+        raise ValueError(f"pretrain_steps {steps} is not a multiple of chunk {chunk}")
+    log(f"[{method.name}] pretraining {len(cells)} cell(s) x {seeds} seed(s), {steps} steps")
+    state, plogs = pretrain(method, stack, PretrainConfig(steps=steps, chunk=chunk, seeds=seeds,
+                                                          seed=cfg.seed),
+                            log=lambda m: log(f"[{method.name}] {m}"))
+    params = jax.block_until_ready(state.params)  # leading axis: cell-major, then seed
+    pretrain_s = time.perf_counter() - t0
+    if method.name == "DuSkill" and cfg.embeddings:
+        _embeddings(cfg, method, cells, train_sets, params, log)
+
+    # --- 2. few-shot: one run per (cell, target, seed) -------------------------------
+    t0 = time.perf_counter()
+    targets = {lv: suite.configs(lv, "fewshot") for _, lv in cells}
+    runs, demo_sets = [], []
+    for c, (d, lv) in enumerate(cells):
+        for j, target in enumerate(targets[lv]):
+            demo_sets.append(load_dataset(cfg.data, d, lv, "fewshot", target))
+            for s in range(seeds):
+                runs.append(dict(cell=c, target=j, seed=s, demo=len(demo_sets) - 1,
+                                 pretrain_run=c * seeds + s))
+    demos = stack_datasets(demo_sets, method.horizon)
+    init_policy = jax.jit(method.init_policy)
+    source_dev = [to_device(t) for t in train_sets]
+    demo_dev = [to_device(t) for t in demo_sets]
+    policies = []
+    for r in runs:  # one at a time: a policy may hold a bank built from a large dataset
+        p = jax.tree.map(lambda x: x[r["pretrain_run"]], params)
+        policies.append(init_policy(p, demo_dev[r["demo"]], source_dev[r["cell"]]))
+    policy = jax.tree.map(lambda *xs: jnp.stack(xs), *policies)
+    del policies, source_dev
+    run_params = jax.tree.map(lambda x: x[np.asarray([r["pretrain_run"] for r in runs])], params)
+    train = make_fewshot_trainer(method, demos, cfg.fewshot)
+    fkeys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), i))(
+        jnp.arange(len(runs)))
+    policy, fmetrics = jax.block_until_ready(train(run_params, policy, jnp.asarray(
+        [r["demo"] for r in runs], jnp.int32), fkeys))
+    fewshot_s = time.perf_counter() - t0
+    log(f"[{method.name}] few-shot: {len(runs)} runs x {cfg.fewshot.steps} steps in "
+        f"{fewshot_s:.1f} s")
+
+    # --- 3. evaluation: E episodes per few-shot run ----------------------------------
+    t0 = time.perf_counter()
+    E = cfg.episodes
+    tasks = []
+    for r in runs:
+        d, lv = cells[r["cell"]]
+        t = targets[lv][r["target"]]
+        tasks.append(envs.make_params(t.sequence, d, list(t.omega)))
+    env_params = jax.tree.map(lambda x: jnp.repeat(x[:, None], E, axis=1),
+                              envs.stack_params(tasks))
+    ekeys = jax.random.split(jax.random.PRNGKey(cfg.seed + 2), len(runs) * E).reshape(
+        len(runs), E, -1)
+    evaluate = make_method_evaluator(env, method, EvalConfig(max_steps=cfg.max_steps))
+    final = jax.block_until_ready(evaluate(run_params, policy, ekeys, env_params))
+    completed = np.asarray(final.completed).sum(-1)  # (R, E)
+    nonfinite = int(np.asarray(final.nonfinite).sum())
+    eval_s = time.perf_counter() - t0
+    log(f"[{method.name}] evaluation: {len(runs)} x {E} episodes in {eval_s:.1f} s")
+
+    # --- records ----------------------------------------------------------------------
+    records = []
+    fm = {k: np.asarray(v) for k, v in fmetrics.items()}
+    for c, (d, lv) in enumerate(cells):
+        mine = [i for i, r in enumerate(runs) if r["cell"] == c]
+        per_seed = [float(completed[[i for i in mine if runs[i]["seed"] == s]].mean())
+                    for s in range(seeds)]
+        per_target = {targets[lv][j].name: float(completed[[i for i in mine
+                                                             if runs[i]["target"] == j]].mean())
+                      for j in range(len(targets[lv]))}
+        paper = paper_results.table1(name.lower(), d, lv)
+        rec = dict(
+            format=CELL_FORMAT, method=method.name, key=name.lower(), domain=d, level=lv,
+            mean=float(np.mean(per_seed)), std=float(np.std(per_seed)), per_seed=per_seed,
+            per_target=per_target,
+            all_four=float(np.mean(completed[mine] == 4)),
+            paper=None if paper is None else dict(mean=paper[0], std=paper[1]),
+            seeds=seeds, episodes_per_target_and_seed=E, pretrain_steps=steps,
+            fewshot=dataclasses.asdict(cfg.fewshot),
+            fewshot_loss={k: float(v[mine].mean()) for k, v in fm.items()},
+            pretrain_final_loss=float(np.mean(np.asarray(plogs[-1]["loss"])[
+                c * seeds:(c + 1) * seeds])) if plogs else None,
+            nonfinite_episodes=nonfinite,
+            config={"method": method.name, **json.loads(json.dumps(
+                dataclasses.asdict(method.config), default=str))},
+            device=device, cells_in_pass=len(cells),
+            wall_s=dict(pretrain=pretrain_s, fewshot=fewshot_s, evaluate=eval_s),
+            commit=_commit())
+        _save_params(os.path.join(cfg.out, "models", name.lower(), f"{d}_{lv}"),
+                     jax.tree.map(lambda x: np.asarray(x[c * seeds:(c + 1) * seeds]), params))
+        _atomic_json(cell_path(cfg.out, name, d, lv), rec)
+        records.append(rec)
+        log(f"[{method.name}] {d}/{lv}: {rec['mean']:.2f} +- {rec['std']:.2f}"
+            + ("" if paper is None else f" (paper {paper[0]:.2f} +- {paper[1]:.2f})"))
+    return records
+
+
+def _embeddings(cfg: TableConfig, method, cells, train_sets, params, log) -> None:
+    """The embedding figure and probes of each cell's first seed (levels with several
+    omegas only: the source level's omega is 4 everywhere)."""
+    from train.embeddings import embedding_report
+
+    for c, (d, lv) in enumerate(cells):
+        if lv == "source":
+            continue
+        out = os.path.join(cfg.out, "embeddings", f"{d}_{lv}")
+        try:
+            rep = embedding_report(method.config, jax.tree.map(lambda x: x[c * cfg.seeds], params),
+                                   to_device(train_sets[c]), out, key=jax.random.PRNGKey(cfg.seed),
+                                   title=f"{method.name}, {d} / {lv} source datasets",
+                                   overwrite=True)
+            log(f"[{method.name}] embeddings {d}/{lv}: " + ", ".join(
+                f"{k} {v:.2f}" for k, v in rep.items() if isinstance(v, float)))
+        except Exception as e:  # a figure must not cost the table its cells
+            log(f"[{method.name}] embeddings {d}/{lv} failed: {type(e).__name__}: {e}")
+
+
+def _commit() -> Optional[str]:
+    try:
+        import subprocess
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        return subprocess.run(["git", "-C", root, "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True, timeout=5).stdout.strip() or None
+    except Exception:  # not a checkout: the record just has no commit
+        return None
+
+
+def run_table(cfg: TableConfig, log: Callable[[str], None] = print) -> dict:
+    """Computes the missing cells of every method, then writes the table files."""
+    read_manifest(cfg.data)  # a missing or corrupt dataset root fails before any work
+    t0 = time.perf_counter()
+    for name in cfg.methods:
+        missing = [(d, lv) for d in cfg.domains for lv in cfg.levels
+                   if load_cell(cfg.out, name, d, lv) is None]
+        if not missing:
+            log(f"[{name}] all {len(cfg.domains) * len(cfg.levels)} cells cached")
+            continue
+        run_method(cfg, name, missing, log)
+    return write_tables(cfg, wall_s=time.perf_counter() - t0)
+
+
+def write_tables(cfg: TableConfig, wall_s: float = 0.0) -> dict:
+    """table1.md / table1.csv / table1.json from the cached cells (ours beside the paper's)."""
+    cells = {(m.lower(), d, lv): load_cell(cfg.out, m, d, lv)
+             for m in cfg.methods for d in cfg.domains for lv in cfg.levels}
+    names = {m.lower(): (c or {}).get("method", m) for (m, _, _), c in cells.items() if c}
+    fmt = lambda mean, std: f"{mean:.2f} ± {std:.2f}"
+    header = "| domain | level | " + " | ".join(
+        f"{names.get(m.lower(), m)} (ours) | paper" for m in cfg.methods) + " |"
+    lines = [header, "|---|---|" + "---:|---:|" * len(cfg.methods)]
+    csv = ["method,domain,level,mean,std,paper_mean,paper_std,seeds,episodes_per_seed,device"]
+    for d in cfg.domains:
+        for lv in cfg.levels:
+            row = [d, lv]
+            for m in cfg.methods:
+                c = cells[(m.lower(), d, lv)]
+                p = paper_results.table1(m.lower(), d, lv)
+                row.append("—" if c is None else fmt(c["mean"], c["std"]))
+                row.append("—" if p is None else fmt(*p))
+                if c is not None:
+                    eps = c["episodes_per_target_and_seed"] * len(c["per_target"])
+                    csv.append(",".join(str(x) for x in (
+                        m.lower(), d, lv, f"{c['mean']:.4f}", f"{c['std']:.4f}",
+                        "" if p is None else p[0], "" if p is None else p[1], c["seeds"],
+                        eps, c["device"])))
+            lines.append("| " + " | ".join(row) + " |")
+    # Robustness: drop from Source to Level 3, per method and domain, ours and the paper's.
+    drops = {}
+    for m in cfg.methods:
+        for d in cfg.domains:
+            src, l3 = cells.get((m.lower(), d, "source")), cells.get((m.lower(), d, "level3"))
+            if src and l3 and src["mean"] > 0:
+                drops[f"{m.lower()}/{d}"] = 1.0 - l3["mean"] / src["mean"]
+    if drops:
+        lines += ["", "Drop from Source to Level 3 (1 - L3 / Source), ours:"]
+        lines += [f"- {k}: {v:.1%}" for k, v in drops.items()]
+    done = [c for c in cells.values() if c]
+    devices = sorted({c["device"] for c in done})
+    lines += ["", f"cards: {', '.join(devices) or '—'}; seeds per cell: "
+                  f"{sorted({c['seeds'] for c in done})}; commits: "
+                  f"{sorted({str(c.get('commit')) for c in done})}"]
+    os.makedirs(cfg.out, exist_ok=True)
+    with open(os.path.join(cfg.out, "table1.md.tmp"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    os.replace(os.path.join(cfg.out, "table1.md.tmp"), os.path.join(cfg.out, "table1.md"))
+    with open(os.path.join(cfg.out, "table1.csv.tmp"), "w") as f:
+        f.write("\n".join(csv) + "\n")
+    os.replace(os.path.join(cfg.out, "table1.csv.tmp"), os.path.join(cfg.out, "table1.csv"))
+    record = dict(config=json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
+                  wall_s=wall_s, drops=drops,
+                  cells=[c for c in done])
+    _atomic_json(os.path.join(cfg.out, "table1.json"), record)
+    return record
+
+
+__all__ = ["TableConfig", "cell_path", "load_cell", "run_method", "run_table",
+           "write_tables", "TABLE1_METHODS"]
