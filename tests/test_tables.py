@@ -1,0 +1,81 @@
+"""The table runner's cell cache: finished cells are skipped, deleted ones recomputed, and
+corrupt ones refused; the table files put the paper's numbers beside ours (no MJX)."""
+
+import json
+import os
+
+import pytest
+
+from experts import dataset_format as df
+from train import tables
+from train.tables import CELL_FORMAT, TableConfig, cell_path, load_cell, run_table
+
+
+def _cell(method, domain, level, mean):
+    return dict(format=CELL_FORMAT, method=method, key=method.lower(), domain=domain,
+                level=level, mean=mean, std=0.1, per_seed=[mean] * 3, per_target={"t": mean},
+                seeds=3, episodes_per_target_and_seed=10, device="test", commit="x")
+
+
+@pytest.fixture
+def root(tmp_path):
+    data = tmp_path / "data"
+    df.write_manifest(str(data), df.new_manifest({"tool": "test"}, []))
+    return str(data), str(tmp_path / "out")
+
+
+def test_cache_skips_finished_and_recomputes_deleted(root, monkeypatch):
+    data, out = root
+    calls = []
+
+    def fake_run_method(cfg, name, cells, log=print):
+        calls.append((name, tuple(cells)))
+        recs = []
+        for d, lv in cells:
+            rec = _cell("DuSkill", d, lv, 3.5)
+            tables._atomic_json(cell_path(cfg.out, name, d, lv), rec)
+            recs.append(rec)
+        return recs
+
+    monkeypatch.setattr(tables, "run_method", fake_run_method)
+    cfg = TableConfig(data=data, out=out, methods=("duskill",), domains=("speed", "wind"),
+                      levels=("source", "level3"))
+    run_table(cfg, log=lambda m: None)
+    assert calls == [("duskill", (("speed", "source"), ("speed", "level3"), ("wind", "source"),
+                                  ("wind", "level3")))]
+    run_table(cfg, log=lambda m: None)  # all cached: nothing computed
+    assert len(calls) == 1
+    os.remove(cell_path(out, "duskill", "wind", "level3"))
+    run_table(cfg, log=lambda m: None)
+    assert calls[-1] == ("duskill", (("wind", "level3"),))
+    md = open(os.path.join(out, "table1.md")).read()
+    assert "3.50 ± 0.10" in md and "3.81 ± 0.06" in md  # ours and the paper's speed/level3
+    assert "duskill/speed: 0.0%" in md  # Source -> Level 3 drop
+    record = json.load(open(os.path.join(out, "table1.json")))
+    assert len(record["cells"]) == 4
+
+
+def test_corrupt_cell_is_refused(root):
+    data, out = root
+    path = cell_path(out, "duskill", "speed", "source")
+    os.makedirs(os.path.dirname(path))
+    with open(path, "w") as f:
+        f.write("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        load_cell(out, "duskill", "speed", "source")
+
+
+def test_bad_table_config_raises(root):
+    data, out = root
+    with pytest.raises(ValueError, match="unknown method 'nope'"):
+        TableConfig(data=data, out=out, methods=("nope",))
+    with pytest.raises(ValueError, match="unknown level"):
+        TableConfig(data=data, out=out, levels=("level9",))
+    with pytest.raises(ValueError, match="seeds"):
+        TableConfig(data=data, out=out, seeds=0)
+
+
+def test_missing_dataset_root_fails_before_work(tmp_path):
+    cfg = TableConfig(data=str(tmp_path / "none"), out=str(tmp_path / "out"))
+    with pytest.raises(FileNotFoundError):
+        run_table(cfg, log=lambda m: None)
