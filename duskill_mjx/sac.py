@@ -1,0 +1,398 @@
+"""Soft actor-critic in pure JAX, at the action level and at the skill level (SPiRL).
+
+One SAC core (twin critics with Polyak-averaged targets, an actor, a temperature tuned
+towards a target) is shared by two variants, which differ only in what the actor
+outputs and what the temperature weighs; both are an :class:`Agent`:
+
+* **action level** (the baseline BC+SAC, :func:`make_action_agent`): the actor is a
+  tanh-squashed Gaussian over env actions, started from a BC policy; the regularizer is
+  log pi(a | s) (maximum entropy) and alpha is tuned towards -target_entropy.
+* **skill level** (DuSkill, SPiRL-c; :func:`make_skill_agent`): the actor outputs a skill
+  latent z every h env steps, which a frozen skill decoder turns into actions; as in SPiRL
+  the entropy term is replaced by KL(pi(z | s) || p(z | s)) with the learned prior, and
+  alpha is tuned towards a target divergence. The policy starts from the prior.
+
+With ``c(s)`` the agent's regularizer (log pi or KL to the prior) and alpha = exp(log_alpha):
+
+    critic: y = r + gamma (1 - terminal) [min_i Q'_i(s', u') - alpha c(s')],  u' ~ pi(. | s')
+            L_Q = sum_i mean (Q_i(s, u) - y)^2
+    actor:  L_pi = mean [alpha c(s) - min_i Q_i(s, u)],  u ~ pi(. | s) (reparameterized)
+    alpha:  L_alpha = mean [log_alpha * sg(c_target - c(s))]
+            (alpha grows while c exceeds c_target: the entropy is below its target, or the
+            KL is above the target divergence)
+    target: Q' <- tau Q + (1 - tau) Q'
+
+**The skill-model interface** (:class:`SkillModel`) is all the skill-level variant needs
+of a pretrained skill model; SPiRL-c (non-hierarchical prior p(z | s), closed-loop decoder
+a = dec(s, z)) plugs in by providing one (``init_policy`` = copy of its prior,
+``sample_policy`` returning the closed-form Gaussian KL, ``decode`` ignoring ``k``).
+:func:`make_duskill_skill_model` is DuSkill's: the hierarchical policy
+pi_rho(z_rho | s) pi_sigma(z_sigma | z_rho), started from the priors, against the
+hierarchical prior p_rho(z_rho | s) p_sigma(z_sigma | z_rho):
+
+    KL(pi || p)(s) = KL(pi_rho || p_rho)(s) + E_{z_rho ~ pi_rho}[KL(pi_sigma || p_sigma)(z_rho)]
+
+closed form per level, the outer expectation with the single z_rho the action uses.
+
+Shapes: B = batch, S = observation size, U = SAC action size (env action size A at the
+action level; latent size Z at the skill level), A = env action size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable, NamedTuple, Optional
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from duskill_mjx.config import DuSkillConfig
+from duskill_mjx.duskill import DuSkill, make_duskill
+from duskill_mjx.nets import MLP, Gaussian, GaussianMLP, gaussian_log_prob, kl_diag_gaussian
+
+Params = Any
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """SAC hyperparameters (paper: the appendix's BC+SAC table, shared by SPiRL and DuSkill).
+
+    Raises (from ``__post_init__``): ValueError naming the field for a non-positive size or
+    rate, discount outside (0, 1], tau outside (0, 1], or a negative target divergence.
+    """
+
+    lr: float = 3e-4  # paper: learning rate 3e-4 (Adam for actor, critics and alpha: ours)
+    batch_size: int = 64  # paper: batch size 64
+    hidden: int = 128  # paper: critic "5 layers of 128 size MLP"
+    depth: int = 5  # paper: 5 layers; ours: 5 hidden Dense layers + a linear output
+    discount: float = 0.99  # ours (SAC's and SPiRL's default), per decision: per env step at
+    #   the action level, per h-step skill at the skill level (as SPiRL)
+    tau: float = 0.005  # ours: Polyak rate of the target critics (the SAC paper's)
+    init_alpha: float = 0.1  # ours: initial temperature (small, so that the pretrained
+    #   actor is not washed out before the critics have learned anything)
+    target_entropy: Optional[float] = None  # action level; None: -A (the SAC paper's)
+    target_kl: float = 5.0  # skill level: target KL(pi || prior) in nats (ours; SPiRL tunes
+    #   alpha towards a target divergence of this order)
+    reward_scale: float = 1.0  # ours: rewards as the env gives them
+
+    def __post_init__(self):
+        def fail(name, why):
+            raise ValueError(f"SACConfig.{name} {why}, got {getattr(self, name)!r}")
+
+        for name in ("batch_size", "hidden", "depth"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                fail(name, "must be an int >= 1")
+        for name in ("lr", "init_alpha", "reward_scale"):
+            if not _is_number(getattr(self, name)) or getattr(self, name) <= 0:
+                fail(name, "must be a finite number > 0")
+        for name in ("discount", "tau"):
+            v = getattr(self, name)
+            if not _is_number(v) or not 0.0 < v <= 1.0:
+                fail(name, "must be in (0, 1]")
+        if not _is_number(self.target_kl) or self.target_kl < 0:
+            fail("target_kl", "must be a finite number >= 0")
+        if self.target_entropy is not None and not _is_number(self.target_entropy):
+            fail("target_entropy", "must be None or a finite number")
+
+
+@struct.dataclass
+class Transition:
+    """Rows of the replay buffer (leading batch dims ... on every leaf).
+
+    Attributes:
+      obs: (..., S) the state the decision was made in.
+      action: (..., U) the SAC action (env action, or skill latent).
+      reward: (...) summed env reward over the decision's env steps.
+      terminal: (...) 1.0 where the episode ended for good (no bootstrap), else 0.0; an
+        episode cut by a time limit is not terminal.
+      next_obs: (..., S) the state after the decision's env steps.
+    """
+
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    terminal: jax.Array
+    next_obs: jax.Array
+
+
+class Agent(NamedTuple):
+    """What the SAC core and the online loop need of a variant.
+
+    Attributes:
+      name: "action" or "skill".
+      horizon: env steps per decision (1, or the skill length h).
+      action_size: U, the SAC action's size.
+      cost_target: c_target (see the module docstring).
+      sample(actor, frozen, obs (B, S), key) -> (u (B, U), c (B,)): a reparameterized
+        action and the regularizer c(s) (log pi(u | s), or KL(pi || prior)(s)).
+      mode(actor, frozen, obs (B, S)) -> u (B, U): the deterministic action (evaluation).
+      low_level(frozen, obs (B, S), u (B, U), k () int32 step within the decision, key)
+        -> a (B, A) in [-1, 1]: the env action at each of the ``horizon`` env steps.
+    ``frozen`` is the pretrained model the agent reads and never trains (None at the
+    action level).
+    """
+
+    name: str
+    horizon: int
+    action_size: int
+    cost_target: float
+    sample: Callable[..., Any]
+    mode: Callable[..., jax.Array]
+    low_level: Callable[..., jax.Array]
+
+
+# ---- action level ----------------------------------------------------------------------
+
+def tanh_gaussian_actor(action_size: int, hidden: int = 128, depth: int = 5,
+                        log_std_min: float = -5.0, log_std_max: float = 2.0) -> GaussianMLP:
+    """The action-level actor (and BC's policy): an MLP to a Gaussian over pre-tanh
+    actions, (..., S) -> Gaussian((..., A), (..., A)); a = tanh(x), x ~ N(mean, std)."""
+    return GaussianMLP(hidden, depth, action_size, log_std_min, log_std_max)
+
+
+def _log1m_tanh_sq(x: jax.Array) -> jax.Array:
+    """log(1 - tanh(x)^2), stable for large |x|: 2 (log 2 - x - softplus(-2x))."""
+    return 2.0 * (math.log(2.0) - x - jax.nn.softplus(-2.0 * x))
+
+
+def tanh_gaussian_sample(dist: Gaussian, key: jax.Array):
+    """(a (..., A) = tanh(x), log pi(a) (...)) for x ~ dist, reparameterized."""
+    x = dist.mean + jnp.exp(dist.log_std) * jax.random.normal(key, dist.mean.shape)
+    logp = gaussian_log_prob(dist, x) - jnp.sum(_log1m_tanh_sq(x), axis=-1)
+    return jnp.tanh(x), logp
+
+
+def tanh_gaussian_log_prob(dist: Gaussian, a: jax.Array, clip: float = 0.999) -> jax.Array:
+    """log pi(a) (...) of actions a (..., A) in [-1, 1] under tanh(N(mean, std)); a is
+    clipped to [-clip, clip] first, since saturated actions (+-1) have x = +-inf."""
+    a = jnp.clip(a, -clip, clip)
+    x = jnp.arctanh(a)
+    return gaussian_log_prob(dist, x) - jnp.sum(_log1m_tanh_sq(x), axis=-1)
+
+
+def make_action_agent(actor: GaussianMLP, action_size: int,
+                      config: SACConfig = SACConfig()) -> Agent:
+    """The action-level (maximum-entropy) agent with the tanh-Gaussian ``actor`` module;
+    its params are the actor params (e.g. a BC policy's)."""
+    target_entropy = (-float(action_size) if config.target_entropy is None
+                      else float(config.target_entropy))
+
+    def sample(actor_params, frozen, obs, key):
+        return tanh_gaussian_sample(actor.apply({"params": actor_params}, obs), key)
+
+    def mode(actor_params, frozen, obs):
+        return jnp.tanh(actor.apply({"params": actor_params}, obs).mean)
+
+    def low_level(frozen, obs, u, k, key):
+        return u
+
+    return Agent("action", 1, action_size, -target_entropy, sample, mode, low_level)
+
+
+# ---- skill level -----------------------------------------------------------------------
+
+class SkillModel(NamedTuple):
+    """The interface a pretrained skill model offers skill-level SAC (and SPiRL-c's file
+    implements): Z = latent size of the high-level action, h = ``horizon``.
+
+    Attributes:
+      horizon: h, env steps per skill.
+      latent_size: Z.
+      init_policy(skill_params) -> policy: the high-level policy, started from the prior.
+      sample_policy(policy, skill_params, obs (B, S), key) -> (z (B, Z), kl (B,)): a
+        reparameterized latent of pi(z | s) and KL(pi(. | s) || prior(. | s)) (closed form
+        where it exists, else an unbiased single-sample estimate using that z).
+      mode_policy(policy, skill_params, obs (B, S)) -> z (B, Z): pi's deterministic choice.
+      decode(skill_params, obs (B, S), z (B, Z), k () int32 in [0, h), key) -> a (B, A) in
+        [-1, 1]: the frozen decoder's action at step k of the skill, from the current state
+        (closed-loop decoders ignore k; an open-loop one would index its action sequence).
+    ``skill_params`` are never trained here (they sit behind ``stop_gradient``).
+    """
+
+    horizon: int
+    latent_size: int
+    init_policy: Callable[[Params], Params]
+    sample_policy: Callable[..., Any]
+    mode_policy: Callable[..., jax.Array]
+    decode: Callable[..., jax.Array]
+
+
+def make_skill_agent(skill_model: SkillModel, config: SACConfig = SACConfig()) -> Agent:
+    """The skill-level (prior-regularized, SPiRL) agent over ``skill_model``; its actor params
+    are the skill model's policy (from ``init_policy`` / few-shot warm-up)."""
+    sg = jax.lax.stop_gradient
+
+    def sample(policy, skill_params, obs, key):
+        return skill_model.sample_policy(policy, sg(skill_params), obs, key)
+
+    def mode(policy, skill_params, obs):
+        return skill_model.mode_policy(policy, sg(skill_params), obs)
+
+    def low_level(skill_params, obs, z, k, key):
+        return skill_model.decode(sg(skill_params), obs, z, k, key)
+
+    return Agent("skill", skill_model.horizon, skill_model.latent_size,
+                 float(config.target_kl), sample, mode, low_level)
+
+
+def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = None, *,
+                             sample_steps: Optional[int] = None) -> SkillModel:
+    """DuSkill's :class:`SkillModel`: z = [z_rho, z_sigma] (Z = latent_rho + latent_sigma).
+
+    The policy {"pi_rho", "pi_sigma"} has the priors' architecture and starts as a copy of
+    them (the same layout as :mod:`duskill_mjx.fewshot`, so its warm-up applies as is);
+    ``decode`` is the guided diffusion decoder (``sample_steps``: static override of the
+    sampler's steps; None: ``config.sample_steps``, the full K-step DDPM).
+    """
+    model = make_duskill(config) if model is None else model
+    lr = config.latent_rho
+    rho_mod, sigma_mod = model.modules["prior_rho"], model.modules["prior_sigma"]
+
+    def init_policy(skill_params):
+        return {"pi_rho": skill_params["prior_rho"], "pi_sigma": skill_params["prior_sigma"]}
+
+    def sample_policy(policy, skill_params, obs, key):
+        k_rho, k_sigma = jax.random.split(key)
+        pi_rho = rho_mod.apply({"params": policy["pi_rho"]}, obs)
+        z_rho = pi_rho.mean + jnp.exp(pi_rho.log_std) * jax.random.normal(k_rho, pi_rho.mean.shape)
+        pi_sigma = sigma_mod.apply({"params": policy["pi_sigma"]}, z_rho)
+        z_sigma = pi_sigma.mean + jnp.exp(pi_sigma.log_std) * jax.random.normal(
+            k_sigma, pi_sigma.mean.shape)
+        p_rho = rho_mod.apply({"params": skill_params["prior_rho"]}, obs)
+        p_sigma = sigma_mod.apply({"params": skill_params["prior_sigma"]}, z_rho)
+        kl = (kl_diag_gaussian(pi_rho.mean, pi_rho.log_std, p_rho.mean, p_rho.log_std)
+              + kl_diag_gaussian(pi_sigma.mean, pi_sigma.log_std, p_sigma.mean, p_sigma.log_std))
+        return jnp.concatenate([z_rho, z_sigma], axis=-1), kl
+
+    def mode_policy(policy, skill_params, obs):
+        z_rho = rho_mod.apply({"params": policy["pi_rho"]}, obs).mean
+        z_sigma = sigma_mod.apply({"params": policy["pi_sigma"]}, z_rho).mean
+        return jnp.concatenate([z_rho, z_sigma], axis=-1)
+
+    def decode(skill_params, obs, z, k, key):
+        return model.decode(skill_params, obs, z[..., :lr], z[..., lr:], key, steps=sample_steps)
+
+    return SkillModel(config.horizon, config.latent_rho + config.latent_sigma, init_policy,
+                      sample_policy, mode_policy, decode)
+
+
+# ---- the SAC core ----------------------------------------------------------------------
+
+@struct.dataclass
+class SACState:
+    """Learner state of one run.
+
+    Attributes:
+      actor: actor params (the agent's policy).
+      critic: twin critic params, every leaf (2, ...).
+      target_critic: Polyak average of ``critic``.
+      log_alpha: () float32 log temperature.
+      actor_opt, critic_opt, alpha_opt: Adam states.
+      steps: () int32 gradient updates done.
+    """
+
+    actor: Any
+    critic: Any
+    target_critic: Any
+    log_alpha: jax.Array
+    actor_opt: Any
+    critic_opt: Any
+    alpha_opt: Any
+    steps: jax.Array
+
+
+class SAC(NamedTuple):
+    """Pure functions of SAC (see :func:`make_sac`)."""
+
+    agent: Agent
+    config: SACConfig
+    init: Callable[..., SACState]
+    update: Callable[..., Any]
+    q_values: Callable[..., jax.Array]
+
+
+def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SAC:
+    """SAC for ``agent`` on observations of ``obs_size``.
+
+    Returns a SAC of pure, jittable (and vmappable) functions:
+      init(key, actor_params) -> SACState: fresh twin critics (MLP ``depth`` x ``hidden``
+        on [s, u] -> 1), targets equal to them, log_alpha = log(init_alpha).
+      update(state, frozen, batch: Transition with (B, ...) leaves, key) -> (state, metrics
+        dict of scalars): one gradient step of critics, actor and temperature (all computed
+        from the state before the step), then the Polyak update.
+      q_values(critic, obs (B, S), u (B, U)) -> (2, B).
+    """
+    critic_mod = MLP(config.hidden, config.depth, 1, nn.relu)
+    tx = optax.adam(config.lr)
+    sg = jax.lax.stop_gradient
+
+    def q_values(critic, obs, u):
+        x = jnp.concatenate([obs, u], axis=-1)
+        return jax.vmap(lambda p: critic_mod.apply({"params": p}, x)[..., 0])(critic)
+
+    def init(key, actor_params) -> SACState:
+        dummy = jnp.zeros((1, obs_size + agent.action_size))
+        critic = jax.vmap(lambda k: critic_mod.init(k, dummy)["params"])(jax.random.split(key))
+        log_alpha = jnp.asarray(math.log(config.init_alpha), jnp.float32)
+        return SACState(actor=actor_params, critic=critic, target_critic=critic,
+                        log_alpha=log_alpha, actor_opt=tx.init(actor_params),
+                        critic_opt=tx.init(critic), alpha_opt=tx.init(log_alpha),
+                        steps=jnp.int32(0))
+
+    def update(state: SACState, frozen, batch: Transition, key):
+        k_next, k_pi = jax.random.split(key)
+        alpha = jnp.exp(state.log_alpha)
+
+        u_next, c_next = agent.sample(state.actor, frozen, batch.next_obs, k_next)
+        q_next = jnp.min(q_values(state.target_critic, batch.next_obs, u_next), axis=0)
+        y = sg(config.reward_scale * batch.reward
+               + config.discount * (1.0 - batch.terminal) * (q_next - alpha * c_next))
+
+        def critic_loss(critic):
+            q = q_values(critic, batch.obs, batch.action)  # (2, B)
+            return jnp.sum(jnp.mean((q - y) ** 2, axis=-1)), q
+
+        (l_q, q), g_q = jax.value_and_grad(critic_loss, has_aux=True)(state.critic)
+
+        def actor_loss(actor):
+            u, c = agent.sample(actor, frozen, batch.obs, k_pi)
+            q_pi = jnp.min(q_values(sg(state.critic), batch.obs, u), axis=0)
+            return jnp.mean(sg(alpha) * c - q_pi), c
+
+        (l_pi, c), g_pi = jax.value_and_grad(actor_loss, has_aux=True)(state.actor)
+
+        def alpha_loss(log_alpha):
+            return jnp.mean(log_alpha * sg(agent.cost_target - c))
+
+        l_alpha, g_alpha = jax.value_and_grad(alpha_loss)(state.log_alpha)
+
+        upd, critic_opt = tx.update(g_q, state.critic_opt, state.critic)
+        critic = optax.apply_updates(state.critic, upd)
+        upd, actor_opt = tx.update(g_pi, state.actor_opt, state.actor)
+        actor = optax.apply_updates(state.actor, upd)
+        upd, alpha_opt = tx.update(g_alpha, state.alpha_opt, state.log_alpha)
+        log_alpha = optax.apply_updates(state.log_alpha, upd)
+        target = jax.tree.map(lambda t, p: (1.0 - config.tau) * t + config.tau * p,
+                              state.target_critic, critic)
+        new = SACState(actor=actor, critic=critic, target_critic=target, log_alpha=log_alpha,
+                       actor_opt=actor_opt, critic_opt=critic_opt, alpha_opt=alpha_opt,
+                       steps=state.steps + 1)
+        metrics = {"critic_loss": l_q, "actor_loss": l_pi, "alpha": alpha, "cost": jnp.mean(c),
+                   "q": jnp.mean(q), "target_q": jnp.mean(y), "alpha_loss": l_alpha}
+        return new, metrics
+
+    return SAC(agent, config, init, update, q_values)
+
+
+__all__ = ["Agent", "SAC", "SACConfig", "SACState", "SkillModel", "Transition",
+           "make_action_agent", "make_duskill_skill_model", "make_sac", "make_skill_agent",
+           "tanh_gaussian_actor", "tanh_gaussian_log_prob", "tanh_gaussian_sample"]
