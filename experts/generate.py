@@ -6,9 +6,10 @@ lane resets with its own params, the scripted expert acts, and the per-step reco
 The episode loop is a ``lax.while_loop`` over chunks of ``lax.scan`` that stops once every
 lane is done, so a batch whose slowest lane needs 1,500 steps does not run 3,000.
 
-Lanes are vectorized with ``jax.lax.map(..., batch_size=lanes_per_call)``: all lanes in
-one ``vmap`` on a GPU; one lane at a time on a CPU, where MJX under ``vmap`` is about
-20 times slower per lane than a single lane.
+Lanes are split over every local device (:mod:`experts.sharding`, ``jax.shard_map``) and
+each device maps its share with ``jax.lax.map(..., batch_size=lanes_per_call)``: all its
+lanes in one ``vmap`` on a GPU; one lane at a time on a CPU, where MJX under ``vmap`` is
+about 20 times slower per lane than a single lane.
 """
 
 from __future__ import annotations
@@ -19,10 +20,12 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 from flax import struct
+from jax.sharding import Mesh
 
 from envs import MultiStageEnv
 from envs.tasks import EnvParams
 from experts.scripted import ExpertConfig, expert_action
+from experts.sharding import shard_map_lanes
 
 
 @struct.dataclass
@@ -58,7 +61,7 @@ class Rollout:
 class CollectorConfig:
     max_steps: Optional[int] = None  # None: the env's episode length
     chunk: int = 100  # env steps per scan chunk between "all done?" checks
-    lanes_per_call: Optional[int] = None  # lax.map batch size; None: all (GPU) or 1 (CPU)
+    lanes_per_call: Optional[int] = None  # lax.map batch per device; None: all (GPU) or 1 (CPU)
 
     def __post_init__(self):
         if self.chunk < 1:
@@ -67,13 +70,18 @@ class CollectorConfig:
             raise ValueError(f"CollectorConfig.max_steps must be >= 1, got {self.max_steps}")
 
 
-def map_lanes(one_lane, xs, lanes_per_call: Optional[int] = None):
-    """``one_lane`` over the leading axis of the pytree ``xs``: in one ``vmap`` on a GPU,
-    one lane at a time on a CPU (where MJX under vmap is ~20x slower per lane), or in
-    batches of ``lanes_per_call``."""
-    n = jax.tree.leaves(xs)[0].shape[0]
-    batch = lanes_per_call or (n if jax.default_backend() != "cpu" else 1)
-    return jax.lax.map(lambda x: one_lane(*x), xs, batch_size=min(batch, n))
+def map_lanes(one_lane, xs, lanes_per_call: Optional[int] = None,
+              mesh: Optional[Mesh] = None):
+    """``one_lane`` over the leading (lane) axis of the tuple pytree ``xs``, the lanes split
+    over every local device (or ``mesh``, see :func:`experts.sharding.lane_mesh`).
+
+    Per device: all its lanes in one ``vmap`` on a GPU, one lane at a time on a CPU (where
+    MJX under vmap is ~20x slower per lane), or in batches of ``lanes_per_call``. A lane
+    count that does not divide by the device count is padded with copies of the last lane,
+    and the padding is trimmed from the result. With one device this is the former
+    ``lax.map`` over all lanes; a lane's result never depends on the device count.
+    """
+    return shard_map_lanes(one_lane, xs, mesh=mesh, lanes_per_call=lanes_per_call)
 
 
 def step_unless_done(env: MultiStageEnv, state, action):

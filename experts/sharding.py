@@ -1,0 +1,184 @@
+"""Lanes and seeds over every local device with ``jax.sharding`` (one code path, 1..N devices).
+
+A *lane* is one independent episode (dataset generation, evaluation, SAC collection); a
+*seed* is one independent training run of a vmapped pretraining. Both are a leading axis
+with no communication between its entries, so the plan is plain data parallelism on a
+1-D :class:`~jax.sharding.Mesh` whose single axis is :data:`LANE_AXIS`:
+
+* :func:`shard_map_lanes` (used by :func:`experts.generate.map_lanes`) runs a per-lane
+  function under ``jax.shard_map``: device d gets lanes ``[d * m, (d + 1) * m)`` of the
+  (padded) batch and maps them with ``lax.map`` in batches of ``lanes_per_call``.
+* :func:`shard_leading` places a pytree's leading axis (vmapped seeds, SAC runs) over
+  the mesh with a :class:`~jax.sharding.NamedSharding`; a jitted ``vmap`` over that axis
+  then runs each device's share where it lives (GSPMD splits element-wise work along it).
+
+Batches that do not divide by the device count: :func:`shard_map_lanes` pads the lane axis
+with copies of the last lane and trims the result, so callers never see the padding (a
+copy finishes when the lane it copies does, so on a GPU it costs no extra loop
+iterations); :func:`shard_leading` raises a ``ValueError`` instead, since a padded seed
+would be a training run nobody asked for: pick a seed count that divides, or a mesh over
+fewer devices (``lane_mesh(jax.local_devices()[:k])``).
+
+Multi-host (``jax.distributed.initialize()`` before anything else): the default mesh spans
+only this process's devices (``jax.local_devices()``), so every process runs its own
+programs with no cross-host collective; :func:`process_lanes` gives each process its
+contiguous block of a global lane list, and the host code combines the processes'
+results (each writes its own files, or ``jax.experimental.multihost_utils``).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+LANE_AXIS = "lanes"
+
+
+def lane_mesh(devices: Optional[Sequence[jax.Device]] = None) -> Mesh:
+    """A 1-D mesh with axis :data:`LANE_AXIS` over ``devices`` (default: every device of this
+    process, ``jax.local_devices()``; multi-host runs split lanes per process, see
+    :func:`process_lanes`).
+
+    Raises:
+      ValueError: ``devices`` is empty or names a device twice.
+    """
+    devices = list(jax.local_devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("lane_mesh needs at least one device, got an empty list")
+    ids = [d.id for d in devices]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"lane_mesh got a device twice: ids {ids}")
+    return Mesh(np.array(devices), (LANE_AXIS,))
+
+
+def _leading(tree) -> int:
+    """The common leading-axis size of a pytree's leaves; ValueError if they disagree."""
+    leaves = jax.tree.leaves(tree)
+    if not leaves:
+        raise ValueError("expected a pytree with at least one array leaf, got none")
+    sizes = {np.shape(x)[0] if np.ndim(x) else None for x in leaves}
+    if None in sizes or len(sizes) != 1:
+        raise ValueError(f"all leaves need the same leading (lane) axis, got sizes "
+                         f"{sorted(str(s) for s in sizes)}")
+    return sizes.pop()
+
+
+def pad_lanes(tree, multiple: int):
+    """Pads the leading axis of every leaf to a multiple of ``multiple`` with copies of the
+    last lane. Works on numpy arrays and inside ``jit``.
+
+    Args:
+      tree: pytree of arrays with a common leading axis n >= 1.
+      multiple: >= 1.
+    Returns:
+      (padded tree with leading axis ceil(n / multiple) * multiple, n).
+    Raises:
+      ValueError: n is 0, the leaves' leading axes differ, or ``multiple`` < 1.
+    """
+    if multiple < 1:
+        raise ValueError(f"pad_lanes: multiple must be >= 1, got {multiple}")
+    n = _leading(tree)
+    if n == 0:
+        raise ValueError("pad_lanes: the lane axis is empty (0 lanes)")
+    extra = -n % multiple
+    if extra == 0:
+        return tree, n
+    pad = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)], axis=0)
+    return jax.tree.map(pad, tree), n
+
+
+def shard_map_lanes(one_lane: Callable, xs, mesh: Optional[Mesh] = None,
+                    lanes_per_call: Optional[int] = None):
+    """``one_lane(*x)`` for every lane x of the tuple pytree ``xs``, the lanes split over
+    ``mesh`` (default :func:`lane_mesh`).
+
+    Each device maps its m = ceil(n / devices) lanes with ``lax.map`` in batches of
+    ``lanes_per_call`` (per device; default: all m at once in one ``vmap`` on a GPU, one
+    lane at a time on a CPU, where MJX under vmap is ~20x slower per lane). A lane count
+    that does not divide is padded with copies of the last lane and the result trimmed to
+    n. Lanes never communicate, so a lane's result does not depend on the device count
+    (bit for bit on a CPU; on a GPU up to the float effects of the vmap width, as with
+    changing ``lanes_per_call``). Callable inside ``jit``; values ``one_lane`` closes
+    over are replicated to every device.
+
+    Args:
+      one_lane: per-lane function of ``len(xs)`` arguments, returning a pytree.
+      xs: tuple of pytrees with a common leading axis n >= 1.
+      mesh: 1-D mesh with axis :data:`LANE_AXIS`.
+      lanes_per_call: ``lax.map`` batch size per device, >= 1.
+    Returns:
+      ``one_lane``'s pytree with a leading axis n.
+    Raises:
+      ValueError: no lanes, mismatched lane axes, a mesh without :data:`LANE_AXIS`, or
+        ``lanes_per_call`` < 1.
+    """
+    if lanes_per_call is not None and lanes_per_call < 1:
+        raise ValueError(f"lanes_per_call must be >= 1 or None, got {lanes_per_call}")
+    mesh = lane_mesh() if mesh is None else mesh
+    if tuple(mesh.axis_names) != (LANE_AXIS,):
+        raise ValueError(f"the lane mesh needs the single axis {LANE_AXIS!r}, got "
+                         f"{tuple(mesh.axis_names)}")
+    n_dev = mesh.devices.size
+    padded, n = pad_lanes(xs, n_dev)
+    per_device = _leading(padded) // n_dev
+    batch = lanes_per_call or (per_device if jax.default_backend() != "cpu" else 1)
+
+    def local(x):  # x: this device's (per_device, ...) lanes
+        return jax.lax.map(lambda a: one_lane(*a), x, batch_size=min(batch, per_device))
+
+    # check_vma off: one_lane's while_loops mix per-lane (varying) and closed-over
+    # (replicated) values, which is correct here since nothing is reduced over devices.
+    out = jax.shard_map(local, mesh=mesh, in_specs=(P(LANE_AXIS),), out_specs=P(LANE_AXIS),
+                        check_vma=False)(padded)
+    return out if _leading(out) == n else jax.tree.map(lambda y: y[:n], out)
+
+
+def shard_leading(tree, mesh: Optional[Mesh] = None):
+    """Places every leaf's leading axis over ``mesh`` (default :func:`lane_mesh`), e.g. the
+    vmapped seeds of pretraining or the parallel SAC runs; the rest of each leaf stays whole.
+
+    Args:
+      tree: pytree of arrays with a common leading axis n.
+    Returns:
+      the same pytree as ``jax.Array`` s with ``NamedSharding(mesh, P(LANE_AXIS))``.
+    Raises:
+      ValueError: n does not divide by the mesh's device count (no padding: a padded seed
+        would be an extra training run), or the leading axes differ.
+    """
+    mesh = lane_mesh() if mesh is None else mesh
+    n, n_dev = _leading(tree), mesh.devices.size
+    if n % n_dev:
+        raise ValueError(f"shard_leading: leading axis {n} does not divide by {n_dev} devices; "
+                         f"use a multiple of {n_dev} or a mesh over fewer devices "
+                         "(lane_mesh(jax.local_devices()[:k]))")
+    return jax.device_put(tree, NamedSharding(mesh, P(LANE_AXIS)))
+
+
+def replicate(tree, mesh: Optional[Mesh] = None):
+    """A full copy of every leaf on each device of ``mesh`` (shared inputs such as a dataset
+    or a frozen model next to :func:`shard_leading` ed state, so that ``jit`` sees one mesh)."""
+    mesh = lane_mesh() if mesh is None else mesh
+    return jax.device_put(tree, NamedSharding(mesh, P()))
+
+
+def process_lanes(n: int, process_index: Optional[int] = None,
+                  process_count: Optional[int] = None) -> slice:
+    """This process's contiguous block of n global lanes in a multi-host run (the first
+    ``n % process_count`` processes get one lane more). Single process: ``slice(0, n)``.
+
+    Raises:
+      ValueError: n < 0, process_count < 1, or process_index outside [0, process_count).
+    """
+    index = jax.process_index() if process_index is None else process_index
+    count = jax.process_count() if process_count is None else process_count
+    if n < 0:
+        raise ValueError(f"process_lanes: n must be >= 0, got {n}")
+    if count < 1 or not 0 <= index < count:
+        raise ValueError(f"process_lanes: process_index {index} not in [0, {count})")
+    base, rest = divmod(n, count)
+    start = index * base + min(index, rest)
+    return slice(start, start + base + (index < rest))

@@ -1,0 +1,165 @@
+"""Lanes over several devices (experts/sharding.py, experts.generate.map_lanes) on a CPU.
+
+The 4-device side runs in a subprocess with XLA_FLAGS=--xla_force_host_platform_device_count=4
+(tests/sharding_worker.py), started first so that it compiles while this process computes the
+1-device side of the same lanes.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.sharding import Mesh
+
+import envs
+from experts.generate import make_collector, map_lanes
+from experts.sharding import (LANE_AXIS, lane_mesh, pad_lanes, process_lanes, replicate,
+                              shard_leading)
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, _HERE)
+import sharding_worker as worker  # noqa: E402
+
+# Discrete outputs must match exactly. Floats: XLA compiles the 4-partition program with
+# other fusions than the 1-device one, which moves float32 results by ~1e-7 at reset;
+# contacts amplify that to ~2e-3 in an observation over 150 steps (measured). On one
+# device the lanes are bit-identical to the former lax.map (test_one_device_...).
+ATOL = {"observations": 1e-2, "actions": 1e-3, "rewards": 1e-3}
+
+
+@pytest.fixture(scope="module")
+def four_devices(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("four_devices"))
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
+    root = os.path.dirname(_HERE)
+    env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in [env.get("PYTHONPATH")] if p])
+    proc = subprocess.Popen([sys.executable, os.path.join(_HERE, "sharding_worker.py"), out],
+                            cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    yield proc, out
+    if proc.poll() is None:
+        proc.kill()
+
+
+@pytest.fixture(scope="module")
+def one_device_rollout(four_devices):
+    """The same lanes on this process's single device, as two calls of 3 lanes (a lane's
+    result does not depend on its batch; 3 lanes reuse tests/test_experts.py's compile)."""
+    assert jax.device_count() == 1
+    collect = make_collector(envs.MultiStageEnv(), worker.COLLECTOR)
+    keys, params = worker.lanes()
+    parts = []
+    for s in (slice(0, 3), slice(3, 6)):
+        p = jax.tree.map(lambda x: x[s], params)
+        parts.append(jax.device_get(collect(keys[s], p, p.omega)))
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+
+
+@pytest.fixture(scope="module")
+def four_device_results(four_devices):
+    proc, out = four_devices
+    stdout, stderr = proc.communicate(timeout=900)
+    assert proc.returncode == 0, f"worker failed:\n{stdout}\n{stderr[-4000:]}"
+    with open(os.path.join(out, "checks.json")) as f:
+        checks = json.load(f)
+    return dict(np.load(os.path.join(out, "rollout.npz"))), checks
+
+
+def test_four_devices_give_the_one_device_rollouts(one_device_rollout, four_device_results):
+    roll4, checks = four_device_results
+    assert checks["device_count"] == 4 and checks["mesh_size"] == 4
+    one = one_device_rollout
+    for name in ("valid", "stage", "subtask", "omega", "lengths", "stages_completed", "nonfinite"):
+        np.testing.assert_array_equal(roll4[name], np.asarray(getattr(one, name)), err_msg=name)
+    for name, atol in ATOL.items():
+        np.testing.assert_allclose(roll4[name], np.asarray(getattr(one, name)), rtol=0,
+                                   atol=atol, err_msg=name)
+    # Lane i of 4 devices is lane i of 1 device and no other (lanes differ by >> ATOL).
+    gap = np.abs(roll4["observations"][:, None] - one.observations[None]).max(axis=(2, 3))
+    np.testing.assert_array_equal(np.argmin(gap, axis=1), np.arange(worker.N_LANES))
+    assert np.all(gap[~np.eye(worker.N_LANES, dtype=bool)] > ATOL["observations"]), gap
+    # The horizon covers stage changes: most lanes finished their first stage (the drawer).
+    assert np.sum(one.stage[:, -1] >= 1) >= 3, one.stage[:, -1]
+
+
+def test_lanes_not_dividing_are_padded_and_trimmed(four_device_results):
+    roll4, checks = four_device_results
+    # 6 lanes on 4 devices: padded to 8 with copies of the last lane, two per device in
+    # order, and the result trimmed back to 6.
+    assert roll4["lengths"].shape == (worker.N_LANES,)
+    assert roll4["observations"].shape[0] == worker.N_LANES
+    assert checks["lane_device"] == [0, 0, 1, 1, 2, 2]
+    assert checks["squares"] == [float(i * i) for i in range(10)]
+
+
+def test_shard_leading_spreads_seeds_or_refuses(four_device_results):
+    _, checks = four_device_results
+    assert "leading axis 3 does not divide by 4 devices" in checks["leading_error"]
+    assert checks["leading_devices"] == 4 and checks["vmapped_devices"] == 4
+    np.testing.assert_array_equal(checks["vmapped"], np.arange(8.0).reshape(4, 2) * 2 + 1)
+
+
+def test_one_device_map_lanes_is_the_former_lax_map():
+    """With one device, map_lanes is bit-identical to the former lax.map over all lanes."""
+    def one(x, y):
+        return {"a": jnp.sin(x) * jnp.exp(y[0]) + y[1:].sum(), "b": jnp.cumsum(y) * x}
+
+    xs = (jnp.linspace(0.0, 3.0, 5), jnp.arange(15.0).reshape(5, 3) / 7.0)
+    for batch in (None, 2):
+        got = jax.jit(lambda a: map_lanes(one, a, batch))(xs)
+        ref = jax.jit(lambda a: jax.lax.map(lambda x: one(*x), a, batch_size=batch or 1))(xs)
+        for g, r in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+            np.testing.assert_array_equal(g, r)
+
+
+def test_pad_lanes_copies_the_last_lane():
+    tree = {"k": np.arange(10).reshape(5, 2), "v": np.arange(5.0)}
+    padded, n = pad_lanes(tree, 4)
+    assert n == 5
+    np.testing.assert_array_equal(padded["v"], [0, 1, 2, 3, 4, 4, 4, 4])
+    np.testing.assert_array_equal(padded["k"][5:], [[8, 9]] * 3)
+    same, n = pad_lanes(tree, 5)
+    assert n == 5 and same is tree
+
+
+def test_bad_inputs_raise():
+    with pytest.raises(ValueError, match="empty list"):
+        lane_mesh([])
+    dev = jax.devices()[0]
+    with pytest.raises(ValueError, match="device twice"):
+        lane_mesh([dev, dev])
+    with pytest.raises(ValueError, match="same leading"):
+        pad_lanes((np.zeros(3), np.zeros(4)), 2)
+    with pytest.raises(ValueError, match="0 lanes"):
+        pad_lanes((np.zeros((0, 2)),), 2)
+    with pytest.raises(ValueError, match="multiple must be >= 1, got 0"):
+        pad_lanes((np.zeros(3),), 0)
+    with pytest.raises(ValueError, match="lanes_per_call must be >= 1 or None, got 0"):
+        map_lanes(lambda x: x, (jnp.zeros(3),), 0)
+    with pytest.raises(ValueError, match="single axis 'lanes'"):
+        map_lanes(lambda x: x, (jnp.zeros(3),), mesh=Mesh(np.array([dev]), ("seeds",)))
+
+
+def test_single_device_helpers():
+    mesh = lane_mesh()
+    assert mesh.axis_names == (LANE_AXIS,) and mesh.devices.size == jax.local_device_count()
+    placed = shard_leading({"w": jnp.ones((3, 2))}, mesh)
+    assert placed["w"].sharding.spec[0] == LANE_AXIS
+    assert replicate(jnp.ones(2), mesh).sharding.is_fully_replicated
+
+
+def test_process_lanes_splits_contiguously():
+    assert process_lanes(7) == slice(0, 7)  # one process
+    blocks = [process_lanes(10, i, 3) for i in range(3)]
+    assert blocks == [slice(0, 4), slice(4, 7), slice(7, 10)]
+    assert process_lanes(2, 3, 4) == slice(2, 2)  # more processes than lanes: empty block
+    with pytest.raises(ValueError, match="process_index 3 not in"):
+        process_lanes(10, 3, 3)
+    with pytest.raises(ValueError, match="n must be >= 0"):
+        process_lanes(-1, 0, 1)
