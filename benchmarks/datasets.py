@@ -18,6 +18,8 @@ import time
 
 import jax
 
+import envs
+
 from experts.datasets import SuiteRequest, generate_suite
 
 
@@ -27,10 +29,11 @@ def main():
     p.add_argument("--keep", default="", help="folder to keep the second run's datasets in")
     args = p.parse_args()
     runs = []
+    env = envs.MultiStageEnv()  # one env for both runs: the second reuses the compiled collector
     for seed in (0, 1):
         root = args.keep if (args.keep and seed == 1) else tempfile.mkdtemp(prefix="suite")
         t0 = time.perf_counter()
-        manifest = generate_suite(root, SuiteRequest(seed=seed), overwrite=True)
+        manifest = generate_suite(root, SuiteRequest(seed=seed), overwrite=True, env=env)
         wall = time.perf_counter() - t0
         rounds = manifest["generator"]["timings"]["rounds"]
         gen = sum(r["wall_s"] for r in rounds)

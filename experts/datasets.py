@@ -11,6 +11,7 @@ rounds until every count is met, and writes one ``.npz`` per dataset plus the ma
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import time
 from typing import Callable, Optional
@@ -139,6 +140,13 @@ def check_output_root(root: str, overwrite: bool) -> None:
                               "(CLI: --overwrite) to write into it")
 
 
+@functools.lru_cache(maxsize=8)
+def _collector(env: envs.MultiStageEnv, cfg: CollectorConfig):
+    """One jitted collector per (env object, config): a second suite with the same env
+    reuses the compiled programs instead of tracing and compiling again."""
+    return make_collector(env, cfg)
+
+
 def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
                    overwrite: bool = False, env: Optional[envs.MultiStageEnv] = None,
                    collector_config: CollectorConfig = CollectorConfig(),
@@ -154,7 +162,7 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
     env = env or envs.MultiStageEnv()
     cfg = dataclasses.replace(collector_config, max_steps=request.max_steps
                               or collector_config.max_steps)
-    collect = make_collector(env, cfg)
+    collect = _collector(env, cfg)
     jobs = plan(request)
     slots = [_Slot(j, c, job.per_config) for j, job in enumerate(jobs) for c in job.configs]
     next_seed = request.seed * 10_000_000
