@@ -134,6 +134,21 @@ def run_keys(config: PretrainConfig, num_datasets: int = 1) -> tuple[jax.Array, 
     return jax.vmap(jax.random.PRNGKey)(seeds), index
 
 
+def _spread_runs(state: TrainingState, log: Callable[[str], None]) -> TrainingState:
+    """Places the runs over the local devices (each run then trains where it lives) when
+    their number divides by the device count; else keeps them on the default device."""
+    from experts.sharding import lane_mesh, shard_leading
+
+    devices = jax.local_devices()
+    runs = int(state.step.shape[0])
+    if len(devices) == 1:
+        return state
+    if runs % len(devices):
+        log(f"{runs} runs do not divide by {len(devices)} devices: training on one device")
+        return state
+    return shard_leading(state, lane_mesh(devices))
+
+
 def _manager(directory: str, config: PretrainConfig):
     import orbax.checkpoint as ocp
 
@@ -163,7 +178,7 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
     if steps % config.chunk:
         raise ValueError(f"steps {steps} is not a multiple of PretrainConfig.chunk {config.chunk}")
     init, run_chunk = make_pretrain(method, stack, config)
-    state = init(*run_keys(config, stack.logits.shape[0]))
+    state = _spread_runs(init(*run_keys(config, stack.logits.shape[0])), log)
     # The run's identity: everything but the number of steps, so a finished run can be
     # extended (no schedule depends on the total).
     schedule = {k: v for k, v in dataclasses.asdict(config).items() if k != "steps"}
