@@ -1,0 +1,174 @@
+"""Online SAC throughput: env steps per second with the diffusion decoder in the loop,
+and the wall time of whole 3e5-step runs, for 1 run and N runs vmapped in one program.
+
+The programs are exactly those of ``duskill-mjx online`` / ``table2`` (train.online):
+``num_envs`` MJX envs per run, decisions every h = 10 steps decoded by the full K = 50 step
+guided diffusion (DuSkill) or every step by the policy (BC+SAC), SAC updates, and an
+evaluation at every chunk edge. The models are freshly initialized at the paper's sizes
+(the speed does not depend on the weights; an untrained policy completes no stage, so
+evaluation episodes run their full stage budgets, the slowest case), and the warm-up uses
+a synthetic trajectory.
+
+  python benchmarks/sac.py --out benchmarks/results                 # GPU: the issue's target
+  python benchmarks/sac.py --out /tmp/sac_bench --tiny              # CPU: a smoke test
+
+Reported per (method, runs): compile + warm-up, compile + first evaluation, evaluation
+alone, training chunks (each includes its evaluation), env steps/s per run and in all,
+with and without the evaluations, and the wall time of the whole run (everything from
+init to the last chunk, compiles included).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from duskill_mjx.config import DuSkillConfig
+from duskill_mjx.data import DeviceDataset, stack_datasets
+from duskill_mjx.methods import make_method
+from duskill_mjx.methods.bc import BCConfig
+from duskill_mjx.sac import SACConfig
+from experts import suite
+from train.online import (OnlineConfig, RunInputs, compiled_programs, make_train,
+                          online_agent)
+
+
+def synthetic_demo(horizon: int, t: int = 1000) -> "DatasetStack":
+    rng = np.random.default_rng(0)
+    ds = DeviceDataset(
+        observations=jnp.asarray(rng.normal(size=(1, t + 1, envs.OBS_SIZE)), jnp.float32),
+        actions=jnp.asarray(np.tanh(rng.normal(size=(1, t, envs.ACTION_SIZE))), jnp.float32),
+        valid=jnp.ones((1, t), bool), omega=jnp.full((1, t), 4.0),
+        subtask=jnp.zeros((1, t), jnp.int32), stage=jnp.zeros((1, t), jnp.int32),
+        lengths=jnp.full((1,), t, jnp.int32))
+    return stack_datasets([ds], horizon)
+
+
+def bench(name: str, runs: int, online: OnlineConfig, model_config, log=print) -> dict:
+    method = make_method(name, model_config)
+    agent = online_agent(name, method, online)
+    env = envs.MultiStageEnv()
+    trainer = make_train(online, env, method, agent, synthetic_demo(method.horizon))
+    sch = trainer.schedule
+    target = suite.configs("level3", "fewshot")[0]
+    params = jax.vmap(method.init)(jax.random.split(jax.random.PRNGKey(0), runs))
+    one = envs.make_params(target.sequence, "speed", target.omega)
+    inputs = RunInputs(params=params, env_params=jax.tree.map(lambda x: jnp.stack([x] * runs), one),
+                       demo_index=jnp.zeros((runs,), jnp.int32))
+    keys = jax.random.split(jax.random.PRNGKey(1), runs)
+    init, chunk = compiled_programs(trainer)
+    t_start = time.perf_counter()
+    state, _ = jax.block_until_ready(init(keys, inputs))
+    t_init = time.perf_counter() - t_start
+    t0 = time.perf_counter()
+    state, m = jax.block_until_ready(chunk(state, jnp.int32(0)))
+    t_first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    state, m = jax.block_until_ready(chunk(state, jnp.int32(0)))
+    t_eval = time.perf_counter() - t0
+    walls = []
+    iters = jnp.int32(sch.iterations_per_chunk)
+    for c in range(sch.num_chunks):
+        t0 = time.perf_counter()
+        state, m = jax.block_until_ready(chunk(state, iters))
+        walls.append(time.perf_counter() - t0)
+        log(f"  {name} x{runs}: chunk {c + 1}/{sch.num_chunks} {walls[-1]:.2f} s, eval score "
+            f"{float(np.mean(np.asarray(m['eval_score']))):.2f}, eval length "
+            f"{float(np.mean(np.asarray(m['eval_length']))):.0f}")
+    total = time.perf_counter() - t_start - t_eval  # the extra evaluation is not part of a run
+    train_s = float(np.sum(walls))
+    steps = online.total_env_steps
+    train_only = max(train_s - sch.num_chunks * t_eval, 1e-9)
+    return dict(
+        method=method.name, runs=runs, num_envs=online.num_envs, horizon=agent.horizon,
+        env_steps_per_run=steps,
+        decoder_steps=(online.sample_steps or model_config.sample_steps
+                       or model_config.diffusion_steps)
+        if isinstance(model_config, DuSkillConfig) else None,
+        updates_per_iteration=sch.updates_per_iteration,
+        iterations=sch.iterations_per_chunk * sch.num_chunks,
+        init_and_warmup_s=t_init, compile_and_first_eval_s=t_first, eval_s=t_eval,
+        chunk_s=walls, train_chunks_s=train_s,
+        env_steps_per_s_per_run=steps / train_s, env_steps_per_s_all_runs=runs * steps / train_s,
+        env_steps_per_s_per_run_without_eval=steps / train_only,
+        run_wall_s=total, final_eval_score=float(np.mean(np.asarray(m["eval_score"]))))
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--methods", nargs="+", default=["duskill", "bc"], choices=["duskill", "bc"])
+    p.add_argument("--runs", type=int, nargs="+", default=[1, 3],
+                   help="runs vmapped in one program (default 1 and 3)")
+    p.add_argument("--env-steps", type=int, default=300_000)
+    p.add_argument("--num-envs", type=int, default=50)
+    p.add_argument("--chunk-env-steps", type=int, default=50_000)
+    p.add_argument("--eval-envs", type=int, default=10)
+    p.add_argument("--sample-steps", type=int, default=None,
+                   help="decoder sampler steps (default: the full K = 50)")
+    p.add_argument("--tiny", action="store_true",
+                   help="CPU smoke test: tiny networks, 40 env steps, 20-step episodes")
+    p.add_argument("--out", required=True, help="folder for sac.json and sac.md")
+    args = p.parse_args()
+
+    if args.tiny:
+        online = OnlineConfig(total_env_steps=40, num_envs=2, chunk_env_steps=20,
+                              updates_per_iteration=2, eval_envs=1, max_steps=20,
+                              warmup_steps=2, sac=SACConfig(hidden=32, depth=2, batch_size=8))
+        configs = {"duskill": DuSkillConfig(hidden=32, depth=2, diffusion_steps=5),
+                   "bc": BCConfig(hidden=32, depth=2)}
+    else:
+        online = OnlineConfig(total_env_steps=args.env_steps, num_envs=args.num_envs,
+                              chunk_env_steps=args.chunk_env_steps, eval_envs=args.eval_envs,
+                              sample_steps=args.sample_steps)
+        configs = {"duskill": DuSkillConfig(), "bc": BCConfig()}
+    device = jax.devices()[0].device_kind
+    print(f"card {device}; {online.total_env_steps} env steps per run, {online.num_envs} envs",
+          flush=True)
+    rows = []
+    for name in args.methods:
+        for runs in args.runs:
+            rows.append(bench(name, runs, online, configs[name],
+                              log=lambda m: print(m, flush=True)))
+            r = rows[-1]
+            print(f"{r['method']} x{runs}: {r['env_steps_per_s_per_run']:,.0f} env steps/s per "
+                  f"run ({r['env_steps_per_s_all_runs']:,.0f} in all), run wall "
+                  f"{r['run_wall_s']:.1f} s (compile + warm-up {r['init_and_warmup_s']:.1f} s, "
+                  f"compile + eval {r['compile_and_first_eval_s']:.1f} s, eval "
+                  f"{r['eval_s']:.1f} s)", flush=True)
+    record = dict(device=device, jax=jax.__version__, tiny=args.tiny,
+                  online=json.loads(json.dumps(dataclasses.asdict(online), default=str)),
+                  rows=rows)
+    os.makedirs(args.out, exist_ok=True)
+    tag = "sac_tiny" if args.tiny else "sac"
+    with open(os.path.join(args.out, f"{tag}.json.tmp"), "w") as f:
+        json.dump(record, f, indent=1)
+    os.replace(os.path.join(args.out, f"{tag}.json.tmp"), os.path.join(args.out, f"{tag}.json"))
+    md = [f"Online SAC on {device} (jax {jax.__version__}); {online.total_env_steps:,} env "
+          f"steps per run, {online.num_envs} envs per run, evaluation of "
+          f"{online.eval_envs} episodes every {online.chunk_env_steps:,} env steps.", "",
+          "| method | runs | env steps/s per run | all runs | w/o eval | eval (s) | "
+          "compile+warm-up (s) | compile+eval (s) | run wall (s) |",
+          "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        md.append(f"| {r['method']} | {r['runs']} | {r['env_steps_per_s_per_run']:,.0f} | "
+                  f"{r['env_steps_per_s_all_runs']:,.0f} | "
+                  f"{r['env_steps_per_s_per_run_without_eval']:,.0f} | {r['eval_s']:.1f} | "
+                  f"{r['init_and_warmup_s']:.1f} | {r['compile_and_first_eval_s']:.1f} | "
+                  f"{r['run_wall_s']:.1f} |")
+    with open(os.path.join(args.out, f"{tag}.md.tmp"), "w") as f:
+        f.write("\n".join(md) + "\n")
+    os.replace(os.path.join(args.out, f"{tag}.md.tmp"), os.path.join(args.out, f"{tag}.md"))
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()

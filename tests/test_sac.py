@@ -1,0 +1,277 @@
+"""SAC (action and skill level), the on-device replay buffer and the online loop.
+
+The online loop runs on a pure-JAX point-mass task (not MJX) so that learning fits a
+CPU test: obs = [position, goal] in 2-D, the action moves the point by 0.2 * a, reward =
+-|position - goal| per step, 20-step episodes (time limit only).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.base import State
+
+from duskill_mjx import replay
+from duskill_mjx.config import DuSkillConfig
+from duskill_mjx.data import DeviceDataset, stack_datasets
+from duskill_mjx.duskill import make_duskill
+from duskill_mjx.methods.bc import BCConfig, make_bc_method
+from duskill_mjx.nets import gaussian_log_prob
+from duskill_mjx.sac import (SACConfig, make_duskill_skill_model, make_skill_agent,
+                             tanh_gaussian_log_prob, tanh_gaussian_sample)
+from duskill_mjx.nets import Gaussian
+from train.online import (OnlineConfig, RunInputs, make_train, online_agent, run_online,
+                          schedule)
+
+
+class PointEnv:
+    """Pure-JAX 2-D point reaching a random goal (brax-style API of MultiStageEnv)."""
+
+    observation_size = 4
+    action_size = 2
+    episode_length = 20
+
+    def reset_with_params(self, key, params):
+        pos, goal = jnp.split(jax.random.uniform(key, (4,), minval=-1.0, maxval=1.0), 2)
+        # the empty array stands for MJX Data's zero-size fields, which orbax cannot save
+        return State(pipeline_state=(pos, goal, jnp.int32(0), jnp.zeros((0, 3))), obs=jnp.concatenate([pos, goal]),
+                     reward=jnp.float32(0), done=jnp.float32(0),
+                     metrics={"stages_completed": jnp.float32(0)}, info={})
+
+    def step(self, state, action):
+        pos, goal, t, empty = state.pipeline_state
+        pos = jnp.clip(pos + 0.2 * jnp.clip(action, -1.0, 1.0), -1.5, 1.5)
+        dist = jnp.linalg.norm(pos - goal)
+        t = t + 1
+        return state.replace(pipeline_state=(pos, goal, t, empty), obs=jnp.concatenate([pos, goal]),
+                             reward=-dist, done=(t >= self.episode_length).astype(jnp.float32),
+                             metrics={"stages_completed": (dist < 0.1).astype(jnp.float32)})
+
+
+ENV_PARAMS = jnp.zeros(())  # the point task has no per-lane parameters
+
+
+def _runs(params, n=1):
+    stack = lambda x: jnp.stack([jnp.asarray(x)] * n)
+    return RunInputs(params=jax.tree.map(stack, params), env_params=stack(ENV_PARAMS),
+                     demo_index=jnp.zeros((n,), jnp.int32))
+
+
+# ---- replay buffer -------------------------------------------------------------------------
+
+def test_replay_inserts_wrap_and_sampling_sees_only_written_rows():
+    buf = replay.init(5, {"x": jnp.zeros(()), "v": jnp.zeros((2,))})
+    rows = lambda a: {"x": jnp.asarray(a, jnp.float32),
+                      "v": jnp.stack([jnp.asarray(a, jnp.float32)] * 2, -1)}
+    buf = replay.insert(buf, rows([1, 2, 3]))
+    assert int(buf.size) == 3 and int(buf.insert) == 3
+    got = replay.sample(buf, jax.random.PRNGKey(0), 500)
+    assert set(np.asarray(got["x"]).tolist()) == {1.0, 2.0, 3.0}
+    np.testing.assert_array_equal(got["v"][:, 0], got["x"])  # rows stay together
+    buf = replay.insert(buf, rows([4, 5, 6, 7]))  # wraps: 6 and 7 overwrite 1 and 2
+    np.testing.assert_array_equal(buf.data["x"], [6, 7, 3, 4, 5])
+    assert int(buf.size) == 5 and int(buf.insert) == 2
+    got = set(np.asarray(replay.sample(buf, jax.random.PRNGKey(1), 500)["x"]).tolist())
+    assert got == {3.0, 4.0, 5.0, 6.0, 7.0}
+    with pytest.raises(ValueError, match="capacity 5"):
+        replay.insert(buf, rows(np.arange(6)))
+    with pytest.raises(ValueError, match="capacity"):
+        replay.init(0, {"x": jnp.zeros(())})
+
+
+# ---- distributions -------------------------------------------------------------------------
+
+def test_tanh_gaussian_log_prob_matches_sampler():
+    dist = Gaussian(jnp.array([[0.3, -1.0]]), jnp.array([[-0.5, 0.2]]))
+    a, logp = tanh_gaussian_sample(dist, jax.random.PRNGKey(0))
+    np.testing.assert_allclose(tanh_gaussian_log_prob(dist, a, clip=1 - 1e-7), logp, rtol=1e-4,
+                               atol=1e-4)
+    # it is a density on (-1, 1)^2: integrates to ~1 on a grid
+    g = jnp.linspace(-0.9995, 0.9995, 801)
+    aa = jnp.stack(jnp.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    d1 = Gaussian(jnp.zeros((1, 2)), jnp.full((1, 2), -0.7))
+    mass = jnp.sum(jnp.exp(tanh_gaussian_log_prob(d1, aa))) * (g[1] - g[0]) ** 2
+    assert abs(float(mass) - 1.0) < 0.02
+
+
+KL_CFG = DuSkillConfig(hidden=16, depth=2, horizon=2, latent_rho=3, latent_sigma=2,
+                       diffusion_steps=3, obs_size=4, action_size=2)
+
+
+def test_hierarchical_kl_to_prior_matches_monte_carlo():
+    model = make_duskill(KL_CFG)
+    skill = model.init(jax.random.PRNGKey(0))
+    sm = make_duskill_skill_model(KL_CFG, model)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (3, 4))
+    # The policy starts as the prior: the KL is exactly 0.
+    _, kl0 = sm.sample_policy(sm.init_policy(skill), skill, obs, jax.random.PRNGKey(2))
+    np.testing.assert_allclose(kl0, 0.0, atol=1e-5)
+    # A moved policy: the single-z_rho closed form, averaged, equals a Monte-Carlo
+    # estimate of E_pi[log pi(z_rho, z_sigma | s) - log p(z_rho, z_sigma | s)].
+    leaves, tree = jax.tree.flatten(sm.init_policy(skill))
+    keys = jax.random.split(jax.random.PRNGKey(7), len(leaves))
+    policy = jax.tree.unflatten(tree, [x + 0.3 * jax.random.normal(k, x.shape)
+                                       for x, k in zip(leaves, keys)])
+    rho, sig = model.modules["prior_rho"], model.modules["prior_sigma"]
+    n = 20000
+    keys = jax.random.split(jax.random.PRNGKey(3), n)
+    kl = jax.jit(jax.vmap(lambda k: sm.sample_policy(policy, skill, obs, k)[1]))(keys)  # (n, 3)
+
+    def log_ratio(k):
+        k1, k2 = jax.random.split(k)
+        pr = rho.apply({"params": policy["pi_rho"]}, obs)
+        zr = pr.mean + jnp.exp(pr.log_std) * jax.random.normal(k1, pr.mean.shape)
+        ps = sig.apply({"params": policy["pi_sigma"]}, zr)
+        zs = ps.mean + jnp.exp(ps.log_std) * jax.random.normal(k2, ps.mean.shape)
+        qr = rho.apply({"params": skill["prior_rho"]}, obs)
+        qs = sig.apply({"params": skill["prior_sigma"]}, zr)
+        return (gaussian_log_prob(pr, zr) + gaussian_log_prob(ps, zs)
+                - gaussian_log_prob(qr, zr) - gaussian_log_prob(qs, zs))
+
+    mc = jax.jit(jax.vmap(log_ratio))(jax.random.split(jax.random.PRNGKey(4), n))
+    closed, monte = np.asarray(kl.mean(0)), np.asarray(mc.mean(0))
+    se = np.asarray(mc.std(0)) / np.sqrt(n)
+    assert np.all(closed > 0.05)  # the test is not vacuous
+    np.testing.assert_allclose(closed, monte, atol=float(4 * se.max() + 1e-3))
+    # the second level matters: dropping it breaks the agreement
+    kl_rho_only = _kl_rho(policy, skill, obs, rho)
+    assert np.max(np.abs(np.asarray(kl_rho_only) - monte)) > 4 * se.max()
+
+
+def _kl_rho(policy, skill, obs, rho):
+    from duskill_mjx.nets import kl_diag_gaussian
+
+    a = rho.apply({"params": policy["pi_rho"]}, obs)
+    b = rho.apply({"params": skill["prior_rho"]}, obs)
+    return kl_diag_gaussian(a.mean, a.log_std, b.mean, b.log_std)
+
+
+# ---- online loop ---------------------------------------------------------------------------
+
+BC_TOY = BCConfig(obs_size=4, action_size=2, hidden=64, depth=2)
+
+
+def test_action_level_sac_learns_point_task():
+    """1,600 env steps (200 iterations of 8 envs, 800 updates) from an untrained actor."""
+    env = PointEnv()
+    method = make_bc_method(BC_TOY)
+    cfg = OnlineConfig(total_env_steps=1600, num_envs=8, chunk_env_steps=800,
+                       updates_per_iteration=4, eval_envs=16, warmup_steps=0,
+                       sac=SACConfig(hidden=64, depth=2, batch_size=64, lr=1e-3))
+    agent = online_agent("bc", method, cfg)
+    trainer = make_train(cfg, env, method, agent)
+    params = method.init(jax.random.PRNGKey(0))  # an untrained BC net starts the actor
+    _, logs = run_online(trainer, jax.random.split(jax.random.PRNGKey(1), 1), _runs(params),
+                         log=lambda m: None)
+    assert [int(r["env_steps"][0]) for r in logs] == [0, 800, 1600]
+    # reference: uniform random actions on the same task
+    keys = jax.random.split(jax.random.PRNGKey(2), 256)
+
+    def random_episode(k):
+        s = env.reset_with_params(k, ENV_PARAMS)
+
+        def step(c, kk):
+            s, ret = c
+            s = env.step(s, jax.random.uniform(kk, (2,), minval=-1, maxval=1))
+            return (s, ret + s.reward), None
+
+        return jax.lax.scan(step, (s, 0.0), jax.random.split(k, env.episode_length))[0][1]
+
+    random_return = float(jnp.mean(jax.vmap(random_episode)(keys)))
+    first, last = logs[0]["eval_return"][0], logs[-1]["eval_return"][0]
+    # the optimum is about -2.5 (a few steps to the goal, then ~0); random is about -16
+    assert last > 0.5 * random_return, (random_return, first, last)
+    assert last > first + 3.0
+    assert logs[-1]["updates"][0] > 0 and np.isfinite(logs[-1]["critic_loss"][0])
+
+
+TINY_SKILL = DuSkillConfig(hidden=16, depth=1, horizon=2, latent_rho=2, latent_sigma=2,
+                           diffusion_steps=3, obs_size=4, action_size=2, batch_size=8)
+SKILL_ONLINE = OnlineConfig(total_env_steps=48, num_envs=2, chunk_env_steps=16,
+                            updates_per_iteration=2, eval_envs=2, max_steps=10, warmup_steps=3,
+                            sac=SACConfig(hidden=16, depth=1, batch_size=8))
+
+
+def _toy_demos():
+    rng = np.random.default_rng(0)
+    t = 12
+    obs = rng.uniform(-1, 1, (1, t + 1, 4)).astype(np.float32)
+    act = np.tanh(rng.normal(size=(1, t, 2))).astype(np.float32)
+    ds = DeviceDataset(observations=jnp.asarray(obs), actions=jnp.asarray(act),
+                       valid=jnp.ones((1, t), bool), omega=jnp.full((1, t), 4.0),
+                       subtask=jnp.zeros((1, t), jnp.int32), stage=jnp.zeros((1, t), jnp.int32),
+                       lengths=jnp.full((1,), t, jnp.int32))
+    return stack_datasets([ds], TINY_SKILL.horizon)
+
+
+@pytest.fixture(scope="module")
+def skill_setup():
+    from duskill_mjx.methods import make_method
+
+    method = make_method("duskill", TINY_SKILL)
+    agent = online_agent("duskill", method, SKILL_ONLINE)
+    trainer = make_train(SKILL_ONLINE, PointEnv(), method, agent, _toy_demos())
+    params = method.init(jax.random.PRNGKey(0))
+    return trainer, params
+
+
+def _leaves(state):
+    return [np.asarray(x) for x in jax.tree.leaves(state)]
+
+
+def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path):
+    trainer, params = skill_setup
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)  # two runs side by side
+    runs = _runs(params, 2)
+    full, logs = run_online(trainer, keys, runs, log=lambda m: None)
+    assert len(logs) == 4 and [int(r["env_steps"][0]) for r in logs] == [0, 16, 32, 48]
+    assert np.asarray(full.replay.size).tolist() == [24, 24]  # 3 chunks x 4 iters x 2 envs
+    assert int(np.asarray(full.sac.steps)[0]) > 0
+    # the two runs differ (their own keys), and the skill model was never trained
+    assert not np.allclose(np.asarray(full.sac.critic["Dense_0"]["kernel"])[0],
+                           np.asarray(full.sac.critic["Dense_0"]["kernel"])[1])
+    for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(runs.params)):
+        np.testing.assert_array_equal(a, b)
+
+    ckpt = str(tmp_path / "ckpt")
+    part, _ = run_online(trainer, keys, runs, checkpoint_dir=ckpt, log=lambda m: None,
+                         stop_after_chunks=1)  # "killed" after chunk 1
+    assert int(np.asarray(part.iteration)[0]) == 4
+    msgs = []
+    resumed, rlogs = run_online(trainer, keys, runs, checkpoint_dir=ckpt, log=msgs.append)
+    assert any("resumed after chunk 1" in m for m in msgs)
+    for a, b in zip(_leaves(full), _leaves(resumed)):
+        np.testing.assert_array_equal(a, b)
+    assert [r["eval_score"] for r in rlogs] == [r["eval_score"] for r in logs]
+    with pytest.raises(ValueError, match="another run"):
+        run_online(trainer, keys, runs, checkpoint_dir=ckpt, log=lambda m: None,
+                   identity={"method": "other"})
+
+
+def test_skill_agent_shapes(skill_setup):
+    trainer, params = skill_setup
+    agent = trainer.agent
+    assert agent.horizon == 2 and agent.action_size == 4
+    policy = {"pi_rho": params["prior_rho"], "pi_sigma": params["prior_sigma"]}
+    obs = jnp.zeros((3, 4))
+    u, c = agent.sample(policy, params, obs, jax.random.PRNGKey(0))
+    assert u.shape == (3, 4) and c.shape == (3,)
+    a = agent.low_level(params, obs, u, jnp.int32(0), jax.random.PRNGKey(1))
+    assert a.shape == (3, 2) and bool(jnp.all(jnp.abs(a) <= 1.0))
+
+
+def test_bad_configs_raise():
+    with pytest.raises(ValueError, match="num_envs"):
+        OnlineConfig(num_envs=0)
+    with pytest.raises(ValueError, match="divide"):
+        OnlineConfig(total_env_steps=100, chunk_env_steps=30)
+    with pytest.raises(ValueError, match="multiple of num_envs"):
+        schedule(OnlineConfig(total_env_steps=60, chunk_env_steps=30, num_envs=4), 10, 3000)
+    with pytest.raises(ValueError, match="discount"):
+        SACConfig(discount=1.5)
+    with pytest.raises(ValueError, match="demo"):
+        method = make_bc_method(BC_TOY)
+        make_train(OnlineConfig(warmup_steps=5), PointEnv(), method,
+                   online_agent("bc", method))
+    with pytest.raises(ValueError, match="no online"):
+        online_agent("fist*", make_bc_method(BC_TOY))

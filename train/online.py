@@ -1,0 +1,1136 @@
+"""Online RL inside jit (the paper's "Downstream Policy Learning" with SAC) and Table 2.
+
+``make_train(config, env, method, agent, demos)`` returns an :class:`OnlineTrainer` of pure
+functions for one run (PureJaxRL style): ``init(key, run)`` warms the policy up on one
+target trajectory and builds the whole training state (SAC learner, on-device replay
+buffer, the run's batched envs, PRNG key, counters, the frozen pretrained model);
+``run_chunk(state, iters)`` does ``iters`` iterations of collection + gradient updates and
+then an evaluation, without leaving the device; ``train(key, run)`` is the whole run.
+Runs are independent, so any number of them (seeds x settings x targets of Table 2) run
+side by side under ``vmap`` in one program (:func:`run_online`: vmapped on a GPU, split
+over the local GPUs when there are several; one at a time on a CPU).
+
+One *iteration*: every one of the ``num_envs`` training envs makes one decision of the
+agent (a skill latent every h = 10 env steps for DuSkill; an action every env step for
+BC+SAC), the h env steps run with the decoder making every action from the current state,
+each env's transition (s, u, sum of the h rewards, terminal, s') goes into the replay
+buffer, finished episodes are recorded and reset, and ``updates_per_iteration`` SAC
+updates follow. Episodes end when the env says so (all four stages over, or 3000 steps)
+or at ``max_steps``; only the end of the four stages (or a non-finite physics state) is
+terminal, a time limit is bootstrapped through.
+
+**How the paper's 3e5 env steps split** (``OnlineConfig`` defaults, ours): 50 envs per
+run, so a run is 6,000 sequential env steps (600 skill decisions per env; 2 to 6
+episodes of 500 to 3,000 steps each). Fewer envs would make more sequential steps (wall
+time: each env step of DuSkill is a 50-step reverse diffusion); many more would leave
+each env fewer than two episodes, i.e. fewer policy improvements between the episodes.
+Skill level: one update per transition (SPiRL's ratio): 50 updates per iteration, 30,000
+in all. Action level: 8 updates per iteration of 50 env steps (48,000 in all; one per env
+step would be 300,000 sequential updates, several minutes of the GPU per program). 36
+runs x 50 envs = 1,800 MJX lanes in one program. Evaluation: ``eval_envs`` episodes per
+run with the deterministic policy at every chunk edge (every 50k env steps and at 0); the
+learning curve is those evaluations against env steps (the paper's sample-efficiency
+figure), and Table 2 is the last one.
+
+Checkpoints (orbax) hold the whole vmapped state, replay buffers included, and the log;
+a run resumed from one continues exactly (same device and program).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import functools
+import io
+import json
+import math
+import os
+import time
+from typing import Any, Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from duskill_mjx import replay as replay_lib
+from duskill_mjx.config import DuSkillConfig
+from duskill_mjx.data import DatasetStack
+from duskill_mjx.method import Method
+from duskill_mjx.sac import (Agent, SACConfig, SACState, Transition, make_action_agent,
+                             make_duskill_skill_model, make_sac, make_skill_agent)
+
+RESULT_FORMAT = "duskill-mjx-online-v1"
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+@dataclasses.dataclass(frozen=True)
+class OnlineConfig:
+    """Schedule of one online run ("paper": the appendix's BC+SAC table; "ours": see the
+    module docstring for why).
+
+    Raises (from ``__post_init__``): ValueError naming the field for a non-positive count,
+    or chunk_env_steps not dividing total_env_steps.
+    """
+
+    total_env_steps: int = 300_000  # paper: timestep 3e5
+    num_envs: int = 50  # ours: training envs per run
+    chunk_env_steps: int = 50_000  # ours: env steps between evaluations / logs / checkpoints
+    updates_per_iteration: Optional[int] = None  # None: num_envs at the skill level (one
+    #   update per transition, SPiRL), 8 at the action level (ours: GPU time)
+    learning_starts: Optional[int] = None  # transitions before updates; None: SAC batch size
+    replay_capacity: Optional[int] = None  # None: every transition of the run (no overwrite)
+    eval_envs: int = 10  # ours: evaluation episodes per run at each chunk edge
+    max_steps: Optional[int] = None  # episode cap; None: the env's (3000)
+    warmup_steps: int = 1000  # ours: few-shot updates on the single target trajectory
+    #   before online training (the paper warms up with one trajectory; no count given)
+    warmup_lr: Optional[float] = None  # None: the method's few-shot learning rate
+    warmup_batch_size: Optional[int] = None  # None: the method's batch size
+    sample_steps: Optional[int] = None  # DuSkill decoder's sampler steps in the loop; None:
+    #   its config's (the full K = 50 step DDPM)
+    lanes_per_call: Optional[int] = None  # envs vmapped at once; None: all (GPU) / 1 (CPU)
+    score_metric: str = "stages_completed"  # the env metric read at each episode's end
+    sac: SACConfig = SACConfig()
+
+    def __post_init__(self):
+        for name in ("total_env_steps", "num_envs", "chunk_env_steps", "eval_envs"):
+            v = getattr(self, name)
+            if not _is_int(v) or v < 1:
+                raise ValueError(f"OnlineConfig.{name} must be an int >= 1, got {v!r}")
+        for name in ("updates_per_iteration", "replay_capacity", "max_steps",
+                     "warmup_batch_size", "sample_steps", "lanes_per_call"):
+            v = getattr(self, name)
+            if v is not None and (not _is_int(v) or v < 1):
+                raise ValueError(f"OnlineConfig.{name} must be None or an int >= 1, got {v!r}")
+        for name in ("learning_starts", "warmup_steps"):
+            v = getattr(self, name)
+            if v is not None and (not _is_int(v) or v < 0):
+                raise ValueError(f"OnlineConfig.{name} must be an int >= 0, got {v!r}")
+        if self.warmup_lr is not None and not (isinstance(self.warmup_lr, (int, float))
+                                               and math.isfinite(self.warmup_lr)
+                                               and self.warmup_lr > 0):
+            raise ValueError(f"OnlineConfig.warmup_lr must be None or > 0, got {self.warmup_lr!r}")
+        if self.total_env_steps % self.chunk_env_steps:
+            raise ValueError(f"OnlineConfig.chunk_env_steps {self.chunk_env_steps} does not "
+                             f"divide total_env_steps {self.total_env_steps}")
+        if not isinstance(self.sac, SACConfig):
+            raise ValueError(f"OnlineConfig.sac must be a SACConfig, got {self.sac!r}")
+
+
+class Schedule(NamedTuple):
+    """Static counts of a run (from :func:`schedule`)."""
+
+    env_steps_per_iteration: int  # num_envs x horizon
+    iterations_per_chunk: int
+    num_chunks: int
+    updates_per_iteration: int
+    learning_starts: int
+    replay_capacity: int
+    max_steps: int
+
+
+def schedule(config: OnlineConfig, horizon: int, episode_length: int) -> Schedule:
+    """The run's counts for an agent deciding every ``horizon`` env steps.
+
+    Raises:
+      ValueError: num_envs x horizon does not divide chunk_env_steps.
+    """
+    per_iter = config.num_envs * horizon
+    if config.chunk_env_steps % per_iter:
+        raise ValueError(f"OnlineConfig.chunk_env_steps {config.chunk_env_steps} is not a "
+                         f"multiple of num_envs x horizon = {config.num_envs} x {horizon}")
+    iters = config.chunk_env_steps // per_iter
+    chunks = config.total_env_steps // config.chunk_env_steps
+    updates = config.updates_per_iteration or (config.num_envs if horizon > 1 else 8)
+    transitions = iters * chunks * config.num_envs
+    starts = (config.sac.batch_size if config.learning_starts is None
+              else config.learning_starts)
+    return Schedule(per_iter, iters, chunks, updates, starts,
+                    config.replay_capacity or transitions,
+                    min(config.max_steps or episode_length, episode_length))
+
+
+@struct.dataclass
+class RunInputs:
+    """What differs between runs (leading run axis when stacked).
+
+    Attributes:
+      params: the method's pretrained parameters (read, never trained: the skill model
+        of the skill level; at the action level, BC's, whose policy starts the actor).
+      env_params: the target configuration (single-lane ``envs.EnvParams``).
+      demo_index: () int32, the run's warm-up trajectory in the demo DatasetStack.
+    """
+
+    params: Any
+    env_params: Any
+    demo_index: jax.Array
+
+
+@struct.dataclass
+class Lanes:
+    """A batch of E env lanes.
+
+    Attributes:
+      state: brax ``State`` with (E, ...) leaves.
+      t: (E,) int32 env steps since the lane's reset.
+      ret: (E,) float32 episode return so far.
+    """
+
+    state: Any
+    t: jax.Array
+    ret: jax.Array
+
+
+@struct.dataclass
+class OnlineState:
+    """The whole state of one run (a leading run axis once vmapped).
+
+    Attributes:
+      sac: the SAC learner (actor = the policy, twin critics, targets, temperature, Adam).
+      replay: the on-device replay buffer of Transitions.
+      lanes: the training envs.
+      key: PRNG key the next iteration splits.
+      iteration: () int32 iterations done.
+      env_steps: () int32 env steps taken by the training envs (iterations x E x h; a
+        lane's frozen steps after its episode ended within a decision are included).
+      params: the frozen pretrained model (RunInputs.params).
+      env_params: the target configuration.
+    """
+
+    sac: SACState
+    replay: replay_lib.ReplayState
+    lanes: Lanes
+    key: jax.Array
+    iteration: jax.Array
+    env_steps: jax.Array
+    params: Any
+    env_params: Any
+
+
+class OnlineTrainer(NamedTuple):
+    """Pure functions of one online run (see :func:`make_train`)."""
+
+    config: OnlineConfig
+    schedule: Schedule
+    agent: Agent
+    init: Callable[..., Any]
+    run_chunk: Callable[..., Any]
+    train: Callable[..., Any]
+    evaluate: Callable[..., Any]
+
+
+def _map_env_lanes(fn, xs, lanes_per_call: Optional[int]):
+    """``fn`` over the leading (env lane) axis of the tuple ``xs``: one vmap on a GPU, one lane
+    at a time on a CPU (MJX under vmap on a CPU is ~20x slower per lane), or vmapped groups
+    of ``lanes_per_call``. (Not ``lax.map(batch_size=...)``: its reshape of the outputs
+    fails on the zero-size arrays of an MJX Data.)
+
+    Raises:
+      ValueError: ``lanes_per_call`` does not divide the lane count.
+    """
+    n = jax.tree.leaves(xs)[0].shape[0]
+    b = min(lanes_per_call or (n if jax.default_backend() != "cpu" else 1), n)
+    if b == n:
+        return jax.vmap(fn)(*xs)
+    if b == 1:
+        return jax.lax.map(lambda x: fn(*x), xs)
+    if n % b:
+        raise ValueError(f"lanes_per_call {b} does not divide the {n} env lanes")
+    grouped = jax.tree.map(lambda x: x.reshape((n // b, b) + x.shape[1:]), xs)
+    out = jax.lax.map(lambda x: jax.vmap(fn)(*x), grouped)
+    return jax.tree.map(lambda y: y.reshape((n,) + y.shape[2:]), out)
+
+
+def _map_runs(fn, xs):
+    """``fn`` over the leading run axis of the tuple ``xs``: vmapped on a GPU (a leading axis
+    placed over several devices by ``experts.sharding.shard_leading`` is split by GSPMD),
+    one run at a time on a CPU."""
+    if jax.default_backend() == "cpu":
+        return jax.lax.map(lambda x: fn(*x), xs)
+    return jax.vmap(fn)(*xs)
+
+
+def _select(mask: jax.Array, a, b):
+    """Per-lane ``where(mask, a, b)`` over pytrees with leading lane axis (E,)."""
+    def sel(x, y):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim)), x, y)
+
+    return jax.tree.map(sel, a, b)
+
+
+def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
+               demos: Optional[DatasetStack] = None) -> OnlineTrainer:
+    """Online SAC of ``agent`` for ``method`` in ``env`` (see the module docstring).
+
+    Args:
+      config: the schedule and SAC settings.
+      env: a brax-style env with ``reset_with_params(key, env_params)``, ``step(state,
+        action)``, ``observation_size``, ``episode_length``, and ``metrics[score_metric]``
+        (envs.MultiStageEnv, or a toy env in tests).
+      method: the Method whose ``init_policy`` / ``fewshot_loss`` give the policy and its
+        warm-up; its policy layout must be the agent's actor.
+      agent: from :func:`online_agent` (or ``sac.make_*_agent``).
+      demos: DatasetStack (horizon ``method.horizon``) of the warm-up trajectories; needed
+        when ``config.warmup_steps`` > 0.
+
+    Returns an OnlineTrainer of pure functions (S = obs size, U = agent action size):
+      init(key, run: RunInputs) -> (OnlineState, warm-up metrics dict of scalars).
+      run_chunk(state, iters () int32) -> (state, metrics dict of scalars): ``iters``
+        iterations, then ``eval_envs`` evaluation episodes. Metrics: env_steps, eval_score
+        (mean score_metric at episode end), eval_return, eval_length, eval_all (fraction of
+        episodes with score 4), train_episodes / train_score / train_return (episodes that
+        ended in the chunk), updates, and the means of the SAC update metrics.
+      train(key, run) -> (state, curve): init, run_chunk(0) (the evaluation after warm-up)
+        and ``num_chunks`` chunks; curve leaves are (num_chunks + 1,).
+      evaluate(actor, params, env_params, key) -> (score (Ev,), return (Ev,), length (Ev,)).
+
+    Raises:
+      ValueError: warm-up without demos, a demo stack of another horizon, or an agent whose
+        horizon the schedule cannot fit (see :func:`schedule`).
+    """
+    sched = schedule(config, agent.horizon, env.episode_length)
+    if config.warmup_steps > 0 and demos is None:
+        raise ValueError("make_train: warmup_steps > 0 needs a demo DatasetStack")
+    if demos is not None and demos.horizon != method.horizon:
+        raise ValueError(f"make_train: demo stack horizon {demos.horizon} != method horizon "
+                         f"{method.horizon}")
+    sac = make_sac(agent, env.observation_size, config.sac)
+    E, Ev, h = config.num_envs, config.eval_envs, agent.horizon
+    S, U = env.observation_size, agent.action_size
+    max_steps, time_limit = sched.max_steps, env.episode_length
+    warm_lr = config.warmup_lr or method.fewshot_lr or method.config.lr
+    warm_tx = optax.adam(warm_lr)
+    warm_batch = config.warmup_batch_size or method.config.batch_size
+    B = config.sac.batch_size
+    metric = config.score_metric
+
+    def reset_lanes(keys, env_params) -> Lanes:
+        states = _map_env_lanes(lambda k: env.reset_with_params(k, env_params), (keys,),
+                                config.lanes_per_call)
+        n = keys.shape[0]
+        return Lanes(states, jnp.zeros((n,), jnp.int32), jnp.zeros((n,), jnp.float32))
+
+    def step_lanes(states, actions):
+        return _map_env_lanes(env.step, (states, actions), config.lanes_per_call)
+
+    def decide_and_run(actor, params, lanes: Lanes, key, deterministic: bool):
+        """One decision per lane and its h env steps. Lanes already over stay frozen.
+        Returns (u (n, U), lanes, reward (n,) summed, over (n,), terminal (n,))."""
+        k_pi, k_dec = jax.random.split(key)
+        obs0 = lanes.state.obs
+        if deterministic:
+            u = agent.mode(actor, params, obs0)
+        else:
+            u = agent.sample(actor, params, obs0, k_pi)[0]
+        u = jax.lax.stop_gradient(u)
+        over0 = (lanes.state.done > 0) | (lanes.t >= max_steps)
+
+        def one(carry, xs):
+            state, t, total, over = carry
+            k, kk = xs
+            a = agent.low_level(params, state.obs, u, k, kk)
+            nxt = step_lanes(state, a)
+            state = _select(over, state, nxt)
+            total = total + jnp.where(over, 0.0, nxt.reward)
+            t = t + (~over).astype(jnp.int32)
+            over = over | (nxt.done > 0) | (t >= max_steps)
+            return (state, t, total, over), None
+
+        carry = (lanes.state, lanes.t, jnp.zeros_like(lanes.ret), over0)
+        (state, t, total, over), _ = jax.lax.scan(
+            one, carry, (jnp.arange(h, dtype=jnp.int32), jax.random.split(k_dec, h)))
+        terminal = (state.done > 0) & (t < time_limit)
+        return u, Lanes(state, t, lanes.ret + total), total, over, terminal
+
+    def warmup(policy, params, demo_index, key):
+        if config.warmup_steps == 0:
+            return policy, {"warmup_loss_first": jnp.float32(0), "warmup_loss_last": jnp.float32(0)}
+
+        def step(carry, k):
+            p, opt = carry
+            k_win, k_loss = jax.random.split(k)
+            window = demos.sample(demo_index, k_win, warm_batch)
+            (loss, _), g = jax.value_and_grad(method.fewshot_loss, has_aux=True)(
+                p, params, window, k_loss)
+            upd, opt = warm_tx.update(g, opt, p)
+            return (optax.apply_updates(p, upd), opt), loss
+
+        (policy, _), losses = jax.lax.scan(step, (policy, warm_tx.init(policy)),
+                                           jax.random.split(key, config.warmup_steps))
+        return policy, {"warmup_loss_first": losses[0], "warmup_loss_last": losses[-1]}
+
+    def init(key, run: RunInputs):
+        k_warm, k_sac, k_reset, k_run = jax.random.split(key, 4)
+        policy = method.init_policy(run.params, None, None)
+        policy, warm_metrics = warmup(policy, run.params, run.demo_index, k_warm)
+        example = Transition(obs=jnp.zeros((S,)), action=jnp.zeros((U,)), reward=jnp.float32(0),
+                             terminal=jnp.float32(0), next_obs=jnp.zeros((S,)))
+        state = OnlineState(
+            sac=sac.init(k_sac, policy),
+            replay=replay_lib.init(sched.replay_capacity, example),
+            lanes=reset_lanes(jax.random.split(k_reset, E), run.env_params),
+            key=k_run, iteration=jnp.int32(0), env_steps=jnp.int32(0),
+            params=run.params, env_params=run.env_params)
+        return state, warm_metrics
+
+    def iteration(state: OnlineState):
+        key, k_run, k_reset, k_upd = jax.random.split(state.key, 4)
+        u, lanes, reward, over, terminal = decide_and_run(state.sac.actor, state.params,
+                                                          state.lanes, k_run, False)
+        replay = replay_lib.insert(state.replay, Transition(
+            obs=state.lanes.state.obs, action=u, reward=reward,
+            terminal=terminal.astype(jnp.float32), next_obs=lanes.state.obs))
+        score = lanes.state.metrics[metric].astype(jnp.float32)
+        episodes = {"episodes": jnp.sum(over.astype(jnp.float32)),
+                    "score": jnp.sum(jnp.where(over, score, 0.0)),
+                    "return": jnp.sum(jnp.where(over, lanes.ret, 0.0))}
+        fresh = reset_lanes(jax.random.split(k_reset, E), state.env_params)
+        lanes = _select(over, fresh, lanes)
+
+        def update(s, k):
+            k_batch, k_sac = jax.random.split(k)
+            return sac.update(s, state.params, replay_lib.sample(replay, k_batch, B), k_sac)
+
+        learner, metrics = jax.lax.scan(update, state.sac,
+                                        jax.random.split(k_upd, sched.updates_per_iteration))
+        ready = replay.size >= sched.learning_starts
+        learner = jax.tree.map(lambda a, b: jnp.where(ready, a, b), learner, state.sac)
+        metrics = jax.tree.map(jnp.mean, metrics)
+        new = state.replace(sac=learner, replay=replay, lanes=lanes, key=key,
+                            iteration=state.iteration + 1,
+                            env_steps=state.env_steps + sched.env_steps_per_iteration)
+        return new, metrics, ready, episodes
+
+    def evaluate(actor, params, env_params, key):
+        k_reset, k_run = jax.random.split(key)
+        lanes = reset_lanes(jax.random.split(k_reset, Ev), env_params)
+
+        def cond(carry):
+            lanes = carry[0]
+            return ~jnp.all((lanes.state.done > 0) | (lanes.t >= max_steps))
+
+        def body(carry):
+            lanes, k = carry
+            k, k_step = jax.random.split(k)
+            return decide_and_run(actor, params, lanes, k_step, True)[1], k
+
+        lanes, _ = jax.lax.while_loop(cond, body, (lanes, k_run))
+        return lanes.state.metrics[metric].astype(jnp.float32), lanes.ret, lanes.t
+
+    def run_chunk(state: OnlineState, iters):
+        shapes = jax.eval_shape(lambda s: iteration(s)[1], state)
+        acc0 = {"updates": {k: jnp.zeros(v.shape, v.dtype) for k, v in shapes.items()},
+                "ready": jnp.float32(0),
+                "episodes": {k: jnp.float32(0) for k in ("episodes", "score", "return")}}
+
+        def body(_, carry):
+            s, acc = carry
+            s, m, ready, eps = iteration(s)
+            r = ready.astype(jnp.float32)
+            acc = {"updates": jax.tree.map(lambda a, x: a + r * x, acc["updates"], m),
+                   "ready": acc["ready"] + r,
+                   "episodes": jax.tree.map(jnp.add, acc["episodes"], eps)}
+            return s, acc
+
+        state, acc = jax.lax.fori_loop(0, iters, body, (state, acc0))
+        key, k_eval = jax.random.split(state.key)
+        score, ret, length = evaluate(state.sac.actor, state.params, state.env_params, k_eval)
+        state = state.replace(key=key)
+        n_ep = acc["episodes"]["episodes"]
+        metrics = {
+            "env_steps": state.env_steps, "eval_score": jnp.mean(score),
+            "eval_return": jnp.mean(ret), "eval_length": jnp.mean(length.astype(jnp.float32)),
+            "eval_all": jnp.mean((score >= 4).astype(jnp.float32)),
+            "train_episodes": n_ep,
+            "train_score": acc["episodes"]["score"] / jnp.maximum(n_ep, 1.0),
+            "train_return": acc["episodes"]["return"] / jnp.maximum(n_ep, 1.0),
+            "updates": acc["ready"] * sched.updates_per_iteration,
+            **{k: v / jnp.maximum(acc["ready"], 1.0) for k, v in acc["updates"].items()},
+        }
+        return state, metrics
+
+    def train(key, run: RunInputs):
+        state, _ = init(key, run)
+        state, first = run_chunk(state, jnp.int32(0))
+        state, rest = jax.lax.scan(
+            lambda s, _: run_chunk(s, jnp.int32(sched.iterations_per_chunk)), state, None,
+            length=sched.num_chunks)
+        return state, jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
+
+    return OnlineTrainer(config, sched, agent, init, run_chunk, train, evaluate)
+
+
+# ---- methods of Table 2 ------------------------------------------------------------------
+
+# registry name -> Table 2 column
+TABLE2_COLUMNS = {"bc": "BC+SAC", "spirl-c": "SPiRL-c", "duskill": "DuSkill"}
+TABLE2_METHODS = ("bc", "duskill")  # SPiRL-c joins once its skill model is wired in
+TABLE2_LEVELS = ("source", "level3")  # rows: Source, Target (= Level 3)
+ROW_NAMES = {"source": "Source", "level3": "Target"}
+
+
+def online_agent(name: str, method: Method, config: OnlineConfig = OnlineConfig()) -> Agent:
+    """The SAC agent of the registry method ``name``: BC -> action level with BC's policy
+    as the actor; DuSkill -> skill level over DuSkill's hierarchical skill model.
+
+    Raises:
+      ValueError: a method that has no online variant yet.
+    """
+    from duskill_mjx.methods.bc import BCConfig, bc_actor
+
+    key = name.lower()
+    if key == "bc" and isinstance(method.config, BCConfig):
+        return make_action_agent(bc_actor(method.config), method.config.action_size, config.sac)
+    if key == "duskill" and isinstance(method.config, DuSkillConfig):
+        skill = make_duskill_skill_model(method.config, sample_steps=config.sample_steps)
+        return make_skill_agent(skill, config.sac)
+    raise ValueError(f"method {name!r} has no online (SAC) variant; known: bc, duskill")
+
+
+# ---- host-side driver --------------------------------------------------------------------
+
+def _manager(directory: str, max_to_keep: int = 2):
+    import orbax.checkpoint as ocp
+
+    return ocp.CheckpointManager(os.path.abspath(directory), options=ocp.CheckpointManagerOptions(
+        max_to_keep=max_to_keep, create=True))
+
+
+def _saveable(state) -> dict:
+    """The state's non-empty leaves by flat index (orbax refuses zero-size arrays, and an MJX
+    Data has some); :func:`_from_saveable` rebuilds the state from them."""
+    return {str(i): x for i, x in enumerate(jax.tree.leaves(state)) if math.prod(x.shape) > 0}
+
+
+def _from_saveable(target, saved: dict):
+    """The state shaped like ``target`` (arrays or ShapeDtypeStructs) from ``_saveable``'s dict;
+    zero-size leaves are recreated empty."""
+    leaves, tree = jax.tree.flatten(target)
+    return jax.tree.unflatten(tree, [saved[str(i)] if math.prod(t.shape) > 0
+                                     else jnp.zeros(t.shape, t.dtype)
+                                     for i, t in enumerate(leaves)])
+
+
+def _jsonable(obj):
+    return json.loads(json.dumps(obj, default=str))
+
+
+@functools.lru_cache(maxsize=8)
+def compiled_programs(trainer: OnlineTrainer):
+    """Jitted (init, chunk) over a leading run axis, kept per trainer so that repeated
+    drivers (resume) reuse the compiled programs. Runs are vmapped on a GPU and mapped one at
+    a time on a CPU (:func:`_map_runs`); ``chunk`` donates its state."""
+    init = jax.jit(lambda k, r: _map_runs(trainer.init, (k, r)))
+    chunk = jax.jit(lambda s, n: _map_runs(lambda x: trainer.run_chunk(x, n), (s,)),
+                    donate_argnums=0)
+    return init, chunk
+
+
+def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
+               checkpoint_dir: Optional[str] = None, checkpoint_every: int = 1,
+               identity: Optional[dict] = None, log: Callable[[str], None] = print,
+               stop_after_chunks: Optional[int] = None):
+    """Runs R runs (``keys`` (R, 2), ``runs`` with leading R) side by side to the end.
+
+    Chunk 0 is the evaluation after warm-up; chunks 1..num_chunks train. With
+    ``checkpoint_dir``, the state and the log are saved after chunk 0, every
+    ``checkpoint_every`` chunks and at the end, and an existing checkpoint there is
+    resumed (its ``identity``, e.g. configs and run names, must equal this one's).
+    ``stop_after_chunks`` (training chunks done in this call) ends early, as a kill would.
+
+    Returns (state, logs): logs[i] is chunk i's metrics, each a list over runs, plus
+    ``chunk`` and ``wall_s`` (seconds since this call started; the first includes compiling).
+
+    Raises:
+      ValueError: a checkpoint of another identity, or keys/runs of different lengths.
+    """
+    import orbax.checkpoint as ocp
+
+    R = keys.shape[0]
+    if jax.tree.leaves(runs)[0].shape[0] != R:
+        raise ValueError(f"run_online: {R} keys but {jax.tree.leaves(runs)[0].shape[0]} runs")
+    sched = trainer.schedule
+    init, chunk = compiled_programs(trainer)
+    n_dev = jax.local_device_count()
+    if n_dev > 1 and R % n_dev == 0:  # several GPUs: each holds R / n_dev whole runs
+        from experts.sharding import shard_leading
+
+        keys, runs = shard_leading((keys, runs))
+    identity = _jsonable(identity or {})
+    identity = {**identity, "online": _jsonable(dataclasses.asdict(trainer.config)), "runs": R}
+    manager = _manager(checkpoint_dir) if checkpoint_dir else None
+    t0 = time.perf_counter()
+
+    def row(i, metrics):
+        return {"chunk": i, "wall_s": time.perf_counter() - t0,
+                **{k: np.asarray(v).tolist() for k, v in metrics.items()}}
+
+    def show(r):
+        log(f"chunk {r['chunk']:>3d} env steps {int(np.max(r['env_steps'])):>8d}  eval "
+            f"{np.mean(r['eval_score']):.2f}  train {np.mean(r['train_score']):.2f} "
+            f"({int(np.sum(r['train_episodes']))} ep)  alpha {np.mean(r['alpha']):.3g}  "
+            f"cost {np.mean(r['cost']):.3g}  critic {np.mean(r['critic_loss']):.3g}  "
+            f"[{r['wall_s']:.1f} s]")
+
+    def save(i, state, logs):
+        manager.save(i, args=ocp.args.Composite(
+            state=ocp.args.StandardSave(_saveable(state)),
+            meta=ocp.args.JsonSave({"identity": identity, "logs": _jsonable(logs)})))
+
+    logs: list[dict] = []
+    if manager is not None and manager.latest_step() is not None:
+        latest = manager.latest_step()
+        target = jax.eval_shape(init, keys, runs)[0]
+        restored = manager.restore(latest, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(_saveable(target)), meta=ocp.args.JsonRestore()))
+        if json.dumps(restored.meta["identity"], sort_keys=True) != json.dumps(identity,
+                                                                               sort_keys=True):
+            raise ValueError(f"checkpoint in {checkpoint_dir} was made by another run "
+                             "(configs, methods or targets differ); use a new folder")
+        state, logs = _from_saveable(target, restored.state), restored.meta["logs"]
+        log(f"resumed after chunk {latest} from {checkpoint_dir}")
+    else:
+        state, warm = init(keys, runs)
+        log("warm-up loss " + ", ".join(f"{k} {np.mean(np.asarray(v)):.4f}"
+                                        for k, v in warm.items()))
+        state, metrics = chunk(state, jnp.int32(0))
+        logs.append(row(0, metrics))
+        show(logs[-1])
+        if manager is not None:
+            save(0, state, logs)
+    done_here = 0
+    iters = jnp.int32(sched.iterations_per_chunk)
+    while len(logs) <= sched.num_chunks:
+        if stop_after_chunks is not None and done_here >= stop_after_chunks:
+            break
+        state, metrics = chunk(state, iters)
+        i = len(logs)
+        logs.append(row(i, metrics))
+        show(logs[-1])
+        done_here += 1
+        if manager is not None and (i % checkpoint_every == 0 or i == sched.num_chunks):
+            save(i, state, logs)
+    if manager is not None:
+        manager.wait_until_finished()
+        manager.close()
+    return state, logs
+
+
+# ---- Table 2 -----------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class Table2Config:
+    """What a Table 2 (or single online) run computes. Defaults: the paper's protocol."""
+
+    data: str  # dataset root (``duskill-mjx datasets``)
+    out: str  # output folder
+    methods: tuple[str, ...] = TABLE2_METHODS
+    levels: tuple[str, ...] = TABLE2_LEVELS
+    targets: Optional[tuple[str, ...]] = None  # target config names; None: all few-shot
+    #   configurations of each level (Source 3, Level 3 9: 36 runs per method with 3 seeds)
+    targets_per_level: Optional[int] = None  # keep the first N targets of each level
+    seeds: int = 3  # paper: 3 seeds
+    seed: int = 0
+    domain: str = "speed"  # paper: Table 2 is the speed domain
+    pretrain_steps: Optional[int] = None  # None: the method's num_steps (paper 1e5)
+    pretrain_chunk: int = 5000
+    models: Optional[str] = None  # a Table-1 output folder whose models/<method>/
+    #   <domain>_<level> pretrained parameters are reused instead of pretraining
+    model_configs: tuple = ()  # ((method, config), ...) overriding the paper defaults
+    online: OnlineConfig = OnlineConfig()
+    checkpoint_every: int = 1
+
+    def __post_init__(self):
+        from experts import suite
+
+        for m in self.methods:
+            if m.lower() not in TABLE2_COLUMNS:
+                raise ValueError(f"unknown online method {m!r}; known: {', '.join(TABLE2_COLUMNS)}")
+        for lv in self.levels:
+            suite.parse_level(lv)
+        if not self.methods or not self.levels:
+            raise ValueError("Table2Config needs at least one method and one level")
+        for name in ("seeds", "pretrain_chunk", "checkpoint_every"):
+            v = getattr(self, name)
+            if not _is_int(v) or v < 1:
+                raise ValueError(f"Table2Config.{name} must be an int >= 1, got {v!r}")
+        if self.targets_per_level is not None and self.targets_per_level < 1:
+            raise ValueError(f"Table2Config.targets_per_level must be >= 1, got "
+                             f"{self.targets_per_level}")
+
+
+def level_targets(cfg: Table2Config) -> dict:
+    """level -> the TaskConfigs of its few-shot split that the run uses.
+
+    Raises:
+      ValueError: a requested target name that is in none of the levels.
+    """
+    from experts import suite
+
+    out = {}
+    for lv in cfg.levels:
+        ts = list(suite.configs(lv, "fewshot"))
+        if cfg.targets is not None:
+            ts = [t for t in ts if t.name in cfg.targets]
+        out[lv] = ts[:cfg.targets_per_level] if cfg.targets_per_level else ts
+    if cfg.targets is not None:
+        known = {t.name for ts in out.values() for t in ts}
+        missing = [t for t in cfg.targets if t not in known]
+        if missing:
+            raise ValueError(f"targets {missing} are not few-shot configs of levels "
+                             f"{list(cfg.levels)}")
+    for lv, ts in out.items():
+        if not ts:
+            raise ValueError(f"level {lv!r} has no target left to run")
+    return out
+
+
+def _pretrained(cfg: Table2Config, name: str, method: Method, log) -> Any:
+    """The method's pretrained params (L x seeds, ...) for cfg.levels, level-major."""
+    from duskill_mjx.data import stack_datasets, to_device
+    from experts.dataset_format import load_dataset
+    from train.pretrain import PretrainConfig, pretrain
+
+    if cfg.models:
+        import orbax.checkpoint as ocp
+
+        one = jax.eval_shape(jax.vmap(method.init), jax.random.split(jax.random.PRNGKey(0),
+                                                                     cfg.seeds))
+        parts = []
+        with ocp.StandardCheckpointer() as ckpt:
+            for lv in cfg.levels:
+                path = os.path.abspath(os.path.join(cfg.models, "models", name,
+                                                    f"{cfg.domain}_{lv}"))
+                if not os.path.isdir(path):
+                    raise FileNotFoundError(f"no pretrained {name} models at {path}")
+                parts.append(ckpt.restore(path, one))
+                log(f"[{method.name}] pretrained params of {cfg.domain}/{lv} from {path}")
+        return jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
+    data = [to_device(load_dataset(cfg.data, cfg.domain, lv, "train")) for lv in cfg.levels]
+    pcfg = PretrainConfig(steps=cfg.pretrain_steps, chunk=cfg.pretrain_chunk, seeds=cfg.seeds,
+                          seed=cfg.seed,
+                          checkpoint_dir=os.path.join(cfg.out, "pretrain", name, "checkpoints"))
+    steps = cfg.pretrain_steps or method.config.num_steps
+    log(f"[{method.name}] pretraining {len(data)} level(s) x {cfg.seeds} seed(s), {steps} steps")
+    state, _ = pretrain(method, stack_datasets(data, method.horizon), pcfg,
+                        log=lambda m: log(f"[{method.name}] pretrain {m}"))
+    return state.params
+
+
+def _demo_stack(cfg: Table2Config, targets: dict, horizon: int):
+    """(DatasetStack of one trajectory per (level, target, seed), run descriptions)."""
+    from duskill_mjx.data import stack_datasets, to_device
+    from experts.dataset_format import load_dataset
+
+    demos, runs = [], []
+    for li, lv in enumerate(cfg.levels):
+        for ti, t in enumerate(targets[lv]):
+            full = to_device(load_dataset(cfg.data, cfg.domain, lv, "fewshot", t.name))
+            n = int(full.lengths.shape[0])
+            for s in range(cfg.seeds):
+                j = s % n  # the single warm-up trajectory: a different one per seed if there are
+                demos.append(jax.tree.map(lambda x: x[j:j + 1], full))
+                runs.append(dict(level=lv, level_index=li, target=t.name,
+                                 sequence=t.sequence, omega=list(t.omega), seed=cfg.seed + s,
+                                 demo_trajectory=j))
+    return stack_datasets(demos, horizon), runs
+
+
+def _method(cfg: Table2Config, name: str) -> Method:
+    from duskill_mjx.methods import make_method
+
+    return make_method(name, dict(cfg.model_configs).get(name))
+
+
+def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print) -> dict:
+    """All online runs of one method (levels x targets x seeds, one program); writes and
+    returns its record (``online/<method>/result.json``)."""
+    import envs
+
+    method = _method(cfg, name)
+    agent = online_agent(name, method, cfg.online)
+    targets = level_targets(cfg)
+    t0 = time.perf_counter()
+    params = _pretrained(cfg, name, method, log)
+    pretrain_s = time.perf_counter() - t0
+    demos, run_info = _demo_stack(cfg, targets, method.horizon)
+    R = len(run_info)
+    index = np.asarray([r["level_index"] * cfg.seeds + (r["seed"] - cfg.seed) for r in run_info])
+    env_params = envs.stack_params([envs.make_params(r["sequence"], cfg.domain, r["omega"])
+                                    for r in run_info])
+    runs = RunInputs(params=jax.tree.map(lambda x: jnp.asarray(x)[index], params),
+                     env_params=env_params, demo_index=jnp.arange(R, dtype=jnp.int32))
+    keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(r["seed"]), 1 + i)
+                      for i, r in enumerate(run_info)])
+    env = envs.MultiStageEnv()
+    trainer = make_train(cfg.online, env, method, agent, demos)
+    sch = trainer.schedule
+    log(f"[{method.name}] {R} online runs in one program on {jax.devices()[0].device_kind}: "
+        f"{cfg.online.num_envs} envs each, {sch.num_chunks} chunks x "
+        f"{sch.iterations_per_chunk} iterations x {sch.env_steps_per_iteration} env steps, "
+        f"{sch.updates_per_iteration} updates per iteration")
+    identity = {"method": name, "model": dataclasses.asdict(method.config),
+                "runs": run_info, "domain": cfg.domain, "pretrain_steps": cfg.pretrain_steps,
+                "models": cfg.models}
+    t1 = time.perf_counter()
+    _, logs = run_online(trainer, keys, runs,
+                         checkpoint_dir=os.path.join(cfg.out, "online", name, "checkpoints"),
+                         checkpoint_every=cfg.checkpoint_every, identity=identity,
+                         log=lambda m: log(f"[{method.name}] {m}"))
+    online_s = time.perf_counter() - t1
+    record = summarize(cfg, name, method, run_info, logs)
+    record.update(wall_s=dict(pretrain=pretrain_s, online=online_s,
+                              online_first_chunk=logs[0]["wall_s"] if logs else None),
+                  device=jax.devices()[0].device_kind, schedule=sch._asdict(),
+                  online=_jsonable(dataclasses.asdict(cfg.online)),
+                  config={"method": method.name, **_jsonable(dataclasses.asdict(method.config))},
+                  commit=_commit(), logs=logs)
+    _atomic_write(os.path.join(cfg.out, "online", name, "result.json"),
+                  json.dumps(record, indent=1))
+    return record
+
+
+def summarize(cfg: Table2Config, name: str, method: Method, run_info: list, logs: list) -> dict:
+    """Per level: the final evaluation's mean and std over seeds (each seed averaged over
+    its targets), and the learning curve (the same statistic at every chunk edge)."""
+    from train import paper_results
+
+    levels = {}
+    steps = [int(np.max(r["env_steps"])) for r in logs]
+    for li, lv in enumerate(cfg.levels):
+        curve = []
+        for r in logs:
+            score = np.asarray(r["eval_score"])
+            per_seed = [float(np.mean([score[i] for i, ri in enumerate(run_info)
+                                       if ri["level"] == lv and ri["seed"] == cfg.seed + s]))
+                        for s in range(cfg.seeds)]
+            curve.append(dict(mean=float(np.mean(per_seed)), std=float(np.std(per_seed)),
+                              per_seed=per_seed))
+        final = np.asarray(logs[-1]["eval_score"])
+        per_target = {}
+        for i, ri in enumerate(run_info):
+            if ri["level"] == lv:
+                per_target.setdefault(ri["target"], []).append(float(final[i]))
+        paper_key = "bc+sac" if name == "bc" else name
+        paper = paper_results.TABLE2.get(paper_key)
+        row = TABLE2_LEVELS.index(lv) if lv in TABLE2_LEVELS else None
+        levels[lv] = dict(
+            row=ROW_NAMES.get(lv, lv), mean=curve[-1]["mean"], std=curve[-1]["std"],
+            per_seed=curve[-1]["per_seed"],
+            per_target={k: float(np.mean(v)) for k, v in per_target.items()},
+            curve=curve,
+            paper=(dict(mean=paper[row][0], std=paper[row][1])
+                   if paper is not None and row is not None else None))
+    finished = len(logs) == (cfg.online.total_env_steps // cfg.online.chunk_env_steps) + 1
+    return dict(format=RESULT_FORMAT, method=method.name, key=name,
+                column=TABLE2_COLUMNS[name], domain=cfg.domain, seeds=cfg.seeds,
+                levels=levels, env_steps=steps, finished=finished,
+                eval_episodes_per_run=cfg.online.eval_envs, runs=run_info)
+
+
+def _commit() -> Optional[str]:
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True, cwd=os.path.dirname(__file__)).stdout.strip()
+    except Exception:
+        return None
+
+
+def _atomic_write(path: str, text, mode: str = "w") -> None:
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, mode) as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def _fmt(m, s) -> str:
+    return f"{m:.2f} ± {s:.2f}"
+
+
+def write_table2(cfg: Table2Config, records: list[dict], wall_s: float) -> dict:
+    """Writes table2.md, table2.csv, curves.csv, curves.png and table2.json into cfg.out;
+    returns the JSON record."""
+    from train import paper_results
+
+    by = {r["key"]: r for r in records}
+    cols = [k for k in TABLE2_COLUMNS if k in by or k == "spirl-c"]
+    head = ["Level"]
+    for k in cols:
+        head += [f"{TABLE2_COLUMNS[k]} (ours)", f"{TABLE2_COLUMNS[k]} (paper)"]
+    md = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    rows_csv = [["level", "method", "mean", "std", "per_seed", "paper_mean", "paper_std"]]
+    for lv in cfg.levels:
+        cells = [ROW_NAMES.get(lv, lv)]
+        for k in cols:
+            paper = paper_results.TABLE2.get("bc+sac" if k == "bc" else k)
+            row = TABLE2_LEVELS.index(lv) if lv in TABLE2_LEVELS else None
+            pm = paper[row] if paper is not None and row is not None else None
+            if k in by:
+                c = by[k]["levels"][lv]
+                cells.append(_fmt(c["mean"], c["std"]))
+                rows_csv.append([lv, TABLE2_COLUMNS[k], f"{c['mean']:.4f}", f"{c['std']:.4f}",
+                                 " ".join(f"{v:.4f}" for v in c["per_seed"]),
+                                 "" if pm is None else pm[0], "" if pm is None else pm[1]])
+            else:
+                cells.append("not run")
+            cells.append("—" if pm is None else _fmt(*pm))
+        md.append("| " + " | ".join(cells) + " |")
+    device = jax.devices()[0].device_kind
+    note = (f"\nMean stages completed (0..4) at the last evaluation "
+            f"({cfg.online.total_env_steps:,} env steps), {cfg.online.eval_envs} episodes per "
+            f"run; mean ± std over {cfg.seeds} seed(s), each seed averaged over its targets. "
+            f"Speed domain; Source = source level, Target = Level 3. Card: {device}; "
+            f"wall {wall_s:.0f} s.\n")
+    _atomic_write(os.path.join(cfg.out, "table2.md"), "\n".join(md) + "\n" + note)
+    buf = io.StringIO()
+    csv.writer(buf).writerows(rows_csv)
+    _atomic_write(os.path.join(cfg.out, "table2.csv"), buf.getvalue())
+    curves = [["method", "level", "env_steps", "mean", "std", "per_seed"]]
+    series = []
+    for r in records:
+        for lv in cfg.levels:
+            pts = []
+            for steps, c in zip(r["env_steps"], r["levels"][lv]["curve"]):
+                curves.append([r["column"], lv, steps, f"{c['mean']:.4f}", f"{c['std']:.4f}",
+                               " ".join(f"{v:.4f}" for v in c["per_seed"])])
+                pts.append((steps, c["mean"], c["std"]))
+            series.append((r["column"], lv, pts))
+    buf = io.StringIO()
+    csv.writer(buf).writerows(curves)
+    _atomic_write(os.path.join(cfg.out, "curves.csv"), buf.getvalue())
+    png = draw_curves(series, [ROW_NAMES.get(lv, lv) for lv in cfg.levels], list(cfg.levels),
+                      cfg.online.total_env_steps)
+    _atomic_write(os.path.join(cfg.out, "curves.png"), png, mode="wb")
+    record = dict(format="duskill-mjx-table2-v1", device=device, seeds=cfg.seeds,
+                  seed=cfg.seed, domain=cfg.domain, wall_s=wall_s, commit=_commit(),
+                  online=_jsonable(dataclasses.asdict(cfg.online)),
+                  methods={r["key"]: {k: v for k, v in r.items() if k != "logs"}
+                           for r in records})
+    _atomic_write(os.path.join(cfg.out, "table2.json"), json.dumps(record, indent=1))
+    return record
+
+
+_COLORS = {"BC+SAC": (214, 39, 40), "SPiRL-c": (31, 119, 180), "DuSkill": (44, 160, 44)}
+
+
+def draw_curves(series, titles, levels, max_steps: int, width: int = 900,
+                height: int = 380) -> bytes:
+    """PNG (bytes) of learning curves: one panel per level, stages completed (0..4)
+    against env steps, a line per method with a band of +- std over seeds.
+
+    ``series``: [(method column, level, [(env_steps, mean, std), ...]), ...].
+    """
+    from PIL import Image, ImageDraw
+
+    img = Image.new("RGB", (width, height), "white")
+    d = ImageDraw.Draw(img)
+    n = len(levels)
+    pw = width // n
+    for p, (lv, title) in enumerate(zip(levels, titles)):
+        x0, x1 = p * pw + 55, (p + 1) * pw - 15
+        y0, y1 = 30, height - 50
+
+        def xy(s, v):
+            return (x0 + (x1 - x0) * s / max(max_steps, 1), y1 - (y1 - y0) * v / 4.0)
+
+        d.rectangle([x0, y0, x1, y1], outline=(0, 0, 0))
+        for v in range(5):
+            y = xy(0, v)[1]
+            d.line([x0, y, x1, y], fill=(225, 225, 225))
+            d.text((x0 - 18, y - 6), str(v), fill=(0, 0, 0))
+        for k in range(7):
+            s = max_steps * k / 6
+            x = xy(s, 0)[0]
+            d.line([x, y1, x, y1 + 4], fill=(0, 0, 0))
+            d.text((x - 12, y1 + 8), f"{s / 1000:.0f}k" if max_steps >= 6000 else f"{s:.0f}",
+                   fill=(0, 0, 0))
+        d.text(((x0 + x1) // 2 - 30, 10), f"{title} ({lv})", fill=(0, 0, 0))
+        d.text(((x0 + x1) // 2 - 25, height - 22), "env steps", fill=(0, 0, 0))
+        d.text((p * pw + 2, (y0 + y1) // 2), "stages", fill=(0, 0, 0))
+        legend_y = y0 + 6
+        for col, slv, pts in series:
+            if slv != lv or not pts:
+                continue
+            color = _COLORS.get(col, (90, 90, 90))
+            light = tuple(int(c + (255 - c) * 0.75) for c in color)
+            band = [xy(s, min(4, m + sd)) for s, m, sd in pts] + \
+                   [xy(s, max(0, m - sd)) for s, m, sd in reversed(pts)]
+            if len(pts) > 1:
+                d.polygon(band, fill=light)
+            line = [xy(s, m) for s, m, _ in pts]
+            if len(line) > 1:
+                d.line(line, fill=color, width=2)
+            for q in line:
+                d.ellipse([q[0] - 2, q[1] - 2, q[0] + 2, q[1] + 2], fill=color)
+            d.line([x1 - 90, legend_y + 6, x1 - 70, legend_y + 6], fill=color, width=2)
+            d.text((x1 - 65, legend_y), col, fill=(0, 0, 0))
+            legend_y += 14
+    buf = io.BytesIO()
+    img.save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def run_table2(cfg: Table2Config, log: Callable[[str], None] = print) -> dict:
+    """Every method of ``cfg`` (one program each), then the table, curves and record."""
+    t0 = time.perf_counter()
+    records = [run_method(cfg, m.lower(), log) for m in cfg.methods]
+    return write_table2(cfg, records, time.perf_counter() - t0)
+
+
+# ---- presets and CLI ---------------------------------------------------------------------
+
+def tiny_preset() -> dict:
+    """Settings small enough for a CPU in a few minutes (a smoke test of the whole path,
+    not a result): small networks, 20-step pretraining, 2 envs, 40-step episodes."""
+    from duskill_mjx.methods.bc import BCConfig
+
+    return dict(
+        online=OnlineConfig(total_env_steps=80, num_envs=2, chunk_env_steps=40,
+                            updates_per_iteration=2, learning_starts=4, eval_envs=1,
+                            max_steps=40, warmup_steps=5,
+                            sample_steps=None,
+                            sac=SACConfig(hidden=32, depth=2, batch_size=16)),
+        model_configs=(("duskill", DuSkillConfig(hidden=32, depth=2, diffusion_steps=5,
+                                                 batch_size=32, latent_rho=8, latent_sigma=8)),
+                       ("bc", BCConfig(hidden=32, depth=2, batch_size=32))),
+        pretrain_steps=20, pretrain_chunk=10, targets_per_level=1)
+
+
+def _online_config(args, base: OnlineConfig) -> OnlineConfig:
+    over = {}
+    for arg, field in (("env_steps", "total_env_steps"), ("num_envs", "num_envs"),
+                       ("chunk_env_steps", "chunk_env_steps"), ("eval_envs", "eval_envs"),
+                       ("max_steps", "max_steps"), ("sample_steps", "sample_steps"),
+                       ("warmup_steps", "warmup_steps"), ("updates", "updates_per_iteration")):
+        v = getattr(args, arg, None)
+        if v is not None:
+            over[field] = v
+    return dataclasses.replace(base, **over)
+
+
+def _table2_config(args, methods, levels, targets=None) -> Table2Config:
+    preset = tiny_preset() if args.tiny else {}
+    online = _online_config(args, preset.get("online", OnlineConfig()))
+    return Table2Config(
+        data=args.data, out=args.out, methods=tuple(methods), levels=tuple(levels),
+        targets=targets, targets_per_level=preset.get("targets_per_level"),
+        seeds=args.seeds, seed=args.seed,
+        pretrain_steps=args.pretrain_steps or preset.get("pretrain_steps"),
+        pretrain_chunk=args.pretrain_chunk or preset.get("pretrain_chunk", 5000),
+        models=args.models or None, model_configs=preset.get("model_configs", ()),
+        online=online, checkpoint_every=args.checkpoint_every)
+
+
+def cmd_online(args) -> int:
+    """``duskill-mjx online``: one method on one target, N seeds vmapped."""
+    from train.cli import _enable_compilation_cache
+
+    try:
+        cfg = _table2_config(args, [args.method], [args.level],
+                             targets=(args.target,) if args.target else None)
+        if not args.target:
+            cfg = dataclasses.replace(cfg, targets_per_level=1)
+        args.target = level_targets(cfg)[args.level][0].name
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    _enable_compilation_cache()
+    try:
+        rec = run_method(cfg, args.method.lower(), log=lambda m: print(m, flush=True))
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"error: {e}") from None
+    c = rec["levels"][args.level]
+    print(f"{rec['column']} on {args.target} ({args.level}): {_fmt(c['mean'], c['std'])} "
+          f"stages after {rec['env_steps'][-1]} env steps; "
+          f"{os.path.join(cfg.out, 'online', args.method.lower(), 'result.json')}")
+    return 0
+
+
+def cmd_table2(args) -> int:
+    """``duskill-mjx table2``: Table 2 (speed; Source and Target) for each method."""
+    from train.cli import _enable_compilation_cache
+
+    try:
+        cfg = _table2_config(args, args.methods, TABLE2_LEVELS)
+        level_targets(cfg)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    _enable_compilation_cache()
+    try:
+        run_table2(cfg, log=lambda m: print(m, flush=True))
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"error: {e}") from None
+    with open(os.path.join(cfg.out, "table2.md")) as f:
+        print(f.read())
+    print(f"wrote table2.md, table2.csv, curves.csv, curves.png, table2.json to {cfg.out}")
+    return 0
+
+
+def _common_args(p) -> None:
+    p.add_argument("--data", required=True, help="dataset folder (from `duskill-mjx datasets`)")
+    p.add_argument("--seeds", type=int, default=3, help="seeds per target (default 3)")
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--models", default="", help="a Table-1 output folder: reuse its "
+                   "models/<method>/speed_<level> pretrained parameters instead of pretraining")
+    p.add_argument("--pretrain-steps", type=int, default=0, help="default: the method's (1e5)")
+    p.add_argument("--pretrain-chunk", type=int, default=0, help="default 5000")
+    p.add_argument("--env-steps", type=int, default=None, help="env steps per run (3e5)")
+    p.add_argument("--num-envs", type=int, default=None, help="training envs per run (50)")
+    p.add_argument("--chunk-env-steps", type=int, default=None,
+                   help="env steps between evaluations/checkpoints (50000)")
+    p.add_argument("--eval-envs", type=int, default=None, help="evaluation episodes (10)")
+    p.add_argument("--max-steps", type=int, default=None, help="episode cap (env's 3000)")
+    p.add_argument("--sample-steps", type=int, default=None,
+                   help="DuSkill decoder sampler steps (default: the full K = 50)")
+    p.add_argument("--warmup-steps", type=int, default=None, help="warm-up updates (1000)")
+    p.add_argument("--updates", type=int, default=None, help="SAC updates per iteration")
+    p.add_argument("--checkpoint-every", type=int, default=1, help="chunks between checkpoints")
+    p.add_argument("--tiny", action="store_true", help="CPU smoke-test preset: tiny networks, "
+                   "80 env steps, 40-step episodes, 1 target per level (not a result)")
+
+
+def add_online_parsers(subparsers) -> None:
+    """Registers ``online`` and ``table2`` on the CLI's subparsers."""
+    from experts.suite import LEVELS
+
+    o = subparsers.add_parser(
+        "online", help="online SAC from a pretrained model on one target",
+        description="Pretrains the method on DATA/speed/<level>/train.npz (or reuses "
+        "--models), warms its policy up on one trajectory of the target's few-shot set, then "
+        "trains it online with SAC in MJX (skill level with the KL to the priors for DuSkill, "
+        "action level for BC), N seeds vmapped in one program; evaluations every "
+        "--chunk-env-steps. Running it again on the same --out resumes.")
+    _common_args(o)
+    o.add_argument("--method", default="duskill", choices=list(TABLE2_METHODS))
+    o.add_argument("--level", default="level3", choices=list(LEVELS))
+    o.add_argument("--target", default="",
+                   help="few-shot config name of the level, e.g. puck-button-drawer-door_0-6-2-2 "
+                        "(default: the level's first)")
+    o.add_argument("--out", default="out/online", help="run folder (default %(default)s)")
+    o.set_defaults(func=cmd_online)
+
+    t = subparsers.add_parser(
+        "table2", help="the paper's Table 2 (online RL, speed) and learning curves",
+        description="For each method (default BC+SAC and DuSkill): pretraining on the source "
+        "and Level-3 training sets (or --models), then every online run (both levels x their "
+        "few-shot targets x seeds) in one program; writes table2.md/.csv with the paper's "
+        "numbers, curves.csv/.png (evaluation vs env steps) and table2.json. Resumes from "
+        "--out.")
+    _common_args(t)
+    t.add_argument("--methods", nargs="+", default=list(TABLE2_METHODS),
+                   choices=list(TABLE2_METHODS))
+    t.add_argument("--out", default="out/table2", help="output folder (default %(default)s)")
+    t.set_defaults(func=cmd_table2)
+
+
+__all__ = ["Lanes", "OnlineConfig", "OnlineState", "OnlineTrainer", "RunInputs", "Schedule",
+           "TABLE2_COLUMNS", "TABLE2_LEVELS", "TABLE2_METHODS", "Table2Config",
+           "add_online_parsers", "cmd_online", "cmd_table2", "compiled_programs", "draw_curves",
+           "level_targets", "make_train", "online_agent", "run_method", "run_online", "run_table2",
+           "schedule", "summarize", "tiny_preset", "write_table2"]
