@@ -32,7 +32,7 @@ import numpy as np
 
 import envs
 from duskill_mjx.config import DuSkillConfig
-from duskill_mjx.data import DeviceDataset, stack_datasets
+from duskill_mjx.data import DatasetStack, DeviceDataset, stack_datasets
 from duskill_mjx.methods import make_method
 from duskill_mjx.methods.bc import BCConfig
 from duskill_mjx.sac import SACConfig
@@ -41,7 +41,7 @@ from train.online import (OnlineConfig, RunInputs, compiled_programs, make_train
                           online_agent)
 
 
-def synthetic_demo(horizon: int, t: int = 1000) -> "DatasetStack":
+def synthetic_demo(horizon: int, t: int = 1000) -> DatasetStack:
     rng = np.random.default_rng(0)
     ds = DeviceDataset(
         observations=jnp.asarray(rng.normal(size=(1, t + 1, envs.OBS_SIZE)), jnp.float32),

@@ -19,7 +19,6 @@ import dataclasses
 from typing import Optional
 
 import jax
-import jax.numpy as jnp
 
 from duskill_mjx.method import Method
 from envs import MultiStageEnv

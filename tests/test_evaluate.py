@@ -1,7 +1,6 @@
 """Evaluation rollouts of a (tiny, untrained) method's policy in the MJX env."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

@@ -17,7 +17,7 @@ from duskill_mjx.data import DeviceDataset, stack_datasets
 from duskill_mjx.duskill import make_duskill
 from duskill_mjx.methods.bc import BCConfig, make_bc_method
 from duskill_mjx.nets import gaussian_log_prob
-from duskill_mjx.sac import (SACConfig, make_duskill_skill_model, make_skill_agent,
+from duskill_mjx.sac import (SACConfig, make_duskill_skill_model,
                              tanh_gaussian_log_prob, tanh_gaussian_sample)
 from duskill_mjx.nets import Gaussian
 from train.online import (OnlineConfig, RunInputs, make_train, online_agent, run_online,

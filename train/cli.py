@@ -10,6 +10,8 @@ Subcommands:
   evaluate    evaluate a few-shot folder's policies in the MJX env.
   table1      the few-shot imitation table (Table 1; Table 3 with the ablations).
   embeddings  figure and linear probes of a pretrained DuSkill's z_rho / z_sigma.
+  online      one online-RL run (SAC with skill priors, or BC+SAC) on a target.
+  table2      the online-RL table (Table 2, speed domain) and its learning curves.
 """
 
 from __future__ import annotations
@@ -485,8 +487,10 @@ def build_parser() -> argparse.ArgumentParser:
     tb.set_defaults(func=cmd_table1)
 
     from train.embeddings import add_embeddings_parser
+    from train.online import add_online_parsers
 
     add_embeddings_parser(sub)
+    add_online_parsers(sub)
     return parser
 
 

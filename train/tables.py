@@ -255,6 +255,95 @@ def _embeddings(cfg: TableConfig, method, cells, train_sets, params, log) -> Non
             log(f"[{method.name}] embeddings {d}/{lv} failed: {type(e).__name__}: {e}")
 
 
+def load_models(out: str, name: str, domain: str, level: str, method=None):
+    """The pretrained parameters a table run kept for a cell: leaves (seeds, ...).
+
+    Raises:
+      FileNotFoundError: the cell was not computed (or its models were deleted).
+    """
+    import orbax.checkpoint as ocp
+
+    cell = load_cell(out, name, domain, level)
+    path = os.path.join(out, "models", name.lower(), f"{domain}_{level}")
+    if cell is None or not os.path.isdir(path):
+        raise FileNotFoundError(f"no pretrained models for {name} {domain}/{level} in {out}; "
+                                "run the table for that cell first")
+    method = method or make_method(name)
+    one = jax.eval_shape(method.init, jax.random.PRNGKey(0))
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct((cell["seeds"],) + x.shape, x.dtype),
+                            one)
+    with ocp.StandardCheckpointer() as ckpt:
+        return ckpt.restore(os.path.abspath(path), abstract)
+
+
+def first_trajectories(traj, k: int):
+    """The first ``k`` trajectories of a Trajectories (every field's leading axis is N)."""
+    from experts.dataset_format import Trajectories
+
+    if not 1 <= k <= traj.num_trajectories:
+        raise ValueError(f"asked for {k} trajectories of a set of {traj.num_trajectories}")
+    return Trajectories(**{f: v[:k] for f, v in traj.arrays().items()})
+
+
+def fewshot_curve(cfg: TableConfig, name: str, domain: str, level: str, shots_data: str,
+                  shots=(1, 3, 5, 10, 20), log: Callable[[str], None] = print) -> dict:
+    """Few-shot sample efficiency (the paper's figure, 1 to 20 trajectories).
+
+    From the cell's pretrained models (computed first if missing), fine-tunes on the first
+    k trajectories of each target's few-shot set in ``shots_data`` (a dataset root made
+    with ``duskill-mjx datasets --splits fewshot --fewshot-per-config 20``) for every k,
+    target and seed in one program, evaluates, and returns {k: (mean, std over seeds)}.
+    """
+    method = _method(name, cfg)
+    if load_cell(cfg.out, name, domain, level) is None:
+        run_method(cfg, name, [(domain, level)], log)
+    params = load_models(cfg.out, name, domain, level, method)
+    seeds = jax.tree.leaves(params)[0].shape[0]
+    targets = suite.configs(level, "fewshot")
+    full = [load_dataset(shots_data, domain, level, "fewshot", t) for t in targets]
+    source = to_device(load_dataset(cfg.data, domain, level, "train"))
+    runs, demo_sets = [], []
+    for k in shots:
+        for j, t in enumerate(targets):
+            demo_sets.append(first_trajectories(full[j], k))
+            for s_ in range(seeds):
+                runs.append(dict(k=k, target=j, seed=s_, demo=len(demo_sets) - 1))
+    demos = stack_datasets(demo_sets, method.horizon)
+    init_policy = jax.jit(method.init_policy)
+    demo_dev = [to_device(t) for t in demo_sets]
+    policy = jax.tree.map(lambda *xs: jnp.stack(xs), *[
+        init_policy(jax.tree.map(lambda x: x[r["seed"]], params), demo_dev[r["demo"]], source)
+        for r in runs])
+    run_params = jax.tree.map(lambda x: x[np.asarray([r["seed"] for r in runs])], params)
+    t0 = time.perf_counter()
+    train = make_fewshot_trainer(method, demos, cfg.fewshot)
+    fkeys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 3), i))(
+        jnp.arange(len(runs)))
+    policy, _ = train(run_params, policy, jnp.asarray([r["demo"] for r in runs], jnp.int32),
+                      fkeys)
+    E = cfg.episodes
+    tasks = envs.stack_params([envs.make_params(targets[r["target"]].sequence, domain,
+                                                list(targets[r["target"]].omega)) for r in runs])
+    env_params = jax.tree.map(lambda x: jnp.repeat(x[:, None], E, axis=1), tasks)
+    ekeys = jax.random.split(jax.random.PRNGKey(cfg.seed + 4), len(runs) * E).reshape(
+        len(runs), E, -1)
+    evaluate = make_method_evaluator(envs.MultiStageEnv(), method,
+                                     EvalConfig(max_steps=cfg.max_steps))
+    completed = np.asarray(jax.block_until_ready(
+        evaluate(run_params, policy, ekeys, env_params)).completed).sum(-1)
+    curve = {}
+    for k in shots:
+        per_seed = [float(completed[[i for i, r in enumerate(runs)
+                                     if r["k"] == k and r["seed"] == s_]].mean())
+                    for s_ in range(seeds)]
+        curve[k] = (float(np.mean(per_seed)), float(np.std(per_seed)))
+        log(f"[{method.name}] {domain}/{level} with {k} trajectories: "
+            f"{curve[k][0]:.2f} +- {curve[k][1]:.2f}")
+    return dict(method=method.name, domain=domain, level=level, seeds=seeds,
+                episodes_per_target_and_seed=E, curve=curve,
+                wall_s=time.perf_counter() - t0, device=jax.devices()[0].device_kind)
+
+
 def _commit() -> Optional[str]:
     try:
         import subprocess
@@ -333,5 +422,5 @@ def write_tables(cfg: TableConfig, wall_s: float = 0.0) -> dict:
     return record
 
 
-__all__ = ["TableConfig", "cell_path", "load_cell", "run_method", "run_table",
-           "write_tables", "TABLE1_METHODS"]
+__all__ = ["TableConfig", "cell_path", "fewshot_curve", "first_trajectories", "load_cell",
+           "load_models", "run_method", "run_table", "write_tables", "TABLE1_METHODS"]

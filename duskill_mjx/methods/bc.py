@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import jax
 import jax.numpy as jnp
 
 from duskill_mjx.method import Method
