@@ -39,7 +39,7 @@ from envs import domains as dom
 from envs.tasks import NUM_STAGES, EnvParams, check_params, make_params
 
 ASSET_PATH = os.path.join(os.path.dirname(__file__), "assets", "multistage.xml")
-ENV_VERSION = "multistage-v1"
+ENV_VERSION = "multistage-v2"  # v2: speed check grace 10 steps (v1: 5)
 """Bumped whenever scene, dynamics, domains or observation change (datasets record it)."""
 
 PUCK, DRAWER, BUTTON, DOOR = range(4)
@@ -86,8 +86,10 @@ class EnvConfig:
     button_travel: float = 0.05  # cap travel to its fully pressed position
     door_goal_angle: float = -1.2  # rad; the door's goal is its handle at this angle
     speed_tolerance: float = 0.15  # fraction over the cap tolerated before a breach
-    speed_grace_steps: int = 5  # first steps of a stage not checked (the previous stage's
-    # objects may still push the hand, e.g. a swinging door)
+    speed_grace_steps: int = 10  # first steps of a stage not checked: the hand needs them
+    # to slow down from the previous stage's speed (the arm lags its mocap target with a
+    # ~45 ms time constant: 0.54 m/s at omega 8 decays to below omega 0's 0.115 m/s cap in
+    # 6 steps, measured) and the previous stage's objects may still push it (a swinging door)
     domain: dom.DomainConfig = dom.DomainConfig()
 
     def __post_init__(self):

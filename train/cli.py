@@ -12,6 +12,7 @@ Subcommands:
   embeddings  figure and linear probes of a pretrained DuSkill's z_rho / z_sigma.
   online      one online-RL run (SAC with skill priors, or BC+SAC) on a target.
   table2      the online-RL table (Table 2, speed domain) and its learning curves.
+  reproduce   Tables 1-3 and the few-shot sample-efficiency figure in one command.
 """
 
 from __future__ import annotations
@@ -489,8 +490,11 @@ def build_parser() -> argparse.ArgumentParser:
     from train.embeddings import add_embeddings_parser
     from train.online import add_online_parsers
 
+    from train.reproduce import add_reproduce_parser
+
     add_embeddings_parser(sub)
     add_online_parsers(sub)
+    add_reproduce_parser(sub)
     return parser
 
 

@@ -917,13 +917,15 @@ def write_table2(cfg: Table2Config, records: list[dict], wall_s: float) -> dict:
     return record
 
 
-_COLORS = {"BC+SAC": (214, 39, 40), "SPiRL-c": (31, 119, 180), "DuSkill": (44, 160, 44)}
+_COLORS = {"BC+SAC": (214, 39, 40), "SPiRL-c": (31, 119, 180), "DuSkill": (44, 160, 44),
+           "SPiRL-c*": (255, 127, 14), "FIST*": (148, 103, 189)}
 
 
 def draw_curves(series, titles, levels, max_steps: int, width: int = 900,
-                height: int = 380) -> bytes:
+                height: int = 380, x_label: str = "env steps") -> bytes:
     """PNG (bytes) of learning curves: one panel per level, stages completed (0..4)
-    against env steps, a line per method with a band of +- std over seeds.
+    against ``x_label`` (env steps; few-shot trajectories for the few-shot curve), a line
+    per method with a band of +- std over seeds.
 
     ``series``: [(method column, level, [(env_steps, mean, std), ...]), ...].
     """
@@ -952,7 +954,7 @@ def draw_curves(series, titles, levels, max_steps: int, width: int = 900,
             d.text((x - 12, y1 + 8), f"{s / 1000:.0f}k" if max_steps >= 6000 else f"{s:.0f}",
                    fill=(0, 0, 0))
         d.text(((x0 + x1) // 2 - 30, 10), f"{title} ({lv})", fill=(0, 0, 0))
-        d.text(((x0 + x1) // 2 - 25, height - 22), "env steps", fill=(0, 0, 0))
+        d.text(((x0 + x1) // 2 - 25, height - 22), x_label, fill=(0, 0, 0))
         d.text((p * pw + 2, (y0 + y1) // 2), "stages", fill=(0, 0, 0))
         legend_y = y0 + 6
         for col, slv, pts in series:

@@ -59,3 +59,11 @@ def table1(method: str, domain: str, level: str):
     """(mean, std) of the paper's Table 1 cell, or None where the paper has no column."""
     row = TABLE1.get(method, {}).get(domain)
     return None if row is None else row[LEVELS.index(level)]
+
+
+def fewshot(method: str, domain: str, level: str):
+    """(mean, std) of the paper's few-shot cell from Table 1, else Table 3 (Level 3 only)."""
+    cell = table1(method, domain, level)
+    if cell is None and level == "level3":
+        cell = TABLE3.get(method, {}).get(domain)
+    return cell

@@ -208,7 +208,7 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
         per_target = {targets[lv][j].name: float(completed[[i for i in mine
                                                              if runs[i]["target"] == j]].mean())
                       for j in range(len(targets[lv]))}
-        paper = paper_results.table1(name.lower(), d, lv)
+        paper = paper_results.fewshot(name.lower(), d, lv)
         rec = dict(
             format=CELL_FORMAT, method=method.name, key=name.lower(), domain=d, level=lv,
             mean=float(np.mean(per_seed)), std=float(np.std(per_seed)), per_seed=per_seed,
@@ -354,22 +354,23 @@ def _commit() -> Optional[str]:
         return None
 
 
-def run_table(cfg: TableConfig, log: Callable[[str], None] = print) -> dict:
-    """Computes the missing cells of every method, then writes the table files."""
+def run_table(cfg: TableConfig, log: Callable[[str], None] = print,
+              name: str = "table1") -> dict:
+    """Computes the missing cells of every method, then writes ``OUT/<name>.*``."""
     read_manifest(cfg.data)  # a missing or corrupt dataset root fails before any work
     t0 = time.perf_counter()
-    for name in cfg.methods:
+    for method in cfg.methods:
         missing = [(d, lv) for d in cfg.domains for lv in cfg.levels
-                   if load_cell(cfg.out, name, d, lv) is None]
+                   if load_cell(cfg.out, method, d, lv) is None]
         if not missing:
-            log(f"[{name}] all {len(cfg.domains) * len(cfg.levels)} cells cached")
+            log(f"[{method}] all {len(cfg.domains) * len(cfg.levels)} cells cached")
             continue
-        run_method(cfg, name, missing, log)
-    return write_tables(cfg, wall_s=time.perf_counter() - t0)
+        run_method(cfg, method, missing, log)
+    return write_tables(cfg, wall_s=time.perf_counter() - t0, name=name)
 
 
-def write_tables(cfg: TableConfig, wall_s: float = 0.0) -> dict:
-    """table1.md / table1.csv / table1.json from the cached cells (ours beside the paper's)."""
+def write_tables(cfg: TableConfig, wall_s: float = 0.0, name: str = "table1") -> dict:
+    """<name>.md / .csv / .json from the cached cells (ours beside the paper's)."""
     cells = {(m.lower(), d, lv): load_cell(cfg.out, m, d, lv)
              for m in cfg.methods for d in cfg.domains for lv in cfg.levels}
     names = {m.lower(): (c or {}).get("method", m) for (m, _, _), c in cells.items() if c}
@@ -383,7 +384,7 @@ def write_tables(cfg: TableConfig, wall_s: float = 0.0) -> dict:
             row = [d, lv]
             for m in cfg.methods:
                 c = cells[(m.lower(), d, lv)]
-                p = paper_results.table1(m.lower(), d, lv)
+                p = paper_results.fewshot(m.lower(), d, lv)
                 row.append("—" if c is None else fmt(c["mean"], c["std"]))
                 row.append("—" if p is None else fmt(*p))
                 if c is not None:
@@ -409,16 +410,15 @@ def write_tables(cfg: TableConfig, wall_s: float = 0.0) -> dict:
                   f"{sorted({c['seeds'] for c in done})}; commits: "
                   f"{sorted({str(c.get('commit')) for c in done})}"]
     os.makedirs(cfg.out, exist_ok=True)
-    with open(os.path.join(cfg.out, "table1.md.tmp"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    os.replace(os.path.join(cfg.out, "table1.md.tmp"), os.path.join(cfg.out, "table1.md"))
-    with open(os.path.join(cfg.out, "table1.csv.tmp"), "w") as f:
-        f.write("\n".join(csv) + "\n")
-    os.replace(os.path.join(cfg.out, "table1.csv.tmp"), os.path.join(cfg.out, "table1.csv"))
+    for ext, text in (("md", lines), ("csv", csv)):
+        path = os.path.join(cfg.out, f"{name}.{ext}")
+        with open(f"{path}.tmp", "w") as f:
+            f.write("\n".join(text) + "\n")
+        os.replace(f"{path}.tmp", path)
     record = dict(config=json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
                   wall_s=wall_s, drops=drops,
                   cells=[c for c in done])
-    _atomic_json(os.path.join(cfg.out, "table1.json"), record)
+    _atomic_json(os.path.join(cfg.out, f"{name}.json"), record)
     return record
 
 

@@ -1,0 +1,175 @@
+"""Everything the paper reports, from one command: Tables 1, 2 and 3 and the few-shot
+sample-efficiency figure (``duskill-mjx reproduce``).
+
+All parts share one output folder, so cells are computed once: Table 3's DuSkill column
+is Table 1's Level-3 cells, Table 2 reuses Table 1's pretrained speed models, and the
+sample-efficiency curve fine-tunes Table 1's Level-3 models. Every finished cell is
+cached (``cells/``), so a rerun computes only what is missing.
+
+Layout of ``out``::
+
+    cells/ models/ embeddings/     Table 1 / 3 cells, pretrained parameters, embeddings
+    table1.{md,csv,json}           Table 1 (6 methods x 3 domains x 4 levels)
+    table3.{md,csv,json}           Table 3 (DU, HDU, DuSkill at Level 3)
+    table2/                        Table 2 and its learning curves (train.online)
+    fewshot_curve.{csv,json,png}   stages completed against few-shot trajectories
+    reproduce.json                 what ran, on which card, how long each part took
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from typing import Callable, Optional
+
+import jax
+
+from duskill_mjx.fewshot import FewShotConfig
+from duskill_mjx.methods import TABLE1_METHODS, TABLE3_METHODS, make_method
+from train.tables import TableConfig, _atomic_json, fewshot_curve, run_table
+
+# The paper's sample-efficiency figure compares these (FIST: our FIST*).
+CURVE_METHODS = ("duskill", "spirl-c", "spirl-c*", "fist*")
+PRESETS = ("paper", "cpu")
+
+
+def _small(name: str):
+    """A method's config shrunk for a CPU try (sizes of the scene kept)."""
+    cfg = make_method(name).config
+    fields = {f.name for f in dataclasses.fields(cfg)}
+    small = dict(hidden=32, depth=2, latent_rho=8, latent_sigma=8, latent=8,
+                 diffusion_steps=10, batch_size=32, distance_dim=8, bank_size=2000)
+    return dataclasses.replace(cfg, **{k: v for k, v in small.items() if k in fields})
+
+
+def table_config(data: str, out: str, preset: str, methods, levels) -> TableConfig:
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+    if preset == "paper":
+        return TableConfig(data=data, out=out, methods=tuple(methods), levels=tuple(levels))
+    return TableConfig(data=data, out=out, methods=tuple(methods), domains=("speed",),
+                       levels=tuple(lv for lv in levels if lv in ("source", "level3")),
+                       seeds=2, episodes=1, pretrain_steps=200, chunk=100,
+                       fewshot=FewShotConfig(steps=50, batch_size=32), max_steps=200,
+                       method_overrides=tuple((m, {"config": _small(m)}) for m in methods),
+                       embeddings=False)
+
+
+def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optional[str] = None,
+              shots=(1, 3, 5, 10, 20), parts=("table1", "table3", "table2", "curve"),
+              log: Callable[[str], None] = print) -> dict:
+    """Runs the requested ``parts`` into ``out`` (see the module doc); returns the record.
+
+    ``shots_data``: a dataset root with >= max(shots) few-shot trajectories per target
+    (``duskill-mjx datasets --splits fewshot --fewshot-per-config 20``); the curve is
+    skipped without it.
+    """
+    unknown = set(parts) - {"table1", "table3", "table2", "curve"}
+    if unknown:
+        raise ValueError(f"unknown parts {sorted(unknown)}; known: table1 table3 table2 curve")
+    record = dict(preset=preset, device=jax.devices()[0].device_kind, wall_s={})
+    if "table1" in parts:
+        t0 = time.perf_counter()
+        cfg = table_config(data, out, preset, TABLE1_METHODS, ("source", "level1", "level2",
+                                                                "level3"))
+        run_table(cfg, log)
+        record["wall_s"]["table1"] = time.perf_counter() - t0
+    if "table3" in parts:
+        t0 = time.perf_counter()
+        cfg = table_config(data, out, preset, TABLE3_METHODS, ("level3",))
+        run_table(cfg, log, name="table3")
+        record["wall_s"]["table3"] = time.perf_counter() - t0
+    if "table2" in parts:
+        from train.online import Table2Config, run_table2, tiny_preset
+
+        t0 = time.perf_counter()
+        extra = tiny_preset() if preset == "cpu" else {}
+        if preset == "cpu":
+            extra = {**extra, "targets_per_level": 1, "seeds": 2}
+        # The paper preset reuses Table 1's speed models; the CPU preset's tiny networks
+        # differ from Table 2's tiny preset, so it pretrains its own.
+        run_table2(Table2Config(data=data, out=os.path.join(out, "table2"),
+                                models=out if preset == "paper" else None, **extra), log)
+        record["wall_s"]["table2"] = time.perf_counter() - t0
+    if "curve" in parts:
+        if shots_data is None:
+            log("sample-efficiency curve skipped: no --shots-data")
+        else:
+            t0 = time.perf_counter()
+            cfg = table_config(data, out, preset, CURVE_METHODS, ("level3",))
+            if preset == "cpu":
+                shots = tuple(k for k in shots if k <= 2) or (1,)
+            curves = [fewshot_curve(cfg, m, "speed", "level3", shots_data, shots, log)
+                      for m in CURVE_METHODS]
+            write_curve(out, curves, shots)
+            record["wall_s"]["curve"] = time.perf_counter() - t0
+    _atomic_json(os.path.join(out, "reproduce.json"), record)
+    return record
+
+
+def write_curve(out: str, curves: list[dict], shots) -> None:
+    """fewshot_curve.csv / .json / .png from :func:`train.tables.fewshot_curve` records."""
+    from train.online import draw_curves
+
+    rows = ["method,domain,level,trajectories,mean,std,seeds,device"]
+    for c in curves:
+        for k, (m, s) in c["curve"].items():
+            rows.append(f"{c['method']},{c['domain']},{c['level']},{k},{m:.4f},{s:.4f},"
+                        f"{c['seeds']},{c['device']}")
+    os.makedirs(out, exist_ok=True)
+    tmp = os.path.join(out, "fewshot_curve.csv.tmp")
+    with open(tmp, "w") as f:
+        f.write("\n".join(rows) + "\n")
+    os.replace(tmp, os.path.join(out, "fewshot_curve.csv"))
+    _atomic_json(os.path.join(out, "fewshot_curve.json"), curves)
+    series = [(c["method"], c["level"], [(k, m, s) for k, (m, s) in c["curve"].items()])
+              for c in curves]
+    png = draw_curves(series, ["few-shot imitation, speed"], [curves[0]["level"]],
+                      max(shots), x_label="few-shot trajectories")
+    tmp = os.path.join(out, "fewshot_curve.png.tmp")
+    with open(tmp, "wb") as f:
+        f.write(png)
+    os.replace(tmp, os.path.join(out, "fewshot_curve.png"))
+
+
+def add_reproduce_parser(sub) -> None:
+    p = sub.add_parser("reproduce", help="Tables 1-3 and the sample-efficiency figure",
+                       description=__doc__.split("\n\n")[0] + " Finished cells are cached; "
+                       "a rerun computes only what is missing.")
+    p.add_argument("--data", required=True, help="dataset folder (`duskill-mjx datasets`)")
+    p.add_argument("--shots-data", default="",
+                   help="dataset folder with 20 few-shot trajectories per target, for the "
+                   "sample-efficiency curve (`duskill-mjx datasets --splits fewshot "
+                   "--fewshot-per-config 20`)")
+    p.add_argument("--out", default="out/reproduce", help="output folder (default %(default)s)")
+    p.add_argument("--preset", default="paper", choices=PRESETS,
+                   help="paper: the paper's protocol (GPU); cpu: tiny networks and budgets "
+                   "on speed Source / Level 3 (a smoke test, not a result)")
+    p.add_argument("--parts", nargs="+", default=["table1", "table3", "table2", "curve"])
+    p.set_defaults(func=cmd_reproduce)
+
+
+def cmd_reproduce(args) -> int:
+    from experts.dataset_format import read_manifest
+    from train.cli import _enable_compilation_cache
+
+    try:
+        read_manifest(args.data)
+        if args.shots_data:
+            read_manifest(args.shots_data)
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"error: {e}") from None
+    _enable_compilation_cache()
+    try:
+        rec = reproduce(args.data, args.out, preset=args.preset,
+                        shots_data=args.shots_data or None, parts=tuple(args.parts),
+                        log=lambda m: print(m, flush=True))
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"error: {e}") from None
+    print(json.dumps(rec, indent=1))
+    return 0
+
+
+__all__ = ["CURVE_METHODS", "add_reproduce_parser", "reproduce", "table_config", "write_curve"]
