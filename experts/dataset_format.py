@@ -312,6 +312,21 @@ def _atomic_write(path: str, write: Callable[[Any], None], overwrite: bool) -> N
         os.close(fd)
 
 
+def write_bytes(path: str, data: bytes, overwrite: bool = True) -> None:
+    """Atomically writes ``data`` to ``path`` (the project's one way to write a result file)."""
+    _atomic_write(str(path), lambda f: f.write(data), overwrite)
+
+
+def write_text(path: str, text: str, overwrite: bool = True) -> None:
+    """Atomically writes UTF-8 ``text`` to ``path``."""
+    write_bytes(path, text.encode("utf-8"), overwrite)
+
+
+def write_json(path: str, obj: Any, overwrite: bool = True) -> None:
+    """Atomically writes ``obj`` as indented JSON (non-JSON values via ``str``)."""
+    write_text(path, json.dumps(obj, indent=1, default=str) + "\n", overwrite)
+
+
 def save_npz(path: Union[str, os.PathLike], traj: Trajectories, overwrite: bool = False) -> str:
     """Validates ``traj`` and writes it atomically as an uncompressed ``.npz``.
 

@@ -33,7 +33,7 @@ def test_cache_skips_finished_and_recomputes_deleted(root, monkeypatch):
         recs = []
         for d, lv in cells:
             rec = _cell("DuSkill", d, lv, 3.5)
-            tables._atomic_json(cell_path(cfg.out, name, d, lv), rec)
+            tables.write_json(cell_path(cfg.out, name, d, lv), rec)
             recs.append(rec)
         return recs
 

@@ -26,7 +26,7 @@ from duskill_mjx.data import stack_datasets, to_device
 from duskill_mjx.evaluate import EvalConfig, make_method_evaluator
 from duskill_mjx.fewshot import FewShotConfig, make_fewshot_trainer
 from experts import suite
-from experts.dataset_format import load_dataset
+from experts.dataset_format import load_dataset, write_json
 from train.pretrain import load_pretrained
 
 
@@ -79,10 +79,7 @@ def fewshot_run(checkpoint_dir: str, data: str, domain: str, level: str, target:
                   omega=list(t.omega), method=method.name, runs=runs,
                   fewshot=dataclasses.asdict(config), seed=seed, wall_s=wall,
                   metrics={k: np.asarray(v).tolist() for k, v in metrics.items()})
-    tmp = os.path.join(out, f"fewshot.json.tmp-{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(record, f, indent=1)
-    os.replace(tmp, os.path.join(out, "fewshot.json"))
+    write_json(os.path.join(out, "fewshot.json"), record)
     log(f"{method.name}: {runs} run(s) fine-tuned on {domain}/{level}/{t.name} in {wall:.1f} s")
     return record
 

@@ -264,10 +264,9 @@ def cmd_pretrain(args) -> int:
         with open(log_path) as f:
             earlier = json.load(f)
         logs = [r for r in earlier if r["step"] < (logs[0]["step"] if logs else 1 << 62)] + logs
-    tmp = f"{log_path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(logs, f)
-    os.replace(tmp, log_path)
+    from experts.dataset_format import write_json
+
+    write_json(log_path, logs)
     print(f"checkpoints in {cfg.checkpoint_dir}; log in {log_path}")
     return 0
 
@@ -328,8 +327,6 @@ def cmd_fewshot(args) -> int:
 def cmd_evaluate(args) -> int:
     """Evaluates a `duskill-mjx fewshot` folder on its target in the MJX env."""
     _enable_compilation_cache()
-    import json
-
     from train.adapt import evaluate_run
 
     try:
@@ -338,11 +335,10 @@ def cmd_evaluate(args) -> int:
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
     if args.out:
+        from experts.dataset_format import write_json
+
         _check_output(args.out, args.overwrite)
-        tmp = f"{args.out}.tmp-{os.getpid()}"
-        with open(tmp, "w") as f:
-            json.dump(out, f, indent=1)
-        os.replace(tmp, args.out)
+        write_json(args.out, out)
         print(f"wrote {args.out}")
     return 0
 

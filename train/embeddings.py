@@ -169,30 +169,21 @@ def draw_embedding_figure(xy_rho: np.ndarray, subtask: np.ndarray, xy_sigma: np.
 
 
 def _atomic_write_text(path: str, text: str) -> None:
-    tmp = f"{path}.tmp-{os.getpid()}"
-    try:
-        with open(tmp, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    from experts.dataset_format import write_text
+
+    write_text(path, text)
 
 
 def _atomic_write_png(path: str, image: np.ndarray) -> None:
+    import io
+
     from PIL import Image
 
-    tmp = f"{path}.tmp-{os.getpid()}.png"
-    try:
-        Image.fromarray(image).save(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    from experts.dataset_format import write_bytes
+
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="PNG")
+    write_bytes(path, buf.getvalue())
 
 
 def _fmt(v: Optional[float]) -> str:

@@ -843,11 +843,10 @@ def _commit() -> Optional[str]:
 
 
 def _atomic_write(path: str, text, mode: str = "w") -> None:
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, mode) as f:
-        f.write(text)
-    os.replace(tmp, path)
+    """Atomic write of text (mode "w") or bytes ("wb") through the project's one writer."""
+    from experts.dataset_format import write_bytes, write_text
+
+    (write_bytes if mode == "wb" else write_text)(path, text)
 
 
 def _fmt(m, s) -> str:

@@ -28,7 +28,8 @@ import jax
 
 from duskill_mjx.fewshot import FewShotConfig
 from duskill_mjx.methods import TABLE1_METHODS, TABLE3_METHODS, make_method
-from train.tables import TableConfig, _atomic_json, fewshot_curve, run_table
+from experts.dataset_format import write_bytes, write_json, write_text
+from train.tables import TableConfig, fewshot_curve, run_table
 
 # The paper's sample-efficiency figure compares these (FIST: our FIST*).
 CURVE_METHODS = ("duskill", "spirl-c", "spirl-c*", "fist*")
@@ -105,7 +106,7 @@ def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optiona
                       for m in CURVE_METHODS]
             write_curve(out, curves, shots)
             record["wall_s"]["curve"] = time.perf_counter() - t0
-    _atomic_json(os.path.join(out, "reproduce.json"), record)
+    write_json(os.path.join(out, "reproduce.json"), record)
     return record
 
 
@@ -118,20 +119,13 @@ def write_curve(out: str, curves: list[dict], shots) -> None:
         for k, (m, s) in c["curve"].items():
             rows.append(f"{c['method']},{c['domain']},{c['level']},{k},{m:.4f},{s:.4f},"
                         f"{c['seeds']},{c['device']}")
-    os.makedirs(out, exist_ok=True)
-    tmp = os.path.join(out, "fewshot_curve.csv.tmp")
-    with open(tmp, "w") as f:
-        f.write("\n".join(rows) + "\n")
-    os.replace(tmp, os.path.join(out, "fewshot_curve.csv"))
-    _atomic_json(os.path.join(out, "fewshot_curve.json"), curves)
+    write_text(os.path.join(out, "fewshot_curve.csv"), "\n".join(rows) + "\n")
+    write_json(os.path.join(out, "fewshot_curve.json"), curves)
     series = [(c["method"], c["level"], [(k, m, s) for k, (m, s) in c["curve"].items()])
               for c in curves]
     png = draw_curves(series, ["few-shot imitation, speed"], [curves[0]["level"]],
                       max(shots), x_label="few-shot trajectories")
-    tmp = os.path.join(out, "fewshot_curve.png.tmp")
-    with open(tmp, "wb") as f:
-        f.write(png)
-    os.replace(tmp, os.path.join(out, "fewshot_curve.png"))
+    write_bytes(os.path.join(out, "fewshot_curve.png"), png)
 
 
 def add_reproduce_parser(sub) -> None:

@@ -37,7 +37,7 @@ from duskill_mjx.fewshot import FewShotConfig, make_fewshot_trainer
 from duskill_mjx.methods import TABLE1_METHODS, make_method, method_names
 from envs.tasks import DOMAINS, parse_domain
 from experts import suite
-from experts.dataset_format import load_dataset, read_manifest
+from experts.dataset_format import load_dataset, read_manifest, write_json, write_text
 from train import paper_results
 from train.pretrain import PretrainConfig, pretrain
 
@@ -84,14 +84,6 @@ class TableConfig:
 
 def cell_path(out: str, method: str, domain: str, level: str) -> str:
     return os.path.join(out, "cells", method.lower(), f"{domain}_{level}.json")
-
-
-def _atomic_json(path: str, obj) -> None:
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
 
 
 def load_cell(out: str, method: str, domain: str, level: str) -> Optional[dict]:
@@ -228,7 +220,7 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
             commit=_commit())
         _save_params(os.path.join(cfg.out, "models", name.lower(), f"{d}_{lv}"),
                      jax.tree.map(lambda x: np.asarray(x[c * seeds:(c + 1) * seeds]), params))
-        _atomic_json(cell_path(cfg.out, name, d, lv), rec)
+        write_json(cell_path(cfg.out, name, d, lv), rec)
         records.append(rec)
         log(f"[{method.name}] {d}/{lv}: {rec['mean']:.2f} +- {rec['std']:.2f}"
             + ("" if paper is None else f" (paper {paper[0]:.2f} +- {paper[1]:.2f})"))
@@ -409,16 +401,12 @@ def write_tables(cfg: TableConfig, wall_s: float = 0.0, name: str = "table1") ->
     lines += ["", f"cards: {', '.join(devices) or '—'}; seeds per cell: "
                   f"{sorted({c['seeds'] for c in done})}; commits: "
                   f"{sorted({str(c.get('commit')) for c in done})}"]
-    os.makedirs(cfg.out, exist_ok=True)
     for ext, text in (("md", lines), ("csv", csv)):
-        path = os.path.join(cfg.out, f"{name}.{ext}")
-        with open(f"{path}.tmp", "w") as f:
-            f.write("\n".join(text) + "\n")
-        os.replace(f"{path}.tmp", path)
+        write_text(os.path.join(cfg.out, f"{name}.{ext}"), "\n".join(text) + "\n")
     record = dict(config=json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
                   wall_s=wall_s, drops=drops,
                   cells=[c for c in done])
-    _atomic_json(os.path.join(cfg.out, f"{name}.json"), record)
+    write_json(os.path.join(cfg.out, f"{name}.json"), record)
     return record
 
 
