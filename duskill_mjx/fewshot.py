@@ -155,3 +155,19 @@ def make_fewshot_trainer(method: Method, demos: DatasetStack,
         return policy, out
 
     return jax.jit(jax.vmap(train_one))
+
+
+def init_policies(method: Method, params, pretrain_run, demos, sources):
+    """Every few-shot run's initial policy, stacked: leaves (R, ...).
+
+    Args:
+      params: pretrained parameters, leading axis = pretraining run.
+      pretrain_run: (R,) ints, each few-shot run's pretraining run.
+      demos / sources: length-R sequences of DeviceDatasets (or None) given to
+        ``method.init_policy``. Runs are initialized one at a time (a policy may hold a
+        retrieval bank built from a large dataset), then stacked.
+    """
+    init_policy = jax.jit(method.init_policy)
+    one = [init_policy(jax.tree.map(lambda x: x[int(r)], params), d, s)
+           for r, d, s in zip(pretrain_run, demos, sources)]
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *one)

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import Window
@@ -50,3 +51,42 @@ def test_fewshot_starts_at_priors_and_leaves_decoder_unchanged():
     z_rho, z_sigma = fs.act_latents(policy, skill, jnp.zeros((3, CFG.obs_size)), key)
     assert z_rho.shape == (3, 4) and z_sigma.shape == (3, 4)
     assert np.all(np.isfinite(losses))
+
+
+def test_shared_trainer_fine_tunes_each_run_on_its_own_demos():
+    import dataclasses
+
+    from duskill_mjx.data import DeviceDataset, stack_datasets
+    from duskill_mjx.fewshot import FewShotConfig, init_policies, make_fewshot_trainer
+    from duskill_mjx.methods import make_method
+
+    cfg = dataclasses.replace(CFG, batch_size=16)
+    method = make_method("duskill", cfg)
+    rng = np.random.default_rng(0)
+
+    def demos(offset):
+        n, t = 2, 30
+        obs = rng.normal(size=(n, t + 1, cfg.obs_size)).astype(np.float32)
+        act = np.tanh(obs[:, :-1, :cfg.action_size] + offset).astype(np.float32)
+        return DeviceDataset(observations=jnp.asarray(obs), actions=jnp.asarray(act),
+                             valid=jnp.ones((n, t), bool), omega=jnp.full((n, t), 4.0),
+                             subtask=jnp.zeros((n, t), jnp.int32),
+                             stage=jnp.zeros((n, t), jnp.int32),
+                             lengths=jnp.full((n,), t, jnp.int32))
+
+    sets = [demos(-0.5), demos(0.5)]
+    stack = stack_datasets(sets, cfg.horizon)
+    params = jax.tree.map(lambda x: jnp.stack([x, x]), method.init(jax.random.PRNGKey(0)))
+    before = jax.tree.map(np.asarray, params)
+    policy = init_policies(method, params, [0, 1], sets, [None, None])
+    train = make_fewshot_trainer(method, stack, FewShotConfig(steps=300, batch_size=16))
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    tuned, metrics = train(params, policy, jnp.asarray([0, 1], jnp.int32), keys)
+    assert np.all(np.asarray(metrics["last_rec"]) < np.asarray(metrics["first_rec"]))
+    # Different demos give different policies; the pretrained parameters are untouched.
+    a, b = (jax.tree.leaves(jax.tree.map(lambda x: x[i], tuned))[0] for i in (0, 1))
+    assert not np.allclose(a, b)
+    for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(params)):
+        np.testing.assert_array_equal(x, np.asarray(y))
+    with pytest.raises(ValueError, match="steps"):
+        FewShotConfig(steps=0)

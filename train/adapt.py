@@ -24,7 +24,7 @@ import numpy as np
 import envs
 from duskill_mjx.data import stack_datasets, to_device
 from duskill_mjx.evaluate import EvalConfig, make_method_evaluator
-from duskill_mjx.fewshot import FewShotConfig, make_fewshot_trainer
+from duskill_mjx.fewshot import FewShotConfig, init_policies, make_fewshot_trainer
 from experts import suite
 from experts.dataset_format import load_dataset, write_json
 from train.pretrain import load_pretrained
@@ -57,12 +57,9 @@ def fewshot_run(checkpoint_dir: str, data: str, domain: str, level: str, target:
     source_np = load_dataset(data, domain, level, "train") if method.name.startswith("FIST") \
         else None
     demos = stack_datasets([demos_np], method.horizon)
-    init_policy = jax.jit(method.init_policy)
     demo_dev = to_device(demos_np)
     source_dev = None if source_np is None else to_device(source_np)
-    policies = [init_policy(jax.tree.map(lambda x: x[r], params), demo_dev, source_dev)
-                for r in range(runs)]
-    policy = jax.tree.map(lambda *xs: jnp.stack(xs), *policies)
+    policy = init_policies(method, params, range(runs), [demo_dev] * runs, [source_dev] * runs)
     train = make_fewshot_trainer(method, demos, config)
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.arange(runs))
     t0 = time.perf_counter()

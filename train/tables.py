@@ -33,7 +33,7 @@ import numpy as np
 import envs
 from duskill_mjx.data import stack_datasets, to_device
 from duskill_mjx.evaluate import EvalConfig, make_method_evaluator
-from duskill_mjx.fewshot import FewShotConfig, make_fewshot_trainer
+from duskill_mjx.fewshot import FewShotConfig, init_policies, make_fewshot_trainer
 from duskill_mjx.methods import TABLE1_METHODS, make_method, method_names
 from envs.tasks import DOMAINS, parse_domain
 from experts import suite
@@ -152,15 +152,12 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
                 runs.append(dict(cell=c, target=j, seed=s, demo=len(demo_sets) - 1,
                                  pretrain_run=c * seeds + s))
     demos = stack_datasets(demo_sets, method.horizon)
-    init_policy = jax.jit(method.init_policy)
     source_dev = [to_device(t) for t in train_sets]
     demo_dev = [to_device(t) for t in demo_sets]
-    policies = []
-    for r in runs:  # one at a time: a policy may hold a bank built from a large dataset
-        p = jax.tree.map(lambda x: x[r["pretrain_run"]], params)
-        policies.append(init_policy(p, demo_dev[r["demo"]], source_dev[r["cell"]]))
-    policy = jax.tree.map(lambda *xs: jnp.stack(xs), *policies)
-    del policies, source_dev
+    policy = init_policies(method, params, [r["pretrain_run"] for r in runs],
+                           [demo_dev[r["demo"]] for r in runs],
+                           [source_dev[r["cell"]] for r in runs])
+    del source_dev
     run_params = jax.tree.map(lambda x: x[np.asarray([r["pretrain_run"] for r in runs])], params)
     train = make_fewshot_trainer(method, demos, cfg.fewshot)
     fkeys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), i))(
@@ -301,11 +298,9 @@ def fewshot_curve(cfg: TableConfig, name: str, domain: str, level: str, shots_da
             for s_ in range(seeds):
                 runs.append(dict(k=k, target=j, seed=s_, demo=len(demo_sets) - 1))
     demos = stack_datasets(demo_sets, method.horizon)
-    init_policy = jax.jit(method.init_policy)
     demo_dev = [to_device(t) for t in demo_sets]
-    policy = jax.tree.map(lambda *xs: jnp.stack(xs), *[
-        init_policy(jax.tree.map(lambda x: x[r["seed"]], params), demo_dev[r["demo"]], source)
-        for r in runs])
+    policy = init_policies(method, params, [r["seed"] for r in runs],
+                           [demo_dev[r["demo"]] for r in runs], [source] * len(runs))
     run_params = jax.tree.map(lambda x: x[np.asarray([r["seed"] for r in runs])], params)
     t0 = time.perf_counter()
     train = make_fewshot_trainer(method, demos, cfg.fewshot)
