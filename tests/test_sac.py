@@ -275,3 +275,21 @@ def test_bad_configs_raise():
                    online_agent("bc", method))
     with pytest.raises(ValueError, match="no online"):
         online_agent("fist*", make_bc_method(BC_TOY))
+
+
+def test_spirl_c_skill_model_starts_at_its_prior():
+    from duskill_mjx.methods.spirl import SPiRLConfig, make_spirl, make_spirl_skill_model
+
+    cfg = SPiRLConfig(hidden=16, depth=2, latent=4, horizon=3, obs_size=6, action_size=2)
+    params = make_spirl(cfg, closed_loop=True).init(jax.random.PRNGKey(0))
+    skill = make_spirl_skill_model(cfg)
+    policy = skill.init_policy(params)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (5, 6))
+    z, kl = skill.sample_policy(policy, params, obs, jax.random.PRNGKey(2))
+    assert z.shape == (5, 4) and kl.shape == (5,)
+    np.testing.assert_allclose(np.asarray(kl), 0.0, atol=1e-6)  # pi == prior at the start
+    moved = jax.tree.map(lambda x: x + 0.1, policy)
+    assert float(skill.sample_policy(moved, params, obs, jax.random.PRNGKey(2))[1].min()) > 0
+    a = skill.decode(params, obs, z * 100.0, jnp.int32(0), jax.random.PRNGKey(3))
+    assert a.shape == (5, 2) and float(jnp.abs(a).max()) <= 1.0
+    assert skill.mode_policy(policy, params, obs).shape == (5, 4)

@@ -468,14 +468,15 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
 
 # registry name -> Table 2 column
 TABLE2_COLUMNS = {"bc": "BC+SAC", "spirl-c": "SPiRL-c", "duskill": "DuSkill"}
-TABLE2_METHODS = ("bc", "duskill")  # SPiRL-c joins once its skill model is wired in
+TABLE2_METHODS = ("bc", "spirl-c", "duskill")
 TABLE2_LEVELS = ("source", "level3")  # rows: Source, Target (= Level 3)
 ROW_NAMES = {"source": "Source", "level3": "Target"}
 
 
 def online_agent(name: str, method: Method, config: OnlineConfig = OnlineConfig()) -> Agent:
     """The SAC agent of the registry method ``name``: BC -> action level with BC's policy
-    as the actor; DuSkill -> skill level over DuSkill's hierarchical skill model.
+    as the actor; DuSkill -> skill level over DuSkill's hierarchical skill model; SPiRL-c
+    -> skill level over its prior and closed-loop decoder (prior-regularized SAC).
 
     Raises:
       ValueError: a method that has no online variant yet.
@@ -488,7 +489,12 @@ def online_agent(name: str, method: Method, config: OnlineConfig = OnlineConfig(
     if key == "duskill" and isinstance(method.config, DuSkillConfig):
         skill = make_duskill_skill_model(method.config, sample_steps=config.sample_steps)
         return make_skill_agent(skill, config.sac)
-    raise ValueError(f"method {name!r} has no online (SAC) variant; known: bc, duskill")
+    if key == "spirl-c":
+        from duskill_mjx.methods.spirl import make_spirl_skill_model
+
+        return make_skill_agent(make_spirl_skill_model(method.config), config.sac)
+    raise ValueError(f"method {name!r} has no online (SAC) variant; known: bc, spirl-c, "
+                     "duskill")
 
 
 # ---- host-side driver --------------------------------------------------------------------
@@ -991,6 +997,7 @@ def tiny_preset() -> dict:
     """Settings small enough for a CPU in a few minutes (a smoke test of the whole path,
     not a result): small networks, 20-step pretraining, 2 envs, 40-step episodes."""
     from duskill_mjx.methods.bc import BCConfig
+    from duskill_mjx.methods.spirl import SPiRLConfig
 
     return dict(
         online=OnlineConfig(total_env_steps=80, num_envs=2, chunk_env_steps=40,
@@ -1000,7 +1007,8 @@ def tiny_preset() -> dict:
                             sac=SACConfig(hidden=32, depth=2, batch_size=16)),
         model_configs=(("duskill", DuSkillConfig(hidden=32, depth=2, diffusion_steps=5,
                                                  batch_size=32, latent_rho=8, latent_sigma=8)),
-                       ("bc", BCConfig(hidden=32, depth=2, batch_size=32))),
+                       ("bc", BCConfig(hidden=32, depth=2, batch_size=32)),
+                       ("spirl-c", SPiRLConfig(hidden=32, depth=2, batch_size=32, latent=8))),
         pretrain_steps=20, pretrain_chunk=10, targets_per_level=1)
 
 

@@ -273,3 +273,33 @@ def make_spirl_method(config: SPiRLConfig = SPiRLConfig(), *, closed_loop: bool,
 
 __all__ = ["ENCODER_INPUTS", "SPiRL", "SPiRLConfig", "make_spirl", "make_spirl_method",
            "merge_policy", "method_name"]
+
+
+def make_spirl_skill_model(config: SPiRLConfig = SPiRLConfig()):
+    """SPiRL-c's :class:`duskill_mjx.sac.SkillModel` for prior-regularized SAC (Table 2).
+
+    The high-level policy {"pi"} has the prior's architecture and starts as its copy (the
+    layout of this file's few-shot policy, so the warm-up applies as is); KL(pi || prior)
+    is closed form; the frozen closed-loop decoder's mean action is clipped to [-1, 1].
+    """
+    from duskill_mjx.sac import SkillModel
+
+    model = make_spirl(config, closed_loop=True)
+
+    def init_policy(skill_params):
+        return {"pi": skill_params["prior"]}
+
+    def sample_policy(policy, skill_params, obs, key):
+        pi = model.prior(merge_policy(skill_params, policy), obs)
+        prior = model.prior(jax.lax.stop_gradient(skill_params), obs)
+        z = gaussian_sample(key, pi)
+        return z, kl_diag_gaussian(pi.mean, pi.log_std, prior.mean, prior.log_std)
+
+    def mode_policy(policy, skill_params, obs):
+        return model.prior(merge_policy(skill_params, policy), obs).mean
+
+    def decode(skill_params, obs, z, k, key):
+        return jnp.clip(model.decode(skill_params, obs, z), -1.0, 1.0)
+
+    return SkillModel(config.horizon, config.latent, init_policy, sample_policy, mode_policy,
+                      decode)
