@@ -368,14 +368,8 @@ def embedding_report(model_config: DuSkillConfig, params: Any, dataset: DeviceDa
 
 def load_pretrained(checkpoint_dir: str, *, step: Optional[int] = None,
                     seed_index: int = 0) -> tuple[DuSkillConfig, Any, dict]:
-    """One run's DuSkill params from a train.pretrain checkpoint folder.
-
-    The folder is a run's ``checkpoints`` folder or the run folder holding it. The model
-    config is read from the checkpoint's metadata (``meta["model"]``; a ``method`` entry
-    there must name DuSkill, any case). Only ``state.params`` is used: it is restored without a
-    target and then checked leaf by leaf (paths, shapes, dtypes) against
-    ``make_duskill(config).init``'s structure, so the restore does not depend on the
-    rest of the TrainingState (optimizer state, run bookkeeping).
+    """One run's DuSkill params from a train.pretrain checkpoint (see
+    :func:`train.pretrain.load_pretrained`, which restores it).
 
     ``seed_index`` indexes the params' leading axis: the run's seeds (seed, seed + 1, ...)
     and, for a checkpoint of several datasets, dataset-major (run r = dataset
@@ -387,65 +381,27 @@ def load_pretrained(checkpoint_dir: str, *, step: Optional[int] = None,
 
     Raises:
       FileNotFoundError: no checkpoint in the folder or no such step.
-      ValueError: a method other than DuSkill, params that do not fit the config, or
-        seed_index outside [0, runs).
+      ValueError: a method other than DuSkill, or seed_index outside [0, runs).
     """
-    import orbax.checkpoint as ocp
+    from train.pretrain import load_pretrained as load_run
 
-    folder = os.path.abspath(checkpoint_dir)
-    if os.path.isdir(os.path.join(folder, "checkpoints")):
-        folder = os.path.join(folder, "checkpoints")
-    if not os.path.isdir(folder):
-        raise FileNotFoundError(f"no checkpoint folder {folder}")
-    manager = ocp.CheckpointManager(folder, options=ocp.CheckpointManagerOptions(create=False))
-    try:
-        steps = sorted(manager.all_steps())
-        if not steps:
-            raise FileNotFoundError(f"no checkpoint in {folder}")
-        step = steps[-1] if step is None else int(step)
-        if step not in steps:
-            raise FileNotFoundError(f"no checkpoint of step {step} in {folder}; it has {steps}")
-        meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
-        model_meta = dict(meta["model"])
-        method = model_meta.pop("method", "duskill")
-        if str(method).lower() != "duskill":  # Method.name is "DuSkill", registry key "duskill"
-            raise ValueError(f"checkpoint in {folder} is of method {method!r}; the embedding "
-                             "report needs a DuSkill checkpoint")
-        model_config = DuSkillConfig(**model_meta)
-        raw = manager.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore())).state
-    finally:
-        manager.close()
-    raw_params = raw["params"] if isinstance(raw, dict) else raw.params
-    template = jax.eval_shape(make_duskill(model_config).init, jax.random.PRNGKey(0))
-    want = {jax.tree_util.keystr(p): l for p, l in
-            jax.tree_util.tree_flatten_with_path(template)[0]}
-    got = {jax.tree_util.keystr(p): l for p, l in
-           jax.tree_util.tree_flatten_with_path(raw_params)[0]}
-    if set(want) != set(got):
-        missing, extra = sorted(set(want) - set(got)), sorted(set(got) - set(want))
-        raise ValueError(f"checkpoint params in {folder} do not fit the DuSkill config: missing "
-                         f"{missing[:3]}, unexpected {extra[:3]}")
-    runs = {np.shape(l)[0] for l in got.values()}
-    if len(runs) != 1:
-        raise ValueError(f"checkpoint params in {folder} have leading axes {sorted(runs)}")
-    runs = runs.pop()
-    for name, leaf in want.items():
-        if tuple(np.shape(got[name])) != (runs,) + tuple(leaf.shape):
-            raise ValueError(f"checkpoint param {name} has shape {np.shape(got[name])}, the "
-                             f"config needs ({runs}, *{tuple(leaf.shape)})")
+    method, all_params, meta = load_run(checkpoint_dir, step)
+    folder = meta["checkpoint"]
+    if not isinstance(method.config, DuSkillConfig) or method.name != "DuSkill":
+        raise ValueError(f"checkpoint in {folder} is of method {method.name!r}; the embedding "
+                         "report needs a DuSkill checkpoint")
+    runs = int(jax.tree.leaves(all_params)[0].shape[0])
     if isinstance(seed_index, bool) or not isinstance(seed_index, int) or not (
             0 <= seed_index < runs):
         raise ValueError(f"seed_index must be in [0, {runs}) for this checkpoint of {runs} "
                          f"run(s), got {seed_index!r}")
-    flat = [jnp.asarray(got[jax.tree_util.keystr(p)][seed_index], l.dtype)
-            for p, l in jax.tree_util.tree_flatten_with_path(template)[0]]
-    params = jax.tree.unflatten(jax.tree.structure(template), flat)
+    params = jax.tree.map(lambda x: x[seed_index], all_params)
     seeds = int(meta["pretrain"].get("seeds", runs))
-    info = {"checkpoint": folder, "step": int(step), "seed_index": int(seed_index),
+    info = {"checkpoint": folder, "step": int(meta["checkpoint_step"]),
+            "seed_index": int(seed_index),
             "seed": int(meta["pretrain"].get("seed", 0)) + int(seed_index) % seeds,
-            "dataset_index": int(seed_index) // seeds, "runs": int(runs), "method": method}
-    return model_config, params, info
+            "dataset_index": int(seed_index) // seeds, "runs": runs, "method": method.name}
+    return method.config, params, info
 
 
 # ----------------------------------------------------------------------------- CLI

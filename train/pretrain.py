@@ -22,9 +22,8 @@ from typing import Any, Callable, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
-
 import optax
+from flax import struct
 
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DatasetStack, stack_datasets
@@ -230,34 +229,47 @@ def method_from_meta(model_meta: dict) -> Method:
     return make_method(name, config_type(**{k: v for k, v in fields.items() if k in known}))
 
 
-def load_pretrained(checkpoint_dir: str):
-    """The latest checkpoint of a :func:`pretrain` run.
+def load_pretrained(checkpoint_dir: str, step: Optional[int] = None):
+    """A checkpoint of a :func:`pretrain` run (the latest unless ``step`` is given).
+
+    ``checkpoint_dir`` is the run's checkpoint folder or a run folder holding
+    ``checkpoints/`` (as ``duskill-mjx pretrain --out`` writes).
 
     Returns:
-      (method, params with a leading run axis R = datasets x seeds, meta dict).
+      (method, params with a leading run axis R = datasets x seeds, dataset-major; meta
+      dict with the saved configs, plus ``checkpoint`` (folder) and ``checkpoint_step``).
     Raises:
-      FileNotFoundError: no checkpoint in ``checkpoint_dir``.
+      FileNotFoundError: no checkpoint folder, none in it, or no such step.
     """
     import orbax.checkpoint as ocp
 
-    if not os.path.isdir(checkpoint_dir):
-        raise FileNotFoundError(f"no checkpoint folder {checkpoint_dir}")
-    manager = ocp.CheckpointManager(os.path.abspath(checkpoint_dir))
-    step = manager.latest_step()
-    if step is None:
-        raise FileNotFoundError(f"no checkpoint in {checkpoint_dir}")
-    meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
-    method = method_from_meta(meta["model"])
-    runs = int(meta.get("datasets", 1)) * int(meta["pretrain"]["seeds"])
-    tx = optax.adam(method.config.lr)
+    folder = os.path.abspath(checkpoint_dir)
+    if os.path.isdir(os.path.join(folder, "checkpoints")):
+        folder = os.path.join(folder, "checkpoints")
+    if not os.path.isdir(folder):
+        raise FileNotFoundError(f"no checkpoint folder {folder}")
+    manager = ocp.CheckpointManager(folder, options=ocp.CheckpointManagerOptions(create=False))
+    try:
+        steps = sorted(manager.all_steps())
+        if not steps:
+            raise FileNotFoundError(f"no checkpoint in {folder}")
+        step = steps[-1] if step is None else int(step)
+        if step not in steps:
+            raise FileNotFoundError(f"no checkpoint of step {step} in {folder}; it has {steps}")
+        meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
+        method = method_from_meta(meta["model"])
+        runs = int(meta.get("datasets", 1)) * int(meta["pretrain"]["seeds"])
+        tx = optax.adam(method.config.lr)
 
-    def init_one(key):
-        params = method.init(key)
-        return TrainingState(params=params, opt_state=tx.init(params), step=jnp.int32(0),
-                             key=key, data_index=jnp.int32(0))
+        def init_one(key):
+            params = method.init(key)
+            return TrainingState(params=params, opt_state=tx.init(params), step=jnp.int32(0),
+                                 key=key, data_index=jnp.int32(0))
 
-    abstract = jax.eval_shape(jax.vmap(init_one), jax.random.split(jax.random.PRNGKey(0), runs))
-    state = manager.restore(step, args=ocp.args.Composite(
-        state=ocp.args.StandardRestore(abstract))).state
-    manager.close()
-    return method, state.params, meta
+        abstract = jax.eval_shape(jax.vmap(init_one),
+                                  jax.random.split(jax.random.PRNGKey(0), runs))
+        state = manager.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract))).state
+    finally:
+        manager.close()
+    return method, state.params, {**meta, "checkpoint": folder, "checkpoint_step": step}
