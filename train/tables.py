@@ -111,6 +111,12 @@ def _save_params(path: str, params) -> None:
         ckpt.save(os.path.abspath(path), params)
 
 
+def _run_id(domain: str, level: str, target: int, seed: int) -> int:
+    """A few-shot run's identity as one int (for its PRNG keys)."""
+    return ((parse_domain(domain) * len(suite.LEVELS) + suite.LEVELS.index(level)) * 64
+            + target) * 1024 + seed
+
+
 def _method(name: str, cfg: TableConfig):
     overrides = dict(cfg.method_overrides).get(name, {})
     return make_method(name, **overrides)
@@ -160,8 +166,10 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
     del source_dev
     run_params = jax.tree.map(lambda x: x[np.asarray([r["pretrain_run"] for r in runs])], params)
     train = make_fewshot_trainer(method, demos, cfg.fewshot)
-    fkeys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), i))(
-        jnp.arange(len(runs)))
+    # Keys from each run's identity, not its position in this pass, so a cell's result does
+    # not depend on which other cells were computed with it.
+    ids = jnp.asarray([_run_id(*cells[r["cell"]], r["target"], r["seed"]) for r in runs])
+    fkeys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), i))(ids)
     policy, fmetrics = jax.block_until_ready(train(run_params, policy, jnp.asarray(
         [r["demo"] for r in runs], jnp.int32), fkeys))
     fewshot_s = time.perf_counter() - t0
@@ -178,8 +186,8 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
         tasks.append(envs.make_params(t.sequence, d, list(t.omega)))
     env_params = jax.tree.map(lambda x: jnp.repeat(x[:, None], E, axis=1),
                               envs.stack_params(tasks))
-    ekeys = jax.random.split(jax.random.PRNGKey(cfg.seed + 2), len(runs) * E).reshape(
-        len(runs), E, -1)
+    ekeys = jax.vmap(lambda i: jax.random.split(
+        jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 2), i), E))(ids)
     evaluate = make_method_evaluator(env, method, EvalConfig(max_steps=cfg.max_steps))
     final = jax.block_until_ready(evaluate(run_params, policy, ekeys, env_params))
     completed = np.asarray(final.completed).sum(-1)  # (R, E)
