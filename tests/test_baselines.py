@@ -321,6 +321,13 @@ def test_fist_bank_is_capped_evenly_and_strided():
     dense = jax.jit(make_fist(dataclasses.replace(FIST_CFG, bank_stride=1)).build_bank)(
         params, SOURCE)
     assert float(dense["valid"].sum()) == float(np.sum(np.asarray(SOURCE.lengths) - H + 1))
+    # A cap above the entries available keeps the shape (unused rows masked), so banks of
+    # datasets of different sizes stack.
+    big = 10 * int(dense["valid"].sum())
+    wide = jax.jit(make_fist(dataclasses.replace(FIST_CFG, bank_stride=1, bank_size=big)
+                             ).build_bank)(params, SOURCE)
+    assert wide["keys"].shape[0] == big
+    assert float(wide["valid"].sum()) == float(dense["valid"].sum())
 
 
 # --------------------------------------------------------------------------- few-shot

@@ -22,7 +22,8 @@ Retrieval bank (``init_policy``): stored states s_j with their futures s_{j+h} f
 dataset: ``retrieval="source"`` the pretraining set (what the DuSkill paper's FIST* does,
 and what Table 1 uses), ``"demos"`` the few-shot demonstrations (the original FIST). The
 stored states are every ``bank_stride``-th step (default h) of every trajectory with a
-valid future (j + h <= length), thinned evenly to at most ``bank_size`` entries, because
+valid future (j + h <= length), thinned evenly to at most ``bank_size`` entries (the bank
+always has ``bank_size`` rows, the unused ones masked, so banks stack), because
 evaluation holds the policy per lane. The bank keeps phi(s_j) (M, distance_dim), the
 futures (M, S) and a 0/1 validity mask (M,) (float, so the few-shot gradient, taken with
 respect to the whole policy, is defined and zero for it).
@@ -109,7 +110,8 @@ def make_fist(config: FISTConfig) -> FIST:
         scalar: the fraction of anchors whose own future is the nearest).
       loss(params, window, key) -> (scalar, metrics): the pretraining loss.
       build_bank(params, dataset: data.DeviceDataset) -> bank {"keys" (M, E), "futures"
-        (M, S), "valid" (M,) float 0/1}, M = min(bank_size, N * ceil((T - h + 1) / stride)).
+        (M, S), "valid" (M,) float 0/1}, M = bank_size; min(bank_size, N * ceil((T - h + 1) /
+        stride)) rows at most are valid.
         Jittable (the dataset's shapes are static); entries are chosen evenly, in dataset
         order, among the valid (trajectory, step) pairs.
       retrieve(params, bank, s_t (B..., S)) -> (future (B..., S), index (B...) int32): the
@@ -179,7 +181,9 @@ def make_fist(config: FISTConfig) -> FIST:
                              f"(longest {int(lengths_np.max(initial=0))})")
         g = starts.size
         total = n * g
-        m = min(cfg.bank_size, total)
+        # Always bank_size rows (invalid ones masked): every policy's bank has one shape,
+        # so policies built from datasets of different sizes stack into one program.
+        m = cfg.bank_size
         valid = (jnp.asarray(starts)[None, :] <= dataset.lengths[:, None] - h).reshape(-1)
         n_valid = jnp.maximum(jnp.sum(valid), 1)
         rank = jnp.cumsum(valid) - 1
