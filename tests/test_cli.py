@@ -20,6 +20,12 @@ def test_help_for_each_command(capsys):
     (["quickstart", "--domains", "gravity"], "unknown domain 'gravity'"),
     (["quickstart", "--omega", "9"], "outside"),
     (["render", "--sequence", "puck-puck-door-drawer"], "repeats"),
+    (["table1", "--data", "/nonexistent", "--methods", "foo"], "unknown method 'foo'"),
+    (["table1", "--data", "/nonexistent"], "manifest.json does not exist"),
+    (["evaluate", "--fewshot", "/nonexistent"], "not a `duskill-mjx fewshot` folder"),
+    (["fewshot", "--checkpoint", "/nonexistent", "--data", "/nonexistent",
+      "--target", "nope"], "unknown target 'nope'"),
+    (["reproduce", "--data", "/nonexistent"], "manifest.json does not exist"),
 ])
 def test_bad_input_is_a_clear_error(argv, match):
     with pytest.raises(SystemExit) as e:
