@@ -39,10 +39,10 @@ from typing import Any, Callable, Dict, NamedTuple, Optional, Tuple
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import optax
 
 from duskill_mjx import diffusion
 from duskill_mjx.config import DuSkillConfig
+from duskill_mjx.method import make_adam_update
 from duskill_mjx.nets import (EpsMLP, Gaussian, GaussianMLP, gaussian_sample,
                               kl_diag_gaussian)
 
@@ -236,15 +236,7 @@ def make_update(config: DuSkillConfig, model: Optional[DuSkill] = None):
           jittable / vmappable; metrics are ``loss``'s plus ``grad_norm``.
     """
     model = make_duskill(config) if model is None else model
-    tx = optax.adam(config.lr)
-
-    def update(params, opt_state, window, key):
-        (_, metrics), grads = jax.value_and_grad(model.loss, has_aux=True)(params, window, key)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        params = optax.apply_updates(params, updates)
-        return params, opt_state, {**metrics, "grad_norm": optax.tree.norm(grads)}
-
-    return tx.init, update
+    return make_adam_update(model.loss, config.lr, grad_norm=True)
 
 
 __all__ = ["DuSkill", "Encoded", "MODULE_NAMES", "PriorSample", "kl_diag_gaussian",

@@ -18,13 +18,12 @@ from typing import Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
-import optax
 
 from duskill_mjx import diffusion
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DatasetStack
 from duskill_mjx.duskill import DuSkill, make_duskill
-from duskill_mjx.method import Method
+from duskill_mjx.method import Method, make_adam_update
 
 Params = Any
 
@@ -54,7 +53,6 @@ def make_fewshot(config: DuSkillConfig, model: Optional[DuSkill] = None,
         (policy_params, opt_state, metrics). skill_params is read, never changed.
     """
     model = make_duskill(config) if model is None else model
-    tx = optax.adam(config.lr if lr is None else lr)
 
     def init_policy(skill_params: Params) -> Params:
         return {"pi_rho": skill_params["prior_rho"], "pi_sigma": skill_params["prior_sigma"]}
@@ -84,13 +82,8 @@ def make_fewshot(config: DuSkillConfig, model: Optional[DuSkill] = None,
         rec = jnp.mean(jnp.sum(err, axis=-1))
         return rec, {"rec": rec, "pi_rho_std": jnp.mean(jnp.exp(z.p_rho.log_std))}
 
-    def update(policy_params, opt_state, skill_params, window, key):
-        (_, metrics), grads = jax.value_and_grad(loss, has_aux=True)(
-            policy_params, skill_params, window, key)
-        updates, opt_state = tx.update(grads, opt_state, policy_params)
-        return optax.apply_updates(policy_params, updates), opt_state, metrics
-
-    return FewShot(init_policy, tx.init, act_latents, loss, update)
+    init_opt_state, update = make_adam_update(loss, config.lr if lr is None else lr)
+    return FewShot(init_policy, init_opt_state, act_latents, loss, update)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,6 +108,38 @@ class FewShotConfig:
             raise ValueError(f"FewShotConfig.lr must be > 0 or None, got {self.lr!r}")
 
 
+def make_fewshot_fit(method: Method, demos: DatasetStack,
+                     config: FewShotConfig = FewShotConfig()):
+    """Few-shot fine-tuning of one run, pure (vmap it for many; the online warm-up uses it).
+
+    Returns ``fit(params, policy, demo_index, key) -> (policy, trace)``: ``config.steps``
+    Adam steps of ``method.fewshot_loss`` on windows of few-shot set ``demo_index`` of
+    ``demos``, ``params`` read behind ``stop_gradient``; ``trace`` holds the loss metrics of
+    every step, leaves (steps,).
+    """
+    if demos.horizon != method.horizon:
+        raise ValueError(f"few-shot sets were stacked for horizon {demos.horizon}, "
+                         f"{method.name} needs {method.horizon}")
+    init_opt, update = make_adam_update(method.fewshot_loss,
+                                        config.lr or method.fewshot_lr or method.config.lr)
+
+    def fit(params, policy, demo_index, key):
+        params = jax.lax.stop_gradient(params)
+
+        def body(carry, _):
+            policy, opt_state, key = carry
+            key, k_batch, k_loss = jax.random.split(key, 3)
+            window = demos.sample(demo_index, k_batch, config.batch_size)
+            policy, opt_state, metrics = update(policy, opt_state, params, window, k_loss)
+            return (policy, opt_state, key), metrics
+
+        (policy, _, _), trace = jax.lax.scan(body, (policy, init_opt(policy), key), None,
+                                             length=config.steps)
+        return policy, trace
+
+    return fit
+
+
 def make_fewshot_trainer(method: Method, demos: DatasetStack,
                          config: FewShotConfig = FewShotConfig()):
     """Few-shot fine-tuning of R runs in one jitted program.
@@ -127,29 +152,13 @@ def make_fewshot_trainer(method: Method, demos: DatasetStack,
       policy out: fine-tuned, leading axis R; metrics: the loss's metrics averaged over
         the first and the last 10% of the steps, as ``first_<name>`` / ``last_<name>``.
     """
-    if demos.horizon != method.horizon:
-        raise ValueError(f"few-shot sets were stacked for horizon {demos.horizon}, "
-                         f"{method.name} needs {method.horizon}")
-    lr = config.lr or method.fewshot_lr or method.config.lr
-    tx = optax.adam(lr)
+    fit = make_fewshot_fit(method, demos, config)
     tenth = max(config.steps // 10, 1)
 
     def train_one(params, policy, demo_index, key):
-        params = jax.lax.stop_gradient(params)
-
-        def body(carry, _):
-            policy, opt_state, key = carry
-            key, k_batch, k_loss = jax.random.split(key, 3)
-            window = demos.sample(demo_index, k_batch, config.batch_size)
-            (_, metrics), grads = jax.value_and_grad(method.fewshot_loss, has_aux=True)(
-                policy, params, window, k_loss)
-            updates, opt_state = tx.update(grads, opt_state, policy)
-            return (optax.apply_updates(policy, updates), opt_state, key), metrics
-
-        (policy, _, _), metrics = jax.lax.scan(body, (policy, tx.init(policy), key), None,
-                                               length=config.steps)
+        policy, trace = fit(params, policy, demo_index, key)
         out = {}
-        for name, m in metrics.items():
+        for name, m in trace.items():
             out[f"first_{name}"] = jnp.mean(m[:tenth])
             out[f"last_{name}"] = jnp.mean(m[-tenth:])
         return policy, out

@@ -25,6 +25,7 @@ from __future__ import annotations
 from typing import Any, Callable, NamedTuple, Optional, Tuple
 
 import jax
+import optax
 
 Params = Any
 Metrics = dict
@@ -69,4 +70,28 @@ class Method(NamedTuple):
     fewshot_lr: Optional[float] = None
 
 
-__all__ = ["Method", "Params"]
+def make_adam_update(loss_fn: Callable[..., Tuple[jax.Array, Metrics]], lr: float, *,
+                     grad_norm: bool = False):
+    """One Adam(lr) step on ``loss_fn(params, *args) -> (loss, metrics)``: the optimiser step
+    every training loop of the project shares (pretraining, few-shot, warm-up).
+
+    Returns:
+      (init_opt_state(params) -> opt_state,
+       update(params, opt_state, *args) -> (params, opt_state, metrics)): pure, jittable and
+      vmappable. The metrics are ``loss_fn``'s, with the loss under "loss" where they have
+      none, and with ``grad_norm`` also the gradient's global norm.
+    """
+    tx = optax.adam(lr)
+
+    def update(params, opt_state, *args):
+        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, *args)
+        metrics = {"loss": loss, **metrics}
+        updates, opt_state = tx.update(grads, opt_state, params)
+        if grad_norm:
+            metrics = {**metrics, "grad_norm": optax.tree.norm(grads)}
+        return optax.apply_updates(params, updates), opt_state, metrics
+
+    return tx.init, update
+
+
+__all__ = ["Method", "Params", "make_adam_update"]

@@ -51,12 +51,12 @@ from typing import Any, Callable, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from flax import struct
 
 from duskill_mjx import replay as replay_lib
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DatasetStack
+from duskill_mjx.fewshot import FewShotConfig, make_fewshot_fit
 from duskill_mjx.method import Method
 from duskill_mjx.sac import (Agent, SACConfig, SACState, Transition, make_action_agent,
                              make_duskill_skill_model, make_sac, make_skill_agent)
@@ -302,9 +302,10 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     E, Ev, h = config.num_envs, config.eval_envs, agent.horizon
     S, U = env.observation_size, agent.action_size
     max_steps, time_limit = sched.max_steps, env.episode_length
-    warm_lr = config.warmup_lr or method.fewshot_lr or method.config.lr
-    warm_tx = optax.adam(warm_lr)
-    warm_batch = config.warmup_batch_size or method.config.batch_size
+    if config.warmup_steps > 0:  # few-shot imitation on the single target trajectory
+        warm_fit = make_fewshot_fit(method, demos, FewShotConfig(
+            steps=config.warmup_steps, lr=config.warmup_lr,
+            batch_size=config.warmup_batch_size or method.config.batch_size))
     B = config.sac.batch_size
     metric = config.score_metric
 
@@ -349,19 +350,9 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     def warmup(policy, params, demo_index, key):
         if config.warmup_steps == 0:
             return policy, {"warmup_loss_first": jnp.float32(0), "warmup_loss_last": jnp.float32(0)}
-
-        def step(carry, k):
-            p, opt = carry
-            k_win, k_loss = jax.random.split(k)
-            window = demos.sample(demo_index, k_win, warm_batch)
-            (loss, _), g = jax.value_and_grad(method.fewshot_loss, has_aux=True)(
-                p, params, window, k_loss)
-            upd, opt = warm_tx.update(g, opt, p)
-            return (optax.apply_updates(p, upd), opt), loss
-
-        (policy, _), losses = jax.lax.scan(step, (policy, warm_tx.init(policy)),
-                                           jax.random.split(key, config.warmup_steps))
-        return policy, {"warmup_loss_first": losses[0], "warmup_loss_last": losses[-1]}
+        policy, trace = warm_fit(params, policy, demo_index, key)
+        return policy, {"warmup_loss_first": trace["loss"][0],
+                        "warmup_loss_last": trace["loss"][-1]}
 
     def init(key, run: RunInputs):
         k_warm, k_sac, k_reset, k_run = jax.random.split(key, 4)

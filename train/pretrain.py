@@ -22,12 +22,11 @@ from typing import Any, Callable, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from flax import struct
 
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DatasetStack, stack_datasets
-from duskill_mjx.method import Method
+from duskill_mjx.method import Method, make_adam_update
 from duskill_mjx.methods import make_method
 
 
@@ -98,31 +97,30 @@ def make_pretrain(method, data, config: PretrainConfig = PretrainConfig()):
     method = as_method(method)
     stack = as_stack(data, method.horizon)
     cfg = method.config
-    tx = optax.adam(cfg.lr)
-
-    def init_one(key, data_index):
-        k_init, k_run = jax.random.split(key)
-        params = method.init(k_init)
-        return TrainingState(params=params, opt_state=tx.init(params), step=jnp.int32(0),
-                             key=k_run, data_index=jnp.int32(data_index))
+    _, update = make_adam_update(method.pretrain_loss, cfg.lr, grad_norm=True)
 
     def chunk_one(state: TrainingState):
         def body(s: TrainingState, _):
             key, k_batch, k_loss = jax.random.split(s.key, 3)
             window = stack.sample(s.data_index, k_batch, cfg.batch_size)
-            (_, metrics), grads = jax.value_and_grad(method.pretrain_loss, has_aux=True)(
-                s.params, window, k_loss)
-            updates, opt_state = tx.update(grads, s.opt_state, s.params)
-            params = optax.apply_updates(s.params, updates)
-            metrics = {**metrics, "grad_norm": optax.tree.norm(grads)}
+            params, opt_state, metrics = update(s.params, s.opt_state, window, k_loss)
             return TrainingState(params, opt_state, s.step + 1, key, s.data_index), metrics
 
         state, metrics = jax.lax.scan(body, state, None, length=config.chunk)
         return state, jax.tree.map(jnp.mean, metrics)
 
-    init = jax.jit(jax.vmap(init_one))
+    init = jax.jit(jax.vmap(lambda key, data_index: _init_state(method, key, data_index)))
     run_chunk = jax.jit(jax.vmap(chunk_one), donate_argnums=0)
     return init, run_chunk
+
+
+def _init_state(method: Method, key: jax.Array, data_index) -> TrainingState:
+    """One run's state before its first step (also the structure checkpoints restore into)."""
+    k_init, k_run = jax.random.split(key)
+    params = method.init(k_init)
+    init_opt, _ = make_adam_update(method.pretrain_loss, method.config.lr)
+    return TrainingState(params=params, opt_state=init_opt(params), step=jnp.int32(0),
+                         key=k_run, data_index=jnp.int32(data_index))
 
 
 def run_keys(config: PretrainConfig, num_datasets: int = 1) -> tuple[jax.Array, jax.Array]:
@@ -259,14 +257,7 @@ def load_pretrained(checkpoint_dir: str, step: Optional[int] = None):
         meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
         method = method_from_meta(meta["model"])
         runs = int(meta.get("datasets", 1)) * int(meta["pretrain"]["seeds"])
-        tx = optax.adam(method.config.lr)
-
-        def init_one(key):
-            params = method.init(key)
-            return TrainingState(params=params, opt_state=tx.init(params), step=jnp.int32(0),
-                                 key=key, data_index=jnp.int32(0))
-
-        abstract = jax.eval_shape(jax.vmap(init_one),
+        abstract = jax.eval_shape(jax.vmap(lambda k: _init_state(method, k, 0)),
                                   jax.random.split(jax.random.PRNGKey(0), runs))
         state = manager.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract))).state
