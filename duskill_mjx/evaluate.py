@@ -10,7 +10,7 @@ have a leading R axis and each run plays E episodes with its own parameters shar
 those E lanes, so a step reads each run's weights once, not once per lane. Runs go
 through :func:`experts.generate.map_lanes` (all in one vmap on a GPU, one at a time on
 a CPU; sharded over the local devices) and a run's episodes through a plain lax.map on
-the run's device.
+the run's device (:func:`experts.sharding.map_local`).
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from duskill_mjx.method import Method
 from envs import MultiStageEnv
 from envs.tasks import EnvParams
 from experts.generate import map_lanes, step_unless_done
+from experts.sharding import map_local
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,12 +90,9 @@ def make_method_evaluator(env: MultiStageEnv, method: Method,
         return s.pipeline_state.task
 
     def one_run(params, policy, keys, tasks):
-        # A run's episodes stay on the device of their run (map_lanes shards the runs),
-        # so this inner map is a plain lax.map: one vmap on a GPU, one lane on a CPU.
-        n = keys.shape[0]
-        batch = eval_config.lanes_per_call or (n if jax.default_backend() != "cpu" else 1)
-        return jax.lax.map(lambda x: one_episode(params, policy, *x), (keys, tasks),
-                           batch_size=min(batch, n))
+        # A run's episodes stay on the device of their run (map_lanes shards the runs).
+        return map_local(lambda k, t: one_episode(params, policy, k, t), (keys, tasks),
+                         eval_config.lanes_per_call)
 
     @jax.jit
     def evaluate(params, policy, keys: jax.Array, env_params: EnvParams):

@@ -91,6 +91,28 @@ def pad_lanes(tree, multiple: int):
     return jax.tree.map(pad, tree), n
 
 
+def map_local(one_lane, xs, lanes_per_call: Optional[int] = None):
+    """``one_lane(*x)`` for every lane x of the tuple pytree ``xs`` on the current device:
+    all lanes in one ``vmap`` on a GPU, one lane at a time on a CPU (where MJX under vmap
+    is ~20x slower per lane), or in vmapped groups of ``lanes_per_call``.
+
+    Whole and single-lane batches, and groups that divide the lane count, avoid
+    ``lax.map(batch_size=...)``, whose reshape of the outputs fails on zero-size arrays
+    (an MJX Data has some); other group sizes use it for the remainder.
+    """
+    n = _leading(xs)
+    b = min(lanes_per_call or (n if jax.default_backend() != "cpu" else 1), n)
+    if b == n:
+        return jax.vmap(one_lane)(*xs)
+    if b == 1:
+        return jax.lax.map(lambda x: one_lane(*x), xs)
+    if n % b:
+        return jax.lax.map(lambda x: one_lane(*x), xs, batch_size=b)
+    grouped = jax.tree.map(lambda x: x.reshape((n // b, b) + x.shape[1:]), xs)
+    out = jax.lax.map(lambda x: jax.vmap(one_lane)(*x), grouped)
+    return jax.tree.map(lambda y: y.reshape((n,) + y.shape[2:]), out)
+
+
 def shard_map_lanes(one_lane: Callable, xs, mesh: Optional[Mesh] = None,
                     lanes_per_call: Optional[int] = None):
     """``one_lane(*x)`` for every lane x of the tuple pytree ``xs``, the lanes split over
@@ -124,11 +146,9 @@ def shard_map_lanes(one_lane: Callable, xs, mesh: Optional[Mesh] = None,
                          f"{tuple(mesh.axis_names)}")
     n_dev = mesh.devices.size
     padded, n = pad_lanes(xs, n_dev)
-    per_device = _leading(padded) // n_dev
-    batch = lanes_per_call or (per_device if jax.default_backend() != "cpu" else 1)
 
     def local(x):  # x: this device's (per_device, ...) lanes
-        return jax.lax.map(lambda a: one_lane(*a), x, batch_size=min(batch, per_device))
+        return map_local(one_lane, x, lanes_per_call)
 
     # check_vma off: one_lane's while_loops mix per-lane (varying) and closed-over
     # (replicated) values, which is correct here since nothing is reduced over devices.

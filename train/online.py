@@ -60,6 +60,7 @@ from duskill_mjx.fewshot import FewShotConfig, make_fewshot_fit
 from duskill_mjx.method import Method
 from duskill_mjx.sac import (Agent, SACConfig, SACState, Transition, make_action_agent,
                              make_duskill_skill_model, make_sac, make_skill_agent)
+from experts.sharding import map_local
 
 RESULT_FORMAT = "duskill-mjx-online-v1"
 
@@ -224,25 +225,18 @@ class OnlineTrainer(NamedTuple):
 
 
 def _map_env_lanes(fn, xs, lanes_per_call: Optional[int]):
-    """``fn`` over the leading (env lane) axis of the tuple ``xs``: one vmap on a GPU, one lane
-    at a time on a CPU (MJX under vmap on a CPU is ~20x slower per lane), or vmapped groups
-    of ``lanes_per_call``. (Not ``lax.map(batch_size=...)``: its reshape of the outputs
-    fails on the zero-size arrays of an MJX Data.)
+    """:func:`experts.sharding.map_local` over the env lanes, whose outputs hold an MJX Data:
+    only group sizes that divide the lane count are allowed (the others need
+    ``lax.map(batch_size=...)``, whose reshape fails on the Data's zero-size arrays).
 
     Raises:
       ValueError: ``lanes_per_call`` does not divide the lane count.
     """
     n = jax.tree.leaves(xs)[0].shape[0]
-    b = min(lanes_per_call or (n if jax.default_backend() != "cpu" else 1), n)
-    if b == n:
-        return jax.vmap(fn)(*xs)
-    if b == 1:
-        return jax.lax.map(lambda x: fn(*x), xs)
-    if n % b:
+    b = min(lanes_per_call or n, n)
+    if n % b:  # map_local would fall back to lax.map(batch_size), which fails on MJX Data
         raise ValueError(f"lanes_per_call {b} does not divide the {n} env lanes")
-    grouped = jax.tree.map(lambda x: x.reshape((n // b, b) + x.shape[1:]), xs)
-    out = jax.lax.map(lambda x: jax.vmap(fn)(*x), grouped)
-    return jax.tree.map(lambda y: y.reshape((n,) + y.shape[2:]), out)
+    return map_local(fn, xs, lanes_per_call)
 
 
 def _map_runs(fn, xs):
