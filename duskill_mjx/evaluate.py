@@ -19,6 +19,7 @@ import dataclasses
 from typing import Optional
 
 import jax
+import jax.numpy as jnp
 
 from duskill_mjx.method import Method
 from envs import MultiStageEnv
@@ -102,4 +103,19 @@ def make_method_evaluator(env: MultiStageEnv, method: Method,
     return evaluate
 
 
-__all__ = ["EvalConfig", "make_method_evaluator"]
+def evaluate_runs(env: MultiStageEnv, method: Method, params, policy, tasks: EnvParams,
+                  keys: jax.Array, eval_config: EvalConfig = EvalConfig()):
+    """Every run plays ``E`` episodes of its own task; returns the final TaskState (R, E).
+
+    ``tasks``: EnvParams with a leading R axis (one task per run); ``keys``: (R, E, 2),
+    one per episode (E = keys.shape[1]); params / policy as for
+    :func:`make_method_evaluator`.
+    """
+    episodes = keys.shape[1]
+    env_params = jax.tree.map(
+        lambda x: jnp.broadcast_to(x[:, None], (x.shape[0], episodes) + x.shape[1:]), tasks)
+    evaluate = make_method_evaluator(env, method, eval_config)
+    return jax.block_until_ready(evaluate(params, policy, keys, env_params))
+
+
+__all__ = ["EvalConfig", "evaluate_runs", "make_method_evaluator"]

@@ -23,7 +23,7 @@ import numpy as np
 
 import envs
 from duskill_mjx.data import stack_datasets, to_device
-from duskill_mjx.evaluate import EvalConfig, make_method_evaluator
+from duskill_mjx.evaluate import EvalConfig, evaluate_runs
 from duskill_mjx.fewshot import FewShotConfig, init_policies, make_fewshot_trainer
 from experts import suite
 from experts.dataset_format import load_dataset, write_json
@@ -99,23 +99,21 @@ def evaluate_run(fewshot_dir: str, episodes: int = 10, max_steps: Optional[int] 
     runs = rec["runs"]
     import orbax.checkpoint as ocp
 
-    # The policy's structure: init_policy on the pretrained params (no data needed for
-    # the shapes of methods whose policy holds no bank).
+    # The policy's structure: init_policy's shapes on the pretrained params. They do not
+    # depend on the data (FIST's bank always has bank_size rows), so the small few-shot set
+    # stands in for the source set too.
     demos = to_device(load_dataset(rec["data"], rec["domain"], rec["level"], "fewshot",
                                    rec["target"]))
-    source = (to_device(load_dataset(rec["data"], rec["domain"], rec["level"], "train"))
-              if method.name.startswith("FIST") else None)
-    one = jax.eval_shape(method.init_policy, jax.tree.map(lambda x: x[0], params), demos, source)
+    one = jax.eval_shape(method.init_policy, jax.tree.map(lambda x: x[0], params), demos, demos)
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct((runs,) + x.shape, x.dtype), one)
     with ocp.StandardCheckpointer() as ckpt:
         policy = ckpt.restore(os.path.abspath(os.path.join(fewshot_dir, "policy")), abstract)
-    env = envs.MultiStageEnv()
     task = envs.make_params(rec["sequence"], rec["domain"], rec["omega"])
-    env_params = jax.tree.map(lambda x: jnp.broadcast_to(x, (runs, episodes) + x.shape), task)
+    tasks = jax.tree.map(lambda x: jnp.broadcast_to(x, (runs,) + x.shape), task)
     keys = jax.random.split(jax.random.PRNGKey(seed), runs * episodes).reshape(runs, episodes, -1)
-    evaluate = make_method_evaluator(env, method, EvalConfig(max_steps=max_steps))
     t0 = time.perf_counter()
-    final = jax.block_until_ready(evaluate(params, policy, keys, env_params))
+    final = evaluate_runs(envs.MultiStageEnv(), method, params, policy, tasks, keys,
+                          EvalConfig(max_steps=max_steps))
     completed = np.asarray(final.completed).sum(-1)
     per_seed = completed.mean(axis=1).tolist()
     out = dict(method=method.name, domain=rec["domain"], level=rec["level"],

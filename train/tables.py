@@ -32,7 +32,7 @@ import numpy as np
 
 import envs
 from duskill_mjx.data import stack_datasets, to_device
-from duskill_mjx.evaluate import EvalConfig, make_method_evaluator
+from duskill_mjx.evaluate import EvalConfig, evaluate_runs
 from duskill_mjx.fewshot import FewShotConfig, init_policies, make_fewshot_trainer
 from duskill_mjx.methods import TABLE1_METHODS, make_method, method_names
 from envs.tasks import DOMAINS, parse_domain
@@ -111,6 +111,22 @@ def _save_params(path: str, params) -> None:
         ckpt.save(os.path.abspath(path), params)
 
 
+def _fit_runs(method, cfg: TableConfig, params, runs: list[dict], demo_sets, sources, keys):
+    """Few-shot fine-tuning of ``runs`` (dicts with "pretrain_run" and "demo", an index into
+    ``demo_sets``) in one program; ``sources``: each run's source DeviceDataset (or None).
+    Returns (params per run, fine-tuned policies, few-shot metrics), leading axis R."""
+    demo_dev = [to_device(t) for t in demo_sets]
+    pretrain_run = [r["pretrain_run"] for r in runs]
+    policy = init_policies(method, params, pretrain_run, [demo_dev[r["demo"]] for r in runs],
+                           sources)
+    run_params = jax.tree.map(lambda x: x[np.asarray(pretrain_run)], params)
+    train = make_fewshot_trainer(method, stack_datasets(demo_sets, method.horizon),
+                                 cfg.fewshot)
+    policy, metrics = jax.block_until_ready(train(
+        run_params, policy, jnp.asarray([r["demo"] for r in runs], jnp.int32), keys))
+    return run_params, policy, metrics
+
+
 def _run_id(domain: str, level: str, target: int, seed: int) -> int:
     """A few-shot run's identity as one int (for its PRNG keys)."""
     return ((parse_domain(domain) * len(suite.LEVELS) + suite.LEVELS.index(level)) * 64
@@ -157,21 +173,14 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
             for s in range(seeds):
                 runs.append(dict(cell=c, target=j, seed=s, demo=len(demo_sets) - 1,
                                  pretrain_run=c * seeds + s))
-    demos = stack_datasets(demo_sets, method.horizon)
     source_dev = [to_device(t) for t in train_sets]
-    demo_dev = [to_device(t) for t in demo_sets]
-    policy = init_policies(method, params, [r["pretrain_run"] for r in runs],
-                           [demo_dev[r["demo"]] for r in runs],
-                           [source_dev[r["cell"]] for r in runs])
-    del source_dev
-    run_params = jax.tree.map(lambda x: x[np.asarray([r["pretrain_run"] for r in runs])], params)
-    train = make_fewshot_trainer(method, demos, cfg.fewshot)
     # Keys from each run's identity, not its position in this pass, so a cell's result does
     # not depend on which other cells were computed with it.
     ids = jnp.asarray([_run_id(*cells[r["cell"]], r["target"], r["seed"]) for r in runs])
     fkeys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), i))(ids)
-    policy, fmetrics = jax.block_until_ready(train(run_params, policy, jnp.asarray(
-        [r["demo"] for r in runs], jnp.int32), fkeys))
+    run_params, policy, fmetrics = _fit_runs(
+        method, cfg, params, runs, demo_sets, [source_dev[r["cell"]] for r in runs], fkeys)
+    del source_dev
     fewshot_s = time.perf_counter() - t0
     log(f"[{method.name}] few-shot: {len(runs)} runs x {cfg.fewshot.steps} steps in "
         f"{fewshot_s:.1f} s")
@@ -184,12 +193,10 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
         d, lv = cells[r["cell"]]
         t = targets[lv][r["target"]]
         tasks.append(envs.make_params(t.sequence, d, list(t.omega)))
-    env_params = jax.tree.map(lambda x: jnp.repeat(x[:, None], E, axis=1),
-                              envs.stack_params(tasks))
     ekeys = jax.vmap(lambda i: jax.random.split(
         jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 2), i), E))(ids)
-    evaluate = make_method_evaluator(env, method, EvalConfig(max_steps=cfg.max_steps))
-    final = jax.block_until_ready(evaluate(run_params, policy, ekeys, env_params))
+    final = evaluate_runs(env, method, run_params, policy, envs.stack_params(tasks), ekeys,
+                          EvalConfig(max_steps=cfg.max_steps))
     completed = np.asarray(final.completed).sum(-1)  # (R, E)
     nonfinite = int(np.asarray(final.nonfinite).sum())
     eval_s = time.perf_counter() - t0
@@ -304,28 +311,21 @@ def fewshot_curve(cfg: TableConfig, name: str, domain: str, level: str, shots_da
         for j, t in enumerate(targets):
             demo_sets.append(first_trajectories(full[j], k))
             for s_ in range(seeds):
-                runs.append(dict(k=k, target=j, seed=s_, demo=len(demo_sets) - 1))
-    demos = stack_datasets(demo_sets, method.horizon)
-    demo_dev = [to_device(t) for t in demo_sets]
-    policy = init_policies(method, params, [r["seed"] for r in runs],
-                           [demo_dev[r["demo"]] for r in runs], [source] * len(runs))
-    run_params = jax.tree.map(lambda x: x[np.asarray([r["seed"] for r in runs])], params)
+                runs.append(dict(k=k, target=j, seed=s_, demo=len(demo_sets) - 1,
+                                 pretrain_run=s_))
     t0 = time.perf_counter()
-    train = make_fewshot_trainer(method, demos, cfg.fewshot)
     fkeys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 3), i))(
         jnp.arange(len(runs)))
-    policy, _ = train(run_params, policy, jnp.asarray([r["demo"] for r in runs], jnp.int32),
-                      fkeys)
+    run_params, policy, _ = _fit_runs(method, cfg, params, runs, demo_sets,
+                                      [source] * len(runs), fkeys)
     E = cfg.episodes
     tasks = envs.stack_params([envs.make_params(targets[r["target"]].sequence, domain,
                                                 list(targets[r["target"]].omega)) for r in runs])
-    env_params = jax.tree.map(lambda x: jnp.repeat(x[:, None], E, axis=1), tasks)
     ekeys = jax.random.split(jax.random.PRNGKey(cfg.seed + 4), len(runs) * E).reshape(
         len(runs), E, -1)
-    evaluate = make_method_evaluator(envs.MultiStageEnv(), method,
-                                     EvalConfig(max_steps=cfg.max_steps))
-    completed = np.asarray(jax.block_until_ready(
-        evaluate(run_params, policy, ekeys, env_params)).completed).sum(-1)
+    completed = np.asarray(evaluate_runs(envs.MultiStageEnv(), method, run_params, policy,
+                                         tasks, ekeys, EvalConfig(max_steps=cfg.max_steps)
+                                         ).completed).sum(-1)
     curve = {}
     for k in shots:
         per_seed = [float(completed[[i for i, r in enumerate(runs)
