@@ -61,6 +61,7 @@ from duskill_mjx.method import Method
 from duskill_mjx.sac import (Agent, SACConfig, SACState, Transition, make_action_agent,
                              make_duskill_skill_model, make_sac, make_skill_agent)
 from experts.sharding import map_local
+from train.tables import git_commit
 
 RESULT_FORMAT = "duskill-mjx-online-v1"
 
@@ -779,7 +780,7 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
                   device=jax.devices()[0].device_kind, schedule=sch._asdict(),
                   online=_jsonable(dataclasses.asdict(cfg.online)),
                   config={"method": method.name, **_jsonable(dataclasses.asdict(method.config))},
-                  commit=_commit(), logs=logs)
+                  commit=git_commit(), logs=logs)
     _atomic_write(os.path.join(cfg.out, "online", name, "result.json"),
                   json.dumps(record, indent=1))
     return record
@@ -821,16 +822,6 @@ def summarize(cfg: Table2Config, name: str, method: Method, run_info: list, logs
                 column=TABLE2_COLUMNS[name], domain=cfg.domain, seeds=cfg.seeds,
                 levels=levels, env_steps=steps, finished=finished,
                 eval_episodes_per_run=cfg.online.eval_envs, runs=run_info)
-
-
-def _commit() -> Optional[str]:
-    import subprocess
-
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True, cwd=os.path.dirname(__file__)).stdout.strip()
-    except Exception:
-        return None
 
 
 def _atomic_write(path: str, text, mode: str = "w") -> None:
@@ -899,7 +890,7 @@ def write_table2(cfg: Table2Config, records: list[dict], wall_s: float) -> dict:
                       cfg.online.total_env_steps)
     _atomic_write(os.path.join(cfg.out, "curves.png"), png, mode="wb")
     record = dict(format="duskill-mjx-table2-v1", device=device, seeds=cfg.seeds,
-                  seed=cfg.seed, domain=cfg.domain, wall_s=wall_s, commit=_commit(),
+                  seed=cfg.seed, domain=cfg.domain, wall_s=wall_s, commit=git_commit(),
                   online=_jsonable(dataclasses.asdict(cfg.online)),
                   methods={r["key"]: {k: v for k, v in r.items() if k != "logs"}
                            for r in records})

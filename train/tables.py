@@ -204,6 +204,7 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
 
     # --- records ----------------------------------------------------------------------
     records = []
+    commit = git_commit()
     fm = {k: np.asarray(v) for k, v in fmetrics.items()}
     for c, (d, lv) in enumerate(cells):
         mine = [i for i, r in enumerate(runs) if r["cell"] == c]
@@ -229,7 +230,7 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
                 dataclasses.asdict(method.config), default=str))},
             device=device, cells_in_pass=len(cells),
             wall_s=dict(pretrain=pretrain_s, fewshot=fewshot_s, evaluate=eval_s),
-            commit=_commit())
+            commit=commit)
         _save_params(os.path.join(cfg.out, "models", name.lower(), f"{d}_{lv}"),
                      jax.tree.map(lambda x: np.asarray(x[c * seeds:(c + 1) * seeds]), params))
         write_json(cell_path(cfg.out, name, d, lv), rec)
@@ -339,7 +340,8 @@ def fewshot_curve(cfg: TableConfig, name: str, domain: str, level: str, shots_da
                 wall_s=time.perf_counter() - t0, device=jax.devices()[0].device_kind)
 
 
-def _commit() -> Optional[str]:
+def git_commit() -> Optional[str]:
+    """The checkout's short commit, recorded with every result (None outside a checkout)."""
     try:
         import subprocess
         root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
