@@ -29,10 +29,12 @@ from duskill_mjx import probes
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DeviceDataset, window_counts
 from duskill_mjx.duskill import make_duskill
+from envs.tasks import SUBTASKS
+from experts.dataset_format import write_bytes, write_text
 
 OUTPUT_FILES = ("embeddings.png", "embeddings.json", "embeddings.md")
 PROJECTIONS = ("tsne", "pca")
-SUBTASK_NAMES = ("puck", "drawer", "button", "door")  # envs.tasks.SUBTASKS, ids 0..3
+SUBTASK_NAMES = SUBTASKS  # ids 0..3
 SUBTASK_COLORS = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40))
 OMEGA_COLORS = ((68, 1, 84), (59, 82, 139), (33, 145, 140), (94, 201, 98), (222, 196, 16))
 DOMAIN_NAMES = ("speed", "energy", "wind")  # envs.tasks.DOMAINS, ids 0..2
@@ -168,18 +170,10 @@ def draw_embedding_figure(xy_rho: np.ndarray, subtask: np.ndarray, xy_sigma: np.
 # ----------------------------------------------------------------------------- report
 
 
-def _atomic_write_text(path: str, text: str) -> None:
-    from experts.dataset_format import write_text
-
-    write_text(path, text)
-
-
 def _atomic_write_png(path: str, image: np.ndarray) -> None:
     import io
 
     from PIL import Image
-
-    from experts.dataset_format import write_bytes
 
     buf = io.BytesIO()
     Image.fromarray(image).save(buf, format="PNG")
@@ -358,8 +352,8 @@ def embedding_report(model_config: DuSkillConfig, params: Any, dataset: DeviceDa
     }
     os.makedirs(out_dir, exist_ok=True)
     _atomic_write_png(paths["embeddings.png"], image)
-    _atomic_write_text(paths["embeddings.json"], json.dumps(report, indent=1, default=str) + "\n")
-    _atomic_write_text(paths["embeddings.md"], _markdown(report))
+    write_text(paths["embeddings.json"], json.dumps(report, indent=1, default=str) + "\n")
+    write_text(paths["embeddings.md"], _markdown(report))
     return report
 
 

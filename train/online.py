@@ -61,6 +61,7 @@ from duskill_mjx.method import Method
 from duskill_mjx.sac import (Agent, SACConfig, SACState, Transition, make_action_agent,
                              make_duskill_skill_model, make_sac, make_skill_agent)
 from experts.sharding import map_local
+from experts.dataset_format import write_bytes, write_text
 from train.tables import git_commit
 
 RESULT_FORMAT = "duskill-mjx-online-v1"
@@ -781,7 +782,7 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
                   online=_jsonable(dataclasses.asdict(cfg.online)),
                   config={"method": method.name, **_jsonable(dataclasses.asdict(method.config))},
                   commit=git_commit(), logs=logs)
-    _atomic_write(os.path.join(cfg.out, "online", name, "result.json"),
+    write_text(os.path.join(cfg.out, "online", name, "result.json"),
                   json.dumps(record, indent=1))
     return record
 
@@ -824,13 +825,6 @@ def summarize(cfg: Table2Config, name: str, method: Method, run_info: list, logs
                 eval_episodes_per_run=cfg.online.eval_envs, runs=run_info)
 
 
-def _atomic_write(path: str, text, mode: str = "w") -> None:
-    """Atomic write of text (mode "w") or bytes ("wb") through the project's one writer."""
-    from experts.dataset_format import write_bytes, write_text
-
-    (write_bytes if mode == "wb" else write_text)(path, text)
-
-
 def _fmt(m, s) -> str:
     return f"{m:.2f} ± {s:.2f}"
 
@@ -869,10 +863,10 @@ def write_table2(cfg: Table2Config, records: list[dict], wall_s: float) -> dict:
             f"run; mean ± std over {cfg.seeds} seed(s), each seed averaged over its targets. "
             f"Speed domain; Source = source level, Target = Level 3. Card: {device}; "
             f"wall {wall_s:.0f} s.\n")
-    _atomic_write(os.path.join(cfg.out, "table2.md"), "\n".join(md) + "\n" + note)
+    write_text(os.path.join(cfg.out, "table2.md"), "\n".join(md) + "\n" + note)
     buf = io.StringIO()
     csv.writer(buf).writerows(rows_csv)
-    _atomic_write(os.path.join(cfg.out, "table2.csv"), buf.getvalue())
+    write_text(os.path.join(cfg.out, "table2.csv"), buf.getvalue())
     curves = [["method", "level", "env_steps", "mean", "std", "per_seed"]]
     series = []
     for r in records:
@@ -885,16 +879,16 @@ def write_table2(cfg: Table2Config, records: list[dict], wall_s: float) -> dict:
             series.append((r["column"], lv, pts))
     buf = io.StringIO()
     csv.writer(buf).writerows(curves)
-    _atomic_write(os.path.join(cfg.out, "curves.csv"), buf.getvalue())
+    write_text(os.path.join(cfg.out, "curves.csv"), buf.getvalue())
     png = draw_curves(series, [ROW_NAMES.get(lv, lv) for lv in cfg.levels], list(cfg.levels),
                       cfg.online.total_env_steps)
-    _atomic_write(os.path.join(cfg.out, "curves.png"), png, mode="wb")
+    write_bytes(os.path.join(cfg.out, "curves.png"), png)
     record = dict(format="duskill-mjx-table2-v1", device=device, seeds=cfg.seeds,
                   seed=cfg.seed, domain=cfg.domain, wall_s=wall_s, commit=git_commit(),
                   online=_jsonable(dataclasses.asdict(cfg.online)),
                   methods={r["key"]: {k: v for k, v in r.items() if k != "logs"}
                            for r in records})
-    _atomic_write(os.path.join(cfg.out, "table2.json"), json.dumps(record, indent=1))
+    write_text(os.path.join(cfg.out, "table2.json"), json.dumps(record, indent=1))
     return record
 
 
