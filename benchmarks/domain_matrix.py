@@ -58,11 +58,13 @@ def heatmap(matrices: dict, path: str, device: str, cell: int = 56) -> None:
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", type=int, default=32, help="episodes per (domain, i, j) cell")
+    p.add_argument("--domains", nargs="+", default=list(envs.DOMAINS), choices=envs.DOMAINS)
     p.add_argument("--out", default="benchmarks/results")
     args = p.parse_args()
     env = envs.MultiStageEnv()
     cfg = env.config
-    cells = list(itertools.product(range(3), range(len(OMEGAS)), range(len(OMEGAS))))
+    ids = [envs.DOMAINS.index(d) for d in args.domains]
+    cells = list(itertools.product(ids, range(len(OMEGAS)), range(len(OMEGAS))))
     lanes = [(d, i, j, e) for d, i, j in cells for e in range(args.episodes)]
     seqs = [envs.parse_sequence(SOURCE_SEQUENCES[e % len(SOURCE_SEQUENCES)]) for *_, e in lanes]
     params = envs.EnvParams(
@@ -83,7 +85,8 @@ def main():
            "lanes": n, "wall_s_incl_compile": wall, "omegas": OMEGAS, "matrices": {}}
     lines = [f"card: {out['device']}; {args.episodes} episodes per cell, {n} lanes x "
              f"{cfg.episode_length} steps in {wall:.1f} s (incl. compile)"]
-    for d, name in enumerate(envs.DOMAINS):
+    for d in ids:
+        name = envs.DOMAINS[d]
         mat = np.zeros((5, 5))
         suc = np.zeros((5, 5))
         for i, j in itertools.product(range(5), range(5)):

@@ -31,13 +31,15 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", type=int, default=100, help="episodes per cell")
     p.add_argument("--target", type=float, default=0.95)
+    p.add_argument("--domains", nargs="+", default=list(envs.DOMAINS), choices=envs.DOMAINS)
     p.add_argument("--out", default="benchmarks/results")
     args = p.parse_args()
     if args.episodes < 1:
         p.error("--episodes must be >= 1")
     env = envs.MultiStageEnv()
     seqs = suite.all_sequences()
-    cells = list(itertools.product(range(len(envs.DOMAINS)), range(len(OMEGAS)), range(len(seqs))))
+    ids = [envs.DOMAINS.index(d) for d in args.domains]
+    cells = list(itertools.product(ids, range(len(OMEGAS)), range(len(seqs))))
     lanes = [c for c in cells for _ in range(args.episodes)]
     params = envs.EnvParams(
         sequence=jnp.asarray([envs.parse_sequence(seqs[s]) for _, _, s in lanes], jnp.int32),
@@ -64,7 +66,7 @@ def main():
              f"in {wall:.1f} s (incl. compile); {len(rows) - len(failing)}/{len(rows)} cells "
              f">= {args.target:.0%} of episodes with all four stages", "",
              "| domain | omega | worst sequence | its rate | mean rate |", "|---|---:|---|---:|---:|"]
-    for d, o in itertools.product(envs.DOMAINS, OMEGAS):
+    for d, o in itertools.product(args.domains, OMEGAS):
         group = [r for r in rows if r["domain"] == d and r["omega"] == o]
         worst = min(group, key=lambda r: r["all_four"])
         lines.append(f"| {d} | {o:g} | {worst['sequence']} | {worst['all_four']:.2f} | "

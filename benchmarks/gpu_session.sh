@@ -8,8 +8,10 @@
 #       bash benchmarks/gpu_session.sh
 #
 # STEPS: env (env throughput), acc (expert acceptance), mat (domain matrix), ds (dataset
-# suite timing; keeps the suite), pre (pretraining throughput), t1_<domain> (the table
-# runner on that domain, T1ARGS passed through, e.g. "--methods duskill --levels source").
+# suite timing; keeps the suite), pre (pretraining throughput), sac (online SAC
+# throughput, SACARGS passed through), t1 (the Table-1 runner on every domain in one
+# program, T1ARGS passed through, e.g. "--methods duskill --levels source"), t1_<domain>
+# (the same on one domain), t2 (Table 2 reusing /tmp/t1's models, T2ARGS passed through).
 # LIMIT: seconds for the whole script (keep it below the call's limit).
 set -u
 T0=$(date +%s); LIMIT=${LIMIT:-570}
@@ -21,12 +23,17 @@ step() { local name=$1; shift; local t=$(left); if [ $t -le 20 ]; then echo "ski
 for s in ${STEPS}; do
   case $s in
     env) step env python benchmarks/env_throughput.py --batch 4096 16384 65536 --steps 100 --repeats 2 --out $R ;;
-    acc) step acc python benchmarks/expert_acceptance.py --episodes 100 --out $R ;;
-    mat) step mat python benchmarks/domain_matrix.py --episodes 100 --out $R ;;
+    acc) step acc python benchmarks/expert_acceptance.py --episodes 100 --out $R ${ACCARGS:-} ;;
+    mat) step mat python benchmarks/domain_matrix.py --episodes 100 --out $R ${MATARGS:-} ;;
     ds) step ds python benchmarks/datasets.py --out $R --keep /tmp/suite ;;
     pre) step pre python benchmarks/pretrain.py --seeds 1 8 --chunk 1000 --chunks 3 --out $R ;;
+    sac) step sac python benchmarks/sac.py --out $R ${SACARGS:-} ;;
+    t1) step t1 python -m train.cli table1 --data /tmp/suite --out /tmp/t1 ${T1ARGS:-} ;;
     t1_*) d=${s#t1_}; step $s python -m train.cli table1 --data /tmp/suite --out /tmp/t1 --domains $d ${T1ARGS:-} ;;
+    t2) step t2 python -m train.cli table2 --data /tmp/suite --models /tmp/t1 --out /tmp/t2 ${T2ARGS:-} ;;
   esac
 done
-mkdir -p $R/t1 && cp -r /tmp/t1/cells /tmp/t1/embeddings /tmp/t1/table1.* $R/t1/ 2>/dev/null
-cd $OUT && tar czf results.tgz r && cat r/steps.txt && tail -n 4 r/log_*.txt | cut -c1-400
+mkdir -p $R/t1 $R/t2 && cp -r /tmp/t1/cells /tmp/t1/embeddings /tmp/t1/table1.* $R/t1/ 2>/dev/null
+cp /tmp/t2/table2.* /tmp/t2/curves.* $R/t2/ 2>/dev/null
+# Only results.tgz comes back (the tool returns at most 8 files).
+cd $OUT && tar czf results.tgz r && cat r/steps.txt && tail -n 4 r/log_*.txt | cut -c1-400; rm -rf r

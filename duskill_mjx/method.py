@@ -25,7 +25,9 @@ from __future__ import annotations
 from typing import Any, Callable, NamedTuple, Optional, Tuple
 
 import jax
+import jax.numpy as jnp
 import optax
+from jax.flatten_util import ravel_pytree
 
 Params = Any
 Metrics = dict
@@ -81,14 +83,16 @@ def make_adam_update(loss_fn: Callable[..., Tuple[jax.Array, Metrics]], lr: floa
       vmappable. The metrics are ``loss_fn``'s, with the loss under "loss" where they have
       none, and with ``grad_norm`` also the gradient's global norm.
     """
-    tx = optax.adam(lr)
+    # Adam on one flat vector: the same arithmetic as per leaf, but a few fused kernels
+    # instead of several per parameter array, which dominate these small models' steps.
+    tx = optax.flatten(optax.adam(lr))
 
     def update(params, opt_state, *args):
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, *args)
         metrics = {"loss": loss, **metrics}
         updates, opt_state = tx.update(grads, opt_state, params)
         if grad_norm:
-            metrics = {**metrics, "grad_norm": optax.tree.norm(grads)}
+            metrics = {**metrics, "grad_norm": jnp.linalg.norm(ravel_pytree(grads)[0])}
         return optax.apply_updates(params, updates), opt_state, metrics
 
     return tx.init, update

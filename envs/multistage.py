@@ -39,7 +39,7 @@ from envs import domains as dom
 from envs.tasks import NUM_STAGES, EnvParams, check_params, make_params
 
 ASSET_PATH = os.path.join(os.path.dirname(__file__), "assets", "multistage.xml")
-ENV_VERSION = "multistage-v2"  # v2: speed check grace 10 steps (v1: 5)
+ENV_VERSION = "multistage-v3"  # v3: energy hand-over not charged; v2: speed grace 10 (v1: 5)
 """Bumped whenever scene, dynamics, domains or observation change (datasets record it)."""
 
 PUCK, DRAWER, BUTTON, DOOR = range(4)
@@ -344,7 +344,12 @@ class MultiStageEnv(Env):
         # Stage machine.
         reached = geo["reached"][sub_k] & active
         stage_step = task.stage_step + active.astype(jnp.int32)
-        energy = task.stage_energy + jnp.sum(jnp.square(a[:3] - task.prev_action[:3])) * active
+        # The hand-over (a stage's first action against the previous stage's last) is not
+        # charged: a stage after a fast one would otherwise pay for braking it, which at
+        # omega 0 after omega 8 alone exceeds the capacity (energy's analogue of the speed
+        # grace; measured: the matched expert kept 3 of 20 episodes on 2-8-8-0 without it).
+        charged = active & (task.stage_step > 0)
+        energy = task.stage_energy + jnp.sum(jnp.square(a[:3] - task.prev_action[:3])) * charged
         cap = dom.speed_cap(dcfg, omega_k) * (1.0 + cfg.speed_tolerance)
         speed_breach = task.speed_breach | (active & (params.domain == dom.SPEED)
                                             & (stage_step > cfg.speed_grace_steps)

@@ -40,7 +40,7 @@ Manifest (``root/manifest.json``, format version 1)
 
     {
       "format_version": 1,
-      "env_version": "multistage-v2",      # envs.ENV_VERSION the data was made with
+      "env_version": "multistage-v3",      # envs.ENV_VERSION the data was made with
       "created": "2025-01-01T00:00:00+00:00",
       "generator": {...},                  # free dict: code revision, settings, ...
       "datasets": [
@@ -53,9 +53,9 @@ Manifest (``root/manifest.json``, format version 1)
                        "omega": [2.0, 0.0, 6.0, 6.0]}, ...],   # fewshot: exactly one
           "trajectories": 240,                         # N in the file
           "requested": 240,                            # trajectories asked for
-          "attempts": 260,                             # episodes run to get them
-          "failed": 20,                                # failed episodes replaced
-          "success_rate": 0.923,                       # of the attempts
+          "attempts": 272,                             # episodes run (spares included)
+          "failed": 20,                                # of them, failed (replaced)
+          "success_rate": 0.926,                       # (attempts - failed) / attempts
           "seeds": [...],                              # N ints, = the file's ``seeds``
           "sha256": "<64 hex digits of the file>",
           "shape": {"T": 2113}

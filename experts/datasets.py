@@ -37,8 +37,14 @@ class SuiteRequest:
     train_per_config: int = suite.TRAJECTORIES_PER_CONFIG["train"]
     fewshot_per_config: int = suite.TRAJECTORIES_PER_CONFIG["fewshot"]
     seed: int = 0
-    max_rounds: int = 20  # replacement rounds before giving up on a configuration
+    max_rounds: int = 20  # rounds (the first included) before giving up on a configuration
     max_steps: Optional[int] = None  # None: the env's episode length
+    # Round 1 runs spare_per_config extra episodes per configuration, so that a rare failure
+    # needs no replacement round; replacement rounds all run replacement_lanes lanes (the
+    # missing episodes, cycled), one compiled shape: a new lane count costs a compile (about
+    # 70 s on an H200), ten times the round itself. (Narrower where round 1 is: CPU tries.)
+    spare_per_config: int = 1
+    replacement_lanes: int = 64
 
     def __post_init__(self):
         for d in self.domains:
@@ -54,6 +60,9 @@ class SuiteRequest:
                              f"{self.train_per_config} and {self.fewshot_per_config}")
         if self.max_rounds < 1:
             raise ValueError(f"max_rounds must be >= 1, got {self.max_rounds}")
+        if self.spare_per_config < 0 or self.replacement_lanes < 1:
+            raise ValueError(f"spare_per_config must be >= 0 and replacement_lanes >= 1, got "
+                             f"{self.spare_per_config} and {self.replacement_lanes}")
         if not 0 <= self.seed < 2**31:
             raise ValueError(f"seed must be in [0, 2**31), got {self.seed}")
 
@@ -91,22 +100,15 @@ def plan(request: SuiteRequest) -> list[Job]:
 
 @dataclasses.dataclass
 class _Slot:
-    """Progress of one (job, config): kept trajectories and attempts so far."""
+    """Progress of one (job, config): kept trajectories, episodes run and failed so far
+    (attempts - failed - len(kept) succeeded beyond the count and were not kept)."""
 
     job: int
     config: suite.TaskConfig
     needed: int
     kept: list = dataclasses.field(default_factory=list)
     attempts: int = 0
-
-
-def _bucket(n: int, first: int) -> int:
-    """Lanes of a replacement round: the smallest of first, first / 2, first / 4, ... (and
-    at least 16) that holds n, so that replacement rounds reuse few compiled shapes."""
-    b = first
-    while b > 16 and -(-b // 2) >= n:
-        b = -(-b // 2)
-    return max(b, n)
+    failed: int = 0
 
 
 def _trajectories(rows: list[dict], domain_id: int) -> fmt.Trajectories:
@@ -168,14 +170,17 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
     next_seed = request.seed * 10_000_000
     timings = {"rounds": []}
     t_start = time.perf_counter()
-    first_round: Optional[int] = None  # lanes of round 1; later rounds use fractions of it
     for rnd in range(request.max_rounds):
-        lanes = [(i, s) for i, s in enumerate(slots) for _ in range(s.needed - len(s.kept))]
-        if not lanes:
+        missing = [i for i, s in enumerate(slots) for _ in range(s.needed - len(s.kept))]
+        if not missing:
             break
-        n = len(lanes) if first_round is None else _bucket(len(lanes), first_round)
-        first_round = first_round or n
-        lane_slots = [lanes[min(k, len(lanes) - 1)][0] for k in range(n)]
+        if rnd == 0:
+            lane_slots = [i for i, s in enumerate(slots)
+                          for _ in range(s.needed + request.spare_per_config)]
+            width = min(request.replacement_lanes, len(lane_slots))
+        else:  # the missing episodes, cycled to the fixed width (extra tries of the hard ones)
+            lane_slots = [missing[k % len(missing)] for k in range(width)]
+        n = len(lane_slots)
         seeds = np.arange(next_seed, next_seed + n, dtype=np.int64) % 2**32
         next_seed += n
         params = envs.EnvParams(
@@ -192,9 +197,10 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
         host = jax.device_get(jax.tree.map(lambda x: x[:, :t_max + 1] if x.ndim > 1 else x, out))
         ok = (host.stages_completed == 4) & ~host.nonfinite
         used = 0
-        for k in range(len(lanes)):  # padding lanes beyond len(lanes) are dropped
+        for k in range(n):
             slot = slots[lane_slots[k]]
             slot.attempts += 1
+            slot.failed += int(not ok[k])
             if ok[k] and len(slot.kept) < slot.needed:
                 used += 1
                 slot.kept.append(dict(
@@ -203,11 +209,12 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
                     subtask=host.subtask[k], omega=host.omega[k], lengths=host.lengths[k],
                     sequence=parse_sequence(slot.config.sequence), config_omega=slot.config.omega,
                     seed=int(seeds[k]), stages_completed=host.stages_completed[k]))
-        steps = int(np.sum(host.lengths[:len(lanes)]))
+        steps = int(np.sum(host.lengths))
+        failed = int(n - ok.sum())
         timings["rounds"].append(dict(lanes=n, wall_s=wall, longest_episode=t_max,
-                                      valid_env_steps=steps, kept=used))
-        log(f"round {rnd + 1}: {len(lanes)} episodes ({n} lanes) in {wall:.1f} s, "
-            f"{used} kept, {len(lanes) - used} to replace; longest episode {t_max} steps")
+                                      valid_env_steps=steps, kept=used, failed=failed))
+        log(f"round {rnd + 1}: {n} episodes in {wall:.1f} s, {used} kept, {failed} failed, "
+            f"{len(missing) - used} still missing; longest episode {t_max} steps")
     timings["generation_s"] = time.perf_counter() - t_start
 
     entries, missing = [], []
@@ -219,12 +226,11 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
             continue
         traj = _trajectories([r for s in js for r in s.kept], parse_domain(job.domain))
         sha = fmt.save_npz(os.path.join(root, job.file), traj, overwrite=overwrite)
-        attempts = sum(s.attempts for s in js)
+        attempts, failed = sum(s.attempts for s in js), sum(s.failed for s in js)
         entries.append(fmt.dataset_entry(
             job.file, job.domain, job.level, job.split, job.configs, traj, sha,
-            requested=job.per_config * len(job.configs), attempts=attempts,
-            failed=attempts - traj.num_trajectories,
-            success_rate=traj.num_trajectories / max(attempts, 1)))
+            requested=job.per_config * len(job.configs), attempts=attempts, failed=failed,
+            success_rate=(attempts - failed) / max(attempts, 1)))
     generator = dict(request=dataclasses.asdict(request), device=jax.devices()[0].device_kind,
                      timings=timings, incomplete=missing)
     manifest = fmt.new_manifest(generator, entries)

@@ -12,7 +12,8 @@ heuristic experts do):
   speed never breaches it while the stage finishes well within its budget;
 * energy: the speed is 90% of the energy budget's nominal speed and the action is
   rate-limited (|a_t - a_{t-1}| <= a_max / 8): a smooth profile whose squared action
-  changes fit the capacity;
+  changes fit the capacity. A stage's first action is limited as if from rest (the
+  env does not charge that hand-over), so each stage starts like the first;
 * wind: the known admittance drift of the current gust is subtracted from the action.
 
 What it reads: the observation (hand, objects, goals, active sub-task) and, from the
@@ -149,7 +150,8 @@ def expert_action(obs: jax.Array, task: TaskState, env_config: EnvConfig,
     a = a - jnp.array([f * env_config.dt / (dcfg.wind_admittance * env_config.action_scale),
                        0.0, 0.0])
 
-    prev = task.prev_action[:3]
+    handover = (task.stage_step == 0) & (task.stage > 0)  # uncharged: restart from rest
+    prev = jnp.where(handover, 0.0, task.prev_action[:3])
     da = a - prev
     jerk = a_max / cfg.jerk_steps
     da = da * jnp.minimum(1.0, jerk / jnp.maximum(jnp.linalg.norm(da), 1e-9))

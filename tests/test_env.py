@@ -170,7 +170,9 @@ def test_energy_capacity_decides(env, fns):
     cap = float(dom.energy_capacity(env.config.domain, 4.0))
     s = _reset(fns, domain="energy")
     a = jnp.array([0.3, -0.4, 0.0, 1.0])
-    s1 = step(s, a)
+    s1 = step(s, a)  # the stage's first action: the hand-over, not charged
+    assert float(s1.pipeline_state.task.stage_energy) == 0.0
+    s1 = step(s1, a + jnp.array([0.3, -0.4, 0.0, 0.0]))
     assert float(s1.pipeline_state.task.stage_energy) == pytest.approx(0.25, rel=1e-5)
     for energy, counted in ((cap * 0.5, True), (cap * 1.01, False)):
         s1 = _set_task(s, stage_energy=jnp.float32(energy))

@@ -84,7 +84,8 @@ def test_failed_configs_are_retried_then_reported(tmp_path, env):
     """Episodes capped below what four stages need all fail: the generator replaces them
     round after round, then reports the configuration; nothing half-made is written."""
     req = SuiteRequest(domains=("speed",), levels=("source",), splits=("fewshot",),
-                       fewshot_per_config=1, max_rounds=2, max_steps=HORIZON)
+                       fewshot_per_config=1, max_rounds=2, max_steps=HORIZON,
+                       spare_per_config=0)
     with pytest.raises(RuntimeError, match="did not reach their counts"):
         generate_suite(str(tmp_path), req, env=env, collector_config=COLLECTOR,
                        log=lambda m: None)

@@ -194,6 +194,7 @@ def cmd_datasets(args) -> int:
                                splits=tuple(args.splits),
                                train_per_config=args.train_per_config,
                                fewshot_per_config=args.fewshot_per_config, seed=args.seed,
+                               spare_per_config=args.spare_per_config,
                                max_steps=args.max_steps or None)
         check_output_root(args.out, args.overwrite)
     except (ValueError, FileExistsError) as e:
@@ -396,7 +397,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "replacing failed episodes with fresh seeds, and writes one .npz per "
                        "dataset plus manifest.json. Use a GPU for the full suite; on a CPU "
                        "shrink it, e.g. --domains speed --levels source --train-per-config 1 "
-                       "--fewshot-per-config 1.")
+                       "--fewshot-per-config 1 --spare-per-config 0.")
     d.add_argument("--domains", nargs="+", default=list(DOMAINS), help="default: all")
     d.add_argument("--levels", nargs="+", default=list(LEVELS), help="default: all")
     d.add_argument("--splits", nargs="+", default=list(SPLITS), help="default: both")
@@ -404,6 +405,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="trajectories per source configuration (default %(default)s)")
     d.add_argument("--fewshot-per-config", type=int, default=3,
                    help="trajectories per target configuration (default %(default)s)")
+    d.add_argument("--spare-per-config", type=int, default=1,
+                   help="extra episodes per configuration in the first round, so that a rare "
+                   "failure needs no replacement round (default %(default)s; 0 on a CPU "
+                   "halves a run of one trajectory per configuration)")
     d.add_argument("--max-steps", type=int, default=0, help="episode cap (default: env's)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--out", default="out/datasets", help="output folder (default %(default)s)")

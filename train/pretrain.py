@@ -106,8 +106,16 @@ def make_pretrain(method, data, config: PretrainConfig = PretrainConfig()):
             params, opt_state, metrics = update(s.params, s.opt_state, window, k_loss)
             return TrainingState(params, opt_state, s.step + 1, key, s.data_index), metrics
 
-        state, metrics = jax.lax.scan(body, state, None, length=config.chunk)
-        return state, jax.tree.map(jnp.mean, metrics)
+        # The chunk's mean metrics as a running sum in the carry (no per-step outputs).
+        def summed(carry, _):
+            s, total = carry
+            s, metrics = body(s, None)
+            return (s, jax.tree.map(jnp.add, total, metrics)), None
+
+        shapes = jax.eval_shape(lambda s: body(s, None)[1], state)
+        zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+        (state, total), _ = jax.lax.scan(summed, (state, zeros), None, length=config.chunk)
+        return state, jax.tree.map(lambda x: x / config.chunk, total)
 
     init = jax.jit(jax.vmap(lambda key, data_index: _init_state(method, key, data_index)))
     run_chunk = jax.jit(jax.vmap(chunk_one), donate_argnums=0)
