@@ -19,7 +19,8 @@ left() { echo $(( LIMIT - ($(date +%s) - T0) )); }
 R=$OUT/r; mkdir -p $R
 (nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; git log --oneline -1; python -c "import jax; print(jax.__version__, jax.devices())") > $R/card.txt 2>&1
 step() { local name=$1; shift; local t=$(left); if [ $t -le 20 ]; then echo "skip $name" >> $R/steps.txt; return; fi
-  local s=$(date +%s); timeout $((t - 15)) "$@" > $R/log_$name.txt 2>&1; echo "$name rc=$? $(( $(date +%s) - s ))s" >> $R/steps.txt; }
+  local s=$(date +%s); timeout $((t - 15)) "$@" > $R/log_$name.txt 2>&1; echo "$name rc=$? $(( $(date +%s) - s ))s" >> $R/steps.txt
+  (cd $OUT && tar czf partial.tgz r); }  # what is done survives a call cut short
 for s in ${STEPS}; do
   case $s in
     env) step env python benchmarks/env_throughput.py --batch 4096 16384 65536 --steps 100 --repeats 2 --out $R ;;
@@ -36,4 +37,4 @@ done
 mkdir -p $R/t1 $R/t2 && cp -r /tmp/t1/cells /tmp/t1/embeddings /tmp/t1/table1.* $R/t1/ 2>/dev/null
 cp /tmp/t2/table2.* /tmp/t2/curves.* $R/t2/ 2>/dev/null
 # Only results.tgz comes back (the tool returns at most 8 files).
-cd $OUT && tar czf results.tgz r && cat r/steps.txt && tail -n 4 r/log_*.txt | cut -c1-400; rm -rf r
+cd $OUT && tar czf results.tgz r && rm -f partial.tgz && cat r/steps.txt && tail -n 4 r/log_*.txt | cut -c1-400; rm -rf r
