@@ -20,6 +20,7 @@ import jax
 
 import envs
 
+from experts.dataset_format import write_json
 from experts.datasets import SuiteRequest, generate_suite
 
 
@@ -50,8 +51,7 @@ def main():
             shutil.rmtree(root)
     record = dict(device=jax.devices()[0].device_kind, runs=runs)
     os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "datasets.json"), "w") as f:
-        json.dump(record, f, indent=1)
+    write_json(os.path.join(args.out, "datasets.json"), record)
     first, second = runs
     print(f"card: {record['device']}; full suite {first['wall_s']:.1f} s including compilation, "
           f"{second['wall_s']:.1f} s after it ({second['device_s']:.1f} s on the device); "

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import os
 import time
 
@@ -20,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from experts.dataset_format import write_json, write_text
 from experts.generate import make_episode_runner
 
 SOURCE_SEQUENCES = (
@@ -102,10 +102,8 @@ def main():
     os.makedirs(args.out, exist_ok=True)
     heatmap({n: np.asarray(m["stages_completed"]) for n, m in out["matrices"].items()},
             os.path.join(args.out, "domain_matrix.png"), out["device"])
-    with open(os.path.join(args.out, "domain_matrix.json"), "w") as f:
-        json.dump(out, f, indent=1)
-    with open(os.path.join(args.out, "domain_matrix.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
+    write_json(os.path.join(args.out, "domain_matrix.json"), out)
+    write_text(os.path.join(args.out, "domain_matrix.md"), "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -23,6 +23,7 @@ import mujoco
 import numpy as np
 
 import envs
+from experts.dataset_format import write_json, write_text
 
 
 def random_params(key: jax.Array, n: int) -> envs.EnvParams:
@@ -124,8 +125,7 @@ def main():
     )
     os.makedirs(args.out, exist_ok=True)
     tag = f"it{config.solver_iterations}_sub{config.n_substeps}"
-    with open(os.path.join(args.out, f"env_throughput_{tag}.json"), "w") as f:
-        json.dump(record, f, indent=1)
+    write_json(os.path.join(args.out, f"env_throughput_{tag}.json"), record)
     lines = [f"card: {record['device_kind']}; physics {config.n_substeps} x "
              f"{config.timestep * 1000:.3f} ms, Newton {config.solver_iterations} iterations; "
              f"C MuJoCo single thread: {c_rate:,.0f} env steps/s", "",
@@ -134,8 +134,7 @@ def main():
     for r in rows:
         lines.append(f"| {r['batch']} | {r['env_steps_per_s']:,.0f} | {r['physics_steps_per_s']:,.0f} "
                      f"| {r['ratio_to_c_mujoco']:.1f} | {r['compile_and_first_s']:.1f} |")
-    with open(os.path.join(args.out, f"env_throughput_{tag}.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
+    write_text(os.path.join(args.out, f"env_throughput_{tag}.md"), "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

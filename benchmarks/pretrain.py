@@ -20,6 +20,7 @@ import numpy as np
 
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DeviceDataset
+from experts.dataset_format import write_json
 from train.pretrain import PretrainConfig, make_pretrain, run_keys
 
 
@@ -63,8 +64,7 @@ def main():
     record = dict(device=jax.devices()[0].device_kind, batch=cfg.batch_size,
                   horizon=cfg.horizon, diffusion_steps=cfg.diffusion_steps, rows=rows)
     os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "pretrain.json"), "w") as f:
-        json.dump(record, f, indent=1)
+    write_json(os.path.join(args.out, "pretrain.json"), record)
     for r in rows:
         print(f"card {record['device']}: {r['seeds']} seed(s): {r['steps_per_s']:,.0f} update "
               f"steps/s per seed, 1e5 steps in {r['seconds_per_1e5_steps']:.1f} s")

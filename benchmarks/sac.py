@@ -37,6 +37,7 @@ from duskill_mjx.methods import make_method
 from duskill_mjx.methods.bc import BCConfig
 from duskill_mjx.sac import SACConfig
 from experts import suite
+from experts.dataset_format import write_json, write_text
 from train.online import (OnlineConfig, RunInputs, compiled_programs, make_train,
                           online_agent)
 
@@ -149,9 +150,7 @@ def main():
                   rows=rows)
     os.makedirs(args.out, exist_ok=True)
     tag = "sac_tiny" if args.tiny else "sac"
-    with open(os.path.join(args.out, f"{tag}.json.tmp"), "w") as f:
-        json.dump(record, f, indent=1)
-    os.replace(os.path.join(args.out, f"{tag}.json.tmp"), os.path.join(args.out, f"{tag}.json"))
+    write_json(os.path.join(args.out, f"{tag}.json"), record)
     md = [f"Online SAC on {device} (jax {jax.__version__}); {online.total_env_steps:,} env "
           f"steps per run, {online.num_envs} envs per run, evaluation of "
           f"{online.eval_envs} episodes every {online.chunk_env_steps:,} env steps.", "",
@@ -164,9 +163,7 @@ def main():
                   f"{r['env_steps_per_s_per_run_without_eval']:,.0f} | {r['eval_s']:.1f} | "
                   f"{r['init_and_warmup_s']:.1f} | {r['compile_and_first_eval_s']:.1f} | "
                   f"{r['run_wall_s']:.1f} |")
-    with open(os.path.join(args.out, f"{tag}.md.tmp"), "w") as f:
-        f.write("\n".join(md) + "\n")
-    os.replace(os.path.join(args.out, f"{tag}.md.tmp"), os.path.join(args.out, f"{tag}.md"))
+    write_text(os.path.join(args.out, f"{tag}.md"), "\n".join(md) + "\n")
     print("\n".join(md))
 
 

@@ -230,11 +230,11 @@ def main():
                                     else "XLA_FLAGS=--xla_force_host_platform_device_count"),
                   results=results)
     os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "scaling.json"), "w") as f:
-        json.dump(record, f, indent=1)
+    from experts.dataset_format import write_json, write_text  # imports jax: not at the top
+
+    write_json(os.path.join(args.out, "scaling.json"), record)
     md = _markdown(record)
-    with open(os.path.join(args.out, "scaling.md"), "w") as f:
-        f.write(md)
+    write_text(os.path.join(args.out, "scaling.md"), md)
     print(md)
 
 

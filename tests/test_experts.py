@@ -82,17 +82,22 @@ def test_bad_requests_raise(tmp_path):
 
 def test_failed_configs_are_retried_then_reported(tmp_path, env):
     """Episodes capped below what four stages need all fail: the generator replaces them
-    round after round, then reports the configuration; nothing half-made is written."""
+    round after round (round 1 with a spare per configuration, then one fixed width of
+    the missing episodes cycled), then reports the configuration; nothing half-made is
+    written."""
     req = SuiteRequest(domains=("speed",), levels=("source",), splits=("fewshot",),
                        fewshot_per_config=1, max_rounds=2, max_steps=HORIZON,
-                       spare_per_config=0)
+                       spare_per_config=1, replacement_lanes=64)
     with pytest.raises(RuntimeError, match="did not reach their counts"):
         generate_suite(str(tmp_path), req, env=env, collector_config=COLLECTOR,
                        log=lambda m: None)
     manifest = json.loads((tmp_path / "manifest.json").read_text())
     assert manifest["datasets"] == []
     assert len(manifest["generator"]["incomplete"]) == 3
-    assert len(manifest["generator"]["timings"]["rounds"]) == 2
+    rounds = manifest["generator"]["timings"]["rounds"]
+    assert [r["lanes"] for r in rounds] == [6, 6]  # 3 configs x (1 + 1 spare); width 6
+    assert [r["failed"] for r in rounds] == [6, 6]
+    assert all("0/1 after 4 episodes" in m for m in manifest["generator"]["incomplete"])
     assert not os.path.exists(tmp_path / fmt.dataset_path("speed", "source", "fewshot",
                                                           suite.configs("source", "fewshot")[0]))
 
