@@ -1,10 +1,11 @@
 #!/bin/bash
 # The benchmark and table runs of one GPU call, each under its own timeout so that one
-# slow step cannot cost the call's other results. Results go to $OUT/r (tarred to
-# $OUT/results.tgz); datasets to /tmp/suite and tables to /tmp/t1 on the device machine,
-# where a following call on the still-warm machine finds them.
+# slow step cannot cost the call's other results. Results go to $OUT/results.tgz (and,
+# after every step, $OUT/partial.tgz, so a call cut short returns what was done);
+# datasets go to /tmp/suite and tables to /tmp/t1 on the device machine, where a
+# following call on the still-warm machine finds them.
 #
-#   source .whl/install.sh && STEPS="env acc mat ds pre t1_speed" LIMIT=570 \
+#   source .whl/install.sh && STEPS="ds pre t1_speed t1_energy t1_wind cfg acc mat" LIMIT=570 \
 #       bash benchmarks/gpu_session.sh
 #
 # STEPS: env (env throughput), acc (expert acceptance, ACCARGS passed through), cfg (the
@@ -17,11 +18,15 @@
 set -u
 T0=$(date +%s); LIMIT=${LIMIT:-570}
 left() { echo $(( LIMIT - ($(date +%s) - T0) )); }
-R=$OUT/r; mkdir -p $R
+R=/tmp/gpu_session/r; rm -rf $R; mkdir -p $R  # outside $OUT: only the tarballs go back
 (nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; git log --oneline -1; python -c "import jax; print(jax.__version__, jax.devices())") > $R/card.txt 2>&1
+collect() {  # the table runs' outputs into $R, then $R into partial.tgz
+  mkdir -p $R/t1 $R/t2 && cp -r /tmp/t1/cells /tmp/t1/embeddings /tmp/t1/table1.* $R/t1/ 2>/dev/null
+  cp /tmp/t2/table2.* /tmp/t2/curves.* $R/t2/ 2>/dev/null
+  (cd $R/.. && tar czf $OUT/partial.tgz r); }
 step() { local name=$1; shift; local t=$(left); if [ $t -le 20 ]; then echo "skip $name" >> $R/steps.txt; return; fi
   local s=$(date +%s); timeout $((t - 15)) "$@" > $R/log_$name.txt 2>&1; echo "$name rc=$? $(( $(date +%s) - s ))s" >> $R/steps.txt
-  (cd $OUT && tar czf partial.tgz r); }  # what is done survives a call cut short
+  collect; }  # what is done survives a call cut short
 for s in ${STEPS}; do
   case $s in
     env) step env python benchmarks/env_throughput.py --batch 4096 16384 65536 --steps 100 --repeats 2 --out $R ;;
@@ -36,7 +41,6 @@ for s in ${STEPS}; do
     t2) step t2 python -m train.cli table2 --data /tmp/suite --models /tmp/t1 --out /tmp/t2 ${T2ARGS:-} ;;
   esac
 done
-mkdir -p $R/t1 $R/t2 && cp -r /tmp/t1/cells /tmp/t1/embeddings /tmp/t1/table1.* $R/t1/ 2>/dev/null
-cp /tmp/t2/table2.* /tmp/t2/curves.* $R/t2/ 2>/dev/null
+collect
 # Only results.tgz comes back (the tool returns at most 8 files).
-cd $OUT && tar czf results.tgz r && rm -f partial.tgz && cat r/steps.txt && tail -n 4 r/log_*.txt | cut -c1-400; rm -rf r
+cd $R/.. && tar czf $OUT/results.tgz r && rm -f $OUT/partial.tgz && cat r/steps.txt && tail -n 4 r/log_*.txt | cut -c1-400

@@ -14,8 +14,9 @@ and ``x = omega / 8`` in [0, 1].
 * energy: capacity C(omega) = e_lo * (e_hi / e_lo) ** x on the stage's energy
   E = sum_t ||a_t[:3] - a_{t-1}[:3]||^2 (commanded accelerations, action units; the sum
   starts at the stage's second step: the hand-over from the previous stage's last action
-  is not charged), and a time budget with the nominal speed u(omega) = u_lo * (u_hi / u_lo) ** x. Low omega:
-  little energy and a long budget; high omega: much energy, a short budget.
+  is not charged), and a time budget with the nominal speed
+  u(omega) = u_lo * (u_hi / u_lo) ** x. Low omega: little energy and a long budget; high
+  omega: much energy, a short budget.
 * wind: a force f(omega, t) = F * (omega - 4) / 4 * g(t) newtons along +x on the hand,
   where g(t) = GUSTS[(t // K) mod len(GUSTS)] changes every K env steps (t counts from
   the episode's start). The arm's Cartesian admittance yields to it: the mocap target
