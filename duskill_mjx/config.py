@@ -14,8 +14,14 @@ from typing import Optional
 from envs.tasks import OMEGA_MAX
 
 
-def _is_number(v) -> bool:
+def is_number(v) -> bool:
+    """A finite Python int or float, not a bool (the config checks' "number")."""
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def is_positive_int(v) -> bool:
+    """A Python int >= 1, not a bool."""
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,17 +82,17 @@ class DuSkillConfig:
         for name in ("batch_size", "num_steps", "hidden", "depth", "time_embed_dim", "horizon",
                      "latent_rho", "latent_sigma", "obs_size", "action_size", "diffusion_steps"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            if not is_positive_int(v):
                 fail(name, "must be an int >= 1")
         for name in ("lr", "omega_max", "beta_start", "beta_end"):
             v = getattr(self, name)
-            if not _is_number(v) or v <= 0:
+            if not is_number(v) or v <= 0:
                 fail(name, "must be a finite number > 0")
         for name in ("beta_rho", "beta_sigma", "head_loss_weight", "zeta"):
             v = getattr(self, name)
-            if not _is_number(v) or v < 0:
+            if not is_number(v) or v < 0:
                 fail(name, "must be a finite number >= 0")
-        if not _is_number(self.delta) or not 0.0 <= self.delta <= 1.0:
+        if not is_number(self.delta) or not 0.0 <= self.delta <= 1.0:
             fail("delta", "must be in [0, 1]")
         if self.beta_end < self.beta_start:
             fail("beta_end", f"must be >= beta_start={self.beta_start!r}")
@@ -98,7 +104,7 @@ class DuSkillConfig:
                 fail("sample_steps", f"must be None or an int in [1, diffusion_steps="
                                      f"{self.diffusion_steps}]")
         for name in ("log_std_min", "log_std_max"):
-            if not _is_number(getattr(self, name)):
+            if not is_number(getattr(self, name)):
                 fail(name, "must be a finite number")
         if not self.log_std_min < self.log_std_max:
             fail("log_std_min", f"must be < log_std_max={self.log_std_max!r}")

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from duskill_mjx import diffusion
-from duskill_mjx.config import DuSkillConfig
+from duskill_mjx.config import DuSkillConfig, is_positive_int
 from duskill_mjx.data import DatasetStack
 from duskill_mjx.duskill import DuSkill, make_duskill
 from duskill_mjx.method import Method, make_adam_update
@@ -102,7 +102,7 @@ class FewShotConfig:
     def __post_init__(self):
         for name in ("steps", "batch_size"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            if not is_positive_int(v):
                 raise ValueError(f"FewShotConfig.{name} must be an int >= 1, got {v!r}")
         if self.lr is not None and not self.lr > 0:
             raise ValueError(f"FewShotConfig.lr must be > 0 or None, got {self.lr!r}")

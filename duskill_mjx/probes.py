@@ -30,6 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from duskill_mjx.config import is_positive_int
+
 OMEGA_CLASSES: tuple[float, ...] = (0.0, 2.0, 4.0, 6.0, 8.0)
 """The omegas of the paper's configurations (appendix tables); class i is OMEGA_CLASSES[i]."""
 NUM_SUBTASKS = 4  # envs.tasks.SUBTASKS: puck, drawer, button, door
@@ -70,7 +72,7 @@ class ProbeConfig:
             raise ValueError(f"ProbeConfig.l2 must be a finite number >= 0, got {self.l2!r}")
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"ProbeConfig.lr must be a finite number > 0, got {self.lr!r}")
-        if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 1:
+        if not is_positive_int(self.steps):
             raise ValueError(f"ProbeConfig.steps must be an int >= 1, got {self.steps!r}")
 
 
@@ -434,7 +436,7 @@ def tsne_2d(x, *, perplexity: float = 30.0, steps: int = 1000, exaggeration: flo
     if not 1.0 <= perplexity <= (n - 1) / 3:
         raise ValueError(f"tsne_2d: perplexity must be in [1, (N - 1) / 3 = {(n - 1) / 3:.1f}], "
                          f"got {perplexity!r}")
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+    if not is_positive_int(steps):
         raise ValueError(f"tsne_2d: steps must be an int >= 1, got {steps!r}")
     y0 = pca_2d(x)
     y0 = y0 / max(float(np.std(y0[:, 0])), 1e-12) * 1e-4

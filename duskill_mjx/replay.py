@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from duskill_mjx.config import is_positive_int
+
 
 @struct.dataclass
 class ReplayState:
@@ -41,7 +43,7 @@ def init(capacity: int, example: Any) -> ReplayState:
     Raises:
       ValueError: capacity is not an int >= 1, or ``example`` has no array leaves.
     """
-    if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+    if not is_positive_int(capacity):
         raise ValueError(f"replay capacity must be an int >= 1, got {capacity!r}")
     if not jax.tree.leaves(example):
         raise ValueError("replay example row has no array leaves")

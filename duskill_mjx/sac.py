@@ -50,15 +50,11 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from duskill_mjx.config import DuSkillConfig
+from duskill_mjx.config import DuSkillConfig, is_number, is_positive_int
 from duskill_mjx.duskill import DuSkill, make_duskill
 from duskill_mjx.nets import MLP, Gaussian, GaussianMLP, gaussian_log_prob, kl_diag_gaussian
 
 Params = Any
-
-
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,18 +85,18 @@ class SACConfig:
 
         for name in ("batch_size", "hidden", "depth"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            if not is_positive_int(v):
                 fail(name, "must be an int >= 1")
         for name in ("lr", "init_alpha", "reward_scale"):
-            if not _is_number(getattr(self, name)) or getattr(self, name) <= 0:
+            if not is_number(getattr(self, name)) or getattr(self, name) <= 0:
                 fail(name, "must be a finite number > 0")
         for name in ("discount", "tau"):
             v = getattr(self, name)
-            if not _is_number(v) or not 0.0 < v <= 1.0:
+            if not is_number(v) or not 0.0 < v <= 1.0:
                 fail(name, "must be in (0, 1]")
-        if not _is_number(self.target_kl) or self.target_kl < 0:
+        if not is_number(self.target_kl) or self.target_kl < 0:
             fail("target_kl", "must be a finite number >= 0")
-        if self.target_entropy is not None and not _is_number(self.target_entropy):
+        if self.target_entropy is not None and not is_number(self.target_entropy):
             fail("target_entropy", "must be None or a finite number")
 
 

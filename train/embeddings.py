@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from duskill_mjx import probes
-from duskill_mjx.config import DuSkillConfig
+from duskill_mjx.config import DuSkillConfig, is_positive_int
 from duskill_mjx.data import DeviceDataset, window_counts
 from duskill_mjx.duskill import make_duskill
 from envs.tasks import SUBTASKS
@@ -56,7 +56,7 @@ def sample_windows(dataset: DeviceDataset, horizon: int, count: int, key: jax.Ar
     Raises:
       ValueError: count < 1, or no trajectory has ``horizon`` valid steps.
     """
-    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+    if not is_positive_int(count):
         raise ValueError(f"sample_windows: count must be an int >= 1, got {count!r}")
     counts = window_counts(np.asarray(dataset.lengths), horizon)
     total = int(counts.sum())
@@ -266,7 +266,7 @@ def embedding_report(model_config: DuSkillConfig, params: Any, dataset: DeviceDa
     if projection not in PROJECTIONS:
         raise ValueError(f"embedding_report: projection must be one of {PROJECTIONS}, got "
                          f"{projection!r}")
-    if isinstance(windows, bool) or not isinstance(windows, int) or windows < 1:
+    if not is_positive_int(windows):
         raise ValueError(f"embedding_report: windows must be an int >= 1, got {windows!r}")
     if projection == "tsne" and windows > probes.TSNE_MAX_POINTS:
         raise ValueError(f"embedding_report: windows={windows} is above t-SNE's limit "

@@ -13,17 +13,13 @@ paper's BC+SAC.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax.numpy as jnp
 
+from duskill_mjx.config import is_number, is_positive_int
 from duskill_mjx.method import Method
 from duskill_mjx.nets import GaussianMLP
 from duskill_mjx.sac import tanh_gaussian_actor, tanh_gaussian_log_prob
-
-
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,18 +50,18 @@ class BCConfig:
 
         for name in ("batch_size", "num_steps", "hidden", "depth", "obs_size", "action_size"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            if not is_positive_int(v):
                 fail(name, "must be an int >= 1")
         if self.horizon != 1:
             fail("horizon", "must be 1 (BC is a flat policy)")
-        if not _is_number(self.lr) or self.lr <= 0:
+        if not is_number(self.lr) or self.lr <= 0:
             fail("lr", "must be a finite number > 0")
         for name in ("log_std_min", "log_std_max"):
-            if not _is_number(getattr(self, name)):
+            if not is_number(getattr(self, name)):
                 fail(name, "must be a finite number")
         if not self.log_std_min < self.log_std_max:
             fail("log_std_min", f"must be < log_std_max={self.log_std_max!r}")
-        if not _is_number(self.action_clip) or not 0.0 < self.action_clip < 1.0:
+        if not is_number(self.action_clip) or not 0.0 < self.action_clip < 1.0:
             fail("action_clip", "must be in (0, 1)")
 
 

@@ -37,7 +37,6 @@ z ~ p(. | s_t, s_future); every step a_t = dec(s_t, z) (the mean, clipped to [-1
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any, Callable, Dict, NamedTuple, Optional, Tuple
 
 import flax.linen as nn
@@ -45,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from duskill_mjx.config import is_number, is_positive_int
 from duskill_mjx.method import Method
 from duskill_mjx.methods.spirl import SPiRL, SPiRLConfig, make_spirl, merge_policy
 from duskill_mjx.nets import MLP, Gaussian, GaussianMLP, gaussian_sample, kl_diag_gaussian
@@ -75,13 +75,12 @@ class FISTConfig(SPiRLConfig):
 
         for field in ("distance_dim", "bank_size"):
             v = getattr(self, field)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            if not is_positive_int(v):
                 fail(field, "must be an int >= 1")
         v = self.bank_stride
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+        if v is not None and not is_positive_int(v):
             fail("bank_stride", "must be None or an int >= 1")
-        if not (isinstance(self.temperature, (int, float)) and not isinstance(self.temperature, bool)
-                and math.isfinite(self.temperature) and self.temperature > 0):
+        if not (is_number(self.temperature) and self.temperature > 0):
             fail("temperature", "must be a finite number > 0")
 
 

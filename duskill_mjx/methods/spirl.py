@@ -33,22 +33,18 @@ dec(s_t, z) at every step (the decoder's mean, clipped to [-1, 1]).
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any, Callable, Dict, NamedTuple, Optional, Tuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from duskill_mjx.config import is_number, is_positive_int
 from duskill_mjx.method import Method
 from duskill_mjx.nets import MLP, Gaussian, GaussianMLP, gaussian_sample, kl_diag_gaussian
 
 Params = Dict[str, Any]
 ENCODER_INPUTS = ("states_actions", "actions")
-
-
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,14 +79,14 @@ class SPiRLConfig:
         for field in ("batch_size", "num_steps", "hidden", "depth", "horizon", "latent",
                       "obs_size", "action_size"):
             v = getattr(self, field)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            if not is_positive_int(v):
                 fail(field, "must be an int >= 1")
-        if not _is_number(self.lr) or self.lr <= 0:
+        if not is_number(self.lr) or self.lr <= 0:
             fail("lr", "must be a finite number > 0")
-        if not _is_number(self.beta) or self.beta < 0:
+        if not is_number(self.beta) or self.beta < 0:
             fail("beta", "must be a finite number >= 0")
         for field in ("log_std_min", "log_std_max"):
-            if not _is_number(getattr(self, field)):
+            if not is_number(getattr(self, field)):
                 fail(field, "must be a finite number")
         if not self.log_std_min < self.log_std_max:
             fail("log_std_min", f"must be < log_std_max={self.log_std_max!r}")
