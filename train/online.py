@@ -60,8 +60,8 @@ from duskill_mjx.fewshot import FewShotConfig, make_fewshot_fit
 from duskill_mjx.method import Method
 from duskill_mjx.sac import (Agent, SACConfig, SACState, Transition, make_action_agent,
                              make_duskill_skill_model, make_sac, make_skill_agent)
-from experts.sharding import map_local
 from experts.dataset_format import write_bytes, write_text
+from experts.sharding import map_local
 from train.tables import git_commit
 
 RESULT_FORMAT = "duskill-mjx-online-v1"
@@ -239,15 +239,6 @@ def _map_env_lanes(fn, xs, lanes_per_call: Optional[int]):
     if n % b:  # map_local would fall back to lax.map(batch_size), which fails on MJX Data
         raise ValueError(f"lanes_per_call {b} does not divide the {n} env lanes")
     return map_local(fn, xs, lanes_per_call)
-
-
-def _map_runs(fn, xs):
-    """``fn`` over the leading run axis of the tuple ``xs``: vmapped on a GPU (a leading axis
-    placed over several devices by ``experts.sharding.shard_leading`` is split by GSPMD),
-    one run at a time on a CPU."""
-    if jax.default_backend() == "cpu":
-        return jax.lax.map(lambda x: fn(*x), xs)
-    return jax.vmap(fn)(*xs)
 
 
 def _select(mask: jax.Array, a, b):
@@ -516,9 +507,11 @@ def _jsonable(obj):
 def compiled_programs(trainer: OnlineTrainer):
     """Jitted (init, chunk) over a leading run axis, kept per trainer so that repeated
     drivers (resume) reuse the compiled programs. Runs are vmapped on a GPU and mapped one at
-    a time on a CPU (:func:`_map_runs`); ``chunk`` donates its state."""
-    init = jax.jit(lambda k, r: _map_runs(trainer.init, (k, r)))
-    chunk = jax.jit(lambda s, n: _map_runs(lambda x: trainer.run_chunk(x, n), (s,)),
+    a time on a CPU (:func:`experts.sharding.map_local`; a leading axis placed over several
+    devices by ``experts.sharding.shard_leading`` is split by GSPMD); ``chunk`` donates its
+    state."""
+    init = jax.jit(lambda k, r: map_local(trainer.init, (k, r)))
+    chunk = jax.jit(lambda s, n: map_local(lambda x: trainer.run_chunk(x, n), (s,)),
                     donate_argnums=0)
     return init, chunk
 
