@@ -169,17 +169,16 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
     slots = [_Slot(j, c, job.per_config) for j, job in enumerate(jobs) for c in job.configs]
     next_seed = request.seed * 10_000_000
     timings = {"rounds": []}
+    first = [i for i, s in enumerate(slots) for _ in range(s.needed + request.spare_per_config)]
+    width = min(request.replacement_lanes, len(first))
     t_start = time.perf_counter()
     for rnd in range(request.max_rounds):
         missing = [i for i, s in enumerate(slots) for _ in range(s.needed - len(s.kept))]
         if not missing:
             break
-        if rnd == 0:
-            lane_slots = [i for i, s in enumerate(slots)
-                          for _ in range(s.needed + request.spare_per_config)]
-            width = min(request.replacement_lanes, len(lane_slots))
-        else:  # the missing episodes, cycled to the fixed width (extra tries of the hard ones)
-            lane_slots = [missing[k % len(missing)] for k in range(width)]
+        # Later rounds: the missing episodes, cycled to the fixed width (extra tries of the
+        # hard ones).
+        lane_slots = first if rnd == 0 else [missing[k % len(missing)] for k in range(width)]
         n = len(lane_slots)
         seeds = np.arange(next_seed, next_seed + n, dtype=np.int64) % 2**32
         next_seed += n
