@@ -62,7 +62,7 @@ from duskill_mjx.sac import (Agent, SACConfig, SACState, Transition, make_action
                              make_duskill_skill_model, make_sac, make_skill_agent)
 from experts.dataset_format import write_bytes, write_text
 from experts.sharding import map_local
-from train.tables import git_commit
+from train.tables import git_commit, load_models
 
 RESULT_FORMAT = "duskill-mjx-online-v1"
 
@@ -682,19 +682,15 @@ def _pretrained(cfg: Table2Config, name: str, method: Method, log) -> Any:
     from train.pretrain import PretrainConfig, pretrain
 
     if cfg.models:
-        import orbax.checkpoint as ocp
-
-        one = jax.eval_shape(jax.vmap(method.init), jax.random.split(jax.random.PRNGKey(0),
-                                                                     cfg.seeds))
         parts = []
-        with ocp.StandardCheckpointer() as ckpt:
-            for lv in cfg.levels:
-                path = os.path.abspath(os.path.join(cfg.models, "models", name,
-                                                    f"{cfg.domain}_{lv}"))
-                if not os.path.isdir(path):
-                    raise FileNotFoundError(f"no pretrained {name} models at {path}")
-                parts.append(ckpt.restore(path, one))
-                log(f"[{method.name}] pretrained params of {cfg.domain}/{lv} from {path}")
+        for lv in cfg.levels:
+            part = load_models(cfg.models, name, cfg.domain, lv, method)
+            seeds = jax.tree.leaves(part)[0].shape[0]
+            if seeds != cfg.seeds:
+                raise ValueError(f"the {name} models of {cfg.domain}/{lv} in {cfg.models} have "
+                                 f"{seeds} seeds; this run asks for seeds={cfg.seeds}")
+            parts.append(part)
+            log(f"[{method.name}] pretrained params of {cfg.domain}/{lv} from {cfg.models}")
         return jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
     data = [to_device(load_dataset(cfg.data, cfg.domain, lv, "train")) for lv in cfg.levels]
     pcfg = PretrainConfig(steps=cfg.pretrain_steps, chunk=cfg.pretrain_chunk, seeds=cfg.seeds,
