@@ -9,11 +9,12 @@
 #       bash benchmarks/gpu_session.sh
 #
 # STEPS: env (env throughput), acc (expert acceptance, ACCARGS passed through), cfg (the
-# expert on every appendix configuration), mat (domain matrix, MATARGS), ds (dataset suite
+# expert on every appendix configuration, CFGARGS), mat (domain matrix, MATARGS), ds (dataset suite
 # timing; keeps the suite), pre (pretraining throughput), sac (online SAC throughput,
 # SACARGS), t1 (the Table-1 runner on every domain in one program, T1ARGS, e.g.
 # "--methods duskill --levels source"), t1_<domain> (the same on one domain), t2 (Table 2
-# reusing /tmp/t1's models, T2ARGS).
+# reusing /tmp/t1's models, T2ARGS). A table step on a fresh machine (no /tmp/suite) first
+# runs ds.
 # LIMIT: seconds for the whole script (keep it below the call's limit).
 set -u
 T0=$(date +%s); LIMIT=${LIMIT:-570}
@@ -28,10 +29,11 @@ step() { local name=$1; shift; local t=$(left); if [ $t -le 20 ]; then echo "ski
   local s=$(date +%s); timeout $((t - 15)) "$@" > $R/log_$name.txt 2>&1; echo "$name rc=$? $(( $(date +%s) - s ))s" >> $R/steps.txt
   collect; }  # what is done survives a call cut short
 for s in ${STEPS}; do
+  case $s in t1*|t2) [ -f /tmp/suite/manifest.json ] || step ds python benchmarks/datasets.py --out $R --keep /tmp/suite ;; esac
   case $s in
     env) step env python benchmarks/env_throughput.py --batch 4096 16384 65536 --steps 100 --repeats 2 --out $R ;;
     acc) step acc python benchmarks/expert_acceptance.py --episodes 100 --out $R ${ACCARGS:-} ;;
-    cfg) step cfg python benchmarks/config_check.py --episodes 20 --out $R ;;
+    cfg) step cfg python benchmarks/config_check.py --episodes 20 --out $R ${CFGARGS:-} ;;
     mat) step mat python benchmarks/domain_matrix.py --episodes 100 --out $R ${MATARGS:-} ;;
     ds) step ds python benchmarks/datasets.py --out $R --keep /tmp/suite ;;
     pre) step pre python benchmarks/pretrain.py --seeds 1 8 --chunk 1000 --chunks 3 --out $R ;;
