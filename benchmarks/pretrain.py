@@ -4,7 +4,7 @@ Uses a synthetic dataset with the real shapes (80-D observations, 4-D actions, e
 of 1,000 steps) so that it measures the model, not the data; the update is the same
 jitted chunk as ``duskill-mjx pretrain``.
 
-  python benchmarks/pretrain.py --seeds 1 8 --chunk 1000 --chunks 3
+  python benchmarks/pretrain.py --seeds 1 8 --chunk 1000 --chunks 3 --unroll 1 4
 """
 
 from __future__ import annotations
@@ -40,13 +40,15 @@ def main():
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 8])
     p.add_argument("--chunk", type=int, default=1000)
     p.add_argument("--chunks", type=int, default=3, help="timed chunks after the first")
+    p.add_argument("--unroll", type=int, nargs="+", default=[1],
+                   help="scan unroll factors to compare (PretrainConfig.unroll)")
     p.add_argument("--out", default="benchmarks/results")
     args = p.parse_args()
     cfg = DuSkillConfig()
     data = synthetic()
     rows = []
-    for seeds in args.seeds:
-        pcfg = PretrainConfig(chunk=args.chunk, seeds=seeds)
+    for seeds, unroll in [(s, u) for s in args.seeds for u in args.unroll]:
+        pcfg = PretrainConfig(chunk=args.chunk, seeds=seeds, unroll=unroll)
         init, run_chunk = make_pretrain(cfg, data, pcfg)
         state = init(*run_keys(pcfg))
         t0 = time.perf_counter()
@@ -58,7 +60,7 @@ def main():
         jax.block_until_ready(state)
         wall = time.perf_counter() - t0
         sps = args.chunk * args.chunks / wall
-        rows.append(dict(seeds=seeds, compile_and_first_chunk_s=first, steps_per_s=sps,
+        rows.append(dict(seeds=seeds, unroll=unroll, compile_and_first_chunk_s=first, steps_per_s=sps,
                          seconds_per_1e5_steps=1e5 / sps))
         print(json.dumps(rows[-1]), flush=True)
     record = dict(device=jax.devices()[0].device_kind, batch=cfg.batch_size,
@@ -66,7 +68,8 @@ def main():
     os.makedirs(args.out, exist_ok=True)
     write_json(os.path.join(args.out, "pretrain.json"), record)
     for r in rows:
-        print(f"card {record['device']}: {r['seeds']} seed(s): {r['steps_per_s']:,.0f} update "
+        print(f"card {record['device']}: {r['seeds']} seed(s), unroll {r['unroll']}: "
+              f"{r['steps_per_s']:,.0f} update "
               f"steps/s per seed, 1e5 steps in {r['seconds_per_1e5_steps']:.1f} s")
 
 

@@ -65,3 +65,16 @@ def test_bad_schedule_raises():
         PretrainConfig(chunk=0)
     with pytest.raises(ValueError, match="multiple"):
         pretrain(TINY, _dataset(), PretrainConfig(steps=10, chunk=4), log=lambda m: None)
+
+
+def test_unrolled_scan_trains_the_same_steps():
+    """unroll changes how the loop is compiled, not what it computes (to float rounding)."""
+    data = _dataset()
+    plain, _ = pretrain(TINY, data, PretrainConfig(chunk=6, seeds=1), log=lambda m: None)
+    unrolled, _ = pretrain(TINY, data, PretrainConfig(chunk=6, seeds=1, unroll=4),
+                           log=lambda m: None)
+    assert np.asarray(unrolled.step).tolist() == [12]
+    for a, b in zip(_leaves(plain), _leaves(unrolled)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="unroll"):
+        PretrainConfig(unroll=0)

@@ -41,9 +41,12 @@ class PretrainConfig:
     checkpoint_dir: Optional[str] = None  # None: no checkpoints
     checkpoint_every: int = 1  # chunks between checkpoints
     max_to_keep: int = 2
+    # Update steps per iteration of the scan's while loop. Each iteration costs a GPU loop
+    # overhead (its trip test) besides the step's small kernels; unrolling shares it.
+    unroll: int = 1
 
     def __post_init__(self):
-        for name in ("chunk", "seeds", "checkpoint_every", "max_to_keep"):
+        for name in ("chunk", "seeds", "checkpoint_every", "max_to_keep", "unroll"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PretrainConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.steps is not None and self.steps < 1:
@@ -114,7 +117,8 @@ def make_pretrain(method, data, config: PretrainConfig = PretrainConfig()):
 
         shapes = jax.eval_shape(lambda s: body(s, None)[1], state)
         zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
-        (state, total), _ = jax.lax.scan(summed, (state, zeros), None, length=config.chunk)
+        (state, total), _ = jax.lax.scan(summed, (state, zeros), None, length=config.chunk,
+                                        unroll=config.unroll)
         return state, jax.tree.map(lambda x: x / config.chunk, total)
 
     init = jax.jit(jax.vmap(lambda key, data_index: _init_state(method, key, data_index)))
