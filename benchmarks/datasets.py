@@ -2,7 +2,9 @@
 
 Runs the suite twice in one process: the first run includes compilation, the second
 (fresh seeds, same shapes) is the time after compilation. Reports env steps per second
-during generation (valid expert steps, and lane-steps actually simulated).
+during generation (valid expert steps, and lane-steps actually simulated) and the split of
+the wall time: the jitted collection on the device, the copy of the episodes to the host
+and the writing of the files (stacking, npz, fsync, sha256).
 
   python benchmarks/datasets.py --out benchmarks/results
 """
@@ -38,9 +40,11 @@ def main():
         wall = time.perf_counter() - t0
         rounds = manifest["generator"]["timings"]["rounds"]
         gen = sum(r["wall_s"] for r in rounds)
+        host = sum(r["host_s"] for r in rounds)  # episodes to the host, sorted into datasets
         valid_steps = sum(r["valid_env_steps"] for r in rounds)
         lane_steps = sum(r["lanes"] * r["longest_episode"] for r in rounds)
-        runs.append(dict(seed=seed, wall_s=wall, device_s=gen, rounds=len(rounds),
+        runs.append(dict(seed=seed, wall_s=wall, device_s=gen, host_s=host,
+                         write_s=manifest["generator"]["timings"]["write_s"], rounds=len(rounds),
                          episodes=sum(r["lanes"] for r in rounds),
                          valid_env_steps=valid_steps, simulated_lane_steps=lane_steps,
                          valid_steps_per_s=valid_steps / gen, lane_steps_per_s=lane_steps / gen,
@@ -54,7 +58,8 @@ def main():
     write_json(os.path.join(args.out, "datasets.json"), record)
     first, second = runs
     print(f"card: {record['device']}; full suite {first['wall_s']:.1f} s including compilation, "
-          f"{second['wall_s']:.1f} s after it ({second['device_s']:.1f} s on the device); "
+          f"{second['wall_s']:.1f} s after it ({second['device_s']:.1f} s on the device, "
+          f"{second['host_s']:.1f} s to the host, {second['write_s']:.1f} s writing); "
           f"{second['valid_steps_per_s']:,.0f} valid env steps/s, "
           f"{second['lane_steps_per_s']:,.0f} simulated lane-steps/s")
 

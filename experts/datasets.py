@@ -10,6 +10,7 @@ rounds until every count is met, and writes one ``.npz`` per dataset plus the ma
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import os
@@ -133,6 +134,39 @@ def _trajectories(rows: list[dict], domain_id: int) -> fmt.Trajectories:
     )
 
 
+def write_datasets(root: str, jobs: list[Job], slots: list[_Slot], overwrite: bool,
+                   threads: Optional[int] = None) -> tuple[list[dict], list[str]]:
+    """Writes the dataset of every job whose slots are all full; returns (manifest entries
+    in plan order, descriptions of the configurations short of their count).
+
+    Writing is host work (stacking, npz, fsync, sha256), about 1.4 GB for the full suite;
+    ``threads`` (default: up to 16, one per core) overlap it, since numpy copies, file I/O
+    and hashlib release the GIL.
+    """
+    missing, complete = [], []
+    for j, job in enumerate(jobs):
+        js = [s for s in slots if s.job == j]
+        if any(len(s.kept) < s.needed for s in js):
+            missing += [f"{job.domain}/{job.level}/{s.config.name}: {len(s.kept)}/{s.needed} "
+                        f"after {s.attempts} episodes" for s in js if len(s.kept) < s.needed]
+        else:
+            complete.append((job, js))
+
+    def write(item) -> dict:
+        job, js = item
+        traj = _trajectories([r for s in js for r in s.kept], parse_domain(job.domain))
+        sha = fmt.save_npz(os.path.join(root, job.file), traj, overwrite=overwrite)
+        attempts, failed = sum(s.attempts for s in js), sum(s.failed for s in js)
+        return fmt.dataset_entry(
+            job.file, job.domain, job.level, job.split, job.configs, traj, sha,
+            requested=job.per_config * len(job.configs), attempts=attempts, failed=failed,
+            success_rate=(attempts - failed) / max(attempts, 1))
+
+    threads = threads or min(16, os.cpu_count() or 1)
+    with concurrent.futures.ThreadPoolExecutor(threads) as pool:
+        return list(pool.map(write, complete)), missing
+
+
 def check_output_root(root: str, overwrite: bool) -> None:
     """Refuses a non-empty output folder unless ``overwrite`` (before any work)."""
     if os.path.isfile(root):
@@ -192,6 +226,7 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
         t0 = time.perf_counter()
         out = jax.block_until_ready(collect(keys, params, params.omega))
         wall = time.perf_counter() - t0
+        t_host = time.perf_counter()
         t_max = int(jnp.max(out.lengths))
         host = jax.device_get(jax.tree.map(lambda x: x[:, :t_max + 1] if x.ndim > 1 else x, out))
         ok = (host.stages_completed == 4) & ~host.nonfinite
@@ -211,25 +246,15 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
         steps = int(np.sum(host.lengths))
         failed = int(n - ok.sum())
         timings["rounds"].append(dict(lanes=n, wall_s=wall, longest_episode=t_max,
-                                      valid_env_steps=steps, kept=used, failed=failed))
+                                      valid_env_steps=steps, kept=used, failed=failed,
+                                      host_s=time.perf_counter() - t_host))
         log(f"round {rnd + 1}: {n} episodes in {wall:.1f} s, {used} kept, {failed} failed, "
             f"{len(missing) - used} still missing; longest episode {t_max} steps")
     timings["generation_s"] = time.perf_counter() - t_start
 
-    entries, missing = [], []
-    for j, job in enumerate(jobs):
-        js = [s for s in slots if s.job == j]
-        if any(len(s.kept) < s.needed for s in js):
-            missing += [f"{job.domain}/{job.level}/{s.config.name}: {len(s.kept)}/{s.needed} "
-                        f"after {s.attempts} episodes" for s in js if len(s.kept) < s.needed]
-            continue
-        traj = _trajectories([r for s in js for r in s.kept], parse_domain(job.domain))
-        sha = fmt.save_npz(os.path.join(root, job.file), traj, overwrite=overwrite)
-        attempts, failed = sum(s.attempts for s in js), sum(s.failed for s in js)
-        entries.append(fmt.dataset_entry(
-            job.file, job.domain, job.level, job.split, job.configs, traj, sha,
-            requested=job.per_config * len(job.configs), attempts=attempts, failed=failed,
-            success_rate=(attempts - failed) / max(attempts, 1)))
+    t_write = time.perf_counter()
+    entries, missing = write_datasets(root, jobs, slots, overwrite)
+    timings["write_s"] = time.perf_counter() - t_write
     generator = dict(request=dataclasses.asdict(request), device=jax.devices()[0].device_kind,
                      timings=timings, incomplete=missing)
     manifest = fmt.new_manifest(generator, entries)
