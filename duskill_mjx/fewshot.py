@@ -14,6 +14,7 @@ its few-shot set, many runs in one jitted program.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, NamedTuple, Optional
 
 import jax
@@ -152,18 +153,28 @@ def make_fewshot_trainer(method: Method, demos: DatasetStack,
       policy out: fine-tuned, leading axis R; metrics: the loss's metrics averaged over
         the first and the last 10% of the steps, as ``first_<name>`` / ``last_<name>``.
     """
-    fit = make_fewshot_fit(method, demos, config)
+    if demos.horizon != method.horizon:  # here, before the first call traces
+        raise ValueError(f"few-shot sets were stacked for horizon {demos.horizon}, "
+                         f"{method.name} needs {method.horizon}")
     tenth = max(config.steps // 10, 1)
 
-    def train_one(params, policy, demo_index, key):
-        policy, trace = fit(params, policy, demo_index, key)
-        out = {}
-        for name, m in trace.items():
-            out[f"first_{name}"] = jnp.mean(m[:tenth])
-            out[f"last_{name}"] = jnp.mean(m[-tenth:])
-        return policy, out
+    # The few-shot sets go in as an argument, not a closure, so that they are not baked
+    # into the program as constants.
+    @jax.jit
+    def train_all(demos, params, policy, demo_index, keys):
+        fit = make_fewshot_fit(method, demos, config)
 
-    return jax.jit(jax.vmap(train_one))
+        def train_one(params, policy, demo_index, key):
+            policy, trace = fit(params, policy, demo_index, key)
+            out = {}
+            for name, m in trace.items():
+                out[f"first_{name}"] = jnp.mean(m[:tenth])
+                out[f"last_{name}"] = jnp.mean(m[-tenth:])
+            return policy, out
+
+        return jax.vmap(train_one)(params, policy, demo_index, keys)
+
+    return functools.partial(train_all, demos)
 
 
 def init_policies(method: Method, params, pretrain_run, demos, sources):

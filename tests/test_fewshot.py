@@ -81,6 +81,9 @@ def test_shared_trainer_fine_tunes_each_run_on_its_own_demos():
     policy = init_policies(method, params, [0, 1], sets, [None, None])
     train = make_fewshot_trainer(method, stack, FewShotConfig(steps=300, batch_size=16))
     keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    from program_consts import largest_inner_constant  # the demos are not baked in
+    assert largest_inner_constant(train, params, policy, jnp.asarray([0, 1], jnp.int32),
+                                  keys) < stack.data.actions.size
     tuned, metrics = train(params, policy, jnp.asarray([0, 1], jnp.int32), keys)
     assert np.all(np.asarray(metrics["last_rec"]) < np.asarray(metrics["first_rec"]))
     # Different demos give different policies; the pretrained parameters are untouched.

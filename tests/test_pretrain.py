@@ -7,7 +7,7 @@ import pytest
 
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DeviceDataset
-from train.pretrain import PretrainConfig, pretrain
+from train.pretrain import PretrainConfig, make_pretrain, pretrain, run_keys
 
 TINY = DuSkillConfig(hidden=16, depth=2, horizon=4, latent_rho=4, latent_sigma=4,
                      batch_size=8, diffusion_steps=5, obs_size=6, action_size=2, num_steps=12)
@@ -78,3 +78,14 @@ def test_unrolled_scan_trains_the_same_steps():
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="unroll"):
         PretrainConfig(unroll=0)
+
+
+def test_datasets_are_an_argument_of_the_program_not_a_constant():
+    """A captured dataset would be baked into the compiled chunk (GBs for Table 1's stacks)."""
+    from program_consts import largest_inner_constant
+
+    data = _dataset()
+    cfg = PretrainConfig(chunk=2, seeds=2)
+    init, run_chunk = make_pretrain(TINY, data, cfg)
+    state = init(*run_keys(cfg))
+    assert largest_inner_constant(run_chunk, state) < data.actions.size

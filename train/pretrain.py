@@ -14,6 +14,7 @@ with the same parameters as one never stopped (same device and program).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -102,7 +103,7 @@ def make_pretrain(method, data, config: PretrainConfig = PretrainConfig()):
     cfg = method.config
     _, update = make_adam_update(method.pretrain_loss, cfg.lr, grad_norm=True)
 
-    def chunk_one(state: TrainingState):
+    def chunk_one(stack: DatasetStack, state: TrainingState):
         def body(s: TrainingState, _):
             key, k_batch, k_loss = jax.random.split(s.key, 3)
             window = stack.sample(s.data_index, k_batch, cfg.batch_size)
@@ -122,8 +123,11 @@ def make_pretrain(method, data, config: PretrainConfig = PretrainConfig()):
         return state, jax.tree.map(lambda x: x / config.chunk, total)
 
     init = jax.jit(jax.vmap(lambda key, data_index: _init_state(method, key, data_index)))
-    run_chunk = jax.jit(jax.vmap(chunk_one), donate_argnums=0)
-    return init, run_chunk
+    # The datasets go in as an argument: arrays a jitted function closes over are baked
+    # into its program as constants (hundreds of MB for a domain's training sets), which
+    # costs compile time and memory.
+    chunk = jax.jit(jax.vmap(chunk_one, in_axes=(None, 0)), donate_argnums=1)
+    return init, functools.partial(chunk, stack)
 
 
 def _init_state(method: Method, key: jax.Array, data_index) -> TrainingState:
