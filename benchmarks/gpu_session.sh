@@ -36,7 +36,7 @@ for s in ${STEPS}; do
     cfg) step cfg python benchmarks/config_check.py --episodes 20 --out $R ${CFGARGS:-} ;;
     mat) step mat python benchmarks/domain_matrix.py --episodes 100 --out $R ${MATARGS:-} ;;
     ds) step ds python benchmarks/datasets.py --out $R --keep /tmp/suite ;;
-    pre) step pre python benchmarks/pretrain.py --seeds 1 8 --chunk 1000 --chunks 3 --unroll 1 4 --out $R ;;
+    pre) step pre python benchmarks/pretrain.py --seeds 1 8 --chunk 1000 --chunks 3 --out $R ;;
     sac) step sac python benchmarks/sac.py --out $R ${SACARGS:-} ;;
     t1) step t1 python -m train.cli table1 --data /tmp/suite --out /tmp/t1 ${T1ARGS:-} ;;
     t1_*) d=${s#t1_}; step $s python -m train.cli table1 --data /tmp/suite --out /tmp/t1 --domains $d ${T1ARGS:-} ;;

@@ -109,6 +109,12 @@ class FewShotConfig:
             raise ValueError(f"FewShotConfig.lr must be > 0 or None, got {self.lr!r}")
 
 
+def _check_horizon(method: Method, demos: DatasetStack) -> None:
+    if demos.horizon != method.horizon:
+        raise ValueError(f"few-shot sets were stacked for horizon {demos.horizon}, "
+                         f"{method.name} needs {method.horizon}")
+
+
 def make_fewshot_fit(method: Method, demos: DatasetStack,
                      config: FewShotConfig = FewShotConfig()):
     """Few-shot fine-tuning of one run, pure (vmap it for many; the online warm-up uses it).
@@ -118,9 +124,7 @@ def make_fewshot_fit(method: Method, demos: DatasetStack,
     ``demos``, ``params`` read behind ``stop_gradient``; ``trace`` holds the loss metrics of
     every step, leaves (steps,).
     """
-    if demos.horizon != method.horizon:
-        raise ValueError(f"few-shot sets were stacked for horizon {demos.horizon}, "
-                         f"{method.name} needs {method.horizon}")
+    _check_horizon(method, demos)
     init_opt, update = make_adam_update(method.fewshot_loss,
                                         config.lr or method.fewshot_lr or method.config.lr)
 
@@ -153,9 +157,7 @@ def make_fewshot_trainer(method: Method, demos: DatasetStack,
       policy out: fine-tuned, leading axis R; metrics: the loss's metrics averaged over
         the first and the last 10% of the steps, as ``first_<name>`` / ``last_<name>``.
     """
-    if demos.horizon != method.horizon:  # here, before the first call traces
-        raise ValueError(f"few-shot sets were stacked for horizon {demos.horizon}, "
-                         f"{method.name} needs {method.horizon}")
+    _check_horizon(method, demos)  # here too: before the first call traces
     tenth = max(config.steps // 10, 1)
 
     # The few-shot sets go in as an argument, not a closure, so that they are not baked

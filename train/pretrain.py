@@ -42,8 +42,9 @@ class PretrainConfig:
     checkpoint_dir: Optional[str] = None  # None: no checkpoints
     checkpoint_every: int = 1  # chunks between checkpoints
     max_to_keep: int = 2
-    # Update steps per iteration of the scan's while loop. Each iteration costs a GPU loop
-    # overhead (its trip test) besides the step's small kernels; unrolling shares it.
+    # Update steps per iteration of the chunk's scan. Unrolling shares the loop's per-
+    # iteration overhead, but on an H200 4 gave 57.5 s per 1e5 steps against 57.95 s for 1,
+    # at twice the compile time (benchmarks/results/pretrain_unroll_log.txt); so 1.
     unroll: int = 1
 
     def __post_init__(self):
