@@ -38,7 +38,7 @@ def main():
     lanes = [(d, c) for d in args.domains for c in configs for _ in range(args.episodes)]
     params = envs.EnvParams(
         sequence=jnp.asarray([envs.parse_sequence(c.sequence) for _, c in lanes], jnp.int32),
-        domain=jnp.asarray([envs.DOMAINS.index(d) for d, _ in lanes], jnp.int32),
+        domain=jnp.asarray([envs.parse_domain(d) for d, _ in lanes], jnp.int32),
         omega=jnp.asarray([list(c.omega) for _, c in lanes], jnp.float32))
     t0 = time.perf_counter()
     task = jax.block_until_ready(make_episode_runner(envs.MultiStageEnv())(

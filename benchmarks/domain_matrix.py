@@ -63,7 +63,7 @@ def main():
     args = p.parse_args()
     env = envs.MultiStageEnv()
     cfg = env.config
-    ids = [envs.DOMAINS.index(d) for d in args.domains]
+    ids = [envs.parse_domain(d) for d in args.domains]
     cells = list(itertools.product(ids, range(len(OMEGAS)), range(len(OMEGAS))))
     lanes = [(d, i, j, e) for d, i, j in cells for e in range(args.episodes)]
     seqs = [envs.parse_sequence(SOURCE_SEQUENCES[e % len(SOURCE_SEQUENCES)]) for *_, e in lanes]

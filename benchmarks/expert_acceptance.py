@@ -38,7 +38,7 @@ def main():
         p.error("--episodes must be >= 1")
     env = envs.MultiStageEnv()
     seqs = suite.all_sequences()
-    ids = [envs.DOMAINS.index(d) for d in args.domains]
+    ids = [envs.parse_domain(d) for d in args.domains]
     cells = list(itertools.product(ids, range(len(OMEGAS)), range(len(seqs))))
     lanes = [c for c in cells for _ in range(args.episodes)]
     params = envs.EnvParams(

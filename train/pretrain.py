@@ -105,7 +105,7 @@ def make_pretrain(method, data, config: PretrainConfig = PretrainConfig()):
     _, update = make_adam_update(method.pretrain_loss, cfg.lr, grad_norm=True)
 
     def chunk_one(stack: DatasetStack, state: TrainingState):
-        def body(s: TrainingState, _):
+        def step(s: TrainingState):
             key, k_batch, k_loss = jax.random.split(s.key, 3)
             window = stack.sample(s.data_index, k_batch, cfg.batch_size)
             params, opt_state, metrics = update(s.params, s.opt_state, window, k_loss)
@@ -114,10 +114,10 @@ def make_pretrain(method, data, config: PretrainConfig = PretrainConfig()):
         # The chunk's mean metrics as a running sum in the carry (no per-step outputs).
         def summed(carry, _):
             s, total = carry
-            s, metrics = body(s, None)
+            s, metrics = step(s)
             return (s, jax.tree.map(jnp.add, total, metrics)), None
 
-        shapes = jax.eval_shape(lambda s: body(s, None)[1], state)
+        shapes = jax.eval_shape(lambda s: step(s)[1], state)
         zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
         (state, total), _ = jax.lax.scan(summed, (state, zeros), None, length=config.chunk,
                                         unroll=config.unroll)
