@@ -20,8 +20,8 @@ from duskill_mjx.nets import gaussian_log_prob
 from duskill_mjx.sac import (SACConfig, make_duskill_skill_model,
                              tanh_gaussian_log_prob, tanh_gaussian_sample)
 from duskill_mjx.nets import Gaussian
-from train.online import (OnlineConfig, RunInputs, make_train, online_agent, run_online,
-                          schedule)
+from train.online import (OnlineConfig, RunInputs, compiled_programs, make_train,
+                          online_agent, run_online, schedule)
 
 
 class PointEnv:
@@ -192,9 +192,8 @@ SKILL_ONLINE = OnlineConfig(total_env_steps=48, num_envs=2, chunk_env_steps=16,
                             sac=SACConfig(hidden=16, depth=1, batch_size=8))
 
 
-def _toy_demos():
+def _toy_demos(t=12):
     rng = np.random.default_rng(0)
-    t = 12
     obs = rng.uniform(-1, 1, (1, t + 1, 4)).astype(np.float32)
     act = np.tanh(rng.normal(size=(1, t, 2))).astype(np.float32)
     ds = DeviceDataset(observations=jnp.asarray(obs), actions=jnp.asarray(act),
@@ -213,6 +212,21 @@ def skill_setup():
     trainer = make_train(SKILL_ONLINE, PointEnv(), method, agent, _toy_demos())
     params = method.init(jax.random.PRNGKey(0))
     return trainer, params
+
+
+def test_warmup_demos_are_an_argument_not_baked_in(skill_setup):
+    from program_consts import largest_inner_constant
+
+    from duskill_mjx.methods import make_method
+
+    _, params = skill_setup
+    method = make_method("duskill", TINY_SKILL)
+    demos = _toy_demos(t=500)  # larger than any other constant of the program
+    trainer = make_train(SKILL_ONLINE, PointEnv(), method,
+                         online_agent("duskill", method, SKILL_ONLINE), demos)
+    init, _ = compiled_programs(trainer)  # traced only, not compiled
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)
+    assert largest_inner_constant(init, keys, _runs(params, 2)) < demos.data.observations.size
 
 
 def _leaves(state):

@@ -1,11 +1,14 @@
 """Online RL inside jit (the paper's "Downstream Policy Learning" with SAC) and Table 2.
 
 ``make_train(config, env, method, agent, demos)`` returns an :class:`OnlineTrainer` of pure
-functions for one run (PureJaxRL style): ``init(key, run)`` warms the policy up on one
-target trajectory and builds the whole training state (SAC learner, on-device replay
-buffer, the run's batched envs, PRNG key, counters, the frozen pretrained model);
+functions for one run (PureJaxRL style): ``init(key, run, demos)`` warms the policy up on
+one target trajectory of ``demos`` (an argument, not a closure: a captured stack would be
+baked into the program as constants) and builds the whole training state (SAC learner,
+on-device replay buffer, the run's batched envs, PRNG key, counters, the frozen
+pretrained model);
 ``run_chunk(state, iters)`` does ``iters`` iterations of collection + gradient updates and
-then an evaluation, without leaving the device; ``train(key, run)`` is the whole run.
+then an evaluation, without leaving the device; ``train(key, run, demos)`` is the whole
+run.
 Runs are independent, so any number of them (seeds x settings x targets of Table 2) run
 side by side under ``vmap`` in one program (:func:`run_online`: vmapped on a GPU, split
 over the local GPUs when there are several; one at a time on a CPU).
@@ -224,6 +227,9 @@ class OnlineTrainer(NamedTuple):
     run_chunk: Callable[..., Any]
     train: Callable[..., Any]
     evaluate: Callable[..., Any]
+    # () -> the warm-up DatasetStack given to make_train (or None); a function, not the
+    # stack, so that the trainer stays hashable (compiled_programs caches per trainer).
+    demos: Callable[[], Optional[DatasetStack]]
 
 
 def _map_env_lanes(fn, xs, lanes_per_call: Optional[int]):
@@ -265,14 +271,15 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         when ``config.warmup_steps`` > 0.
 
     Returns an OnlineTrainer of pure functions (S = obs size, U = agent action size):
-      init(key, run: RunInputs) -> (OnlineState, warm-up metrics dict of scalars).
+      init(key, run: RunInputs, demos) -> (OnlineState, warm-up metrics dict of scalars);
+        ``demos``: the trainer's ``demos()`` (or a stack of the same shapes).
       run_chunk(state, iters () int32) -> (state, metrics dict of scalars): ``iters``
         iterations, then ``eval_envs`` evaluation episodes. Metrics: env_steps, eval_score
         (mean score_metric at episode end), eval_return, eval_length, eval_all (fraction of
         episodes with score 4), train_episodes / train_score / train_return (episodes that
         ended in the chunk), updates, and the means of the SAC update metrics.
-      train(key, run) -> (state, curve): init, run_chunk(0) (the evaluation after warm-up)
-        and ``num_chunks`` chunks; curve leaves are (num_chunks + 1,).
+      train(key, run, demos) -> (state, curve): init, run_chunk(0) (the evaluation after
+        warm-up) and ``num_chunks`` chunks; curve leaves are (num_chunks + 1,).
       evaluate(actor, params, env_params, key) -> (score (Ev,), return (Ev,), length (Ev,)).
 
     Raises:
@@ -289,10 +296,9 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     E, Ev, h = config.num_envs, config.eval_envs, agent.horizon
     S, U = env.observation_size, agent.action_size
     max_steps, time_limit = sched.max_steps, env.episode_length
-    if config.warmup_steps > 0:  # few-shot imitation on the single target trajectory
-        warm_fit = make_fewshot_fit(method, demos, FewShotConfig(
-            steps=config.warmup_steps, lr=config.warmup_lr,
-            batch_size=config.warmup_batch_size or method.config.batch_size))
+    warm_config = FewShotConfig(  # few-shot imitation on the single target trajectory
+        steps=max(config.warmup_steps, 1), lr=config.warmup_lr,
+        batch_size=config.warmup_batch_size or method.config.batch_size)
     B = config.sac.batch_size
     metric = config.score_metric
 
@@ -334,17 +340,18 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         terminal = (state.done > 0) & (t < time_limit)
         return u, Lanes(state, t, lanes.ret + total), total, over, terminal
 
-    def warmup(policy, params, demo_index, key):
+    def warmup(policy, params, demo_index, key, demos):
         if config.warmup_steps == 0:
             return policy, {"warmup_loss_first": jnp.float32(0), "warmup_loss_last": jnp.float32(0)}
-        policy, trace = warm_fit(params, policy, demo_index, key)
+        policy, trace = make_fewshot_fit(method, demos, warm_config)(params, policy,
+                                                                     demo_index, key)
         return policy, {"warmup_loss_first": trace["loss"][0],
                         "warmup_loss_last": trace["loss"][-1]}
 
-    def init(key, run: RunInputs):
+    def init(key, run: RunInputs, demos: Optional[DatasetStack]):
         k_warm, k_sac, k_reset, k_run = jax.random.split(key, 4)
         policy = method.init_policy(run.params, None, None)
-        policy, warm_metrics = warmup(policy, run.params, run.demo_index, k_warm)
+        policy, warm_metrics = warmup(policy, run.params, run.demo_index, k_warm, demos)
         example = Transition(obs=jnp.zeros((S,)), action=jnp.zeros((U,)), reward=jnp.float32(0),
                              terminal=jnp.float32(0), next_obs=jnp.zeros((S,)))
         state = OnlineState(
@@ -431,15 +438,15 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         }
         return state, metrics
 
-    def train(key, run: RunInputs):
-        state, _ = init(key, run)
+    def train(key, run: RunInputs, demos: Optional[DatasetStack]):
+        state, _ = init(key, run, demos)
         state, first = run_chunk(state, jnp.int32(0))
         state, rest = jax.lax.scan(
             lambda s, _: run_chunk(s, jnp.int32(sched.iterations_per_chunk)), state, None,
             length=sched.num_chunks)
         return state, jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
 
-    return OnlineTrainer(config, sched, agent, init, run_chunk, train, evaluate)
+    return OnlineTrainer(config, sched, agent, init, run_chunk, train, evaluate, lambda: demos)
 
 
 # ---- methods of Table 2 ------------------------------------------------------------------
@@ -509,8 +516,9 @@ def compiled_programs(trainer: OnlineTrainer):
     drivers (resume) reuse the compiled programs. Runs are vmapped on a GPU and mapped one at
     a time on a CPU (:func:`experts.sharding.map_local`; a leading axis placed over several
     devices by ``experts.sharding.shard_leading`` is split by GSPMD); ``chunk`` donates its
-    state."""
-    init = jax.jit(lambda k, r: map_local(trainer.init, (k, r)))
+    state. The warm-up trajectories are an argument of ``init``'s program, bound here."""
+    init = jax.jit(lambda d, k, r: map_local(lambda kk, rr: trainer.init(kk, rr, d), (k, r)))
+    init = functools.partial(init, trainer.demos())
     chunk = jax.jit(lambda s, n: map_local(lambda x: trainer.run_chunk(x, n), (s,)),
                     donate_argnums=0)
     return init, chunk
