@@ -8,13 +8,17 @@
 #   source .whl/install.sh && STEPS="ds pre t1_speed t1_energy t1_wind cfg acc mat" LIMIT=570 \
 #       bash benchmarks/gpu_session.sh
 #
-# STEPS: env (env throughput), acc (expert acceptance, ACCARGS passed through), cfg (the
+# STEPS: env (env throughput), jit (the expert under action noise, JITARGS), em (one DuSkill
+# policy under the current and v3's energy measures, EMARGS), sac_at0 (sac with XLA's GPU
+# autotuning off: its compile-time share), acc (expert acceptance, ACCARGS passed through), cfg (the
 # expert on every appendix configuration, CFGARGS), mat (domain matrix, MATARGS), ds (dataset suite
 # timing; keeps the suite), pre (pretraining throughput), sac (online SAC throughput,
 # SACARGS), t1 (the Table-1 runner on every domain in one program, T1ARGS, e.g.
 # "--methods duskill --levels source"), t1_<domain> (the same on one domain), t2 (Table 2
 # reusing /tmp/t1's models, T2ARGS). A table step on a fresh machine (no /tmp/suite) first
 # runs ds.
+# T1MODELS: pretrained models to bring back from /tmp/t1/models (e.g. "duskill/energy_source",
+# about 6 MB per DuSkill cell), for diagnosing a cell on another machine.
 # LIMIT: seconds for the whole script (keep it below the call's limit).
 set -u
 T0=$(date +%s); LIMIT=${LIMIT:-570}
@@ -24,6 +28,8 @@ R=/tmp/gpu_session/r; rm -rf $R; mkdir -p $R  # outside $OUT: only the tarballs 
 collect() {  # the table runs' outputs into $R, then $R into partial.tgz
   mkdir -p $R/t1 $R/t2 && cp -r /tmp/t1/cells /tmp/t1/embeddings /tmp/t1/table1.* $R/t1/ 2>/dev/null
   cp /tmp/t2/table2.* /tmp/t2/curves.* $R/t2/ 2>/dev/null
+  for m in ${T1MODELS:-}; do [ -e /tmp/t1/models/$m ] && mkdir -p $R/t1/models/$(dirname $m) \
+    && cp -r /tmp/t1/models/$m $R/t1/models/$m; done
   (cd $R/.. && tar czf $OUT/partial.tgz r); }
 step() { local name=$1; shift; local t=$(left); if [ $t -le 20 ]; then echo "skip $name" >> $R/steps.txt; return; fi
   local s=$(date +%s); timeout $((t - 15)) "$@" > $R/log_$name.txt 2>&1; echo "$name rc=$? $(( $(date +%s) - s ))s" >> $R/steps.txt
@@ -38,6 +44,11 @@ for s in ${STEPS}; do
     ds) step ds python benchmarks/datasets.py --out $R --keep /tmp/suite ;;
     pre) step pre python benchmarks/pretrain.py --seeds 1 8 --chunk 1000 --chunks 3 --out $R ;;
     sac) step sac python benchmarks/sac.py --out $R ${SACARGS:-} ;;
+    sac_at0) mkdir -p $R/at0 && XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" \
+        step sac_at0 python benchmarks/sac.py --out $R/at0 ${SACARGS:-} ;;
+    jit) step jit python benchmarks/jitter_tolerance.py --episodes 20 --out $R ${JITARGS:-} ;;
+    em) [ -f /tmp/suite/manifest.json ] || step ds python benchmarks/datasets.py --out $R --keep /tmp/suite
+        step em python benchmarks/energy_measure.py --data /tmp/suite --out $R ${EMARGS:-} ;;
     t1) step t1 python -m train.cli table1 --data /tmp/suite --out /tmp/t1 ${T1ARGS:-} ;;
     t1_*) d=${s#t1_}; step $s python -m train.cli table1 --data /tmp/suite --out /tmp/t1 --domains $d ${T1ARGS:-} ;;
     t2) step t2 python -m train.cli table2 --data /tmp/suite --models /tmp/t1 --out /tmp/t2 ${T2ARGS:-} ;;

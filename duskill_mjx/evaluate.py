@@ -20,9 +20,11 @@ from typing import Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from duskill_mjx.method import Method
 from envs import MultiStageEnv
+from envs import domains as dom
 from envs.tasks import EnvParams
 from experts.generate import map_lanes, step_unless_done
 from experts.sharding import map_local
@@ -118,4 +120,29 @@ def evaluate_runs(env: MultiStageEnv, method: Method, params, policy, tasks: Env
     return jax.block_until_ready(evaluate(params, policy, keys, env_params))
 
 
-__all__ = ["EvalConfig", "evaluate_runs", "make_method_evaluator"]
+def stage_outcomes(task, domain_config: dom.DomainConfig = dom.DomainConfig()) -> dict:
+    """Why stages were or were not completed, per episode (host-side, numpy).
+
+    Args:
+      task: final TaskState of the episodes (leaves with any leading shape L...).
+      domain_config: the env's DomainConfig (for the energy capacities).
+    Returns a dict of arrays:
+      reached (L...): stages whose sub-task succeeded, within the constraint or not;
+      over_constraint (L...): stages that succeeded but broke the domain's constraint (the
+        speed cap or the energy capacity; never in wind);
+      timed_out (L...): stages that ran out of their time budget;
+      cut_off (L...) bool: the episode cap ended the episode during a stage;
+      energy_ratio (L..., 4): each ended stage's energy over its capacity (NaN for stages
+        that did not end; meaningful in the energy domain only).
+    """
+    success, completed = np.asarray(task.success), np.asarray(task.completed)
+    stage = np.asarray(task.stage)
+    ended = np.arange(success.shape[-1]) < stage[..., None]
+    cap = np.asarray(dom.energy_capacity(domain_config, jnp.asarray(task.params.omega)))
+    return dict(
+        reached=success.sum(-1), over_constraint=(success & ~completed).sum(-1),
+        timed_out=(ended & ~success).sum(-1), cut_off=stage < success.shape[-1],
+        energy_ratio=np.where(ended, np.asarray(task.energy) / cap, np.nan))
+
+
+__all__ = ["EvalConfig", "evaluate_runs", "make_method_evaluator", "stage_outcomes"]

@@ -12,9 +12,13 @@ and ``x = omega / 8`` in [0, 1].
   budget T = T0 + m * D / (v(omega) * dt) steps. The stage counts only if it succeeds
   within T and the hand never moves faster than the cap while it is active.
 * energy: capacity C(omega) = e_lo * (e_hi / e_lo) ** x on the stage's energy
-  E = sum_t ||a_t[:3] - a_{t-1}[:3]||^2 (commanded accelerations, action units; the sum
-  starts at the stage's second step: the hand-over from the previous stage's last action
-  is not charged), and a time budget with the nominal speed
+  E = sum_t ||d_t - d_{t-1}||^2, the squared accelerations of the drive d, the xyz command
+  low-passed with a time constant of tau steps: d_t = d_{t-1} + (a_t[:3] - d_{t-1}) / tau
+  (action units). The drive restarts at the stage's first action, d = a[:3], and that
+  hand-over is not charged, so the sum starts at the stage's second step. The filter keeps
+  i.i.d. action noise from dominating E (it divides its charge by about 120 at tau = 8;
+  v3 charged the raw command changes) and halves a smooth expert profile's cost, so the
+  capacities are half of v3's. A time budget with the nominal speed
   u(omega) = u_lo * (u_hi / u_lo) ** x. Low omega: little energy and a long budget; high
   omega: much energy, a short budget.
 * wind: a force f(omega, t) = F * (omega - 4) / 4 * g(t) newtons along +x on the hand,
@@ -45,10 +49,11 @@ class DomainConfig:
     speed_hi: float = 0.60  # m/s, speed cap at omega 8
     budget_base: int = 30  # T0: steps granted on top of the path time
     budget_margin: float = 2.0  # m: path time multiplier
-    energy_lo: float = 0.02  # capacity at omega 0 (action units^2)
-    energy_hi: float = 0.72  # capacity at omega 8
+    energy_lo: float = 0.01  # capacity at omega 0 (action units^2; v3: 0.02 on raw changes)
+    energy_hi: float = 0.36  # capacity at omega 8 (v3: 0.72)
     energy_speed_lo: float = 0.10  # m/s, nominal speed of the energy budget at omega 0
     energy_speed_hi: float = 0.60  # m/s, at omega 8
+    energy_filter_steps: float = 8.0  # tau: drive time constant, env steps (0.1 s; ours)
     wind_force: float = 8.0  # N, |f| at omega 0 and 8 for a gust factor of 1
     wind_admittance: float = 25.0  # B, N s/m: mocap drift = f / B
     wind_period: int = 25  # K: env steps between gust changes
@@ -61,6 +66,9 @@ class DomainConfig:
                      "budget_margin"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"DomainConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if not self.energy_filter_steps >= 1:
+            raise ValueError(f"DomainConfig.energy_filter_steps must be >= 1, got "
+                             f"{self.energy_filter_steps!r}")
         if self.wind_period < 1 or not self.wind_gusts:
             raise ValueError("DomainConfig.wind_period must be >= 1 and wind_gusts non-empty")
         if self.budget_base < 0:
@@ -77,7 +85,7 @@ def speed_cap(cfg: DomainConfig, omega: jax.Array) -> jax.Array:
 
 
 def energy_capacity(cfg: DomainConfig, omega: jax.Array) -> jax.Array:
-    """Energy capacity (sum of squared action changes) of the energy domain."""
+    """Energy capacity (sum of squared drive accelerations) of the energy domain."""
     return _geometric(cfg.energy_lo, cfg.energy_hi, omega)
 
 

@@ -39,7 +39,8 @@ from envs import domains as dom
 from envs.tasks import NUM_STAGES, EnvParams, check_params, make_params
 
 ASSET_PATH = os.path.join(os.path.dirname(__file__), "assets", "multistage.xml")
-ENV_VERSION = "multistage-v3"  # v3: energy hand-over not charged; v2: speed grace 10 (v1: 5)
+ENV_VERSION = "multistage-v4"  # v4: energy on low-passed commands; v3: energy hand-over not
+#   charged; v2: speed grace 10 (v1: 5)
 """Bumped whenever scene, dynamics, domains or observation change (datasets record it)."""
 
 PUCK, DRAWER, BUTTON, DOOR = range(4)
@@ -148,6 +149,8 @@ class TaskState:
       budgets: (4,) int32 per stage: its time budget, fixed when it began.
       energy: (4,) float32 per stage: energy it used.
       prev_action: (4,) float32, the last clipped action.
+      drive: (3,) float32, the low-passed xyz command the energy is measured on (restarted
+        at each stage's first action; see ``envs.domains``).
       prev_frame: (32,) float32, the last observation frame (obs[0:32]).
       nonfinite: () bool, the physics went non-finite and the lane was ended.
     """
@@ -167,6 +170,7 @@ class TaskState:
     budgets: jax.Array
     energy: jax.Array
     prev_action: jax.Array
+    drive: jax.Array
     prev_frame: jax.Array
     nonfinite: jax.Array
 
@@ -286,6 +290,7 @@ class MultiStageEnv(Env):
             budgets=jnp.zeros(NUM_STAGES, jnp.int32).at[0].set(budget0),
             energy=jnp.zeros(NUM_STAGES, jnp.float32),
             prev_action=jnp.zeros(ACTION_SIZE, jnp.float32),
+            drive=jnp.zeros(3, jnp.float32),
             prev_frame=frame,
             nonfinite=jnp.bool_(False),
         )
@@ -344,12 +349,18 @@ class MultiStageEnv(Env):
         # Stage machine.
         reached = geo["reached"][sub_k] & active
         stage_step = task.stage_step + active.astype(jnp.int32)
-        # The hand-over (a stage's first action against the previous stage's last) is not
-        # charged: a stage after a fast one would otherwise pay for braking it, which at
-        # omega 0 after omega 8 alone exceeds the capacity (energy's analogue of the speed
-        # grace; measured: the matched expert kept 3 of 20 episodes on 2-8-8-0 without it).
-        charged = active & (task.stage_step > 0)
-        energy = task.stage_energy + jnp.sum(jnp.square(a[:3] - task.prev_action[:3])) * charged
+        # Energy is charged on the drive, the low-passed command (envs.domains): step-to-step
+        # noise in the actions, which any learned policy has, would otherwise dominate it
+        # (v3 charged raw command changes; i.i.d. noise of 0.01 action units alone exceeded
+        # the capacity at omega <= 4: benchmarks/jitter_tolerance.py). The hand-over (a
+        # stage's first action) restarts the drive at that action and is not charged: a
+        # stage after a fast one would otherwise pay for braking it, which at omega 0 after
+        # omega 8 alone exceeds the capacity (energy's analogue of the speed grace).
+        first = task.stage_step == 0
+        drive = jnp.where(first, a[:3],
+                          task.drive + (a[:3] - task.drive) / dcfg.energy_filter_steps)
+        charged = active & ~first
+        energy = task.stage_energy + jnp.sum(jnp.square(drive - task.drive)) * charged
         cap = dom.speed_cap(dcfg, omega_k) * (1.0 + cfg.speed_tolerance)
         speed_breach = task.speed_breach | (active & (params.domain == dom.SPEED)
                                             & (stage_step > cfg.speed_grace_steps)
@@ -389,7 +400,8 @@ class MultiStageEnv(Env):
             potential=next_potential,
             success=success, completed=completed, steps=steps, budgets=budgets,
             energy=energies,
-            prev_action=a, prev_frame=frame, nonfinite=nonfinite,
+            prev_action=a, drive=jnp.where(active, drive, task.drive), prev_frame=frame,
+            nonfinite=nonfinite,
         )
         obs = self._obs(frame, prev_frame, geo, task)
         reward = jnp.where(bad, 0.0, r_dense + r_stage)

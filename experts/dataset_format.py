@@ -40,7 +40,7 @@ Manifest (``root/manifest.json``, format version 1)
 
     {
       "format_version": 1,
-      "env_version": "multistage-v3",      # envs.ENV_VERSION the data was made with
+      "env_version": "multistage-v4",      # envs.ENV_VERSION the data was made with
       "created": "2025-01-01T00:00:00+00:00",
       "generator": {...},                  # free dict: code revision, settings, ...
       "datasets": [

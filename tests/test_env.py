@@ -169,11 +169,20 @@ def test_energy_capacity_decides(env, fns):
     _, step = fns
     cap = float(dom.energy_capacity(env.config.domain, 4.0))
     s = _reset(fns, domain="energy")
+    tau = env.config.domain.energy_filter_steps
     a = jnp.array([0.3, -0.4, 0.0, 1.0])
-    s1 = step(s, a)  # the stage's first action: the hand-over, not charged
+    s1 = step(s, a)  # the stage's first action: the hand-over restarts the drive, not charged
     assert float(s1.pipeline_state.task.stage_energy) == 0.0
-    s1 = step(s1, a + jnp.array([0.3, -0.4, 0.0, 0.0]))
-    assert float(s1.pipeline_state.task.stage_energy) == pytest.approx(0.25, rel=1e-5)
+    np.testing.assert_allclose(s1.pipeline_state.task.drive, a[:3])
+    s1 = step(s1, a + jnp.array([0.3, -0.4, 0.0, 0.0]))  # the drive moves 1/tau of the way
+    assert float(s1.pipeline_state.task.stage_energy) == pytest.approx(0.25 / tau ** 2,
+                                                                       rel=1e-5)
+    # Alternating noise on a constant command costs a small fraction of its raw changes.
+    s1, raw, prev = s, 0.0, a
+    for i in range(12):
+        ai = a + jnp.array([0.02, -0.02, 0.02, 0.0]) * (-1) ** i
+        s1, raw, prev = step(s1, ai), raw + (float(jnp.sum((ai - prev)[:3] ** 2)) if i else 0), ai
+    assert 0 < float(s1.pipeline_state.task.stage_energy) < raw / 20
     for energy, counted in ((cap * 0.5, True), (cap * 1.01, False)):
         s1 = _set_task(s, stage_energy=jnp.float32(energy))
         s1 = step(_set_qpos(env, s1, "drawer_slide", 0.0), ZERO)

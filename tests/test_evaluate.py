@@ -44,3 +44,25 @@ def test_bad_eval_config_raises():
         EvalConfig(chunk=0)
     with pytest.raises(ValueError, match="lanes_per_call"):
         EvalConfig(lanes_per_call=0)
+
+
+def test_stage_outcomes_explains_failures():
+    from types import SimpleNamespace
+
+    from duskill_mjx.evaluate import stage_outcomes
+    from envs import domains as dom
+
+    cfg = dom.DomainConfig()
+    task = SimpleNamespace(
+        success=np.array([[1, 1, 0, 1], [1, 0, 0, 0]], bool),
+        completed=np.array([[1, 0, 0, 1], [1, 0, 0, 0]], bool),
+        stage=np.array([4, 1]),  # episode 1 was cut off during its second stage
+        energy=np.array([[0.5 * cfg.energy_lo, 1.0, 0.0, 0.0], [0.0, 0.3, 0.0, 0.0]]),
+        params=SimpleNamespace(omega=np.array([[0.0, 4.0, 8.0, 0.0]] * 2, np.float32)))
+    o = stage_outcomes(task, cfg)
+    assert o["reached"].tolist() == [3, 1]
+    assert o["over_constraint"].tolist() == [1, 0]  # stage 1 of episode 0
+    assert o["timed_out"].tolist() == [1, 0]  # stage 2 of episode 0 ended unreached
+    assert o["cut_off"].tolist() == [False, True]
+    np.testing.assert_allclose(o["energy_ratio"][0, 0], 0.5, rtol=1e-6)
+    assert np.isnan(o["energy_ratio"][1, 1:]).all()  # stages that never ended

@@ -32,7 +32,7 @@ import numpy as np
 
 import envs
 from duskill_mjx.data import stack_datasets, to_device
-from duskill_mjx.evaluate import EvalConfig, evaluate_runs
+from duskill_mjx.evaluate import EvalConfig, evaluate_runs, stage_outcomes
 from duskill_mjx.fewshot import FewShotConfig, init_policies, make_fewshot_trainer
 from duskill_mjx.methods import TABLE1_METHODS, make_method, method_names
 from envs.tasks import DOMAINS, parse_domain
@@ -198,6 +198,7 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
     final = evaluate_runs(env, method, run_params, policy, envs.stack_params(tasks), ekeys,
                           EvalConfig(max_steps=cfg.max_steps))
     completed = np.asarray(final.completed).sum(-1)  # (R, E)
+    outcomes = stage_outcomes(final, env.config.domain)  # why stages failed, (R, E[, 4])
     nonfinite = int(np.asarray(final.nonfinite).sum())
     eval_s = time.perf_counter() - t0
     log(f"[{method.name}] evaluation: {len(runs)} x {E} episodes in {eval_s:.1f} s")
@@ -226,6 +227,7 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
             pretrain_final_loss=float(np.mean(np.asarray(plogs[-1]["loss"])[
                 c * seeds:(c + 1) * seeds])) if plogs else None,
             nonfinite_episodes=nonfinite,
+            outcomes=_outcome_summary(outcomes, mine, d),
             config={"method": method.name, **json.loads(json.dumps(
                 dataclasses.asdict(method.config), default=str))},
             device=device, cells_in_pass=len(cells),
@@ -235,9 +237,25 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
                      jax.tree.map(lambda x: np.asarray(x[c * seeds:(c + 1) * seeds]), params))
         write_json(cell_path(cfg.out, name, d, lv), rec)
         records.append(rec)
+        o = rec["outcomes"]
         log(f"[{method.name}] {d}/{lv}: {rec['mean']:.2f} +- {rec['std']:.2f}"
-            + ("" if paper is None else f" (paper {paper[0]:.2f} +- {paper[1]:.2f})"))
+            + ("" if paper is None else f" (paper {paper[0]:.2f} +- {paper[1]:.2f})")
+            + f"; per episode: {o['reached']:.2f} reached, {o['over_constraint']:.2f} over the "
+            f"constraint, {o['timed_out']:.2f} timed out"
+            + (f", energy / capacity {o['energy_over_capacity_median']:.2f} (median)"
+               if o.get("energy_over_capacity_median") is not None else ""))
     return records
+
+
+def _outcome_summary(outcomes: dict, runs: list[int], domain: str) -> dict:
+    """Means per episode over ``runs`` of :func:`stage_outcomes` (energy: the median ratio)."""
+    out = {k: float(np.mean(outcomes[k][runs])) for k in
+           ("reached", "over_constraint", "timed_out", "cut_off")}
+    if domain == "energy":
+        ratio = outcomes["energy_ratio"][runs]
+        out["energy_over_capacity_median"] = (float(np.nanmedian(ratio))
+                                              if np.isfinite(ratio).any() else None)
+    return out
 
 
 def _embeddings(cfg: TableConfig, method, cells, train_sets, params, log) -> None:
