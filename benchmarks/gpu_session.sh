@@ -9,11 +9,11 @@
 #       bash benchmarks/gpu_session.sh
 #
 # STEPS: env (env throughput), jit (the expert under action noise, JITARGS), em (one DuSkill
-# policy under the current and v3's energy measures, EMARGS), sac_at0 (sac with XLA's GPU
-# autotuning off: its compile-time share), acc (expert acceptance, ACCARGS passed through), cfg (the
-# expert on every appendix configuration, CFGARGS), mat (domain matrix, MATARGS), ds (dataset suite
-# timing; keeps the suite), pre (pretraining throughput), sac (online SAC throughput,
-# SACARGS), t1 (the Table-1 runner on every domain in one program, T1ARGS, e.g.
+# policy under the current and v3's energy measures, EMARGS), acc (expert acceptance,
+# ACCARGS passed through), cfg (the expert on every appendix configuration, CFGARGS), mat
+# (domain matrix, MATARGS), ds (dataset suite timing; keeps the suite), pre (pretraining
+# throughput), sac (online SAC throughput, SACARGS), sac_at0 (the same with XLA's GPU
+# autotuning off, to see its share of the compile time), t1 (the Table-1 runner on every domain in one program, T1ARGS, e.g.
 # "--methods duskill --levels source"), t1_<domain> (the same on one domain), t2 (Table 2
 # reusing /tmp/t1's models, T2ARGS). A table step on a fresh machine (no /tmp/suite) first
 # runs ds.
