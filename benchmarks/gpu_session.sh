@@ -12,7 +12,7 @@
 # policy under the current and v3's energy measures, EMARGS), acc (expert acceptance,
 # ACCARGS passed through), cfg (the expert on every appendix configuration, CFGARGS), mat
 # (domain matrix, MATARGS), ds (dataset suite timing; keeps the suite), pre (pretraining
-# throughput), sac (online SAC throughput, SACARGS), sac_at0 (the same with XLA's GPU
+# throughput, PREARGS, e.g. "--fuse-heads 0 1"), sac (online SAC throughput, SACARGS), sac_at0 (the same with XLA's GPU
 # autotuning off, to see its share of the compile time), t1 (the Table-1 runner on every domain in one program, T1ARGS, e.g.
 # "--methods duskill --levels source"), t1_<domain> (the same on one domain), t2 (Table 2
 # reusing /tmp/t1's models, T2ARGS). A table step on a fresh machine (no /tmp/suite) first
@@ -42,7 +42,7 @@ for s in ${STEPS}; do
     cfg) step cfg python benchmarks/config_check.py --episodes 20 --out $R ${CFGARGS:-} ;;
     mat) step mat python benchmarks/domain_matrix.py --episodes 100 --out $R ${MATARGS:-} ;;
     ds) step ds python benchmarks/datasets.py --out $R --keep /tmp/suite ;;
-    pre) step pre python benchmarks/pretrain.py --seeds 1 8 --chunk 1000 --chunks 3 --out $R ;;
+    pre) step pre python benchmarks/pretrain.py --seeds 1 8 --chunk 1000 --chunks 3 --out $R ${PREARGS:-} ;;
     sac) step sac python benchmarks/sac.py --out $R ${SACARGS:-} ;;
     sac_at0) mkdir -p $R/at0 && XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" \
         step sac_at0 python benchmarks/sac.py --out $R/at0 ${SACARGS:-} ;;

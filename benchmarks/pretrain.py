@@ -5,6 +5,7 @@ of 1,000 steps) so that it measures the model, not the data; the update is the s
 jitted chunk as ``duskill-mjx pretrain``.
 
   python benchmarks/pretrain.py --seeds 1 8 --chunk 1000 --chunks 3 --unroll 1 4
+  python benchmarks/pretrain.py --seeds 1 8 --fuse-heads 0 1      # the two eps-head layouts
 """
 
 from __future__ import annotations
@@ -42,12 +43,15 @@ def main():
     p.add_argument("--chunks", type=int, default=3, help="timed chunks after the first")
     p.add_argument("--unroll", type=int, nargs="+", default=[1],
                    help="scan unroll factors to compare (PretrainConfig.unroll)")
+    p.add_argument("--fuse-heads", type=int, nargs="+", default=[0], choices=[0, 1],
+                   help="DuSkillConfig.fuse_heads values to compare (0: two eps calls)")
     p.add_argument("--out", default="benchmarks/results")
     args = p.parse_args()
-    cfg = DuSkillConfig()
     data = synthetic()
     rows = []
-    for seeds, unroll in [(s, u) for s in args.seeds for u in args.unroll]:
+    for seeds, unroll, fuse in [(s, u, f) for s in args.seeds for u in args.unroll
+                                for f in args.fuse_heads]:
+        cfg = DuSkillConfig(fuse_heads=bool(fuse))
         pcfg = PretrainConfig(chunk=args.chunk, seeds=seeds, unroll=unroll)
         init, run_chunk = make_pretrain(cfg, data, pcfg)
         state = init(*run_keys(pcfg))
@@ -60,7 +64,8 @@ def main():
         jax.block_until_ready(state)
         wall = time.perf_counter() - t0
         sps = args.chunk * args.chunks / wall
-        rows.append(dict(seeds=seeds, unroll=unroll, compile_and_first_chunk_s=first, steps_per_s=sps,
+        rows.append(dict(seeds=seeds, unroll=unroll, fuse_heads=bool(fuse),
+                         compile_and_first_chunk_s=first, steps_per_s=sps,
                          seconds_per_1e5_steps=1e5 / sps))
         print(json.dumps(rows[-1]), flush=True)
     record = dict(device=jax.devices()[0].device_kind, batch=cfg.batch_size,
@@ -68,7 +73,8 @@ def main():
     os.makedirs(args.out, exist_ok=True)
     write_json(os.path.join(args.out, "pretrain.json"), record)
     for r in rows:
-        print(f"card {record['device']}: {r['seeds']} seed(s), unroll {r['unroll']}: "
+        print(f"card {record['device']}: {r['seeds']} seed(s), unroll {r['unroll']}, "
+              f"fused heads {r['fuse_heads']}: "
               f"{r['steps_per_s']:,.0f} update "
               f"steps/s per seed, 1e5 steps in {r['seconds_per_1e5_steps']:.1f} s")
 

@@ -117,6 +117,8 @@ def main():
                    help="decoder sampler steps (default: the full K = 50)")
     p.add_argument("--tiny", action="store_true",
                    help="CPU smoke test: tiny networks, 40 env steps, 20-step episodes")
+    p.add_argument("--fuse-heads", action="store_true",
+                   help="DuSkill's eps heads as one batched MLP (DuSkillConfig.fuse_heads)")
     p.add_argument("--out", required=True, help="folder for sac.json and sac.md")
     args = p.parse_args()
 
@@ -130,7 +132,7 @@ def main():
         online = OnlineConfig(total_env_steps=args.env_steps, num_envs=args.num_envs,
                               chunk_env_steps=args.chunk_env_steps, eval_envs=args.eval_envs,
                               sample_steps=args.sample_steps)
-        configs = {"duskill": DuSkillConfig(), "bc": BCConfig()}
+        configs = {"duskill": DuSkillConfig(fuse_heads=args.fuse_heads), "bc": BCConfig()}
     device = jax.devices()[0].device_kind
     print(f"card {device}; {online.total_env_steps} env steps per run, {online.num_envs} envs",
           flush=True)

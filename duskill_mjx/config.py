@@ -74,6 +74,10 @@ class DuSkillConfig:
     sample_steps: Optional[int] = None  # ours: None = full K-step DDPM; < K = DDIM (eta 0)
     clip_x0: bool = True  # ours: clip the sampler's x0-prediction to [-1, 1] (as in
     #   Diffusion-QL / Decision Diffuser code); the final action is always clipped
+    fuse_heads: bool = False  # ours, speed only: run eps_rho and eps_sigma as one batched
+    #   MLP (needs latent_rho == latent_sigma); the same function up to float rounding,
+    #   half the kernel launches per denoising step. Not yet timed on a GPU
+    #   (benchmarks/pretrain.py --fuse-heads 0 1); the default stays the plain two calls.
 
     def __post_init__(self):
         def fail(name, why):
@@ -110,6 +114,11 @@ class DuSkillConfig:
             fail("log_std_min", f"must be < log_std_max={self.log_std_max!r}")
         if self.time_embed_dim % 2:
             fail("time_embed_dim", "must be even")
+        if not isinstance(self.fuse_heads, bool):
+            fail("fuse_heads", "must be a bool")
+        if self.fuse_heads and self.latent_rho != self.latent_sigma:
+            fail("fuse_heads", f"needs latent_rho == latent_sigma (here {self.latent_rho} and "
+                               f"{self.latent_sigma})")
 
 
 __all__ = ["DuSkillConfig"]

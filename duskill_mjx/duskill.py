@@ -111,8 +111,9 @@ def make_duskill(config: DuSkillConfig) -> DuSkill:
         [0, omega_max], key) -> Encoded.
       prior(params, s_t (B..., S), key) -> PriorSample.
       eps(params, x_k (B..., A), k (B...) int32 in [1, K], s_t (B..., S), z_rho (B..., Lr),
-        z_sigma (B..., Ls), delta=config.delta) -> (combined, eps_rho, eps_sigma), each
-        (B..., A).
+        z_sigma (B..., Ls), delta=config.delta, stacked=None) -> (combined, eps_rho,
+        eps_sigma), each (B..., A); with ``config.fuse_heads`` both heads run as one
+        batched MLP (``stacked``: their stacked parameters, if already at hand).
       decode(params, s_t (B..., S), z_rho (B..., Lr), z_sigma (B..., Ls), key, *, delta=None,
         zeta=None, steps=None) -> a_t (B..., A) in [-1, 1] by reverse diffusion (defaults:
         config.delta, config.zeta, config.sample_steps; ``steps`` is static).
@@ -169,17 +170,32 @@ def make_duskill(config: DuSkillConfig) -> DuSkill:
         p_sigma = apply(params, "prior_sigma", z_rho)
         return PriorSample(z_rho, gaussian_sample(k_sigma, p_sigma), p_rho, p_sigma)
 
-    def eps(params: Params, x_k, k, s_t, z_rho, z_sigma, delta=None):
+    def stack_heads(params: Params):
+        """The two eps heads' parameters stacked on a leading axis of 2 (fuse_heads)."""
+        return jax.tree.map(lambda a, b: jnp.stack([a, b]), params["eps_rho"],
+                            params["eps_sigma"])
+
+    def eps(params: Params, x_k, k, s_t, z_rho, z_sigma, delta=None, stacked=None):
         delta = cfg.delta if delta is None else delta
-        e_rho = apply(params, "eps_rho", x_k, k, jnp.concatenate([s_t, z_rho], axis=-1))
-        e_sigma = apply(params, "eps_sigma", x_k, k, jnp.concatenate([s_t, z_sigma], axis=-1))
+        c_rho = jnp.concatenate([s_t, z_rho], axis=-1)
+        c_sigma = jnp.concatenate([s_t, z_sigma], axis=-1)
+        if cfg.fuse_heads:  # one vmapped MLP over the stacked heads (same module type)
+            stacked = stack_heads(params) if stacked is None else stacked
+            both = jax.vmap(lambda p, c: modules["eps_rho"].apply({"params": p}, x_k, k, c))(
+                stacked, jnp.stack([c_rho, c_sigma]))
+            e_rho, e_sigma = both[0], both[1]
+        else:
+            e_rho = apply(params, "eps_rho", x_k, k, c_rho)
+            e_sigma = apply(params, "eps_sigma", x_k, k, c_sigma)
         return (1.0 - delta) * e_rho + delta * e_sigma, e_rho, e_sigma
 
     def decode(params: Params, s_t, z_rho, z_sigma, key, *, delta=None, zeta=None,
                steps=None) -> jax.Array:
         zeta = cfg.zeta if zeta is None else zeta
         steps = cfg.sample_steps if steps is None else steps
-        eps_fn = lambda x, k: eps(params, x, k, s_t, z_rho, z_sigma, delta)[0]
+        # Stacked once here, not in every one of the sampler's K steps.
+        stacked = stack_heads(params) if cfg.fuse_heads else None
+        eps_fn = lambda x, k: eps(params, x, k, s_t, z_rho, z_sigma, delta, stacked)[0]
         return diffusion.sample(eps_fn, schedule, key, s_t.shape[:-1] + (cfg.action_size,),
                                 zeta=zeta, steps=steps, clip_x0=cfg.clip_x0, clip=1.0)
 

@@ -73,11 +73,31 @@ def test_config_defaults_follow_paper():
     ("lr", -1e-3), ("delta", 1.5), ("delta", -0.1), ("beta_start", 0.0), ("beta_end", -0.1),
     ("beta_end", 1.0), ("beta_rho", -1e-4), ("beta_sigma", float("nan")), ("zeta", -1.0),
     ("sample_steps", 0), ("sample_steps", 51), ("omega_max", 0.0), ("time_embed_dim", 7),
-    ("head_loss_weight", -1.0),
+    ("head_loss_weight", -1.0), ("fuse_heads", 1),
 ])
 def test_config_rejects_bad_values(field, value):
     with pytest.raises(ValueError, match=field):
         DuSkillConfig(**{field: value})
+
+
+def test_fused_heads_compute_the_same_model(tiny):
+    """fuse_heads runs both eps heads as one batched MLP: same loss, gradients, actions."""
+    cfg, model, _, _, params = tiny
+    fused = make_duskill(dataclasses.replace(cfg, fuse_heads=True))
+    window = synthetic_windows(jax.random.key(3), 8, cfg)
+    key = jax.random.key(4)
+    (l0, m0), g0 = jax.jit(jax.value_and_grad(model.loss, has_aux=True))(params, window, key)
+    (l1, m1), g1 = jax.jit(jax.value_and_grad(fused.loss, has_aux=True))(params, window, key)
+    np.testing.assert_allclose(l0, l1, rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    s = window.obs[:, 0]
+    z = jax.random.normal(key, (8, cfg.latent_rho))
+    a0 = jax.jit(model.decode)(params, s, z, -z, key)
+    a1 = jax.jit(fused.decode)(params, s, z, -z, key)
+    np.testing.assert_allclose(a0, a1, atol=1e-5)
+    with pytest.raises(ValueError, match="fuse_heads"):
+        DuSkillConfig(fuse_heads=True, latent_rho=8, latent_sigma=4)
 
 
 def test_config_rejects_inverted_ranges():
