@@ -33,6 +33,9 @@ def test_cache_skips_finished_and_recomputes_deleted(root, monkeypatch):
         recs = []
         for d, lv in cells:
             rec = _cell("DuSkill", d, lv, 3.5)
+            if d == "wind":  # cells of older commits have no outcomes
+                rec["outcomes"] = dict(reached=3.75, over_constraint=0.0, timed_out=0.25,
+                                       cut_off=0.0)
             tables.write_json(cell_path(cfg.out, name, d, lv), rec)
             recs.append(rec)
         return recs
@@ -51,6 +54,8 @@ def test_cache_skips_finished_and_recomputes_deleted(root, monkeypatch):
     md = open(os.path.join(out, "table1.md")).read()
     assert "3.50 ± 0.10" in md and "3.81 ± 0.06" in md  # ours and the paper's speed/level3
     assert "duskill/speed: 0.0%" in md  # Source -> Level 3 drop
+    assert "| DuSkill | wind | level3 | 3.75 | 0.00 | 0.25 |  |" in md  # why stages failed
+    assert "| DuSkill | speed |" not in md
     record = json.load(open(os.path.join(out, "table1.json")))
     assert len(record["cells"]) == 4
 

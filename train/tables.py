@@ -419,6 +419,19 @@ def write_tables(cfg: TableConfig, wall_s: float = 0.0, name: str = "table1") ->
     if drops:
         lines += ["", "Drop from Source to Level 3 (1 - L3 / Source), ours:"]
         lines += [f"- {k}: {v:.1%}" for k, v in drops.items()]
+    # Why stages failed (cells computed since the outcomes were recorded).
+    why = [(m, d, lv, c["outcomes"]) for (m, d, lv), c in cells.items()
+           if c and c.get("outcomes")]
+    if why:
+        lines += ["", "Per episode (mean): stages reached, reached but over the domain's "
+                      "constraint, timed out; energy: median stage energy / capacity.", "",
+                  "| method | domain | level | reached | over constraint | timed out | "
+                  "energy / capacity |", "|---|---|---|---:|---:|---:|---:|"]
+        for m, d, lv, o in why:
+            e = o.get("energy_over_capacity_median")
+            lines.append(f"| {names.get(m, m)} | {d} | {lv} | {o['reached']:.2f} | "
+                         f"{o['over_constraint']:.2f} | {o['timed_out']:.2f} | "
+                         f"{'' if e is None else f'{e:.2f}'} |")
     done = [c for c in cells.values() if c]
     devices = sorted({c["device"] for c in done})
     lines += ["", f"cards: {', '.join(devices) or '—'}; seeds per cell: "
