@@ -296,8 +296,9 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     E, Ev, h = config.num_envs, config.eval_envs, agent.horizon
     S, U = env.observation_size, agent.action_size
     max_steps, time_limit = sched.max_steps, env.episode_length
-    warm_config = FewShotConfig(  # few-shot imitation on the single target trajectory
-        steps=max(config.warmup_steps, 1), lr=config.warmup_lr,
+    # Few-shot imitation on the single target trajectory (none with warmup_steps 0).
+    warm_config = None if config.warmup_steps == 0 else FewShotConfig(
+        steps=config.warmup_steps, lr=config.warmup_lr,
         batch_size=config.warmup_batch_size or method.config.batch_size)
     B = config.sac.batch_size
     metric = config.score_metric
@@ -341,7 +342,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         return u, Lanes(state, t, lanes.ret + total), total, over, terminal
 
     def warmup(policy, params, demo_index, key, demos):
-        if config.warmup_steps == 0:
+        if warm_config is None:
             return policy, {"warmup_loss_first": jnp.float32(0), "warmup_loss_last": jnp.float32(0)}
         policy, trace = make_fewshot_fit(method, demos, warm_config)(params, policy,
                                                                      demo_index, key)
