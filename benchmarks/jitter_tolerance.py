@@ -31,7 +31,7 @@ import numpy as np
 import envs
 from envs import domains as dom
 from experts.dataset_format import write_json, write_text
-from experts.generate import map_lanes, step_unless_done
+from experts.generate import map_lanes, run_until_done, step_unless_done
 from experts.scripted import expert_action
 
 SEQUENCE = "puck-drawer-door-button"  # a source sequence of the appendix
@@ -51,16 +51,10 @@ def make_runner(env: envs.MultiStageEnv, max_steps: int, chunk: int = 50):
             a = clean.at[:3].set(jnp.clip(clean[:3] + noise, -1.0, 1.0))
             return (step_unless_done(env, s, a), k, clean), None
 
-        def cond(c):
-            s = c[0]
-            return (s.done == 0) & (s.pipeline_state.task.t < max_steps)
-
-        def body(c):
-            return jax.lax.scan(step, c, None, length=chunk)[0]
-
         k0, k1 = jax.random.split(key)
         init = (env.reset_with_params(k0, params), k1, jnp.zeros(4, jnp.float32))
-        return jax.lax.while_loop(cond, body, init)[0].pipeline_state.task
+        s = run_until_done(step, init, max_steps, chunk, state_of=lambda c: c[0])[0]
+        return s.pipeline_state.task
 
     return jax.jit(lambda keys, params, sigma, fed_back: map_lanes(
         one_lane, (keys, params, sigma, fed_back)))

@@ -26,7 +26,7 @@ from duskill_mjx.method import Method
 from envs import MultiStageEnv
 from envs import domains as dom
 from envs.tasks import EnvParams
-from experts.generate import map_lanes, step_unless_done
+from experts.generate import map_lanes, run_until_done, step_unless_done
 from experts.sharding import map_local
 
 
@@ -82,14 +82,8 @@ def make_method_evaluator(env: MultiStageEnv, method: Method,
                                    k_act)
             return (step_unless_done(env, s, a), memory, key), None
 
-        def cond(carry):
-            s = carry[0]
-            return (s.done == 0) & (s.pipeline_state.task.t < max_steps)
-
-        def body(carry):
-            return jax.lax.scan(step, carry, None, length=chunk)[0]
-
-        s, _, _ = jax.lax.while_loop(cond, body, (s0, method.init_carry(), key))
+        s, _, _ = run_until_done(step, (s0, method.init_carry(), key), max_steps, chunk,
+                                 state_of=lambda c: c[0])
         return s.pipeline_state.task
 
     def one_run(params, policy, keys, tasks):

@@ -84,6 +84,23 @@ def map_lanes(one_lane, xs, lanes_per_call: Optional[int] = None,
     return shard_map_lanes(one_lane, xs, mesh=mesh, lanes_per_call=lanes_per_call)
 
 
+def run_until_done(step, carry, max_steps: int, chunk: int, state_of=lambda c: c):
+    """Runs ``step`` ((carry, None) -> (carry, None)) in ``lax.scan`` chunks of ``chunk``
+    steps inside a ``lax.while_loop`` until the episode of ``state_of(carry)`` (a brax
+    State of the multi-stage env) is done or has run ``max_steps`` steps; returns the carry.
+    The loop shared by every per-lane episode of this project (the episode runner, the
+    method evaluator, the benchmarks)."""
+
+    def cond(c):
+        s = state_of(c)
+        return (s.done == 0) & (s.pipeline_state.task.t < max_steps)
+
+    def body(c):
+        return jax.lax.scan(step, c, None, length=chunk)[0]
+
+    return jax.lax.while_loop(cond, body, carry)
+
+
 def step_unless_done(env: MultiStageEnv, state, action):
     """``env.step``, except that a lane whose episode is over keeps its final state."""
     nxt = env.step(state, action)
@@ -184,13 +201,7 @@ def make_episode_runner(env: MultiStageEnv, cfg: CollectorConfig = CollectorConf
         def step(s, _):
             return expert_step(env, s, expert_omega, expert_cfg)[0], None
 
-        def cond(s):
-            return (s.done == 0) & (s.pipeline_state.task.t < max_steps)
-
-        def body(s):
-            return jax.lax.scan(step, s, None, length=chunk)[0]
-
-        s = jax.lax.while_loop(cond, body, env.reset_with_params(key, params))
+        s = run_until_done(step, env.reset_with_params(key, params), max_steps, chunk)
         return s.pipeline_state.task
 
     @jax.jit
