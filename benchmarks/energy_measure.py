@@ -21,18 +21,18 @@ import os
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import envs
 from duskill_mjx.data import stack_datasets, to_device
-from duskill_mjx.evaluate import EvalConfig, evaluate_runs, stage_outcomes
-from duskill_mjx.fewshot import FewShotConfig, init_policies, make_fewshot_trainer
+from duskill_mjx.evaluate import EvalConfig, evaluate_runs, stage_outcomes, summarize_outcomes
+from duskill_mjx.fewshot import FewShotConfig
 from duskill_mjx.methods import make_method
 from envs import domains as dom
 from experts import suite
 from experts.dataset_format import load_dataset, write_json, write_text
 from train.pretrain import PretrainConfig, pretrain
+from train.tables import fit_fewshot_runs
 
 MEASURES = {
     "current": dom.DomainConfig(),
@@ -65,31 +65,23 @@ def main():
     params = state.params  # (seeds, ...)
     targets = suite.configs(args.level, "fewshot")
     demos = [load_dataset(args.data, "energy", args.level, "fewshot", t) for t in targets]
-    runs = [(j, s) for j in range(len(targets)) for s in range(args.seeds)]
-    run_params = jax.tree.map(lambda x: x[np.asarray([s for _, s in runs])], params)
-    source = to_device(train)
-    policy = init_policies(method, params, [s for _, s in runs],
-                           [to_device(demos[j]) for j, _ in runs], [source] * len(runs))
-    fit = make_fewshot_trainer(method, stack_datasets(demos, method.horizon),
-                               FewShotConfig(steps=args.fewshot_steps))
-    keys = jax.random.split(jax.random.PRNGKey(1), len(runs))
-    policy, _ = fit(run_params, policy, jnp.asarray([j for j, _ in runs], jnp.int32), keys)
-    tasks = envs.stack_params([envs.make_params(targets[j].sequence, "energy",
-                                                list(targets[j].omega)) for j, _ in runs])
+    runs = [dict(demo=j, pretrain_run=s) for j in range(len(targets)) for s in range(args.seeds)]
+    run_params, policy, _ = fit_fewshot_runs(
+        method, FewShotConfig(steps=args.fewshot_steps), params, runs, demos,
+        [to_device(train)] * len(runs), jax.random.split(jax.random.PRNGKey(1), len(runs)))
+    tasks = envs.stack_params([envs.make_params(targets[r["demo"]].sequence, "energy",
+                                                list(targets[r["demo"]].omega)) for r in runs])
     ekeys = jax.random.split(jax.random.PRNGKey(2), len(runs) * args.episodes).reshape(
         len(runs), args.episodes, 2)
     rows = []
     for name, dcfg in MEASURES.items():
         env = envs.MultiStageEnv(config=dataclasses.replace(envs.EnvConfig(), domain=dcfg))
         final = evaluate_runs(env, method, run_params, policy, tasks, ekeys, EvalConfig())
-        o = stage_outcomes(final, dcfg)
-        ratio = o["energy_ratio"]
+        o = summarize_outcomes(stage_outcomes(final, dcfg), energy=True)
         rows.append(dict(
             measure=name, completed=float(np.asarray(final.completed).sum(-1).mean()),
-            reached=float(o["reached"].mean()), over_capacity=float(o["over_constraint"].mean()),
-            timed_out=float(o["timed_out"].mean()),
-            energy_over_capacity_median=float(np.nanmedian(ratio))
-            if np.isfinite(ratio).any() else None))
+            reached=o["reached"], over_capacity=o["over_constraint"], timed_out=o["timed_out"],
+            energy_over_capacity_median=o["energy_over_capacity_median"]))
     wall = time.perf_counter() - t0
     record = dict(device=jax.devices()[0].device_kind, env_version=envs.ENV_VERSION,
                   level=args.level, pretrain_steps=args.steps, fewshot_steps=args.fewshot_steps,

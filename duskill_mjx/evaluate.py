@@ -139,4 +139,19 @@ def stage_outcomes(task, domain_config: dom.DomainConfig = dom.DomainConfig()) -
         energy_ratio=np.where(ended, np.asarray(task.energy) / cap, np.nan))
 
 
-__all__ = ["EvalConfig", "evaluate_runs", "make_method_evaluator", "stage_outcomes"]
+def summarize_outcomes(outcomes: dict, energy: bool, runs=None) -> dict:
+    """Means per episode of :func:`stage_outcomes` over the runs ``runs`` (indices into the
+    leading axis; None: all), and with ``energy`` the median energy / capacity of the ended
+    stages (None if none ended). Plain floats, for JSON."""
+    pick = (lambda x: x) if runs is None else (lambda x: x[runs])
+    out = {k: float(np.mean(pick(outcomes[k])))
+           for k in ("reached", "over_constraint", "timed_out", "cut_off")}
+    if energy:
+        ratio = pick(outcomes["energy_ratio"])
+        out["energy_over_capacity_median"] = (float(np.nanmedian(ratio))
+                                              if np.isfinite(ratio).any() else None)
+    return out
+
+
+__all__ = ["EvalConfig", "evaluate_runs", "make_method_evaluator", "stage_outcomes",
+           "summarize_outcomes"]

@@ -32,7 +32,7 @@ import numpy as np
 
 import envs
 from duskill_mjx.data import stack_datasets, to_device
-from duskill_mjx.evaluate import EvalConfig, evaluate_runs, stage_outcomes
+from duskill_mjx.evaluate import EvalConfig, evaluate_runs, stage_outcomes, summarize_outcomes
 from duskill_mjx.fewshot import FewShotConfig, init_policies, make_fewshot_trainer
 from duskill_mjx.methods import TABLE1_METHODS, make_method, method_names
 from envs.tasks import DOMAINS, parse_domain
@@ -111,17 +111,18 @@ def _save_params(path: str, params) -> None:
         ckpt.save(os.path.abspath(path), params)
 
 
-def _fit_runs(method, cfg: TableConfig, params, runs: list[dict], demo_sets, sources, keys):
-    """Few-shot fine-tuning of ``runs`` (dicts with "pretrain_run" and "demo", an index into
-    ``demo_sets``) in one program; ``sources``: each run's source DeviceDataset (or None).
+def fit_fewshot_runs(method, fewshot: FewShotConfig, params, runs: list[dict], demo_sets,
+                     sources, keys):
+    """Few-shot fine-tuning of ``runs`` (dicts with "pretrain_run", an index into the leading
+    axis of ``params``, and "demo", an index into ``demo_sets``, host Trajectories) in one
+    program; ``sources``: each run's source DeviceDataset (or None); ``keys``: (R, 2).
     Returns (params per run, fine-tuned policies, few-shot metrics), leading axis R."""
     demo_dev = [to_device(t) for t in demo_sets]
     pretrain_run = [r["pretrain_run"] for r in runs]
     policy = init_policies(method, params, pretrain_run, [demo_dev[r["demo"]] for r in runs],
                            sources)
     run_params = jax.tree.map(lambda x: x[np.asarray(pretrain_run)], params)
-    train = make_fewshot_trainer(method, stack_datasets(demo_sets, method.horizon),
-                                 cfg.fewshot)
+    train = make_fewshot_trainer(method, stack_datasets(demo_sets, method.horizon), fewshot)
     policy, metrics = jax.block_until_ready(train(
         run_params, policy, jnp.asarray([r["demo"] for r in runs], jnp.int32), keys))
     return run_params, policy, metrics
@@ -178,8 +179,9 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
     # not depend on which other cells were computed with it.
     ids = jnp.asarray([_run_id(*cells[r["cell"]], r["target"], r["seed"]) for r in runs])
     fkeys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), i))(ids)
-    run_params, policy, fmetrics = _fit_runs(
-        method, cfg, params, runs, demo_sets, [source_dev[r["cell"]] for r in runs], fkeys)
+    run_params, policy, fmetrics = fit_fewshot_runs(
+        method, cfg.fewshot, params, runs, demo_sets,
+        [source_dev[r["cell"]] for r in runs], fkeys)
     del source_dev
     fewshot_s = time.perf_counter() - t0
     log(f"[{method.name}] few-shot: {len(runs)} runs x {cfg.fewshot.steps} steps in "
@@ -227,7 +229,7 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
             pretrain_final_loss=float(np.mean(np.asarray(plogs[-1]["loss"])[
                 c * seeds:(c + 1) * seeds])) if plogs else None,
             nonfinite_episodes=nonfinite,
-            outcomes=_outcome_summary(outcomes, mine, d),
+            outcomes=summarize_outcomes(outcomes, d == "energy", mine),
             config={"method": method.name, **json.loads(json.dumps(
                 dataclasses.asdict(method.config), default=str))},
             device=device, cells_in_pass=len(cells),
@@ -245,17 +247,6 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
             + (f", energy / capacity {o['energy_over_capacity_median']:.2f} (median)"
                if o.get("energy_over_capacity_median") is not None else ""))
     return records
-
-
-def _outcome_summary(outcomes: dict, runs: list[int], domain: str) -> dict:
-    """Means per episode over ``runs`` of :func:`stage_outcomes` (energy: the median ratio)."""
-    out = {k: float(np.mean(outcomes[k][runs])) for k in
-           ("reached", "over_constraint", "timed_out", "cut_off")}
-    if domain == "energy":
-        ratio = outcomes["energy_ratio"][runs]
-        out["energy_over_capacity_median"] = (float(np.nanmedian(ratio))
-                                              if np.isfinite(ratio).any() else None)
-    return out
 
 
 def _embeddings(cfg: TableConfig, method, cells, train_sets, params, log) -> None:
@@ -335,8 +326,8 @@ def fewshot_curve(cfg: TableConfig, name: str, domain: str, level: str, shots_da
     t0 = time.perf_counter()
     fkeys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 3), i))(
         jnp.arange(len(runs)))
-    run_params, policy, _ = _fit_runs(method, cfg, params, runs, demo_sets,
-                                      [source] * len(runs), fkeys)
+    run_params, policy, _ = fit_fewshot_runs(method, cfg.fewshot, params, runs, demo_sets,
+                                             [source] * len(runs), fkeys)
     E = cfg.episodes
     tasks = envs.stack_params([envs.make_params(targets[r["target"]].sequence, domain,
                                                 list(targets[r["target"]].omega)) for r in runs])
@@ -446,5 +437,5 @@ def write_tables(cfg: TableConfig, wall_s: float = 0.0, name: str = "table1") ->
     return record
 
 
-__all__ = ["TableConfig", "cell_path", "fewshot_curve", "first_trajectories", "load_cell",
-           "load_models", "run_method", "run_table", "write_tables", "TABLE1_METHODS"]
+__all__ = ["TableConfig", "cell_path", "fewshot_curve", "fit_fewshot_runs", "first_trajectories",
+           "load_cell", "load_models", "run_method", "run_table", "write_tables", "TABLE1_METHODS"]
