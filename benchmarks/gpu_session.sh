@@ -15,8 +15,8 @@
 # throughput, PREARGS, e.g. "--fuse-heads 0 1"), sac (online SAC throughput, SACARGS), sac_at0 (the same with XLA's GPU
 # autotuning off, to see its share of the compile time), t1 (the Table-1 runner on every domain in one program, T1ARGS, e.g.
 # "--methods duskill --levels source"), t1_<domain> (the same on one domain), t2 (Table 2
-# reusing /tmp/t1's models, T2ARGS). A table step on a fresh machine (no /tmp/suite) first
-# runs ds.
+# reusing /tmp/t1's models, T2ARGS). A table step or em on a fresh machine (no /tmp/suite)
+# first runs ds.
 # T1MODELS: pretrained models to bring back from /tmp/t1/models (e.g. "duskill/energy_source",
 # about 6 MB per DuSkill cell), for diagnosing a cell on another machine.
 # LIMIT: seconds for the whole script (keep it below the call's limit).
@@ -35,7 +35,7 @@ step() { local name=$1; shift; local t=$(left); if [ $t -le 20 ]; then echo "ski
   local s=$(date +%s); timeout $((t - 15)) "$@" > $R/log_$name.txt 2>&1; echo "$name rc=$? $(( $(date +%s) - s ))s" >> $R/steps.txt
   collect; }  # what is done survives a call cut short
 for s in ${STEPS}; do
-  case $s in t1*|t2) [ -f /tmp/suite/manifest.json ] || step ds python benchmarks/datasets.py --out $R --keep /tmp/suite ;; esac
+  case $s in t1*|t2|em) [ -f /tmp/suite/manifest.json ] || step ds python benchmarks/datasets.py --out $R --keep /tmp/suite ;; esac
   case $s in
     env) step env python benchmarks/env_throughput.py --batch 4096 16384 65536 --steps 100 --repeats 2 --out $R ;;
     acc) step acc python benchmarks/expert_acceptance.py --episodes 100 --out $R ${ACCARGS:-} ;;
@@ -47,8 +47,7 @@ for s in ${STEPS}; do
     sac_at0) mkdir -p $R/at0 && XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" \
         step sac_at0 python benchmarks/sac.py --out $R/at0 ${SACARGS:-} ;;
     jit) step jit python benchmarks/jitter_tolerance.py --episodes 20 --out $R ${JITARGS:-} ;;
-    em) [ -f /tmp/suite/manifest.json ] || step ds python benchmarks/datasets.py --out $R --keep /tmp/suite
-        step em python benchmarks/energy_measure.py --data /tmp/suite --out $R ${EMARGS:-} ;;
+    em) step em python benchmarks/energy_measure.py --data /tmp/suite --out $R ${EMARGS:-} ;;
     t1) step t1 python -m train.cli table1 --data /tmp/suite --out /tmp/t1 ${T1ARGS:-} ;;
     t1_*) d=${s#t1_}; step $s python -m train.cli table1 --data /tmp/suite --out /tmp/t1 --domains $d ${T1ARGS:-} ;;
     t2) step t2 python -m train.cli table2 --data /tmp/suite --models /tmp/t1 --out /tmp/t2 ${T2ARGS:-} ;;
