@@ -15,7 +15,7 @@
 # throughput, PREARGS, e.g. "--fuse-heads 0 1"), sac (online SAC throughput, SACARGS), sac_at0 (the same with XLA's GPU
 # autotuning off, to see its share of the compile time), t1 (the Table-1 runner on every domain in one program, T1ARGS, e.g.
 # "--methods duskill --levels source"), t1_<domain> (the same on one domain), t2 (Table 2
-# reusing /tmp/t1's models, T2ARGS). A table step or em on a fresh machine (no /tmp/suite)
+# reusing /tmp/t1's speed models where they exist, else pretraining; T2ARGS). A table step or em on a fresh machine (no /tmp/suite)
 # first runs ds.
 # T1MODELS: pretrained models to bring back from /tmp/t1/models (e.g. "duskill/energy_source",
 # about 6 MB per DuSkill cell), for diagnosing a cell on another machine.
@@ -50,7 +50,8 @@ for s in ${STEPS}; do
     em) step em python benchmarks/energy_measure.py --data /tmp/suite --out $R ${EMARGS:-} ;;
     t1) step t1 python -m train.cli table1 --data /tmp/suite --out /tmp/t1 ${T1ARGS:-} ;;
     t1_*) d=${s#t1_}; step $s python -m train.cli table1 --data /tmp/suite --out /tmp/t1 --domains $d ${T1ARGS:-} ;;
-    t2) step t2 python -m train.cli table2 --data /tmp/suite --models /tmp/t1 --out /tmp/t2 ${T2ARGS:-} ;;
+    t2) m=""; [ -d /tmp/t1/models/duskill/speed_source ] && m="--models /tmp/t1"  # else t2 pretrains
+        step t2 python -m train.cli table2 --data /tmp/suite $m --out /tmp/t2 ${T2ARGS:-} ;;
   esac
 done
 collect
