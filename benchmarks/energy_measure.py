@@ -56,15 +56,18 @@ def main():
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     t0 = time.perf_counter()
     method = make_method("duskill")
-    train = load_dataset(args.data, "energy", args.level, "train")
+    try:  # every dataset before any work: a missing or tampered file fails here, named
+        train = load_dataset(args.data, "energy", args.level, "train")
+        targets = suite.configs(args.level, "fewshot")
+        demos = [load_dataset(args.data, "energy", args.level, "fewshot", t) for t in targets]
+    except (FileNotFoundError, ValueError) as e:
+        p.error(str(e))
     chunk = min(5000, args.steps)
     if args.steps % chunk:
         p.error(f"--steps must be a multiple of {chunk}")
     state, _ = pretrain(method, stack_datasets([train], method.horizon),
                         PretrainConfig(steps=args.steps, chunk=chunk, seeds=args.seeds))
     params = state.params  # (seeds, ...)
-    targets = suite.configs(args.level, "fewshot")
-    demos = [load_dataset(args.data, "energy", args.level, "fewshot", t) for t in targets]
     runs = [dict(demo=j, pretrain_run=s) for j in range(len(targets)) for s in range(args.seeds)]
     run_params, policy, _ = fit_fewshot_runs(
         method, FewShotConfig(steps=args.fewshot_steps), params, runs, demos,

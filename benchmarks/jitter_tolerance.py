@@ -108,7 +108,9 @@ def main():
         rows.append(dict(
             noise=m, domain=d, omega=o, sigma=s, stages_completed=float(completed[c].sum(-1).mean()),
             stages_reached=float(success[c].sum(-1).mean()),
-            steps_over_budget=float(np.mean(steps[c] / np.maximum(budgets[c], 1))),
+            # over the stages that started (steps > 0): a stage never reached would read 0
+            steps_over_budget=float(np.mean((steps[c] / np.maximum(budgets[c], 1))[steps[c] > 0]))
+            if np.any(steps[c] > 0) else float("nan"),
             energy_over_capacity=float(np.mean(energy[c] / cap)) if d == "energy" else None))
     record = dict(device=jax.devices()[0].device_kind, env_version=envs.ENV_VERSION,
                   sequence=SEQUENCE, episodes_per_cell=n, seed=args.seed, lanes=len(lanes),
@@ -116,8 +118,8 @@ def main():
     lines = [f"card: {record['device']}; {envs.ENV_VERSION}; {SEQUENCE}, the same omega in "
              f"every stage; {n} episode(s) per cell, {len(lanes)} lanes in {wall:.0f} s "
              "(incl. compile). Columns: mean stages completed (within the domain's "
-             "constraint) / reached (the sub-task succeeded) / a stage's steps over its "
-             "budget / for energy, a stage's energy over its capacity.", "",
+             "constraint) / reached (the sub-task succeeded) / a started stage's steps "
+             "over its budget / for energy, a stage's energy over its capacity.", "",
              "| noise | domain | omega | sigma | completed | reached | steps / budget | "
              "energy / capacity |", "|---|---|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
