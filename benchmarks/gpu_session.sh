@@ -13,7 +13,8 @@
 # ACCARGS passed through), cfg (the expert on every appendix configuration, CFGARGS), mat
 # (domain matrix, MATARGS), ds (dataset suite timing; keeps the suite), pre (pretraining
 # throughput, PREARGS, e.g. "--fuse-heads 0 1"), sac (online SAC throughput, SACARGS), sac_at0 (the same with XLA's GPU
-# autotuning off, to see its share of the compile time), t1 (the Table-1 runner on every domain in one program, T1ARGS, e.g.
+# autotuning off, to see its share of the compile time), ds_cb (ds with XLA's while loops and conditionals
+# in CUDA graphs, to see the per-step launch latency's share; into $R/cb), t1 (the Table-1 runner on every domain in one program, T1ARGS, e.g.
 # "--methods duskill --levels source"), t1_<domain> (the same on one domain), t2 (Table 2
 # reusing /tmp/t1's speed models where they exist, else pretraining; T2ARGS). A table step or em on a fresh machine (no /tmp/suite)
 # first runs ds.
@@ -44,8 +45,10 @@ for s in ${STEPS}; do
     ds) step ds python benchmarks/datasets.py --out $R --keep /tmp/suite ;;
     pre) step pre python benchmarks/pretrain.py --seeds 1 8 --chunk 1000 --chunks 3 --out $R ${PREARGS:-} ;;
     sac) step sac python benchmarks/sac.py --out $R ${SACARGS:-} ;;
-    sac_at0) mkdir -p $R/at0 && XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" \
-        step sac_at0 python benchmarks/sac.py --out $R/at0 ${SACARGS:-} ;;
+    sac_at0) mkdir -p $R/at0 && step sac_at0 env XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" \
+        python benchmarks/sac.py --out $R/at0 ${SACARGS:-} ;;
+    ds_cb) mkdir -p $R/cb && step ds_cb env XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
+        python benchmarks/datasets.py --out $R/cb ;;
     jit) step jit python benchmarks/jitter_tolerance.py --episodes 20 --out $R ${JITARGS:-} ;;
     em) step em python benchmarks/energy_measure.py --data /tmp/suite --out $R ${EMARGS:-} ;;
     t1) step t1 python -m train.cli table1 --data /tmp/suite --out /tmp/t1 ${T1ARGS:-} ;;

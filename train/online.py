@@ -859,8 +859,10 @@ def write_table2(cfg: Table2Config, records: list[dict], wall_s: float) -> dict:
     note = (f"\nMean stages completed (0..4) at the last evaluation "
             f"({cfg.online.total_env_steps:,} env steps), {cfg.online.eval_envs} episodes per "
             f"run; mean ± std over {cfg.seeds} seed(s), each seed averaged over its targets. "
-            f"Speed domain; Source = source level, Target = Level 3. Card: {device}; "
-            f"wall {wall_s:.0f} s.\n")
+            f"Speed domain; Source = source level, Target = Level 3. Targets: "
+            + "; ".join(f"{ROW_NAMES.get(lv, lv)} {', '.join(t.name for t in ts)}"
+                        for lv, ts in level_targets(cfg).items())
+            + f". Card: {device}; wall {wall_s:.0f} s.\n")
     write_text(os.path.join(cfg.out, "table2.md"), "\n".join(md) + "\n" + note)
     buf = io.StringIO()
     csv.writer(buf).writerows(rows_csv)
@@ -997,7 +999,10 @@ def _table2_config(args, methods, levels, targets=None) -> Table2Config:
     online = _online_config(args, preset.get("online", OnlineConfig()))
     return Table2Config(
         data=args.data, out=args.out, methods=tuple(methods), levels=tuple(levels),
-        targets=targets, targets_per_level=preset.get("targets_per_level"),
+        targets=targets,
+        targets_per_level=(preset.get("targets_per_level") if getattr(args, "targets_per_level",
+                                                                        None) is None
+                           else args.targets_per_level),
         seeds=args.seeds, seed=args.seed,
         pretrain_steps=args.pretrain_steps or preset.get("pretrain_steps"),
         pretrain_chunk=args.pretrain_chunk or preset.get("pretrain_chunk", 5000),
@@ -1102,6 +1107,9 @@ def add_online_parsers(subparsers) -> None:
     _common_args(t)
     t.add_argument("--methods", nargs="+", default=list(TABLE2_METHODS),
                    choices=list(TABLE2_METHODS))
+    t.add_argument("--targets-per-level", type=int, default=None,
+                   help="run only each level's first N few-shot targets (default: all, "
+                        "Source 3 and Level 3 9)")
     t.add_argument("--out", default="out/table2", help="output folder (default %(default)s)")
     t.set_defaults(func=cmd_table2)
 
