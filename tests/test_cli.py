@@ -26,11 +26,21 @@ def test_help_for_each_command(capsys):
     (["fewshot", "--checkpoint", "/nonexistent", "--data", "/nonexistent",
       "--target", "nope"], "unknown target 'nope'"),
     (["reproduce", "--data", "/nonexistent"], "manifest.json does not exist"),
+    # online/table2 leave --max-steps at None: their defaults must get past the CLI checks
+    (["table2", "--data", "/nonexistent", "--methods", "duskill"], "manifest.json does not exist"),
+    (["table2", "--data", "/nonexistent", "--targets-per-level", "0"], "targets_per_level"),
+    (["online", "--data", "/nonexistent"], "manifest.json does not exist"),
 ])
 def test_bad_input_is_a_clear_error(argv, match):
     with pytest.raises(SystemExit) as e:
         cli.main(argv)
     assert match in str(e.value)
+
+
+def test_negative_max_steps_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["online", "--data", "/nonexistent", "--max-steps", "-1"])
+    assert e.value.code == 2 and "--max-steps must be >= 0" in capsys.readouterr().err
 
 
 def test_existing_output_is_not_overwritten(tmp_path):

@@ -524,7 +524,7 @@ def main(argv=None) -> int:
         parser.error(f"--layouts must be >= 1, got {args.layouts}")
     if getattr(args, "frame_every", 1) < 1 or getattr(args, "fps", 1.0) <= 0:
         parser.error("--frame-every must be >= 1 and --fps > 0")
-    if getattr(args, "max_steps", 0) < 0:
+    if (getattr(args, "max_steps", None) or 0) < 0:  # online/table2 default to None
         parser.error(f"--max-steps must be >= 0, got {args.max_steps}")
     return args.func(args)
 
