@@ -164,6 +164,9 @@ def test_action_level_sac_learns_point_task():
     _, logs = run_online(trainer, jax.random.split(jax.random.PRNGKey(1), 1), _runs(params),
                          log=lambda m: None)
     assert [int(r["env_steps"][0]) for r in logs] == [0, 800, 1600]
+    # 16 evaluation episodes in the chunk program's 16 lanes (8 of them padded training
+    # lanes): each ran from its reset to the time limit
+    assert all(r["eval_length"][0] == env.episode_length for r in logs)
     # reference: uniform random actions on the same task
     keys = jax.random.split(jax.random.PRNGKey(2), 256)
 
@@ -240,6 +243,8 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path):
     full, logs = run_online(trainer, keys, runs, log=lambda m: None)
     assert len(logs) == 4 and [int(r["env_steps"][0]) for r in logs] == [0, 16, 32, 48]
     assert np.asarray(full.replay.size).tolist() == [24, 24]  # 3 chunks x 4 iters x 2 envs
+    # (so the evaluation phase inserted nothing); its episodes ran to max_steps = 10
+    assert all(r["eval_length"] == [10.0, 10.0] for r in logs)
     assert int(np.asarray(full.sac.steps)[0]) > 0
     # the two runs differ (their own keys), and the skill model was never trained
     assert not np.allclose(np.asarray(full.sac.critic["Dense_0"]["kernel"])[0],

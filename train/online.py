@@ -225,6 +225,7 @@ class OnlineTrainer(NamedTuple):
     agent: Agent
     init: Callable[..., Any]
     run_chunk: Callable[..., Any]
+    run_chunks: Callable[..., Any]
     train: Callable[..., Any]
     evaluate: Callable[..., Any]
     # () -> the warm-up DatasetStack given to make_train (or None); a function, not the
@@ -248,7 +249,10 @@ def _map_env_lanes(fn, xs, lanes_per_call: Optional[int]):
 
 
 def _select(mask: jax.Array, a, b):
-    """Per-lane ``where(mask, a, b)`` over pytrees with leading lane axis (E,)."""
+    """Per-lane ``where(mask, a, b)`` over pytrees with leading lane axis (E,); a () mask
+    selects whole pytrees."""
+    mask = jnp.asarray(mask)
+
     def sel(x, y):
         return jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim)), x, y)
 
@@ -274,10 +278,13 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
       init(key, run: RunInputs, demos) -> (OnlineState, warm-up metrics dict of scalars);
         ``demos``: the trainer's ``demos()`` (or a stack of the same shapes).
       run_chunk(state, iters () int32) -> (state, metrics dict of scalars): ``iters``
-        iterations, then ``eval_envs`` evaluation episodes. Metrics: env_steps, eval_score
+        iterations, then ``eval_envs`` evaluation episodes of the resulting policy (run in
+        the same lanes program as the training envs: max(num_envs, eval_envs) lanes). Metrics: env_steps, eval_score
         (mean score_metric at episode end), eval_return, eval_length, eval_all (fraction of
         episodes with score 4), train_episodes / train_score / train_return (episodes that
         ended in the chunk), updates, and the means of the SAC update metrics.
+      run_chunks(states, iters) -> (states, metrics): run_chunk of R runs stacked on a
+        leading axis (metrics leaves (R,)); the program :func:`compiled_programs` jits.
       train(key, run, demos) -> (state, curve): init, run_chunk(0) (the evaluation after
         warm-up) and ``num_chunks`` chunks; curve leaves are (num_chunks + 1,).
       evaluate(actor, params, env_params, key) -> (score (Ev,), return (Ev,), length (Ev,)).
@@ -312,15 +319,19 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     def step_lanes(states, actions):
         return _map_env_lanes(env.step, (states, actions), config.lanes_per_call)
 
-    def decide_and_run(actor, params, lanes: Lanes, key, deterministic: bool):
+    def decide_and_run(actor, params, lanes: Lanes, key, deterministic):
         """One decision per lane and its h env steps. Lanes already over stay frozen.
+        ``deterministic``: a Python bool, or a traced () bool (both actions are computed).
         Returns (u (n, U), lanes, reward (n,) summed, over (n,), terminal (n,))."""
         k_pi, k_dec = jax.random.split(key)
         obs0 = lanes.state.obs
-        if deterministic:
+        if deterministic is True:
             u = agent.mode(actor, params, obs0)
-        else:
+        elif deterministic is False:
             u = agent.sample(actor, params, obs0, k_pi)[0]
+        else:
+            u = jnp.where(deterministic, agent.mode(actor, params, obs0),
+                          agent.sample(actor, params, obs0, k_pi)[0])
         u = jax.lax.stop_gradient(u)
         over0 = (lanes.state.done > 0) | (lanes.t >= max_steps)
 
@@ -363,18 +374,48 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
             params=run.params, env_params=run.env_params)
         return state, warm_metrics
 
-    def iteration(state: OnlineState):
+    # The chunk program steps one batch of L lanes per loop iteration: the training envs
+    # while iterations remain, then the evaluation episodes. One MJX step, reset and
+    # decoder in the program instead of two each (training's and evaluation's): on a CPU
+    # the evaluation alone was 38 % of the chunk program's compile time.
+    L = max(E, Ev)
+
+    def pad(lanes: Lanes, fresh: Lanes) -> Lanes:
+        """The E training lanes as L lanes; the extra ones (when Ev > E) are fresh, over."""
+        if L == E:
+            return lanes
+        extra = jax.tree.map(lambda x: x[E:], fresh)
+        extra = extra.replace(t=jnp.full((L - E,), max_steps, jnp.int32))
+        return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), lanes, extra)
+
+    def eval_start(fresh: Lanes) -> Lanes:
+        """Fresh evaluation lanes: the first Ev run, the rest start over (stay frozen)."""
+        return fresh.replace(t=jnp.where(jnp.arange(L) < Ev, fresh.t, max_steps))
+
+    def collect(state: OnlineState, ev: Lanes, training, start_eval):
+        """One decision of one run's L lanes: the training lanes (``training``, a traced ()
+        bool) or the evaluation lanes, which restart from fresh resets on ``start_eval``."""
         key, k_run, k_reset, k_upd = jax.random.split(state.key, 4)
-        u, lanes, reward, over, terminal = decide_and_run(state.sac.actor, state.params,
-                                                          state.lanes, k_run, False)
+        fresh = reset_lanes(jax.random.split(k_reset, L), state.env_params)
+        ev = _select(start_eval, eval_start(fresh), ev)
+        lanes = _select(training, pad(state.lanes, fresh), ev)
+        u, nxt, reward, over, terminal = decide_and_run(state.sac.actor, state.params, lanes,
+                                                        k_run, ~training)
+        ev = _select(training, ev, nxt)
+        first = lambda x: x[:E]  # noqa: E731 (the training lanes of the L)
+        step = jax.tree.map(first, (u, nxt, reward, over, terminal, fresh, lanes.state.obs))
+        return state.replace(key=key), ev, (k_upd, step)
+
+    def learn(state: OnlineState, k_upd, step):
+        """One run's training after its decision: replay insert, resets, SAC updates."""
+        u, lanes, reward, over, terminal, fresh, obs = step
         replay = replay_lib.insert(state.replay, Transition(
-            obs=state.lanes.state.obs, action=u, reward=reward,
-            terminal=terminal.astype(jnp.float32), next_obs=lanes.state.obs))
+            obs=obs, action=u, reward=reward, terminal=terminal.astype(jnp.float32),
+            next_obs=lanes.state.obs))
         score = lanes.state.metrics[metric].astype(jnp.float32)
         episodes = {"episodes": jnp.sum(over.astype(jnp.float32)),
                     "score": jnp.sum(jnp.where(over, score, 0.0)),
                     "return": jnp.sum(jnp.where(over, lanes.ret, 0.0))}
-        fresh = reset_lanes(jax.random.split(k_reset, E), state.env_params)
         lanes = _select(over, fresh, lanes)
 
         def update(s, k):
@@ -386,12 +427,75 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         ready = replay.size >= sched.learning_starts
         learner = jax.tree.map(lambda a, b: jnp.where(ready, a, b), learner, state.sac)
         metrics = jax.tree.map(jnp.mean, metrics)
-        new = state.replace(sac=learner, replay=replay, lanes=lanes, key=key,
+        new = state.replace(sac=learner, replay=replay, lanes=lanes,
                             iteration=state.iteration + 1,
                             env_steps=state.env_steps + sched.env_steps_per_iteration)
         return new, metrics, ready, episodes
 
+    def run_chunks(states: OnlineState, iters):
+        """``run_chunk`` of R runs at once (a leading run axis R on every leaf): the loop is
+        outside the map over runs, so its phase (training or evaluation) is one unbatched
+        flag and the evaluation phase skips the SAC updates (a ``lax.cond``), and the loop
+        ends when every run's evaluation episodes have."""
+        one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), states)
+        R = jax.tree.leaves(states)[0].shape[0]
+        shapes = jax.eval_shape(lambda s: learn(s, *collect(s, _lanes_like(s), True,
+                                                                  False)[2]), one)
+        zeros = lambda t: jax.tree.map(lambda x: jnp.zeros((R,) + x.shape, x.dtype), t)  # noqa: E731
+        acc0 = {"updates": zeros(shapes[1]), "ready": jnp.zeros((R,), jnp.float32),
+                "episodes": zeros(shapes[3])}
+        ev0 = zeros(jax.eval_shape(_lanes_like, one))
+
+        def running(ev):
+            return ~((ev.state.done > 0) | (ev.t >= max_steps))
+
+        def cond(carry):
+            _, _, ev, i = carry
+            return (i <= iters) | jnp.any(running(ev))
+
+        def body(carry):
+            states, acc, ev, i = carry
+            training, start_eval = i < iters, i == iters
+            states, ev, (k_upd, step) = map_local(
+                lambda s, e: collect(s, e, training, start_eval), (states, ev))
+
+            def train_branch(states):
+                return map_local(learn, (states, k_upd, step))
+
+            def eval_branch(states):
+                return (states, zeros(shapes[1]), jnp.zeros((R,), bool), zeros(shapes[3]))
+
+            states, m, ready, eps = jax.lax.cond(training, train_branch, eval_branch, states)
+            r = ready.astype(jnp.float32)
+            acc = {"updates": jax.tree.map(lambda a, x: a + r * x, acc["updates"], m),
+                   "ready": acc["ready"] + r,
+                   "episodes": jax.tree.map(jnp.add, acc["episodes"], eps)}
+            return states, acc, ev, i + 1
+
+        states, acc, ev, _ = jax.lax.while_loop(cond, body,
+                                                (states, acc0, ev0, jnp.int32(0)))
+        score = ev.state.metrics[metric][:, :Ev].astype(jnp.float32)
+        ret, length = ev.ret[:, :Ev], ev.t[:, :Ev]
+        n_ep = acc["episodes"]["episodes"]
+        ready = jnp.maximum(acc["ready"], 1.0)
+        return states, {
+            "env_steps": states.env_steps, "eval_score": jnp.mean(score, -1),
+            "eval_return": jnp.mean(ret, -1),
+            "eval_length": jnp.mean(length.astype(jnp.float32), -1),
+            "eval_all": jnp.mean((score >= 4).astype(jnp.float32), -1),
+            "train_episodes": n_ep,
+            "train_score": acc["episodes"]["score"] / jnp.maximum(n_ep, 1.0),
+            "train_return": acc["episodes"]["return"] / jnp.maximum(n_ep, 1.0),
+            "updates": acc["ready"] * sched.updates_per_iteration,
+            **{k: v / ready for k, v in acc["updates"].items()},
+        }
+
+    def _lanes_like(state: OnlineState) -> Lanes:
+        """Placeholder evaluation lanes (L) of one run, for shapes only."""
+        return reset_lanes(jax.random.split(state.key, L), state.env_params)
+
     def evaluate(actor, params, env_params, key):
+        """Standalone evaluation of one actor (the chunk program evaluates in its own loop)."""
         k_reset, k_run = jax.random.split(key)
         lanes = reset_lanes(jax.random.split(k_reset, Ev), env_params)
 
@@ -408,36 +512,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         return lanes.state.metrics[metric].astype(jnp.float32), lanes.ret, lanes.t
 
     def run_chunk(state: OnlineState, iters):
-        shapes = jax.eval_shape(lambda s: iteration(s)[1], state)
-        acc0 = {"updates": {k: jnp.zeros(v.shape, v.dtype) for k, v in shapes.items()},
-                "ready": jnp.float32(0),
-                "episodes": {k: jnp.float32(0) for k in ("episodes", "score", "return")}}
-
-        def body(_, carry):
-            s, acc = carry
-            s, m, ready, eps = iteration(s)
-            r = ready.astype(jnp.float32)
-            acc = {"updates": jax.tree.map(lambda a, x: a + r * x, acc["updates"], m),
-                   "ready": acc["ready"] + r,
-                   "episodes": jax.tree.map(jnp.add, acc["episodes"], eps)}
-            return s, acc
-
-        state, acc = jax.lax.fori_loop(0, iters, body, (state, acc0))
-        key, k_eval = jax.random.split(state.key)
-        score, ret, length = evaluate(state.sac.actor, state.params, state.env_params, k_eval)
-        state = state.replace(key=key)
-        n_ep = acc["episodes"]["episodes"]
-        metrics = {
-            "env_steps": state.env_steps, "eval_score": jnp.mean(score),
-            "eval_return": jnp.mean(ret), "eval_length": jnp.mean(length.astype(jnp.float32)),
-            "eval_all": jnp.mean((score >= 4).astype(jnp.float32)),
-            "train_episodes": n_ep,
-            "train_score": acc["episodes"]["score"] / jnp.maximum(n_ep, 1.0),
-            "train_return": acc["episodes"]["return"] / jnp.maximum(n_ep, 1.0),
-            "updates": acc["ready"] * sched.updates_per_iteration,
-            **{k: v / jnp.maximum(acc["ready"], 1.0) for k, v in acc["updates"].items()},
-        }
-        return state, metrics
+        state, metrics = run_chunks(jax.tree.map(lambda x: x[None], state), iters)
+        return jax.tree.map(lambda x: x[0], (state, metrics))
 
     def train(key, run: RunInputs, demos: Optional[DatasetStack]):
         state, _ = init(key, run, demos)
@@ -447,7 +523,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
             length=sched.num_chunks)
         return state, jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
 
-    return OnlineTrainer(config, sched, agent, init, run_chunk, train, evaluate, lambda: demos)
+    return OnlineTrainer(config, sched, agent, init, run_chunk, run_chunks, train, evaluate,
+                         lambda: demos)
 
 
 # ---- methods of Table 2 ------------------------------------------------------------------
@@ -520,8 +597,7 @@ def compiled_programs(trainer: OnlineTrainer):
     state. The warm-up trajectories are an argument of ``init``'s program, bound here."""
     init = jax.jit(lambda d, k, r: map_local(lambda kk, rr: trainer.init(kk, rr, d), (k, r)))
     init = functools.partial(init, trainer.demos())
-    chunk = jax.jit(lambda s, n: map_local(lambda x: trainer.run_chunk(x, n), (s,)),
-                    donate_argnums=0)
+    chunk = jax.jit(trainer.run_chunks, donate_argnums=0)
     return init, chunk
 
 
