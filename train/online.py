@@ -377,7 +377,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     # The chunk program steps one batch of L lanes per loop iteration: the training envs
     # while iterations remain, then the evaluation episodes. One MJX step, reset and
     # decoder in the program instead of two each (training's and evaluation's): on a CPU
-    # the evaluation alone was 38 % of the chunk program's compile time.
+    # this took the DuSkill chunk program's XLA compile from 92.7 s to 50.7 s.
     L = max(E, Ev)
 
     def pad(lanes: Lanes, fresh: Lanes) -> Lanes:
@@ -396,7 +396,11 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         """One decision of one run's L lanes: the training lanes (``training``, a traced ()
         bool) or the evaluation lanes, which restart from fresh resets on ``start_eval``."""
         key, k_run, k_reset, k_upd = jax.random.split(state.key, 4)
-        fresh = reset_lanes(jax.random.split(k_reset, L), state.env_params)
+        # resets are needed by training (finished lanes) and the evaluation's start only;
+        # the flags are unbatched, so this is a real branch even under vmap
+        fresh = jax.lax.cond(training | start_eval,
+                             lambda: reset_lanes(jax.random.split(k_reset, L), state.env_params),
+                             lambda: ev)
         ev = _select(start_eval, eval_start(fresh), ev)
         lanes = _select(training, pad(state.lanes, fresh), ev)
         u, nxt, reward, over, terminal = decide_and_run(state.sac.actor, state.params, lanes,
