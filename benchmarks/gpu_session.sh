@@ -8,21 +8,28 @@
 #   source .whl/install.sh && STEPS="ds pre t1_speed t1_energy t1_wind cfg acc mat" LIMIT=570 \
 #       bash benchmarks/gpu_session.sh
 #
-# STEPS: env (env throughput), jit (the expert under action noise, JITARGS), em (one DuSkill
-# policy under the current and v3's energy measures, EMARGS), acc (expert acceptance,
-# ACCARGS passed through), cfg (the expert on every appendix configuration, CFGARGS), mat
-# (domain matrix, MATARGS), ds (dataset suite timing; keeps the suite), pre (pretraining
-# throughput, PREARGS, e.g. "--fuse-heads 0 1"), sac (online SAC throughput, SACARGS), sac_at0 (the same with XLA's GPU
-# autotuning off, to see its share of the compile time), ds_cb (ds with XLA's while loops and conditionals
-# in CUDA graphs, to see the per-step launch latency's share; into $R/cb), t1 (the Table-1 runner on every domain in one program, T1ARGS, e.g.
-# "--methods duskill --levels source"), t1_<domain> (the same on one domain), t2 (Table 2
-# reusing /tmp/t1's speed models where they exist, else pretraining; T2ARGS). A table step or em on a fresh machine (no /tmp/suite)
-# first runs ds.
+# STEPS (space-separated, run in order; the *ARGS variables are passed through):
+#   env      env throughput (ENVARGS replaces its batch list, e.g. "--batch 2556 4096")
+#   acc      expert acceptance (ACCARGS)       cfg  every appendix configuration (CFGARGS)
+#   mat      domain matrix (MATARGS)           ds   dataset suite timing; keeps /tmp/suite
+#   jit      the expert under action noise (JITARGS)
+#   em       one DuSkill policy under the current and v3's energy measures (EMARGS)
+#   pre      pretraining throughput (PREARGS, e.g. "--fuse-heads 0 1")
+#   sac      online SAC throughput (SACARGS)
+#   sac_at0  sac with XLA's GPU autotuning off (its share of the compile time; into $R/at0)
+#   env_cb, ds_cb, sac_cb  env, ds, sac with XLA's while loops and conditionals in CUDA
+#            graphs (the kernel-launch latency's share; into $R/cb)
+#   t1       the Table-1 runner on every domain in one program (T1ARGS, e.g. "--methods
+#            duskill --levels source"); t1_<domain> the same on one domain
+#   t2       Table 2 (T2ARGS), reusing /tmp/t1's speed models where they exist, else
+#            pretraining
+# A table step or em on a fresh machine (no /tmp/suite) first runs ds.
 # T1MODELS: pretrained models to bring back from /tmp/t1/models (e.g. "duskill/energy_source",
 # about 6 MB per DuSkill cell), for diagnosing a cell on another machine.
 # LIMIT: seconds for the whole script (keep it below the call's limit).
 set -u
 T0=$(date +%s); LIMIT=${LIMIT:-570}
+CB="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"  # the *_cb steps: loops in CUDA graphs
 left() { echo $(( LIMIT - ($(date +%s) - T0) )); }
 R=/tmp/gpu_session/r; rm -rf $R; mkdir -p $R  # outside $OUT: only the tarballs go back
 (nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; git log --oneline -1; python -c "import jax; print(jax.__version__, jax.devices())") > $R/card.txt 2>&1
@@ -38,7 +45,9 @@ step() { local name=$1; shift; local t=$(left); if [ $t -le 20 ]; then echo "ski
 for s in ${STEPS}; do
   case $s in t1*|t2|em) [ -f /tmp/suite/manifest.json ] || step ds python benchmarks/datasets.py --out $R --keep /tmp/suite ;; esac
   case $s in
-    env) step env python benchmarks/env_throughput.py --batch 4096 16384 65536 --steps 100 --repeats 2 --out $R ;;
+    env) step env python benchmarks/env_throughput.py --steps 100 --repeats 2 --out $R ${ENVARGS:---batch 4096 16384 65536} ;;
+    env_cb) mkdir -p $R/cb && step env_cb env XLA_FLAGS="${XLA_FLAGS:-} $CB" \
+        python benchmarks/env_throughput.py --steps 100 --repeats 2 --out $R/cb ${ENVARGS:---batch 4096 16384 65536} ;;
     acc) step acc python benchmarks/expert_acceptance.py --episodes 100 --out $R ${ACCARGS:-} ;;
     cfg) step cfg python benchmarks/config_check.py --episodes 20 --out $R ${CFGARGS:-} ;;
     mat) step mat python benchmarks/domain_matrix.py --episodes 100 --out $R ${MATARGS:-} ;;
@@ -47,8 +56,9 @@ for s in ${STEPS}; do
     sac) step sac python benchmarks/sac.py --out $R ${SACARGS:-} ;;
     sac_at0) mkdir -p $R/at0 && step sac_at0 env XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" \
         python benchmarks/sac.py --out $R/at0 ${SACARGS:-} ;;
-    ds_cb) mkdir -p $R/cb && step ds_cb env XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
-        python benchmarks/datasets.py --out $R/cb ;;
+    ds_cb) mkdir -p $R/cb && step ds_cb env XLA_FLAGS="${XLA_FLAGS:-} $CB" python benchmarks/datasets.py --out $R/cb ;;
+    sac_cb) mkdir -p $R/cb && step sac_cb env XLA_FLAGS="${XLA_FLAGS:-} $CB" \
+        python benchmarks/sac.py --out $R/cb ${SACARGS:-} ;;
     jit) step jit python benchmarks/jitter_tolerance.py --episodes 20 --out $R ${JITARGS:-} ;;
     em) step em python benchmarks/energy_measure.py --data /tmp/suite --out $R ${EMARGS:-} ;;
     t1) step t1 python -m train.cli table1 --data /tmp/suite --out /tmp/t1 ${T1ARGS:-} ;;
