@@ -53,18 +53,24 @@ def synthetic_demo(horizon: int, t: int = 1000) -> DatasetStack:
     return stack_datasets([ds], horizon)
 
 
-def bench(name: str, runs: int, online: OnlineConfig, model_config, log=print) -> dict:
+def setup(name: str, runs: int, online: OnlineConfig, model_config):
+    """(method, agent, trainer, keys (runs, 2), RunInputs): ``runs`` freshly initialized
+    runs of ``name`` on the first Level-3 few-shot target of the speed domain."""
     method = make_method(name, model_config)
     agent = online_agent(name, method, online)
-    env = envs.MultiStageEnv()
-    trainer = make_train(online, env, method, agent, synthetic_demo(method.horizon))
-    sch = trainer.schedule
+    trainer = make_train(online, envs.MultiStageEnv(), method, agent,
+                         synthetic_demo(method.horizon))
     target = suite.configs("level3", "fewshot")[0]
     params = jax.vmap(method.init)(jax.random.split(jax.random.PRNGKey(0), runs))
     one = envs.make_params(target.sequence, "speed", target.omega)
     inputs = RunInputs(params=params, env_params=jax.tree.map(lambda x: jnp.stack([x] * runs), one),
                        demo_index=jnp.zeros((runs,), jnp.int32))
-    keys = jax.random.split(jax.random.PRNGKey(1), runs)
+    return method, agent, trainer, jax.random.split(jax.random.PRNGKey(1), runs), inputs
+
+
+def bench(name: str, runs: int, online: OnlineConfig, model_config, log=print) -> dict:
+    method, agent, trainer, keys, inputs = setup(name, runs, online, model_config)
+    sch = trainer.schedule
     init, chunk = compiled_programs(trainer)
     t_start = time.perf_counter()
     state, _ = jax.block_until_ready(init(keys, inputs))
