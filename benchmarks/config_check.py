@@ -10,7 +10,6 @@ in one program.
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
 import jax
@@ -19,8 +18,8 @@ import numpy as np
 
 import envs
 from experts import suite
-from experts.dataset_format import write_json, write_text
 from experts.generate import make_episode_runner
+from report import publish  # benchmarks/report.py
 
 
 def main():
@@ -63,10 +62,7 @@ def main():
                      f"{min(r['all_four'] for r in mine):.2f} |")
     lines += ["", "lowest: " + "; ".join(f"{r['domain']} {r['config']} {r['all_four']:.2f}"
                                          for r in worst)]
-    os.makedirs(args.out, exist_ok=True)
-    write_json(os.path.join(args.out, "config_check.json"), record)
-    write_text(os.path.join(args.out, "config_check.md"), "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    publish(args.out, "config_check", record, lines)
 
 
 if __name__ == "__main__":

@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from experts.dataset_format import write_json, write_text
 from experts.generate import make_episode_runner
+from report import publish  # benchmarks/report.py
 
 SOURCE_SEQUENCES = (
     "puck-door-button-drawer", "puck-drawer-door-button", "drawer-puck-door-button",
@@ -102,9 +102,7 @@ def main():
     os.makedirs(args.out, exist_ok=True)
     heatmap({n: np.asarray(m["stages_completed"]) for n, m in out["matrices"].items()},
             os.path.join(args.out, "domain_matrix.png"), out["device"])
-    write_json(os.path.join(args.out, "domain_matrix.json"), out)
-    write_text(os.path.join(args.out, "domain_matrix.md"), "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    publish(args.out, "domain_matrix", out, lines)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import time
 
 import jax
@@ -30,9 +29,10 @@ from duskill_mjx.fewshot import FewShotConfig
 from duskill_mjx.methods import make_method
 from envs import domains as dom
 from experts import suite
-from experts.dataset_format import load_dataset, write_json, write_text
+from experts.dataset_format import load_dataset
 from train.pretrain import PretrainConfig, pretrain
 from train.tables import fit_fewshot_runs
+from report import publish  # benchmarks/report.py
 
 MEASURES = {
     "current": dom.DomainConfig(),
@@ -102,10 +102,7 @@ def main():
         lines.append(f"| {r['measure']} | {r['completed']:.2f} | {r['reached']:.2f} | "
                      f"{r['over_capacity']:.2f} | {r['timed_out']:.2f} | "
                      f"{'' if e is None else f'{e:.2f}'} |")
-    os.makedirs(args.out, exist_ok=True)
-    write_json(os.path.join(args.out, "energy_measure.json"), record)
-    write_text(os.path.join(args.out, "energy_measure.md"), "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    publish(args.out, "energy_measure", record, lines)
 
 
 if __name__ == "__main__":

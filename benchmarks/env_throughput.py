@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import time
 
@@ -23,7 +22,7 @@ import mujoco
 import numpy as np
 
 import envs
-from experts.dataset_format import write_json, write_text
+from report import publish  # benchmarks/report.py
 
 
 def random_params(key: jax.Array, n: int) -> envs.EnvParams:
@@ -123,9 +122,7 @@ def main():
         solver_iterations=config.solver_iterations, ls_iterations=config.ls_iterations,
         c_mujoco_env_steps_per_s=c_rate, results=rows,
     )
-    os.makedirs(args.out, exist_ok=True)
     tag = f"it{config.solver_iterations}_sub{config.n_substeps}"
-    write_json(os.path.join(args.out, f"env_throughput_{tag}.json"), record)
     lines = [f"card: {record['device_kind']}; physics {config.n_substeps} x "
              f"{config.timestep * 1000:.3f} ms, Newton {config.solver_iterations} iterations; "
              f"C MuJoCo single thread: {c_rate:,.0f} env steps/s", "",
@@ -134,8 +131,7 @@ def main():
     for r in rows:
         lines.append(f"| {r['batch']} | {r['env_steps_per_s']:,.0f} | {r['physics_steps_per_s']:,.0f} "
                      f"| {r['ratio_to_c_mujoco']:.1f} | {r['compile_and_first_s']:.1f} |")
-    write_text(os.path.join(args.out, f"env_throughput_{tag}.md"), "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    publish(args.out, f"env_throughput_{tag}", record, lines)
 
 
 if __name__ == "__main__":

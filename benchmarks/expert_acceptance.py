@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import os
 import time
 
 import jax
@@ -21,8 +20,8 @@ import numpy as np
 
 import envs
 from experts import suite
-from experts.dataset_format import write_json, write_text
 from experts.generate import make_episode_runner
+from report import publish  # benchmarks/report.py
 
 OMEGAS = (0.0, 2.0, 4.0, 6.0, 8.0)
 
@@ -59,8 +58,6 @@ def main():
     record = dict(device=jax.devices()[0].device_kind, episodes_per_cell=args.episodes,
                   lanes=len(lanes), wall_s_incl_compile=wall, target=args.target,
                   cells=rows, failing=failing)
-    os.makedirs(args.out, exist_ok=True)
-    write_json(os.path.join(args.out, "expert_acceptance.json"), record)
     lines = [f"card: {record['device']}; {args.episodes} episodes per cell, {len(lanes)} lanes "
              f"in {wall:.1f} s (incl. compile); {len(rows) - len(failing)}/{len(rows)} cells "
              f">= {args.target:.0%} of episodes with all four stages", "",
@@ -70,8 +67,7 @@ def main():
         worst = min(group, key=lambda r: r["all_four"])
         lines.append(f"| {d} | {o:g} | {worst['sequence']} | {worst['all_four']:.2f} | "
                      f"{np.mean([r['all_four'] for r in group]):.2f} |")
-    write_text(os.path.join(args.out, "expert_acceptance.md"), "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    publish(args.out, "expert_acceptance", record, lines)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,6 @@ afresh around a good mean.
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
 import jax
@@ -30,9 +29,9 @@ import numpy as np
 
 import envs
 from envs import domains as dom
-from experts.dataset_format import write_json, write_text
 from experts.generate import map_lanes, run_until_done, step_unless_done
 from experts.scripted import expert_action
+from report import publish  # benchmarks/report.py
 
 SEQUENCE = "puck-drawer-door-button"  # a source sequence of the appendix
 
@@ -127,10 +126,7 @@ def main():
         lines.append(f"| {r['noise']} | {r['domain']} | {r['omega']:g} | {r['sigma']:g} | "
                      f"{r['stages_completed']:.2f} | {r['stages_reached']:.2f} | "
                      f"{r['steps_over_budget']:.2f} | {e} |")
-    os.makedirs(args.out, exist_ok=True)
-    write_json(os.path.join(args.out, "jitter_tolerance.json"), record)
-    write_text(os.path.join(args.out, "jitter_tolerance.md"), "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    publish(args.out, "jitter_tolerance", record, lines)
 
 
 if __name__ == "__main__":

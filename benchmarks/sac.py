@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import time
 
 import jax
@@ -37,9 +36,9 @@ from duskill_mjx.methods import make_method
 from duskill_mjx.methods.bc import BCConfig
 from duskill_mjx.sac import SACConfig
 from experts import suite
-from experts.dataset_format import write_json, write_text
 from train.online import (OnlineConfig, RunInputs, compiled_programs, make_train,
                           online_agent)
+from report import publish  # benchmarks/report.py
 
 
 def synthetic_demo(horizon: int, t: int = 1000) -> DatasetStack:
@@ -156,9 +155,7 @@ def main():
     record = dict(device=device, jax=jax.__version__, tiny=args.tiny,
                   online=json.loads(json.dumps(dataclasses.asdict(online), default=str)),
                   rows=rows)
-    os.makedirs(args.out, exist_ok=True)
     tag = "sac_tiny" if args.tiny else "sac"
-    write_json(os.path.join(args.out, f"{tag}.json"), record)
     md = [f"Online SAC on {device} (jax {jax.__version__}); {online.total_env_steps:,} env "
           f"steps per run, {online.num_envs} envs per run, evaluation of "
           f"{online.eval_envs} episodes every {online.chunk_env_steps:,} env steps.", "",
@@ -171,8 +168,7 @@ def main():
                   f"{r['env_steps_per_s_per_run_without_eval']:,.0f} | {r['eval_s']:.1f} | "
                   f"{r['init_and_warmup_s']:.1f} | {r['compile_and_first_eval_s']:.1f} | "
                   f"{r['run_wall_s']:.1f} |")
-    write_text(os.path.join(args.out, f"{tag}.md"), "\n".join(md) + "\n")
-    print("\n".join(md))
+    publish(args.out, tag, record, md)
 
 
 if __name__ == "__main__":
