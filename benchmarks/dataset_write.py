@@ -43,13 +43,12 @@ def synthetic_slots(seed: int = 0) -> tuple[list, list]:
             first_of_job.add(s.job)
             n = LONGEST if longest else int(rng.integers(400, 1401))
             seq = parse_sequence(s.config.sequence)
-            s.kept.append(dict(
-                observations=rng.normal(size=(LONGEST + 1, 80)).astype(np.float32),
-                actions=rng.uniform(-1, 1, (LONGEST, 4)).astype(np.float32),
-                rewards=rng.uniform(0, 1, LONGEST).astype(np.float32),
-                valid=np.arange(LONGEST) < n, stage=np.zeros(LONGEST, np.int32),
-                subtask=np.full(LONGEST, seq[0], np.int32),
-                omega=np.full(LONGEST, s.config.omega[0], np.float32), lengths=np.int32(n),
+            s.kept.append(dict(  # a lane's own steps, as experts.generate.HostRollout.lane
+                observations=rng.normal(size=(n + 1, 80)).astype(np.float32),
+                actions=rng.uniform(-1, 1, (n, 4)).astype(np.float32),
+                rewards=rng.uniform(0, 1, n).astype(np.float32),
+                stage=np.zeros(n, np.int8), subtask=np.full(n, seq[0], np.int8),
+                omega=np.full(n, s.config.omega[0], np.float32), lengths=np.int32(n),
                 sequence=seq, config_omega=s.config.omega, seed=0,
                 stages_completed=np.int8(4)))
     return jobs, slots

@@ -16,9 +16,9 @@
 #   em       one DuSkill policy under the current and v3's energy measures (EMARGS)
 #   pre      pretraining throughput (PREARGS, e.g. "--fuse-heads 0 1")
 #   sac      online SAC throughput (SACARGS)
-#   sac_at0  sac with XLA's GPU autotuning off (its share of the compile time; into $R/at0)
-#   env_cb, ds_cb, sac_cb  env, ds, sac with XLA's while loops and conditionals in CUDA
-#            graphs (the kernel-launch latency's share; into $R/cb)
+#   <step>_cb  any step with XLA's while loops and conditionals in CUDA graphs (the
+#            kernel-launch latency's share), into $R/cb; e.g. ds_cb, env_cb, sac_cb, pre_cb
+#   <step>_at0 any step with XLA's GPU autotuning off (its share of the compile), into $R/at0
 #   t1       the Table-1 runner on every domain in one program (T1ARGS, e.g. "--methods
 #            duskill --levels source"); t1_<domain> the same on one domain
 #   t2       Table 2 (T2ARGS), reusing /tmp/t1's speed models where they exist, else
@@ -44,27 +44,26 @@ step() { local name=$1; shift; local t=$(left); if [ $t -le 20 ]; then echo "ski
   collect; }  # what is done survives a call cut short
 for s in ${STEPS}; do
   case $s in t1*|t2|em) [ -f /tmp/suite/manifest.json ] || step ds python benchmarks/datasets.py --out $R --keep /tmp/suite ;; esac
-  case $s in
-    env) step env python benchmarks/env_throughput.py --steps 100 --repeats 2 --out $R ${ENVARGS:---batch 4096 16384 65536} ;;
-    env_cb) mkdir -p $R/cb && step env_cb env XLA_FLAGS="${XLA_FLAGS:-} $CB" \
-        python benchmarks/env_throughput.py --steps 100 --repeats 2 --out $R/cb ${ENVARGS:---batch 4096 16384 65536} ;;
-    acc) step acc python benchmarks/expert_acceptance.py --episodes 100 --out $R ${ACCARGS:-} ;;
-    cfg) step cfg python benchmarks/config_check.py --episodes 20 --out $R ${CFGARGS:-} ;;
-    mat) step mat python benchmarks/domain_matrix.py --episodes 100 --out $R ${MATARGS:-} ;;
-    ds) step ds python benchmarks/datasets.py --out $R --keep /tmp/suite ;;
-    pre) step pre python benchmarks/pretrain.py --seeds 1 8 --chunk 1000 --chunks 3 --out $R ${PREARGS:-} ;;
-    sac) step sac python benchmarks/sac.py --out $R ${SACARGS:-} ;;
-    sac_at0) mkdir -p $R/at0 && step sac_at0 env XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" \
-        python benchmarks/sac.py --out $R/at0 ${SACARGS:-} ;;
-    ds_cb) mkdir -p $R/cb && step ds_cb env XLA_FLAGS="${XLA_FLAGS:-} $CB" python benchmarks/datasets.py --out $R/cb ;;
-    sac_cb) mkdir -p $R/cb && step sac_cb env XLA_FLAGS="${XLA_FLAGS:-} $CB" \
-        python benchmarks/sac.py --out $R/cb ${SACARGS:-} ;;
-    jit) step jit python benchmarks/jitter_tolerance.py --episodes 20 --out $R ${JITARGS:-} ;;
-    em) step em python benchmarks/energy_measure.py --data /tmp/suite --out $R ${EMARGS:-} ;;
-    t1) step t1 python -m train.cli table1 --data /tmp/suite --out /tmp/t1 ${T1ARGS:-} ;;
-    t1_*) d=${s#t1_}; step $s python -m train.cli table1 --data /tmp/suite --out /tmp/t1 --domains $d ${T1ARGS:-} ;;
+  # <step>_cb / <step>_at0: the same step with the CB flags / autotuning off, into $R/cb / $R/at0.
+  b=$s; O=$R; X=${XLA_FLAGS:-}
+  case $s in *_cb) b=${s%_cb}; O=$R/cb; X="$X $CB" ;; *_at0) b=${s%_at0}; O=$R/at0; X="$X --xla_gpu_autotune_level=0" ;; esac
+  mkdir -p $O; K=""; [ $O = $R ] && K="--keep /tmp/suite"  # only the plain ds step keeps its suite
+  run() { step $s env XLA_FLAGS="$X" "$@"; }
+  case $b in
+    env) run python benchmarks/env_throughput.py --steps 100 --repeats 2 --out $O ${ENVARGS:---batch 4096 16384 65536} ;;
+    acc) run python benchmarks/expert_acceptance.py --episodes 100 --out $O ${ACCARGS:-} ;;
+    cfg) run python benchmarks/config_check.py --episodes 20 --out $O ${CFGARGS:-} ;;
+    mat) run python benchmarks/domain_matrix.py --episodes 100 --out $O ${MATARGS:-} ;;
+    ds) run python benchmarks/datasets.py --out $O $K ;;
+    pre) run python benchmarks/pretrain.py --seeds 1 8 --chunk 1000 --chunks 3 --out $O ${PREARGS:-} ;;
+    sac) run python benchmarks/sac.py --out $O ${SACARGS:-} ;;
+    jit) run python benchmarks/jitter_tolerance.py --episodes 20 --out $O ${JITARGS:-} ;;
+    em) run python benchmarks/energy_measure.py --data /tmp/suite --out $O ${EMARGS:-} ;;
+    t1) run python -m train.cli table1 --data /tmp/suite --out /tmp/t1 ${T1ARGS:-} ;;
+    t1_*) d=${b#t1_}; run python -m train.cli table1 --data /tmp/suite --out /tmp/t1 --domains $d ${T1ARGS:-} ;;
     t2) m=""; [ -d /tmp/t1/models/duskill/speed_source ] && m="--models /tmp/t1"  # else t2 pretrains
-        step t2 python -m train.cli table2 --data /tmp/suite $m --out /tmp/t2 ${T2ARGS:-} ;;
+        run python -m train.cli table2 --data /tmp/suite $m --out /tmp/t2 ${T2ARGS:-} ;;
+    *) echo "unknown step $s" >> $R/steps.txt ;;
   esac
 done
 collect

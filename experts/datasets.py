@@ -25,7 +25,7 @@ import envs
 from envs.tasks import DOMAINS, parse_domain, parse_sequence
 from experts import dataset_format as fmt
 from experts import suite
-from experts.generate import CollectorConfig, make_collector
+from experts.generate import CollectorConfig, fetch_rollout, make_collector
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,19 +113,27 @@ class _Slot:
 
 
 def _trajectories(rows: list[dict], domain_id: int) -> fmt.Trajectories:
-    """Stacks kept lanes (host numpy) into Trajectories trimmed to their longest episode."""
-    t = max(int(r["lengths"]) for r in rows)
-    stack = lambda name, end: np.stack([r[name][:end] for r in rows])
-    valid = stack("valid", t)
-    stage = np.where(valid, stack("stage", t), fmt.ALL_DONE).astype(np.int8)
-    subtask = np.where(valid, stack("subtask", t), fmt.NO_SUBTASK).astype(np.int8)
+    """Stacks kept lanes (host numpy, each with only its own steps: see
+    :meth:`experts.generate.HostRollout.lane`) into Trajectories padded to their longest
+    episode with :data:`experts.dataset_format.PAD_VALUES`."""
+    lengths = np.array([r["lengths"] for r in rows], np.int32)
+    t = int(lengths.max())
+
+    def stack(name, end, dtype):
+        first = np.asarray(rows[0][name])
+        x = np.full((len(rows), end) + first.shape[1:], fmt.PAD_VALUES[name], dtype)
+        for i, r in enumerate(rows):
+            x[i, :len(r[name])] = r[name]
+        return x
+
     return fmt.Trajectories(
-        observations=stack("observations", t + 1).astype(np.float32),
-        actions=np.where(valid[..., None], stack("actions", t), 0).astype(np.float32),
-        rewards=np.where(valid, stack("rewards", t), 0).astype(np.float32),
-        valid=valid, stage=stage, subtask=subtask,
-        omega=np.where(valid, stack("omega", t), 0).astype(np.float32),
-        lengths=np.array([r["lengths"] for r in rows], np.int32),
+        observations=stack("observations", t + 1, np.float32),
+        actions=stack("actions", t, np.float32),
+        rewards=stack("rewards", t, np.float32),
+        valid=np.arange(t)[None] < lengths[:, None],
+        stage=stack("stage", t, np.int8), subtask=stack("subtask", t, np.int8),
+        omega=stack("omega", t, np.float32),
+        lengths=lengths,
         sequence=np.array([r["sequence"] for r in rows], np.int8),
         config_omega=np.array([r["config_omega"] for r in rows], np.float32),
         domain=np.full(len(rows), domain_id, np.int8),
@@ -227,8 +235,9 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
         out = jax.block_until_ready(collect(keys, params, params.omega))
         wall = time.perf_counter() - t0
         t_host = time.perf_counter()
-        t_max = int(jnp.max(out.lengths))
-        host = jax.device_get(jax.tree.map(lambda x: x[:, :t_max + 1] if x.ndim > 1 else x, out))
+        host = fetch_rollout(out)  # each lane's own steps only: about half the padded bytes
+        del out
+        t_max = int(host.lengths.max())
         ok = (host.stages_completed == 4) & ~host.nonfinite
         used = 0
         for k in range(n):
@@ -238,10 +247,7 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
             if ok[k] and len(slot.kept) < slot.needed:
                 used += 1
                 slot.kept.append(dict(
-                    observations=host.observations[k], actions=host.actions[k],
-                    rewards=host.rewards[k], valid=host.valid[k], stage=host.stage[k],
-                    subtask=host.subtask[k], omega=host.omega[k], lengths=host.lengths[k],
-                    sequence=parse_sequence(slot.config.sequence), config_omega=slot.config.omega,
+                    **host.lane(k), lengths=host.lengths[k], sequence=parse_sequence(slot.config.sequence), config_omega=slot.config.omega,
                     seed=int(seeds[k]), stages_completed=host.stages_completed[k]))
         steps = int(np.sum(host.lengths))
         failed = int(n - ok.sum())

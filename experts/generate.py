@@ -19,6 +19,7 @@ from typing import Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 from jax.sharding import Mesh
 
@@ -55,6 +56,102 @@ class Rollout:
     lengths: jax.Array
     stages_completed: jax.Array
     nonfinite: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class HostRollout:
+    """A :class:`Rollout` on the host holding only each lane's own steps, back to back.
+
+    Lane k's steps are rows ``[step_start[k], step_start[k] + lengths[k])`` of the per-step
+    arrays and its observations rows ``[obs_start[k], obs_start[k] + lengths[k] + 1)``
+    (obs_0 .. obs_len); :meth:`lane` returns them as views. Everything after an episode's
+    end (``valid`` is False there) is left out, so the copy from the device moves about
+    half the bytes of the padded (B, T, ...) record.
+
+    Attributes:
+      observations: (sum(lengths + 1), 80) float32.
+      actions: (sum(lengths), 4) float32.
+      rewards, omega: (sum(lengths),) float32.
+      stage, subtask: (sum(lengths),) int8.
+      lengths: (B,) int32; stages_completed: (B,) int8; nonfinite: (B,) bool.
+    """
+
+    observations: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    stage: np.ndarray
+    subtask: np.ndarray
+    omega: np.ndarray
+    lengths: np.ndarray
+    stages_completed: np.ndarray
+    nonfinite: np.ndarray
+
+    @property
+    def step_start(self) -> np.ndarray:
+        return np.cumsum(self.lengths) - self.lengths
+
+    @property
+    def obs_start(self) -> np.ndarray:
+        return np.cumsum(self.lengths + 1) - (self.lengths + 1)
+
+    def lane(self, k: int) -> dict:
+        """Lane k's per-step arrays (views): observations (len + 1, 80), the rest (len, ...)."""
+        n = int(self.lengths[k])
+        s, o = int(self.step_start[k]), int(self.obs_start[k])
+        steps = {name: getattr(self, name)[s:s + n]
+                 for name in ("actions", "rewards", "stage", "subtask", "omega")}
+        return dict(observations=self.observations[o:o + n + 1], **steps)
+
+
+PACK_CHUNKS = 64
+"""Pieces of each packed buffer: only the pieces that hold steps are copied to the host
+(at most 1/64 of the padded size in excess), with no compile per call (the pieces have
+fixed shapes, so a new episode length does not trace a new slice)."""
+
+
+@jax.jit
+def _pack(out: Rollout):
+    """Every lane's valid rows, back to back, each buffer split into PACK_CHUNKS pieces:
+    (observations, floats = [actions, reward, omega] (6), ints = [stage, subtask] (2))."""
+    n = out.lengths
+
+    def packed(x, extra):  # x: (B, T', ...) -> PACK_CHUNKS pieces of its first sum(n + extra) rows
+        b, t = x.shape[:2]
+        rows = n + extra
+        start = jnp.cumsum(rows) - rows
+        size = -(-b * t // PACK_CHUNKS) * PACK_CHUNKS
+        keep = jnp.arange(t)[None] < rows[:, None]
+        dest = jnp.where(keep, start[:, None] + jnp.arange(t)[None], size)  # size: dropped
+        flat = jnp.zeros((size,) + x.shape[2:], x.dtype).at[dest.reshape(-1)].set(
+            x.reshape((b * t,) + x.shape[2:]), mode="drop")
+        return tuple(jnp.split(flat, PACK_CHUNKS))
+
+    floats = jnp.concatenate([out.actions, out.rewards[..., None], out.omega[..., None]], -1)
+    ints = jnp.stack([out.stage, out.subtask], -1)
+    return packed(out.observations, 1), packed(floats, 0), packed(ints, 0)
+
+
+def fetch_rollout(out: Rollout) -> HostRollout:
+    """Copies a device :class:`Rollout` to the host without its padding (see
+    :class:`HostRollout`): the per-lane scalars first, then only the pieces of the packed
+    buffers that hold steps."""
+    lengths, stages, nonfinite = jax.device_get((out.lengths, out.stages_completed,
+                                                 out.nonfinite))
+    lengths = np.asarray(lengths, np.int32)
+    obs, floats, ints = _pack(out)
+
+    def get(pieces, total):
+        per = pieces[0].shape[0]
+        need = pieces[:max(1, -(-total // per))]
+        return np.concatenate(jax.device_get(list(need)), axis=0)[:total]
+
+    steps = int(lengths.sum())
+    obs = get(obs, steps + len(lengths))
+    floats, ints = get(floats, steps), get(ints, steps)
+    return HostRollout(observations=obs, actions=floats[:, :4], rewards=floats[:, 4],
+                       omega=floats[:, 5], stage=ints[:, 0], subtask=ints[:, 1],
+                       lengths=lengths, stages_completed=np.asarray(stages),
+                       nonfinite=np.asarray(nonfinite))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -112,3 +112,64 @@ def test_episode_runner_agrees_with_collector(env, collect):
     out = jax.device_get(collect(keys, params, params.omega))
     np.testing.assert_array_equal(task.completed.sum(-1), out.stages_completed)
     np.testing.assert_array_equal(task.t, out.lengths)
+
+
+def _synthetic_rollout(lengths, t=12, seed=0):
+    """A device Rollout with the given episode lengths and random per-step values."""
+    from experts.generate import Rollout
+
+    rng = np.random.default_rng(seed)
+    b = len(lengths)
+    lengths = np.asarray(lengths, np.int32)
+    valid = np.arange(t)[None] < lengths[:, None]
+    return Rollout(
+        observations=rng.normal(size=(b, t + 1, envs.OBS_SIZE)).astype(np.float32),
+        actions=rng.normal(size=(b, t, 4)).astype(np.float32),
+        rewards=rng.normal(size=(b, t)).astype(np.float32), valid=valid,
+        stage=rng.integers(0, 4, (b, t)).astype(np.int8),
+        subtask=rng.integers(0, 4, (b, t)).astype(np.int8),
+        omega=rng.normal(size=(b, t)).astype(np.float32), lengths=lengths,
+        stages_completed=rng.integers(0, 5, b).astype(np.int8), nonfinite=np.zeros(b, bool))
+
+
+def test_fetch_rollout_keeps_exactly_each_lanes_steps():
+    """The packed copy to the host holds lane k's steps 0..len-1 (observations 0..len),
+    including an empty episode, the full horizon and a lane count the pieces do not divide."""
+    from experts.generate import fetch_rollout
+
+    lengths = [5, 0, 12, 3, 12, 1, 7]
+    dev = _synthetic_rollout(lengths)
+    host = fetch_rollout(jax.device_put(dev))
+    assert host.observations.shape == (sum(lengths) + len(lengths), envs.OBS_SIZE)
+    for k, n in enumerate(lengths):
+        lane = host.lane(k)
+        np.testing.assert_array_equal(lane["observations"], dev.observations[k, :n + 1])
+        for name in ("actions", "rewards", "stage", "subtask", "omega"):
+            np.testing.assert_array_equal(lane[name], getattr(dev, name)[k, :n], err_msg=name)
+    np.testing.assert_array_equal(host.stages_completed, dev.stages_completed)
+
+
+def test_kept_lanes_stack_into_padded_trajectories():
+    """_trajectories pads each lane's own steps to the set's longest episode with the
+    format's pad values; the result validates and matches the device record on valid steps."""
+    from experts.datasets import _trajectories
+    from experts.generate import fetch_rollout
+
+    lengths = [4, 9, 6]
+    dev = _synthetic_rollout(lengths, seed=1)
+    # What validate() asks of a real record: sequence 0-1-2-3, stages that never go back,
+    # omega = config_omega[stage] (all 0 here).
+    stage = np.where(dev.valid, np.sort(dev.stage, axis=1), fmt.ALL_DONE).astype(np.int8)
+    dev = dev.replace(stage=stage, subtask=np.where(dev.valid, stage, -1).astype(np.int8),
+                      omega=np.zeros_like(dev.omega), stages_completed=np.full(3, 4, np.int8))
+    host = fetch_rollout(dev)
+    rows = [dict(**host.lane(k), lengths=host.lengths[k], sequence=[0, 1, 2, 3],
+                 config_omega=[0.0] * 4, seed=k, stages_completed=4) for k in range(3)]
+    traj = _trajectories(rows, domain_id=0).validate()
+    assert traj.max_steps == 9
+    np.testing.assert_array_equal(traj.valid, dev.valid[:, :9])
+    for name, pad in fmt.PAD_VALUES.items():
+        got, want = getattr(traj, name), np.asarray(getattr(dev, name))
+        mask = traj.valid if name != "observations" else np.arange(10)[None] <= traj.lengths[:, None]
+        np.testing.assert_array_equal(got[mask], want[:, :got.shape[1]][mask], err_msg=name)
+        assert np.all(got[~mask] == pad), name
