@@ -22,10 +22,14 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from envs import domains as dom
 from envs.tasks import DOMAINS, parse_domain, parse_sequence
 from experts import dataset_format as fmt
 from experts import suite
 from experts.generate import CollectorConfig, fetch_rollout, make_collector
+
+
+SCHEDULES = ("lockstep", "queue")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,6 +50,14 @@ class SuiteRequest:
     # 70 s on an H200), ten times the round itself. (Narrower where round 1 is: CPU tries.)
     spare_per_config: int = 1
     replacement_lanes: int = 64
+    # Round 1's schedule: "lockstep", every lane at once until the slowest is done; or
+    # "queue", the lanes longest first (by their stages' time budgets) through fewer slots
+    # (experts.generate.make_collector's ``slots``; see _queue_plan). Same episodes either way.
+    schedule: str = "lockstep"
+    # Queue slots = slack * (estimated total steps / estimated longest episode). 1: the
+    # budget-based estimate already overstates that ratio (full suite: 1,447 estimated
+    # against 1,177 measured, H100 9419214: 2,288,584 steps, longest episode 1,944).
+    queue_slack: float = 1.0
 
     def __post_init__(self):
         for d in self.domains:
@@ -64,6 +76,10 @@ class SuiteRequest:
         if self.spare_per_config < 0 or self.replacement_lanes < 1:
             raise ValueError(f"spare_per_config must be >= 0 and replacement_lanes >= 1, got "
                              f"{self.spare_per_config} and {self.replacement_lanes}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"unknown schedule {self.schedule!r}; known: {', '.join(SCHEDULES)}")
+        if not self.queue_slack >= 1.0:
+            raise ValueError(f"queue_slack must be >= 1, got {self.queue_slack}")
         if not 0 <= self.seed < 2**31:
             raise ValueError(f"seed must be in [0, 2**31), got {self.seed}")
 
@@ -184,6 +200,68 @@ def check_output_root(root: str, overwrite: bool) -> None:
                               "(CLI: --overwrite) to write into it")
 
 
+ESTIMATE_PATH_M = 0.25
+"""Path length (m) assumed for every stage when estimating an episode's length."""
+
+
+def _queue_plan(env: envs.MultiStageEnv, domain: np.ndarray, omega: np.ndarray,
+                slack: float, n_dev: int) -> tuple[np.ndarray, int]:
+    """The queue schedule of a round: (lane order, slots per device).
+
+    Each lane's length is estimated as the sum of its four stages' time budgets for a
+    typical path (:func:`envs.domains.time_budget`; exact lengths are unknown before the
+    run, but the budgets order them: omega-0 speed and energy stages are the long ones).
+    The lanes are sorted longest first and dealt round-robin to the devices' contiguous
+    blocks (``shard_map_local`` splits the lane axis into blocks of ceil(n / n_dev)), and
+    each device gets ``slack * sum / max`` slots of its block's estimates: enough that the
+    longest episodes set the loop's length rather than the queue's total work.
+
+    Args:
+      domain: (n,) domain ids; omega: (n, 4) per-stage omegas.
+    Returns:
+      order: (n,) int, lane indices in the order to pass to ``collect``; slots: int.
+    """
+    budgets = dom.time_budget(env.config.domain, jnp.asarray(domain)[:, None],
+                              jnp.asarray(omega), ESTIMATE_PATH_M, env.config.dt)
+    est = np.asarray(budgets).sum(axis=1).astype(np.float64)
+    n = len(est)
+    longest_first = np.argsort(-est, kind="stable")
+    m = -(-n // n_dev)
+    sizes = [max(0, min(m, n - d * m)) for d in range(n_dev)]
+    blocks, d = [[] for _ in range(n_dev)], 0
+    for lane in longest_first:
+        while len(blocks[d]) >= sizes[d]:
+            d = (d + 1) % n_dev
+        blocks[d].append(int(lane))
+        d = (d + 1) % n_dev
+    slots = max(int(np.ceil(slack * est[b].sum() / est[b].max())) for b in blocks if b)
+    return np.concatenate([np.asarray(b, np.int64) for b in blocks if b]), min(slots, m)
+
+
+def _collect_round(collect, env: envs.MultiStageEnv, keys: jax.Array, params: envs.EnvParams,
+                   queue_slack: Optional[float] = None):
+    """One round's episodes on the device and back: (HostRollout, at, slots, device s, host s).
+
+    ``queue_slack`` None: lockstep; else the queue schedule of :func:`_queue_plan`. Lane k
+    of ``keys``/``params`` is ``host.lane(at[k])``: the device sees the lanes in the
+    queue's order, but each keeps its own key, so its episode is the same either way.
+    (``slots`` is the collector's queue width, unrelated to the suite's _Slot records.)
+    """
+    n = keys.shape[0]
+    order, slots, run = np.arange(n), None, (keys, params)
+    if queue_slack is not None:
+        order, slots = _queue_plan(env, np.asarray(params.domain), np.asarray(params.omega),
+                                   queue_slack, jax.local_device_count())
+        run = jax.tree.map(lambda x: x[jnp.asarray(order)], run)
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(collect(run[0], run[1], run[1].omega, slots=slots))
+    t1 = time.perf_counter()
+    host = fetch_rollout(out)  # each lane's own steps only: about half the padded bytes
+    at = np.empty(n, np.int64)
+    at[order] = np.arange(n)
+    return host, at, slots, t1 - t0, time.perf_counter() - t1
+
+
 @functools.lru_cache(maxsize=8)
 def _collector(env: envs.MultiStageEnv, cfg: CollectorConfig):
     """One jitted collector per (env object, config): a second suite with the same env
@@ -231,30 +309,30 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
                                jnp.int32),
             omega=jnp.asarray([slots[i].config.omega for i in lane_slots], jnp.float32))
         keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, jnp.uint32))
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(collect(keys, params, params.omega))
-        wall = time.perf_counter() - t0
-        t_host = time.perf_counter()
-        host = fetch_rollout(out)  # each lane's own steps only: about half the padded bytes
-        del out
+        queue = request.queue_slack if rnd == 0 and request.schedule == "queue" else None
+        host, at, n_slots, wall, host_s = _collect_round(collect, env, keys, params, queue)
         t_max = int(host.lengths.max())
         ok = (host.stages_completed == 4) & ~host.nonfinite
         used = 0
         for k in range(n):
-            slot = slots[lane_slots[k]]
+            slot, j = slots[lane_slots[k]], int(at[k])
             slot.attempts += 1
-            slot.failed += int(not ok[k])
-            if ok[k] and len(slot.kept) < slot.needed:
+            slot.failed += int(not ok[j])
+            if ok[j] and len(slot.kept) < slot.needed:
                 used += 1
                 slot.kept.append(dict(
-                    **host.lane(k), lengths=host.lengths[k], sequence=parse_sequence(slot.config.sequence), config_omega=slot.config.omega,
-                    seed=int(seeds[k]), stages_completed=host.stages_completed[k]))
+                    **host.lane(j), lengths=host.lengths[j],
+                    sequence=parse_sequence(slot.config.sequence), config_omega=slot.config.omega,
+                    seed=int(seeds[k]), stages_completed=host.stages_completed[j]))
         steps = int(np.sum(host.lengths))
         failed = int(n - ok.sum())
-        timings["rounds"].append(dict(lanes=n, wall_s=wall, longest_episode=t_max,
+        timings["rounds"].append(dict(lanes=n, slots=n_slots, wall_s=wall,
+                                      longest_episode=t_max,
                                       valid_env_steps=steps, kept=used, failed=failed,
-                                      host_s=time.perf_counter() - t_host))
-        log(f"round {rnd + 1}: {n} episodes in {wall:.1f} s, {used} kept, {failed} failed, "
+                                      host_s=host_s))
+        through = f" through {n_slots} slots" if n_slots else ""
+        log(f"round {rnd + 1}: {n} episodes{through} in {wall:.1f} s, {used} kept, "
+            f"{failed} failed, "
             f"{len(missing) - used} still missing; longest episode {t_max} steps")
     timings["generation_s"] = time.perf_counter() - t_start
 

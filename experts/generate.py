@@ -15,6 +15,7 @@ about 20 times slower per lane than a single lane.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Optional
 
 import jax
@@ -26,7 +27,7 @@ from jax.sharding import Mesh
 from envs import MultiStageEnv
 from envs.tasks import EnvParams
 from experts.scripted import ExpertConfig, expert_action
-from experts.sharding import shard_map_lanes
+from experts.sharding import shard_map_lanes, shard_map_local
 
 
 @struct.dataclass
@@ -159,10 +160,12 @@ class CollectorConfig:
     max_steps: Optional[int] = None  # None: the env's episode length
     chunk: int = 100  # env steps per scan chunk between "all done?" checks
     lanes_per_call: Optional[int] = None  # lax.map batch per device; None: all (GPU) or 1 (CPU)
+    refill_chunk: int = 20  # queue schedule: env steps between refills of the free slots
 
     def __post_init__(self):
-        if self.chunk < 1:
-            raise ValueError(f"CollectorConfig.chunk must be >= 1, got {self.chunk}")
+        if self.chunk < 1 or self.refill_chunk < 1:
+            raise ValueError(f"CollectorConfig.chunk and refill_chunk must be >= 1, got "
+                             f"{self.chunk} and {self.refill_chunk}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"CollectorConfig.max_steps must be >= 1, got {self.max_steps}")
 
@@ -276,11 +279,109 @@ def make_collector(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),
             stages_completed=s.metrics["stages_completed"].astype(jnp.int8),
             nonfinite=s.pipeline_state.task.nonfinite)
 
-    @jax.jit
-    def collect(keys: jax.Array, params: EnvParams, expert_omega: jax.Array) -> Rollout:
-        return map_lanes(one_lane, (keys, params, expert_omega), cfg.lanes_per_call)
+    refill = min(cfg.refill_chunk, max_steps)
+    reset = jax.vmap(env.reset_with_params)
+
+    def queue_local(keys, params, expert_omega, slots: int) -> Rollout:
+        """This device's lanes through ``slots`` episodes at a time (see ``collect``)."""
+        n = keys.shape[0]
+        w = min(slots, n)
+        first = jnp.arange(w)
+
+        def queue_step(carry, _):
+            """One env step of every slot; a step at or past max_steps, of an idle slot
+            (ep = n) or of a finished episode leaves the state as it is and writes nothing."""
+            s, ep, eo = carry
+            task = s.pipeline_state.task
+            k = jnp.minimum(task.stage, 3)[:, None]
+            live = (s.done == 0) & (task.t < max_steps) & (ep < n)
+            belief = task.replace(params=task.params.replace(omega=eo))
+            a = jax.vmap(lambda o, b: expert_action(o, b, env.config, expert_cfg))(s.obs, belief)
+            s2 = _where_lanes(live, jax.vmap(env.step)(s, a), s)
+            seq = jnp.take_along_axis(task.params.sequence, k, 1)[:, 0]
+            rec = (jnp.where(live, ep, n), task.t, s2.obs, a, s2.reward,
+                   task.stage.astype(jnp.int8),
+                   jnp.where(task.stage < 4, seq, -1).astype(jnp.int8),
+                   jnp.take_along_axis(task.params.omega, k, 1)[:, 0])
+            return (s2, ep, eo), rec
+
+        s = reset(keys[:w], _take(params, first))
+        obs_size = s.obs.shape[-1]
+        bufs = (jnp.zeros((n, max_steps + 1, obs_size), jnp.float32).at[first, 0].set(s.obs),
+                jnp.zeros((n, max_steps, 4), jnp.float32), jnp.zeros((n, max_steps), jnp.float32),
+                jnp.zeros((n, max_steps), jnp.int8), jnp.full((n, max_steps), -1, jnp.int8),
+                jnp.zeros((n, max_steps), jnp.float32))
+        finals = (jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.int8), jnp.zeros(n, bool))
+
+        def body(c):
+            s, ep, eo, nxt, bufs, finals = c
+            (s, _, _), rec = jax.lax.scan(queue_step, (s, ep, eo), None, length=refill)
+            row, t, ob, a, r, st, sb, om = rec  # (refill, w, ...); row n: nothing to write
+            obs_b, act_b, rew_b, st_b, sub_b, om_b = bufs
+            put = lambda buf, x, dt=0: buf.at[row, t + dt].set(x, mode="drop")
+            bufs = (put(obs_b, ob, 1), put(act_b, a), put(rew_b, r), put(st_b, st),
+                    put(sub_b, sb), put(om_b, om))
+            # Episodes that ended in this chunk: their record, then a new episode per free slot.
+            task = s.pipeline_state.task
+            over = ((s.done != 0) | (task.t >= max_steps)) & (ep < n)
+            done_row = jnp.where(over, ep, n)
+            lengths, stages, nonfinite = finals
+            finals = (lengths.at[done_row].set(jnp.minimum(task.t, max_steps), mode="drop"),
+                      stages.at[done_row].set(s.metrics["stages_completed"].astype(jnp.int8),
+                                              mode="drop"),
+                      nonfinite.at[done_row].set(task.nonfinite, mode="drop"))
+            new = jnp.where(over, nxt + jnp.cumsum(over) - 1, ep)
+            new = jnp.where(new < n, new, n)
+            start = over & (new < n)
+            src = jnp.minimum(new, n - 1)
+
+            def refill_slots(args):
+                s, obs_b = args
+                fresh = reset(keys[src], _take(params, src))
+                obs_b = obs_b.at[jnp.where(start, new, n), 0].set(fresh.obs, mode="drop")
+                return _where_lanes(start, fresh, s), obs_b
+
+            s, obs_b = jax.lax.cond(jnp.any(start), refill_slots, lambda args: args,
+                                    (s, bufs[0]))
+            eo = jnp.where(start[:, None], expert_omega[src], eo)
+            return s, new, eo, nxt + jnp.sum(over), (obs_b,) + bufs[1:], finals
+
+        c = (s, first, expert_omega[:w], jnp.int32(w), bufs, finals)
+        c = jax.lax.while_loop(lambda c: jnp.any(c[1] < n), body, c)
+        (obs_b, act_b, rew_b, st_b, sub_b, om_b), (lengths, stages, nonfinite) = c[4], c[5]
+        return Rollout(observations=obs_b, actions=act_b, rewards=rew_b,
+                       valid=jnp.arange(max_steps)[None] < lengths[:, None], stage=st_b,
+                       subtask=sub_b, omega=om_b, lengths=lengths, stages_completed=stages,
+                       nonfinite=nonfinite)
+
+    @functools.partial(jax.jit, static_argnames="slots")
+    def collect(keys: jax.Array, params: EnvParams, expert_omega: jax.Array,
+                slots: Optional[int] = None) -> Rollout:
+        """``slots`` None: every lane at once, in lockstep, until the slowest is done.
+        ``slots`` = W < the lanes per device: a queue, W episodes at a time per device; a
+        slot whose episode is over takes the next lane in order at the next refill edge
+        (every ``refill_chunk`` steps). Pass the lanes longest first: the loop lasts about
+        max(longest, total steps / W) steps, each costing less than a lockstep step of
+        every lane."""
+        xs = (keys, params, expert_omega)
+        if slots is None:
+            return map_lanes(one_lane, xs, cfg.lanes_per_call)
+        if slots < 1:
+            raise ValueError(f"collect: slots must be >= 1 or None, got {slots}")
+        return shard_map_local(lambda x: queue_local(*x, slots=slots), xs)
 
     return collect
+
+
+def _take(tree, idx: jax.Array):
+    """Rows ``idx`` of every leaf (a batch of per-lane pytrees)."""
+    return jax.tree.map(lambda x: x[idx], tree)
+
+
+def _where_lanes(mask: jax.Array, new, old):
+    """Per lane (leading axis of every leaf): ``new`` where ``mask`` (B,), else ``old``."""
+    return jax.tree.map(
+        lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old)
 
 
 def make_episode_runner(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),

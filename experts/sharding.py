@@ -140,17 +140,24 @@ def shard_map_lanes(one_lane: Callable, xs, mesh: Optional[Mesh] = None,
     """
     if lanes_per_call is not None and lanes_per_call < 1:
         raise ValueError(f"lanes_per_call must be >= 1 or None, got {lanes_per_call}")
+    return shard_map_local(lambda x: map_local(one_lane, x, lanes_per_call), xs, mesh)
+
+
+def shard_map_local(local: Callable, xs, mesh: Optional[Mesh] = None):
+    """``local(x)`` on each device's block x of the lanes of ``xs`` (a tuple of pytrees with a
+    common leading axis n), the results concatenated along the lane axis: the per-device
+    half of :func:`shard_map_lanes`, for functions that batch their block themselves (the
+    dataset collector's slot queue). Pads as :func:`shard_map_lanes` does; ``local`` must
+    return one row per lane of its block, each row depending on that lane alone. A padded
+    copy there is an extra episode (in lockstep it costs no extra loop iterations, in a
+    queue it takes a slot).
+    """
     mesh = lane_mesh() if mesh is None else mesh
     if tuple(mesh.axis_names) != (LANE_AXIS,):
         raise ValueError(f"the lane mesh needs the single axis {LANE_AXIS!r}, got "
                          f"{tuple(mesh.axis_names)}")
-    n_dev = mesh.devices.size
-    padded, n = pad_lanes(xs, n_dev)
-
-    def local(x):  # x: this device's (per_device, ...) lanes
-        return map_local(one_lane, x, lanes_per_call)
-
-    # check_vma off: one_lane's while_loops mix per-lane (varying) and closed-over
+    padded, n = pad_lanes(xs, mesh.devices.size)
+    # check_vma off: the per-lane while_loops mix per-lane (varying) and closed-over
     # (replicated) values, which is correct here since nothing is reduced over devices.
     out = jax.shard_map(local, mesh=mesh, in_specs=(P(LANE_AXIS),), out_specs=P(LANE_AXIS),
                         check_vma=False)(padded)

@@ -75,6 +75,8 @@ def test_bad_requests_raise(tmp_path):
         SuiteRequest(levels=("level9",))
     with pytest.raises(ValueError, match="per-config"):
         SuiteRequest(train_per_config=0)
+    with pytest.raises(ValueError, match="unknown schedule 'fifo'"):
+        SuiteRequest(schedule="fifo")
     (tmp_path / "x").write_text("keep")
     with pytest.raises(FileExistsError, match="not empty"):
         check_output_root(str(tmp_path), overwrite=False)
@@ -170,6 +172,72 @@ def test_kept_lanes_stack_into_padded_trajectories():
     np.testing.assert_array_equal(traj.valid, dev.valid[:, :9])
     for name, pad in fmt.PAD_VALUES.items():
         got, want = getattr(traj, name), np.asarray(getattr(dev, name))
-        mask = traj.valid if name != "observations" else np.arange(10)[None] <= traj.lengths[:, None]
+        obs_rows = np.arange(10)[None] <= traj.lengths[:, None]
+        mask = traj.valid if name != "observations" else obs_rows
         np.testing.assert_array_equal(got[mask], want[:, :got.shape[1]][mask], err_msg=name)
         assert np.all(got[~mask] == pad), name
+
+
+@pytest.fixture(scope="module")
+def short_collect(env):
+    """24-step episodes: on a CPU a vmapped MJX step of 2 lanes is slow, and the queue
+    compiles programs of its own."""
+    return make_collector(env, CollectorConfig(max_steps=24, chunk=12, refill_chunk=10))
+
+
+def test_slot_queue_matches_lockstep(short_collect):
+    """The queue schedule (2 slots for 3 lanes: one slot runs two episodes back to back,
+    the other goes idle) records what the lockstep collector records, with a cap (24
+    steps) that is not a multiple of the refill chunk (10)."""
+    collect = short_collect
+    params = _params(["speed", "wind", "energy"], omega=6.0)
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    lock = jax.device_get(collect(keys, params, params.omega))
+    queue = jax.device_get(collect(keys, params, params.omega, slots=2))
+    np.testing.assert_array_equal(queue.lengths, lock.lengths)
+    np.testing.assert_array_equal(queue.valid, lock.valid)
+    np.testing.assert_array_equal(queue.stages_completed, lock.stages_completed)
+    for name in ("observations", "actions", "rewards", "stage", "subtask", "omega"):
+        q, l = getattr(queue, name), getattr(lock, name)
+        obs_rows = np.arange(25)[None] <= lock.lengths[:, None]
+        mask = lock.valid if name != "observations" else obs_rows
+        # Batched (vmap) against per-lane float arithmetic: equal up to rounding.
+        np.testing.assert_allclose(q[mask], l[mask], rtol=1e-5, atol=1e-5, err_msg=name)
+    with pytest.raises(ValueError, match="slots must be >= 1"):
+        collect(keys, params, params.omega, slots=0)
+
+
+def test_queue_plan_starts_the_longest_first(env):
+    """Omega-0 speed lanes (the longest budgets: cap 0.10 m/s) come first, then omega 4
+    (0.24 m/s), wind (0.30 m/s at every omega), omega-8 speed (0.60 m/s); with two devices each contiguous block gets every other lane of that order, and the
+    slot count covers the block's estimated work at the pace of its longest episode."""
+    from experts.datasets import _queue_plan
+
+    domain = np.array([2, 0, 0, 2, 0, 0])  # wind, speed, ...
+    omega = np.array([[4.0] * 4, [8.0] * 4, [0.0] * 4, [0.0] * 4, [4.0] * 4, [0.0] * 4],
+                     np.float32)
+    order, slots = _queue_plan(env, domain, omega, slack=1.0, n_dev=1)
+    assert list(order) == [2, 5, 4, 0, 3, 1]  # stable among equal estimates
+    assert 1 <= slots <= 6
+    order2, slots2 = _queue_plan(env, domain, omega, slack=1.0, n_dev=2)
+    np.testing.assert_array_equal(order2, np.concatenate([order[0::2], order[1::2]]))
+    assert 1 <= slots2 <= 3
+    assert _queue_plan(env, domain, omega, slack=100.0, n_dev=1)[1] == 6  # capped at the lanes
+
+
+def test_queue_round_keeps_each_lane_with_its_seed(env, short_collect):
+    """A queue round reorders the lanes on the device (omega-0 speed first, so lane 2 runs
+    first) and maps them back: lane k's episode equals its lockstep episode."""
+    from experts.datasets import _collect_round
+
+    params = envs.stack_params([envs.make_params("drawer-puck-button-door", d, w)
+                                for d, w in (("wind", 8.0), ("wind", 0.0), ("speed", 0.0))])
+    keys = jax.random.split(jax.random.PRNGKey(5), 3)
+    lock, at_l, slots_l, _, _ = _collect_round(short_collect, env, keys, params)
+    queue, at_q, slots_q, _, _ = _collect_round(short_collect, env, keys, params, 1.0)
+    assert slots_l is None and slots_q == 2  # the compiled program of the test above
+    assert list(at_l) == [0, 1, 2] and at_q[2] == 0
+    for k in range(3):
+        a, b = lock.lane(at_l[k]), queue.lane(at_q[k])
+        for name in a:
+            np.testing.assert_allclose(b[name], a[name], rtol=1e-5, atol=1e-5, err_msg=name)

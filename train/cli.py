@@ -195,7 +195,7 @@ def cmd_datasets(args) -> int:
                                train_per_config=args.train_per_config,
                                fewshot_per_config=args.fewshot_per_config, seed=args.seed,
                                spare_per_config=args.spare_per_config,
-                               max_steps=args.max_steps or None)
+                               max_steps=args.max_steps or None, schedule=args.schedule)
         check_output_root(args.out, args.overwrite)
     except (ValueError, FileExistsError) as e:
         raise SystemExit(f"error: {e}") from None
@@ -410,6 +410,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "failure needs no replacement round (default %(default)s; 0 on a CPU "
                    "halves a run of one trajectory per configuration)")
     d.add_argument("--max-steps", type=int, default=0, help="episode cap (default: env's)")
+    d.add_argument("--schedule", default="lockstep",
+                   help="first round's schedule on the device: lockstep (every episode at "
+                   "once) or queue (longest first through fewer slots; same episodes; "
+                   "default %(default)s)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--out", default="out/datasets", help="output folder (default %(default)s)")
     d.add_argument("--overwrite", action="store_true", help="write into a non-empty folder")
