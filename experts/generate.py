@@ -10,6 +10,12 @@ Lanes are split over every local device (:mod:`experts.sharding`, ``jax.shard_ma
 each device maps its share with ``jax.lax.map(..., batch_size=lanes_per_call)``: all its
 lanes in one ``vmap`` on a GPU; one lane at a time on a CPU, where MJX under ``vmap`` is
 about 20 times slower per lane than a single lane.
+
+``collect(..., slots=W)`` schedules a device's lanes as a queue instead: W episodes at a
+time, a free slot taking the next lane every ``refill_chunk`` steps, so that finished
+lanes stop costing a lane-step each (lockstep simulates about twice the steps the
+episodes need when their lengths spread as the dataset suite's do). :func:`fetch_rollout`
+copies a record to the host without the steps after each episode's end.
 """
 
 from __future__ import annotations
@@ -87,11 +93,11 @@ class HostRollout:
     stages_completed: np.ndarray
     nonfinite: np.ndarray
 
-    @property
+    @functools.cached_property  # lane() is called once per lane: not O(B) each time
     def step_start(self) -> np.ndarray:
         return np.cumsum(self.lengths) - self.lengths
 
-    @property
+    @functools.cached_property
     def obs_start(self) -> np.ndarray:
         return np.cumsum(self.lengths + 1) - (self.lengths + 1)
 
