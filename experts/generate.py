@@ -341,14 +341,14 @@ def make_collector(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),
             start = over & (new < n)
             src = jnp.minimum(new, n - 1)
 
-            def refill_slots(args):
-                s, obs_b = args
+            def refill_slots(s):
                 fresh = reset(keys[src], _take(params, src))
-                obs_b = obs_b.at[jnp.where(start, new, n), 0].set(fresh.obs, mode="drop")
-                return _where_lanes(start, fresh, s), obs_b
+                return _where_lanes(start, fresh, s), fresh.obs
 
-            s, obs_b = jax.lax.cond(jnp.any(start), refill_slots, lambda args: args,
-                                    (s, bufs[0]))
+            # (The big buffers stay outside the cond, so that it cannot copy them.)
+            s, obs0 = jax.lax.cond(jnp.any(start), refill_slots,
+                                   lambda s: (s, jnp.zeros_like(s.obs)), s)
+            obs_b = bufs[0].at[jnp.where(start, new, n), 0].set(obs0, mode="drop")
             eo = jnp.where(start[:, None], expert_omega[src], eo)
             return s, new, eo, nxt + jnp.sum(over), (obs_b,) + bufs[1:], finals
 
