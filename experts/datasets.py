@@ -242,7 +242,8 @@ def _collect_round(collect, env: envs.MultiStageEnv, keys: jax.Array, params: en
                    queue_slack: Optional[float] = None):
     """One round's episodes on the device and back: (HostRollout, at, slots, device s, host s).
 
-    ``queue_slack`` None: lockstep; else the queue schedule of :func:`_queue_plan`. Lane k
+    ``queue_slack`` None: lockstep; else the queue schedule of :func:`_queue_plan` (or
+    lockstep where the plan gives every lane a slot). Lane k
     of ``keys``/``params`` is ``host.lane(at[k])``: the device sees the lanes in the
     queue's order, but each keeps its own key, so its episode is the same either way.
     (``slots`` is the collector's queue width, unrelated to the suite's _Slot records.)
@@ -250,8 +251,11 @@ def _collect_round(collect, env: envs.MultiStageEnv, keys: jax.Array, params: en
     n = keys.shape[0]
     order, slots, run = np.arange(n), None, (keys, params)
     if queue_slack is not None:
+        n_dev = jax.local_device_count()
         order, slots = _queue_plan(env, np.asarray(params.domain), np.asarray(params.omega),
-                                   queue_slack, jax.local_device_count())
+                                   queue_slack, n_dev)
+        if slots >= -(-n // n_dev):  # a slot per lane: lockstep, without a program of its own
+            order, slots = np.arange(n), None
         run = jax.tree.map(lambda x: x[jnp.asarray(order)], run)
     t0 = time.perf_counter()
     out = jax.block_until_ready(collect(run[0], run[1], run[1].omega, slots=slots))

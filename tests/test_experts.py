@@ -241,3 +241,8 @@ def test_queue_round_keeps_each_lane_with_its_seed(env, short_collect):
         a, b = lock.lane(at_l[k]), queue.lane(at_q[k])
         for name in a:
             np.testing.assert_allclose(b[name], a[name], rtol=1e-5, atol=1e-5, err_msg=name)
+    # Equal estimates give every lane a slot: then the round runs in lockstep.
+    wind = envs.stack_params([envs.make_params("drawer-puck-button-door", "wind", w)
+                              for w in (0.0, 4.0, 8.0)])
+    _, at_w, slots_w, _, _ = _collect_round(short_collect, env, keys, wind, 1.0)
+    assert slots_w is None and list(at_w) == [0, 1, 2]
