@@ -209,8 +209,9 @@ def test_slot_queue_matches_lockstep(short_collect):
 
 def test_queue_plan_starts_the_longest_first(env):
     """Omega-0 speed lanes (the longest budgets: cap 0.10 m/s) come first, then omega 4
-    (0.24 m/s), wind (0.30 m/s at every omega), omega-8 speed (0.60 m/s); with two devices each contiguous block gets every other lane of that order, and the
-    slot count covers the block's estimated work at the pace of its longest episode."""
+    (0.24 m/s), wind (0.30 m/s at every omega), omega-8 speed (0.60 m/s); with two
+    devices each contiguous block gets every other lane of that order, and the slot count
+    covers the block's estimated work at the pace of its longest episode."""
     from experts.datasets import _queue_plan
 
     domain = np.array([2, 0, 0, 2, 0, 0])  # wind, speed, ...
