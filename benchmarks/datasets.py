@@ -2,10 +2,11 @@
 
 Runs the suite twice in one process per round-1 schedule (``--schedule``; lockstep and
 queue by default, see ``experts.datasets.SuiteRequest.schedule``): the first run includes
-compilation, the second (fresh seeds, same shapes) is the time after compilation. Reports env steps per second
-during generation (valid expert steps, and lane-steps actually simulated) and the split of
-the wall time: the jitted collection on the device, the copy of the episodes to the host
-and the writing of the files (stacking, npz, fsync, sha256).
+compilation, the second (fresh seeds, same shapes) is the time after compilation.
+Reports env steps per second during generation (valid expert steps, and lane-steps
+actually simulated) and the split of the wall time: the jitted collection on the device,
+the copy of the episodes to the host and the writing of the files (stacking, npz, fsync,
+sha256).
 
   python benchmarks/datasets.py --out benchmarks/results
 """
@@ -51,7 +52,8 @@ def main():
         # Lane-steps simulated: lanes (queue: slots) x the loop's steps (lockstep: the longest
         # episode; queue: at least that, so a lower bound there).
         lane_steps = sum((r["slots"] or r["lanes"]) * r["longest_episode"] for r in rounds)
-        runs.append(dict(schedule=schedule, slots=rounds[0]["slots"], seed=seed, wall_s=wall, device_s=gen, host_s=host,
+        runs.append(dict(schedule=schedule, slots=rounds[0]["slots"], seed=seed, wall_s=wall,
+                         device_s=gen, host_s=host,
                          write_s=manifest["generator"]["timings"]["write_s"], rounds=len(rounds),
                          episodes=sum(r["lanes"] for r in rounds),
                          valid_env_steps=valid_steps, simulated_lane_steps=lane_steps,

@@ -11,7 +11,8 @@
 # STEPS (space-separated, run in order; the *ARGS variables are passed through):
 #   env      env throughput (ENVARGS replaces its batch list, e.g. "--batch 2556 4096")
 #   acc      expert acceptance (ACCARGS)       cfg  every appendix configuration (CFGARGS)
-#   mat      domain matrix (MATARGS)           ds   dataset suite timing; keeps /tmp/suite
+#   mat      domain matrix (MATARGS)           ds   dataset suite timing, both round-1
+#            schedules unless DSARGS="--schedule ..."; keeps /tmp/suite
 #   jit      the expert under action noise (JITARGS)
 #   em       one DuSkill policy under the current and v3's energy measures (EMARGS)
 #   pre      pretraining throughput (PREARGS, e.g. "--fuse-heads 0 1")
@@ -23,7 +24,7 @@
 #            duskill --levels source"); t1_<domain> the same on one domain
 #   t2       Table 2 (T2ARGS), reusing /tmp/t1's speed models where they exist, else
 #            pretraining
-# A table step or em on a fresh machine (no /tmp/suite) first runs ds.
+# A table step or em on a fresh machine (no /tmp/suite) first runs ds (lockstep only).
 # T1MODELS: pretrained models to bring back from /tmp/t1/models (e.g. "duskill/energy_source",
 # about 6 MB per DuSkill cell), for diagnosing a cell on another machine.
 # LIMIT: seconds for the whole script (keep it below the call's limit).
@@ -43,7 +44,8 @@ step() { local name=$1; shift; local t=$(left); if [ $t -le 20 ]; then echo "ski
   local s=$(date +%s); timeout $((t - 15)) "$@" > $R/log_$name.txt 2>&1; echo "$name rc=$? $(( $(date +%s) - s ))s" >> $R/steps.txt
   collect; }  # what is done survives a call cut short
 for s in ${STEPS}; do
-  case $s in t1*|t2|em) [ -f /tmp/suite/manifest.json ] || step ds python benchmarks/datasets.py --out $R --keep /tmp/suite ;; esac
+  case $s in t1*|t2|em) [ -f /tmp/suite/manifest.json ] || \
+    step ds python benchmarks/datasets.py --out $R --keep /tmp/suite --schedule lockstep ;; esac
   # <step>_cb / <step>_at0: the same step with the CB flags / autotuning off, into $R/cb / $R/at0.
   b=$s; O=$R; X=${XLA_FLAGS:-}
   case $s in *_cb) b=${s%_cb}; O=$R/cb; X="$X $CB" ;; *_at0) b=${s%_at0}; O=$R/at0; X="$X --xla_gpu_autotune_level=0" ;; esac
@@ -54,7 +56,7 @@ for s in ${STEPS}; do
     acc) run python benchmarks/expert_acceptance.py --episodes 100 --out $O ${ACCARGS:-} ;;
     cfg) run python benchmarks/config_check.py --episodes 20 --out $O ${CFGARGS:-} ;;
     mat) run python benchmarks/domain_matrix.py --episodes 100 --out $O ${MATARGS:-} ;;
-    ds) run python benchmarks/datasets.py --out $O $K ;;
+    ds) run python benchmarks/datasets.py --out $O $K ${DSARGS:-} ;;
     pre) run python benchmarks/pretrain.py --seeds 1 8 --chunk 1000 --chunks 3 --out $O ${PREARGS:-} ;;
     sac) run python benchmarks/sac.py --out $O ${SACARGS:-} ;;
     jit) run python benchmarks/jitter_tolerance.py --episodes 20 --out $O ${JITARGS:-} ;;
