@@ -9,8 +9,9 @@ import pytest
 
 import envs
 from experts import dataset_format as fmt
-from experts.datasets import SuiteRequest, check_output_root, generate_suite, plan
-from experts.generate import CollectorConfig, make_collector
+from experts.datasets import (SuiteRequest, _collect_round, _queue_plan, _trajectories,
+                              check_output_root, generate_suite, plan)
+from experts.generate import CollectorConfig, Rollout, fetch_rollout, make_collector
 from experts import suite
 
 HORIZON = 150
@@ -118,8 +119,6 @@ def test_episode_runner_agrees_with_collector(env, collect):
 
 def _synthetic_rollout(lengths, t=12, seed=0):
     """A device Rollout with the given episode lengths and random per-step values."""
-    from experts.generate import Rollout
-
     rng = np.random.default_rng(seed)
     b = len(lengths)
     lengths = np.asarray(lengths, np.int32)
@@ -137,8 +136,6 @@ def _synthetic_rollout(lengths, t=12, seed=0):
 def test_fetch_rollout_keeps_exactly_each_lanes_steps():
     """The packed copy to the host holds lane k's steps 0..len-1 (observations 0..len),
     including an empty episode, the full horizon and a lane count the pieces do not divide."""
-    from experts.generate import fetch_rollout
-
     lengths = [5, 0, 12, 3, 12, 1, 7]
     dev = _synthetic_rollout(lengths)
     host = fetch_rollout(jax.device_put(dev))
@@ -154,9 +151,6 @@ def test_fetch_rollout_keeps_exactly_each_lanes_steps():
 def test_kept_lanes_stack_into_padded_trajectories():
     """_trajectories pads each lane's own steps to the set's longest episode with the
     format's pad values; the result validates and matches the device record on valid steps."""
-    from experts.datasets import _trajectories
-    from experts.generate import fetch_rollout
-
     lengths = [4, 9, 6]
     dev = _synthetic_rollout(lengths, seed=1)
     # What validate() asks of a real record: sequence 0-1-2-3, stages that never go back,
@@ -212,8 +206,6 @@ def test_queue_plan_starts_the_longest_first(env):
     (0.24 m/s), wind (0.30 m/s at every omega), omega-8 speed (0.60 m/s); with two
     devices each contiguous block gets every other lane of that order, and the slot count
     covers the block's estimated work at the pace of its longest episode."""
-    from experts.datasets import _queue_plan
-
     domain = np.array([2, 0, 0, 2, 0, 0])  # wind, speed, ...
     omega = np.array([[4.0] * 4, [8.0] * 4, [0.0] * 4, [0.0] * 4, [4.0] * 4, [0.0] * 4],
                      np.float32)
@@ -229,8 +221,6 @@ def test_queue_plan_starts_the_longest_first(env):
 def test_queue_round_keeps_each_lane_with_its_seed(env, short_collect):
     """A queue round reorders the lanes on the device (omega-0 speed first, so lane 2 runs
     first) and maps them back: lane k's episode equals its lockstep episode."""
-    from experts.datasets import _collect_round
-
     params = envs.stack_params([envs.make_params("drawer-puck-button-door", d, w)
                                 for d, w in (("wind", 8.0), ("wind", 0.0), ("speed", 0.0))])
     keys = jax.random.split(jax.random.PRNGKey(5), 3)
