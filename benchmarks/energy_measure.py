@@ -32,7 +32,7 @@ from experts import suite
 from experts.dataset_format import load_dataset
 from train.pretrain import PretrainConfig, pretrain
 from train.tables import fit_fewshot_runs
-from report import publish  # benchmarks/report.py
+from report import publish, require_positive  # benchmarks/report.py
 
 MEASURES = {
     "current": dom.DomainConfig(),
@@ -51,9 +51,7 @@ def main():
     p.add_argument("--episodes", type=int, default=4, help="per target, seed and measure")
     p.add_argument("--out", required=True)
     args = p.parse_args()
-    for name in ("steps", "fewshot_steps", "seeds", "episodes"):
-        if getattr(args, name) < 1:
-            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    require_positive(p, args, "steps", "fewshot_steps", "seeds", "episodes")
     t0 = time.perf_counter()
     method = make_method("duskill")
     try:  # every dataset before any work: a missing or tampered file fails here, named

@@ -22,6 +22,7 @@ import jax
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import stack_datasets
 from pretrain import synthetic  # benchmarks/pretrain.py: the paper's shapes
+from report import require_positive  # benchmarks/report.py
 from train.pretrain import PretrainConfig, make_pretrain, run_keys
 
 
@@ -33,9 +34,7 @@ def main():
     p.add_argument("--steps", type=int, default=1900, help="steps per episode")
     p.add_argument("--seeds", type=int, default=3, help="seeds per dataset")
     args = p.parse_args()
-    for name in ("datasets", "episodes", "steps", "seeds"):
-        if getattr(args, name) < 1:
-            raise SystemExit(f"--{name} must be >= 1, got {getattr(args, name)}")
+    require_positive(p, args, "datasets", "episodes", "steps", "seeds")
     stack = stack_datasets([synthetic(args.episodes, args.steps)
                             for _ in range(args.datasets)], DuSkillConfig().horizon)
     gb = sum(x.nbytes for x in jax.tree.leaves(stack)) / 1e9

@@ -1,11 +1,22 @@
-"""The shared tail of the benchmark scripts: the JSON record and the Markdown table of a
-run, written atomically into the output folder, and the table printed."""
+"""Pieces shared by the benchmark scripts: the check of their count options, and the tail,
+the JSON record and the Markdown table of a run written atomically into the output
+folder and the table printed."""
 
 from __future__ import annotations
 
+import argparse
 import os
 
 from experts.dataset_format import write_json, write_text
+
+
+def require_positive(parser: argparse.ArgumentParser, args: argparse.Namespace,
+                     *names: str) -> None:
+    """A usage error (``parser.error``) naming the first of ``names`` (argparse dests) whose
+    value is below 1."""
+    for name in names:
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
 
 
 def publish(out: str, name: str, record: dict, lines: list[str]) -> None:

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.sac import SACConfig
+from report import require_positive  # benchmarks/report.py
 from sac import setup  # benchmarks/sac.py: the same runs as the throughput benchmark
 from train.online import OnlineConfig, compiled_programs
 
@@ -34,9 +35,7 @@ def main():
     p.add_argument("--eval-envs", type=int, default=1, help="evaluation episodes per run")
     p.add_argument("--tiny", action="store_true", help="sac.py --tiny's small networks")
     args = p.parse_args()
-    for name in ("runs", "num_envs", "eval_envs"):
-        if getattr(args, name) < 1:
-            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    require_positive(p, args, "runs", "num_envs", "eval_envs")
     # The schedule only sets loop counts (traced values), not the program's size.
     sac = SACConfig(hidden=32, depth=2, batch_size=8) if args.tiny else SACConfig()
     model = DuSkillConfig(hidden=32, depth=2, diffusion_steps=5) if args.tiny else DuSkillConfig()
