@@ -33,7 +33,7 @@ from jax.sharding import Mesh
 from envs import MultiStageEnv
 from envs.tasks import EnvParams
 from experts.scripted import ExpertConfig, expert_action
-from experts.sharding import shard_map_lanes, shard_map_local
+from experts.sharding import select_lanes, shard_map_lanes, shard_map_local
 
 
 @struct.dataclass
@@ -209,8 +209,7 @@ def run_until_done(step, carry, max_steps: int, chunk: int, state_of=lambda c: c
 
 def step_unless_done(env: MultiStageEnv, state, action):
     """``env.step``, except that a lane whose episode is over keeps its final state."""
-    nxt = env.step(state, action)
-    return jax.tree.map(lambda new, old: jnp.where(state.done == 0, new, old), nxt, state)
+    return select_lanes(state.done == 0, env.step(state, action), state)
 
 
 def expert_step(env: MultiStageEnv, state, expert_omega: jax.Array,
@@ -303,7 +302,7 @@ def make_collector(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),
             live = (s.done == 0) & (task.t < max_steps) & (ep < n)
             belief = task.replace(params=task.params.replace(omega=eo))
             a = jax.vmap(lambda o, b: expert_action(o, b, env.config, expert_cfg))(s.obs, belief)
-            s2 = _where_lanes(live, jax.vmap(env.step)(s, a), s)
+            s2 = select_lanes(live, jax.vmap(env.step)(s, a), s)
             seq = jnp.take_along_axis(task.params.sequence, k, 1)[:, 0]
             rec = (jnp.where(live, ep, n), task.t, s2.obs, a, s2.reward,
                    task.stage.astype(jnp.int8),
@@ -343,7 +342,7 @@ def make_collector(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),
 
             def refill_slots(s):
                 fresh = reset(keys[src], _take(params, src))
-                return _where_lanes(start, fresh, s), fresh.obs
+                return select_lanes(start, fresh, s), fresh.obs
 
             # (The big buffers stay outside the cond, so that it cannot copy them.)
             s, obs0 = jax.lax.cond(jnp.any(start), refill_slots,
@@ -384,10 +383,6 @@ def _take(tree, idx: jax.Array):
     return jax.tree.map(lambda x: x[idx], tree)
 
 
-def _where_lanes(mask: jax.Array, new, old):
-    """Per lane (leading axis of every leaf): ``new`` where ``mask`` (B,), else ``old``."""
-    return jax.tree.map(
-        lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old)
 
 
 def make_episode_runner(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),

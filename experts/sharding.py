@@ -192,6 +192,17 @@ def replicate(tree, mesh: Optional[Mesh] = None):
     return jax.device_put(tree, NamedSharding(mesh, P()))
 
 
+def select_lanes(mask, a, b):
+    """Per lane, ``a`` where ``mask`` else ``b``: pytrees whose leaves have the mask's shape
+    as their leading axes (a (B,) mask over B lanes; a () mask selects whole pytrees)."""
+    mask = jnp.asarray(mask)
+
+    def sel(x, y):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim)), x, y)
+
+    return jax.tree.map(sel, a, b)
+
+
 def process_lanes(n: int, process_index: Optional[int] = None,
                   process_count: Optional[int] = None) -> slice:
     """This process's contiguous block of n global lanes in a multi-host run (the first

@@ -64,7 +64,7 @@ from duskill_mjx.method import Method
 from duskill_mjx.sac import (Agent, SACConfig, SACState, Transition, make_action_agent,
                              make_duskill_skill_model, make_sac, make_skill_agent)
 from experts.dataset_format import write_bytes, write_text
-from experts.sharding import map_local
+from experts.sharding import map_local, select_lanes
 from train.tables import git_commit, load_models
 
 RESULT_FORMAT = "duskill-mjx-online-v1"
@@ -248,17 +248,6 @@ def _map_env_lanes(fn, xs, lanes_per_call: Optional[int]):
     return map_local(fn, xs, lanes_per_call)
 
 
-def _select(mask: jax.Array, a, b):
-    """Per-lane ``where(mask, a, b)`` over pytrees with leading lane axis (E,); a () mask
-    selects whole pytrees."""
-    mask = jnp.asarray(mask)
-
-    def sel(x, y):
-        return jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim)), x, y)
-
-    return jax.tree.map(sel, a, b)
-
-
 def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
                demos: Optional[DatasetStack] = None) -> OnlineTrainer:
     """Online SAC of ``agent`` for ``method`` in ``env`` (see the module docstring).
@@ -279,10 +268,11 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         ``demos``: the trainer's ``demos()`` (or a stack of the same shapes).
       run_chunk(state, iters () int32) -> (state, metrics dict of scalars): ``iters``
         iterations, then ``eval_envs`` evaluation episodes of the resulting policy (run in
-        the same lanes program as the training envs: max(num_envs, eval_envs) lanes). Metrics: env_steps, eval_score
-        (mean score_metric at episode end), eval_return, eval_length, eval_all (fraction of
-        episodes with score 4), train_episodes / train_score / train_return (episodes that
-        ended in the chunk), updates, and the means of the SAC update metrics.
+        the same lanes program as the training envs: max(num_envs, eval_envs) lanes).
+        Metrics: env_steps, eval_score (mean score_metric at episode end), eval_return,
+        eval_length, eval_all (fraction of episodes with score 4), train_episodes /
+        train_score / train_return (episodes that ended in the chunk), updates, and the
+        means of the SAC update metrics.
       run_chunks(states, iters) -> (states, metrics): run_chunk of R runs stacked on a
         leading axis (metrics leaves (R,)); the program :func:`compiled_programs` jits.
       train(key, run, demos) -> (state, curve): init, run_chunk(0) (the evaluation after
@@ -319,6 +309,10 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     def step_lanes(states, actions):
         return _map_env_lanes(env.step, (states, actions), config.lanes_per_call)
 
+    def finished(lanes: Lanes) -> jax.Array:
+        """(n,) bool: the lane's episode is over (done, or at the step cap)."""
+        return (lanes.state.done > 0) | (lanes.t >= max_steps)
+
     def decide_and_run(actor, params, lanes: Lanes, key, deterministic):
         """One decision per lane and its h env steps. Lanes already over stay frozen.
         ``deterministic``: a Python bool, or a traced () bool (both actions are computed).
@@ -333,14 +327,14 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
             u = jnp.where(deterministic, agent.mode(actor, params, obs0),
                           agent.sample(actor, params, obs0, k_pi)[0])
         u = jax.lax.stop_gradient(u)
-        over0 = (lanes.state.done > 0) | (lanes.t >= max_steps)
+        over0 = finished(lanes)
 
         def one(carry, xs):
             state, t, total, over = carry
             k, kk = xs
             a = agent.low_level(params, state.obs, u, k, kk)
             nxt = step_lanes(state, a)
-            state = _select(over, state, nxt)
+            state = select_lanes(over, state, nxt)
             total = total + jnp.where(over, 0.0, nxt.reward)
             t = t + (~over).astype(jnp.int32)
             over = over | (nxt.done > 0) | (t >= max_steps)
@@ -401,11 +395,11 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         fresh = jax.lax.cond(training | start_eval,
                              lambda: reset_lanes(jax.random.split(k_reset, L), state.env_params),
                              lambda: ev)
-        ev = _select(start_eval, eval_start(fresh), ev)
-        lanes = _select(training, pad(state.lanes, fresh), ev)
+        ev = select_lanes(start_eval, eval_start(fresh), ev)
+        lanes = select_lanes(training, pad(state.lanes, fresh), ev)
         u, nxt, reward, over, terminal = decide_and_run(state.sac.actor, state.params, lanes,
                                                         k_run, ~training)
-        ev = _select(training, ev, nxt)
+        ev = select_lanes(training, ev, nxt)
         first = lambda x: x[:E]  # noqa: E731 (the training lanes of the L)
         step = jax.tree.map(first, (u, nxt, reward, over, terminal, fresh, lanes.state.obs))
         return state.replace(key=key), ev, (k_upd, step)
@@ -420,7 +414,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         episodes = {"episodes": jnp.sum(over.astype(jnp.float32)),
                     "score": jnp.sum(jnp.where(over, score, 0.0)),
                     "return": jnp.sum(jnp.where(over, lanes.ret, 0.0))}
-        lanes = _select(over, fresh, lanes)
+        lanes = select_lanes(over, fresh, lanes)
 
         def update(s, k):
             k_batch, k_sac = jax.random.split(k)
@@ -445,17 +439,17 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         R = jax.tree.leaves(states)[0].shape[0]
         shapes = jax.eval_shape(lambda s: learn(s, *collect(s, _lanes_like(s), True,
                                                                   False)[2]), one)
-        zeros = lambda t: jax.tree.map(lambda x: jnp.zeros((R,) + x.shape, x.dtype), t)  # noqa: E731
+
+        def zeros(tree):  # R runs' zeros of one run's shapes
+            return jax.tree.map(lambda x: jnp.zeros((R,) + x.shape, x.dtype), tree)
+
         acc0 = {"updates": zeros(shapes[1]), "ready": jnp.zeros((R,), jnp.float32),
                 "episodes": zeros(shapes[3])}
         ev0 = zeros(jax.eval_shape(_lanes_like, one))
 
-        def running(ev):
-            return ~((ev.state.done > 0) | (ev.t >= max_steps))
-
         def cond(carry):
             _, _, ev, i = carry
-            return (i <= iters) | jnp.any(running(ev))
+            return (i <= iters) | jnp.any(~finished(ev))
 
         def body(carry):
             states, acc, ev, i = carry
@@ -505,7 +499,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
 
         def cond(carry):
             lanes = carry[0]
-            return ~jnp.all((lanes.state.done > 0) | (lanes.t >= max_steps))
+            return ~jnp.all(finished(lanes))
 
         def body(carry):
             lanes, k = carry
