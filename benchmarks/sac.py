@@ -4,18 +4,18 @@ and the wall time of whole 3e5-step runs, for 1 run and N runs vmapped in one pr
 The programs are exactly those of ``duskill-mjx online`` / ``table2`` (train.online):
 ``num_envs`` MJX envs per run, decisions every h = 10 steps decoded by the full K = 50 step
 guided diffusion (DuSkill) or every step by the policy (BC+SAC), SAC updates, and an
-evaluation at every chunk edge. The models are freshly initialized at the paper's sizes
-(the speed does not depend on the weights; an untrained policy completes no stage, so
-evaluation episodes run their full stage budgets, the slowest case), and the warm-up uses
-a synthetic trajectory.
+evaluation of every chunk's starting policy beside its training. The models are freshly
+initialized at the paper's sizes (the speed does not depend on the weights; an untrained
+policy completes no stage, so evaluation episodes run their full stage budgets, the
+slowest case), and the warm-up uses a synthetic trajectory.
 
   python benchmarks/sac.py --out benchmarks/results                 # GPU: the issue's target
   python benchmarks/sac.py --out /tmp/sac_bench --tiny              # CPU: a smoke test
 
 Reported per (method, runs): compile + warm-up, compile + first evaluation, evaluation
-alone, training chunks (each includes its evaluation), env steps/s per run and in all,
-with and without the evaluations, and the wall time of the whole run (everything from
-init to the last chunk, compiles included).
+alone, training chunks (each with its starting policy's evaluation beside it), env steps/s
+per run and in all, and the wall time of the whole run (everything from init to the final
+evaluation, compiles included).
 """
 
 from __future__ import annotations
@@ -86,13 +86,15 @@ def bench(name: str, runs: int, online: OnlineConfig, model_config, log=print) -
         t0 = time.perf_counter()
         state, m = jax.block_until_ready(chunk(state, iters))
         walls.append(time.perf_counter() - t0)
-        log(f"  {name} x{runs}: chunk {c + 1}/{sch.num_chunks} {walls[-1]:.2f} s, eval score "
-            f"{float(np.mean(np.asarray(m['eval_score']))):.2f}, eval length "
-            f"{float(np.mean(np.asarray(m['eval_length']))):.0f}")
-    total = time.perf_counter() - t_start - t_eval  # the extra evaluation is not part of a run
+        log(f"  {name} x{runs}: chunk {c + 1}/{sch.num_chunks} {walls[-1]:.2f} s, its "
+            f"starting policy's eval score {float(np.mean(np.asarray(m['eval_score']))):.2f}, "
+            f"eval length {float(np.mean(np.asarray(m['eval_length']))):.0f}")
+    # A run: init, the chunks (each evaluating its starting policy beside its training) and
+    # one evaluation-only call for the final policy, which the first call (compile +
+    # evaluation) stands for; the extra evaluation is not part of a run.
+    total = time.perf_counter() - t_start - t_eval
     train_s = float(np.sum(walls))
     steps = online.total_env_steps
-    train_only = max(train_s - sch.num_chunks * t_eval, 1e-9)
     return dict(
         method=method.name, runs=runs, num_envs=online.num_envs, horizon=agent.horizon,
         env_steps_per_run=steps,
@@ -104,7 +106,6 @@ def bench(name: str, runs: int, online: OnlineConfig, model_config, log=print) -
         init_and_warmup_s=t_init, compile_and_first_eval_s=t_first, eval_s=t_eval,
         chunk_s=walls, train_chunks_s=train_s,
         env_steps_per_s_per_run=steps / train_s, env_steps_per_s_all_runs=runs * steps / train_s,
-        env_steps_per_s_per_run_without_eval=steps / train_only,
         run_wall_s=total, final_eval_score=float(np.mean(np.asarray(m["eval_score"]))))
 
 
@@ -159,13 +160,12 @@ def main():
     md = [f"Online SAC on {device} (jax {jax.__version__}); {online.total_env_steps:,} env "
           f"steps per run, {online.num_envs} envs per run, evaluation of "
           f"{online.eval_envs} episodes every {online.chunk_env_steps:,} env steps.", "",
-          "| method | runs | env steps/s per run | all runs | w/o eval | eval (s) | "
+          "| method | runs | env steps/s per run | all runs | eval alone (s) | "
           "compile+warm-up (s) | compile+eval (s) | run wall (s) |",
-          "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+          "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         md.append(f"| {r['method']} | {r['runs']} | {r['env_steps_per_s_per_run']:,.0f} | "
-                  f"{r['env_steps_per_s_all_runs']:,.0f} | "
-                  f"{r['env_steps_per_s_per_run_without_eval']:,.0f} | {r['eval_s']:.1f} | "
+                  f"{r['env_steps_per_s_all_runs']:,.0f} | {r['eval_s']:.1f} | "
                   f"{r['init_and_warmup_s']:.1f} | {r['compile_and_first_eval_s']:.1f} | "
                   f"{r['run_wall_s']:.1f} |")
     publish(args.out, tag, record, md)

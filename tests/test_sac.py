@@ -20,7 +20,7 @@ from duskill_mjx.nets import gaussian_log_prob
 from duskill_mjx.sac import (SACConfig, make_duskill_skill_model,
                              tanh_gaussian_log_prob, tanh_gaussian_sample)
 from duskill_mjx.nets import Gaussian
-from train.online import (OnlineConfig, RunInputs, compiled_programs, make_train,
+from train.online import (EVAL_KEYS, OnlineConfig, RunInputs, compiled_programs, make_train,
                           online_agent, run_online, schedule)
 
 
@@ -265,6 +265,28 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path):
     with pytest.raises(ValueError, match="another run"):
         run_online(trainer, keys, runs, checkpoint_dir=ckpt, log=lambda m: None,
                    identity={"method": "other"})
+
+
+def test_evaluation_beside_training_is_the_starting_policys(skill_setup):
+    """A chunk program's evaluation lanes run the policy the chunk started from: the same
+    episodes as an evaluation-only call from that state, while the actor trains."""
+    trainer, params = skill_setup
+    init, chunk = compiled_programs(trainer)  # run_online's programs (no recompile)
+    copy = lambda t: jax.tree.map(jnp.copy, t)  # noqa: E731 (chunk donates its state)
+    iters = jnp.int32(trainer.schedule.iterations_per_chunk)
+    state, _ = init(jax.random.split(jax.random.PRNGKey(5), 2), _runs(params, 2))
+    state, _ = chunk(state, iters)  # past learning_starts: the next chunk updates throughout
+    trained, both = chunk(copy(state), iters)
+    _, alone = chunk(copy(state), jnp.int32(0))
+    assert np.asarray(both["eval_env_steps"]).tolist() == [16, 16]
+    assert np.asarray(both["env_steps"]).tolist() == [32, 32]
+    assert np.asarray(alone["env_steps"]).tolist() == [16, 16]
+    assert np.asarray(alone["updates"]).tolist() == [0.0, 0.0]
+    for k in EVAL_KEYS:
+        np.testing.assert_allclose(np.asarray(both[k]), np.asarray(alone[k]), rtol=1e-5, err_msg=k)
+    moved = [not np.allclose(a, b) for a, b in zip(jax.tree.leaves(trained.sac.actor),
+                                                    jax.tree.leaves(state.sac.actor))]
+    assert any(moved)
 
 
 def test_skill_agent_shapes(skill_setup):

@@ -6,9 +6,9 @@ one target trajectory of ``demos`` (an argument, not a closure: a captured stack
 baked into the program as constants) and builds the whole training state (SAC learner,
 on-device replay buffer, the run's batched envs, PRNG key, counters, the frozen
 pretrained model);
-``run_chunk(state, iters)`` does ``iters`` iterations of collection + gradient updates and
-then an evaluation, without leaving the device; ``train(key, run, demos)`` is the whole
-run.
+``run_chunk(state, iters)`` does ``iters`` iterations of collection + gradient updates and,
+in lanes beside them, evaluates the policy the chunk started from, without leaving the
+device; ``train(key, run, demos)`` is the whole run.
 Runs are independent, so any number of them (seeds x settings x targets of Table 2) run
 side by side under ``vmap`` in one program (:func:`run_online`: vmapped on a GPU, split
 over the local GPUs when there are several; one at a time on a CPU).
@@ -33,7 +33,11 @@ step would be 300,000 sequential updates, several minutes of the GPU per program
 runs x 50 envs = 1,800 MJX lanes in one program. Evaluation: ``eval_envs`` episodes per
 run with the deterministic policy at every chunk edge (every 50k env steps and at 0); the
 learning curve is those evaluations against env steps (the paper's sample-efficiency
-figure), and Table 2 is the last one.
+figure), and Table 2 is the last one. Each chunk program evaluates the policy it starts
+from in ``eval_envs`` extra lanes while its training envs run (the evaluation of a policy
+overlaps the next 50k training steps instead of stalling them), and a last program
+evaluates the final policy: a run is 6 x max(1,000, evaluation length) + one evaluation
+length sequential env steps instead of 7 evaluations + 6,000.
 
 Checkpoints (orbax) hold the whole vmapped state, replay buffers included, and the log;
 a run resumed from one continues exactly (same device and program).
@@ -248,6 +252,20 @@ def _map_env_lanes(fn, xs, lanes_per_call: Optional[int]):
     return map_local(fn, xs, lanes_per_call)
 
 
+EVAL_KEYS = ("eval_score", "eval_return", "eval_length", "eval_all")
+
+
+def chunk_rows(trains: dict, evals: dict) -> dict:
+    """One log row (or curve of rows) from two chunk programs' metrics: the training
+    metrics of the chunk that ended at the row's env steps (``trains``; zeros for row 0)
+    and the evaluation of the policy it left, which the next chunk program ran beside its
+    own training (``evals``). ``env_steps`` is the evaluated policy's."""
+    row = {k: v for k, v in trains.items() if k not in EVAL_KEYS and k != "eval_env_steps"}
+    row.update({k: evals[k] for k in EVAL_KEYS})
+    row["env_steps"] = evals["eval_env_steps"]
+    return row
+
+
 def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
                demos: Optional[DatasetStack] = None) -> OnlineTrainer:
     """Online SAC of ``agent`` for ``method`` in ``env`` (see the module docstring).
@@ -267,16 +285,19 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
       init(key, run: RunInputs, demos) -> (OnlineState, warm-up metrics dict of scalars);
         ``demos``: the trainer's ``demos()`` (or a stack of the same shapes).
       run_chunk(state, iters () int32) -> (state, metrics dict of scalars): ``iters``
-        iterations, then ``eval_envs`` evaluation episodes of the resulting policy (run in
-        the same lanes program as the training envs: max(num_envs, eval_envs) lanes).
-        Metrics: env_steps, eval_score (mean score_metric at episode end), eval_return,
-        eval_length, eval_all (fraction of episodes with score 4), train_episodes /
-        train_score / train_return (episodes that ended in the chunk), updates, and the
-        means of the SAC update metrics.
+        iterations and, at the same time, ``eval_envs`` evaluation episodes of the policy
+        the state held at the call (one lanes program: num_envs + eval_envs lanes; the
+        program runs until both are done). Metrics: eval_env_steps (the evaluated policy's
+        env steps), eval_score (mean score_metric at episode end), eval_return,
+        eval_length, eval_all (fraction of episodes with score 4); env_steps (after the
+        iterations), train_episodes / train_score / train_return (episodes that ended in
+        the chunk), updates, and the means of the SAC update metrics. A run is
+        ``num_chunks`` calls with the chunk's iterations and a last call with 0, which
+        only evaluates the final policy; :func:`chunk_rows` pairs the calls into log rows.
       run_chunks(states, iters) -> (states, metrics): run_chunk of R runs stacked on a
         leading axis (metrics leaves (R,)); the program :func:`compiled_programs` jits.
-      train(key, run, demos) -> (state, curve): init, run_chunk(0) (the evaluation after
-        warm-up) and ``num_chunks`` chunks; curve leaves are (num_chunks + 1,).
+      train(key, run, demos) -> (state, curve): init, ``num_chunks`` chunks and the final
+        evaluation; curve leaves are (num_chunks + 1,), row i the policy after i chunks.
       evaluate(actor, params, env_params, key) -> (score (Ev,), return (Ev,), length (Ev,)).
 
     Raises:
@@ -313,21 +334,12 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         """(n,) bool: the lane's episode is over (done, or at the step cap)."""
         return (lanes.state.done > 0) | (lanes.t >= max_steps)
 
-    def decide_and_run(actor, params, lanes: Lanes, key, deterministic):
-        """One decision per lane and its h env steps. Lanes already over stay frozen.
-        ``deterministic``: a Python bool, or a traced () bool (both actions are computed).
-        Returns (u (n, U), lanes, reward (n,) summed, over (n,), terminal (n,))."""
-        k_pi, k_dec = jax.random.split(key)
-        obs0 = lanes.state.obs
-        if deterministic is True:
-            u = agent.mode(actor, params, obs0)
-        elif deterministic is False:
-            u = agent.sample(actor, params, obs0, k_pi)[0]
-        else:
-            u = jnp.where(deterministic, agent.mode(actor, params, obs0),
-                          agent.sample(actor, params, obs0, k_pi)[0])
+    def run_decision(u, params, lanes: Lanes, key, frozen=None):
+        """The h env steps of one decision ``u`` (n, U) per lane; lanes already over (or
+        ``frozen`` (n,) bool) stay as they are.
+        Returns (lanes, reward (n,) summed, over (n,), terminal (n,))."""
+        over0 = finished(lanes) if frozen is None else finished(lanes) | frozen
         u = jax.lax.stop_gradient(u)
-        over0 = finished(lanes)
 
         def one(carry, xs):
             state, t, total, over = carry
@@ -342,9 +354,9 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
 
         carry = (lanes.state, lanes.t, jnp.zeros_like(lanes.ret), over0)
         (state, t, total, over), _ = jax.lax.scan(
-            one, carry, (jnp.arange(h, dtype=jnp.int32), jax.random.split(k_dec, h)))
+            one, carry, (jnp.arange(h, dtype=jnp.int32), jax.random.split(key, h)))
         terminal = (state.done > 0) & (t < time_limit)
-        return u, Lanes(state, t, lanes.ret + total), total, over, terminal
+        return Lanes(state, t, lanes.ret + total), total, over, terminal
 
     def warmup(policy, params, demo_index, key, demos):
         if warm_config is None:
@@ -368,53 +380,48 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
             params=run.params, env_params=run.env_params)
         return state, warm_metrics
 
-    # The chunk program steps one batch of L lanes per loop iteration: the training envs
-    # while iterations remain, then the evaluation episodes. One MJX step, reset and
-    # decoder in the program instead of two each (training's and evaluation's): on a CPU
-    # this took the DuSkill chunk program's XLA compile from 92.7 s to 50.7 s.
-    L = max(E, Ev)
+    # The chunk program steps one batch of E + Ev lanes per loop iteration: the E training
+    # envs and, beside them, the Ev evaluation episodes of the policy the chunk started
+    # from. The evaluation (up to 3,000 sequential env steps, three times a chunk's 1,000
+    # per training env) overlaps the training instead of following it, and the program
+    # holds one MJX step, reset and decoder, not one of each for training and evaluation
+    # (on a CPU that took the DuSkill chunk program's XLA compile from 92.7 s to 50.7 s).
+    L = E + Ev
 
-    def pad(lanes: Lanes, fresh: Lanes) -> Lanes:
-        """The E training lanes as L lanes; the extra ones (when Ev > E) are fresh, over."""
-        if L == E:
-            return lanes
-        extra = jax.tree.map(lambda x: x[E:], fresh)
-        extra = extra.replace(t=jnp.full((L - E,), max_steps, jnp.int32))
-        return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), lanes, extra)
-
-    def eval_start(fresh: Lanes) -> Lanes:
-        """Fresh evaluation lanes: the first Ev run, the rest start over (stay frozen)."""
-        return fresh.replace(t=jnp.where(jnp.arange(L) < Ev, fresh.t, max_steps))
-
-    def collect(state: OnlineState, ev: Lanes, training, start_eval):
-        """One decision of one run's L lanes: the training lanes (``training``, a traced ()
-        bool) or the evaluation lanes, which restart from fresh resets on ``start_eval``."""
-        key, k_run, k_reset, k_upd = jax.random.split(state.key, 4)
-        # resets are needed by training (finished lanes) and the evaluation's start only;
-        # the flags are unbatched, so this is a real branch even under vmap
-        fresh = jax.lax.cond(training | start_eval,
+    def collect(state: OnlineState, lanes: Lanes, snapshot, training, start):
+        """One decision of one run's E + Ev ``lanes``: the training lanes (stochastic, the
+        current actor; frozen unless ``training``, a traced unbatched () bool) and the
+        evaluation lanes (deterministic, the chunk's starting actor ``snapshot``), which
+        start from fresh resets on ``start`` (the loop's first decision)."""
+        key, k_pi, k_dec, k_reset, k_upd = jax.random.split(state.key, 5)
+        # one reset of all L lanes, for the finished training lanes after the decision and
+        # the evaluation's start (a second reset in the program, e.g. for the evaluation
+        # lanes before the loop, took the tiny chunk program's CPU compile from 45 s to
+        # 63 s); the flags are unbatched, so this is a real branch even under vmap
+        fresh = jax.lax.cond(training | start,
                              lambda: reset_lanes(jax.random.split(k_reset, L), state.env_params),
-                             lambda: ev)
-        ev = select_lanes(start_eval, eval_start(fresh), ev)
-        lanes = select_lanes(training, pad(state.lanes, fresh), ev)
-        u, nxt, reward, over, terminal = decide_and_run(state.sac.actor, state.params, lanes,
-                                                        k_run, ~training)
-        ev = select_lanes(training, ev, nxt)
-        first = lambda x: x[:E]  # noqa: E731 (the training lanes of the L)
-        step = jax.tree.map(first, (u, nxt, reward, over, terminal, fresh, lanes.state.obs))
-        return state.replace(key=key), ev, (k_upd, step)
+                             lambda: lanes)
+        lanes = select_lanes(start & (jnp.arange(L) >= E), fresh, lanes)
+        obs = lanes.state.obs
+        u = jnp.concatenate([agent.sample(state.sac.actor, state.params, obs[:E], k_pi)[0],
+                             agent.mode(snapshot, state.params, obs[E:])])
+        frozen = jnp.arange(L) < jnp.where(training, 0, E)
+        nxt, reward, over, terminal = run_decision(u, state.params, lanes, k_dec, frozen)
+        step = (u[:E], obs[:E], reward[:E], over[:E], terminal[:E], nxt.state.obs[:E],
+                nxt.state.metrics[metric][:E].astype(jnp.float32), nxt.ret[:E])
+        return state.replace(key=key), nxt, fresh, (k_upd, step)
 
-    def learn(state: OnlineState, k_upd, step):
-        """One run's training after its decision: replay insert, resets, SAC updates."""
-        u, lanes, reward, over, terminal, fresh, obs = step
+    def learn(state: OnlineState, lanes: Lanes, fresh: Lanes, k_upd, step):
+        """One run's training after its decision: replay insert, resets of the training
+        lanes that finished, SAC updates. Returns (state, lanes, metrics, ready, episodes)."""
+        u, obs, reward, over, terminal, next_obs, score, ret = step
         replay = replay_lib.insert(state.replay, Transition(
             obs=obs, action=u, reward=reward, terminal=terminal.astype(jnp.float32),
-            next_obs=lanes.state.obs))
-        score = lanes.state.metrics[metric].astype(jnp.float32)
+            next_obs=next_obs))
         episodes = {"episodes": jnp.sum(over.astype(jnp.float32)),
                     "score": jnp.sum(jnp.where(over, score, 0.0)),
-                    "return": jnp.sum(jnp.where(over, lanes.ret, 0.0))}
-        lanes = select_lanes(over, fresh, lanes)
+                    "return": jnp.sum(jnp.where(over, ret, 0.0))}
+        lanes = select_lanes(jnp.concatenate([over, jnp.zeros((Ev,), bool)]), fresh, lanes)
 
         def update(s, k):
             k_batch, k_sac = jax.random.split(k)
@@ -425,72 +432,87 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         ready = replay.size >= sched.learning_starts
         learner = jax.tree.map(lambda a, b: jnp.where(ready, a, b), learner, state.sac)
         metrics = jax.tree.map(jnp.mean, metrics)
-        new = state.replace(sac=learner, replay=replay, lanes=lanes,
-                            iteration=state.iteration + 1,
+        new = state.replace(sac=learner, replay=replay, iteration=state.iteration + 1,
                             env_steps=state.env_steps + sched.env_steps_per_iteration)
-        return new, metrics, ready, episodes
+        return new, lanes, metrics, ready, episodes
+
+    def lanes_like(state: OnlineState) -> Lanes:
+        """One run's E training lanes and Ev zero placeholders for the evaluation lanes
+        (unfinished, so the loop starts; the first decision resets them)."""
+        ev = jax.eval_shape(reset_lanes, jax.random.split(state.key, Ev), state.env_params)
+        ev = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), ev)
+        return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), state.lanes, ev)
 
     def run_chunks(states: OnlineState, iters):
         """``run_chunk`` of R runs at once (a leading run axis R on every leaf): the loop is
-        outside the map over runs, so its phase (training or evaluation) is one unbatched
-        flag and the evaluation phase skips the SAC updates (a ``lax.cond``), and the loop
-        ends when every run's evaluation episodes have."""
-        one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), states)
+        outside the map over runs, so its phase (training or evaluating only) is one
+        unbatched flag and the evaluation-only tail skips the SAC updates (a ``lax.cond``),
+        and the loop ends when every run has done its iterations and its evaluation."""
         R = jax.tree.leaves(states)[0].shape[0]
-        shapes = jax.eval_shape(lambda s: learn(s, *collect(s, _lanes_like(s), True,
-                                                                  False)[2]), one)
+        start_steps = states.env_steps
+        snapshot = states.sac.actor
+        lanes0 = map_local(lanes_like, (states,))
+        one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
+                           (states, lanes0, snapshot))
+
+        def train_once(s, ln, a):
+            s, ln, fresh, (k_upd, step) = collect(s, ln, a, True, False)
+            return learn(s, ln, fresh, k_upd, step)
+
+        shapes = jax.eval_shape(train_once, *one)  # (state, lanes, metrics, ready, episodes)
 
         def zeros(tree):  # R runs' zeros of one run's shapes
             return jax.tree.map(lambda x: jnp.zeros((R,) + x.shape, x.dtype), tree)
 
-        acc0 = {"updates": zeros(shapes[1]), "ready": jnp.zeros((R,), jnp.float32),
-                "episodes": zeros(shapes[3])}
-        ev0 = zeros(jax.eval_shape(_lanes_like, one))
+        acc0 = {"updates": zeros(shapes[2]), "ready": jnp.zeros((R,), jnp.float32),
+                "episodes": zeros(shapes[4])}
+
+        def evaluating(lanes: Lanes) -> jax.Array:
+            return jnp.any(~finished(lanes)[:, E:])
 
         def cond(carry):
-            _, _, ev, i = carry
-            return (i <= iters) | jnp.any(~finished(ev))
+            _, lanes, _, i = carry
+            return (i < iters) | evaluating(lanes)
 
         def body(carry):
-            states, acc, ev, i = carry
-            training, start_eval = i < iters, i == iters
-            states, ev, (k_upd, step) = map_local(
-                lambda s, e: collect(s, e, training, start_eval), (states, ev))
+            states, lanes, acc, i = carry
+            training = i < iters
+            states, lanes, fresh, (k_upd, step) = map_local(
+                lambda s, ln, a: collect(s, ln, a, training, i == 0), (states, lanes, snapshot))
 
-            def train_branch(states):
-                return map_local(learn, (states, k_upd, step))
+            def train_branch(states, lanes):
+                return map_local(learn, (states, lanes, fresh, k_upd, step))
 
-            def eval_branch(states):
-                return (states, zeros(shapes[1]), jnp.zeros((R,), bool), zeros(shapes[3]))
+            def eval_branch(states, lanes):
+                return (states, lanes, zeros(shapes[2]), jnp.zeros((R,), bool),
+                        zeros(shapes[4]))
 
-            states, m, ready, eps = jax.lax.cond(training, train_branch, eval_branch, states)
+            states, lanes, m, ready, eps = jax.lax.cond(training, train_branch, eval_branch,
+                                                        states, lanes)
             r = ready.astype(jnp.float32)
             acc = {"updates": jax.tree.map(lambda a, x: a + r * x, acc["updates"], m),
                    "ready": acc["ready"] + r,
                    "episodes": jax.tree.map(jnp.add, acc["episodes"], eps)}
-            return states, acc, ev, i + 1
+            return states, lanes, acc, i + 1
 
-        states, acc, ev, _ = jax.lax.while_loop(cond, body,
-                                                (states, acc0, ev0, jnp.int32(0)))
-        score = ev.state.metrics[metric][:, :Ev].astype(jnp.float32)
-        ret, length = ev.ret[:, :Ev], ev.t[:, :Ev]
+        states, lanes, acc, _ = jax.lax.while_loop(cond, body,
+                                                   (states, lanes0, acc0, jnp.int32(0)))
+        states = states.replace(lanes=jax.tree.map(lambda x: x[:, :E], lanes))
+        score = lanes.state.metrics[metric][:, E:].astype(jnp.float32)
+        ret, length = lanes.ret[:, E:], lanes.t[:, E:]
         n_ep = acc["episodes"]["episodes"]
         ready = jnp.maximum(acc["ready"], 1.0)
         return states, {
-            "env_steps": states.env_steps, "eval_score": jnp.mean(score, -1),
+            "eval_env_steps": start_steps, "eval_score": jnp.mean(score, -1),
             "eval_return": jnp.mean(ret, -1),
             "eval_length": jnp.mean(length.astype(jnp.float32), -1),
             "eval_all": jnp.mean((score >= 4).astype(jnp.float32), -1),
-            "train_episodes": n_ep,
+            "env_steps": states.env_steps, "train_episodes": n_ep,
             "train_score": acc["episodes"]["score"] / jnp.maximum(n_ep, 1.0),
             "train_return": acc["episodes"]["return"] / jnp.maximum(n_ep, 1.0),
             "updates": acc["ready"] * sched.updates_per_iteration,
             **{k: v / ready for k, v in acc["updates"].items()},
         }
-
-    def _lanes_like(state: OnlineState) -> Lanes:
-        """Placeholder evaluation lanes (L) of one run, for shapes only."""
-        return reset_lanes(jax.random.split(state.key, L), state.env_params)
 
     def evaluate(actor, params, env_params, key):
         """Standalone evaluation of one actor (the chunk program evaluates in its own loop)."""
@@ -504,7 +526,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         def body(carry):
             lanes, k = carry
             k, k_step = jax.random.split(k)
-            return decide_and_run(actor, params, lanes, k_step, True)[1], k
+            u = agent.mode(actor, params, lanes.state.obs)
+            return run_decision(u, params, lanes, k_step)[0], k
 
         lanes, _ = jax.lax.while_loop(cond, body, (lanes, k_run))
         return lanes.state.metrics[metric].astype(jnp.float32), lanes.ret, lanes.t
@@ -515,11 +538,13 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
 
     def train(key, run: RunInputs, demos: Optional[DatasetStack]):
         state, _ = init(key, run, demos)
-        state, first = run_chunk(state, jnp.int32(0))
-        state, rest = jax.lax.scan(
+        state, calls = jax.lax.scan(
             lambda s, _: run_chunk(s, jnp.int32(sched.iterations_per_chunk)), state, None,
             length=sched.num_chunks)
-        return state, jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rest)
+        state, last = run_chunk(state, jnp.int32(0))  # the final policy's evaluation
+        evals = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), calls, last)
+        trains = jax.tree.map(lambda a: jnp.concatenate([jnp.zeros_like(a[:1]), a]), calls)
+        return state, chunk_rows(trains, evals)
 
     return OnlineTrainer(config, sched, agent, init, run_chunk, run_chunks, train, evaluate,
                          lambda: demos)
@@ -605,10 +630,12 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
                stop_after_chunks: Optional[int] = None):
     """Runs R runs (``keys`` (R, 2), ``runs`` with leading R) side by side to the end.
 
-    Chunk 0 is the evaluation after warm-up; chunks 1..num_chunks train. With
-    ``checkpoint_dir``, the state and the log are saved after chunk 0, every
-    ``checkpoint_every`` chunks and at the end, and an existing checkpoint there is
-    resumed (its ``identity``, e.g. configs and run names, must equal this one's).
+    Log row i is the evaluation of the policy after i training chunks (row 0: after the
+    warm-up) and chunk i's training metrics; each chunk program evaluates the policy it
+    starts from beside its training, and a last program the final policy. With
+    ``checkpoint_dir``, the state and the log are saved every ``checkpoint_every`` chunk
+    programs and at the end, and an existing checkpoint there is resumed (its
+    ``identity``, e.g. configs and run names, must equal this one's).
     ``stop_after_chunks`` (training chunks done in this call) ends early, as a kill would.
 
     Returns (state, logs): logs[i] is chunk i's metrics, each a list over runs, plus
@@ -630,13 +657,15 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
 
         keys, runs = shard_leading((keys, runs))
     identity = _jsonable(identity or {})
-    identity = {**identity, "online": _jsonable(dataclasses.asdict(trainer.config)), "runs": R}
+    # "chunk_program" 2: evaluations beside training (a checkpoint of 1, evaluations after
+    # it, has another log layout)
+    identity = {**identity, "online": _jsonable(dataclasses.asdict(trainer.config)), "runs": R,
+                "chunk_program": 2}
     manager = _manager(checkpoint_dir) if checkpoint_dir else None
     t0 = time.perf_counter()
 
     def row(i, metrics):
-        return {"chunk": i, "wall_s": time.perf_counter() - t0,
-                **{k: np.asarray(v).tolist() for k, v in metrics.items()}}
+        return {"chunk": i, "wall_s": time.perf_counter() - t0, **metrics}
 
     def show(r):
         log(f"chunk {r['chunk']:>3d} env steps {int(np.max(r['env_steps'])):>8d}  eval "
@@ -645,12 +674,18 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
             f"cost {np.mean(r['cost']):.3g}  critic {np.mean(r['critic_loss']):.3g}  "
             f"[{r['wall_s']:.1f} s]")
 
-    def save(i, state, logs):
+    def save(i, state, logs, pending):
         manager.save(i, args=ocp.args.Composite(
             state=ocp.args.StandardSave(_saveable(state)),
-            meta=ocp.args.JsonSave({"identity": identity, "logs": _jsonable(logs)})))
+            meta=ocp.args.JsonSave({"identity": identity, "logs": _jsonable(logs),
+                                    "pending": _jsonable(pending)})))
 
+    # Call j (0..num_chunks) of the chunk program trains chunk j + 1 (none in the last call)
+    # and evaluates the policy after j chunks: row j pairs that evaluation with the
+    # training metrics of call j - 1 (``pending``; zeros for row 0). A checkpoint's step is
+    # the number of calls done.
     logs: list[dict] = []
+    pending = None
     if manager is not None and manager.latest_step() is not None:
         latest = manager.latest_step()
         target = jax.eval_shape(init, keys, runs)[0]
@@ -661,28 +696,29 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
             raise ValueError(f"checkpoint in {checkpoint_dir} was made by another run "
                              "(configs, methods or targets differ); use a new folder")
         state, logs = _from_saveable(target, restored.state), restored.meta["logs"]
+        pending = restored.meta["pending"]
         log(f"resumed after chunk {latest} from {checkpoint_dir}")
     else:
         state, warm = init(keys, runs)
         log("warm-up loss " + ", ".join(f"{k} {np.mean(np.asarray(v)):.4f}"
                                         for k, v in warm.items()))
-        state, metrics = chunk(state, jnp.int32(0))
-        logs.append(row(0, metrics))
-        show(logs[-1])
-        if manager is not None:
-            save(0, state, logs)
     done_here = 0
     iters = jnp.int32(sched.iterations_per_chunk)
     while len(logs) <= sched.num_chunks:
-        if stop_after_chunks is not None and done_here >= stop_after_chunks:
+        j = len(logs)
+        training = j < sched.num_chunks
+        if training and stop_after_chunks is not None and done_here >= stop_after_chunks:
             break
-        state, metrics = chunk(state, iters)
-        i = len(logs)
-        logs.append(row(i, metrics))
+        state, metrics = chunk(state, iters if training else jnp.int32(0))
+        metrics = {k: np.asarray(v).tolist() for k, v in metrics.items()}
+        if pending is None:  # row 0: no training before it
+            pending = {k: np.zeros_like(np.asarray(v)).tolist() for k, v in metrics.items()}
+        logs.append(row(j, chunk_rows(pending, metrics)))
+        pending = metrics
         show(logs[-1])
-        done_here += 1
-        if manager is not None and (i % checkpoint_every == 0 or i == sched.num_chunks):
-            save(i, state, logs)
+        done_here += training
+        if manager is not None and ((j + 1) % checkpoint_every == 0 or not training):
+            save(j + 1, state, logs, pending)
     if manager is not None:
         manager.wait_until_finished()
         manager.close()
