@@ -81,10 +81,11 @@ def main():
     wall = time.perf_counter() - t0
     completed = np.asarray(task.completed).sum(-1)
     success = np.asarray(task.success).sum(-1)
-    out = {"device": jax.devices()[0].device_kind, "episodes_per_cell": args.episodes,
-           "lanes": n, "wall_s_incl_compile": wall, "omegas": OMEGAS, "matrices": {}}
-    lines = [f"card: {out['device']}; {args.episodes} episodes per cell, {n} lanes x "
-             f"{cfg.episode_length} steps in {wall:.1f} s (incl. compile)"]
+    out = {"device": jax.devices()[0].device_kind, "env_version": envs.ENV_VERSION,
+           "episodes_per_cell": args.episodes, "lanes": n, "wall_s_incl_compile": wall,
+           "omegas": OMEGAS, "matrices": {}}
+    lines = [f"card: {out['device']}; {envs.ENV_VERSION}; {args.episodes} episodes per cell, "
+             f"{n} lanes x {cfg.episode_length} steps in {wall:.1f} s (incl. compile)"]
     for d in ids:
         name = envs.DOMAINS[d]
         mat = np.zeros((5, 5))

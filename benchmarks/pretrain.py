@@ -43,8 +43,9 @@ def main():
     p.add_argument("--chunks", type=int, default=3, help="timed chunks after the first")
     p.add_argument("--unroll", type=int, nargs="+", default=[1],
                    help="scan unroll factors to compare (PretrainConfig.unroll)")
-    p.add_argument("--fuse-heads", type=int, nargs="+", default=[0], choices=[0, 1],
-                   help="DuSkillConfig.fuse_heads values to compare (0: two eps calls)")
+    p.add_argument("--fuse-heads", type=int, nargs="+", default=[1], choices=[0, 1],
+                   help="DuSkillConfig.fuse_heads values to compare (0: two eps calls; "
+                   "default 1, what the default config resolves to)")
     p.add_argument("--out", default="benchmarks/results")
     args = p.parse_args()
     data = synthetic()

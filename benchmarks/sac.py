@@ -101,6 +101,7 @@ def bench(name: str, runs: int, online: OnlineConfig, model_config, log=print) -
         decoder_steps=(online.sample_steps or model_config.sample_steps
                        or model_config.diffusion_steps)
         if isinstance(model_config, DuSkillConfig) else None,
+        fused_heads=getattr(model_config, "fused_heads", None),
         updates_per_iteration=sch.updates_per_iteration,
         iterations=sch.iterations_per_chunk * sch.num_chunks,
         init_and_warmup_s=t_init, compile_and_first_eval_s=t_first, eval_s=t_eval,
@@ -123,8 +124,9 @@ def main():
                    help="decoder sampler steps (default: the full K = 50)")
     p.add_argument("--tiny", action="store_true",
                    help="CPU smoke test: tiny networks, 40 env steps, 20-step episodes")
-    p.add_argument("--fuse-heads", action="store_true",
-                   help="DuSkill's eps heads as one batched MLP (DuSkillConfig.fuse_heads)")
+    p.add_argument("--fuse-heads", type=int, choices=[0, 1], default=None,
+                   help="DuSkillConfig.fuse_heads: 1 the eps heads as one batched MLP, 0 two "
+                   "calls (default: the config's, fused when the latent sizes are equal)")
     p.add_argument("--out", required=True, help="folder for sac.json and sac.md")
     args = p.parse_args()
 
@@ -138,7 +140,8 @@ def main():
         online = OnlineConfig(total_env_steps=args.env_steps, num_envs=args.num_envs,
                               chunk_env_steps=args.chunk_env_steps, eval_envs=args.eval_envs,
                               sample_steps=args.sample_steps)
-        configs = {"duskill": DuSkillConfig(fuse_heads=args.fuse_heads), "bc": BCConfig()}
+        fuse = None if args.fuse_heads is None else bool(args.fuse_heads)
+        configs = {"duskill": DuSkillConfig(fuse_heads=fuse), "bc": BCConfig()}
     device = jax.devices()[0].device_kind
     print(f"card {device}; {online.total_env_steps} env steps per run, {online.num_envs} envs",
           flush=True)

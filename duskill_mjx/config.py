@@ -74,10 +74,12 @@ class DuSkillConfig:
     sample_steps: Optional[int] = None  # ours: None = full K-step DDPM; < K = DDIM (eta 0)
     clip_x0: bool = True  # ours: clip the sampler's x0-prediction to [-1, 1] (as in
     #   Diffusion-QL / Decision Diffuser code); the final action is always clipped
-    fuse_heads: bool = False  # ours, speed only: run eps_rho and eps_sigma as one batched
-    #   MLP (needs latent_rho == latent_sigma); the same function up to float rounding,
-    #   half the kernel launches per denoising step. Not yet timed on a GPU
-    #   (benchmarks/pretrain.py --fuse-heads 0 1); the default stays the plain two calls.
+    fuse_heads: Optional[bool] = None  # ours, speed only: run eps_rho and eps_sigma as one
+    #   batched MLP (needs latent_rho == latent_sigma); the same function up to float
+    #   rounding, half the kernel launches per denoising step. None: fused when the latent
+    #   sizes are equal (:attr:`fused_heads`). On one H100 (benchmarks/pretrain.py
+    #   --fuse-heads 0 1) it took 1e5 pretraining steps from 61.2 s to 58.8 s for 1 seed and
+    #   from 84.5 s to 76.8 s for 8; the Table-1 cells published before it ran unfused.
 
     def __post_init__(self):
         def fail(name, why):
@@ -114,11 +116,18 @@ class DuSkillConfig:
             fail("log_std_min", f"must be < log_std_max={self.log_std_max!r}")
         if self.time_embed_dim % 2:
             fail("time_embed_dim", "must be even")
-        if not isinstance(self.fuse_heads, bool):
-            fail("fuse_heads", "must be a bool")
+        if self.fuse_heads is not None and not isinstance(self.fuse_heads, bool):
+            fail("fuse_heads", "must be None or a bool")
         if self.fuse_heads and self.latent_rho != self.latent_sigma:
             fail("fuse_heads", f"needs latent_rho == latent_sigma (here {self.latent_rho} and "
                                f"{self.latent_sigma})")
+
+    @property
+    def fused_heads(self) -> bool:
+        """Whether the eps heads run as one batched MLP (``fuse_heads``, resolved)."""
+        if self.fuse_heads is None:
+            return self.latent_rho == self.latent_sigma
+        return self.fuse_heads
 
 
 __all__ = ["DuSkillConfig"]

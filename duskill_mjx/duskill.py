@@ -112,7 +112,7 @@ def make_duskill(config: DuSkillConfig) -> DuSkill:
       prior(params, s_t (B..., S), key) -> PriorSample.
       eps(params, x_k (B..., A), k (B...) int32 in [1, K], s_t (B..., S), z_rho (B..., Lr),
         z_sigma (B..., Ls), delta=config.delta, stacked=None) -> (combined, eps_rho,
-        eps_sigma), each (B..., A); with ``config.fuse_heads`` both heads run as one
+        eps_sigma), each (B..., A); with ``config.fused_heads`` both heads run as one
         batched MLP (``stacked``: their stacked parameters, if already at hand).
       decode(params, s_t (B..., S), z_rho (B..., Lr), z_sigma (B..., Ls), key, *, delta=None,
         zeta=None, steps=None) -> a_t (B..., A) in [-1, 1] by reverse diffusion (defaults:
@@ -179,7 +179,7 @@ def make_duskill(config: DuSkillConfig) -> DuSkill:
         delta = cfg.delta if delta is None else delta
         c_rho = jnp.concatenate([s_t, z_rho], axis=-1)
         c_sigma = jnp.concatenate([s_t, z_sigma], axis=-1)
-        if cfg.fuse_heads:  # one vmapped MLP over the stacked heads (same module type)
+        if cfg.fused_heads:  # one vmapped MLP over the stacked heads (same module type)
             stacked = stack_heads(params) if stacked is None else stacked
             both = jax.vmap(lambda p, c: modules["eps_rho"].apply({"params": p}, x_k, k, c))(
                 stacked, jnp.stack([c_rho, c_sigma]))
@@ -194,7 +194,7 @@ def make_duskill(config: DuSkillConfig) -> DuSkill:
         zeta = cfg.zeta if zeta is None else zeta
         steps = cfg.sample_steps if steps is None else steps
         # Stacked once here, not in every one of the sampler's K steps.
-        stacked = stack_heads(params) if cfg.fuse_heads else None
+        stacked = stack_heads(params) if cfg.fused_heads else None
         eps_fn = lambda x, k: eps(params, x, k, s_t, z_rho, z_sigma, delta, stacked)[0]
         return diffusion.sample(eps_fn, schedule, key, s_t.shape[:-1] + (cfg.action_size,),
                                 zeta=zeta, steps=steps, clip_x0=cfg.clip_x0, clip=1.0)

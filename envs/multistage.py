@@ -268,7 +268,12 @@ class MultiStageEnv(Env):
         mocap_quat = self._data0.mocap_quat.at[:].set(jnp.array([1.0, 0, 0, 0]))
         data = self._data0.replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat,
                                    ctrl=jnp.asarray([-1.0, 1.0]))
-        data = mjx.forward(self.mjx_model, data)
+        # Kinematics only: the observation reads positions and orientations alone, and
+        # mjx.step recomputes everything else from the state (qpos, qvel, controls, mocap,
+        # warm start), so the episode is bit-identical to one reset with mjx.forward, while
+        # every program that resets (the SAC chunk loop, the dataset queue's refills, the
+        # evaluations) compiles no second copy of collision detection and the solver.
+        data = mjx.kinematics(self.mjx_model, data)
 
         frame = self._frame(data)
         geo = self._geometry(data, layout)

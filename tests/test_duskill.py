@@ -82,7 +82,9 @@ def test_config_rejects_bad_values(field, value):
 
 def test_fused_heads_compute_the_same_model(tiny):
     """fuse_heads runs both eps heads as one batched MLP: same loss, gradients, actions."""
-    cfg, model, _, _, params = tiny
+    cfg, _, _, _, params = tiny
+    assert cfg.latent_rho == cfg.latent_sigma and cfg.fuse_heads is None and cfg.fused_heads
+    model = make_duskill(dataclasses.replace(cfg, fuse_heads=False))
     fused = make_duskill(dataclasses.replace(cfg, fuse_heads=True))
     window = synthetic_windows(jax.random.key(3), 8, cfg)
     key = jax.random.key(4)
@@ -98,6 +100,7 @@ def test_fused_heads_compute_the_same_model(tiny):
     np.testing.assert_allclose(a0, a1, atol=1e-5)
     with pytest.raises(ValueError, match="fuse_heads"):
         DuSkillConfig(fuse_heads=True, latent_rho=8, latent_sigma=4)
+    assert not DuSkillConfig(latent_rho=8, latent_sigma=4).fused_heads  # auto: unfused
 
 
 def test_config_rejects_inverted_ranges():

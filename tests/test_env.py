@@ -83,6 +83,25 @@ def test_same_key_same_result(fns):
     np.testing.assert_array_equal(outs[0], outs[1])
 
 
+def test_kinematics_reset_steps_like_a_forward_reset(env, fns):
+    """reset runs mjx.kinematics, not mjx.forward (a smaller program to compile): the
+    steps from it equal the steps from the same state after a full mjx.forward."""
+    from mujoco import mjx
+
+    _, step = fns
+    s = _reset(fns, domain="wind", seed=4)
+    data = jax.jit(mjx.forward)(env.mjx_model, s.pipeline_state.data)
+    f = s.replace(pipeline_state=s.pipeline_state.replace(data=data))
+    for name in ("xpos", "xquat", "site_xpos"):  # what the observation reads (the two
+        # programs round differently: about 1e-7)
+        np.testing.assert_allclose(getattr(data, name), getattr(s.pipeline_state.data, name),
+                                   atol=1e-6, err_msg=name)
+    for a in ([1.0, 0.5, -0.5, 1.0], [-0.3, 0.2, 0.8, -1.0], [0.0, -1.0, 0.1, 1.0]):
+        s, f = step(s, jnp.array(a)), step(f, jnp.array(a))
+        np.testing.assert_array_equal(np.asarray(s.obs), np.asarray(f.obs))
+        np.testing.assert_array_equal(np.asarray(s.reward), np.asarray(f.reward))
+
+
 def test_wind_moves_hand_by_omega(env, fns):
     _, step = fns
     dx = {}
