@@ -638,8 +638,9 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     ``identity``, e.g. configs and run names, must equal this one's).
     ``stop_after_chunks`` (training chunks done in this call) ends early, as a kill would.
 
-    Returns (state, logs): logs[i] is chunk i's metrics, each a list over runs, plus
-    ``chunk`` and ``wall_s`` (seconds since this call started; the first includes compiling).
+    Returns (state, logs): logs[i] is row i's metrics (:func:`chunk_rows`), each a list over
+    runs, plus ``chunk`` (i) and ``wall_s`` (seconds since this call started, when the row
+    was complete; the first includes compiling).
 
     Raises:
       ValueError: a checkpoint of another identity, or keys/runs of different lengths.
