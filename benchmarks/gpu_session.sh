@@ -17,6 +17,8 @@
 #   em       one DuSkill policy under the current and v3's energy measures (EMARGS)
 #   pre      pretraining throughput (PREARGS, e.g. "--fuse-heads 0 1")
 #   sac      online SAC throughput (SACARGS)
+#   sacw     sac twice in two processes sharing a fresh persistent compilation cache: cold
+#            (into $R/cold) and with every program cached (into $R/warm)
 #   sc       the SAC chunk program's trace and compile times alone, at sac.py's 50 envs and
 #            10 evaluation episodes (SCARGS); sc_at0 gives autotuning's share
 #   <step>_cb  any step with XLA's while loops and conditionals in CUDA graphs (the
@@ -61,6 +63,9 @@ for s in ${STEPS}; do
     ds) run python benchmarks/datasets.py --out $O $K ${DSARGS:-} ;;
     pre) run python benchmarks/pretrain.py --seeds 1 8 --chunk 1000 --chunks 3 --out $O ${PREARGS:-} ;;
     sac) run python benchmarks/sac.py --out $O ${SACARGS:-} ;;
+    sacw) rm -rf /tmp/sac_cache
+      for w in cold warm; do step sacw_$w env XLA_FLAGS="$X" python benchmarks/sac.py \
+        --out $O/$w --cache /tmp/sac_cache ${SACARGS:-}; done ;;
     sc) run python benchmarks/sac_compile.py --num-envs 50 --eval-envs 10 ${SCARGS:-} ;;
     jit) run python benchmarks/jitter_tolerance.py --episodes 20 --out $O ${JITARGS:-} ;;
     em) run python benchmarks/energy_measure.py --data /tmp/suite --out $O ${EMARGS:-} ;;

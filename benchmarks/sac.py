@@ -127,8 +127,15 @@ def main():
     p.add_argument("--fuse-heads", type=int, choices=[0, 1], default=None,
                    help="DuSkillConfig.fuse_heads: 1 the eps heads as one batched MLP, 0 two "
                    "calls (default: the config's, fused when the latent sizes are equal)")
+    p.add_argument("--cache", default=None,
+                   help="JAX's persistent compilation cache in this folder, as the CLI keeps "
+                   "one: a second process with the same folder times a run whose programs "
+                   "are cached (a rerun, another seed or target of the same shapes)")
     p.add_argument("--out", required=True, help="folder for sac.json and sac.md")
     args = p.parse_args()
+    if args.cache:
+        jax.config.update("jax_compilation_cache_dir", args.cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
     if args.tiny:
         online = OnlineConfig(total_env_steps=40, num_envs=2, chunk_env_steps=20,
@@ -156,13 +163,14 @@ def main():
                   f"{r['run_wall_s']:.1f} s (compile + warm-up {r['init_and_warmup_s']:.1f} s, "
                   f"compile + eval {r['compile_and_first_eval_s']:.1f} s, eval "
                   f"{r['eval_s']:.1f} s)", flush=True)
-    record = dict(device=device, jax=jax.__version__, tiny=args.tiny,
+    record = dict(device=device, jax=jax.__version__, tiny=args.tiny, cache=args.cache,
                   online=json.loads(json.dumps(dataclasses.asdict(online), default=str)),
                   rows=rows)
     tag = "sac_tiny" if args.tiny else "sac"
     md = [f"Online SAC on {device} (jax {jax.__version__}); {online.total_env_steps:,} env "
           f"steps per run, {online.num_envs} envs per run, evaluation of "
-          f"{online.eval_envs} episodes every {online.chunk_env_steps:,} env steps.", "",
+          f"{online.eval_envs} episodes every {online.chunk_env_steps:,} env steps"
+          + (f"; persistent compilation cache {args.cache}." if args.cache else "."), "",
           "| method | runs | env steps/s per run | all runs | eval alone (s) | "
           "compile+warm-up (s) | compile+eval (s) | run wall (s) |",
           "|---|---:|---:|---:|---:|---:|---:|---:|"]
