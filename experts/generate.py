@@ -300,9 +300,8 @@ def make_collector(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),
             task = s.pipeline_state.task
             k = jnp.minimum(task.stage, 3)[:, None]
             live = (s.done == 0) & (task.t < max_steps) & (ep < n)
-            belief = task.replace(params=task.params.replace(omega=eo))
-            a = jax.vmap(lambda o, b: expert_action(o, b, env.config, expert_cfg))(s.obs, belief)
-            s2 = select_lanes(live, jax.vmap(env.step)(s, a), s)
+            s2, a = jax.vmap(lambda st, o: expert_step(env, st, o, expert_cfg))(s, eo)
+            s2 = select_lanes(live, s2, s)
             seq = jnp.take_along_axis(task.params.sequence, k, 1)[:, 0]
             rec = (jnp.where(live, ep, n), task.t, s2.obs, a, s2.reward,
                    task.stage.astype(jnp.int8),
@@ -381,8 +380,6 @@ def make_collector(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),
 def _take(tree, idx: jax.Array):
     """Rows ``idx`` of every leaf (a batch of per-lane pytrees)."""
     return jax.tree.map(lambda x: x[idx], tree)
-
-
 
 
 def make_episode_runner(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),
