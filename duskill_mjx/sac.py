@@ -22,6 +22,13 @@ With ``c(s)`` the agent's regularizer (log pi or KL to the prior) and alpha = ex
             KL is above the target divergence)
     target: Q' <- tau Q + (1 - tau) Q'
 
+Adam for all three, each with its own step size. For the first ``actor_start`` updates
+only the critics learn (the actor, the temperature and their Adam states stay as they
+are), so that a pretrained actor is not moved along the gradient of untrained critics.
+The settings an update reads (:class:`SACHyper`: step sizes, reward scale, c_target,
+actor_start) live in the learner state, one value per run, so that vmapped runs can
+differ in them without recompiling (``duskill-mjx online --sweep``).
+
 **The skill-model interface** (:class:`SkillModel`) is all the skill-level variant needs
 of a pretrained skill model; SPiRL-c (non-hierarchical prior p(z | s), closed-loop decoder
 a = dec(s, z)) plugs in by providing one (``init_policy`` = copy of its prior,
@@ -66,6 +73,11 @@ class SACConfig:
     """
 
     lr: float = 3e-4  # paper: learning rate 3e-4 (Adam for actor, critics and alpha: ours)
+    actor_lr: Optional[float] = None  # ours: the actor's step size; None: lr
+    alpha_lr: Optional[float] = None  # ours: the temperature's step size; None: lr; 0: a
+    #   fixed temperature (init_alpha)
+    actor_start: int = 0  # ours: updates during which only the critics learn (actor and
+    #   temperature frozen); 0: from the first update, as in SAC and SPiRL
     batch_size: int = 64  # paper: batch size 64
     hidden: int = 128  # paper: critic "5 layers of 128 size MLP"
     depth: int = 5  # paper: 5 layers; ours: 5 hidden Dense layers + a linear output
@@ -87,9 +99,16 @@ class SACConfig:
             v = getattr(self, name)
             if not is_positive_int(v):
                 fail(name, "must be an int >= 1")
+        if not (is_positive_int(self.actor_start) or self.actor_start == 0) or isinstance(
+                self.actor_start, bool):
+            fail("actor_start", "must be an int >= 0")
         for name in ("lr", "init_alpha", "reward_scale"):
             if not is_number(getattr(self, name)) or getattr(self, name) <= 0:
                 fail(name, "must be a finite number > 0")
+        if self.actor_lr is not None and (not is_number(self.actor_lr) or self.actor_lr <= 0):
+            fail("actor_lr", "must be None or a finite number > 0")
+        if self.alpha_lr is not None and (not is_number(self.alpha_lr) or self.alpha_lr < 0):
+            fail("alpha_lr", "must be None or a finite number >= 0")
         for name in ("discount", "tau"):
             v = getattr(self, name)
             if not is_number(v) or not 0.0 < v <= 1.0:
@@ -127,7 +146,6 @@ class Agent(NamedTuple):
       name: "action" or "skill".
       horizon: env steps per decision (1, or the skill length h).
       action_size: U, the SAC action's size.
-      cost_target: c_target (see the module docstring).
       sample(actor, frozen, obs (B, S), key) -> (u (B, U), c (B,)): a reparameterized
         action and the regularizer c(s) (log pi(u | s), or KL(pi || prior)(s)).
       mode(actor, frozen, obs (B, S)) -> u (B, U): the deterministic action (evaluation).
@@ -140,7 +158,6 @@ class Agent(NamedTuple):
     name: str
     horizon: int
     action_size: int
-    cost_target: float
     sample: Callable[..., Any]
     mode: Callable[..., jax.Array]
     low_level: Callable[..., jax.Array]
@@ -178,9 +195,8 @@ def tanh_gaussian_log_prob(dist: Gaussian, a: jax.Array, clip: float = 0.999) ->
 def make_action_agent(actor: GaussianMLP, action_size: int,
                       config: SACConfig = SACConfig()) -> Agent:
     """The action-level (maximum-entropy) agent with the tanh-Gaussian ``actor`` module;
-    its params are the actor params (e.g. a BC policy's)."""
-    target_entropy = (-float(action_size) if config.target_entropy is None
-                      else float(config.target_entropy))
+    its params are the actor params (e.g. a BC policy's). ``config`` is unused (kept for
+    the skill-level signature); the SAC settings are :func:`sac_hyper`'s."""
 
     def sample(actor_params, frozen, obs, key):
         return tanh_gaussian_sample(actor.apply({"params": actor_params}, obs), key)
@@ -191,7 +207,7 @@ def make_action_agent(actor: GaussianMLP, action_size: int,
     def low_level(frozen, obs, u, k, key):
         return u
 
-    return Agent("action", 1, action_size, -target_entropy, sample, mode, low_level)
+    return Agent("action", 1, action_size, sample, mode, low_level)
 
 
 # ---- skill level -----------------------------------------------------------------------
@@ -224,7 +240,8 @@ class SkillModel(NamedTuple):
 
 def make_skill_agent(skill_model: SkillModel, config: SACConfig = SACConfig()) -> Agent:
     """The skill-level (prior-regularized, SPiRL) agent over ``skill_model``; its actor params
-    are the skill model's policy (from ``init_policy`` / few-shot warm-up)."""
+    are the skill model's policy (from ``init_policy`` / few-shot warm-up). ``config`` is
+    unused (the SAC settings are :func:`sac_hyper`'s)."""
     sg = jax.lax.stop_gradient
 
     def sample(policy, skill_params, obs, key):
@@ -236,8 +253,8 @@ def make_skill_agent(skill_model: SkillModel, config: SACConfig = SACConfig()) -
     def low_level(skill_params, obs, z, k, key):
         return skill_model.decode(sg(skill_params), obs, z, k, key)
 
-    return Agent("skill", skill_model.horizon, skill_model.latent_size,
-                 float(config.target_kl), sample, mode, low_level)
+    return Agent("skill", skill_model.horizon, skill_model.latent_size, sample, mode,
+                 low_level)
 
 
 def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = None, *,
@@ -283,6 +300,51 @@ def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = N
 
 # ---- the SAC core ----------------------------------------------------------------------
 
+# SACConfig fields that SACHyper carries, so vmapped runs may differ in them (the others
+# set shapes or the program: sizes, batch, discount, tau).
+SWEEPABLE = ("lr", "actor_lr", "alpha_lr", "init_alpha", "target_kl", "target_entropy",
+             "reward_scale", "actor_start")
+
+
+@struct.dataclass
+class SACHyper:
+    """The settings one run reads (every leaf a () array; (R,) once stacked).
+
+    Attributes:
+      init_alpha: float32 the temperature at init.
+      critic_lr, actor_lr, alpha_lr: float32 Adam step sizes (alpha_lr 0: fixed temperature).
+      reward_scale: float32 factor on the rewards in the critic target.
+      cost_target: float32 c_target: -target_entropy at the action level, the target
+        KL(pi || prior) at the skill level.
+      actor_start: int32 updates before the actor and the temperature move.
+    """
+
+    init_alpha: jax.Array
+    critic_lr: jax.Array
+    actor_lr: jax.Array
+    alpha_lr: jax.Array
+    reward_scale: jax.Array
+    cost_target: jax.Array
+    actor_start: jax.Array
+
+
+def sac_hyper(agent: Agent, config: SACConfig) -> SACHyper:
+    """The :class:`SACHyper` of ``config`` for ``agent`` (c_target: -target_entropy, by
+    default the action size, at the action level; target_kl at the skill level)."""
+    if agent.name == "action":
+        cost = (float(agent.action_size) if config.target_entropy is None
+                else -float(config.target_entropy))
+    else:
+        cost = float(config.target_kl)
+    f32 = lambda v: jnp.asarray(v, jnp.float32)
+    return SACHyper(
+        init_alpha=f32(config.init_alpha), critic_lr=f32(config.lr),
+        actor_lr=f32(config.lr if config.actor_lr is None else config.actor_lr),
+        alpha_lr=f32(config.lr if config.alpha_lr is None else config.alpha_lr),
+        reward_scale=f32(config.reward_scale), cost_target=f32(cost),
+        actor_start=jnp.asarray(config.actor_start, jnp.int32))
+
+
 @struct.dataclass
 class SACState:
     """Learner state of one run.
@@ -292,8 +354,9 @@ class SACState:
       critic: twin critic params, every leaf (2, ...).
       target_critic: Polyak average of ``critic``.
       log_alpha: () float32 log temperature.
-      actor_opt, critic_opt, alpha_opt: Adam states.
+      actor_opt, critic_opt, alpha_opt: Adam moment states (optax.scale_by_adam).
       steps: () int32 gradient updates done.
+      hyper: the run's SACHyper.
     """
 
     actor: Any
@@ -304,6 +367,7 @@ class SACState:
     critic_opt: Any
     alpha_opt: Any
     steps: jax.Array
+    hyper: SACHyper
 
 
 class SAC(NamedTuple):
@@ -320,37 +384,48 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SA
     """SAC for ``agent`` on observations of ``obs_size``.
 
     Returns a SAC of pure, jittable (and vmappable) functions:
-      init(key, actor_params) -> SACState: fresh twin critics (MLP ``depth`` x ``hidden``
-        on [s, u] -> 1), targets equal to them, log_alpha = log(init_alpha).
+      init(key, actor_params, hyper=None) -> SACState: fresh twin critics (MLP ``depth`` x
+        ``hidden`` on [s, u] -> 1), targets equal to them, log_alpha =
+        log(hyper.init_alpha); ``hyper`` (a SACHyper, may be traced: a run's own settings)
+        defaults to ``config``'s (:func:`sac_hyper`).
       update(state, frozen, batch: Transition with (B, ...) leaves, key) -> (state, metrics
-        dict of scalars): one gradient step of critics, actor and temperature (all computed
-        from the state before the step), then the Polyak update.
+        dict of scalars): one gradient step of the critics and, from update
+        ``state.hyper.actor_start`` on, of the actor and temperature (all computed from the
+        state before the step), then the Polyak update; settings from ``state.hyper``.
       q_values(critic, obs (B, S), u (B, U)) -> (2, B).
     """
     critic_mod = MLP(config.hidden, config.depth, 1, nn.relu)
-    tx = optax.adam(config.lr)
+    # Adam's moments; each learner scales them by its own (traced, per-run) step size, as
+    # optax.adam(lr) would with a constant one
+    tx = optax.scale_by_adam()
     sg = jax.lax.stop_gradient
+
+    def step(params, grads, opt_state, lr):
+        upd, opt_state = tx.update(grads, opt_state, params)
+        return jax.tree.map(lambda p, u: p + (-lr) * u, params, upd), opt_state
 
     def q_values(critic, obs, u):
         x = jnp.concatenate([obs, u], axis=-1)
         return jax.vmap(lambda p: critic_mod.apply({"params": p}, x)[..., 0])(critic)
 
-    def init(key, actor_params) -> SACState:
+    def init(key, actor_params, hyper: Optional[SACHyper] = None) -> SACState:
+        hyper = sac_hyper(agent, config) if hyper is None else hyper
         dummy = jnp.zeros((1, obs_size + agent.action_size))
         critic = jax.vmap(lambda k: critic_mod.init(k, dummy)["params"])(jax.random.split(key))
-        log_alpha = jnp.asarray(math.log(config.init_alpha), jnp.float32)
+        log_alpha = jnp.log(hyper.init_alpha)
         return SACState(actor=actor_params, critic=critic, target_critic=critic,
                         log_alpha=log_alpha, actor_opt=tx.init(actor_params),
                         critic_opt=tx.init(critic), alpha_opt=tx.init(log_alpha),
-                        steps=jnp.int32(0))
+                        steps=jnp.int32(0), hyper=hyper)
 
     def update(state: SACState, frozen, batch: Transition, key):
+        hp = state.hyper
         k_next, k_pi = jax.random.split(key)
         alpha = jnp.exp(state.log_alpha)
 
         u_next, c_next = agent.sample(state.actor, frozen, batch.next_obs, k_next)
         q_next = jnp.min(q_values(state.target_critic, batch.next_obs, u_next), axis=0)
-        y = sg(config.reward_scale * batch.reward
+        y = sg(hp.reward_scale * batch.reward
                + config.discount * (1.0 - batch.terminal) * (q_next - alpha * c_next))
 
         def critic_loss(critic):
@@ -367,28 +442,31 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SA
         (l_pi, c), g_pi = jax.value_and_grad(actor_loss, has_aux=True)(state.actor)
 
         def alpha_loss(log_alpha):
-            return jnp.mean(log_alpha * sg(agent.cost_target - c))
+            return jnp.mean(log_alpha * sg(hp.cost_target - c))
 
         l_alpha, g_alpha = jax.value_and_grad(alpha_loss)(state.log_alpha)
 
-        upd, critic_opt = tx.update(g_q, state.critic_opt, state.critic)
-        critic = optax.apply_updates(state.critic, upd)
-        upd, actor_opt = tx.update(g_pi, state.actor_opt, state.actor)
-        actor = optax.apply_updates(state.actor, upd)
-        upd, alpha_opt = tx.update(g_alpha, state.alpha_opt, state.log_alpha)
-        log_alpha = optax.apply_updates(state.log_alpha, upd)
+        critic, critic_opt = step(state.critic, g_q, state.critic_opt, hp.critic_lr)
+        moved = step(state.actor, g_pi, state.actor_opt, hp.actor_lr) + step(
+            state.log_alpha, g_alpha, state.alpha_opt, hp.alpha_lr)
+        kept = (state.actor, state.actor_opt, state.log_alpha, state.alpha_opt)
+        on = state.steps >= hp.actor_start  # before: the critics learn alone
+        actor, actor_opt, log_alpha, alpha_opt = jax.tree.map(
+            lambda a, b: jnp.where(on, a, b), moved, kept)
         target = jax.tree.map(lambda t, p: (1.0 - config.tau) * t + config.tau * p,
                               state.target_critic, critic)
         new = SACState(actor=actor, critic=critic, target_critic=target, log_alpha=log_alpha,
                        actor_opt=actor_opt, critic_opt=critic_opt, alpha_opt=alpha_opt,
-                       steps=state.steps + 1)
+                       steps=state.steps + 1, hyper=hp)
         metrics = {"critic_loss": l_q, "actor_loss": l_pi, "alpha": alpha, "cost": jnp.mean(c),
-                   "q": jnp.mean(q), "target_q": jnp.mean(y), "alpha_loss": l_alpha}
+                   "q": jnp.mean(q), "target_q": jnp.mean(y), "alpha_loss": l_alpha,
+                   "actor_on": on.astype(jnp.float32)}
         return new, metrics
 
     return SAC(agent, config, init, update, q_values)
 
 
-__all__ = ["Agent", "SAC", "SACConfig", "SACState", "SkillModel", "Transition",
-           "make_action_agent", "make_duskill_skill_model", "make_sac", "make_skill_agent",
-           "tanh_gaussian_actor", "tanh_gaussian_log_prob", "tanh_gaussian_sample"]
+__all__ = ["Agent", "SAC", "SACConfig", "SACHyper", "SACState", "SWEEPABLE", "SkillModel",
+           "Transition", "make_action_agent", "make_duskill_skill_model", "make_sac",
+           "make_skill_agent", "sac_hyper", "tanh_gaussian_actor", "tanh_gaussian_log_prob",
+           "tanh_gaussian_sample"]

@@ -5,6 +5,8 @@ CPU test: obs = [position, goal] in 2-D, the action moves the point by 0.2 * a, 
 -|position - goal| per step, 20-step episodes (time limit only).
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -334,3 +336,119 @@ def test_spirl_c_skill_model_starts_at_its_prior():
     a = skill.decode(params, obs, z * 100.0, jnp.int32(0), jax.random.PRNGKey(3))
     assert a.shape == (5, 2) and float(jnp.abs(a).max()) <= 1.0
     assert skill.mode_policy(policy, params, obs).shape == (5, 4)
+
+
+# ---- per-run SAC settings (SACHyper) and sweeps ---------------------------------------------
+
+def _core(config):
+    from duskill_mjx.methods.bc import bc_actor
+    from duskill_mjx.sac import make_action_agent, make_sac
+
+    agent = make_action_agent(bc_actor(BC_TOY), BC_TOY.action_size, config)
+    return agent, make_sac(agent, BC_TOY.obs_size, config)
+
+
+def _batch(n=16, key=jax.random.PRNGKey(3)):
+    from duskill_mjx.sac import Transition
+
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    return Transition(obs=jax.random.normal(k1, (n, 4)),
+                      action=jnp.tanh(jax.random.normal(k2, (n, 2))),
+                      reward=jax.random.normal(k3, (n,)), terminal=jnp.zeros((n,)),
+                      next_obs=jax.random.normal(k4, (n, 4)))
+
+
+def test_actor_start_lets_the_critics_learn_alone_first():
+    base = SACConfig(hidden=16, depth=1, batch_size=16)
+    agent, sac = _core(dataclasses.replace(base, actor_start=2))
+    actor = make_bc_method(BC_TOY).init(jax.random.PRNGKey(0))["policy"]
+    s0 = sac.init(jax.random.PRNGKey(1), actor)
+    update = jax.jit(sac.update)
+    s1, m1 = update(s0, None, _batch(), jax.random.PRNGKey(4))
+    s2, m2 = update(s1, None, _batch(), jax.random.PRNGKey(5))
+    s3, m3 = update(s2, None, _batch(), jax.random.PRNGKey(6))
+    same = lambda a, b: all(np.array_equal(x, y) for x, y in  # noqa: E731
+                            zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    for s in (s1, s2):  # updates 0 and 1: actor, temperature and their Adam states kept
+        assert same(s.actor, s0.actor) and same(s.actor_opt, s0.actor_opt)
+        assert float(s.log_alpha) == float(s0.log_alpha)
+    assert not same(s1.critic, s0.critic) and not same(s2.critic, s1.critic)
+    assert [float(m["actor_on"]) for m in (m1, m2, m3)] == [0.0, 0.0, 1.0]
+    assert not same(s3.actor, s2.actor) and float(s3.log_alpha) != float(s2.log_alpha)
+    # the default (0) moves the actor at the first update
+    _, sac0 = _core(base)
+    t1, _ = jax.jit(sac0.update)(sac0.init(jax.random.PRNGKey(1), actor), None, _batch(),
+                                 jax.random.PRNGKey(4))
+    assert not same(t1.actor, s0.actor)
+    # alpha_lr 0: a fixed temperature
+    _, sacf = _core(dataclasses.replace(base, alpha_lr=0.0))
+    f1, _ = jax.jit(sacf.update)(sacf.init(jax.random.PRNGKey(1), actor), None, _batch(),
+                                 jax.random.PRNGKey(4))
+    assert float(f1.log_alpha) == float(s0.log_alpha) and not same(f1.actor, s0.actor)
+
+
+def test_vmapped_runs_read_their_own_settings():
+    """Two runs under one vmap, one of them with another SACConfig's SACHyper, equal each
+    config's own learner run alone: the settings come from the state, not the closure."""
+    from duskill_mjx.sac import sac_hyper
+
+    base = SACConfig(hidden=16, depth=1, batch_size=16)
+    other = dataclasses.replace(base, reward_scale=10.0, actor_lr=1e-3, init_alpha=0.5,
+                                target_entropy=0.5)
+    agent, sac = _core(base)
+    agent_o, sac_o = _core(other)
+    actor = make_bc_method(BC_TOY).init(jax.random.PRNGKey(0))["policy"]
+    k, kb, ku = jax.random.PRNGKey(1), jax.random.PRNGKey(2), jax.random.PRNGKey(3)
+    hyper = jax.tree.map(lambda *x: jnp.stack(x), sac_hyper(agent, base), sac_hyper(agent, other))
+
+    def two(h):
+        s = sac.init(k, actor, h)
+        for i in range(3):
+            s, _ = sac.update(s, None, _batch(key=jax.random.fold_in(kb, i)),
+                              jax.random.fold_in(ku, i))
+        return s
+
+    both = jax.jit(jax.vmap(two))(hyper)
+    for r, (cfg_sac, ag) in enumerate([(sac, agent), (sac_o, agent_o)]):
+        s = cfg_sac.init(k, actor)
+        for i in range(3):
+            s, _ = cfg_sac.update(s, None, _batch(key=jax.random.fold_in(kb, i)),
+                                  jax.random.fold_in(ku, i))
+        for a, b in zip(jax.tree.leaves(s), jax.tree.leaves(jax.tree.map(lambda x: x[r], both))):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(both.log_alpha[0], both.log_alpha[1])
+
+
+def test_sweep_settings_parse_validate_and_combine():
+    from duskill_mjx.methods import make_method
+    from train.online import (Table2Config, parse_assignments, summarize, sweep_table,
+                              sweep_variants)
+
+    sweep = parse_assignments(["actor_start=0,500", "reward-scale=1,10"], many=True)
+    assert sweep == (("actor_start", (0, 500)), ("reward_scale", (1.0, 10.0)))
+    assert parse_assignments(["target_kl=2"], many=False) == (("target_kl", 2.0),)
+    for bad, match in ((["discount=0.9"], "unknown SAC setting 'discount'"),
+                       (["actor_start=1.5"], "must be an int"), (["lr"], "NAME=VALUE"),
+                       (["lr=1", "lr=2"], "twice")):
+        with pytest.raises(ValueError, match=match):
+            parse_assignments(bad, many=True)
+    cfg = Table2Config(data="unused", out="unused", methods=("duskill",), levels=("level3",),
+                       seeds=2, sweep=sweep)
+    labels = [label for label, _ in sweep_variants(cfg)]
+    assert labels == ["actor_start=0 reward_scale=1.0", "actor_start=0 reward_scale=10.0",
+                      "actor_start=500 reward_scale=1.0", "actor_start=500 reward_scale=10.0"]
+    with pytest.raises(ValueError, match="SACConfig.actor_start"):
+        Table2Config(data="u", out="u", sweep=(("actor_start", (0, -1)),))
+    with pytest.raises(ValueError, match="not a per-run"):
+        Table2Config(data="u", out="u", sweep=(("hidden", (64,)),))
+    # summarize groups the runs by variant (variant-major, 2 seeds each)
+    runs = [dict(level="level3", seed=s, target="t", variant=label)
+            for label in labels for s in (0, 1)]
+    logs = [{"env_steps": [0] * 8, "eval_score": [0.0] * 8},
+            {"env_steps": [5] * 8, "eval_score": [1, 1, 2, 2, 3, 3, 4, 2]}]
+    rec = summarize(cfg, "duskill", make_method("duskill", TINY_SKILL), runs, logs)
+    finals = [v["levels"]["level3"]["mean"] for v in rec["variants"]]
+    assert finals == [1.0, 2.0, 3.0, 3.0] and rec["levels"]["level3"]["mean"] == 1.0
+    assert rec["variants"][3]["levels"]["level3"]["std"] == 1.0
+    table = sweep_table(rec, "level3")
+    assert "| actor_start=500 reward_scale=10.0 | 0.00 | 3.00 | 3.00 ± 1.00 |" in table

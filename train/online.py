@@ -49,6 +49,7 @@ import csv
 import dataclasses
 import functools
 import io
+import itertools
 import json
 import math
 import os
@@ -65,8 +66,9 @@ from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DatasetStack
 from duskill_mjx.fewshot import FewShotConfig, make_fewshot_fit
 from duskill_mjx.method import Method
-from duskill_mjx.sac import (Agent, SACConfig, SACState, Transition, make_action_agent,
-                             make_duskill_skill_model, make_sac, make_skill_agent)
+from duskill_mjx.sac import (SWEEPABLE, Agent, SACConfig, SACState, Transition,
+                             make_action_agent, make_duskill_skill_model, make_sac,
+                             make_skill_agent, sac_hyper)
 from experts.dataset_format import write_bytes, write_text
 from experts.sharding import map_local, select_lanes
 from train.tables import git_commit, load_models
@@ -173,11 +175,14 @@ class RunInputs:
         of the skill level; at the action level, BC's, whose policy starts the actor).
       env_params: the target configuration (single-lane ``envs.EnvParams``).
       demo_index: () int32, the run's warm-up trajectory in the demo DatasetStack.
+      hyper: the run's ``sac.SACHyper`` (a sweep's variant), or None: the trainer's
+        ``config.sac``.
     """
 
     params: Any
     env_params: Any
     demo_index: jax.Array
+    hyper: Any = None
 
 
 @struct.dataclass
@@ -264,6 +269,9 @@ def chunk_rows(trains: dict, evals: dict) -> dict:
     row.update({k: evals[k] for k in EVAL_KEYS})
     row["env_steps"] = evals["eval_env_steps"]
     return row
+
+
+EPISODE_KEYS = ("episodes", "score", "return")  # learn's sums over the episodes that ended
 
 
 def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
@@ -373,7 +381,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         example = Transition(obs=jnp.zeros((S,)), action=jnp.zeros((U,)), reward=jnp.float32(0),
                              terminal=jnp.float32(0), next_obs=jnp.zeros((S,)))
         state = OnlineState(
-            sac=sac.init(k_sac, policy),
+            sac=sac.init(k_sac, policy, run.hyper),
             replay=replay_lib.init(sched.replay_capacity, example),
             lanes=reset_lanes(jax.random.split(k_reset, E), run.env_params),
             key=k_run, iteration=jnp.int32(0), env_steps=jnp.int32(0),
@@ -418,7 +426,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         replay = replay_lib.insert(state.replay, Transition(
             obs=obs, action=u, reward=reward, terminal=terminal.astype(jnp.float32),
             next_obs=next_obs))
-        episodes = {"episodes": jnp.sum(over.astype(jnp.float32)),
+        episodes = {"episodes": jnp.sum(over.astype(jnp.float32)),  # EPISODE_KEYS
                     "score": jnp.sum(jnp.where(over, score, 0.0)),
                     "return": jnp.sum(jnp.where(over, ret, 0.0))}
         lanes = select_lanes(jnp.concatenate([over, jnp.zeros((Ev,), bool)]), fresh, lanes)
@@ -439,9 +447,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     def lanes_like(state: OnlineState) -> Lanes:
         """One run's E training lanes and Ev zero placeholders for the evaluation lanes
         (unfinished, so the loop starts; the first decision resets them)."""
-        ev = jax.eval_shape(reset_lanes, jax.random.split(state.key, Ev), state.env_params)
-        ev = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), ev)
-        return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), state.lanes, ev)
+        return jax.tree.map(lambda a: jnp.concatenate([a, jnp.zeros((Ev,) + a.shape[1:],
+                                                                    a.dtype)]), state.lanes)
 
     def run_chunks(states: OnlineState, iters):
         """``run_chunk`` of R runs at once (a leading run axis R on every leaf): the loop is
@@ -452,20 +459,24 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         start_steps = states.env_steps
         snapshot = states.sac.actor
         lanes0 = map_local(lanes_like, (states,))
-        one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype),
-                           (states, lanes0, snapshot))
+        one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), states)
 
-        def train_once(s, ln, a):
-            s, ln, fresh, (k_upd, step) = collect(s, ln, a, True, False)
-            return learn(s, ln, fresh, k_upd, step)
+        def one_update(s):  # a SAC update's metrics, for their shapes
+            k = jax.random.PRNGKey(0)
+            return sac.update(s.sac, s.params, replay_lib.sample(s.replay, k, B), k)[1]
 
-        shapes = jax.eval_shape(train_once, *one)  # (state, lanes, metrics, ready, episodes)
+        # the shapes of one update's metrics (traced without the env or the decoder: an
+        # eval_shape of a whole decision would trace the MJX step a second time)
+        update_shapes = jax.eval_shape(one_update, one)
 
         def zeros(tree):  # R runs' zeros of one run's shapes
             return jax.tree.map(lambda x: jnp.zeros((R,) + x.shape, x.dtype), tree)
 
-        acc0 = {"updates": zeros(shapes[2]), "ready": jnp.zeros((R,), jnp.float32),
-                "episodes": zeros(shapes[4])}
+        def no_episodes():
+            return {k: jnp.zeros((R,), jnp.float32) for k in EPISODE_KEYS}
+
+        acc0 = {"updates": zeros(update_shapes), "ready": jnp.zeros((R,), jnp.float32),
+                "episodes": no_episodes()}
 
         def evaluating(lanes: Lanes) -> jax.Array:
             return jnp.any(~finished(lanes)[:, E:])
@@ -484,8 +495,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
                 return map_local(learn, (states, lanes, fresh, k_upd, step))
 
             def eval_branch(states, lanes):
-                return (states, lanes, zeros(shapes[2]), jnp.zeros((R,), bool),
-                        zeros(shapes[4]))
+                return (states, lanes, zeros(update_shapes), jnp.zeros((R,), bool),
+                        no_episodes())
 
             states, lanes, m, ready, eps = jax.lax.cond(training, train_branch, eval_branch,
                                                         states, lanes)
@@ -659,9 +670,10 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
         keys, runs = shard_leading((keys, runs))
     identity = _jsonable(identity or {})
     # "chunk_program" 2: evaluations beside training (a checkpoint of 1, evaluations after
-    # it, has another log layout)
+    # it, has another log layout); 3: SACState holds the run's SACHyper and bare Adam
+    # moments (another leaf layout)
     identity = {**identity, "online": _jsonable(dataclasses.asdict(trainer.config)), "runs": R,
-                "chunk_program": 2}
+                "chunk_program": 3}
     manager = _manager(checkpoint_dir) if checkpoint_dir else None
     t0 = time.perf_counter()
 
@@ -749,6 +761,9 @@ class Table2Config:
     model_configs: tuple = ()  # ((method, config), ...) overriding the paper defaults
     online: OnlineConfig = OnlineConfig()
     checkpoint_every: int = 1
+    sweep: tuple = ()  # ((SACConfig field of sac.SWEEPABLE, (value, ...)), ...): every
+    #   combination of the values runs beside the others, with the same seeds (a variant
+    #   sets those fields of online.sac); (): online.sac alone
 
     def __post_init__(self):
         from experts import suite
@@ -767,6 +782,35 @@ class Table2Config:
         if self.targets_per_level is not None and self.targets_per_level < 1:
             raise ValueError(f"Table2Config.targets_per_level must be >= 1, got "
                              f"{self.targets_per_level}")
+        names = [n for n, _ in self.sweep]
+        for n, vals in self.sweep:
+            if n not in SWEEPABLE:
+                raise ValueError(f"Table2Config.sweep: {n!r} is not a per-run SAC setting; "
+                                 f"known: {', '.join(SWEEPABLE)}")
+            if not isinstance(vals, tuple) or not vals:
+                raise ValueError(f"Table2Config.sweep: {n} needs a non-empty tuple of values, "
+                                 f"got {vals!r}")
+        if len(set(names)) != len(names):
+            raise ValueError(f"Table2Config.sweep names a field twice: {names}")
+        sweep_variants(self)  # each combination is a valid SACConfig
+
+
+def sweep_variants(cfg: Table2Config) -> list[tuple[str, dict]]:
+    """(label, {SACConfig field: value}) of every combination of ``cfg.sweep``, the first
+    values of every field first; [("", {})] without a sweep.
+
+    Raises:
+      ValueError: a combination that is no valid SACConfig (the field is named).
+    """
+    if not cfg.sweep:
+        return [("", {})]
+    names = [n for n, _ in cfg.sweep]
+    out = []
+    for combo in itertools.product(*[vals for _, vals in cfg.sweep]):
+        values = dict(zip(names, combo))
+        dataclasses.replace(cfg.online.sac, **values)  # validates
+        out.append((" ".join(f"{n}={v}" for n, v in values.items()), values))
+    return out
 
 
 def level_targets(cfg: Table2Config) -> dict:
@@ -859,14 +903,24 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
     t0 = time.perf_counter()
     params = _pretrained(cfg, name, method, log)
     pretrain_s = time.perf_counter() - t0
-    demos, run_info = _demo_stack(cfg, targets, method.horizon)
+    demos, base_info = _demo_stack(cfg, targets, method.horizon)
+    variants = sweep_variants(cfg)
+    # variant-major: run v * n + i is variant v of (level, target, seed) i, whose warm-up
+    # trajectory and PRNG key are the same in every variant (a paired comparison)
+    n = len(base_info)
+    run_info = [dict(r, **({"variant": label, "sweep": values} if cfg.sweep else {}))
+                for label, values in variants for r in base_info]
     R = len(run_info)
     index = np.asarray([r["level_index"] * cfg.seeds + (r["seed"] - cfg.seed) for r in run_info])
     env_params = envs.stack_params([envs.make_params(r["sequence"], cfg.domain, r["omega"])
                                     for r in run_info])
+    hypers = [sac_hyper(agent, dataclasses.replace(cfg.online.sac, **values))
+              for _, values in variants for _ in base_info]
     runs = RunInputs(params=jax.tree.map(lambda x: jnp.asarray(x)[index], params),
-                     env_params=env_params, demo_index=jnp.arange(R, dtype=jnp.int32))
-    keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(r["seed"]), 1 + i)
+                     env_params=env_params,
+                     demo_index=jnp.asarray(np.arange(R) % n, jnp.int32),
+                     hyper=jax.tree.map(lambda *x: jnp.stack(x), *hypers))
+    keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(r["seed"]), 1 + i % n)
                       for i, r in enumerate(run_info)])
     env = envs.MultiStageEnv()
     trainer = make_train(cfg.online, env, method, agent, demos)
@@ -877,7 +931,7 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
         f"{sch.updates_per_iteration} updates per iteration")
     identity = {"method": name, "model": dataclasses.asdict(method.config),
                 "runs": run_info, "domain": cfg.domain, "pretrain_steps": cfg.pretrain_steps,
-                "models": cfg.models}
+                "models": cfg.models, "sweep": _jsonable(cfg.sweep)}
     t1 = time.perf_counter()
     _, logs = run_online(trainer, keys, runs,
                          checkpoint_dir=os.path.join(cfg.out, "online", name, "checkpoints"),
@@ -898,25 +952,44 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
 
 def summarize(cfg: Table2Config, name: str, method: Method, run_info: list, logs: list) -> dict:
     """Per level: the final evaluation's mean and std over seeds (each seed averaged over
-    its targets), and the learning curve (the same statistic at every chunk edge)."""
+    its targets), and the learning curve (the same statistic at every chunk edge). With a
+    sweep, ``levels`` is the first variant's and ``variants`` lists every variant's."""
+    steps = [int(np.max(r["env_steps"])) for r in logs]
+    variants = sweep_variants(cfg)
+    finished = len(logs) == (cfg.online.total_env_steps // cfg.online.chunk_env_steps) + 1
+    record = dict(format=RESULT_FORMAT, method=method.name, key=name,
+                  column=TABLE2_COLUMNS[name], domain=cfg.domain, seeds=cfg.seeds,
+                  levels=_level_stats(cfg, name, run_info, logs, variants[0][0]),
+                  env_steps=steps, finished=finished,
+                  eval_episodes_per_run=cfg.online.eval_envs, runs=run_info)
+    if cfg.sweep:
+        record["variants"] = [dict(label=label, values=values,
+                                   levels=_level_stats(cfg, name, run_info, logs, label))
+                              for label, values in variants]
+    return record
+
+
+def _level_stats(cfg: Table2Config, name: str, run_info: list, logs: list, variant: str) -> dict:
+    """summarize's per-level statistics over the runs of one sweep ``variant`` label ("":
+    no sweep)."""
     from train import paper_results
 
     levels = {}
-    steps = [int(np.max(r["env_steps"])) for r in logs]
+    mine = [i for i, ri in enumerate(run_info) if ri.get("variant", "") == variant]
     for li, lv in enumerate(cfg.levels):
         curve = []
         for r in logs:
             score = np.asarray(r["eval_score"])
-            per_seed = [float(np.mean([score[i] for i, ri in enumerate(run_info)
-                                       if ri["level"] == lv and ri["seed"] == cfg.seed + s]))
+            per_seed = [float(np.mean([score[i] for i in mine if run_info[i]["level"] == lv
+                                       and run_info[i]["seed"] == cfg.seed + s]))
                         for s in range(cfg.seeds)]
             curve.append(dict(mean=float(np.mean(per_seed)), std=float(np.std(per_seed)),
                               per_seed=per_seed))
         final = np.asarray(logs[-1]["eval_score"])
         per_target = {}
-        for i, ri in enumerate(run_info):
-            if ri["level"] == lv:
-                per_target.setdefault(ri["target"], []).append(float(final[i]))
+        for i in mine:
+            if run_info[i]["level"] == lv:
+                per_target.setdefault(run_info[i]["target"], []).append(float(final[i]))
         paper_key = "bc+sac" if name == "bc" else name
         paper = paper_results.TABLE2.get(paper_key)
         row = TABLE2_LEVELS.index(lv) if lv in TABLE2_LEVELS else None
@@ -927,11 +1000,7 @@ def summarize(cfg: Table2Config, name: str, method: Method, run_info: list, logs
             curve=curve,
             paper=(dict(mean=paper[row][0], std=paper[row][1])
                    if paper is not None and row is not None else None))
-    finished = len(logs) == (cfg.online.total_env_steps // cfg.online.chunk_env_steps) + 1
-    return dict(format=RESULT_FORMAT, method=method.name, key=name,
-                column=TABLE2_COLUMNS[name], domain=cfg.domain, seeds=cfg.seeds,
-                levels=levels, env_steps=steps, finished=finished,
-                eval_episodes_per_run=cfg.online.eval_envs, runs=run_info)
+    return levels
 
 
 def _fmt(m, s) -> str:
@@ -1093,6 +1162,42 @@ def tiny_preset() -> dict:
         pretrain_steps=20, pretrain_chunk=10, targets_per_level=1)
 
 
+def _sac_value(name: str, text: str):
+    """A --sac / --sweep value of SACConfig field ``name`` (int for actor_start, else a
+    float); ValueError naming both if ``name`` is not per-run or ``text`` no number."""
+    if name not in SWEEPABLE:
+        raise ValueError(f"unknown SAC setting {name!r}; known: {', '.join(SWEEPABLE)}")
+    try:
+        return int(text) if name == "actor_start" else float(text)
+    except ValueError:
+        kind = "an int" if name == "actor_start" else "a number"
+        raise ValueError(f"{name}={text!r}: the value must be {kind}") from None
+
+
+def parse_assignments(items, many: bool) -> tuple:
+    """((name, value), ...) from ``--sac NAME=VALUE`` items, or ((name, (value, ...)), ...)
+    from ``--sweep NAME=V1,V2`` items (``many``).
+
+    Raises:
+      ValueError: an item without '=', an unknown name, a value that is no number, or a
+        name given twice.
+    """
+    out, seen = [], set()
+    for item in items or ():
+        name, eq, text = item.partition("=")
+        name = name.strip().replace("-", "_")
+        if not eq or not text.strip():
+            raise ValueError(f"{item!r}: expected NAME=VALUE" + (",VALUE..." if many else ""))
+        if name in seen:
+            raise ValueError(f"{name} is given twice")
+        seen.add(name)
+        if many:
+            out.append((name, tuple(_sac_value(name, t.strip()) for t in text.split(","))))
+        else:
+            out.append((name, _sac_value(name, text.strip())))
+    return tuple(out)
+
+
 def _online_config(args, base: OnlineConfig) -> OnlineConfig:
     over = {}
     for arg, field in (("env_steps", "total_env_steps"), ("num_envs", "num_envs"),
@@ -1102,6 +1207,9 @@ def _online_config(args, base: OnlineConfig) -> OnlineConfig:
         v = getattr(args, arg, None)
         if v is not None:
             over[field] = v
+    sac = dict(parse_assignments(getattr(args, "sac", None), many=False))
+    if sac:
+        over["sac"] = dataclasses.replace(base.sac, **sac)
     return dataclasses.replace(base, **over)
 
 
@@ -1118,7 +1226,8 @@ def _table2_config(args, methods, levels, targets=None) -> Table2Config:
         pretrain_steps=args.pretrain_steps or preset.get("pretrain_steps"),
         pretrain_chunk=args.pretrain_chunk or preset.get("pretrain_chunk", 5000),
         models=args.models or None, model_configs=preset.get("model_configs", ()),
-        online=online, checkpoint_every=args.checkpoint_every)
+        online=online, checkpoint_every=args.checkpoint_every,
+        sweep=parse_assignments(getattr(args, "sweep", None), many=True))
 
 
 def cmd_online(args) -> int:
@@ -1138,11 +1247,33 @@ def cmd_online(args) -> int:
         rec = run_method(cfg, args.method.lower(), log=lambda m: print(m, flush=True))
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
+    folder = os.path.join(cfg.out, "online", args.method.lower())
+    if cfg.sweep:
+        table = sweep_table(rec, args.level)
+        write_text(os.path.join(folder, "sweep.md"), table)
+        print(table, end="")
     c = rec["levels"][args.level]
     print(f"{rec['column']} on {args.target} ({args.level}): {_fmt(c['mean'], c['std'])} "
-          f"stages after {rec['env_steps'][-1]} env steps; "
-          f"{os.path.join(cfg.out, 'online', args.method.lower(), 'result.json')}")
+          f"stages after {rec['env_steps'][-1]} env steps"
+          + (" (the sweep's first variant)" if cfg.sweep else "")
+          + f"; {os.path.join(folder, 'result.json')}")
     return 0
+
+
+def sweep_table(record: dict, level: str) -> str:
+    """Markdown: one row per sweep variant of ``record`` (run_method's, with a sweep): the
+    mean stages completed at every evaluation and the last one's mean ± std over seeds."""
+    steps = record["env_steps"]
+    head = ["variant"] + [f"{s // 1000}k" if s % 1000 == 0 and s else str(s) for s in steps] \
+        + ["final"]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    for v in record["variants"]:
+        c = v["levels"][level]
+        lines.append("| " + " | ".join([v["label"]] + [f"{p['mean']:.2f}" for p in c["curve"]]
+                                       + [_fmt(c["mean"], c["std"])]) + " |")
+    return "\n".join(lines) + (f"\n\n{record['column']}, {level}, {record['seeds']} seed(s) "
+                                f"per variant, {record['eval_episodes_per_run']} evaluation "
+                                "episodes per run and evaluation.\n")
 
 
 def cmd_table2(args) -> int:
@@ -1184,6 +1315,8 @@ def _common_args(p) -> None:
     p.add_argument("--warmup-steps", type=int, default=None, help="warm-up updates (1000)")
     p.add_argument("--updates", type=int, default=None, help="SAC updates per iteration")
     p.add_argument("--checkpoint-every", type=int, default=1, help="chunks between checkpoints")
+    p.add_argument("--sac", action="append", metavar="NAME=VALUE",
+                   help="a SAC setting for every run (repeatable): " + ", ".join(SWEEPABLE))
     p.add_argument("--tiny", action="store_true", help="CPU smoke-test preset: tiny networks, "
                    "80 env steps, 40-step episodes, 1 target per level (not a result)")
 
@@ -1205,6 +1338,10 @@ def add_online_parsers(subparsers) -> None:
     o.add_argument("--target", default="",
                    help="few-shot config name of the level, e.g. puck-button-drawer-door_0-6-2-2 "
                         "(default: the level's first)")
+    o.add_argument("--sweep", action="append", metavar="NAME=V1,V2",
+                   help="run every combination of these SAC settings side by side in one "
+                        "program, the same seeds in each (repeatable; names as --sac); "
+                        "writes sweep.md")
     o.add_argument("--out", default="out/online", help="run folder (default %(default)s)")
     o.set_defaults(func=cmd_online)
 
@@ -1228,5 +1365,6 @@ def add_online_parsers(subparsers) -> None:
 __all__ = ["Lanes", "OnlineConfig", "OnlineState", "OnlineTrainer", "RunInputs", "Schedule",
            "TABLE2_COLUMNS", "TABLE2_LEVELS", "TABLE2_METHODS", "Table2Config",
            "add_online_parsers", "cmd_online", "cmd_table2", "compiled_programs", "draw_curves",
-           "level_targets", "make_train", "online_agent", "run_method", "run_online", "run_table2",
-           "schedule", "summarize", "tiny_preset", "write_table2"]
+           "level_targets", "make_train", "online_agent", "parse_assignments", "run_method",
+           "run_online", "run_table2", "schedule", "summarize", "sweep_table", "sweep_variants",
+           "tiny_preset", "write_table2"]
