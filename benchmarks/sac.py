@@ -3,8 +3,8 @@ and the wall time of whole 3e5-step runs, for 1 run and N runs vmapped in one pr
 
 The programs are exactly those of ``duskill-mjx online`` / ``table2`` (train.online):
 ``num_envs`` MJX envs per run, decisions every h = 10 steps decoded by the full K = 50 step
-guided diffusion (DuSkill) or every step by the policy (BC+SAC), SAC updates, and an
-evaluation of every chunk's starting policy beside its training. The models are freshly
+guided diffusion (DuSkill) or every step by the policy (BC+SAC), SAC updates, and a last
+call that evaluates every chunk edge's policy at once. The models are freshly
 initialized at the paper's sizes (the speed does not depend on the weights; an untrained
 policy completes no stage, so evaluation episodes run their full stage budgets, the
 slowest case), and the warm-up uses a synthetic trajectory.
@@ -12,10 +12,10 @@ slowest case), and the warm-up uses a synthetic trajectory.
   python benchmarks/sac.py --out benchmarks/results                 # GPU: the issue's target
   python benchmarks/sac.py --out /tmp/sac_bench --tiny              # CPU: a smoke test
 
-Reported per (method, runs): compile + warm-up, compile + first evaluation, evaluation
-alone, training chunks (each with its starting policy's evaluation beside it), env steps/s
-per run and in all, and the wall time of the whole run (everything from init to the final
-evaluation, compiles included).
+Reported per (method, runs): compile + warm-up (init), compile + the first training chunk,
+each chunk, the last call's evaluation of all seven policies, env steps/s per run and in
+all (over the chunks after the first), and the wall time of the whole run (everything from
+init to the end of the evaluation, compiles included).
 """
 
 from __future__ import annotations
@@ -74,26 +74,22 @@ def bench(name: str, runs: int, online: OnlineConfig, model_config, log=print) -
     t_start = time.perf_counter()
     state, _ = jax.block_until_ready(init(keys, inputs))
     t_init = time.perf_counter() - t_start
-    t0 = time.perf_counter()
-    state, m = jax.block_until_ready(chunk(state, jnp.int32(0)))
-    t_first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    state, m = jax.block_until_ready(chunk(state, jnp.int32(0)))
-    t_eval = time.perf_counter() - t0
     walls = []
     iters = jnp.int32(sch.iterations_per_chunk)
-    for c in range(sch.num_chunks):
+    for c in range(sch.num_chunks):  # the first call compiles the program
         t0 = time.perf_counter()
         state, m = jax.block_until_ready(chunk(state, iters))
         walls.append(time.perf_counter() - t0)
-        log(f"  {name} x{runs}: chunk {c + 1}/{sch.num_chunks} {walls[-1]:.2f} s, its "
-            f"starting policy's eval score {float(np.mean(np.asarray(m['eval_score']))):.2f}, "
-            f"eval length {float(np.mean(np.asarray(m['eval_length']))):.0f}")
-    # A run: init, the chunks (each evaluating its starting policy beside its training) and
-    # one evaluation-only call for the final policy, which the first call (compile +
-    # evaluation) stands for; the extra evaluation is not part of a run.
-    total = time.perf_counter() - t_start - t_eval
-    train_s = float(np.sum(walls))
+        log(f"  {name} x{runs}: chunk {c + 1}/{sch.num_chunks} {walls[-1]:.2f} s, train score "
+            f"{float(np.mean(np.asarray(m['train_score']))):.2f}")
+    t0 = time.perf_counter()
+    state, m = jax.block_until_ready(chunk(state, jnp.int32(0)))
+    t_eval = time.perf_counter() - t0
+    log(f"  {name} x{runs}: evaluation of {sch.num_chunks + 1} policies {t_eval:.2f} s, "
+        f"mean length {float(np.mean(np.asarray(m['eval_length']))):.0f} steps")
+    total = time.perf_counter() - t_start
+    # a chunk's time without the compile: the median of the later ones (the first if alone)
+    per_chunk = float(np.median(walls[1:])) if len(walls) > 1 else walls[0]
     steps = online.total_env_steps
     return dict(
         method=method.name, runs=runs, num_envs=online.num_envs, horizon=agent.horizon,
@@ -104,10 +100,12 @@ def bench(name: str, runs: int, online: OnlineConfig, model_config, log=print) -
         fused_heads=getattr(model_config, "fused_heads", None),
         updates_per_iteration=sch.updates_per_iteration,
         iterations=sch.iterations_per_chunk * sch.num_chunks,
-        init_and_warmup_s=t_init, compile_and_first_eval_s=t_first, eval_s=t_eval,
-        chunk_s=walls, train_chunks_s=train_s,
-        env_steps_per_s_per_run=steps / train_s, env_steps_per_s_all_runs=runs * steps / train_s,
-        run_wall_s=total, final_eval_score=float(np.mean(np.asarray(m["eval_score"]))))
+        init_and_warmup_s=t_init, compile_and_first_chunk_s=walls[0], chunk_s=walls,
+        chunk_median_s=per_chunk, final_eval_s=t_eval,
+        env_steps_per_s_per_run=steps / (per_chunk * sch.num_chunks),
+        env_steps_per_s_all_runs=runs * steps / (per_chunk * sch.num_chunks),
+        run_wall_s=total,
+        final_eval_score=float(np.mean(np.asarray(m["eval_score"])[:, -1])))
 
 
 def main():
@@ -161,24 +159,25 @@ def main():
             print(f"{r['method']} x{runs}: {r['env_steps_per_s_per_run']:,.0f} env steps/s per "
                   f"run ({r['env_steps_per_s_all_runs']:,.0f} in all), run wall "
                   f"{r['run_wall_s']:.1f} s (compile + warm-up {r['init_and_warmup_s']:.1f} s, "
-                  f"compile + eval {r['compile_and_first_eval_s']:.1f} s, eval "
-                  f"{r['eval_s']:.1f} s)", flush=True)
+                  f"compile + first chunk {r['compile_and_first_chunk_s']:.1f} s, chunk "
+                  f"{r['chunk_median_s']:.1f} s, evaluation {r['final_eval_s']:.1f} s)",
+                  flush=True)
     record = dict(device=device, jax=jax.__version__, tiny=args.tiny, cache=args.cache,
                   online=json.loads(json.dumps(dataclasses.asdict(online), default=str)),
                   rows=rows)
     tag = "sac_tiny" if args.tiny else "sac"
     md = [f"Online SAC on {device} (jax {jax.__version__}); {online.total_env_steps:,} env "
           f"steps per run, {online.num_envs} envs per run, evaluation of "
-          f"{online.eval_envs} episodes every {online.chunk_env_steps:,} env steps"
-          + (f"; persistent compilation cache {args.cache}." if args.cache else "."), "",
-          "| method | runs | env steps/s per run | all runs | eval alone (s) | "
-          "compile+warm-up (s) | compile+eval (s) | run wall (s) |",
-          "|---|---:|---:|---:|---:|---:|---:|---:|"]
+          f"{online.eval_envs} episodes per {online.chunk_env_steps:,} env steps, all in the "
+          "last call" + (f"; persistent compilation cache {args.cache}." if args.cache else "."),
+          "", "| method | runs | env steps/s per run | all runs | compile+warm-up (s) | "
+          "compile+first chunk (s) | chunk (s, median) | evaluation (s) | run wall (s) |",
+          "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         md.append(f"| {r['method']} | {r['runs']} | {r['env_steps_per_s_per_run']:,.0f} | "
-                  f"{r['env_steps_per_s_all_runs']:,.0f} | {r['eval_s']:.1f} | "
-                  f"{r['init_and_warmup_s']:.1f} | {r['compile_and_first_eval_s']:.1f} | "
-                  f"{r['run_wall_s']:.1f} |")
+                  f"{r['env_steps_per_s_all_runs']:,.0f} | {r['init_and_warmup_s']:.1f} | "
+                  f"{r['compile_and_first_chunk_s']:.1f} | {r['chunk_median_s']:.1f} | "
+                  f"{r['final_eval_s']:.1f} | {r['run_wall_s']:.1f} |")
     publish(args.out, tag, record, md)
 
 

@@ -30,6 +30,11 @@ def test_help_for_each_command(capsys):
     (["table2", "--data", "/nonexistent", "--methods", "duskill"], "manifest.json does not exist"),
     (["table2", "--data", "/nonexistent", "--targets-per-level", "0"], "targets_per_level"),
     (["online", "--data", "/nonexistent"], "manifest.json does not exist"),
+    (["online", "--data", "/nonexistent", "--sweep", "discount=0.9,0.99"],
+     "unknown SAC setting 'discount'"),
+    (["online", "--data", "/nonexistent", "--sweep", "actor_start=0,-5"], "actor_start"),
+    (["table2", "--data", "/nonexistent", "--sac", "alpha_lr=-1"], "alpha_lr"),
+    (["table2", "--data", "/nonexistent", "--sac", "target_kl"], "NAME=VALUE"),
 ])
 def test_bad_input_is_a_clear_error(argv, match):
     with pytest.raises(SystemExit) as e:

@@ -22,7 +22,7 @@ from duskill_mjx.nets import gaussian_log_prob
 from duskill_mjx.sac import (SACConfig, make_duskill_skill_model,
                              tanh_gaussian_log_prob, tanh_gaussian_sample)
 from duskill_mjx.nets import Gaussian
-from train.online import (EVAL_KEYS, OnlineConfig, RunInputs, compiled_programs, make_train,
+from train.online import (OnlineConfig, RunInputs, compiled_programs, make_train,
                           online_agent, run_online, schedule)
 
 
@@ -166,8 +166,8 @@ def test_action_level_sac_learns_point_task():
     _, logs = run_online(trainer, jax.random.split(jax.random.PRNGKey(1), 1), _runs(params),
                          log=lambda m: None)
     assert [int(r["env_steps"][0]) for r in logs] == [0, 800, 1600]
-    # 16 evaluation episodes in the chunk program's 16 lanes (8 of them padded training
-    # lanes): each ran from its reset to the time limit
+    # 16 evaluation episodes per chunk edge, all in the last call: each ran from its reset
+    # to the time limit
     assert all(r["eval_length"][0] == env.episode_length for r in logs)
     # reference: uniform random actions on the same task
     keys = jax.random.split(jax.random.PRNGKey(2), 256)
@@ -269,26 +269,41 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path):
                    identity={"method": "other"})
 
 
-def test_evaluation_beside_training_is_the_starting_policys(skill_setup):
-    """A chunk program's evaluation lanes run the policy the chunk started from: the same
-    episodes as an evaluation-only call from that state, while the actor trains."""
-    trainer, params = skill_setup
-    init, chunk = compiled_programs(trainer)  # run_online's programs (no recompile)
-    copy = lambda t: jax.tree.map(jnp.copy, t)  # noqa: E731 (chunk donates its state)
-    iters = jnp.int32(trainer.schedule.iterations_per_chunk)
-    state, _ = init(jax.random.split(jax.random.PRNGKey(5), 2), _runs(params, 2))
-    state, _ = chunk(state, iters)  # past learning_starts: the next chunk updates throughout
-    trained, both = chunk(copy(state), iters)
-    _, alone = chunk(copy(state), jnp.int32(0))
-    assert np.asarray(both["eval_env_steps"]).tolist() == [16, 16]
-    assert np.asarray(both["env_steps"]).tolist() == [32, 32]
-    assert np.asarray(alone["env_steps"]).tolist() == [16, 16]
-    assert np.asarray(alone["updates"]).tolist() == [0.0, 0.0]
-    for k in EVAL_KEYS:
-        np.testing.assert_allclose(np.asarray(both[k]), np.asarray(alone[k]), rtol=1e-5, err_msg=k)
-    moved = [not np.allclose(a, b) for a, b in zip(jax.tree.leaves(trained.sac.actor),
-                                                    jax.tree.leaves(state.sac.actor))]
-    assert any(moved)
+def test_last_call_evaluates_every_chunk_edge_policy():
+    """Each training call keeps the policy it starts from; the last call (0 iterations)
+    evaluates snapshot j exactly as a standalone evaluation of the actor after j chunks
+    with key fold_in(eval_key, j) (the action level: deterministic actions, so the
+    episodes are equal), while the training envs stay as they were."""
+    env = PointEnv()
+    method = make_bc_method(BC_TOY)
+    cfg = OnlineConfig(total_env_steps=24, num_envs=2, chunk_env_steps=8,
+                       updates_per_iteration=2, learning_starts=4, eval_envs=3, max_steps=10,
+                       warmup_steps=0, sac=SACConfig(hidden=16, depth=1, batch_size=8, lr=1e-2))
+    trainer = make_train(cfg, env, method, online_agent("bc", method, cfg))
+    init, chunk = compiled_programs(trainer)
+    params = method.init(jax.random.PRNGKey(0))
+    state, _ = init(jax.random.split(jax.random.PRNGKey(7), 1), _runs(params))
+    actors = []
+    for _ in range(trainer.schedule.num_chunks):
+        actors.append(jax.tree.map(lambda x: np.asarray(x[0]), state.sac.actor))
+        state, m = chunk(state, jnp.int32(trainer.schedule.iterations_per_chunk))
+        assert np.asarray(m["eval_score"]).shape == (1, 4) and not np.any(m["eval_length"])
+    actors.append(jax.tree.map(lambda x: np.asarray(x[0]), state.sac.actor))
+    lanes_before = jax.tree.map(np.asarray, state.lanes)
+    state, m = chunk(state, jnp.int32(0))
+    assert np.asarray(m["eval_env_steps"]).tolist() == [[0, 8, 16, 24]]
+    assert np.asarray(m["updates"]).tolist() == [0.0]
+    evaluate = jax.jit(trainer.evaluate)
+    for j, actor in enumerate(actors):
+        score, ret, length = evaluate(actor, None, ENV_PARAMS,
+                                      jax.random.fold_in(state.eval_key[0], j))
+        np.testing.assert_allclose(np.asarray(m["eval_return"])[0, j], np.mean(ret), rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(m["eval_length"])[0, j], np.mean(length))
+        np.testing.assert_allclose(np.asarray(m["eval_score"])[0, j], np.mean(score))
+    # training moved the actor, so the groups' policies differ
+    assert not np.allclose(jax.tree.leaves(actors[0])[0], jax.tree.leaves(actors[-1])[0])
+    for a, b in zip(jax.tree.leaves(lanes_before), jax.tree.leaves(state.lanes)):
+        np.testing.assert_array_equal(a[:, :2], np.asarray(b)[:, :2])  # training lanes kept
 
 
 def test_skill_agent_shapes(skill_setup):

@@ -30,17 +30,21 @@ each env fewer than two episodes, i.e. fewer policy improvements between the epi
 Skill level: one update per transition (SPiRL's ratio): 50 updates per iteration, 30,000
 in all. Action level: 8 updates per iteration of 50 env steps (48,000 in all; one per env
 step would be 300,000 sequential updates, several minutes of the GPU per program). 36
-runs x 50 envs = 1,800 MJX lanes in one program. Evaluation: ``eval_envs`` episodes per
-run with the deterministic policy at every chunk edge (every 50k env steps and at 0); the
-learning curve is those evaluations against env steps (the paper's sample-efficiency
-figure), and Table 2 is the last one. Each chunk program evaluates the policy it starts
-from in ``eval_envs`` extra lanes while its training envs run (the evaluation of a policy
-overlaps the next 50k training steps instead of stalling them), and a last program
-evaluates the final policy: a run is 6 x max(1,000, evaluation length) + one evaluation
-length sequential env steps instead of 7 evaluations + 6,000.
+runs x 50 envs = 1,800 MJX training lanes in one program. Evaluation: ``eval_envs``
+episodes per run with the deterministic policy at every chunk edge (every 50k env steps
+and at 0); the learning curve is those evaluations against env steps (the paper's
+sample-efficiency figure), and Table 2 is the last one. Each training call keeps the
+policy it starts from (``OnlineState.snapshots``), and a last call evaluates all seven
+at once in 7 x ``eval_envs`` lanes beside the (then frozen) training envs, every policy
+from the same initial states (reset keys from the run's ``eval_key`` and the policy's
+index): a run is 6 x 1,000 + one evaluation length (at most 3,000) sequential env steps.
+An evaluation beside each chunk's training made each chunk as long as the longer of the
+two (3,000 steps for a policy that runs its episodes to their budgets), and one after it
+added the evaluation's length to every chunk.
 
-Checkpoints (orbax) hold the whole vmapped state, replay buffers included, and the log;
-a run resumed from one continues exactly (same device and program).
+Checkpoints (orbax) hold the whole vmapped state, replay buffers and snapshots included,
+and the chunks' metrics; a run resumed from one continues exactly (same device and
+program).
 """
 
 from __future__ import annotations
@@ -207,13 +211,19 @@ class OnlineState:
     Attributes:
       sac: the SAC learner (actor = the policy, twin critics, targets, temperature, Adam).
       replay: the on-device replay buffer of Transitions.
-      lanes: the training envs.
+      lanes: the E training envs, then P = num_chunks + 1 groups of Ev evaluation lanes
+        (finished but during the last call).
       key: PRNG key the next iteration splits.
       iteration: () int32 iterations done.
       env_steps: () int32 env steps taken by the training envs (iterations x E x h; a
         lane's frozen steps after its episode ended within a decision are included).
       params: the frozen pretrained model (RunInputs.params).
       env_params: the target configuration.
+      snapshots: the actor params at the start of each chunk call, every leaf (P, ...):
+        j, the policy after j chunks (the last call's own start is slot P - 1).
+      snapshot_steps: (P,) int32 env steps of each snapshot.
+      calls: () int32 chunk calls made (snapshots taken).
+      eval_key: PRNG key of the evaluation lanes' resets (fixed for the run).
     """
 
     sac: SACState
@@ -224,6 +234,10 @@ class OnlineState:
     env_steps: jax.Array
     params: Any
     env_params: Any
+    snapshots: Any
+    snapshot_steps: jax.Array
+    calls: jax.Array
+    eval_key: jax.Array
 
 
 class OnlineTrainer(NamedTuple):
@@ -261,13 +275,19 @@ EVAL_KEYS = ("eval_score", "eval_return", "eval_length", "eval_all")
 
 
 def chunk_rows(trains: dict, evals: dict) -> dict:
-    """One log row (or curve of rows) from two chunk programs' metrics: the training
-    metrics of the chunk that ended at the row's env steps (``trains``; zeros for row 0)
-    and the evaluation of the policy it left, which the next chunk program ran beside its
-    own training (``evals``). ``env_steps`` is the evaluated policy's."""
-    row = {k: v for k, v in trains.items() if k not in EVAL_KEYS and k != "eval_env_steps"}
-    row.update({k: evals[k] for k in EVAL_KEYS})
-    row["env_steps"] = evals["eval_env_steps"]
+    """The log rows of a run (or of R runs) from its chunk calls' metrics.
+
+    Args:
+      trains: the training calls' metrics, every leaf (C, ...): chunk c + 1's training.
+      evals: the last call's metrics, every eval leaf (..., P = C + 1): policy j's
+        evaluation (the policy after j chunks).
+    Returns the rows, every leaf (P, ...): row j is policy j's evaluation and chunk j's
+    training metrics (zeros for row 0); ``env_steps`` is the evaluated policy's.
+    """
+    row = {k: jnp.concatenate([jnp.zeros_like(v[:1]), v]) for k, v in trains.items()
+           if k not in EVAL_KEYS and k != "eval_env_steps"}
+    row.update({k: jnp.moveaxis(evals[k], -1, 0) for k in EVAL_KEYS})
+    row["env_steps"] = jnp.moveaxis(evals["eval_env_steps"], -1, 0)
     return row
 
 
@@ -292,21 +312,25 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     Returns an OnlineTrainer of pure functions (S = obs size, U = agent action size):
       init(key, run: RunInputs, demos) -> (OnlineState, warm-up metrics dict of scalars);
         ``demos``: the trainer's ``demos()`` (or a stack of the same shapes).
-      run_chunk(state, iters () int32) -> (state, metrics dict of scalars): ``iters``
-        iterations and, at the same time, ``eval_envs`` evaluation episodes of the policy
-        the state held at the call (one lanes program: num_envs + eval_envs lanes; the
-        program runs until both are done). Metrics: eval_env_steps (the evaluated policy's
-        env steps), eval_score (mean score_metric at episode end), eval_return,
-        eval_length, eval_all (fraction of episodes with score 4); env_steps (after the
-        iterations), train_episodes / train_score / train_return (episodes that ended in
-        the chunk), updates, and the means of the SAC update metrics. A run is
-        ``num_chunks`` calls with the chunk's iterations and a last call with 0, which
-        only evaluates the final policy; :func:`chunk_rows` pairs the calls into log rows.
+      run_chunk(state, iters () int32) -> (state, metrics dict): keeps the policy the state
+        holds as the next snapshot, then ``iters`` iterations; with ``iters`` 0 (the last
+        call) it instead evaluates every snapshot taken, ``eval_envs`` episodes each, all
+        at once (one lanes program: num_envs + P * eval_envs lanes, P = num_chunks + 1).
+        Metrics, scalars: env_steps (after the iterations), train_episodes / train_score
+        / train_return (episodes that ended in the chunk), updates, and the means of the
+        SAC update metrics; (P,), zeros but in the last call: eval_env_steps (each
+        snapshot's env steps), eval_score (mean score_metric at episode end),
+        eval_return, eval_length, eval_all (fraction of episodes with score 4). A run is
+        ``num_chunks`` calls with the chunk's iterations and a last call with 0;
+        :func:`chunk_rows` makes the log rows of them.
       run_chunks(states, iters) -> (states, metrics): run_chunk of R runs stacked on a
-        leading axis (metrics leaves (R,)); the program :func:`compiled_programs` jits.
+        leading axis (metrics leaves (R,) and (R, P)); the program
+        :func:`compiled_programs` jits.
       train(key, run, demos) -> (state, curve): init, ``num_chunks`` chunks and the final
         evaluation; curve leaves are (num_chunks + 1,), row i the policy after i chunks.
-      evaluate(actor, params, env_params, key) -> (score (Ev,), return (Ev,), length (Ev,)).
+      evaluate(actor, params, env_params, key) -> (score (Ev,), return (Ev,), length (Ev,)):
+        one actor's evaluation alone (the last call's group j is this with key
+        fold_in(state.eval_key, j)).
 
     Raises:
       ValueError: warm-up without demos, a demo stack of another horizon, or an agent whose
@@ -374,45 +398,67 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         return policy, {"warmup_loss_first": trace["loss"][0],
                         "warmup_loss_last": trace["loss"][-1]}
 
+    # The chunk program steps one batch of L = E + P * Ev lanes: the E training envs and P
+    # groups of Ev evaluation lanes, group j for the policy after j chunks (P = num_chunks
+    # + 1). A training call keeps the policy it starts from as its snapshot and trains; its
+    # evaluation lanes stay finished (frozen). The last call (0 iterations) evaluates every
+    # snapshot at once, so a run is num_chunks x 1,000 training steps and one evaluation
+    # (up to 3,000 sequential env steps) instead of one evaluation per chunk: each chunk
+    # beside its evaluation lasted as long as the longer of the two. One MJX step, reset
+    # and decoder serve both (on a CPU one program for both took the DuSkill chunk
+    # program's XLA compile from 92.7 s to 50.7 s).
+    P = sched.num_chunks + 1
+    L = E + P * Ev
+
+    def eval_reset_keys(eval_key):
+        """(P * Ev, 2): group j's reset keys, from ``eval_key`` and j alone, so every policy
+        of a run is evaluated from the same initial states, and as :func:`evaluate` with key
+        fold_in(eval_key, j) would."""
+        def group(j):
+            return jax.random.split(jax.random.split(jax.random.fold_in(eval_key, j))[0], Ev)
+
+        return jax.vmap(group)(jnp.arange(P)).reshape(P * Ev, -1)
+
     def init(key, run: RunInputs, demos: Optional[DatasetStack]):
-        k_warm, k_sac, k_reset, k_run = jax.random.split(key, 4)
+        k_warm, k_sac, k_reset, k_run, k_eval = jax.random.split(key, 5)
         policy = method.init_policy(run.params, None, None)
         policy, warm_metrics = warmup(policy, run.params, run.demo_index, k_warm, demos)
         example = Transition(obs=jnp.zeros((S,)), action=jnp.zeros((U,)), reward=jnp.float32(0),
                              terminal=jnp.float32(0), next_obs=jnp.zeros((S,)))
+        lanes = reset_lanes(jnp.concatenate([jax.random.split(k_reset, E),
+                                             eval_reset_keys(k_eval)]), run.env_params)
+        # the evaluation lanes start finished: only the last call resets and runs them
+        lanes = lanes.replace(t=jnp.where(jnp.arange(L) < E, lanes.t, max_steps))
         state = OnlineState(
             sac=sac.init(k_sac, policy, run.hyper),
             replay=replay_lib.init(sched.replay_capacity, example),
-            lanes=reset_lanes(jax.random.split(k_reset, E), run.env_params),
-            key=k_run, iteration=jnp.int32(0), env_steps=jnp.int32(0),
-            params=run.params, env_params=run.env_params)
+            lanes=lanes, key=k_run, iteration=jnp.int32(0), env_steps=jnp.int32(0),
+            params=run.params, env_params=run.env_params,
+            snapshots=jax.tree.map(lambda a: jnp.broadcast_to(a, (P,) + a.shape), policy),
+            snapshot_steps=jnp.zeros((P,), jnp.int32), calls=jnp.int32(0), eval_key=k_eval)
         return state, warm_metrics
 
-    # The chunk program steps one batch of E + Ev lanes per loop iteration: the E training
-    # envs and, beside them, the Ev evaluation episodes of the policy the chunk started
-    # from. The evaluation (up to 3,000 sequential env steps, three times a chunk's 1,000
-    # per training env) overlaps the training instead of following it, and the program
-    # holds one MJX step, reset and decoder, not one of each for training and evaluation
-    # (on a CPU that took the DuSkill chunk program's XLA compile from 92.7 s to 50.7 s).
-    L = E + Ev
-
-    def collect(state: OnlineState, lanes: Lanes, snapshot, training, start):
-        """One decision of one run's E + Ev ``lanes``: the training lanes (stochastic, the
-        current actor; frozen unless ``training``, a traced unbatched () bool) and the
-        evaluation lanes (deterministic, the chunk's starting actor ``snapshot``), which
-        start from fresh resets on ``start`` (the loop's first decision)."""
+    def collect(state: OnlineState, lanes: Lanes, training, start, final):
+        """One decision of one run's L ``lanes``: the training lanes (stochastic, the current
+        actor; frozen unless ``training``, a traced unbatched () bool) and the evaluation
+        lanes (deterministic, group j the snapshot j), whose groups with a snapshot start
+        from fresh resets on the last call's first decision (``start`` & ``final``)."""
         key, k_pi, k_dec, k_reset, k_upd = jax.random.split(state.key, 5)
         # one reset of all L lanes, for the finished training lanes after the decision and
-        # the evaluation's start (a second reset in the program, e.g. for the evaluation
-        # lanes before the loop, took the tiny chunk program's CPU compile from 45 s to
-        # 63 s); the flags are unbatched, so this is a real branch even under vmap
-        fresh = jax.lax.cond(training | start,
-                             lambda: reset_lanes(jax.random.split(k_reset, L), state.env_params),
+        # the evaluation's start (a second reset in the program took the tiny chunk
+        # program's CPU compile from 45 s to 63 s); the flags are unbatched, so this is a
+        # real branch even under vmap
+        keys = jnp.concatenate([jax.random.split(k_reset, E), eval_reset_keys(state.eval_key)])
+        fresh = jax.lax.cond(training | start, lambda: reset_lanes(keys, state.env_params),
                              lambda: lanes)
-        lanes = select_lanes(start & (jnp.arange(L) >= E), fresh, lanes)
+        taken = jnp.repeat(jnp.arange(P) < state.calls, Ev)  # groups with a snapshot
+        begin = start & final & jnp.concatenate([jnp.zeros((E,), bool), taken])
+        lanes = select_lanes(begin, fresh, lanes)
         obs = lanes.state.obs
+        u_eval = jax.vmap(lambda pol, o: agent.mode(pol, state.params, o))(
+            state.snapshots, obs[E:].reshape(P, Ev, S)).reshape(P * Ev, U)
         u = jnp.concatenate([agent.sample(state.sac.actor, state.params, obs[:E], k_pi)[0],
-                             agent.mode(snapshot, state.params, obs[E:])])
+                             u_eval])
         frozen = jnp.arange(L) < jnp.where(training, 0, E)
         nxt, reward, over, terminal = run_decision(u, state.params, lanes, k_dec, frozen)
         step = (u[:E], obs[:E], reward[:E], over[:E], terminal[:E], nxt.state.obs[:E],
@@ -429,7 +475,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         episodes = {"episodes": jnp.sum(over.astype(jnp.float32)),  # EPISODE_KEYS
                     "score": jnp.sum(jnp.where(over, score, 0.0)),
                     "return": jnp.sum(jnp.where(over, ret, 0.0))}
-        lanes = select_lanes(jnp.concatenate([over, jnp.zeros((Ev,), bool)]), fresh, lanes)
+        lanes = select_lanes(jnp.concatenate([over, jnp.zeros((P * Ev,), bool)]), fresh, lanes)
 
         def update(s, k):
             k_batch, k_sac = jax.random.split(k)
@@ -444,21 +490,25 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
                             env_steps=state.env_steps + sched.env_steps_per_iteration)
         return new, lanes, metrics, ready, episodes
 
-    def lanes_like(state: OnlineState) -> Lanes:
-        """One run's E training lanes and Ev zero placeholders for the evaluation lanes
-        (unfinished, so the loop starts; the first decision resets them)."""
-        return jax.tree.map(lambda a: jnp.concatenate([a, jnp.zeros((Ev,) + a.shape[1:],
-                                                                    a.dtype)]), state.lanes)
+    def take_snapshot(state: OnlineState) -> OnlineState:
+        """The policy a call starts from becomes snapshot ``calls`` (the last slot again
+        past P calls), with its env steps."""
+        j = jnp.minimum(state.calls, P - 1)
+        return state.replace(
+            snapshots=jax.tree.map(lambda s, a: s.at[j].set(a), state.snapshots,
+                                   state.sac.actor),
+            snapshot_steps=state.snapshot_steps.at[j].set(state.env_steps),
+            calls=state.calls + 1)
 
     def run_chunks(states: OnlineState, iters):
         """``run_chunk`` of R runs at once (a leading run axis R on every leaf): the loop is
-        outside the map over runs, so its phase (training or evaluating only) is one
-        unbatched flag and the evaluation-only tail skips the SAC updates (a ``lax.cond``),
-        and the loop ends when every run has done its iterations and its evaluation."""
+        outside the map over runs, so its phase (training, or the last call's evaluation)
+        is one unbatched flag and the evaluation skips the SAC updates (a ``lax.cond``),
+        and the loop ends when every run has done its iterations (and, in the last call,
+        every evaluation episode)."""
         R = jax.tree.leaves(states)[0].shape[0]
-        start_steps = states.env_steps
-        snapshot = states.sac.actor
-        lanes0 = map_local(lanes_like, (states,))
+        final = iters == 0
+        states = map_local(take_snapshot, (states,))
         one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), states)
 
         def one_update(s):  # a SAC update's metrics, for their shapes
@@ -483,13 +533,13 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
 
         def cond(carry):
             _, lanes, _, i = carry
-            return (i < iters) | evaluating(lanes)
+            return (i < iters) | (final & (i == 0)) | evaluating(lanes)
 
         def body(carry):
             states, lanes, acc, i = carry
             training = i < iters
             states, lanes, fresh, (k_upd, step) = map_local(
-                lambda s, ln, a: collect(s, ln, a, training, i == 0), (states, lanes, snapshot))
+                lambda s, ln: collect(s, ln, training, i == 0, final), (states, lanes))
 
             def train_branch(states, lanes):
                 return map_local(learn, (states, lanes, fresh, k_upd, step))
@@ -507,16 +557,17 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
             return states, lanes, acc, i + 1
 
         states, lanes, acc, _ = jax.lax.while_loop(cond, body,
-                                                   (states, lanes0, acc0, jnp.int32(0)))
-        states = states.replace(lanes=jax.tree.map(lambda x: x[:, :E], lanes))
-        score = lanes.state.metrics[metric][:, E:].astype(jnp.float32)
-        ret, length = lanes.ret[:, E:], lanes.t[:, E:]
+                                                   (states, states.lanes, acc0, jnp.int32(0)))
+        states = states.replace(lanes=lanes)
+        ev = lambda x: jnp.where(final, x, 0).reshape(R, P, Ev)  # noqa: E731
+        score = ev(lanes.state.metrics[metric][:, E:].astype(jnp.float32))
+        ret, length = ev(lanes.ret[:, E:]), ev(lanes.t[:, E:]).astype(jnp.float32)
         n_ep = acc["episodes"]["episodes"]
         ready = jnp.maximum(acc["ready"], 1.0)
         return states, {
-            "eval_env_steps": start_steps, "eval_score": jnp.mean(score, -1),
-            "eval_return": jnp.mean(ret, -1),
-            "eval_length": jnp.mean(length.astype(jnp.float32), -1),
+            "eval_env_steps": jnp.where(final, states.snapshot_steps, 0),
+            "eval_score": jnp.mean(score, -1), "eval_return": jnp.mean(ret, -1),
+            "eval_length": jnp.mean(length, -1),
             "eval_all": jnp.mean((score >= 4).astype(jnp.float32), -1),
             "env_steps": states.env_steps, "train_episodes": n_ep,
             "train_score": acc["episodes"]["score"] / jnp.maximum(n_ep, 1.0),
@@ -526,7 +577,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         }
 
     def evaluate(actor, params, env_params, key):
-        """Standalone evaluation of one actor (the chunk program evaluates in its own loop)."""
+        """Standalone evaluation of one actor; the last chunk call evaluates snapshot j as
+        this does with key fold_in(state.eval_key, j)."""
         k_reset, k_run = jax.random.split(key)
         lanes = reset_lanes(jax.random.split(k_reset, Ev), env_params)
 
@@ -549,13 +601,11 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
 
     def train(key, run: RunInputs, demos: Optional[DatasetStack]):
         state, _ = init(key, run, demos)
-        state, calls = jax.lax.scan(
+        state, trains = jax.lax.scan(
             lambda s, _: run_chunk(s, jnp.int32(sched.iterations_per_chunk)), state, None,
             length=sched.num_chunks)
-        state, last = run_chunk(state, jnp.int32(0))  # the final policy's evaluation
-        evals = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), calls, last)
-        trains = jax.tree.map(lambda a: jnp.concatenate([jnp.zeros_like(a[:1]), a]), calls)
-        return state, chunk_rows(trains, evals)
+        state, last = run_chunk(state, jnp.int32(0))  # every snapshot's evaluation
+        return state, chunk_rows(trains, last)
 
     return OnlineTrainer(config, sched, agent, init, run_chunk, run_chunks, train, evaluate,
                          lambda: demos)
@@ -642,16 +692,18 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     """Runs R runs (``keys`` (R, 2), ``runs`` with leading R) side by side to the end.
 
     Log row i is the evaluation of the policy after i training chunks (row 0: after the
-    warm-up) and chunk i's training metrics; each chunk program evaluates the policy it
-    starts from beside its training, and a last program the final policy. With
-    ``checkpoint_dir``, the state and the log are saved every ``checkpoint_every`` chunk
-    programs and at the end, and an existing checkpoint there is resumed (its
-    ``identity``, e.g. configs and run names, must equal this one's).
-    ``stop_after_chunks`` (training chunks done in this call) ends early, as a kill would.
+    warm-up) and chunk i's training metrics. The training calls log their own metrics as
+    they end; the evaluations all run in the last call (each training call keeps the policy
+    it starts from), so the rows exist at the end. With ``checkpoint_dir``, the state and
+    the calls' metrics are saved every ``checkpoint_every`` chunk calls and at the end, and
+    an existing checkpoint there is resumed (its ``identity``, e.g. configs and run names,
+    must equal this one's). ``stop_after_chunks`` (training chunks done in this call) ends
+    early, as a kill would.
 
     Returns (state, logs): logs[i] is row i's metrics (:func:`chunk_rows`), each a list over
-    runs, plus ``chunk`` (i) and ``wall_s`` (seconds since this call started, when the row
-    was complete; the first includes compiling).
+    runs, plus ``chunk`` (i) and ``wall_s`` (seconds since this call started when chunk i's
+    training ended, or the warm-up for row 0; the first chunk's includes compiling);
+    ``[]`` if stopped early.
 
     Raises:
       ValueError: a checkpoint of another identity, or keys/runs of different lengths.
@@ -671,34 +723,29 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     identity = _jsonable(identity or {})
     # "chunk_program" 2: evaluations beside training (a checkpoint of 1, evaluations after
     # it, has another log layout); 3: SACState holds the run's SACHyper and bare Adam
-    # moments (another leaf layout)
+    # moments (another leaf layout); 4: snapshots evaluated in the last call
     identity = {**identity, "online": _jsonable(dataclasses.asdict(trainer.config)), "runs": R,
-                "chunk_program": 3}
+                "chunk_program": 4}
     manager = _manager(checkpoint_dir) if checkpoint_dir else None
     t0 = time.perf_counter()
 
-    def row(i, metrics):
-        return {"chunk": i, "wall_s": time.perf_counter() - t0, **metrics}
+    def show(c, m, wall):
+        log(f"chunk {c:>3d} env steps {int(np.max(m['env_steps'])):>8d}  train "
+            f"{np.mean(m['train_score']):.2f} ({int(np.sum(m['train_episodes']))} ep)  alpha "
+            f"{np.mean(m['alpha']):.3g}  cost {np.mean(m['cost']):.3g}  critic "
+            f"{np.mean(m['critic_loss']):.3g}  [{wall:.1f} s]")
 
-    def show(r):
-        log(f"chunk {r['chunk']:>3d} env steps {int(np.max(r['env_steps'])):>8d}  eval "
-            f"{np.mean(r['eval_score']):.2f}  train {np.mean(r['train_score']):.2f} "
-            f"({int(np.sum(r['train_episodes']))} ep)  alpha {np.mean(r['alpha']):.3g}  "
-            f"cost {np.mean(r['cost']):.3g}  critic {np.mean(r['critic_loss']):.3g}  "
-            f"[{r['wall_s']:.1f} s]")
-
-    def save(i, state, logs, pending):
+    def save(i, state, trains, logs):
         manager.save(i, args=ocp.args.Composite(
             state=ocp.args.StandardSave(_saveable(state)),
-            meta=ocp.args.JsonSave({"identity": identity, "logs": _jsonable(logs),
-                                    "pending": _jsonable(pending)})))
+            meta=ocp.args.JsonSave({"identity": identity, "trains": _jsonable(trains),
+                                    "logs": _jsonable(logs)})))
 
-    # Call j (0..num_chunks) of the chunk program trains chunk j + 1 (none in the last call)
-    # and evaluates the policy after j chunks: row j pairs that evaluation with the
-    # training metrics of call j - 1 (``pending``; zeros for row 0). A checkpoint's step is
-    # the number of calls done.
+    # Calls 0 .. num_chunks - 1 train chunks 1 .. num_chunks (``trains``: their metrics and
+    # wall times); call num_chunks evaluates every chunk edge's policy. A checkpoint's step
+    # is the number of calls done.
+    trains: list[dict] = []
     logs: list[dict] = []
-    pending = None
     if manager is not None and manager.latest_step() is not None:
         latest = manager.latest_step()
         target = jax.eval_shape(init, keys, runs)[0]
@@ -708,30 +755,42 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
                                                                                sort_keys=True):
             raise ValueError(f"checkpoint in {checkpoint_dir} was made by another run "
                              "(configs, methods or targets differ); use a new folder")
-        state, logs = _from_saveable(target, restored.state), restored.meta["logs"]
-        pending = restored.meta["pending"]
+        state = _from_saveable(target, restored.state)
+        trains, logs = restored.meta["trains"], restored.meta["logs"]
         log(f"resumed after chunk {latest} from {checkpoint_dir}")
     else:
         state, warm = init(keys, runs)
         log("warm-up loss " + ", ".join(f"{k} {np.mean(np.asarray(v)):.4f}"
                                         for k, v in warm.items()))
-    done_here = 0
+    warm_s = time.perf_counter() - t0
     iters = jnp.int32(sched.iterations_per_chunk)
-    while len(logs) <= sched.num_chunks:
-        j = len(logs)
-        training = j < sched.num_chunks
-        if training and stop_after_chunks is not None and done_here >= stop_after_chunks:
+    done_here, stopped = 0, False
+    while len(trains) < sched.num_chunks and not logs:
+        if stop_after_chunks is not None and done_here >= stop_after_chunks:
+            stopped = True
             break
-        state, metrics = chunk(state, iters if training else jnp.int32(0))
-        metrics = {k: np.asarray(v).tolist() for k, v in metrics.items()}
-        if pending is None:  # row 0: no training before it
-            pending = {k: np.zeros_like(np.asarray(v)).tolist() for k, v in metrics.items()}
-        logs.append(row(j, chunk_rows(pending, metrics)))
-        pending = metrics
-        show(logs[-1])
-        done_here += training
-        if manager is not None and ((j + 1) % checkpoint_every == 0 or not training):
-            save(j + 1, state, logs, pending)
+        state, metrics = chunk(state, iters)
+        m = {k: np.asarray(v).tolist() for k, v in metrics.items() if k not in EVAL_KEYS
+             and k != "eval_env_steps"}
+        wall = time.perf_counter() - t0
+        trains.append({**m, "wall_s": wall})
+        show(len(trains), m, wall)
+        done_here += 1
+        if manager is not None and len(trains) % checkpoint_every == 0:
+            save(len(trains), state, trains, [])
+    if not logs and not stopped:
+        state, metrics = chunk(state, jnp.int32(0))
+        walls = [warm_s] + [t["wall_s"] for t in trains]
+        stacked = {k: np.asarray([t[k] for t in trains]) for k in trains[0] if k != "wall_s"}
+        rows = chunk_rows(stacked, {k: np.asarray(v) for k, v in metrics.items()})
+        logs = [{"chunk": j, "wall_s": walls[j],
+                 **{k: np.asarray(v[j]).tolist() for k, v in rows.items()}}
+                for j in range(sched.num_chunks + 1)]
+        log("evaluation after each chunk (mean stages over runs): " + "  ".join(
+            f"{int(np.max(r['env_steps']))}: {np.mean(r['eval_score']):.2f}" for r in logs)
+            + f"  [{time.perf_counter() - t0:.1f} s]")
+        if manager is not None:
+            save(sched.num_chunks + 1, state, trains, logs)
     if manager is not None:
         manager.wait_until_finished()
         manager.close()
@@ -940,7 +999,7 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
     online_s = time.perf_counter() - t1
     record = summarize(cfg, name, method, run_info, logs)
     record.update(wall_s=dict(pretrain=pretrain_s, online=online_s,
-                              online_first_chunk=logs[0]["wall_s"] if logs else None),
+                              online_first_chunk=logs[1]["wall_s"] if len(logs) > 1 else None),
                   device=jax.devices()[0].device_kind, schedule=sch._asdict(),
                   online=_jsonable(dataclasses.asdict(cfg.online)),
                   config={"method": method.name, **_jsonable(dataclasses.asdict(method.config))},
