@@ -30,7 +30,8 @@
 #            pretraining
 #   sw       a SAC sweep, `duskill-mjx online` with SWARGS (e.g. "--method duskill --level
 #            level3 --seeds 2 --sweep actor_start=0,5000 --sweep alpha_lr=0.0003,0"), into
-#            /tmp/sw (resumed on a warm machine); its sweep.md and result.json come back
+#            /tmp/sw (resumed on a warm machine); its sweep.md and result.json come back.
+#            sw<tag> (e.g. sw1, sw2): the same with SWARGS<tag>, into /tmp/sw<tag>
 # A table step or em on a fresh machine (no /tmp/suite) first runs ds (lockstep only).
 # T1MODELS: pretrained models to bring back from /tmp/t1/models (e.g. "duskill/energy_source",
 # about 6 MB per DuSkill cell), for diagnosing a cell on another machine.
@@ -45,9 +46,10 @@ collect() {  # the table runs' outputs into $R, then $R into partial.tgz
   mkdir -p $R/t1 $R/t2 && cp -r /tmp/t1/cells /tmp/t1/embeddings /tmp/t1/table1.* $R/t1/ 2>/dev/null
   cp /tmp/t2/table2.* /tmp/t2/curves.* $R/t2/ 2>/dev/null
   mkdir -p $R/sw  # each method's online record, also before the table exists
-  for f in /tmp/t2/online/*/result.json /tmp/sw/online/*/sweep.md /tmp/sw/online/*/result.json; do
-    [ -e $f ] && d=$R/sw && case $f in /tmp/t2/*) d=$R/t2 ;; esac && \
-      cp $f $d/$(basename $(dirname $f))_$(basename $f); done
+  for f in /tmp/t2/online/*/result.json /tmp/sw*/online/*/sweep.md /tmp/sw*/online/*/result.json; do
+    [ -e $f ] || continue; g=${f#/tmp/}; g=${g%%/*}  # t2, sw, sw1, ...
+    d=$R/sw; [ $g = t2 ] && d=$R/t2
+    cp $f $d/${g}_$(basename $(dirname $f))_$(basename $f); done
   for m in ${T1MODELS:-}; do [ -e /tmp/t1/models/$m ] && mkdir -p $R/t1/models/$(dirname $m) \
     && cp -r /tmp/t1/models/$m $R/t1/models/$m; done
   (cd $R/.. && tar czf $OUT/partial.tgz r); }
@@ -58,7 +60,7 @@ for s in ${STEPS}; do
   # <step>_cb / <step>_at0: the same step with the CB flags / autotuning off, into $R/cb / $R/at0.
   b=$s; O=$R; X=${XLA_FLAGS:-}
   case $s in *_cb) b=${s%_cb}; O=$R/cb; X="$X $CB" ;; *_at0) b=${s%_at0}; O=$R/at0; X="$X --xla_gpu_autotune_level=0" ;; esac
-  case $b in t1*|t2|em|sw) [ -f /tmp/suite/manifest.json ] || \
+  case $b in t1*|t2|em|sw*) [ -f /tmp/suite/manifest.json ] || \
     step ds python benchmarks/datasets.py --out $R --keep /tmp/suite --schedule lockstep ;; esac
   mkdir -p $O; K=""; [ $O = $R ] && K="--keep /tmp/suite"  # only the plain ds step keeps its suite
   run() { step $s env XLA_FLAGS="$X" "$@"; }
@@ -80,7 +82,7 @@ for s in ${STEPS}; do
     t1_*) d=${b#t1_}; run python -m train.cli table1 --data /tmp/suite --out /tmp/t1 --domains $d ${T1ARGS:-} ;;
     t2) m=""; [ -d /tmp/t1/models/duskill/speed_source ] && m="--models /tmp/t1"  # else t2 pretrains
         run python -m train.cli table2 --data /tmp/suite $m --out /tmp/t2 ${T2ARGS:-} ;;
-    sw) run python -m train.cli online --data /tmp/suite --out /tmp/sw ${SWARGS:-} ;;
+    sw*) v=SWARGS${b#sw}; run python -m train.cli online --data /tmp/suite --out /tmp/$b ${!v:-} ;;
     *) echo "unknown step $s" >> $R/steps.txt ;;
   esac
 done
