@@ -264,6 +264,9 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path):
     for a, b in zip(_leaves(full), _leaves(resumed)):
         np.testing.assert_array_equal(a, b)
     assert [r["eval_score"] for r in rlogs] == [r["eval_score"] for r in logs]
+    # the warm-up moved the policy off the prior (KL > 0), and the record survives a resume
+    assert all(c > 0 and np.isfinite(c) for c in logs[0]["warmup"]["warmup_cost"])
+    assert rlogs[0]["warmup"] == logs[0]["warmup"]
     with pytest.raises(ValueError, match="another run"):
         run_online(trainer, keys, runs, checkpoint_dir=ckpt, log=lambda m: None,
                    identity={"method": "other"})
@@ -314,6 +317,7 @@ def test_skill_agent_shapes(skill_setup):
     obs = jnp.zeros((3, 4))
     u, c = agent.sample(policy, params, obs, jax.random.PRNGKey(0))
     assert u.shape == (3, 4) and c.shape == (3,)
+    np.testing.assert_allclose(c, 0.0, atol=1e-5)  # the policy is the prior: no KL
     a = agent.low_level(params, obs, u, jnp.int32(0), jax.random.PRNGKey(1))
     assert a.shape == (3, 2) and bool(jnp.all(jnp.abs(a) <= 1.0))
 

@@ -310,8 +310,10 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         when ``config.warmup_steps`` > 0.
 
     Returns an OnlineTrainer of pure functions (S = obs size, U = agent action size):
-      init(key, run: RunInputs, demos) -> (OnlineState, warm-up metrics dict of scalars);
-        ``demos``: the trainer's ``demos()`` (or a stack of the same shapes).
+      init(key, run: RunInputs, demos) -> (OnlineState, warm-up metrics dict of scalars:
+        warmup_loss_first / _last, and warmup_cost, the mean regularizer c(s) of the
+        warmed-up policy at the first states); ``demos``: the trainer's ``demos()`` (or a
+        stack of the same shapes).
       run_chunk(state, iters () int32) -> (state, metrics dict): keeps the policy the state
         holds as the next snapshot, then ``iters`` iterations; with ``iters`` 0 (the last
         call) it instead evaluates every snapshot taken, ``eval_envs`` episodes each, all
@@ -420,7 +422,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         return jax.vmap(group)(jnp.arange(P)).reshape(P * Ev, -1)
 
     def init(key, run: RunInputs, demos: Optional[DatasetStack]):
-        k_warm, k_sac, k_reset, k_run, k_eval = jax.random.split(key, 5)
+        k_warm, k_sac, k_reset, k_run, k_eval, k_cost = jax.random.split(key, 6)
         policy = method.init_policy(run.params, None, None)
         policy, warm_metrics = warmup(policy, run.params, run.demo_index, k_warm, demos)
         example = Transition(obs=jnp.zeros((S,)), action=jnp.zeros((U,)), reward=jnp.float32(0),
@@ -429,6 +431,10 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
                                              eval_reset_keys(k_eval)]), run.env_params)
         # the evaluation lanes start finished: only the last call resets and runs them
         lanes = lanes.replace(t=jnp.where(jnp.arange(L) < E, lanes.t, max_steps))
+        # the warmed-up policy's regularizer at the training envs' first states (the KL to
+        # the prior at the skill level), against which SAC's c_target pulls
+        warm_metrics["warmup_cost"] = jnp.mean(
+            agent.sample(policy, run.params, lanes.state.obs[:E], k_cost)[1])
         state = OnlineState(
             sac=sac.init(k_sac, policy, run.hyper),
             replay=replay_lib.init(sched.replay_capacity, example),
@@ -702,8 +708,9 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
 
     Returns (state, logs): logs[i] is row i's metrics (:func:`chunk_rows`), each a list over
     runs, plus ``chunk`` (i) and ``wall_s`` (seconds since this call started when chunk i's
-    training ended, or the warm-up for row 0; the first chunk's includes compiling);
-    ``[]`` if stopped early.
+    training ended, or the warm-up for row 0; the first chunk's includes compiling); row 0
+    also holds ``warmup``, init's warm-up metrics (lists over runs). ``[]`` if stopped
+    early.
 
     Raises:
       ValueError: a checkpoint of another identity, or keys/runs of different lengths.
@@ -739,7 +746,7 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
         manager.save(i, args=ocp.args.Composite(
             state=ocp.args.StandardSave(_saveable(state)),
             meta=ocp.args.JsonSave({"identity": identity, "trains": _jsonable(trains),
-                                    "logs": _jsonable(logs)})))
+                                    "logs": _jsonable(logs), "warmup": _jsonable(warmup)})))
 
     # Calls 0 .. num_chunks - 1 train chunks 1 .. num_chunks (``trains``: their metrics and
     # wall times); call num_chunks evaluates every chunk edge's policy. A checkpoint's step
@@ -757,11 +764,12 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
                              "(configs, methods or targets differ); use a new folder")
         state = _from_saveable(target, restored.state)
         trains, logs = restored.meta["trains"], restored.meta["logs"]
+        warmup = restored.meta["warmup"]
         log(f"resumed after chunk {latest} from {checkpoint_dir}")
     else:
         state, warm = init(keys, runs)
-        log("warm-up loss " + ", ".join(f"{k} {np.mean(np.asarray(v)):.4f}"
-                                        for k, v in warm.items()))
+        warmup = {k: np.asarray(v).tolist() for k, v in warm.items()}
+        log("warm-up: " + ", ".join(f"{k} {np.mean(v):.4f}" for k, v in warmup.items()))
     warm_s = time.perf_counter() - t0
     iters = jnp.int32(sched.iterations_per_chunk)
     done_here, stopped = 0, False
@@ -786,6 +794,7 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
         logs = [{"chunk": j, "wall_s": walls[j],
                  **{k: np.asarray(v[j]).tolist() for k, v in rows.items()}}
                 for j in range(sched.num_chunks + 1)]
+        logs[0]["warmup"] = warmup
         log("evaluation after each chunk (mean stages over runs): " + "  ".join(
             f"{int(np.max(r['env_steps']))}: {np.mean(r['eval_score']):.2f}" for r in logs)
             + f"  [{time.perf_counter() - t0:.1f} s]")
