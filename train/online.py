@@ -6,9 +6,9 @@ one target trajectory of ``demos`` (an argument, not a closure: a captured stack
 baked into the program as constants) and builds the whole training state (SAC learner,
 on-device replay buffer, the run's batched envs, PRNG key, counters, the frozen
 pretrained model);
-``run_chunk(state, iters)`` does ``iters`` iterations of collection + gradient updates and,
-in lanes beside them, evaluates the policy the chunk started from, without leaving the
-device; ``train(key, run, demos)`` is the whole run.
+``run_chunk(state, iters)`` keeps the policy it starts from and does ``iters`` iterations
+of collection + gradient updates without leaving the device, and with ``iters`` 0 (a run's
+last call) evaluates every policy it kept; ``train(key, run, demos)`` is the whole run.
 Runs are independent, so any number of them (seeds x settings x targets of Table 2) run
 side by side under ``vmap`` in one program (:func:`run_online`: vmapped on a GPU, split
 over the local GPUs when there are several; one at a time on a CPU).
