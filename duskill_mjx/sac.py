@@ -192,11 +192,10 @@ def tanh_gaussian_log_prob(dist: Gaussian, a: jax.Array, clip: float = 0.999) ->
     return gaussian_log_prob(dist, x) - jnp.sum(_log1m_tanh_sq(x), axis=-1)
 
 
-def make_action_agent(actor: GaussianMLP, action_size: int,
-                      config: SACConfig = SACConfig()) -> Agent:
+def make_action_agent(actor: GaussianMLP, action_size: int) -> Agent:
     """The action-level (maximum-entropy) agent with the tanh-Gaussian ``actor`` module;
-    its params are the actor params (e.g. a BC policy's). ``config`` is unused (kept for
-    the skill-level signature); the SAC settings are :func:`sac_hyper`'s."""
+    its params are the actor params (e.g. a BC policy's). Its SAC settings (the target
+    entropy among them) are :func:`sac_hyper`'s."""
 
     def sample(actor_params, frozen, obs, key):
         return tanh_gaussian_sample(actor.apply({"params": actor_params}, obs), key)
@@ -238,10 +237,10 @@ class SkillModel(NamedTuple):
     decode: Callable[..., jax.Array]
 
 
-def make_skill_agent(skill_model: SkillModel, config: SACConfig = SACConfig()) -> Agent:
+def make_skill_agent(skill_model: SkillModel) -> Agent:
     """The skill-level (prior-regularized, SPiRL) agent over ``skill_model``; its actor params
-    are the skill model's policy (from ``init_policy`` / few-shot warm-up). ``config`` is
-    unused (the SAC settings are :func:`sac_hyper`'s)."""
+    are the skill model's policy (from ``init_policy`` / few-shot warm-up). Its SAC settings
+    (the target KL among them) are :func:`sac_hyper`'s."""
     sg = jax.lax.stop_gradient
 
     def sample(policy, skill_params, obs, key):

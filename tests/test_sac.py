@@ -363,7 +363,7 @@ def _core(config):
     from duskill_mjx.methods.bc import bc_actor
     from duskill_mjx.sac import make_action_agent, make_sac
 
-    agent = make_action_agent(bc_actor(BC_TOY), BC_TOY.action_size, config)
+    agent = make_action_agent(bc_actor(BC_TOY), BC_TOY.action_size)
     return agent, make_sac(agent, BC_TOY.obs_size, config)
 
 

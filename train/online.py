@@ -272,6 +272,7 @@ def _map_env_lanes(fn, xs, lanes_per_call: Optional[int]):
 
 
 EVAL_KEYS = ("eval_score", "eval_return", "eval_length", "eval_all")
+EVAL_OUTPUTS = EVAL_KEYS + ("eval_env_steps",)  # the chunk call's evaluation metrics
 
 
 def chunk_rows(trains: dict, evals: dict) -> dict:
@@ -285,7 +286,7 @@ def chunk_rows(trains: dict, evals: dict) -> dict:
     training metrics (zeros for row 0); ``env_steps`` is the evaluated policy's.
     """
     row = {k: jnp.concatenate([jnp.zeros_like(v[:1]), v]) for k, v in trains.items()
-           if k not in EVAL_KEYS and k != "eval_env_steps"}
+           if k not in EVAL_OUTPUTS}
     row.update({k: jnp.moveaxis(evals[k], -1, 0) for k in EVAL_KEYS})
     row["env_steps"] = jnp.moveaxis(evals["eval_env_steps"], -1, 0)
     return row
@@ -412,14 +413,15 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     P = sched.num_chunks + 1
     L = E + P * Ev
 
-    def eval_reset_keys(eval_key):
-        """(P * Ev, 2): group j's reset keys, from ``eval_key`` and j alone, so every policy
-        of a run is evaluated from the same initial states, and as :func:`evaluate` with key
-        fold_in(eval_key, j) would."""
+    def lane_reset_keys(k_reset, eval_key):
+        """(L, 2): the training lanes' reset keys from ``k_reset``, then evaluation group
+        j's from ``eval_key`` and j alone, so every policy of a run is evaluated from the
+        same initial states, and as :func:`evaluate` with key fold_in(eval_key, j) would."""
         def group(j):
             return jax.random.split(jax.random.split(jax.random.fold_in(eval_key, j))[0], Ev)
 
-        return jax.vmap(group)(jnp.arange(P)).reshape(P * Ev, -1)
+        evals = jax.vmap(group)(jnp.arange(P)).reshape(P * Ev, -1)
+        return jnp.concatenate([jax.random.split(k_reset, E), evals])
 
     def init(key, run: RunInputs, demos: Optional[DatasetStack]):
         k_warm, k_sac, k_reset, k_run, k_eval, k_cost = jax.random.split(key, 6)
@@ -427,8 +429,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         policy, warm_metrics = warmup(policy, run.params, run.demo_index, k_warm, demos)
         example = Transition(obs=jnp.zeros((S,)), action=jnp.zeros((U,)), reward=jnp.float32(0),
                              terminal=jnp.float32(0), next_obs=jnp.zeros((S,)))
-        lanes = reset_lanes(jnp.concatenate([jax.random.split(k_reset, E),
-                                             eval_reset_keys(k_eval)]), run.env_params)
+        lanes = reset_lanes(lane_reset_keys(k_reset, k_eval), run.env_params)
         # the evaluation lanes start finished: only the last call resets and runs them
         lanes = lanes.replace(t=jnp.where(jnp.arange(L) < E, lanes.t, max_steps))
         # the warmed-up policy's regularizer at the training envs' first states (the KL to
@@ -454,9 +455,10 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         # the evaluation's start (a second reset in the program took the tiny chunk
         # program's CPU compile from 45 s to 63 s); the flags are unbatched, so this is a
         # real branch even under vmap
-        keys = jnp.concatenate([jax.random.split(k_reset, E), eval_reset_keys(state.eval_key)])
-        fresh = jax.lax.cond(training | start, lambda: reset_lanes(keys, state.env_params),
-                             lambda: lanes)
+        fresh = jax.lax.cond(
+            training | start,
+            lambda: reset_lanes(lane_reset_keys(k_reset, state.eval_key), state.env_params),
+            lambda: lanes)
         taken = jnp.repeat(jnp.arange(P) < state.calls, Ev)  # groups with a snapshot
         begin = start & final & jnp.concatenate([jnp.zeros((E,), bool), taken])
         lanes = select_lanes(begin, fresh, lanes)
@@ -638,14 +640,14 @@ def online_agent(name: str, method: Method, config: OnlineConfig = OnlineConfig(
 
     key = name.lower()
     if key == "bc" and isinstance(method.config, BCConfig):
-        return make_action_agent(bc_actor(method.config), method.config.action_size, config.sac)
+        return make_action_agent(bc_actor(method.config), method.config.action_size)
     if key == "duskill" and isinstance(method.config, DuSkillConfig):
         skill = make_duskill_skill_model(method.config, sample_steps=config.sample_steps)
-        return make_skill_agent(skill, config.sac)
+        return make_skill_agent(skill)
     if key == "spirl-c":
         from duskill_mjx.methods.spirl import make_spirl_skill_model
 
-        return make_skill_agent(make_spirl_skill_model(method.config), config.sac)
+        return make_skill_agent(make_spirl_skill_model(method.config))
     raise ValueError(f"method {name!r} has no online (SAC) variant; known: bc, spirl-c, "
                      "duskill")
 
@@ -778,8 +780,7 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
             stopped = True
             break
         state, metrics = chunk(state, iters)
-        m = {k: np.asarray(v).tolist() for k, v in metrics.items() if k not in EVAL_KEYS
-             and k != "eval_env_steps"}
+        m = {k: np.asarray(v).tolist() for k, v in metrics.items() if k not in EVAL_OUTPUTS}
         wall = time.perf_counter() - t0
         trains.append({**m, "wall_s": wall})
         show(len(trains), m, wall)
