@@ -469,5 +469,6 @@ def test_sweep_settings_parse_validate_and_combine():
     finals = [v["levels"]["level3"]["mean"] for v in rec["variants"]]
     assert finals == [1.0, 2.0, 3.0, 3.0] and rec["levels"]["level3"]["mean"] == 1.0
     assert rec["variants"][3]["levels"]["level3"]["std"] == 1.0
-    table = sweep_table(rec, "level3")
+    table = sweep_table({**rec, "device": "cpu"}, "level3")
     assert "| actor_start=500 reward_scale=10.0 | 0.00 | 3.00 | 3.00 ± 1.00 |" in table
+    assert "card: cpu" in table

@@ -1342,7 +1342,7 @@ def sweep_table(record: dict, level: str) -> str:
                                        + [_fmt(c["mean"], c["std"])]) + " |")
     return "\n".join(lines) + (f"\n\n{record['column']}, {level}, {record['seeds']} seed(s) "
                                 f"per variant, {record['eval_episodes_per_run']} evaluation "
-                                "episodes per run and evaluation.\n")
+                                f"episodes per run and evaluation; card: {record['device']}.\n")
 
 
 def cmd_table2(args) -> int:
