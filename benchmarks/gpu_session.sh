@@ -44,7 +44,7 @@ R=/tmp/gpu_session/r; rm -rf $R; mkdir -p $R  # outside $OUT: only the tarballs 
 (nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; git log --oneline -1; python -c "import jax; print(jax.__version__, jax.devices())") > $R/card.txt 2>&1
 collect() {  # the table runs' outputs into $R, then $R into partial.tgz
   mkdir -p $R/t1 $R/t2 && cp -r /tmp/t1/cells /tmp/t1/embeddings /tmp/t1/table1.* $R/t1/ 2>/dev/null
-  cp /tmp/t2/table2.* /tmp/t2/curves.* $R/t2/ 2>/dev/null
+  cp /tmp/t2/table2.* /tmp/t2/curves.* /tmp/t2/sweep_*.md $R/t2/ 2>/dev/null
   mkdir -p $R/sw  # each method's online record, also before the table exists
   for f in /tmp/t2/online/*/result.json /tmp/sw*/online/*/sweep.md /tmp/sw*/online/*/result.json; do
     [ -e $f ] || continue; g=${f#/tmp/}; g=${g%%/*}  # t2, sw, sw1, ...

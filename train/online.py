@@ -1111,7 +1111,9 @@ def write_table2(cfg: Table2Config, records: list[dict], wall_s: float) -> dict:
             f"Speed domain; Source = source level, Target = Level 3. Targets: "
             + "; ".join(f"{ROW_NAMES.get(lv, lv)} {', '.join(t.name for t in ts)}"
                         for lv, ts in level_targets(cfg).items())
-            + f". Card: {device}; wall {wall_s:.0f} s.\n")
+            + f". Card: {device}; wall {wall_s:.0f} s.\n"
+            + (f"SAC settings: the sweep's first variant ({sweep_variants(cfg)[0][0]}); every "
+               f"variant in sweep_<method>.md.\n" if cfg.sweep else ""))
     write_text(os.path.join(cfg.out, "table2.md"), "\n".join(md) + "\n" + note)
     buf = io.StringIO()
     csv.writer(buf).writerows(rows_csv)
@@ -1207,6 +1209,10 @@ def run_table2(cfg: Table2Config, log: Callable[[str], None] = print) -> dict:
     """Every method of ``cfg`` (one program each), then the table, curves and record."""
     t0 = time.perf_counter()
     records = [run_method(cfg, m.lower(), log) for m in cfg.methods]
+    if cfg.sweep:  # every variant's curve, per method and level; the table shows the first
+        for r in records:
+            write_text(os.path.join(cfg.out, f"sweep_{r['key']}.md"),
+                       "\n".join(sweep_table(r, lv) for lv in cfg.levels))
     return write_table2(cfg, records, time.perf_counter() - t0)
 
 
@@ -1386,6 +1392,11 @@ def _common_args(p) -> None:
     p.add_argument("--checkpoint-every", type=int, default=1, help="chunks between checkpoints")
     p.add_argument("--sac", action="append", metavar="NAME=VALUE",
                    help="a SAC setting for every run (repeatable): " + ", ".join(SWEEPABLE))
+    p.add_argument("--sweep", action="append", metavar="NAME=V1,V2",
+                   help="run every combination of these SAC settings side by side in one "
+                        "program, the same seeds in each (repeatable; names as --sac); "
+                        "writes sweep.md (online) or sweep_<method>.md (table2), and the "
+                        "tables and curves show the first combination")
     p.add_argument("--tiny", action="store_true", help="CPU smoke-test preset: tiny networks, "
                    "80 env steps, 40-step episodes, 1 target per level (not a result)")
 
@@ -1407,10 +1418,6 @@ def add_online_parsers(subparsers) -> None:
     o.add_argument("--target", default="",
                    help="few-shot config name of the level, e.g. puck-button-drawer-door_0-6-2-2 "
                         "(default: the level's first)")
-    o.add_argument("--sweep", action="append", metavar="NAME=V1,V2",
-                   help="run every combination of these SAC settings side by side in one "
-                        "program, the same seeds in each (repeatable; names as --sac); "
-                        "writes sweep.md")
     o.add_argument("--out", default="out/online", help="run folder (default %(default)s)")
     o.set_defaults(func=cmd_online)
 
