@@ -85,7 +85,7 @@ def bench(name: str, runs: int, online: OnlineConfig, model_config, log=print) -
     t0 = time.perf_counter()
     state, m = jax.block_until_ready(chunk(state, jnp.int32(0)))
     t_eval = time.perf_counter() - t0
-    log(f"  {name} x{runs}: evaluation of {sch.num_chunks + 1} policies {t_eval:.2f} s, "
+    log(f"  {name} x{runs}: evaluation of {sch.num_chunks + 2} policies {t_eval:.2f} s, "
         f"mean length {float(np.mean(np.asarray(m['eval_length']))):.0f} steps")
     total = time.perf_counter() - t_start
     # a chunk's time without the compile: the median of the later ones (the first if alone)
@@ -105,7 +105,8 @@ def bench(name: str, runs: int, online: OnlineConfig, model_config, log=print) -
         env_steps_per_s_per_run=steps / (per_chunk * sch.num_chunks),
         env_steps_per_s_all_runs=runs * steps / (per_chunk * sch.num_chunks),
         run_wall_s=total,
-        final_eval_score=float(np.mean(np.asarray(m["eval_score"])[:, -1])))
+        # groups 0 .. num_chunks: the chunk edges' policies; the last, the start policy's
+        final_eval_score=float(np.mean(np.asarray(m["eval_score"])[:, sch.num_chunks])))
 
 
 def main():

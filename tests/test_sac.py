@@ -267,6 +267,9 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path):
     # the warm-up moved the policy off the prior (KL > 0), and the record survives a resume
     assert all(c > 0 and np.isfinite(c) for c in logs[0]["warmup"]["warmup_cost"])
     assert rlogs[0]["warmup"] == logs[0]["warmup"]
+    # the start policy's evaluation is in every row, the same, and survives a resume
+    assert all(r["start_return"] == logs[0]["start_return"] for r in logs + rlogs)
+    assert logs[0]["start_length"] == [10.0, 10.0]
     with pytest.raises(ValueError, match="another run"):
         run_online(trainer, keys, runs, checkpoint_dir=ckpt, log=lambda m: None,
                    identity={"method": "other"})
@@ -276,7 +279,8 @@ def test_last_call_evaluates_every_chunk_edge_policy():
     """Each training call keeps the policy it starts from; the last call (0 iterations)
     evaluates snapshot j exactly as a standalone evaluation of the actor after j chunks
     with key fold_in(eval_key, j) (the action level: deterministic actions, so the
-    episodes are equal), while the training envs stay as they were."""
+    episodes are equal), and group P = num_chunks + 1 the policy before the warm-up,
+    while the training envs stay as they were."""
     env = PointEnv()
     method = make_bc_method(BC_TOY)
     cfg = OnlineConfig(total_env_steps=24, num_envs=2, chunk_env_steps=8,
@@ -290,13 +294,14 @@ def test_last_call_evaluates_every_chunk_edge_policy():
     for _ in range(trainer.schedule.num_chunks):
         actors.append(jax.tree.map(lambda x: np.asarray(x[0]), state.sac.actor))
         state, m = chunk(state, jnp.int32(trainer.schedule.iterations_per_chunk))
-        assert np.asarray(m["eval_score"]).shape == (1, 4) and not np.any(m["eval_length"])
+        assert np.asarray(m["eval_score"]).shape == (1, 5) and not np.any(m["eval_length"])
     actors.append(jax.tree.map(lambda x: np.asarray(x[0]), state.sac.actor))
     lanes_before = jax.tree.map(np.asarray, state.lanes)
     state, m = chunk(state, jnp.int32(0))
-    assert np.asarray(m["eval_env_steps"]).tolist() == [[0, 8, 16, 24]]
+    assert np.asarray(m["eval_env_steps"]).tolist() == [[0, 8, 16, 24, 0]]
     assert np.asarray(m["updates"]).tolist() == [0.0]
     evaluate = jax.jit(trainer.evaluate)
+    actors.append(method.init_policy(params, None, None))  # group P: the start policy
     for j, actor in enumerate(actors):
         score, ret, length = evaluate(actor, None, ENV_PARAMS,
                                       jax.random.fold_in(state.eval_key[0], j))
@@ -304,7 +309,7 @@ def test_last_call_evaluates_every_chunk_edge_policy():
         np.testing.assert_allclose(np.asarray(m["eval_length"])[0, j], np.mean(length))
         np.testing.assert_allclose(np.asarray(m["eval_score"])[0, j], np.mean(score))
     # training moved the actor, so the groups' policies differ
-    assert not np.allclose(jax.tree.leaves(actors[0])[0], jax.tree.leaves(actors[-1])[0])
+    assert not np.allclose(jax.tree.leaves(actors[0])[0], jax.tree.leaves(actors[-2])[0])
     for a, b in zip(jax.tree.leaves(lanes_before), jax.tree.leaves(state.lanes)):
         np.testing.assert_array_equal(a[:, :2], np.asarray(b)[:, :2])  # training lanes kept
 

@@ -35,9 +35,10 @@ episodes per run with the deterministic policy at every chunk edge (every 50k en
 and at 0); the learning curve is those evaluations against env steps (the paper's
 sample-efficiency figure), and Table 2 is the last one. Each training call keeps the
 policy it starts from (``OnlineState.snapshots``), and a last call evaluates all seven
-at once in 7 x ``eval_envs`` lanes beside the (then frozen) training envs, every policy
-from the same initial states (reset keys from the run's ``eval_key`` and the policy's
-index): a run is 6 x 1,000 + one evaluation length (at most 3,000) sequential env steps.
+at once in 7 x ``eval_envs`` lanes beside the (then frozen) training envs, with the
+policy before the warm-up (the priors, or BC's pretrained policy: what the regularizer
+pulls towards) in ``eval_envs`` more, each policy from reset keys of the run's
+``eval_key`` and the policy's index: a run is 6 x 1,000 + one evaluation length (at most 3,000) sequential env steps.
 An evaluation beside each chunk's training made each chunk as long as the longer of the
 two (3,000 steps for a policy that runs its episodes to their budgets), and one after it
 added the evaluation's length to every chunk.
@@ -211,7 +212,7 @@ class OnlineState:
     Attributes:
       sac: the SAC learner (actor = the policy, twin critics, targets, temperature, Adam).
       replay: the on-device replay buffer of Transitions.
-      lanes: the E training envs, then P = num_chunks + 1 groups of Ev evaluation lanes
+      lanes: the E training envs, then G = num_chunks + 2 groups of Ev evaluation lanes
         (finished but during the last call).
       key: PRNG key the next iteration splits.
       iteration: () int32 iterations done.
@@ -219,9 +220,12 @@ class OnlineState:
         lane's frozen steps after its episode ended within a decision are included).
       params: the frozen pretrained model (RunInputs.params).
       env_params: the target configuration.
-      snapshots: the actor params at the start of each chunk call, every leaf (P, ...):
-        j, the policy after j chunks (the last call's own start is slot P - 1).
-      snapshot_steps: (P,) int32 env steps of each snapshot.
+      snapshots: the policies the last call evaluates, every leaf (G, ...): slot j < P =
+        num_chunks + 1, the actor at the start of chunk call j, i.e. the policy after j
+        chunks (the last call's own start is slot P - 1); slot P, the policy before the
+        warm-up (the method's ``init_policy``: a copy of the priors, or the pretrained BC
+        policy), so that a run also measures where its regularizer pulls it back to.
+      snapshot_steps: (G,) int32 env steps of each snapshot (0 for slot P).
       calls: () int32 chunk calls made (snapshots taken).
       eval_key: PRNG key of the evaluation lanes' resets (fixed for the run).
     """
@@ -275,20 +279,29 @@ EVAL_KEYS = ("eval_score", "eval_return", "eval_length", "eval_all")
 EVAL_OUTPUTS = EVAL_KEYS + ("eval_env_steps",)  # the chunk call's evaluation metrics
 
 
+START_KEYS = tuple("start_" + k[len("eval_"):] for k in EVAL_KEYS)  # the start policy's
+
+
 def chunk_rows(trains: dict, evals: dict) -> dict:
     """The log rows of a run (or of R runs) from its chunk calls' metrics.
 
     Args:
       trains: the training calls' metrics, every leaf (C, ...): chunk c + 1's training.
-      evals: the last call's metrics, every eval leaf (..., P = C + 1): policy j's
-        evaluation (the policy after j chunks).
-    Returns the rows, every leaf (P, ...): row j is policy j's evaluation and chunk j's
-    training metrics (zeros for row 0); ``env_steps`` is the evaluated policy's.
+      evals: the last call's metrics, every eval leaf (..., G = C + 2): policy j's
+        evaluation for j <= C (the policy after j chunks), then the start policy's (before
+        the warm-up).
+    Returns the rows, every leaf (P = C + 1, ...): row j is policy j's evaluation and chunk
+    j's training metrics (zeros for row 0); ``env_steps`` is the evaluated policy's;
+    ``start_score``, ``start_return``, ``start_length``, ``start_all`` (START_KEYS) are the
+    start policy's evaluation, the same in every row.
     """
+    P = jax.tree.leaves(trains)[0].shape[0] + 1
     row = {k: jnp.concatenate([jnp.zeros_like(v[:1]), v]) for k, v in trains.items()
            if k not in EVAL_OUTPUTS}
-    row.update({k: jnp.moveaxis(evals[k], -1, 0) for k in EVAL_KEYS})
-    row["env_steps"] = jnp.moveaxis(evals["eval_env_steps"], -1, 0)
+    row.update({k: jnp.moveaxis(evals[k][..., :P], -1, 0) for k in EVAL_KEYS})
+    row.update({s: jnp.broadcast_to(evals[k][..., P], (P,) + evals[k].shape[:-1])
+                for s, k in zip(START_KEYS, EVAL_KEYS)})
+    row["env_steps"] = jnp.moveaxis(evals["eval_env_steps"][..., :P], -1, 0)
     return row
 
 
@@ -317,23 +330,24 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         stack of the same shapes).
       run_chunk(state, iters () int32) -> (state, metrics dict): keeps the policy the state
         holds as the next snapshot, then ``iters`` iterations; with ``iters`` 0 (the last
-        call) it instead evaluates every snapshot taken, ``eval_envs`` episodes each, all
-        at once (one lanes program: num_envs + P * eval_envs lanes, P = num_chunks + 1).
+        call) it instead evaluates every snapshot taken and the start policy (before the
+        warm-up), ``eval_envs`` episodes each, all at once (one lanes program: num_envs +
+        G * eval_envs lanes, G = P + 1, P = num_chunks + 1).
         Metrics, scalars: env_steps (after the iterations), train_episodes / train_score
         / train_return (episodes that ended in the chunk), updates, and the means of the
-        SAC update metrics; (P,), zeros but in the last call: eval_env_steps (each
+        SAC update metrics; (G,), zeros but in the last call: eval_env_steps (each
         snapshot's env steps), eval_score (mean score_metric at episode end),
         eval_return, eval_length, eval_all (fraction of episodes with score 4). A run is
         ``num_chunks`` calls with the chunk's iterations and a last call with 0;
         :func:`chunk_rows` makes the log rows of them.
       run_chunks(states, iters) -> (states, metrics): run_chunk of R runs stacked on a
-        leading axis (metrics leaves (R,) and (R, P)); the program
+        leading axis (metrics leaves (R,) and (R, G)); the program
         :func:`compiled_programs` jits.
       train(key, run, demos) -> (state, curve): init, ``num_chunks`` chunks and the final
         evaluation; curve leaves are (num_chunks + 1,), row i the policy after i chunks.
       evaluate(actor, params, env_params, key) -> (score (Ev,), return (Ev,), length (Ev,)):
         one actor's evaluation alone (the last call's group j is this with key
-        fold_in(state.eval_key, j)).
+        fold_in(state.eval_key, j), the start policy's j = P).
 
     Raises:
       ValueError: warm-up without demos, a demo stack of another horizon, or an agent whose
@@ -401,17 +415,19 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         return policy, {"warmup_loss_first": trace["loss"][0],
                         "warmup_loss_last": trace["loss"][-1]}
 
-    # The chunk program steps one batch of L = E + P * Ev lanes: the E training envs and P
-    # groups of Ev evaluation lanes, group j for the policy after j chunks (P = num_chunks
-    # + 1). A training call keeps the policy it starts from as its snapshot and trains; its
-    # evaluation lanes stay finished (frozen). The last call (0 iterations) evaluates every
+    # The chunk program steps one batch of L = E + G * Ev lanes: the E training envs and G
+    # groups of Ev evaluation lanes, group j for the policy after j chunks (j < P =
+    # num_chunks + 1), group P for the policy before the warm-up. A training call keeps the
+    # policy it starts from as its snapshot and trains; its evaluation lanes stay finished
+    # (frozen). The last call (0 iterations) evaluates every
     # snapshot at once, so a run is num_chunks x 1,000 training steps and one evaluation
     # (up to 3,000 sequential env steps) instead of one evaluation per chunk: each chunk
     # beside its evaluation lasted as long as the longer of the two. One MJX step, reset
     # and decoder serve both (on a CPU one program for both took the DuSkill chunk
     # program's XLA compile from 92.7 s to 50.7 s).
     P = sched.num_chunks + 1
-    L = E + P * Ev
+    G = P + 1
+    L = E + G * Ev
 
     def lane_reset_keys(k_reset, eval_key):
         """(L, 2): the training lanes' reset keys from ``k_reset``, then evaluation group
@@ -420,13 +436,13 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         def group(j):
             return jax.random.split(jax.random.split(jax.random.fold_in(eval_key, j))[0], Ev)
 
-        evals = jax.vmap(group)(jnp.arange(P)).reshape(P * Ev, -1)
+        evals = jax.vmap(group)(jnp.arange(G)).reshape(G * Ev, -1)
         return jnp.concatenate([jax.random.split(k_reset, E), evals])
 
     def init(key, run: RunInputs, demos: Optional[DatasetStack]):
         k_warm, k_sac, k_reset, k_run, k_eval, k_cost = jax.random.split(key, 6)
-        policy = method.init_policy(run.params, None, None)
-        policy, warm_metrics = warmup(policy, run.params, run.demo_index, k_warm, demos)
+        start = method.init_policy(run.params, None, None)
+        policy, warm_metrics = warmup(start, run.params, run.demo_index, k_warm, demos)
         example = Transition(obs=jnp.zeros((S,)), action=jnp.zeros((U,)), reward=jnp.float32(0),
                              terminal=jnp.float32(0), next_obs=jnp.zeros((S,)))
         lanes = reset_lanes(lane_reset_keys(k_reset, k_eval), run.env_params)
@@ -441,8 +457,10 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
             replay=replay_lib.init(sched.replay_capacity, example),
             lanes=lanes, key=k_run, iteration=jnp.int32(0), env_steps=jnp.int32(0),
             params=run.params, env_params=run.env_params,
-            snapshots=jax.tree.map(lambda a: jnp.broadcast_to(a, (P,) + a.shape), policy),
-            snapshot_steps=jnp.zeros((P,), jnp.int32), calls=jnp.int32(0), eval_key=k_eval)
+            snapshots=jax.tree.map(
+                lambda a, b: jnp.concatenate([jnp.broadcast_to(a, (P,) + a.shape), b[None]]),
+                policy, start),
+            snapshot_steps=jnp.zeros((G,), jnp.int32), calls=jnp.int32(0), eval_key=k_eval)
         return state, warm_metrics
 
     def collect(state: OnlineState, lanes: Lanes, training, start, final):
@@ -459,12 +477,13 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
             training | start,
             lambda: reset_lanes(lane_reset_keys(k_reset, state.eval_key), state.env_params),
             lambda: lanes)
-        taken = jnp.repeat(jnp.arange(P) < state.calls, Ev)  # groups with a snapshot
+        # groups with a snapshot (the start policy's always)
+        taken = jnp.repeat((jnp.arange(G) < state.calls) | (jnp.arange(G) == P), Ev)
         begin = start & final & jnp.concatenate([jnp.zeros((E,), bool), taken])
         lanes = select_lanes(begin, fresh, lanes)
         obs = lanes.state.obs
         u_eval = jax.vmap(lambda pol, o: agent.mode(pol, state.params, o))(
-            state.snapshots, obs[E:].reshape(P, Ev, S)).reshape(P * Ev, U)
+            state.snapshots, obs[E:].reshape(G, Ev, S)).reshape(G * Ev, U)
         u = jnp.concatenate([agent.sample(state.sac.actor, state.params, obs[:E], k_pi)[0],
                              u_eval])
         frozen = jnp.arange(L) < jnp.where(training, 0, E)
@@ -483,7 +502,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         episodes = {"episodes": jnp.sum(over.astype(jnp.float32)),  # EPISODE_KEYS
                     "score": jnp.sum(jnp.where(over, score, 0.0)),
                     "return": jnp.sum(jnp.where(over, ret, 0.0))}
-        lanes = select_lanes(jnp.concatenate([over, jnp.zeros((P * Ev,), bool)]), fresh, lanes)
+        lanes = select_lanes(jnp.concatenate([over, jnp.zeros((G * Ev,), bool)]), fresh, lanes)
 
         def update(s, k):
             k_batch, k_sac = jax.random.split(k)
@@ -567,7 +586,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         states, lanes, acc, _ = jax.lax.while_loop(cond, body,
                                                    (states, states.lanes, acc0, jnp.int32(0)))
         states = states.replace(lanes=lanes)
-        ev = lambda x: jnp.where(final, x, 0).reshape(R, P, Ev)  # noqa: E731
+        ev = lambda x: jnp.where(final, x, 0).reshape(R, G, Ev)  # noqa: E731
         score = ev(lanes.state.metrics[metric][:, E:].astype(jnp.float32))
         ret, length = ev(lanes.ret[:, E:]), ev(lanes.t[:, E:]).astype(jnp.float32)
         n_ep = acc["episodes"]["episodes"]
@@ -732,9 +751,10 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     identity = _jsonable(identity or {})
     # "chunk_program" 2: evaluations beside training (a checkpoint of 1, evaluations after
     # it, has another log layout); 3: SACState holds the run's SACHyper and bare Adam
-    # moments (another leaf layout); 4: snapshots evaluated in the last call
+    # moments (another leaf layout); 4: snapshots evaluated in the last call; 5: and the
+    # policy before the warm-up
     identity = {**identity, "online": _jsonable(dataclasses.asdict(trainer.config)), "runs": R,
-                "chunk_program": 4}
+                "chunk_program": 5}
     manager = _manager(checkpoint_dir) if checkpoint_dir else None
     t0 = time.perf_counter()
 
@@ -798,6 +818,7 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
         logs[0]["warmup"] = warmup
         log("evaluation after each chunk (mean stages over runs): " + "  ".join(
             f"{int(np.max(r['env_steps']))}: {np.mean(r['eval_score']):.2f}" for r in logs)
+            + f"; before the warm-up {np.mean(logs[0]['start_score']):.2f}"
             + f"  [{time.perf_counter() - t0:.1f} s]")
         if manager is not None:
             save(sched.num_chunks + 1, state, trains, logs)
@@ -1046,14 +1067,15 @@ def _level_stats(cfg: Table2Config, name: str, run_info: list, logs: list, varia
     levels = {}
     mine = [i for i, ri in enumerate(run_info) if ri.get("variant", "") == variant]
     for li, lv in enumerate(cfg.levels):
-        curve = []
-        for r in logs:
-            score = np.asarray(r["eval_score"])
+        def stats(score):  # mean and std over seeds of each seed's mean over its targets
+            score = np.asarray(score)
             per_seed = [float(np.mean([score[i] for i in mine if run_info[i]["level"] == lv
                                        and run_info[i]["seed"] == cfg.seed + s]))
                         for s in range(cfg.seeds)]
-            curve.append(dict(mean=float(np.mean(per_seed)), std=float(np.std(per_seed)),
-                              per_seed=per_seed))
+            return dict(mean=float(np.mean(per_seed)), std=float(np.std(per_seed)),
+                        per_seed=per_seed)
+
+        curve = [stats(r["eval_score"]) for r in logs]
         final = np.asarray(logs[-1]["eval_score"])
         per_target = {}
         for i in mine:
@@ -1067,6 +1089,8 @@ def _level_stats(cfg: Table2Config, name: str, run_info: list, logs: list, varia
             per_seed=curve[-1]["per_seed"],
             per_target={k: float(np.mean(v)) for k, v in per_target.items()},
             curve=curve,
+            # the policy before the warm-up (the priors; BC's pretrained policy)
+            start=stats(logs[0]["start_score"]) if "start_score" in logs[0] else None,
             paper=(dict(mean=paper[row][0], std=paper[row][1])
                    if paper is not None and row is not None else None))
     return levels
@@ -1074,6 +1098,16 @@ def _level_stats(cfg: Table2Config, name: str, run_info: list, logs: list, varia
 
 def _fmt(m, s) -> str:
     return f"{m:.2f} ± {s:.2f}"
+
+
+def _start_note(records: list[dict], levels) -> str:
+    """A line with each method's policy before the warm-up (what its regularizer pulls
+    towards: the priors, or BC's pretrained policy), per level."""
+    parts = [f"{r['column']} {ROW_NAMES.get(lv, lv)} {_fmt(c['start']['mean'], c['start']['std'])}"
+             for r in records for lv in levels
+             if (c := r["levels"][lv]).get("start") is not None]
+    return ("Before the warm-up (the policy the regularizer pulls towards): "
+            + "; ".join(parts) + ".\n") if parts else ""
 
 
 def write_table2(cfg: Table2Config, records: list[dict], wall_s: float) -> dict:
@@ -1113,7 +1147,8 @@ def write_table2(cfg: Table2Config, records: list[dict], wall_s: float) -> dict:
                         for lv, ts in level_targets(cfg).items())
             + f". Card: {device}; wall {wall_s:.0f} s.\n"
             + (f"SAC settings: the sweep's first variant ({sweep_variants(cfg)[0][0]}); every "
-               f"variant in sweep_<method>.md.\n" if cfg.sweep else ""))
+               f"variant in sweep_<method>.md.\n" if cfg.sweep else "")
+            + _start_note(records, cfg.levels))
     write_text(os.path.join(cfg.out, "table2.md"), "\n".join(md) + "\n" + note)
     buf = io.StringIO()
     csv.writer(buf).writerows(rows_csv)
@@ -1348,7 +1383,8 @@ def sweep_table(record: dict, level: str) -> str:
                                        + [_fmt(c["mean"], c["std"])]) + " |")
     return "\n".join(lines) + (f"\n\n{record['column']}, {level}, {record['seeds']} seed(s) "
                                 f"per variant, {record['eval_episodes_per_run']} evaluation "
-                                f"episodes per run and evaluation; card: {record['device']}.\n")
+                                f"episodes per run and evaluation; card: {record['device']}.\n"
+                                + _start_note([record], [level]))
 
 
 def cmd_table2(args) -> int:
