@@ -477,3 +477,34 @@ def test_sweep_settings_parse_validate_and_combine():
     table = sweep_table({**rec, "device": "cpu"}, "level3")
     assert "| actor_start=500 reward_scale=10.0 | 0.00 | 3.00 | 3.00 ± 1.00 |" in table
     assert "card: cpu" in table
+
+
+def test_table2_outputs_with_a_sweep_and_the_start_policy(tmp_path):
+    """write_table2 with a sweep: table2.md shows the first variant and says so, every
+    variant's curve per level goes to sweep_<method>.md, and the policy before the
+    warm-up (start_score) gets its own line in both."""
+    from duskill_mjx.methods import make_method
+    from train.online import Table2Config, summarize, write_table2
+
+    cfg = Table2Config(data="unused", out=str(tmp_path), methods=("duskill",), seeds=2,
+                       targets_per_level=1, sweep=(("reward_scale", (1.0, 10.0)),))
+    labels = ["reward_scale=1.0", "reward_scale=10.0"]
+    runs = [dict(level=lv, seed=s, target=f"t_{lv}", variant=label)
+            for label in labels for lv in ("source", "level3") for s in (0, 1)]
+    n = len(runs)  # 8: variant-major, then level, then seed
+    start = [1.0, 2.0, 0.0, 1.0] * 2  # the same start policy in both variants
+    logs = [{"env_steps": [0] * n, "eval_score": [4.0] * n, "start_score": start},
+            {"env_steps": [5] * n, "eval_score": [3, 3, 0, 0, 4, 4, 2, 3],
+             "start_score": start}]
+    rec = summarize(cfg, "duskill", make_method("duskill", TINY_SKILL), runs, logs)
+    rec["device"] = "cpu"
+    assert rec["levels"]["source"]["start"]["mean"] == 1.5
+    write_table2(cfg, [rec], wall_s=1.0)
+    table = (tmp_path / "table2.md").read_text()
+    assert "| Source | not run | 4.00 ± 0.00 | 3.00 ± 0.00 |" in table  # the first variant
+    assert "sweep's first variant (reward_scale=1.0)" in table
+    assert "DuSkill Source 1.50 ± 0.50; DuSkill Target 0.50 ± 0.50" in table
+    sweep = (tmp_path / "sweep_duskill.md").read_text()
+    assert "| reward_scale=10.0 | 4.00 | 4.00 | 4.00 ± 0.00 |" in sweep  # Source
+    assert "| reward_scale=10.0 | 4.00 | 2.50 | 2.50 ± 0.50 |" in sweep  # Level 3
+    assert "DuSkill, level3, 2 seed(s)" in sweep and "DuSkill Target 0.50 ± 0.50" in sweep

@@ -1111,10 +1111,15 @@ def _start_note(records: list[dict], levels) -> str:
 
 
 def write_table2(cfg: Table2Config, records: list[dict], wall_s: float) -> dict:
-    """Writes table2.md, table2.csv, curves.csv, curves.png and table2.json into cfg.out;
-    returns the JSON record."""
+    """Writes table2.md, table2.csv, curves.csv, curves.png and table2.json into cfg.out,
+    and with a sweep sweep_<method>.md (every variant's curve per level; the others show
+    the first variant); returns the JSON record."""
     from train import paper_results
 
+    if cfg.sweep:
+        for r in records:
+            write_text(os.path.join(cfg.out, f"sweep_{r['key']}.md"),
+                       "\n".join(sweep_table(r, lv) for lv in cfg.levels))
     by = {r["key"]: r for r in records}
     cols = [k for k in TABLE2_COLUMNS if k in by or k == "spirl-c"]
     head = ["Level"]
@@ -1244,10 +1249,6 @@ def run_table2(cfg: Table2Config, log: Callable[[str], None] = print) -> dict:
     """Every method of ``cfg`` (one program each), then the table, curves and record."""
     t0 = time.perf_counter()
     records = [run_method(cfg, m.lower(), log) for m in cfg.methods]
-    if cfg.sweep:  # every variant's curve, per method and level; the table shows the first
-        for r in records:
-            write_text(os.path.join(cfg.out, f"sweep_{r['key']}.md"),
-                       "\n".join(sweep_table(r, lv) for lv in cfg.levels))
     return write_table2(cfg, records, time.perf_counter() - t0)
 
 
