@@ -38,7 +38,8 @@ policy it starts from (``OnlineState.snapshots``), and a last call evaluates all
 at once in 7 x ``eval_envs`` lanes beside the (then frozen) training envs, with the
 policy before the warm-up (the priors, or BC's pretrained policy: what the regularizer
 pulls towards) in ``eval_envs`` more, each policy from reset keys of the run's
-``eval_key`` and the policy's index: a run is 6 x 1,000 + one evaluation length (at most 3,000) sequential env steps.
+``eval_key`` and the policy's index: a run is 6 x 1,000 + one evaluation length (at most
+3,000) sequential env steps.
 An evaluation beside each chunk's training made each chunk as long as the longer of the
 two (3,000 steps for a policy that runs its episodes to their budgets), and one after it
 added the evaluation's length to every chunk.
@@ -419,12 +420,12 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     # groups of Ev evaluation lanes, group j for the policy after j chunks (j < P =
     # num_chunks + 1), group P for the policy before the warm-up. A training call keeps the
     # policy it starts from as its snapshot and trains; its evaluation lanes stay finished
-    # (frozen). The last call (0 iterations) evaluates every
-    # snapshot at once, so a run is num_chunks x 1,000 training steps and one evaluation
-    # (up to 3,000 sequential env steps) instead of one evaluation per chunk: each chunk
-    # beside its evaluation lasted as long as the longer of the two. One MJX step, reset
-    # and decoder serve both (on a CPU one program for both took the DuSkill chunk
-    # program's XLA compile from 92.7 s to 50.7 s).
+    # (frozen). The last call (0 iterations) evaluates every group at once, so a run is
+    # num_chunks x 1,000 training steps and one evaluation (up to 3,000 sequential env
+    # steps) instead of one evaluation per chunk: each chunk beside its evaluation lasted
+    # as long as the longer of the two. One MJX step, reset and decoder serve both (on a
+    # CPU one program for both took the DuSkill chunk program's XLA compile from 92.7 s to
+    # 50.7 s).
     P = sched.num_chunks + 1
     G = P + 1
     L = E + G * Ev
@@ -1103,9 +1104,9 @@ def _fmt(m, s) -> str:
 def _start_note(records: list[dict], levels) -> str:
     """A line with each method's policy before the warm-up (what its regularizer pulls
     towards: the priors, or BC's pretrained policy), per level."""
-    parts = [f"{r['column']} {ROW_NAMES.get(lv, lv)} {_fmt(c['start']['mean'], c['start']['std'])}"
-             for r in records for lv in levels
-             if (c := r["levels"][lv]).get("start") is not None]
+    parts = [f"{r['column']} {ROW_NAMES.get(lv, lv)} "
+             f"{_fmt(r['levels'][lv]['start']['mean'], r['levels'][lv]['start']['std'])}"
+             for r in records for lv in levels if r["levels"][lv].get("start") is not None]
     return ("Before the warm-up (the policy the regularizer pulls towards): "
             + "; ".join(parts) + ".\n") if parts else ""
 
