@@ -4,7 +4,7 @@ and the wall time of whole 3e5-step runs, for 1 run and N runs vmapped in one pr
 The programs are exactly those of ``duskill-mjx online`` / ``table2`` (train.online):
 ``num_envs`` MJX envs per run, decisions every h = 10 steps decoded by the full K = 50 step
 guided diffusion (DuSkill) or every step by the policy (BC+SAC), SAC updates, and a last
-call that evaluates every chunk edge's policy at once. The models are freshly
+call that evaluates every chunk edge's policy and the start policy at once. The models are freshly
 initialized at the paper's sizes (the speed does not depend on the weights; an untrained
 policy completes no stage, so evaluation episodes run their full stage budgets, the
 slowest case), and the warm-up uses a synthetic trajectory.
@@ -13,7 +13,7 @@ slowest case), and the warm-up uses a synthetic trajectory.
   python benchmarks/sac.py --out /tmp/sac_bench --tiny              # CPU: a smoke test
 
 Reported per (method, runs): compile + warm-up (init), compile + the first training chunk,
-each chunk, the last call's evaluation of all seven policies, env steps/s per run and in
+each chunk, the last call's evaluation of all eight policies, env steps/s per run and in
 all (over the chunks after the first), and the wall time of the whole run (everything from
 init to the end of the evaluation, compiles included).
 """

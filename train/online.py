@@ -432,8 +432,9 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
 
     def lane_reset_keys(k_reset, eval_key):
         """(L, 2): the training lanes' reset keys from ``k_reset``, then evaluation group
-        j's from ``eval_key`` and j alone, so every policy of a run is evaluated from the
-        same initial states, and as :func:`evaluate` with key fold_in(eval_key, j) would."""
+        j's from ``eval_key`` and j alone (fixed for the run: group j starts from the same
+        states whenever it is evaluated), as :func:`evaluate` with key fold_in(eval_key, j)
+        would reset."""
         def group(j):
             return jax.random.split(jax.random.split(jax.random.fold_in(eval_key, j))[0], Ev)
 
@@ -1067,16 +1068,17 @@ def _level_stats(cfg: Table2Config, name: str, run_info: list, logs: list, varia
 
     levels = {}
     mine = [i for i, ri in enumerate(run_info) if ri.get("variant", "") == variant]
-    for li, lv in enumerate(cfg.levels):
-        def stats(score):  # mean and std over seeds of each seed's mean over its targets
-            score = np.asarray(score)
-            per_seed = [float(np.mean([score[i] for i in mine if run_info[i]["level"] == lv
-                                       and run_info[i]["seed"] == cfg.seed + s]))
-                        for s in range(cfg.seeds)]
-            return dict(mean=float(np.mean(per_seed)), std=float(np.std(per_seed)),
-                        per_seed=per_seed)
 
-        curve = [stats(r["eval_score"]) for r in logs]
+    def stats(score, lv):  # mean and std over seeds of each seed's mean over its targets
+        score = np.asarray(score)
+        per_seed = [float(np.mean([score[i] for i in mine if run_info[i]["level"] == lv
+                                   and run_info[i]["seed"] == cfg.seed + s]))
+                    for s in range(cfg.seeds)]
+        return dict(mean=float(np.mean(per_seed)), std=float(np.std(per_seed)),
+                    per_seed=per_seed)
+
+    for lv in cfg.levels:
+        curve = [stats(r["eval_score"], lv) for r in logs]
         final = np.asarray(logs[-1]["eval_score"])
         per_target = {}
         for i in mine:
@@ -1091,7 +1093,7 @@ def _level_stats(cfg: Table2Config, name: str, run_info: list, logs: list, varia
             per_target={k: float(np.mean(v)) for k, v in per_target.items()},
             curve=curve,
             # the policy before the warm-up (the priors; BC's pretrained policy)
-            start=stats(logs[0]["start_score"]) if "start_score" in logs[0] else None,
+            start=stats(logs[0]["start_score"], lv) if "start_score" in logs[0] else None,
             paper=(dict(mean=paper[row][0], std=paper[row][1])
                    if paper is not None and row is not None else None))
     return levels
