@@ -266,6 +266,16 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path):
     assert [r["eval_score"] for r in rlogs] == [r["eval_score"] for r in logs]
     # the warm-up moved the policy off the prior (KL > 0), and the record survives a resume
     assert all(c > 0 and np.isfinite(c) for c in logs[0]["warmup"]["warmup_cost"])
+    # snapshot 0 is the warmed-up policy, slot P the one before the warm-up: the prior
+    from duskill_mjx.methods import make_method
+
+    start = make_method("duskill", TINY_SKILL).init_policy(params, None, None)
+    moved = []
+    for snap, s0 in zip(jax.tree.leaves(full.snapshots), jax.tree.leaves(start)):
+        s0 = np.broadcast_to(np.asarray(s0), (2,) + s0.shape)  # both runs
+        np.testing.assert_array_equal(np.asarray(snap)[:, -1], s0)
+        moved.append(not np.allclose(np.asarray(snap)[:, 0], s0))
+    assert any(moved)
     assert rlogs[0]["warmup"] == logs[0]["warmup"]
     # the start policy's evaluation is in every row, the same, and survives a resume
     assert all(r["start_return"] == logs[0]["start_return"] for r in logs + rlogs)
@@ -278,9 +288,9 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path):
 def test_last_call_evaluates_every_chunk_edge_policy():
     """Each training call keeps the policy it starts from; the last call (0 iterations)
     evaluates snapshot j exactly as a standalone evaluation of the actor after j chunks
-    with key fold_in(eval_key, j) (the action level: deterministic actions, so the
-    episodes are equal), and group P = num_chunks + 1 the policy before the warm-up,
-    while the training envs stay as they were."""
+    with key eval_key (the action level: deterministic actions, so the episodes are
+    equal), and group P = num_chunks + 1 the policy before the warm-up, every group from
+    the same initial states, while the training envs stay as they were."""
     env = PointEnv()
     method = make_bc_method(BC_TOY)
     cfg = OnlineConfig(total_env_steps=24, num_envs=2, chunk_env_steps=8,
@@ -303,13 +313,17 @@ def test_last_call_evaluates_every_chunk_edge_policy():
     evaluate = jax.jit(trainer.evaluate)
     actors.append(method.init_policy(params, None, None))  # group P: the start policy
     for j, actor in enumerate(actors):
-        score, ret, length = evaluate(actor, None, ENV_PARAMS,
-                                      jax.random.fold_in(state.eval_key[0], j))
+        score, ret, length = evaluate(actor, None, ENV_PARAMS, state.eval_key[0])
         np.testing.assert_allclose(np.asarray(m["eval_return"])[0, j], np.mean(ret), rtol=1e-5)
         np.testing.assert_allclose(np.asarray(m["eval_length"])[0, j], np.mean(length))
         np.testing.assert_allclose(np.asarray(m["eval_score"])[0, j], np.mean(score))
     # training moved the actor, so the groups' policies differ
     assert not np.allclose(jax.tree.leaves(actors[0])[0], jax.tree.leaves(actors[-2])[0])
+    # paired: with no warm-up, snapshot 0 is the start policy, so groups 0 and P play the
+    # same policy from the same initial states: the same episodes
+    for k in ("eval_return", "eval_length", "eval_score"):
+        assert np.asarray(m[k])[0, 0] == np.asarray(m[k])[0, -1]
+    assert np.asarray(m["eval_return"])[0, 0] != np.asarray(m["eval_return"])[0, -2]
     for a, b in zip(jax.tree.leaves(lanes_before), jax.tree.leaves(state.lanes)):
         np.testing.assert_array_equal(a[:, :2], np.asarray(b)[:, :2])  # training lanes kept
 

@@ -37,8 +37,8 @@ sample-efficiency figure), and Table 2 is the last one. Each training call keeps
 policy it starts from (``OnlineState.snapshots``), and a last call evaluates all seven
 at once in 7 x ``eval_envs`` lanes beside the (then frozen) training envs, with the
 policy before the warm-up (the priors, or BC's pretrained policy: what the regularizer
-pulls towards) in ``eval_envs`` more, each policy from reset keys of the run's
-``eval_key`` and the policy's index: a run is 6 x 1,000 + one evaluation length (at most
+pulls towards) in ``eval_envs`` more, every policy from the same ``eval_envs`` initial
+states (reset keys of the run's ``eval_key``: a paired curve): a run is 6 x 1,000 + one evaluation length (at most
 3,000) sequential env steps.
 An evaluation beside each chunk's training made each chunk as long as the longer of the
 two (3,000 steps for a policy that runs its episodes to their budgets), and one after it
@@ -228,7 +228,8 @@ class OnlineState:
         policy), so that a run also measures where its regularizer pulls it back to.
       snapshot_steps: (G,) int32 env steps of each snapshot (0 for slot P).
       calls: () int32 chunk calls made (snapshots taken).
-      eval_key: PRNG key of the evaluation lanes' resets (fixed for the run).
+      eval_key: PRNG key of the evaluation lanes' resets (fixed for the run, the same for
+        every group).
     """
 
     sac: SACState
@@ -347,8 +348,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
       train(key, run, demos) -> (state, curve): init, ``num_chunks`` chunks and the final
         evaluation; curve leaves are (num_chunks + 1,), row i the policy after i chunks.
       evaluate(actor, params, env_params, key) -> (score (Ev,), return (Ev,), length (Ev,)):
-        one actor's evaluation alone (the last call's group j is this with key
-        fold_in(state.eval_key, j), the start policy's j = P).
+        one actor's evaluation alone (the last call resets every group as this does with
+        key ``state.eval_key``: the same initial states for every policy).
 
     Raises:
       ValueError: warm-up without demos, a demo stack of another horizon, or an agent whose
@@ -431,15 +432,13 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     L = E + G * Ev
 
     def lane_reset_keys(k_reset, eval_key):
-        """(L, 2): the training lanes' reset keys from ``k_reset``, then evaluation group
-        j's from ``eval_key`` and j alone (fixed for the run: group j starts from the same
-        states whenever it is evaluated), as :func:`evaluate` with key fold_in(eval_key, j)
-        would reset."""
-        def group(j):
-            return jax.random.split(jax.random.split(jax.random.fold_in(eval_key, j))[0], Ev)
-
-        evals = jax.vmap(group)(jnp.arange(G)).reshape(G * Ev, -1)
-        return jnp.concatenate([jax.random.split(k_reset, E), evals])
+        """(L, 2): the training lanes' reset keys from ``k_reset``, then the evaluation
+        lanes', the same Ev keys from ``eval_key`` for every group, as :func:`evaluate`
+        with key ``eval_key`` would reset: every policy of a run is evaluated from the same
+        Ev initial states (a paired curve: two policies' scores differ by the policies,
+        not by their episodes' draws)."""
+        evals = jax.random.split(jax.random.split(eval_key)[0], Ev)
+        return jnp.concatenate([jax.random.split(k_reset, E), jnp.tile(evals, (G, 1))])
 
     def init(key, run: RunInputs, demos: Optional[DatasetStack]):
         k_warm, k_sac, k_reset, k_run, k_eval, k_cost = jax.random.split(key, 6)
@@ -606,8 +605,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         }
 
     def evaluate(actor, params, env_params, key):
-        """Standalone evaluation of one actor; the last chunk call evaluates snapshot j as
-        this does with key fold_in(state.eval_key, j)."""
+        """Standalone evaluation of one actor; the last chunk call resets every snapshot's
+        lanes as this does with key ``state.eval_key``."""
         k_reset, k_run = jax.random.split(key)
         lanes = reset_lanes(jax.random.split(k_reset, Ev), env_params)
 
@@ -754,9 +753,9 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     # "chunk_program" 2: evaluations beside training (a checkpoint of 1, evaluations after
     # it, has another log layout); 3: SACState holds the run's SACHyper and bare Adam
     # moments (another leaf layout); 4: snapshots evaluated in the last call; 5: and the
-    # policy before the warm-up
+    # policy before the warm-up; 6: every group from the same initial states
     identity = {**identity, "online": _jsonable(dataclasses.asdict(trainer.config)), "runs": R,
-                "chunk_program": 5}
+                "chunk_program": 6}
     manager = _manager(checkpoint_dir) if checkpoint_dir else None
     t0 = time.perf_counter()
 
