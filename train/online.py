@@ -759,11 +759,15 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     manager = _manager(checkpoint_dir) if checkpoint_dir else None
     t0 = time.perf_counter()
 
+    def spread(v):  # median [min, max] over runs: runs (sweep variants) can differ a lot
+        v = np.asarray(v)
+        return f"{np.median(v):.3g} [{np.min(v):.3g}, {np.max(v):.3g}]"
+
     def show(c, m, wall):
         log(f"chunk {c:>3d} env steps {int(np.max(m['env_steps'])):>8d}  train "
             f"{np.mean(m['train_score']):.2f} ({int(np.sum(m['train_episodes']))} ep)  alpha "
-            f"{np.mean(m['alpha']):.3g}  cost {np.mean(m['cost']):.3g}  critic "
-            f"{np.mean(m['critic_loss']):.3g}  [{wall:.1f} s]")
+            f"{spread(m['alpha'])}  cost {spread(m['cost'])}  critic "
+            f"{spread(m['critic_loss'])}  [{wall:.1f} s]")
 
     def save(i, state, trains, logs):
         manager.save(i, args=ocp.args.Composite(
