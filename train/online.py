@@ -1009,8 +1009,9 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
     index = np.asarray([r["level_index"] * cfg.seeds + (r["seed"] - cfg.seed) for r in run_info])
     env_params = envs.stack_params([envs.make_params(r["sequence"], cfg.domain, r["omega"])
                                     for r in run_info])
-    hypers = [sac_hyper(agent, dataclasses.replace(cfg.online.sac, **values))
-              for _, values in variants for _ in base_info]
+    per_variant = [sac_hyper(agent, dataclasses.replace(cfg.online.sac, **values))
+                   for _, values in variants]
+    hypers = [h for h in per_variant for _ in base_info]
     runs = RunInputs(params=jax.tree.map(lambda x: jnp.asarray(x)[index], params),
                      env_params=env_params,
                      demo_index=jnp.asarray(np.arange(R) % n, jnp.int32),
