@@ -41,6 +41,14 @@ hierarchical prior p_rho(z_rho | s) p_sigma(z_sigma | z_rho):
 
 closed form per level, the outer expectation with the single z_rho the action uses.
 
+**Which policy the KL pulls towards** (``SACConfig.kl_to_warmup``, per run): 0, the
+learned priors, as in SPiRL and the paper; 1 (ours), the policy SAC starts from, i.e. a
+frozen copy of the few-shot warmed-up policy, through ``Agent.anchor``, which puts that
+policy in the priors' place in the frozen skill parameters (the decoder is untouched). The
+priors know no omega (p_sigma(z_sigma | z_rho)), so at a target far from the source
+domains they pull the policy away from what the warm-up taught it; the warmed-up policy
+is the target's own.
+
 Shapes: B = batch, S = observation size, U = SAC action size (env action size A at the
 action level; latent size Z at the skill level), A = env action size.
 """
@@ -90,6 +98,9 @@ class SACConfig:
     target_kl: float = 5.0  # skill level: target KL(pi || prior) in nats (ours; SPiRL tunes
     #   alpha towards a target divergence of this order)
     reward_scale: float = 1.0  # ours: rewards as the env gives them
+    kl_to_warmup: int = 0  # skill level: 1, KL(pi || the warmed-up policy) instead of
+    #   KL(pi || prior) (ours); 0, the priors (SPiRL, the paper). The action level has no
+    #   prior (its regularizer is log pi): 1 is refused there (sac_hyper)
 
     def __post_init__(self):
         def fail(name, why):
@@ -102,6 +113,8 @@ class SACConfig:
         if not (is_positive_int(self.actor_start) or self.actor_start == 0) or isinstance(
                 self.actor_start, bool):
             fail("actor_start", "must be an int >= 0")
+        if self.kl_to_warmup not in (0, 1) or isinstance(self.kl_to_warmup, (bool, float)):
+            fail("kl_to_warmup", "must be the int 0 or 1")
         for name in ("lr", "init_alpha", "reward_scale"):
             if not is_number(getattr(self, name)) or getattr(self, name) <= 0:
                 fail(name, "must be a finite number > 0")
@@ -151,6 +164,9 @@ class Agent(NamedTuple):
       mode(actor, frozen, obs (B, S)) -> u (B, U): the deterministic action (evaluation).
       low_level(frozen, obs (B, S), u (B, U), k () int32 step within the decision, key)
         -> a (B, A) in [-1, 1]: the env action at each of the ``horizon`` env steps.
+      anchor(frozen, actor) -> frozen: the frozen model whose regularizer pulls towards
+        ``actor`` (the skill level: ``actor`` in the prior's place; the action level: as
+        it is, None).
     ``frozen`` is the pretrained model the agent reads and never trains (None at the
     action level).
     """
@@ -161,6 +177,7 @@ class Agent(NamedTuple):
     sample: Callable[..., Any]
     mode: Callable[..., jax.Array]
     low_level: Callable[..., jax.Array]
+    anchor: Callable[..., Any]
 
 
 # ---- action level ----------------------------------------------------------------------
@@ -206,7 +223,7 @@ def make_action_agent(actor: GaussianMLP, action_size: int) -> Agent:
     def low_level(frozen, obs, u, k, key):
         return u
 
-    return Agent("action", 1, action_size, sample, mode, low_level)
+    return Agent("action", 1, action_size, sample, mode, low_level, lambda frozen, actor: frozen)
 
 
 # ---- skill level -----------------------------------------------------------------------
@@ -226,6 +243,8 @@ class SkillModel(NamedTuple):
       decode(skill_params, obs (B, S), z (B, Z), k () int32 in [0, h), key) -> a (B, A) in
         [-1, 1]: the frozen decoder's action at step k of the skill, from the current state
         (closed-loop decoders ignore k; an open-loop one would index its action sequence).
+      anchor(skill_params, policy) -> skill_params: ``policy`` in the prior's place (the
+        inverse of ``init_policy``), so that ``sample_policy``'s KL is to ``policy``.
     ``skill_params`` are never trained here (they sit behind ``stop_gradient``).
     """
 
@@ -235,6 +254,7 @@ class SkillModel(NamedTuple):
     sample_policy: Callable[..., Any]
     mode_policy: Callable[..., jax.Array]
     decode: Callable[..., jax.Array]
+    anchor: Callable[[Params, Params], Params]
 
 
 def make_skill_agent(skill_model: SkillModel) -> Agent:
@@ -253,7 +273,7 @@ def make_skill_agent(skill_model: SkillModel) -> Agent:
         return skill_model.decode(sg(skill_params), obs, z, k, key)
 
     return Agent("skill", skill_model.horizon, skill_model.latent_size, sample, mode,
-                 low_level)
+                 low_level, skill_model.anchor)
 
 
 def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = None, *,
@@ -293,8 +313,11 @@ def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = N
     def decode(skill_params, obs, z, k, key):
         return model.decode(skill_params, obs, z[..., :lr], z[..., lr:], key, steps=sample_steps)
 
+    def anchor(skill_params, policy):
+        return {**skill_params, "prior_rho": policy["pi_rho"], "prior_sigma": policy["pi_sigma"]}
+
     return SkillModel(config.horizon, config.latent_rho + config.latent_sigma, init_policy,
-                      sample_policy, mode_policy, decode)
+                      sample_policy, mode_policy, decode, anchor)
 
 
 # ---- the SAC core ----------------------------------------------------------------------
@@ -302,7 +325,7 @@ def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = N
 # SACConfig fields that SACHyper carries, so vmapped runs may differ in them (the others
 # set shapes or the program: sizes, batch, discount, tau).
 SWEEPABLE = ("lr", "actor_lr", "alpha_lr", "init_alpha", "target_kl", "target_entropy",
-             "reward_scale", "actor_start")
+             "reward_scale", "actor_start", "kl_to_warmup")
 
 
 @struct.dataclass
@@ -316,6 +339,8 @@ class SACHyper:
       cost_target: float32 c_target: -target_entropy at the action level, the target
         KL(pi || prior) at the skill level.
       actor_start: int32 updates before the actor and the temperature move.
+      kl_to_warmup: int32 1: the regularizer pulls towards the warmed-up policy (read by
+        the online loop's init, which anchors the run's frozen model; not by the update).
     """
 
     init_alpha: jax.Array
@@ -325,11 +350,19 @@ class SACHyper:
     reward_scale: jax.Array
     cost_target: jax.Array
     actor_start: jax.Array
+    kl_to_warmup: jax.Array
 
 
 def sac_hyper(agent: Agent, config: SACConfig) -> SACHyper:
     """The :class:`SACHyper` of ``config`` for ``agent`` (c_target: -target_entropy, by
-    default the action size, at the action level; target_kl at the skill level)."""
+    default the action size, at the action level; target_kl at the skill level).
+
+    Raises:
+      ValueError: ``kl_to_warmup`` 1 for the action level (its regularizer has no prior).
+    """
+    if agent.name == "action" and config.kl_to_warmup:
+        raise ValueError("SACConfig.kl_to_warmup=1 needs a skill-level agent (DuSkill, "
+                         "SPiRL-c); the action level (BC+SAC) regularizes with log pi")
     if agent.name == "action":
         cost = (float(agent.action_size) if config.target_entropy is None
                 else -float(config.target_entropy))
@@ -341,7 +374,8 @@ def sac_hyper(agent: Agent, config: SACConfig) -> SACHyper:
         actor_lr=f32(config.lr if config.actor_lr is None else config.actor_lr),
         alpha_lr=f32(config.lr if config.alpha_lr is None else config.alpha_lr),
         reward_scale=f32(config.reward_scale), cost_target=f32(cost),
-        actor_start=jnp.asarray(config.actor_start, jnp.int32))
+        actor_start=jnp.asarray(config.actor_start, jnp.int32),
+        kl_to_warmup=jnp.asarray(config.kl_to_warmup, jnp.int32))
 
 
 @struct.dataclass

@@ -285,6 +285,52 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path):
                    identity={"method": "other"})
 
 
+def test_kl_to_warmup_anchors_the_regularizer_at_the_warmed_up_policy(skill_setup):
+    """Two runs side by side, kl_to_warmup 0 and 1: run 1's frozen model holds the
+    warmed-up policy in the priors' place (so its KL starts at 0) and the same decoder;
+    run 0's is the pretrained model. The action level refuses the setting."""
+    from duskill_mjx.sac import sac_hyper
+    from train.online import Table2Config
+
+    trainer, params = skill_setup
+    agent = trainer.agent
+    hypers = [sac_hyper(agent, dataclasses.replace(SKILL_ONLINE.sac, kl_to_warmup=v))
+              for v in (0, 1)]
+    runs = _runs(params, 2).replace(hyper=jax.tree.map(lambda *x: jnp.stack(x), *hypers))
+    init, _ = compiled_programs(trainer)
+    state, warm = init(jnp.stack([jax.random.PRNGKey(5)] * 2), runs)  # the same warm-up
+    run = lambda tree, r: jax.tree.map(lambda x: np.asarray(x)[r], tree)  # noqa: E731
+    warmed = run(jax.tree.map(lambda x: x[:, 0], state.snapshots), 1)  # slot 0: warmed up
+    p0, p1 = run(state.params, 0), run(state.params, 1)
+    for a, b in zip(jax.tree.leaves(p0), jax.tree.leaves(params)):
+        np.testing.assert_array_equal(a, b)
+    for name, pol in (("prior_rho", "pi_rho"), ("prior_sigma", "pi_sigma")):
+        for a, b in zip(jax.tree.leaves(p1[name]), jax.tree.leaves(warmed[pol])):
+            np.testing.assert_array_equal(a, b)
+    for name in params:
+        if not name.startswith("prior"):  # the decoder (and encoders) untouched
+            for a, b in zip(jax.tree.leaves(p1[name]), jax.tree.leaves(params[name])):
+                np.testing.assert_array_equal(a, b)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (5, 4))
+    _, kl1 = agent.sample(warmed, p1, obs, jax.random.PRNGKey(2))
+    _, kl0 = agent.sample(warmed, p0, obs, jax.random.PRNGKey(2))
+    np.testing.assert_allclose(np.asarray(kl1), 0.0, atol=1e-5)
+    assert float(jnp.min(kl0)) > 1e-4
+    # the same warm-up, and warmup_cost is its distance from the priors in both
+    for a, b in zip(jax.tree.leaves(warmed), jax.tree.leaves(run(state.snapshots, 0))):
+        np.testing.assert_array_equal(a, np.asarray(b)[0])
+    np.testing.assert_allclose(warm["warmup_cost"][0], warm["warmup_cost"][1], rtol=1e-6)
+    method = make_bc_method(BC_TOY)
+    bc = online_agent("bc", method)
+    with pytest.raises(ValueError, match="kl_to_warmup=1 needs a skill-level agent"):
+        sac_hyper(bc, SACConfig(kl_to_warmup=1))
+    with pytest.raises(ValueError, match="SACConfig.kl_to_warmup"):
+        SACConfig(kl_to_warmup=2)
+    with pytest.raises(ValueError, match="run bc in a command of its own"):
+        Table2Config(data="u", out="u", methods=("duskill", "bc"),
+                     sweep=(("kl_to_warmup", (0, 1)),))
+
+
 def test_last_call_evaluates_every_chunk_edge_policy():
     """Each training call keeps the policy it starts from; the last call (0 iterations)
     evaluates snapshot j exactly as a standalone evaluation of the actor after j chunks
@@ -465,6 +511,7 @@ def test_sweep_settings_parse_validate_and_combine():
     sweep = parse_assignments(["actor_start=0,500", "reward-scale=1,10"], many=True)
     assert sweep == (("actor_start", (0, 500)), ("reward_scale", (1.0, 10.0)))
     assert parse_assignments(["target_kl=2"], many=False) == (("target_kl", 2.0),)
+    assert parse_assignments(["kl_to_warmup=0,1"], many=True) == (("kl_to_warmup", (0, 1)),)
     for bad, match in ((["discount=0.9"], "unknown SAC setting 'discount'"),
                        (["actor_start=1.5"], "must be an int"), (["lr"], "NAME=VALUE"),
                        (["lr=1", "lr=2"], "twice")):

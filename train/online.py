@@ -37,9 +37,9 @@ sample-efficiency figure), and Table 2 is the last one. Each training call keeps
 policy it starts from (``OnlineState.snapshots``), and a last call evaluates all seven
 at once in 7 x ``eval_envs`` lanes beside the (then frozen) training envs, with the
 policy before the warm-up (the priors, or BC's pretrained policy: what the regularizer
-pulls towards) in ``eval_envs`` more, every policy from the same ``eval_envs`` initial
-states (reset keys of the run's ``eval_key``: a paired curve): a run is 6 x 1,000 + one evaluation length (at most
-3,000) sequential env steps.
+pulls towards unless ``kl_to_warmup``) in ``eval_envs`` more, every policy from the same
+``eval_envs`` initial states (reset keys of the run's ``eval_key``: a paired curve): a
+run is 6 x 1,000 + one evaluation length (at most 3,000) sequential env steps.
 An evaluation beside each chunk's training made each chunk as long as the longer of the
 two (3,000 steps for a policy that runs its episodes to their budgets), and one after it
 added the evaluation's length to every chunk.
@@ -219,7 +219,8 @@ class OnlineState:
       iteration: () int32 iterations done.
       env_steps: () int32 env steps taken by the training envs (iterations x E x h; a
         lane's frozen steps after its episode ended within a decision are included).
-      params: the frozen pretrained model (RunInputs.params).
+      params: the frozen pretrained model (RunInputs.params; with the run's kl_to_warmup
+        1, its prior replaced by the warmed-up policy: ``Agent.anchor``).
       env_params: the target configuration.
       snapshots: the policies the last call evaluates, every leaf (G, ...): slot j < P =
         num_chunks + 1, the actor at the start of chunk call j, i.e. the policy after j
@@ -352,8 +353,9 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         key ``state.eval_key``: the same initial states for every policy).
 
     Raises:
-      ValueError: warm-up without demos, a demo stack of another horizon, or an agent whose
-        horizon the schedule cannot fit (see :func:`schedule`).
+      ValueError: warm-up without demos, a demo stack of another horizon, an agent whose
+        horizon the schedule cannot fit (see :func:`schedule`), or ``kl_to_warmup`` 1 for
+        an action-level agent.
     """
     sched = schedule(config, agent.horizon, env.episode_length)
     if config.warmup_steps > 0 and demos is None:
@@ -362,6 +364,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         raise ValueError(f"make_train: demo stack horizon {demos.horizon} != method horizon "
                          f"{method.horizon}")
     sac = make_sac(agent, env.observation_size, config.sac)
+    sac_hyper(agent, config.sac)  # its ValueError (kl_to_warmup at the action level) now
     E, Ev, h = config.num_envs, config.eval_envs, agent.horizon
     S, U = env.observation_size, agent.action_size
     max_steps, time_limit = sched.max_steps, env.episode_length
@@ -444,20 +447,26 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         k_warm, k_sac, k_reset, k_run, k_eval, k_cost = jax.random.split(key, 6)
         start = method.init_policy(run.params, None, None)
         policy, warm_metrics = warmup(start, run.params, run.demo_index, k_warm, demos)
+        # kl_to_warmup: the run's frozen model with the warmed-up policy as its prior, so
+        # that the regularizer pulls towards it (a per-run select: no recompile per value)
+        hyper = sac_hyper(agent, config.sac) if run.hyper is None else run.hyper
+        params = jax.tree.map(lambda a, b: jnp.where(hyper.kl_to_warmup > 0, a, b),
+                              agent.anchor(run.params, policy), run.params)
         example = Transition(obs=jnp.zeros((S,)), action=jnp.zeros((U,)), reward=jnp.float32(0),
                              terminal=jnp.float32(0), next_obs=jnp.zeros((S,)))
         lanes = reset_lanes(lane_reset_keys(k_reset, k_eval), run.env_params)
         # the evaluation lanes start finished: only the last call resets and runs them
         lanes = lanes.replace(t=jnp.where(jnp.arange(L) < E, lanes.t, max_steps))
         # the warmed-up policy's regularizer at the training envs' first states (the KL to
-        # the prior at the skill level), against which SAC's c_target pulls
+        # the prior at the skill level, whatever kl_to_warmup says: the distance the
+        # warm-up went)
         warm_metrics["warmup_cost"] = jnp.mean(
             agent.sample(policy, run.params, lanes.state.obs[:E], k_cost)[1])
         state = OnlineState(
-            sac=sac.init(k_sac, policy, run.hyper),
+            sac=sac.init(k_sac, policy, hyper),
             replay=replay_lib.init(sched.replay_capacity, example),
             lanes=lanes, key=k_run, iteration=jnp.int32(0), env_steps=jnp.int32(0),
-            params=run.params, env_params=run.env_params,
+            params=params, env_params=run.env_params,
             snapshots=jax.tree.map(
                 lambda a, b: jnp.concatenate([jnp.broadcast_to(a, (P,) + a.shape), b[None]]),
                 policy, start),
@@ -887,7 +896,12 @@ class Table2Config:
                                  f"got {vals!r}")
         if len(set(names)) != len(names):
             raise ValueError(f"Table2Config.sweep names a field twice: {names}")
-        sweep_variants(self)  # each combination is a valid SACConfig
+        variants = sweep_variants(self)  # each combination is a valid SACConfig
+        if "bc" in [m.lower() for m in self.methods] and any(
+                dataclasses.replace(self.online.sac, **v).kl_to_warmup for _, v in variants):
+            raise ValueError("kl_to_warmup=1 applies to the skill-level methods (duskill, "
+                             "spirl-c) only; BC+SAC's regularizer is log pi: run bc in a "
+                             "command of its own")
 
 
 def sweep_variants(cfg: Table2Config) -> list[tuple[str, dict]]:
@@ -1108,12 +1122,12 @@ def _fmt(m, s) -> str:
 
 
 def _start_note(records: list[dict], levels) -> str:
-    """A line with each method's policy before the warm-up (what its regularizer pulls
-    towards: the priors, or BC's pretrained policy), per level."""
+    """A line with each method's policy before the warm-up (the priors, or BC's pretrained
+    policy; what the regularizer pulls towards unless kl_to_warmup), per level."""
     parts = [f"{r['column']} {ROW_NAMES.get(lv, lv)} "
              f"{_fmt(r['levels'][lv]['start']['mean'], r['levels'][lv]['start']['std'])}"
              for r in records for lv in levels if r["levels"][lv].get("start") is not None]
-    return ("Before the warm-up (the policy the regularizer pulls towards): "
+    return ("Before the warm-up (the priors, or BC's pretrained policy): "
             + "; ".join(parts) + ".\n") if parts else ""
 
 
@@ -1281,14 +1295,16 @@ def tiny_preset() -> dict:
 
 
 def _sac_value(name: str, text: str):
-    """A --sac / --sweep value of SACConfig field ``name`` (int for actor_start, else a
-    float); ValueError naming both if ``name`` is not per-run or ``text`` no number."""
+    """A --sac / --sweep value of SACConfig field ``name`` (int for actor_start and
+    kl_to_warmup, else a float); ValueError naming both if ``name`` is not per-run or
+    ``text`` no number."""
     if name not in SWEEPABLE:
         raise ValueError(f"unknown SAC setting {name!r}; known: {', '.join(SWEEPABLE)}")
+    integer = name in ("actor_start", "kl_to_warmup")
     try:
-        return int(text) if name == "actor_start" else float(text)
+        return int(text) if integer else float(text)
     except ValueError:
-        kind = "an int" if name == "actor_start" else "a number"
+        kind = "an int" if integer else "a number"
         raise ValueError(f"{name}={text!r}: the value must be {kind}") from None
 
 

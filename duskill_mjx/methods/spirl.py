@@ -297,5 +297,8 @@ def make_spirl_skill_model(config: SPiRLConfig = SPiRLConfig()):
     def decode(skill_params, obs, z, k, key):
         return jnp.clip(model.decode(skill_params, obs, z), -1.0, 1.0)
 
+    def anchor(skill_params, policy):
+        return {**skill_params, "prior": policy["pi"]}
+
     return SkillModel(config.horizon, config.latent, init_policy, sample_policy, mode_policy,
-                      decode)
+                      decode, anchor)
