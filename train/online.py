@@ -1112,9 +1112,22 @@ def _level_stats(cfg: Table2Config, name: str, run_info: list, logs: list, varia
             curve=curve,
             # the policy before the warm-up (the priors; BC's pretrained policy)
             start=stats(logs[0]["start_score"], lv) if "start_score" in logs[0] else None,
+            learner=_learner_medians(logs, [i for i in mine if run_info[i]["level"] == lv]),
             paper=(dict(mean=paper[row][0], std=paper[row][1])
                    if paper is not None and row is not None else None))
     return levels
+
+
+LEARNER_KEYS = ("alpha", "cost", "q", "critic_loss")  # sweep tables' learner columns
+
+
+def _learner_medians(logs: list, runs: list) -> Optional[dict]:
+    """Median over ``runs`` (indices) of the last training chunk's mean temperature,
+    regularizer c(s) (KL to the prior, or log pi), Q and critic loss; None without a
+    trained chunk or those metrics."""
+    if len(logs) < 2 or not runs or any(k not in logs[-1] for k in LEARNER_KEYS):
+        return None
+    return {k: float(np.median([logs[-1][k][i] for i in runs])) for k in LEARNER_KEYS}
 
 
 def _fmt(m, s) -> str:
@@ -1396,19 +1409,25 @@ def cmd_online(args) -> int:
 
 def sweep_table(record: dict, level: str) -> str:
     """Markdown: one row per sweep variant of ``record`` (run_method's, with a sweep): the
-    mean stages completed at every evaluation and the last one's mean ± std over seeds."""
+    mean stages completed at every evaluation, the last one's mean ± std over seeds, and
+    the learner at the last training chunk (medians over the variant's runs)."""
     steps = record["env_steps"]
     head = ["variant"] + [f"{s // 1000}k" if s % 1000 == 0 and s else str(s) for s in steps] \
-        + ["final"]
+        + ["final", "alpha", "c(s)", "Q", "critic loss"]
     lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     for v in record["variants"]:
         c = v["levels"][level]
-        lines.append("| " + " | ".join([v["label"]] + [f"{p['mean']:.2f}" for p in c["curve"]]
-                                       + [_fmt(c["mean"], c["std"])]) + " |")
+        learner = c.get("learner")
+        lines.append("| " + " | ".join(
+            [v["label"]] + [f"{p['mean']:.2f}" for p in c["curve"]] + [_fmt(c["mean"], c["std"])]
+            + [f"{learner[k]:.3g}" if learner else "—" for k in LEARNER_KEYS]) + " |")
     return "\n".join(lines) + (f"\n\n{record['column']}, {level}, {record['seeds']} seed(s) "
                                 f"per variant, {record['eval_episodes_per_run']} evaluation "
-                                f"episodes per run and evaluation; card: {record['device']}.\n"
-                                + _start_note([record], [level]))
+                                f"episodes per run and evaluation; alpha, c(s) (the "
+                                f"regularizer: KL to the prior, or to the warmed-up policy "
+                                f"with kl_to_warmup=1), Q and critic loss: the last training "
+                                f"chunk's means, median over the variant's runs; card: "
+                                f"{record['device']}.\n" + _start_note([record], [level]))
 
 
 def cmd_table2(args) -> int:
