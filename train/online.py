@@ -226,7 +226,8 @@ class OnlineState:
         num_chunks + 1, the actor at the start of chunk call j, i.e. the policy after j
         chunks (the last call's own start is slot P - 1); slot P, the policy before the
         warm-up (the method's ``init_policy``: a copy of the priors, or the pretrained BC
-        policy), so that a run also measures where its regularizer pulls it back to.
+        policy), so that a run also measures where its regularizer pulls it back to (unless
+        kl_to_warmup).
       snapshot_steps: (G,) int32 env steps of each snapshot (0 for slot P).
       calls: () int32 chunk calls made (snapshots taken).
       eval_key: PRNG key of the evaluation lanes' resets (fixed for the run, the same for
@@ -364,7 +365,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         raise ValueError(f"make_train: demo stack horizon {demos.horizon} != method horizon "
                          f"{method.horizon}")
     sac = make_sac(agent, env.observation_size, config.sac)
-    sac_hyper(agent, config.sac)  # its ValueError (kl_to_warmup at the action level) now
+    sac_hyper(agent, config.sac)  # raises here, not in a trace (kl_to_warmup, action level)
     E, Ev, h = config.num_envs, config.eval_envs, agent.horizon
     S, U = env.observation_size, agent.action_size
     max_steps, time_limit = sched.max_steps, env.episode_length
@@ -762,7 +763,8 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     # "chunk_program" 2: evaluations beside training (a checkpoint of 1, evaluations after
     # it, has another log layout); 3: SACState holds the run's SACHyper and bare Adam
     # moments (another leaf layout); 4: snapshots evaluated in the last call; 5: and the
-    # policy before the warm-up; 6: every group from the same initial states
+    # policy before the warm-up; 6: every group from the same initial states, and
+    # SACHyper's kl_to_warmup
     identity = {**identity, "online": _jsonable(dataclasses.asdict(trainer.config)), "runs": R,
                 "chunk_program": 6}
     manager = _manager(checkpoint_dir) if checkpoint_dir else None
