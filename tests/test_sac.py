@@ -331,16 +331,21 @@ def test_kl_to_warmup_anchors_the_regularizer_at_the_warmed_up_policy(skill_setu
                      sweep=(("kl_to_warmup", (0, 1)),))
 
 
-def test_last_call_evaluates_every_chunk_edge_policy():
+@pytest.mark.parametrize("num_envs,eval_envs", [(2, 3), (8, 1)])
+def test_last_call_evaluates_every_chunk_edge_policy(num_envs, eval_envs):
     """Each training call keeps the policy it starts from; the last call (0 iterations)
     evaluates snapshot j exactly as a standalone evaluation of the actor after j chunks
     with key eval_key (the action level: deterministic actions, so the episodes are
     equal), and group P = num_chunks + 1 the policy before the warm-up, every group from
-    the same initial states, while the training envs stay as they were."""
+    the same initial states, while the training envs stay as they were. Both sides of
+    the stepped window's width W = max(E, G * Ev): 2 envs (W = 15 evaluation lanes) and 8
+    (W = E: the last call's window holds 3 frozen training envs)."""
     env = PointEnv()
     method = make_bc_method(BC_TOY)
-    cfg = OnlineConfig(total_env_steps=24, num_envs=2, chunk_env_steps=8,
-                       updates_per_iteration=2, learning_starts=4, eval_envs=3, max_steps=10,
+    E = num_envs
+    cfg = OnlineConfig(total_env_steps=12 * E, num_envs=E, chunk_env_steps=4 * E,
+                       updates_per_iteration=2, learning_starts=4, eval_envs=eval_envs,
+                       max_steps=10,
                        warmup_steps=0, sac=SACConfig(hidden=16, depth=1, batch_size=8, lr=1e-2))
     trainer = make_train(cfg, env, method, online_agent("bc", method, cfg))
     init, chunk = compiled_programs(trainer)
@@ -354,7 +359,7 @@ def test_last_call_evaluates_every_chunk_edge_policy():
     actors.append(jax.tree.map(lambda x: np.asarray(x[0]), state.sac.actor))
     lanes_before = jax.tree.map(np.asarray, state.lanes)
     state, m = chunk(state, jnp.int32(0))
-    assert np.asarray(m["eval_env_steps"]).tolist() == [[0, 8, 16, 24, 0]]
+    assert np.asarray(m["eval_env_steps"]).tolist() == [[0, 4 * E, 8 * E, 12 * E, 0]]
     assert np.asarray(m["updates"]).tolist() == [0.0]
     evaluate = jax.jit(trainer.evaluate)
     actors.append(method.init_policy(params, None, None))  # group P: the start policy
@@ -371,7 +376,7 @@ def test_last_call_evaluates_every_chunk_edge_policy():
         assert np.asarray(m[k])[0, 0] == np.asarray(m[k])[0, -1]
     assert np.asarray(m["eval_return"])[0, 0] != np.asarray(m["eval_return"])[0, -2]
     for a, b in zip(jax.tree.leaves(lanes_before), jax.tree.leaves(state.lanes)):
-        np.testing.assert_array_equal(a[:, :2], np.asarray(b)[:, :2])  # training lanes kept
+        np.testing.assert_array_equal(a[:, :E], np.asarray(b)[:, :E])  # training lanes kept
 
 
 def test_skill_agent_shapes(skill_setup):

@@ -421,7 +421,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         return policy, {"warmup_loss_first": trace["loss"][0],
                         "warmup_loss_last": trace["loss"][-1]}
 
-    # The chunk program steps one batch of L = E + G * Ev lanes: the E training envs and G
+    # The chunk program holds one batch of L = E + G * Ev lanes: the E training envs and G
     # groups of Ev evaluation lanes, group j for the policy after j chunks (j < P =
     # num_chunks + 1), group P for the policy before the warm-up. A training call keeps the
     # policy it starts from as its snapshot and trains; its evaluation lanes stay finished
@@ -434,6 +434,14 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     P = sched.num_chunks + 1
     G = P + 1
     L = E + G * Ev
+    # The decision steps a window of W lanes, not all L: lanes [0, W) in training (the E
+    # training envs and, for W > E, finished evaluation lanes) and [L - W, L) in the last
+    # call (the evaluation lanes and, for W > G * Ev, frozen training envs). One MJX step
+    # and decoder trace of width W serve both phases (a second trace would cost another
+    # compile); the lanes outside the window are finished or frozen, so skipping them
+    # changes no episode, and each decision simulates W instead of L lanes (80 of 130 at
+    # the defaults: what many runs in one program pay for).
+    W = max(E, G * Ev)
 
     def lane_reset_keys(k_reset, eval_key):
         """(L, 2): the training lanes' reset keys from ``k_reset``, then the evaluation
@@ -498,9 +506,16 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         u = jnp.concatenate([agent.sample(state.sac.actor, state.params, obs[:E], k_pi)[0],
                              u_eval])
         frozen = jnp.arange(L) < jnp.where(training, 0, E)
-        nxt, reward, over, terminal = run_decision(u, state.params, lanes, k_dec, frozen)
-        step = (u[:E], obs[:E], reward[:E], over[:E], terminal[:E], nxt.state.obs[:E],
-                nxt.state.metrics[metric][:E].astype(jnp.float32), nxt.ret[:E])
+        o = jnp.where(training, 0, L - W)  # the window (unbatched: one slice for all runs)
+        window = lambda x: jax.lax.dynamic_slice_in_dim(x, o, W)  # noqa: E731
+        moved, reward, over, terminal = run_decision(
+            window(u), state.params, jax.tree.map(window, lanes), k_dec, window(frozen))
+        nxt = jax.tree.map(lambda x, w: jax.lax.dynamic_update_slice_in_dim(x, w, o, 0),
+                           lanes, moved)
+        # the training lanes' transition (window [0, W) in training; unused in the last
+        # call, whose window starts elsewhere)
+        step = (u[:E], obs[:E], reward[:E], over[:E], terminal[:E], moved.state.obs[:E],
+                moved.state.metrics[metric][:E].astype(jnp.float32), moved.ret[:E])
         return state.replace(key=key), nxt, fresh, (k_upd, step)
 
     def learn(state: OnlineState, lanes: Lanes, fresh: Lanes, k_upd, step):
