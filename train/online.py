@@ -488,30 +488,35 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         lanes (deterministic, group j the snapshot j), whose groups with a snapshot start
         from fresh resets on the last call's first decision (``start`` & ``final``)."""
         key, k_pi, k_dec, k_reset, k_upd = jax.random.split(state.key, 5)
-        # one reset of all L lanes, for the finished training lanes after the decision and
-        # the evaluation's start (a second reset in the program took the tiny chunk
-        # program's CPU compile from 45 s to 63 s); the flags are unbatched, so this is a
-        # real branch even under vmap
+        o = jnp.where(training, 0, L - W)  # the window (unbatched: one slice for all runs)
+        window = lambda x: jax.lax.dynamic_slice_in_dim(x, o, W)  # noqa: E731
+
+        def put(base, w):  # the window's lanes ``w`` into the L lanes ``base``
+            return jax.tree.map(lambda x, y: jax.lax.dynamic_update_slice_in_dim(x, y, o, 0),
+                                base, w)
+
+        # one reset of the window's lanes (every lane's own key), for the finished training
+        # lanes after the decision and the evaluation's start (a second reset in the
+        # program took the tiny chunk program's CPU compile from 45 s to 63 s); the flags
+        # are unbatched, so this is a real branch even under vmap
         fresh = jax.lax.cond(
             training | start,
-            lambda: reset_lanes(lane_reset_keys(k_reset, state.eval_key), state.env_params),
+            lambda: put(lanes, reset_lanes(window(lane_reset_keys(k_reset, state.eval_key)),
+                                           state.env_params)),
             lambda: lanes)
         # groups with a snapshot (the start policy's always)
         taken = jnp.repeat((jnp.arange(G) < state.calls) | (jnp.arange(G) == P), Ev)
         begin = start & final & jnp.concatenate([jnp.zeros((E,), bool), taken])
         lanes = select_lanes(begin, fresh, lanes)
         obs = lanes.state.obs
-        u_eval = jax.vmap(lambda pol, o: agent.mode(pol, state.params, o))(
+        u_eval = jax.vmap(lambda pol, ob: agent.mode(pol, state.params, ob))(
             state.snapshots, obs[E:].reshape(G, Ev, S)).reshape(G * Ev, U)
         u = jnp.concatenate([agent.sample(state.sac.actor, state.params, obs[:E], k_pi)[0],
                              u_eval])
         frozen = jnp.arange(L) < jnp.where(training, 0, E)
-        o = jnp.where(training, 0, L - W)  # the window (unbatched: one slice for all runs)
-        window = lambda x: jax.lax.dynamic_slice_in_dim(x, o, W)  # noqa: E731
         moved, reward, over, terminal = run_decision(
             window(u), state.params, jax.tree.map(window, lanes), k_dec, window(frozen))
-        nxt = jax.tree.map(lambda x, w: jax.lax.dynamic_update_slice_in_dim(x, w, o, 0),
-                           lanes, moved)
+        nxt = put(lanes, moved)
         # the training lanes' transition (window [0, W) in training; unused in the last
         # call, whose window starts elsewhere)
         step = (u[:E], obs[:E], reward[:E], over[:E], terminal[:E], moved.state.obs[:E],
