@@ -261,6 +261,8 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path):
     msgs = []
     resumed, rlogs = run_online(trainer, keys, runs, checkpoint_dir=ckpt, log=msgs.append)
     assert any("resumed after chunk 1" in m for m in msgs)
+    walls = [r["wall_s"] for r in rlogs]  # the resumed run's clock goes on from chunk 1's
+    assert walls == sorted(walls) and walls[0] > 0
     for a, b in zip(_leaves(full), _leaves(resumed)):
         np.testing.assert_array_equal(a, b)
     assert [r["eval_score"] for r in rlogs] == [r["eval_score"] for r in logs]

@@ -759,8 +759,9 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     early, as a kill would.
 
     Returns (state, logs): logs[i] is row i's metrics (:func:`chunk_rows`), each a list over
-    runs, plus ``chunk`` (i) and ``wall_s`` (seconds since this call started when chunk i's
-    training ended, or the warm-up for row 0; the first chunk's includes compiling); row 0
+    runs, plus ``chunk`` (i) and ``wall_s`` (seconds since the run started when chunk i's
+    training ended, or the warm-up for row 0; the first chunk's includes compiling; a
+    resumed run counts the time up to its checkpoint, then this call's); row 0
     also holds ``warmup``, init's warm-up metrics (lists over runs). ``[]`` if stopped
     early.
 
@@ -804,7 +805,8 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
         manager.save(i, args=ocp.args.Composite(
             state=ocp.args.StandardSave(_saveable(state)),
             meta=ocp.args.JsonSave({"identity": identity, "trains": _jsonable(trains),
-                                    "logs": _jsonable(logs), "warmup": _jsonable(warmup)})))
+                                    "logs": _jsonable(logs), "warmup": _jsonable(warmup),
+                                    "warm_s": warm_s})))
 
     # Calls 0 .. num_chunks - 1 train chunks 1 .. num_chunks (``trains``: their metrics and
     # wall times); call num_chunks evaluates every chunk edge's policy. A checkpoint's step
@@ -822,13 +824,15 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
                              "(configs, methods or targets differ); use a new folder")
         state = _from_saveable(target, restored.state)
         trains, logs = restored.meta["trains"], restored.meta["logs"]
-        warmup = restored.meta["warmup"]
+        warmup, warm_s = restored.meta["warmup"], restored.meta["warm_s"]
+        # wall times go on from the checkpoint's (work lost after it is not counted)
+        t0 = time.perf_counter() - (trains[-1]["wall_s"] if trains else warm_s)
         log(f"resumed after chunk {latest} from {checkpoint_dir}")
     else:
         state, warm = init(keys, runs)
         warmup = {k: np.asarray(v).tolist() for k, v in warm.items()}
         log("warm-up: " + ", ".join(f"{k} {np.mean(v):.4f}" for k, v in warmup.items()))
-    warm_s = time.perf_counter() - t0
+        warm_s = time.perf_counter() - t0
     iters = jnp.int32(sched.iterations_per_chunk)
     done_here, stopped = 0, False
     while len(trains) < sched.num_chunks and not logs:
