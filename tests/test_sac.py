@@ -536,22 +536,24 @@ def test_sweep_settings_parse_validate_and_combine():
     # summarize groups the runs by variant (variant-major, 2 seeds each)
     runs = [dict(level="level3", seed=s, target="t", variant=label)
             for label in labels for s in (0, 1)]
-    logs = [{"env_steps": [0] * 8, "eval_score": [0.0] * 8},
+    logs = [{"env_steps": [0] * 8, "eval_score": [0.0] * 6 + [1.0, 1.0]},
             {"env_steps": [5] * 8, "eval_score": [1, 1, 2, 2, 3, 3, 4, 2]}]
     rec = summarize(cfg, "duskill", make_method("duskill", TINY_SKILL), runs, logs)
     finals = [v["levels"]["level3"]["mean"] for v in rec["variants"]]
     assert finals == [1.0, 2.0, 3.0, 3.0] and rec["levels"]["level3"]["mean"] == 1.0
     assert rec["variants"][3]["levels"]["level3"]["std"] == 1.0
     table = sweep_table({**rec, "device": "cpu"}, "level3")
-    assert "| actor_start=500 reward_scale=10.0 | 0.00 | 3.00 | 3.00 ± 1.00 | — |" in table
+    # final - 0: per run, so (4 - 1, 2 - 1) for the last variant's two seeds
+    assert ("| actor_start=500 reward_scale=10.0 | 1.00 | 3.00 | 3.00 ± 1.00 | 2.00 ± 1.00 "
+            "| — |") in table
     # with the learner's metrics, their medians over the variant's runs
     logs[1].update(alpha=[0.1] * 6 + [0.2, 0.4], cost=[5.0] * 8, q=[1.0] * 8,
                    critic_loss=[0.5] * 8)
     rec = summarize(cfg, "duskill", make_method("duskill", TINY_SKILL), runs, logs)
     assert rec["variants"][3]["levels"]["level3"]["learner"] == dict(
         alpha=pytest.approx(0.3), cost=5.0, q=1.0, critic_loss=0.5)
-    assert "| 3.00 ± 1.00 | 0.3 | 5 | 1 | 0.5 |" in sweep_table({**rec, "device": "cpu"},
-                                                               "level3")
+    assert "| 3.00 ± 1.00 | 2.00 ± 1.00 | 0.3 | 5 | 1 | 0.5 |" in sweep_table(
+        {**rec, "device": "cpu"}, "level3")
     assert "card: cpu" in table
 
 

@@ -1139,6 +1139,9 @@ def _level_stats(cfg: Table2Config, name: str, run_info: list, logs: list, varia
             # the policy before the warm-up (the priors; BC's pretrained policy)
             start=stats(logs[0]["start_score"], lv) if "start_score" in logs[0] else None,
             learner=_learner_medians(logs, [i for i in mine if run_info[i]["level"] == lv]),
+            # final minus the warmed-up policy's score, per run (the same initial states)
+            change=stats(np.asarray(logs[-1]["eval_score"], np.float64)
+                         - np.asarray(logs[0]["eval_score"], np.float64), lv),
             paper=(dict(mean=paper[row][0], std=paper[row][1])
                    if paper is not None and row is not None else None))
     return levels
@@ -1439,17 +1442,20 @@ def sweep_table(record: dict, level: str) -> str:
     the learner at the last training chunk (medians over the variant's runs)."""
     steps = record["env_steps"]
     head = ["variant"] + [f"{s // 1000}k" if s % 1000 == 0 and s else str(s) for s in steps] \
-        + ["final", "alpha", "c(s)", "Q", "critic loss"]
+        + ["final", "final - 0", "alpha", "c(s)", "Q", "critic loss"]
     lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     for v in record["variants"]:
         c = v["levels"][level]
         learner = c.get("learner")
         lines.append("| " + " | ".join(
             [v["label"]] + [f"{p['mean']:.2f}" for p in c["curve"]] + [_fmt(c["mean"], c["std"])]
+            + [_fmt(c["change"]["mean"], c["change"]["std"]) if c.get("change") else "—"]
             + [f"{learner[k]:.3g}" if learner else "—" for k in LEARNER_KEYS]) + " |")
     return "\n".join(lines) + (f"\n\n{record['column']}, {level}, {record['seeds']} seed(s) "
                                 f"per variant, {record['eval_episodes_per_run']} evaluation "
-                                f"episodes per run and evaluation; alpha, c(s) (the "
+                                f"episodes per run and evaluation; final - 0: the final "
+                                f"score minus the warmed-up policy's, per run, on the same "
+                                f"initial states (mean ± std over seeds); alpha, c(s) (the "
                                 f"regularizer: KL to the prior, or to the warmed-up policy "
                                 f"with kl_to_warmup=1), Q and critic loss: the last training "
                                 f"chunk's means, median over the variant's runs; card: "
