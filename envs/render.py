@@ -18,9 +18,12 @@ def render_frames(env, states: Sequence, camera: str = "front", height: int = 48
                   width: int = 640) -> list[np.ndarray]:
     """RGB frames (H, W, 3) uint8 of single-lane ``brax State``s of ``env``."""
     import mujoco
-    from mujoco import mjx
 
     model = env.mj_model
+    # a fresh MjData filled with the state's positions: mjx.get_data (mujoco-mjx 3.17)
+    # hands back data whose inertia warning is already raised (DOF 13, the door hinge),
+    # which C MuJoCo then prints, though the same qpos in a fresh MjData raises none
+    data = mujoco.MjData(model)
     frames = []
     try:
         renderer = mujoco.Renderer(model, height, width)
@@ -31,7 +34,11 @@ def render_frames(env, states: Sequence, camera: str = "front", height: int = 48
             "mujoco is imported") from e
     with renderer:
         for state in states:
-            data = mjx.get_data(model, state.pipeline_state.data)
+            src = state.pipeline_state.data
+            data.qpos[:] = np.asarray(src.qpos)
+            data.qvel[:] = np.asarray(src.qvel)
+            data.mocap_pos[:] = np.asarray(src.mocap_pos)
+            data.mocap_quat[:] = np.asarray(src.mocap_quat)
             mujoco.mj_forward(model, data)
             renderer.update_scene(data, camera=camera)
             frames.append(renderer.render().copy())
