@@ -365,7 +365,9 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         raise ValueError(f"make_train: demo stack horizon {demos.horizon} != method horizon "
                          f"{method.horizon}")
     sac = make_sac(agent, env.observation_size, config.sac)
-    sac_hyper(agent, config.sac)  # raises here, not in a trace (kl_to_warmup, action level)
+    # the runs' settings without RunInputs.hyper; built here so that its ValueError
+    # (kl_to_warmup at the action level) comes before any tracing
+    default_hyper = sac_hyper(agent, config.sac)
     E, Ev, h = config.num_envs, config.eval_envs, agent.horizon
     S, U = env.observation_size, agent.action_size
     max_steps, time_limit = sched.max_steps, env.episode_length
@@ -458,7 +460,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         policy, warm_metrics = warmup(start, run.params, run.demo_index, k_warm, demos)
         # kl_to_warmup: the run's frozen model with the warmed-up policy as its prior, so
         # that the regularizer pulls towards it (a per-run select: no recompile per value)
-        hyper = sac_hyper(agent, config.sac) if run.hyper is None else run.hyper
+        hyper = default_hyper if run.hyper is None else run.hyper
         params = jax.tree.map(lambda a, b: jnp.where(hyper.kl_to_warmup > 0, a, b),
                               agent.anchor(run.params, policy), run.params)
         example = Transition(obs=jnp.zeros((S,)), action=jnp.zeros((U,)), reward=jnp.float32(0),
@@ -1113,21 +1115,21 @@ def _level_stats(cfg: Table2Config, name: str, run_info: list, logs: list, varia
     levels = {}
     mine = [i for i, ri in enumerate(run_info) if ri.get("variant", "") == variant]
 
-    def stats(score, lv):  # mean and std over seeds of each seed's mean over its targets
+    def stats(score, runs):  # mean and std over seeds of each seed's mean over its targets
         score = np.asarray(score)
-        per_seed = [float(np.mean([score[i] for i in mine if run_info[i]["level"] == lv
-                                   and run_info[i]["seed"] == cfg.seed + s]))
+        per_seed = [float(np.mean([score[i] for i in runs
+                                   if run_info[i]["seed"] == cfg.seed + s]))
                     for s in range(cfg.seeds)]
         return dict(mean=float(np.mean(per_seed)), std=float(np.std(per_seed)),
                     per_seed=per_seed)
 
     for lv in cfg.levels:
-        curve = [stats(r["eval_score"], lv) for r in logs]
+        runs = [i for i in mine if run_info[i]["level"] == lv]  # this level's runs
+        curve = [stats(r["eval_score"], runs) for r in logs]
         final = np.asarray(logs[-1]["eval_score"])
         per_target = {}
-        for i in mine:
-            if run_info[i]["level"] == lv:
-                per_target.setdefault(run_info[i]["target"], []).append(float(final[i]))
+        for i in runs:
+            per_target.setdefault(run_info[i]["target"], []).append(float(final[i]))
         paper_key = "bc+sac" if name == "bc" else name
         paper = paper_results.TABLE2.get(paper_key)
         row = TABLE2_LEVELS.index(lv) if lv in TABLE2_LEVELS else None
@@ -1137,11 +1139,11 @@ def _level_stats(cfg: Table2Config, name: str, run_info: list, logs: list, varia
             per_target={k: float(np.mean(v)) for k, v in per_target.items()},
             curve=curve,
             # the policy before the warm-up (the priors; BC's pretrained policy)
-            start=stats(logs[0]["start_score"], lv) if "start_score" in logs[0] else None,
-            learner=_learner_medians(logs, [i for i in mine if run_info[i]["level"] == lv]),
+            start=stats(logs[0]["start_score"], runs) if "start_score" in logs[0] else None,
+            learner=_learner_medians(logs, runs),
             # final minus the warmed-up policy's score, per run (the same initial states)
-            change=stats(np.asarray(logs[-1]["eval_score"], np.float64)
-                         - np.asarray(logs[0]["eval_score"], np.float64), lv),
+            change=stats(final.astype(np.float64)
+                         - np.asarray(logs[0]["eval_score"], np.float64), runs),
             paper=(dict(mean=paper[row][0], std=paper[row][1])
                    if paper is not None and row is not None else None))
     return levels
