@@ -547,12 +547,12 @@ def test_sweep_settings_parse_validate_and_combine():
     assert ("| actor_start=500 reward_scale=10.0 | 1.00 | 3.00 | 3.00 ± 1.00 | 2.00 ± 1.00 "
             "| — |") in table
     # with the learner's metrics, their medians over the variant's runs
-    logs[1].update(alpha=[0.1] * 6 + [0.2, 0.4], cost=[5.0] * 8, q=[1.0] * 8,
-                   critic_loss=[0.5] * 8)
+    logs[1].update(train_score=[0.0] * 6 + [1.0, 2.0], alpha=[0.1] * 6 + [0.2, 0.4],
+                   cost=[5.0] * 8, q=[1.0] * 8, critic_loss=[0.5] * 8)
     rec = summarize(cfg, "duskill", make_method("duskill", TINY_SKILL), runs, logs)
     assert rec["variants"][3]["levels"]["level3"]["learner"] == dict(
-        alpha=pytest.approx(0.3), cost=5.0, q=1.0, critic_loss=0.5)
-    assert "| 3.00 ± 1.00 | 2.00 ± 1.00 | 0.3 | 5 | 1 | 0.5 |" in sweep_table(
+        train_score=1.5, alpha=pytest.approx(0.3), cost=5.0, q=1.0, critic_loss=0.5)
+    assert "| 3.00 ± 1.00 | 2.00 ± 1.00 | 1.5 | 0.3 | 5 | 1 | 0.5 |" in sweep_table(
         {**rec, "device": "cpu"}, "level3")
     assert "card: cpu" in table
 

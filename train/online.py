@@ -1149,13 +1149,18 @@ def _level_stats(cfg: Table2Config, name: str, run_info: list, logs: list, varia
     return levels
 
 
-LEARNER_KEYS = ("alpha", "cost", "q", "critic_loss")  # sweep tables' learner columns
+# sweep tables' learner columns (record key: header): train_score is the sampling
+# policy's mean stages over the training episodes that ended in the last chunk, the one
+# number that tells "explores nothing useful" from "learns the wrong thing"
+LEARNER_COLUMNS = {"train_score": "train", "alpha": "alpha", "cost": "c(s)", "q": "Q",
+                   "critic_loss": "critic loss"}
+LEARNER_KEYS = tuple(LEARNER_COLUMNS)
 
 
 def _learner_medians(logs: list, runs: list) -> Optional[dict]:
-    """Median over ``runs`` (indices) of the last training chunk's mean temperature,
-    regularizer c(s) (KL to the prior, or log pi), Q and critic loss; None without a
-    trained chunk or those metrics."""
+    """Median over ``runs`` (indices) of the last training chunk's training score,
+    temperature, regularizer c(s) (KL to the prior, or log pi), Q and critic loss (means
+    over the chunk); None without a trained chunk or those metrics."""
     if len(logs) < 2 or not runs or any(k not in logs[-1] for k in LEARNER_KEYS):
         return None
     return {k: float(np.median([logs[-1][k][i] for i in runs])) for k in LEARNER_KEYS}
@@ -1444,7 +1449,7 @@ def sweep_table(record: dict, level: str) -> str:
     the learner at the last training chunk (medians over the variant's runs)."""
     steps = record["env_steps"]
     head = ["variant"] + [f"{s // 1000}k" if s % 1000 == 0 and s else str(s) for s in steps] \
-        + ["final", "final - 0", "alpha", "c(s)", "Q", "critic loss"]
+        + ["final", "final - 0"] + list(LEARNER_COLUMNS.values())
     lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     for v in record["variants"]:
         c = v["levels"][level]
@@ -1457,7 +1462,9 @@ def sweep_table(record: dict, level: str) -> str:
                                 f"per variant, {record['eval_episodes_per_run']} evaluation "
                                 f"episodes per run and evaluation; final - 0: the final "
                                 f"score minus the warmed-up policy's, per run, on the same "
-                                f"initial states (mean ± std over seeds); alpha, c(s) (the "
+                                f"initial states (mean ± std over seeds); train (the sampling "
+                                f"policy's mean stages in the training episodes that ended "
+                                f"in the last chunk), alpha, c(s) (the "
                                 f"regularizer: KL to the prior, or to the warmed-up policy "
                                 f"with kl_to_warmup=1), Q and critic loss: the last training "
                                 f"chunk's means, median over the variant's runs; card: "
