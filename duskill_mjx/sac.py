@@ -353,16 +353,26 @@ class SACHyper:
     kl_to_warmup: jax.Array
 
 
+def check_level(level: str, config: SACConfig) -> None:
+    """Refuses settings that the regularizer of a ``level`` ("action" or "skill", an
+    Agent's name) agent does not have, before anything is traced or trained.
+
+    Raises:
+      ValueError: ``kl_to_warmup`` 1 for the action level (its regularizer has no prior).
+    """
+    if level == "action" and config.kl_to_warmup:
+        raise ValueError("SACConfig.kl_to_warmup=1 needs a skill-level agent (DuSkill, "
+                         "SPiRL-c); the action level (BC+SAC) regularizes with log pi")
+
+
 def sac_hyper(agent: Agent, config: SACConfig) -> SACHyper:
     """The :class:`SACHyper` of ``config`` for ``agent`` (c_target: -target_entropy, by
     default the action size, at the action level; target_kl at the skill level).
 
     Raises:
-      ValueError: ``kl_to_warmup`` 1 for the action level (its regularizer has no prior).
+      ValueError: from :func:`check_level`.
     """
-    if agent.name == "action" and config.kl_to_warmup:
-        raise ValueError("SACConfig.kl_to_warmup=1 needs a skill-level agent (DuSkill, "
-                         "SPiRL-c); the action level (BC+SAC) regularizes with log pi")
+    check_level(agent.name, config)
     if agent.name == "action":
         cost = (float(agent.action_size) if config.target_entropy is None
                 else -float(config.target_entropy))

@@ -292,7 +292,7 @@ def test_kl_to_warmup_anchors_the_regularizer_at_the_warmed_up_policy(skill_setu
     warmed-up policy in the priors' place (so its KL starts at 0) and the same decoder;
     run 0's is the pretrained model. The action level refuses the setting."""
     from duskill_mjx.sac import sac_hyper
-    from train.online import Table2Config
+    from train.online import ONLINE_LEVELS, Table2Config
 
     trainer, params = skill_setup
     agent = trainer.agent
@@ -324,6 +324,7 @@ def test_kl_to_warmup_anchors_the_regularizer_at_the_warmed_up_policy(skill_setu
     np.testing.assert_allclose(warm["warmup_cost"][0], warm["warmup_cost"][1], rtol=1e-6)
     method = make_bc_method(BC_TOY)
     bc = online_agent("bc", method)
+    assert bc.name == ONLINE_LEVELS["bc"] and agent.name == ONLINE_LEVELS["duskill"]
     with pytest.raises(ValueError, match="kl_to_warmup=1 needs a skill-level agent"):
         sac_hyper(bc, SACConfig(kl_to_warmup=1))
     with pytest.raises(ValueError, match="SACConfig.kl_to_warmup"):

@@ -74,7 +74,7 @@ from duskill_mjx.fewshot import FewShotConfig, make_fewshot_fit
 from duskill_mjx.method import Method
 from duskill_mjx.sac import (SWEEPABLE, Agent, SACConfig, SACState, Transition,
                              make_action_agent, make_duskill_skill_model, make_sac,
-                             make_skill_agent, sac_hyper)
+                             check_level, make_skill_agent, sac_hyper)
 from experts.dataset_format import write_bytes, write_text
 from experts.sharding import map_local, select_lanes
 from train.tables import git_commit, load_models
@@ -675,6 +675,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
 
 # registry name -> Table 2 column
 TABLE2_COLUMNS = {"bc": "BC+SAC", "spirl-c": "SPiRL-c", "duskill": "DuSkill"}
+ONLINE_LEVELS = {"bc": "action", "spirl-c": "skill", "duskill": "skill"}  # online_agent's
 TABLE2_METHODS = ("bc", "spirl-c", "duskill")
 TABLE2_LEVELS = ("source", "level3")  # rows: Source, Target (= Level 3)
 ROW_NAMES = {"source": "Source", "level3": "Target"}
@@ -924,12 +925,14 @@ class Table2Config:
                                  f"got {vals!r}")
         if len(set(names)) != len(names):
             raise ValueError(f"Table2Config.sweep names a field twice: {names}")
-        variants = sweep_variants(self)  # each combination is a valid SACConfig
-        if "bc" in [m.lower() for m in self.methods] and any(
-                dataclasses.replace(self.online.sac, **v).kl_to_warmup for _, v in variants):
-            raise ValueError("kl_to_warmup=1 applies to the skill-level methods (duskill, "
-                             "spirl-c) only; BC+SAC's regularizer is log pi: run bc in a "
-                             "command of its own")
+        # each combination is a valid SACConfig, and one for each method's agent level
+        for _, v in sweep_variants(self):
+            for m in self.methods:
+                try:
+                    check_level(ONLINE_LEVELS[m.lower()],
+                                dataclasses.replace(self.online.sac, **v))
+                except ValueError as e:
+                    raise ValueError(f"{e}: run {m} in a command of its own") from None
 
 
 def sweep_variants(cfg: Table2Config) -> list[tuple[str, dict]]:
