@@ -245,6 +245,12 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path):
     full, logs = run_online(trainer, keys, runs, log=lambda m: None)
     assert len(logs) == 4 and [int(r["env_steps"][0]) for r in logs] == [0, 16, 32, 48]
     assert np.asarray(full.replay.size).tolist() == [24, 24]  # 3 chunks x 4 iters x 2 envs
+    # train_reward: each chunk's mean reward over its 8 transitions (the replay's rows, in
+    # insertion order: nothing has wrapped)
+    rewards = np.asarray(full.replay.data.reward).reshape(2, 3, 8)
+    np.testing.assert_allclose([r["train_reward"] for r in logs[1:]],
+                               rewards.mean(-1).T, rtol=1e-5, atol=1e-7)
+    assert np.any(rewards != 0)
     # (so the evaluation phase inserted nothing); its episodes ran to max_steps = 10
     assert all(r["eval_length"] == [10.0, 10.0] for r in logs)
     assert int(np.asarray(full.sac.steps)[0]) > 0
@@ -548,13 +554,20 @@ def test_sweep_settings_parse_validate_and_combine():
     assert ("| actor_start=500 reward_scale=10.0 | 1.00 | 3.00 | 3.00 ± 1.00 | 2.00 ± 1.00 "
             "| — |") in table
     # with the learner's metrics, their medians over the variant's runs
-    logs[1].update(train_score=[0.0] * 6 + [1.0, 2.0], alpha=[0.1] * 6 + [0.2, 0.4],
+    # (train: over the runs where a training episode ended; none did in variant 0)
+    logs[1].update(train_episodes=[0, 0] + [3] * 6, train_score=[0.0] * 6 + [1.0, 2.0],
+                   train_reward=[0.25] * 8,
+                   alpha=[0.1] * 6 + [0.2, 0.4],
                    cost=[5.0] * 8, q=[1.0] * 8, critic_loss=[0.5] * 8)
     rec = summarize(cfg, "duskill", make_method("duskill", TINY_SKILL), runs, logs)
     assert rec["variants"][3]["levels"]["level3"]["learner"] == dict(
-        train_score=1.5, alpha=pytest.approx(0.3), cost=5.0, q=1.0, critic_loss=0.5)
-    assert "| 3.00 ± 1.00 | 2.00 ± 1.00 | 1.5 | 0.3 | 5 | 1 | 0.5 |" in sweep_table(
+        train_score=1.5, train_reward=0.25, alpha=pytest.approx(0.3), cost=5.0, q=1.0,
+        critic_loss=0.5)
+    assert "| 3.00 ± 1.00 | 2.00 ± 1.00 | 1.5 | 0.25 | 0.3 | 5 | 1 | 0.5 |" in sweep_table(
         {**rec, "device": "cpu"}, "level3")
+    assert rec["variants"][0]["levels"]["level3"]["learner"]["train_score"] is None
+    assert "| 1.00 ± 0.00 | 1.00 ± 0.00 | — | 0.25 |" in sweep_table({**rec, "device": "cpu"},
+                                                                      "level3")
     assert "card: cpu" in table
 
 

@@ -309,7 +309,8 @@ def chunk_rows(trains: dict, evals: dict) -> dict:
     return row
 
 
-EPISODE_KEYS = ("episodes", "score", "return")  # learn's sums over the episodes that ended
+# learn's sums over the episodes that ended, and over every training transition's reward
+EPISODE_KEYS = ("episodes", "score", "return", "transitions", "reward")
 
 
 def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
@@ -338,7 +339,9 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         warm-up), ``eval_envs`` episodes each, all at once (one lanes program: num_envs +
         G * eval_envs lanes, G = P + 1, P = num_chunks + 1).
         Metrics, scalars: env_steps (after the iterations), train_episodes / train_score
-        / train_return (episodes that ended in the chunk), updates, and the means of the
+        / train_return (episodes that ended in the chunk), train_reward (the env's reward
+        per training transition, one decision, in the chunk: it needs no episode to end),
+        updates, and the means of the
         SAC update metrics; (G,), zeros but in the last call: eval_env_steps (each
         snapshot's env steps), eval_score (mean score_metric at episode end),
         eval_return, eval_length, eval_all (fraction of episodes with score 4). A run is
@@ -534,7 +537,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
             next_obs=next_obs))
         episodes = {"episodes": jnp.sum(over.astype(jnp.float32)),  # EPISODE_KEYS
                     "score": jnp.sum(jnp.where(over, score, 0.0)),
-                    "return": jnp.sum(jnp.where(over, ret, 0.0))}
+                    "return": jnp.sum(jnp.where(over, ret, 0.0)),
+                    "transitions": jnp.float32(reward.shape[0]), "reward": jnp.sum(reward)}
         lanes = select_lanes(jnp.concatenate([over, jnp.zeros((G * Ev,), bool)]), fresh, lanes)
 
         def update(s, k):
@@ -632,6 +636,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
             "env_steps": states.env_steps, "train_episodes": n_ep,
             "train_score": acc["episodes"]["score"] / jnp.maximum(n_ep, 1.0),
             "train_return": acc["episodes"]["return"] / jnp.maximum(n_ep, 1.0),
+            "train_reward": acc["episodes"]["reward"]
+            / jnp.maximum(acc["episodes"]["transitions"], 1.0),
             "updates": acc["ready"] * sched.updates_per_iteration,
             **{k: v / ready for k, v in acc["updates"].items()},
         }
@@ -800,7 +806,8 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
 
     def show(c, m, wall):
         log(f"chunk {c:>3d} env steps {int(np.max(m['env_steps'])):>8d}  train "
-            f"{np.mean(m['train_score']):.2f} ({int(np.sum(m['train_episodes']))} ep)  alpha "
+            f"{np.mean(m['train_score']):.2f} ({int(np.sum(m['train_episodes']))} ep)  reward "
+            f"{spread(m['train_reward'])}  alpha "
             f"{spread(m['alpha'])}  cost {spread(m['cost'])}  critic "
             f"{spread(m['critic_loss'])}  [{wall:.1f} s]")
 
@@ -1152,21 +1159,28 @@ def _level_stats(cfg: Table2Config, name: str, run_info: list, logs: list, varia
     return levels
 
 
-# sweep tables' learner columns (record key: header): train_score is the sampling
-# policy's mean stages over the training episodes that ended in the last chunk, the one
-# number that tells "explores nothing useful" from "learns the wrong thing"
-LEARNER_COLUMNS = {"train_score": "train", "alpha": "alpha", "cost": "c(s)", "q": "Q",
-                   "critic_loss": "critic loss"}
+# sweep tables' learner columns (record key: header): train_score and train_reward are
+# what the sampling policy achieves (stages over the training episodes that ended in the
+# last chunk; reward per transition), which tells "explores nothing useful" from "learns
+# the wrong thing"
+LEARNER_COLUMNS = {"train_score": "train", "train_reward": "reward", "alpha": "alpha",
+                   "cost": "c(s)", "q": "Q", "critic_loss": "critic loss"}
 LEARNER_KEYS = tuple(LEARNER_COLUMNS)
 
 
 def _learner_medians(logs: list, runs: list) -> Optional[dict]:
-    """Median over ``runs`` (indices) of the last training chunk's training score,
+    """Median over ``runs`` (indices) of the last training chunk's training score (over
+    the runs where a training episode ended; None if none did), reward per transition,
     temperature, regularizer c(s) (KL to the prior, or log pi), Q and critic loss (means
     over the chunk); None without a trained chunk or those metrics."""
-    if len(logs) < 2 or not runs or any(k not in logs[-1] for k in LEARNER_KEYS):
+    last = logs[-1]
+    if len(logs) < 2 or not runs or any(k not in last for k in LEARNER_KEYS + ("train_episodes",)):
         return None
-    return {k: float(np.median([logs[-1][k][i] for i in runs])) for k in LEARNER_KEYS}
+    out = {k: float(np.median([last[k][i] for i in runs])) for k in LEARNER_KEYS}
+    ended = [i for i in runs if last["train_episodes"][i] > 0]
+    out["train_score"] = float(np.median([last["train_score"][i] for i in ended])) if ended \
+        else None
+    return out
 
 
 def _fmt(m, s) -> str:
@@ -1460,14 +1474,16 @@ def sweep_table(record: dict, level: str) -> str:
         lines.append("| " + " | ".join(
             [v["label"]] + [f"{p['mean']:.2f}" for p in c["curve"]] + [_fmt(c["mean"], c["std"])]
             + [_fmt(c["change"]["mean"], c["change"]["std"]) if c.get("change") else "—"]
-            + [f"{learner[k]:.3g}" if learner else "—" for k in LEARNER_KEYS]) + " |")
+            + [f"{learner[k]:.3g}" if learner and learner[k] is not None else "—"
+               for k in LEARNER_KEYS]) + " |")
     return "\n".join(lines) + (f"\n\n{record['column']}, {level}, {record['seeds']} seed(s) "
                                 f"per variant, {record['eval_episodes_per_run']} evaluation "
                                 f"episodes per run and evaluation; final - 0: the final "
                                 f"score minus the warmed-up policy's, per run, on the same "
                                 f"initial states (mean ± std over seeds); train (the sampling "
                                 f"policy's mean stages in the training episodes that ended "
-                                f"in the last chunk), alpha, c(s) (the "
+                                f"in the last chunk), reward (its env reward per "
+                                f"transition), alpha, c(s) (the "
                                 f"regularizer: KL to the prior, or to the warmed-up policy "
                                 f"with kl_to_warmup=1), Q and critic loss: the last training "
                                 f"chunk's means, median over the variant's runs; card: "
