@@ -556,9 +556,8 @@ def test_sweep_settings_parse_validate_and_combine():
     # with the learner's metrics, their medians over the variant's runs
     # (train: over the runs where a training episode ended; none did in variant 0)
     logs[1].update(train_episodes=[0, 0] + [3] * 6, train_score=[0.0] * 6 + [1.0, 2.0],
-                   train_reward=[0.25] * 8,
-                   alpha=[0.1] * 6 + [0.2, 0.4],
-                   cost=[5.0] * 8, q=[1.0] * 8, critic_loss=[0.5] * 8)
+                   train_reward=[0.25] * 8, alpha=[0.1] * 6 + [0.2, 0.4], cost=[5.0] * 8,
+                   q=[1.0] * 8, critic_loss=[0.5] * 8)
     rec = summarize(cfg, "duskill", make_method("duskill", TINY_SKILL), runs, logs)
     assert rec["variants"][3]["levels"]["level3"]["learner"] == dict(
         train_score=1.5, train_reward=0.25, alpha=pytest.approx(0.3), cost=5.0, q=1.0,

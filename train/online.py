@@ -341,10 +341,10 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         Metrics, scalars: env_steps (after the iterations), train_episodes / train_score
         / train_return (episodes that ended in the chunk), train_reward (the env's reward
         per training transition, one decision, in the chunk: it needs no episode to end),
-        updates, and the means of the
-        SAC update metrics; (G,), zeros but in the last call: eval_env_steps (each
-        snapshot's env steps), eval_score (mean score_metric at episode end),
-        eval_return, eval_length, eval_all (fraction of episodes with score 4). A run is
+        updates, and the means of the SAC update metrics; (G,), zeros but in the last
+        call: eval_env_steps (each snapshot's env steps), eval_score (mean score_metric
+        at episode end), eval_return, eval_length, eval_all (fraction of episodes with
+        score 4). A run is
         ``num_chunks`` calls with the chunk's iterations and a last call with 0;
         :func:`chunk_rows` makes the log rows of them.
       run_chunks(states, iters) -> (states, metrics): run_chunk of R runs stacked on a
@@ -1173,13 +1173,15 @@ def _learner_medians(logs: list, runs: list) -> Optional[dict]:
     the runs where a training episode ended; None if none did), reward per transition,
     temperature, regularizer c(s) (KL to the prior, or log pi), Q and critic loss (means
     over the chunk); None without a trained chunk or those metrics."""
-    last = logs[-1]
-    if len(logs) < 2 or not runs or any(k not in last for k in LEARNER_KEYS + ("train_episodes",)):
+    if len(logs) < 2 or not runs:
         return None
-    out = {k: float(np.median([last[k][i] for i in runs])) for k in LEARNER_KEYS}
+    last = logs[-1]
+    if any(k not in last for k in LEARNER_KEYS + ("train_episodes",)):
+        return None
     ended = [i for i in runs if last["train_episodes"][i] > 0]
-    out["train_score"] = float(np.median([last["train_score"][i] for i in ended])) if ended \
-        else None
+    out = {k: float(np.median([last[k][i] for i in runs])) for k in LEARNER_KEYS}
+    out["train_score"] = (float(np.median([last["train_score"][i] for i in ended]))
+                          if ended else None)
     return out
 
 
