@@ -310,7 +310,7 @@ def chunk_rows(trains: dict, evals: dict) -> dict:
 
 
 # learn's sums over the episodes that ended, and over every training transition's reward
-EPISODE_KEYS = ("episodes", "score", "return", "transitions", "reward")
+EPISODE_KEYS = ("episodes", "score", "return", "reward")
 
 
 def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
@@ -537,8 +537,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
             next_obs=next_obs))
         episodes = {"episodes": jnp.sum(over.astype(jnp.float32)),  # EPISODE_KEYS
                     "score": jnp.sum(jnp.where(over, score, 0.0)),
-                    "return": jnp.sum(jnp.where(over, ret, 0.0)),
-                    "transitions": jnp.float32(reward.shape[0]), "reward": jnp.sum(reward)}
+                    "return": jnp.sum(jnp.where(over, ret, 0.0)), "reward": jnp.sum(reward)}
         lanes = select_lanes(jnp.concatenate([over, jnp.zeros((G * Ev,), bool)]), fresh, lanes)
 
         def update(s, k):
@@ -636,8 +635,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
             "env_steps": states.env_steps, "train_episodes": n_ep,
             "train_score": acc["episodes"]["score"] / jnp.maximum(n_ep, 1.0),
             "train_return": acc["episodes"]["return"] / jnp.maximum(n_ep, 1.0),
-            "train_reward": acc["episodes"]["reward"]
-            / jnp.maximum(acc["episodes"]["transitions"], 1.0),
+            # a chunk's training transitions: E per iteration
+            "train_reward": acc["episodes"]["reward"] / jnp.maximum(iters * E, 1),
             "updates": acc["ready"] * sched.updates_per_iteration,
             **{k: v / ready for k, v in acc["updates"].items()},
         }
@@ -1178,11 +1177,11 @@ def _learner_medians(logs: list, runs: list) -> Optional[dict]:
     last = logs[-1]
     if any(k not in last for k in LEARNER_KEYS + ("train_episodes",)):
         return None
-    ended = [i for i in runs if last["train_episodes"][i] > 0]
-    out = {k: float(np.median([last[k][i] for i in runs])) for k in LEARNER_KEYS}
-    out["train_score"] = (float(np.median([last["train_score"][i] for i in ended]))
-                          if ended else None)
-    return out
+    # the training score over the runs where an episode ended, the rest over all runs
+    over = {k: runs for k in LEARNER_KEYS}
+    over["train_score"] = [i for i in runs if last["train_episodes"][i] > 0]
+    return {k: float(np.median([last[k][i] for i in over[k]])) if over[k] else None
+            for k in LEARNER_KEYS}
 
 
 def _fmt(m, s) -> str:
