@@ -1,11 +1,15 @@
-"""Shared test setup: JAX's persistent compilation cache and a GPU marker.
+"""Shared test setup: JAX's persistent compilation cache, a GPU marker, the compiled
+programs that several test files share, and the early start of the sharding worker.
 
 MJX compiles take 20-100 s on a CPU, so the compiled functions are module-scoped
-fixtures and the cache (``.cache/jax`` in the repository, or $DUSKILL_MJX_CACHE)
-carries them across runs.
+fixtures (session-scoped where several files call the same program, see
+tests/shared_programs.py) and the cache (``.cache/jax`` in the repository, or
+$DUSKILL_MJX_CACHE) carries them across runs.
 """
 
 import os
+import shutil
+import tempfile
 
 import pytest
 
@@ -24,3 +28,67 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "gpu" in item.keywords:
             item.add_marker(skip)
+
+
+# ---- programs shared by several test files ---------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def mjx_env():
+    """One MultiStageEnv for every file that calls the shared expert collector."""
+    import envs
+
+    return envs.MultiStageEnv()
+
+
+@pytest.fixture(scope="session")
+def expert_collect(mjx_env):
+    """The 150-step expert collector (tests/shared_programs.py), compiled once for LANES
+    lanes. It is generate_suite's own cached collector for (mjx_env, COLLECTOR), so a suite
+    generated with that env and config runs this very program too."""
+    from experts.datasets import _collector
+    from shared_programs import COLLECTOR
+
+    return _collector(mjx_env, COLLECTOR)
+
+
+# ---- the 4-device half of tests/test_sharding.py, started early -------------------------
+
+_WORKER = pytest.StashKey()
+
+
+def _start_worker(config):
+    import sharding_worker
+
+    out = tempfile.mkdtemp(prefix="duskill_four_devices_")
+    config.stash[_WORKER] = (sharding_worker.start(out), out)
+
+
+def pytest_collection_finish(session):
+    """Starts tests/sharding_worker.py as soon as the tests are known, if one of them needs
+    it: its compile (about a minute of one core) then overlaps the tests that run before
+    tests/test_sharding.py instead of being waited for there."""
+    if session.config.option.collectonly:
+        return
+    if any("four_device_results" in getattr(item, "fixturenames", ()) for item in session.items):
+        _start_worker(session.config)
+
+
+@pytest.fixture(scope="session")
+def four_device_worker(request):
+    """(the running or finished worker process, its output folder)."""
+    if _WORKER not in request.config.stash:  # not started at collection: start it now
+        _start_worker(request.config)
+    return request.config.stash[_WORKER]
+
+
+def pytest_sessionfinish(session):
+    """Ends a worker still running (its tests failed or were interrupted) and removes its
+    folder."""
+    worker = session.config.stash.get(_WORKER, None)
+    if worker is not None:
+        proc, out = worker
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        shutil.rmtree(out, ignore_errors=True)

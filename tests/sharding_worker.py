@@ -7,12 +7,15 @@ imported, so the N-device side of the comparison runs here, in its own interpret
 
 writes ``OUT/rollout.npz`` (the expert collector on :func:`lanes`) and ``OUT/checks.json``
 (device count, which device ran each lane, and the shard_leading behaviour).
+:func:`start` launches it; tests/conftest.py does so as soon as the tests are collected.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
+import subprocess
 import sys
 
 import jax
@@ -20,12 +23,33 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from experts.generate import CollectorConfig, make_collector
+from experts.generate import make_collector
 from experts.sharding import LANE_AXIS, lane_mesh, shard_leading, shard_map_lanes
+from shared_programs import COLLECTOR, LANES
 
-# Same as tests/test_experts.py's collector, so that the 1-device side reuses its compile.
-COLLECTOR = CollectorConfig(max_steps=150, chunk=50)
-N_LANES = 6  # not a multiple of 4: padded to 8, two lanes per device
+# tests/test_experts.py's collector and lane count, so that the 1-device side reuses its
+# compile (conftest.py's expert_collect).
+N_LANES = LANES  # 6, not a multiple of 4: padded to 8, two lanes per device
+N_DEVICES = 4
+_HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def start(out: str) -> subprocess.Popen:
+    """Runs this script on ``N_DEVICES`` forced host devices in a subprocess writing into
+    ``out`` (created; its stdout and stderr go to ``out/worker.log``). It runs at a lower
+    priority (nice 10): it has minutes before its result is read, and so takes the CPU time
+    the tests leave idle rather than slowing them."""
+    os.makedirs(out, exist_ok=True)
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "")
+                        + f" --xla_force_host_platform_device_count={N_DEVICES}").strip()
+    root = os.path.dirname(_HERE)
+    env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in [env.get("PYTHONPATH")] if p])
+    cmd = [sys.executable, os.path.join(_HERE, "sharding_worker.py"), out]
+    if shutil.which("nice"):
+        cmd = ["nice", "-n", "10"] + cmd
+    with open(os.path.join(out, "worker.log"), "w") as log:
+        return subprocess.Popen(cmd, cwd=root, env=env, stdout=log, stderr=subprocess.STDOUT)
 
 
 def lanes(n: int = N_LANES):

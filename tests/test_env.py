@@ -91,6 +91,10 @@ def test_kinematics_reset_steps_like_a_forward_reset(env, fns):
     _, step = fns
     s = _reset(fns, domain="wind", seed=4)
     data = jax.jit(mjx.forward)(env.mjx_model, s.pipeline_state.data)
+    # jit(forward)'s outputs are committed to the device (env.mjx_model's arrays are) and
+    # reset's are not, which would make the shared step compile a second time: pass the
+    # same values uncommitted, as reset's.
+    data = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), data)
     f = s.replace(pipeline_state=s.pipeline_state.replace(data=data))
     for name in ("xpos", "xquat", "site_xpos"):  # what the observation reads (the two
         # programs round differently: about 1e-7)

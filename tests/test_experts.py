@@ -1,4 +1,11 @@
-"""CPU tests of the scripted expert and on-device generation (short horizons)."""
+"""CPU tests of the scripted expert and on-device generation (short horizons).
+
+Every lockstep collection runs one compiled program, conftest.py's ``expert_collect``
+(150 steps, 6 lanes, shared with tests/test_sharding.py and with generate_suite's rounds):
+a call on fewer lanes is padded to 6 (:func:`_lockstep`; a lane's episode does not depend
+on the other lanes), and the queue schedule's 8-step episodes are checked against the
+first 8 steps of the same lanes' 150-step episodes (the cap only ends an episode).
+"""
 
 import json
 import os
@@ -9,52 +16,71 @@ import pytest
 
 import envs
 from experts import dataset_format as fmt
-from experts.datasets import (SuiteRequest, _collect_round, _queue_plan, _trajectories,
-                              check_output_root, generate_suite, plan)
+from experts.datasets import (SuiteRequest, _collect_round, _collector, _queue_plan,
+                              _trajectories, check_output_root, generate_suite, plan)
 from experts.generate import CollectorConfig, Rollout, fetch_rollout, make_collector
+from experts.sharding import pad_lanes
 from experts import suite
+from shared_programs import COLLECTOR, LANES
 
-HORIZON = 150
-COLLECTOR = CollectorConfig(max_steps=HORIZON, chunk=50)
-
-
-@pytest.fixture(scope="module")
-def env():
-    return envs.MultiStageEnv()
+HORIZON = COLLECTOR.max_steps  # 150
 
 
 @pytest.fixture(scope="module")
-def collect(env):
-    return make_collector(env, COLLECTOR)
+def env(mjx_env):
+    return mjx_env  # the env of conftest.py's shared collector
+
+
+@pytest.fixture(scope="module")
+def collect(expert_collect):
+    return expert_collect  # 150 steps, compiled for LANES = 6 lanes (conftest.py)
 
 
 def _params(domains, omega=8.0, sequence="drawer-puck-button-door"):
     return envs.stack_params([envs.make_params(sequence, d, omega) for d in domains])
 
 
-def test_expert_completes_a_stage_in_each_domain(collect):
+def _lockstep(collect):
+    """``collect`` (the shared program) on n <= LANES lanes: padded to LANES with copies of
+    the last lane, so that no program of another lane count is compiled, then trimmed."""
+    def run(keys, params, expert_omega, slots=None):
+        assert slots is None, f"a queue round (slots={slots}) was planned"
+        (k, p, o), n = pad_lanes((keys, params, expert_omega), LANES)
+        return jax.tree.map(lambda x: x[:n], collect(k, p, o))
+
+    return run
+
+
+@pytest.fixture(scope="module")
+def expert_rollout(collect):
+    """(keys, params, rollout) of each domain twice (omega 8, drawer first, LANES lanes),
+    shared by the stage test, the determinism test and the episode runner's comparison."""
+    params = _params(envs.DOMAINS * (LANES // len(envs.DOMAINS)))
+    keys = jax.random.split(jax.random.PRNGKey(0), LANES)
+    return keys, params, jax.device_get(collect(keys, params, params.omega))
+
+
+def test_expert_completes_a_stage_in_each_domain(expert_rollout):
     """The drawer is closest to the start: the matched expert closes it in every domain."""
-    params = _params(envs.DOMAINS)
-    keys = jax.random.split(jax.random.PRNGKey(0), 3)
-    out = jax.device_get(collect(keys, params, params.omega))
+    _, _, out = expert_rollout
     # Stage 0 ended within the horizon and the expert moved on to the puck.
     assert np.all(out.stage[:, -1] >= 1), out.stage[:, -1]
     assert np.all(out.valid.all(axis=1))  # no lane ended early (three stages to go)
     # The reward of a completed stage includes its +1.
     assert np.all(out.rewards.max(axis=1) > 0.9)
-    assert out.observations.shape == (3, HORIZON + 1, envs.OBS_SIZE)
-    np.testing.assert_array_equal(out.subtask[:, 0], [1, 1, 1])  # drawer first
+    assert out.observations.shape == (LANES, HORIZON + 1, envs.OBS_SIZE)
+    np.testing.assert_array_equal(out.subtask[:, 0], [1] * LANES)  # drawer first
 
 
-def test_generation_is_deterministic_per_seed(collect):
-    params = _params(["wind", "energy", "speed"], omega=6.0)
-    keys = jax.random.split(jax.random.PRNGKey(7), 3)
-    a = jax.device_get(collect(keys, params, params.omega))
-    b = jax.device_get(collect(keys, params, params.omega))
+def test_generation_is_deterministic_per_seed(collect, expert_rollout):
+    """The same (key, task) gives the same episode, wherever the lane is in the batch; another
+    key gives another episode (lanes 3..5 have lanes 0..2's tasks and other keys)."""
+    keys, params, a = expert_rollout
+    rev = lambda x: x[::-1]  # noqa: E731
+    b = jax.device_get(collect(rev(keys), jax.tree.map(rev, params), rev(params.omega)))
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
-        np.testing.assert_array_equal(x, y)
-    c = jax.device_get(collect(jax.random.split(jax.random.PRNGKey(8), 3), params, params.omega))
-    assert not np.array_equal(a.observations, c.observations)
+        np.testing.assert_array_equal(x, rev(y))
+    assert not np.array_equal(a.observations[:3], a.observations[3:])
 
 
 def test_plan_covers_the_appendix():
@@ -83,14 +109,15 @@ def test_bad_requests_raise(tmp_path):
         check_output_root(str(tmp_path), overwrite=False)
 
 
-def test_failed_configs_are_retried_then_reported(tmp_path, env):
+def test_failed_configs_are_retried_then_reported(tmp_path, env, collect):
     """Episodes capped below what four stages need all fail: the generator replaces them
     round after round (round 1 with a spare per configuration, then one fixed width of
     the missing episodes cycled), then reports the configuration; nothing half-made is
-    written."""
+    written. (Its rounds of 6 lanes run the shared collector: the same env and config.)"""
     req = SuiteRequest(domains=("speed",), levels=("source",), splits=("fewshot",),
                        fewshot_per_config=1, max_rounds=2, max_steps=HORIZON,
                        spare_per_config=1, replacement_lanes=64)
+    assert _collector(env, COLLECTOR) is collect
     with pytest.raises(RuntimeError, match="did not reach their counts"):
         generate_suite(str(tmp_path), req, env=env, collector_config=COLLECTOR,
                        log=lambda m: None)
@@ -105,14 +132,12 @@ def test_failed_configs_are_retried_then_reported(tmp_path, env):
                                                           suite.configs("source", "fewshot")[0]))
 
 
-def test_episode_runner_agrees_with_collector(env, collect):
+def test_episode_runner_agrees_with_collector(env, expert_rollout):
     from experts.generate import make_episode_runner
 
     run = make_episode_runner(env, COLLECTOR)
-    params = _params(envs.DOMAINS)
-    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    keys, params, out = expert_rollout  # the collector's episodes of these lanes
     task = jax.device_get(run(keys, params, params.omega))
-    out = jax.device_get(collect(keys, params, params.omega))
     np.testing.assert_array_equal(task.completed.sum(-1), out.stages_completed)
     np.testing.assert_array_equal(task.t, out.lengths)
 
@@ -172,33 +197,45 @@ def test_kept_lanes_stack_into_padded_trajectories():
         assert np.all(got[~mask] == pad), name
 
 
+QUEUE_CAP = 8
+
+
 @pytest.fixture(scope="module")
 def short_collect(env):
-    """24-step episodes: on a CPU a vmapped MJX step of 2 lanes is slow, and the queue
-    compiles programs of its own."""
-    return make_collector(env, CollectorConfig(max_steps=24, chunk=12, refill_chunk=10))
+    """8-step episodes, run only through the queue schedule: on a CPU a vmapped MJX step
+    of 2 lanes takes ~0.2 s, and the queue compiles a program of its own. The lockstep
+    reference is the shared 150-step collector's record of the same lanes, cut at the cap
+    (so no 8-step lockstep program is compiled)."""
+    return make_collector(env, CollectorConfig(max_steps=QUEUE_CAP, chunk=QUEUE_CAP,
+                                               refill_chunk=3))
 
 
-def test_slot_queue_matches_lockstep(short_collect):
+def test_slot_queue_matches_lockstep(collect, short_collect):
     """The queue schedule (2 slots for 3 lanes: one slot runs two episodes back to back,
-    the other goes idle) records what the lockstep collector records, with a cap (24
-    steps) that is not a multiple of the refill chunk (10)."""
-    collect = short_collect
+    the other goes idle) records what the lockstep collector records up to its cap, with a
+    cap (8 steps) that is not a multiple of the refill chunk (3)."""
     params = _params(["speed", "wind", "energy"], omega=6.0)
     keys = jax.random.split(jax.random.PRNGKey(3), 3)
-    lock = jax.device_get(collect(keys, params, params.omega))
-    queue = jax.device_get(collect(keys, params, params.omega, slots=2))
-    np.testing.assert_array_equal(queue.lengths, lock.lengths)
-    np.testing.assert_array_equal(queue.valid, lock.valid)
-    np.testing.assert_array_equal(queue.stages_completed, lock.stages_completed)
+    lock = jax.device_get(_lockstep(collect)(keys, params, params.omega))  # 150 steps
+    queue = jax.device_get(short_collect(keys, params, params.omega, slots=2))
+    cap = QUEUE_CAP
+    lengths = np.minimum(lock.lengths, cap)
+    np.testing.assert_array_equal(queue.lengths, lengths)
+    np.testing.assert_array_equal(queue.valid, lock.valid[:, :cap])
+    # The count at the cap: every lane is still in its first stage there (stage[:, cap] is
+    # the stage after cap steps), so none completed.
+    np.testing.assert_array_equal(lock.stage[:, cap], 0)
+    np.testing.assert_array_equal(queue.stages_completed, 0)
     for name in ("observations", "actions", "rewards", "stage", "subtask", "omega"):
         q, l = getattr(queue, name), getattr(lock, name)
-        obs_rows = np.arange(25)[None] <= lock.lengths[:, None]
-        mask = lock.valid if name != "observations" else obs_rows
+        l = l[:, :q.shape[1]]
+        assert q.shape[1] == cap + (name == "observations"), (name, q.shape)
+        obs_rows = np.arange(cap + 1)[None] <= lengths[:, None]
+        mask = lock.valid[:, :cap] if name != "observations" else obs_rows
         # Batched (vmap) against per-lane float arithmetic: equal up to rounding.
         np.testing.assert_allclose(q[mask], l[mask], rtol=1e-5, atol=1e-5, err_msg=name)
     with pytest.raises(ValueError, match="slots must be >= 1"):
-        collect(keys, params, params.omega, slots=0)
+        short_collect(keys, params, params.omega, slots=0)
 
 
 def test_queue_plan_starts_the_longest_first(env):
@@ -218,22 +255,25 @@ def test_queue_plan_starts_the_longest_first(env):
     assert _queue_plan(env, domain, omega, slack=100.0, n_dev=1)[1] == 6  # capped at the lanes
 
 
-def test_queue_round_keeps_each_lane_with_its_seed(env, short_collect):
+def test_queue_round_keeps_each_lane_with_its_seed(env, collect, short_collect):
     """A queue round reorders the lanes on the device (omega-0 speed first, so lane 2 runs
-    first) and maps them back: lane k's episode equals its lockstep episode."""
+    first) and maps them back: lane k's episode equals its lockstep episode (up to the
+    queue's cap)."""
     params = envs.stack_params([envs.make_params("drawer-puck-button-door", d, w)
                                 for d, w in (("wind", 8.0), ("wind", 0.0), ("speed", 0.0))])
     keys = jax.random.split(jax.random.PRNGKey(5), 3)
-    lock, at_l, slots_l, _, _ = _collect_round(short_collect, env, keys, params)
+    lock, at_l, slots_l, _, _ = _collect_round(_lockstep(collect), env, keys, params)
     queue, at_q, slots_q, _, _ = _collect_round(short_collect, env, keys, params, 1.0)
     assert slots_l is None and slots_q == 2  # the compiled program of the test above
     assert list(at_l) == [0, 1, 2] and at_q[2] == 0
     for k in range(3):
         a, b = lock.lane(at_l[k]), queue.lane(at_q[k])
+        n = min(int(lock.lengths[at_l[k]]), QUEUE_CAP)  # steps the queue recorded
         for name in a:
-            np.testing.assert_allclose(b[name], a[name], rtol=1e-5, atol=1e-5, err_msg=name)
+            want = a[name][:n + 1] if name == "observations" else a[name][:n]
+            np.testing.assert_allclose(b[name], want, rtol=1e-5, atol=1e-5, err_msg=name)
     # Equal estimates give every lane a slot: then the round runs in lockstep.
     wind = envs.stack_params([envs.make_params("drawer-puck-button-door", "wind", w)
                               for w in (0.0, 4.0, 8.0)])
-    _, at_w, slots_w, _, _ = _collect_round(short_collect, env, keys, wind, 1.0)
+    _, at_w, slots_w, _, _ = _collect_round(_lockstep(collect), env, keys, wind, 1.0)
     assert slots_w is None and list(at_w) == [0, 1, 2]

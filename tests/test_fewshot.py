@@ -26,7 +26,7 @@ def _window(key):
 
 def test_fewshot_starts_at_priors_and_leaves_decoder_unchanged():
     model = make_duskill(CFG)
-    skill = model.init(jax.random.PRNGKey(0))
+    skill = jax.jit(model.init)(jax.random.PRNGKey(0))  # jitted: one compile, not op by op
     fs = make_fewshot(CFG, model)
     policy = fs.init_policy(skill)
     for a, b in zip(jax.tree.leaves(policy["pi_rho"]), jax.tree.leaves(skill["prior_rho"])):
@@ -43,7 +43,7 @@ def test_fewshot_starts_at_priors_and_leaves_decoder_unchanged():
     # The skill model (decoder included) is untouched and gets no gradient at all.
     for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(skill)):
         np.testing.assert_array_equal(a, np.asarray(b))
-    grads = jax.grad(lambda s: fs.loss(policy, s, _window(key), key)[0])(skill)
+    grads = jax.jit(jax.grad(lambda s: fs.loss(policy, s, _window(key), key)[0]))(skill)
     assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads))
     # The policy moved away from the priors.
     assert not np.allclose(jax.tree.leaves(policy["pi_rho"])[0],
@@ -76,7 +76,8 @@ def test_shared_trainer_fine_tunes_each_run_on_its_own_demos():
 
     sets = [demos(-0.5), demos(0.5)]
     stack = stack_datasets(sets, cfg.horizon)
-    params = jax.tree.map(lambda x: jnp.stack([x, x]), method.init(jax.random.PRNGKey(0)))
+    params = jax.tree.map(lambda x: jnp.stack([x, x]),
+                          jax.jit(method.init)(jax.random.PRNGKey(0)))
     before = jax.tree.map(np.asarray, params)
     policy = init_policies(method, params, [0, 1], sets, [None, None])
     train = make_fewshot_trainer(method, stack, FewShotConfig(steps=300, batch_size=16))

@@ -29,10 +29,20 @@ def _leaves(state):
     return [np.asarray(x) for x in jax.tree.leaves(state.params)]
 
 
-def test_resume_equals_uninterrupted(tmp_path):
+# Every pretrain() call below trains 2 seeds in chunks of 4 steps (the unroll test adds its
+# own chunk program): the same init and chunk programs, compiled once (pretrain() traces
+# anew each call; the persistent cache serves the compile).
+
+
+@pytest.fixture(scope="module")
+def uninterrupted():
+    """12 steps of 2 seeds in chunks of 4, no checkpoints: (final state, chunk logs)."""
+    return pretrain(TINY, _dataset(), PretrainConfig(chunk=4, seeds=2), log=lambda m: None)
+
+
+def test_resume_equals_uninterrupted(tmp_path, uninterrupted):
     data = _dataset()
-    cfg = PretrainConfig(chunk=4, seeds=2)
-    full, logs = pretrain(TINY, data, cfg, log=lambda m: None)
+    full, logs = uninterrupted
     assert [r["step"] for r in logs] == [4, 8, 12]
     assert np.asarray(full.step).tolist() == [12, 12]
     # Two seeds train to different parameters.
@@ -53,11 +63,11 @@ def test_resume_equals_uninterrupted(tmp_path):
 def test_checkpoint_of_another_config_is_refused(tmp_path):
     data = _dataset()
     ckpt = str(tmp_path / "ckpt")
-    pretrain(TINY, data, PretrainConfig(chunk=4, checkpoint_dir=ckpt), log=lambda m: None,
-             stop_after_chunks=1)
+    cfg = PretrainConfig(chunk=4, seeds=2, checkpoint_dir=ckpt)
+    pretrain(TINY, data, cfg, log=lambda m: None, stop_after_chunks=1)
     other = DuSkillConfig(**{**TINY.__dict__, "lr": 3e-4})
     with pytest.raises(ValueError, match="another model config"):
-        pretrain(other, data, PretrainConfig(chunk=4, checkpoint_dir=ckpt), log=lambda m: None)
+        pretrain(other, data, cfg, log=lambda m: None)
 
 
 def test_bad_schedule_raises():
@@ -67,13 +77,13 @@ def test_bad_schedule_raises():
         pretrain(TINY, _dataset(), PretrainConfig(steps=10, chunk=4), log=lambda m: None)
 
 
-def test_unrolled_scan_trains_the_same_steps():
-    """unroll changes how the loop is compiled, not what it computes (to float rounding)."""
-    data = _dataset()
-    plain, _ = pretrain(TINY, data, PretrainConfig(chunk=6, seeds=1), log=lambda m: None)
-    unrolled, _ = pretrain(TINY, data, PretrainConfig(chunk=6, seeds=1, unroll=4),
+def test_unrolled_scan_trains_the_same_steps(uninterrupted):
+    """unroll changes how the loop is compiled, not what it computes (to float rounding);
+    unroll 3 of a 4-step chunk: an unrolled body and a remainder."""
+    plain, _ = uninterrupted
+    unrolled, _ = pretrain(TINY, _dataset(), PretrainConfig(chunk=4, seeds=2, unroll=3),
                            log=lambda m: None)
-    assert np.asarray(unrolled.step).tolist() == [12]
+    assert np.asarray(unrolled.step).tolist() == [12, 12]
     for a, b in zip(_leaves(plain), _leaves(unrolled)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="unroll"):

@@ -130,7 +130,7 @@ def test_sample_windows_are_distinct_and_inside_episodes():
 
 def test_report_writes_three_files_and_refuses_to_overwrite(tmp_path):
     data = _staged_dataset()
-    params = make_duskill(TINY).init(jax.random.PRNGKey(0))
+    params = jax.jit(make_duskill(TINY).init)(jax.random.PRNGKey(0))
     out = str(tmp_path / "emb")
     rep = embedding_report(TINY, params, data, out, key=jax.random.PRNGKey(1), windows=200,
                            title="tiny random-init", projection="tsne")

@@ -102,7 +102,7 @@ KL_CFG = DuSkillConfig(hidden=16, depth=2, horizon=2, latent_rho=3, latent_sigma
 
 def test_hierarchical_kl_to_prior_matches_monte_carlo():
     model = make_duskill(KL_CFG)
-    skill = model.init(jax.random.PRNGKey(0))
+    skill = jax.jit(model.init)(jax.random.PRNGKey(0))
     sm = make_duskill_skill_model(KL_CFG, model)
     obs = jax.random.normal(jax.random.PRNGKey(1), (3, 4))
     # The policy starts as the prior: the KL is exactly 0.
@@ -215,7 +215,7 @@ def skill_setup():
     method = make_method("duskill", TINY_SKILL)
     agent = online_agent("duskill", method, SKILL_ONLINE)
     trainer = make_train(SKILL_ONLINE, PointEnv(), method, agent, _toy_demos())
-    params = method.init(jax.random.PRNGKey(0))
+    params = jax.jit(method.init)(jax.random.PRNGKey(0))  # one compile, not op by op
     return trainer, params
 
 
@@ -494,24 +494,24 @@ def test_vmapped_runs_read_their_own_settings():
     other = dataclasses.replace(base, reward_scale=10.0, actor_lr=1e-3, init_alpha=0.5,
                                 target_entropy=0.5)
     agent, sac = _core(base)
-    agent_o, sac_o = _core(other)
+    _, sac_o = _core(other)
     actor = make_bc_method(BC_TOY).init(jax.random.PRNGKey(0))["policy"]
     k, kb, ku = jax.random.PRNGKey(1), jax.random.PRNGKey(2), jax.random.PRNGKey(3)
     hyper = jax.tree.map(lambda *x: jnp.stack(x), sac_hyper(agent, base), sac_hyper(agent, other))
 
-    def two(h):
-        s = sac.init(k, actor, h)
-        for i in range(3):
-            s, _ = sac.update(s, None, _batch(key=jax.random.fold_in(kb, i)),
-                              jax.random.fold_in(ku, i))
-        return s
-
-    both = jax.jit(jax.vmap(two))(hyper)
-    for r, (cfg_sac, ag) in enumerate([(sac, agent), (sac_o, agent_o)]):
-        s = cfg_sac.init(k, actor)
-        for i in range(3):
-            s, _ = cfg_sac.update(s, None, _batch(key=jax.random.fold_in(kb, i)),
+    def three_updates(learner, *hyper):
+        # a scan over the 3 updates (one copy of the update to compile, not three)
+        def body(s, i):
+            s, _ = learner.update(s, None, _batch(key=jax.random.fold_in(kb, i)),
                                   jax.random.fold_in(ku, i))
+            return s, None
+
+        return jax.lax.scan(body, learner.init(k, actor, *hyper), jnp.arange(3))[0]
+
+    both = jax.jit(jax.vmap(lambda h: three_updates(sac, h)))(hyper)
+    # each config's own learner (its closure's settings), both in one program
+    alone = jax.jit(lambda: (three_updates(sac), three_updates(sac_o)))()
+    for r, s in enumerate(alone):
         for a, b in zip(jax.tree.leaves(s), jax.tree.leaves(jax.tree.map(lambda x: x[r], both))):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
     assert not np.allclose(both.log_alpha[0], both.log_alpha[1])

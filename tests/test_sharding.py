@@ -1,13 +1,13 @@
 """Lanes over several devices (experts/sharding.py, experts.generate.map_lanes) on a CPU.
 
 The 4-device side runs in a subprocess with XLA_FLAGS=--xla_force_host_platform_device_count=4
-(tests/sharding_worker.py), started first so that it compiles while this process computes the
-1-device side of the same lanes.
+(tests/sharding_worker.py), started by tests/conftest.py as soon as the tests are collected, so
+that it compiles while this process runs the other test files; this file computes the 1-device
+side of the same lanes with the collector program tests/test_experts.py compiled.
 """
 
 import json
 import os
-import subprocess
 import sys
 
 import jax
@@ -16,8 +16,7 @@ import numpy as np
 import pytest
 from jax.sharding import Mesh
 
-import envs
-from experts.generate import make_collector, map_lanes
+from experts.generate import map_lanes
 from experts.sharding import (LANE_AXIS, lane_mesh, pad_lanes, process_lanes, replicate,
                               shard_leading)
 
@@ -33,39 +32,21 @@ ATOL = {"observations": 1e-2, "actions": 1e-3, "rewards": 1e-3}
 
 
 @pytest.fixture(scope="module")
-def four_devices(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("four_devices"))
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
-    root = os.path.dirname(_HERE)
-    env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in [env.get("PYTHONPATH")] if p])
-    proc = subprocess.Popen([sys.executable, os.path.join(_HERE, "sharding_worker.py"), out],
-                            cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-    yield proc, out
-    if proc.poll() is None:
-        proc.kill()
-
-
-@pytest.fixture(scope="module")
-def one_device_rollout(four_devices):
-    """The same lanes on this process's single device, as two calls of 3 lanes (a lane's
-    result does not depend on its batch; 3 lanes reuse tests/test_experts.py's compile)."""
+def one_device_rollout(expert_collect):
+    """The same lanes on this process's single device, in one call of the shared collector
+    (conftest.py's expert_collect: tests/test_experts.py's program, 6 lanes)."""
     assert jax.device_count() == 1
-    collect = make_collector(envs.MultiStageEnv(), worker.COLLECTOR)
     keys, params = worker.lanes()
-    parts = []
-    for s in (slice(0, 3), slice(3, 6)):
-        p = jax.tree.map(lambda x: x[s], params)
-        parts.append(jax.device_get(collect(keys[s], p, p.omega)))
-    return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+    return jax.device_get(expert_collect(keys, params, params.omega))
 
 
 @pytest.fixture(scope="module")
-def four_device_results(four_devices):
-    proc, out = four_devices
-    stdout, stderr = proc.communicate(timeout=900)
-    assert proc.returncode == 0, f"worker failed:\n{stdout}\n{stderr[-4000:]}"
+def four_device_results(four_device_worker):
+    proc, out = four_device_worker
+    proc.wait(timeout=900)
+    with open(os.path.join(out, "worker.log")) as f:
+        log = f.read()
+    assert proc.returncode == 0, f"worker failed:\n{log[-6000:]}"
     with open(os.path.join(out, "checks.json")) as f:
         checks = json.load(f)
     return dict(np.load(os.path.join(out, "rollout.npz"))), checks
