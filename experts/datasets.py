@@ -267,9 +267,12 @@ def _collect_round(collect, env: envs.MultiStageEnv, keys: jax.Array, params: en
 
 
 @functools.lru_cache(maxsize=8)
-def _collector(env: envs.MultiStageEnv, cfg: CollectorConfig):
-    """One jitted collector per (env object, config): a second suite with the same env
-    reuses the compiled programs instead of tracing and compiling again."""
+def cached_collector(env: envs.MultiStageEnv, cfg: CollectorConfig):
+    """The collector :func:`generate_suite` uses for (env object, config), made once:
+    a second suite with the same env reuses the compiled programs instead of tracing and
+    compiling again, and a caller holding this function runs the suite's very program
+    (the tests share one compile this way). Same signature as
+    :func:`experts.generate.make_collector`'s result."""
     return make_collector(env, cfg)
 
 
@@ -288,7 +291,7 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
     env = env or envs.MultiStageEnv()
     cfg = dataclasses.replace(collector_config, max_steps=request.max_steps
                               or collector_config.max_steps)
-    collect = _collector(env, cfg)
+    collect = cached_collector(env, cfg)
     jobs = plan(request)
     slots = [_Slot(j, c, job.per_config) for j, job in enumerate(jobs) for c in job.configs]
     next_seed = request.seed * 10_000_000

@@ -96,11 +96,15 @@ def map_local(one_lane, xs, lanes_per_call: Optional[int] = None):
     all lanes in one ``vmap`` on a GPU, one lane at a time on a CPU (where MJX under vmap
     is ~20x slower per lane), or in vmapped groups of ``lanes_per_call``.
 
-    Whole and single-lane batches, and groups that divide the lane count, avoid
+    A single lane runs unbatched (its result gains the lane axis back). Whole batches,
+    one-lane groups and groups that divide the lane count avoid
     ``lax.map(batch_size=...)``, whose reshape of the outputs fails on zero-size arrays
     (an MJX Data has some); other group sizes use it for the remainder.
     """
     n = _leading(xs)
+    if n == 1:  # a vmap of one lane would batch the whole step while tracing (MJX: ~9 s)
+        out = one_lane(*jax.tree.map(lambda x: x[0], xs))
+        return jax.tree.map(lambda y: y[None], out)
     b = min(lanes_per_call or (n if jax.default_backend() != "cpu" else 1), n)
     if b == n:
         return jax.vmap(one_lane)(*xs)

@@ -46,10 +46,10 @@ def expert_collect(mjx_env):
     """The 150-step expert collector (tests/shared_programs.py), compiled once for LANES
     lanes. It is generate_suite's own cached collector for (mjx_env, COLLECTOR), so a suite
     generated with that env and config runs this very program too."""
-    from experts.datasets import _collector
+    from experts.datasets import cached_collector
     from shared_programs import COLLECTOR
 
-    return _collector(mjx_env, COLLECTOR)
+    return cached_collector(mjx_env, COLLECTOR)
 
 
 # ---- the 4-device half of tests/test_sharding.py, started early -------------------------

@@ -16,7 +16,7 @@ import pytest
 
 import envs
 from experts import dataset_format as fmt
-from experts.datasets import (SuiteRequest, _collect_round, _collector, _queue_plan,
+from experts.datasets import (SuiteRequest, _collect_round, cached_collector, _queue_plan,
                               _trajectories, check_output_root, generate_suite, plan)
 from experts.generate import CollectorConfig, Rollout, fetch_rollout, make_collector
 from experts.sharding import pad_lanes
@@ -117,7 +117,7 @@ def test_failed_configs_are_retried_then_reported(tmp_path, env, collect):
     req = SuiteRequest(domains=("speed",), levels=("source",), splits=("fewshot",),
                        fewshot_per_config=1, max_rounds=2, max_steps=HORIZON,
                        spare_per_config=1, replacement_lanes=64)
-    assert _collector(env, COLLECTOR) is collect
+    assert cached_collector(env, COLLECTOR) is collect
     with pytest.raises(RuntimeError, match="did not reach their counts"):
         generate_suite(str(tmp_path), req, env=env, collector_config=COLLECTOR,
                        log=lambda m: None)

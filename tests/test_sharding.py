@@ -17,8 +17,8 @@ import pytest
 from jax.sharding import Mesh
 
 from experts.generate import map_lanes
-from experts.sharding import (LANE_AXIS, lane_mesh, pad_lanes, process_lanes, replicate,
-                              shard_leading)
+from experts.sharding import (LANE_AXIS, lane_mesh, map_local, pad_lanes, process_lanes,
+                              replicate, shard_leading)
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, _HERE)
@@ -97,6 +97,22 @@ def test_one_device_map_lanes_is_the_former_lax_map():
         ref = jax.jit(lambda a: jax.lax.map(lambda x: one(*x), a, batch_size=batch or 1))(xs)
         for g, r in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
             np.testing.assert_array_equal(g, r)
+
+
+def test_one_lane_runs_unbatched():
+    """A batch of one lane calls the function on the lane itself, not under a vmap (which
+    would batch every primitive while tracing), and gives the vmapped result, zero-size
+    leaves included, with the lane axis in front."""
+    def one(x, y):
+        return {"a": jnp.sin(x) * y.sum(), "empty": jnp.zeros((0, 3)) + x}
+
+    xs = (jnp.array([0.7]), jnp.arange(3.0).reshape(1, 3))
+    jaxpr = str(jax.make_jaxpr(lambda a: map_local(one, a))(xs))
+    assert "f32[] = sin" in jaxpr and "f32[1] = sin" not in jaxpr  # the sine of one scalar
+    got, ref = map_local(one, xs), jax.vmap(one)(*xs)
+    for g, r in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+        assert g.shape == r.shape
+        np.testing.assert_array_equal(g, r)
 
 
 def test_pad_lanes_copies_the_last_lane():
