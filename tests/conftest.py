@@ -70,6 +70,8 @@ def pytest_collection_finish(session):
     tests/test_sharding.py instead of being waited for there."""
     if session.config.option.collectonly:
         return
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # every xdist worker collects every test:
+        return  # the one that runs test_sharding.py starts it from the fixture instead
     if any("four_device_results" in getattr(item, "fixturenames", ()) for item in session.items):
         _start_worker(session.config)
 
