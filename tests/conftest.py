@@ -1,5 +1,7 @@
 """Shared test setup: JAX's persistent compilation cache, a GPU marker, the compiled
-programs that several test files share, and the early start of the sharding worker.
+programs that several test files share, and the early start of the sharding worker (in
+a serial run; under pytest-xdist, as the README runs the suite, it starts when
+tests/test_sharding.py first asks for it).
 
 MJX compiles take 20-100 s on a CPU, so the compiled functions are module-scoped
 fixtures (session-scoped where several files call the same program, see

@@ -7,7 +7,8 @@ imported, so the N-device side of the comparison runs here, in its own interpret
 
 writes ``OUT/rollout.npz`` (the expert collector on :func:`lanes`) and ``OUT/checks.json``
 (device count, which device ran each lane, and the shard_leading behaviour).
-:func:`start` launches it; tests/conftest.py does so as soon as the tests are collected.
+:func:`start` launches it; tests/conftest.py does so as soon as the tests are collected (in
+a serial run; under pytest-xdist, when tests/test_sharding.py first needs it).
 """
 
 from __future__ import annotations

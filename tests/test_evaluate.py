@@ -18,19 +18,20 @@ def test_evaluator_runs_and_is_deterministic():
     method = make_method("duskill", CFG)
     skill = jax.jit(method.init)(jax.random.PRNGKey(0))
     policy = method.init_policy(skill, None, None)
-    evaluate = make_method_evaluator(env, method, EvalConfig(max_steps=8, chunk=4))
-    # One run (leading axis R = 1: vmapped, as every level is on a GPU) playing two episodes
-    # (E = 2: a lax.map on a CPU). A batch of one episode would be vmapped too, which makes
-    # the trace go through JAX's batching of the whole MJX step once more (~9 s on a CPU).
-    params, policy = jax.tree.map(lambda x: x[None], (skill, policy))
+    # Two runs (leading axis R = 2, vmapped as every level is on a GPU: lanes_per_call 2)
+    # playing one episode each (E = 1: map_local runs a single lane unbatched), so the trace
+    # batches the MJX step once, over the runs.
+    evaluate = make_method_evaluator(env, method,
+                                     EvalConfig(max_steps=8, chunk=4, lanes_per_call=2))
+    params, policy = jax.tree.map(lambda x: np.broadcast_to(x, (2,) + x.shape), (skill, policy))
     task = envs.make_params("drawer-puck-button-door", "wind", 2.0)
-    tasks = jax.tree.map(lambda x: np.broadcast_to(x, (1, 2) + x.shape), task)
-    keys = jax.random.split(jax.random.PRNGKey(1), 2)[None]
+    tasks = jax.tree.map(lambda x: np.broadcast_to(x, (2, 1) + x.shape), task)
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)[:, None]
     a = jax.device_get(evaluate(params, policy, keys, tasks))
     b = jax.device_get(evaluate(params, policy, keys, tasks))
-    assert a.t.shape == (1, 2) and a.t.tolist() == [[8, 8]]
+    assert a.t.shape == (2, 1) and a.t.tolist() == [[8], [8]]
     np.testing.assert_array_equal(a.prev_frame, b.prev_frame)
-    assert not np.array_equal(a.prev_frame[0, 0], a.prev_frame[0, 1])  # each its own key
+    assert not np.array_equal(a.prev_frame[0, 0], a.prev_frame[1, 0])  # each its own key
     assert np.all(np.isfinite(a.prev_frame)) and np.all(np.abs(a.prev_action) <= 1.0)
     assert not np.any(a.nonfinite)
 

@@ -2,8 +2,10 @@
 
 The 4-device side runs in a subprocess with XLA_FLAGS=--xla_force_host_platform_device_count=4
 (tests/sharding_worker.py), started by tests/conftest.py as soon as the tests are collected, so
-that it compiles while this process runs the other test files; this file computes the 1-device
-side of the same lanes with the collector program tests/test_experts.py compiled.
+that it compiles while this process runs the other test files (in a serial run; under
+pytest-xdist, when this file's first test needs it, while the other worker runs other files);
+this file computes the 1-device side of the same lanes with the collector program
+tests/test_experts.py compiled.
 """
 
 import json
