@@ -1477,18 +1477,20 @@ def sweep_table(record: dict, level: str) -> str:
             + [_fmt(c["change"]["mean"], c["change"]["std"]) if c.get("change") else "—"]
             + [f"{learner[k]:.3g}" if learner and learner[k] is not None else "—"
                for k in LEARNER_KEYS]) + " |")
-    return "\n".join(lines) + (f"\n\n{record['column']}, {level}, {record['seeds']} seed(s) "
-                                f"per variant, {record['eval_episodes_per_run']} evaluation "
-                                f"episodes per run and evaluation; final - 0: the final "
-                                f"score minus the warmed-up policy's, per run, on the same "
-                                f"initial states (mean ± std over seeds); train (the sampling "
-                                f"policy's mean stages in the training episodes that ended "
-                                f"in the last chunk), reward (its env reward per "
-                                f"transition), alpha, c(s) (the "
-                                f"regularizer: KL to the prior, or to the warmed-up policy "
-                                f"with kl_to_warmup=1), Q and critic loss: the last training "
-                                f"chunk's means, median over the variant's runs; card: "
-                                f"{record['device']}.\n" + _start_note([record], [level]))
+    note = _SWEEP_NOTE.format(column=record["column"], level=level, seeds=record["seeds"],
+                              episodes=record["eval_episodes_per_run"], card=record["device"])
+    return "\n".join(lines) + "\n\n" + note + "\n" + _start_note([record], [level])
+
+
+# The sweep table's footnote: what each column is (filled in by sweep_table).
+_SWEEP_NOTE = (
+    "{column}, {level}, {seeds} seed(s) per variant, {episodes} evaluation episodes per run "
+    "and evaluation; final - 0: the final score minus the warmed-up policy's, per run, on "
+    "the same initial states (mean ± std over seeds); train (the sampling policy's mean "
+    "stages in the training episodes that ended in the last chunk), reward (its env reward "
+    "per transition), alpha, c(s) (the regularizer: KL to the prior, or to the warmed-up "
+    "policy with kl_to_warmup=1), Q and critic loss: the last training chunk's means, median "
+    "over the variant's runs; card: {card}.")
 
 
 def cmd_table2(args) -> int:
