@@ -6,8 +6,8 @@ this host work afterwards (stacking each dataset's episodes, npz, fsync, sha256:
 with the full plan's counts (2,376 episodes, 80-D observations), so that it runs without
 a GPU and does not depend on the device. Episode lengths are uniform in [400, 1400]
 steps (the GPU suite's mean was about 900) and one episode per dataset has 1,944 steps
-(its longest), so every dataset is padded to the GPU run's longest episode: an upper
-bound on the bytes written.
+(the GPU suite's longest). Format 1 files padded every dataset to that length (an upper
+bound on its bytes); format 2 files hold the episodes' own steps.
 
   python benchmarks/dataset_write.py --threads 1 2 --out benchmarks/results/cpu_checks
 """

@@ -9,37 +9,46 @@ Layout under a dataset root (paths relative to it, see :func:`dataset_path`)::
 Dataset file
 ------------
 An uncompressed ``np.savez`` archive (readable with numpy alone, no pickles) holding
-N padded trajectories of one (domain, level, split, configuration set). T is the
-longest valid episode of the file; every trajectory is padded after its end with the
-values of :data:`PAD_VALUES` (zeros for floats, ``False`` for ``valid``, stage 4 and
-sub-task -1):
+the N trajectories of one (domain, level, split, configuration set). Only each
+trajectory's own steps are stored: the per-step arrays hold the trajectories one after
+another (trajectory i's L_i steps, then trajectory i+1's), about half the bytes of
+padding every trajectory to the longest. :func:`load_npz` returns them padded again, as
+:class:`Trajectories` (N, T, ...) arrays, T = ``max_steps``, with the values of
+:data:`PAD_VALUES` after each end (zeros for floats, ``False`` for ``valid``, stage 4 and
+sub-task -1). S = sum(L_i) below:
 
 =====================  ===============  ================================================
 array                  shape, dtype     meaning
 =====================  ===============  ================================================
-``observations``       (N, T+1, 80) f4  obs_0..obs_T (obs after the last valid action
-                                        included); rows after it are padding
-``actions``            (N, T, 4) f4     action at step t
-``rewards``            (N, T) f4        reward of step t
-``valid``              (N, T) bool      step t is inside the episode (a prefix mask)
-``stage``              (N, T) i1        active stage 0..3 at step t (4 = all done)
-``subtask``            (N, T) i1        sub-task id of the active stage (0 puck,
+``observations``       (S+N, 80) f4     per trajectory obs_0..obs_L (L + 1 rows: the obs
+                                        after the last action included)
+``actions``            (S, 4) f4        action of each step
+``rewards``            (S,) f4          reward of each step
+``stage``              (S,) i1          active stage 0..3 at the step (4 = all done)
+``subtask``            (S,) i1          sub-task id of the active stage (0 puck,
                                         1 drawer, 2 button, 3 door), -1 when none
-``omega``              (N, T) f4        omega of the active stage at step t
-``lengths``            (N,) i4          number of valid steps
+``omega``              (S,) f4          omega of the active stage at the step
+``lengths``            (N,) i4          L_i, number of steps
 ``sequence``           (N, 4) i1        sub-task id of each stage
 ``config_omega``       (N, 4) f4        omega of each stage
 ``domain``             (N,) i1          0 speed, 1 energy, 2 wind
 ``seeds``              (N,) u4          reset seed of each trajectory
 ``stages_completed``   (N,) i1          stages finished by the episode's end (0..4)
+``max_steps``          () i4            T of the padded arrays (>= every L_i)
 =====================  ===============  ================================================
 
-Manifest (``root/manifest.json``, format version 1)
+With numpy alone, trajectory by trajectory::
+
+    z = np.load("speed/level2/train.npz")
+    actions = np.split(z["actions"], np.cumsum(z["lengths"])[:-1])            # (L_i, 4)
+    observations = np.split(z["observations"], np.cumsum(z["lengths"] + 1)[:-1])  # (L_i+1, 80)
+
+Manifest (``root/manifest.json``, format version 2)
 ---------------------------------------------------
 ::
 
     {
-      "format_version": 1,
+      "format_version": 2,      # 1: padded files (before 2026-12)
       "env_version": "multistage-v4",      # envs.ENV_VERSION the data was made with
       "created": "2025-01-01T00:00:00+00:00",
       "generator": {...},                  # free dict: code revision, settings, ...
@@ -85,7 +94,7 @@ from envs.multistage import ACTION_SIZE, ENV_VERSION, OBS_SIZE
 from envs.tasks import DOMAINS, NUM_STAGES, SUBTASKS, parse_domain, parse_omega, parse_sequence
 from experts.suite import LEVELS, SPLITS, TaskConfig, parse_level, parse_split
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: each trajectory's own steps only; 1 padded them all to T
 MANIFEST_NAME = "manifest.json"
 ALL_DONE = NUM_STAGES
 """``stage`` value once every stage is over."""
@@ -117,6 +126,17 @@ PAD_VALUES: dict[str, Any] = {
 """Values of the time-padded fields after an episode's end (see :func:`pad_trajectories`)."""
 
 _TIME_FIELDS = tuple(PAD_VALUES)
+_STEP_FIELDS = ("actions", "rewards", "stage", "subtask", "omega")  # one file row per step
+_PER_TRAJECTORY = tuple(n for n in FIELDS if n not in _TIME_FIELDS)
+
+# The arrays of a dataset file (module docstring): "S" steps in all, "S+N" observations.
+FILE_FIELDS: dict[str, tuple[np.dtype, tuple[Union[str, int], ...]]] = {
+    "observations": (FIELDS["observations"][0], ("S+N", OBS_SIZE)),
+    **{n: (FIELDS[n][0], ("S",) + FIELDS[n][1][2:]) for n in _STEP_FIELDS},
+    **{n: FIELDS[n] for n in _PER_TRAJECTORY},
+    "max_steps": (np.dtype(np.int32), ()),
+}
+"""Every array of a dataset file on disk: its dtype and shape."""
 _SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
 
 
@@ -328,7 +348,8 @@ def write_json(path: str, obj: Any, overwrite: bool = True) -> None:
 
 
 def save_npz(path: Union[str, os.PathLike], traj: Trajectories, overwrite: bool = False) -> str:
-    """Validates ``traj`` and writes it atomically as an uncompressed ``.npz``.
+    """Validates ``traj`` and writes it atomically as an uncompressed ``.npz`` of each
+    trajectory's own steps (module docstring; the padding is not stored).
 
     Creates missing parent folders. Returns the sha256 hex of the written file.
 
@@ -338,18 +359,68 @@ def save_npz(path: Union[str, os.PathLike], traj: Trajectories, overwrite: bool 
     """
     path = os.fspath(path)
     traj.validate()
-    arrays = {name: np.ascontiguousarray(x) for name, x in traj.arrays().items()}
+    arrays = _pack(traj)
     _atomic_write(path, lambda f: np.savez(f, **arrays), overwrite)
     return sha256_file(path)
+
+
+def _pack(traj: Trajectories) -> dict[str, np.ndarray]:
+    """The file arrays (:data:`FILE_FIELDS`) of validated trajectories."""
+    a = traj.arrays()
+    # valid is a prefix mask of lengths (validate): row-major masking keeps trajectory
+    # order and, within one, time order.
+    obs_rows = np.arange(traj.max_steps + 1)[None] <= np.asarray(traj.lengths)[:, None]
+    out = {"observations": np.asarray(a["observations"])[obs_rows]}
+    out.update({n: np.asarray(a[n])[np.asarray(traj.valid)] for n in _STEP_FIELDS})
+    out.update({n: np.ascontiguousarray(a[n]) for n in _PER_TRAJECTORY})
+    out["max_steps"] = np.asarray(traj.max_steps, np.int32)
+    return out
+
+
+def _unpack(z: Mapping[str, np.ndarray], path: str) -> Trajectories:
+    """Trajectories padded to ``max_steps`` from checked file arrays (:data:`FILE_FIELDS`)."""
+    def fail(msg: str) -> None:
+        raise ValueError(f"dataset file {path} does not match the format: {msg}")
+
+    for name, (dtype, template) in FILE_FIELDS.items():
+        if z[name].dtype != dtype or z[name].ndim != len(template) or any(
+                not isinstance(d, str) and d != got for d, got in zip(template, z[name].shape)):
+            fail(f"{name} has shape {z[name].shape} and dtype {z[name].dtype}, expected "
+                 f"{_template_str(template)} {dtype}")
+    lengths = z["lengths"].astype(np.int64)
+    num, t = lengths.shape[0], int(z["max_steps"])
+    if t < 0 or np.any(lengths < 0) or np.any(lengths > t):
+        fail(f"lengths must lie in [0, max_steps] with max_steps >= 0, got max_steps {t}")
+    rows = {"S": int(lengths.sum()), "N": num}
+    rows["S+N"] = rows["S"] + num
+    for name, (_, template) in FILE_FIELDS.items():
+        if template and z[name].shape[0] != rows[template[0]]:
+            fail(f"{name} has {z[name].shape[0]} rows, expected {template[0]} = "
+                 f"{rows[template[0]]} for the {num} trajectories' lengths")
+    valid = np.arange(t)[None] < lengths[:, None]
+    fields = {name: z[name] for name in _PER_TRAJECTORY}
+    fields["valid"] = valid
+    masks = {"observations": np.arange(t + 1)[None] <= lengths[:, None],
+             **{name: valid for name in _STEP_FIELDS}}
+    for name, mask in masks.items():
+        x = z[name]
+        fields[name] = np.full(mask.shape + x.shape[1:], PAD_VALUES[name], x.dtype)
+        fields[name][mask] = x
+    return Trajectories(**fields)
 
 
 def load_npz(path: Union[str, os.PathLike]) -> Trajectories:
     """Reads and validates one dataset file (no manifest or checksum check).
 
+    Returns:
+      The file's :class:`Trajectories`, padded to its ``max_steps`` with
+      :data:`PAD_VALUES`.
+
     Raises:
       FileNotFoundError: no such file.
-      ValueError: the file is corrupt or truncated, lacks or adds arrays, or fails
-        :meth:`Trajectories.validate` (the message names the file).
+      ValueError: the file is corrupt or truncated, lacks or adds arrays, has arrays of
+        the wrong shape or dtype, or fails :meth:`Trajectories.validate` (the message
+        names the file).
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
@@ -360,18 +431,20 @@ def load_npz(path: Union[str, os.PathLike]) -> Trajectories:
             raise ValueError(f"dataset file {path} is not an .npz archive")
         with archive as z:
             names = set(z.files)
-            arrays = {name: z[name] for name in FIELDS if name in names}
+            arrays = {name: z[name] for name in FILE_FIELDS if name in names}
     except (zipfile.BadZipFile, zipfile.LargeZipFile, ValueError, OSError, EOFError, KeyError,
             _struct.error, NotImplementedError) as e:
         raise ValueError(f"dataset file {path} is corrupt or truncated: "
                          f"{type(e).__name__}: {e}") from e
-    missing = [n for n in FIELDS if n not in names]
-    extra = sorted(n for n in names if n not in FIELDS)
+    missing = [n for n in FILE_FIELDS if n not in names]
+    extra = sorted(n for n in names if n not in FILE_FIELDS)
     if missing or extra:
+        hint = " (a format-1 file, padded: regenerate it)" if "valid" in names else ""
         raise ValueError(f"dataset file {path} does not match the format: arrays missing "
-                         f"{missing or 'none'}, unexpected {extra or 'none'}")
+                         f"{missing or 'none'}, unexpected {extra or 'none'}{hint}")
+    traj = _unpack(arrays, path)
     try:
-        return Trajectories(**arrays).validate()
+        return traj.validate()
     except ValueError as e:
         raise ValueError(f"dataset file {path}: {e}") from e
 
@@ -449,7 +522,8 @@ def validate_manifest(manifest: Mapping[str, Any]) -> None:
                              f"{type(manifest[key]).__name__}")
     if manifest["format_version"] != FORMAT_VERSION:
         raise ValueError(f"manifest format_version {manifest['format_version']} is not "
-                         f"supported (this code reads version {FORMAT_VERSION})")
+                         f"supported (this code reads version {FORMAT_VERSION}); regenerate "
+                         "the datasets with `duskill-mjx datasets`")
     seen_files: set[str] = set()
     seen_keys: set[tuple] = set()
     for i, d in enumerate(manifest["datasets"]):
@@ -659,8 +733,8 @@ def _check_against_entry(traj: Trajectories, entry: Mapping[str, Any], path: str
 
 
 __all__ = [
-    "ALL_DONE", "FIELDS", "FORMAT_VERSION", "MANIFEST_NAME", "NO_SUBTASK", "PAD_VALUES",
-    "Trajectories", "concat_trajectories", "config_from_json", "config_to_json", "dataset_entry",
+    "ALL_DONE", "FIELDS", "FILE_FIELDS", "FORMAT_VERSION", "MANIFEST_NAME", "NO_SUBTASK",
+    "PAD_VALUES", "Trajectories", "concat_trajectories", "config_from_json", "config_to_json", "dataset_entry",
     "dataset_path", "find_entry", "load_dataset", "load_npz", "manifest_path", "new_manifest",
     "pad_trajectories", "read_manifest", "save_npz", "sha256_file", "validate_manifest",
     "write_manifest",

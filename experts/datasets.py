@@ -163,7 +163,7 @@ def write_datasets(root: str, jobs: list[Job], slots: list[_Slot], overwrite: bo
     """Writes the dataset of every job whose slots are all full; returns (manifest entries
     in plan order, descriptions of the configurations short of their count).
 
-    Writing is host work (stacking, npz, fsync, sha256), over a GB for the full suite;
+    Writing is host work (stacking, npz, fsync, sha256), 0.8 GB for the full suite;
     ``threads`` (default: up to 16, one per core) overlap it, since numpy copies, file I/O
     and hashlib release the GIL.
     """

@@ -85,10 +85,52 @@ def test_round_trip_is_exact(tmp_path):
                     sets[("fewshot", cfg.name)])
     assert_same(df.load_dataset(tmp_path, 0, "level2", "fewshot", FEWSHOT[0]),
                 sets[("fewshot", FEWSHOT[0].name)])
-    # Readable with numpy alone, exactly the documented arrays.
+    # Readable with numpy alone: exactly the documented arrays, each trajectory's own
+    # steps one after another (the module docstring's recipe), no padding stored.
+    train = sets[("train", None)]
     with np.load(tmp_path / "speed/level2/train.npz", allow_pickle=False) as z:
-        assert sorted(z.files) == sorted(df.FIELDS)
+        assert sorted(z.files) == sorted(df.FILE_FIELDS)
+        assert z["actions"].shape == (train.lengths.sum(), envs.ACTION_SIZE)
+        assert int(z["max_steps"]) == 12
+        actions = np.split(z["actions"], np.cumsum(z["lengths"])[:-1])
+        observations = np.split(z["observations"], np.cumsum(z["lengths"] + 1)[:-1])
+    for i, length in enumerate(train.lengths):
+        np.testing.assert_array_equal(actions[i], train.actions[i, :length])
+        np.testing.assert_array_equal(observations[i], train.observations[i, :length + 1])
     assert not [p for p in tmp_path.rglob("*") if ".tmp-" in p.name]
+
+
+def test_padding_is_restored_not_stored(tmp_path):
+    """A trajectory padded beyond its longest episode keeps its T; the file holds the
+    steps alone (a longer pad writes the same bytes apart from max_steps)."""
+    traj = make_traj([4, 6], TRAIN[0])
+    wide = df.pad_trajectories(traj, 40)
+    df.save_npz(tmp_path / "a.npz", traj)
+    df.save_npz(tmp_path / "b.npz", wide)
+    assert_same(df.load_npz(tmp_path / "b.npz"), wide)
+    assert df.load_npz(tmp_path / "b.npz").max_steps == 40
+    assert (tmp_path / "a.npz").stat().st_size == (tmp_path / "b.npz").stat().st_size
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda z: dict(z, lengths=z["lengths"] - np.int32(1)),
+     "observations has 12 rows, expected S\\+N = 10"),
+    (lambda z: dict(z, actions=z["actions"][:-1]), "actions has 9 rows, expected S = 10"),
+    (lambda z: dict(z, observations=z["observations"][:-1]),
+     "observations has 11 rows, expected S\\+N = 12"),
+    (lambda z: dict(z, max_steps=np.asarray(5, np.int32)), r"lengths must lie in \[0, max_steps\]"),
+    (lambda z: dict(z, stage=z["stage"].astype(np.int32)), "stage has shape .* and dtype int32"),
+    (lambda z: {k: v for k, v in z.items() if k != "max_steps"}, r"missing \['max_steps'\]"),
+    (lambda z: dict(z, valid=np.ones(3, bool)), r"unexpected \['valid'\] \(a format-1 file"),
+])
+def test_badly_packed_file_is_refused(tmp_path, change, match):
+    path = tmp_path / "a.npz"
+    df.save_npz(path, make_traj([4, 6], TRAIN[0]))
+    with np.load(path) as z:
+        arrays = change(dict(z))
+    np.savez(path, **arrays)
+    with pytest.raises(ValueError, match=f"a.npz does not match the format: .*{match}"):
+        df.load_npz(path)
 
 
 def test_concat_pads_with_documented_values():
@@ -221,8 +263,8 @@ def test_manifest_schema_and_file_agreement(tmp_path):
     mpath.write_text("{not json")
     with pytest.raises(ValueError, match="not valid JSON"):
         df.read_manifest(tmp_path)
-    with pytest.raises(ValueError, match="format_version 2 is not supported"):
-        df.validate_manifest(dict(df.new_manifest({}, []), format_version=2))
+    with pytest.raises(ValueError, match="format_version 1 is not supported .* regenerate"):
+        df.validate_manifest(dict(df.new_manifest({}, []), format_version=1))
 
 
 @pytest.mark.parametrize("field, change, match", [
