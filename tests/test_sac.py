@@ -242,8 +242,16 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path):
     trainer, params = skill_setup
     keys = jax.random.split(jax.random.PRNGKey(5), 2)  # two runs side by side
     runs = _runs(params, 2)
-    full, logs = run_online(trainer, keys, runs, log=lambda m: None)
+    full_msgs = []
+    full, logs = run_online(trainer, keys, runs, log=full_msgs.append, groups=[("run 1", [1])])
     assert len(logs) == 4 and [int(r["env_steps"][0]) for r in logs] == [0, 16, 32, 48]
+    # the warm-up's and each chunk's line again for the group's runs alone (run 1's own)
+    lines = [m for m in full_msgs if m.startswith("chunk") and " run 1: " in m]
+    assert len(lines) == 3
+    c0, c1 = logs[1]["cost"]
+    assert f"{c0:.3g}" != f"{c1:.3g}"  # (so the line tells the runs apart)
+    assert f"cost {c1:.3g} [{c1:.3g}, {c1:.3g}]" in lines[0], lines[0]
+    assert any(m.startswith("warm-up run 1: ") and "warmup_cost" in m for m in full_msgs)
     assert np.asarray(full.replay.size).tolist() == [24, 24]  # 3 chunks x 4 iters x 2 envs
     # train_reward: each chunk's mean reward over its 8 transitions (the replay's rows, in
     # insertion order: nothing has wrapped)
@@ -519,8 +527,8 @@ def test_vmapped_runs_read_their_own_settings():
 
 def test_sweep_settings_parse_validate_and_combine():
     from duskill_mjx.methods import make_method
-    from train.online import (Table2Config, parse_assignments, summarize, sweep_table,
-                              sweep_variants)
+    from train.online import (Table2Config, _log_groups, parse_assignments, summarize,
+                              sweep_table, sweep_variants)
 
     sweep = parse_assignments(["actor_start=0,500", "reward-scale=1,10"], many=True)
     assert sweep == (("actor_start", (0, 500)), ("reward_scale", (1.0, 10.0)))
@@ -545,6 +553,10 @@ def test_sweep_settings_parse_validate_and_combine():
             for label in labels for s in (0, 1)]
     logs = [{"env_steps": [0] * 8, "eval_score": [0.0] * 6 + [1.0, 1.0]},
             {"env_steps": [5] * 8, "eval_score": [1, 1, 2, 2, 3, 3, 4, 2]}]
+    # the log's groups: each (variant, level), in run order
+    assert _log_groups(runs)[3] == ("actor_start=500 reward_scale=10.0, level3", [6, 7])
+    assert _log_groups([dict(level="source"), dict(level="level3"), dict(level="source")]) == [
+        ("source", [0, 2]), ("level3", [1])]
     rec = summarize(cfg, "duskill", make_method("duskill", TINY_SKILL), runs, logs)
     finals = [v["levels"]["level3"]["mean"] for v in rec["variants"]]
     assert finals == [1.0, 2.0, 3.0, 3.0] and rec["levels"]["level3"]["mean"] == 1.0

@@ -60,7 +60,7 @@ import json
 import math
 import os
 import time
-from typing import Any, Callable, NamedTuple, Optional
+from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -754,7 +754,8 @@ def compiled_programs(trainer: OnlineTrainer):
 def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
                checkpoint_dir: Optional[str] = None, checkpoint_every: int = 1,
                identity: Optional[dict] = None, log: Callable[[str], None] = print,
-               stop_after_chunks: Optional[int] = None):
+               stop_after_chunks: Optional[int] = None,
+               groups: Sequence[tuple[str, Sequence[int]]] = ()):
     """Runs R runs (``keys`` (R, 2), ``runs`` with leading R) side by side to the end.
 
     Log row i is the evaluation of the policy after i training chunks (row 0: after the
@@ -764,7 +765,10 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     the calls' metrics are saved every ``checkpoint_every`` chunk calls and at the end, and
     an existing checkpoint there is resumed (its ``identity``, e.g. configs and run names,
     must equal this one's). ``stop_after_chunks`` (training chunks done in this call) ends
-    early, as a kill would.
+    early, as a kill would. ``groups`` ((label, run indices), ...): the warm-up's and every
+    chunk's log line is repeated for each group's runs alone, so that a call cut off before
+    the final evaluation still leaves each group's (a sweep variant's, a level's) training
+    metrics in the log.
 
     Returns (state, logs): logs[i] is row i's metrics (:func:`chunk_rows`), each a list over
     runs, plus ``chunk`` (i) and ``wall_s`` (seconds since the run started when chunk i's
@@ -803,12 +807,17 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
         v = np.asarray(v)
         return f"{np.median(v):.3g} [{np.min(v):.3g}, {np.max(v):.3g}]"
 
+    def learner(m, idx):
+        m = {k: np.asarray(v)[idx] for k, v in m.items()}
+        return (f"train {np.mean(m['train_score']):.2f} ({int(np.sum(m['train_episodes']))} "
+                f"ep)  reward {spread(m['train_reward'])}  alpha {spread(m['alpha'])}  cost "
+                f"{spread(m['cost'])}  critic {spread(m['critic_loss'])}")
+
     def show(c, m, wall):
-        log(f"chunk {c:>3d} env steps {int(np.max(m['env_steps'])):>8d}  train "
-            f"{np.mean(m['train_score']):.2f} ({int(np.sum(m['train_episodes']))} ep)  reward "
-            f"{spread(m['train_reward'])}  alpha "
-            f"{spread(m['alpha'])}  cost {spread(m['cost'])}  critic "
-            f"{spread(m['critic_loss'])}  [{wall:.1f} s]")
+        log(f"chunk {c:>3d} env steps {int(np.max(m['env_steps'])):>8d}  "
+            f"{learner(m, slice(None))}  [{wall:.1f} s]")
+        for label, idx in groups:
+            log(f"chunk {c:>3d} {label}: {learner(m, np.asarray(idx))}")
 
     def save(i, state, trains, logs):
         manager.save(i, args=ocp.args.Composite(
@@ -841,6 +850,9 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
         state, warm = init(keys, runs)
         warmup = {k: np.asarray(v).tolist() for k, v in warm.items()}
         log("warm-up: " + ", ".join(f"{k} {np.mean(v):.4f}" for k, v in warmup.items()))
+        for label, idx in groups:
+            log(f"warm-up {label}: " + ", ".join(
+                f"{k} {spread(np.asarray(v)[np.asarray(idx)])}" for k, v in warmup.items()))
         warm_s = time.perf_counter() - t0
     iters = jnp.int32(sched.iterations_per_chunk)
     done_here, stopped = 0, False
@@ -1083,7 +1095,7 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
     _, logs = run_online(trainer, keys, runs,
                          checkpoint_dir=os.path.join(cfg.out, "online", name, "checkpoints"),
                          checkpoint_every=cfg.checkpoint_every, identity=identity,
-                         log=lambda m: log(f"[{method.name}] {m}"))
+                         log=lambda m: log(f"[{method.name}] {m}"), groups=_log_groups(run_info))
     online_s = time.perf_counter() - t1
     record = summarize(cfg, name, method, run_info, logs)
     record.update(wall_s=dict(pretrain=pretrain_s, online=online_s,
@@ -1095,6 +1107,15 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
     write_text(os.path.join(cfg.out, "online", name, "result.json"),
                   json.dumps(record, indent=1))
     return record
+
+
+def _log_groups(run_info: list) -> list[tuple[str, list[int]]]:
+    """(label, run indices) of each (sweep variant, level), in run order, for the log."""
+    groups: dict[str, list[int]] = {}
+    for i, r in enumerate(run_info):
+        label = f"{r['variant']}, {r['level']}" if "variant" in r else r["level"]
+        groups.setdefault(label, []).append(i)
+    return list(groups.items())
 
 
 def summarize(cfg: Table2Config, name: str, method: Method, run_info: list, logs: list) -> dict:
