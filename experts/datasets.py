@@ -30,6 +30,15 @@ from experts.generate import CollectorConfig, fetch_rollout, make_collector
 
 
 SCHEDULES = ("lockstep", "queue")
+"""Round 1's schedules (:attr:`SuiteRequest.schedule`, which also takes "auto")."""
+
+
+def resolve_schedule(schedule: str) -> str:
+    """``schedule``, or for "auto" this backend's faster one: lockstep on a CPU (which runs
+    one lane at a time, so the queue's vmapped slots are slow), the queue elsewhere."""
+    if schedule != "auto":
+        return schedule
+    return "lockstep" if jax.default_backend() == "cpu" else "queue"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,7 +62,10 @@ class SuiteRequest:
     # Round 1's schedule: "lockstep", every lane at once until the slowest is done; or
     # "queue", the lanes longest first (by their stages' time budgets) through fewer slots
     # (experts.generate.make_collector's ``slots``; see _queue_plan). Same episodes either way.
-    schedule: str = "lockstep"
+    # "auto" (resolve_schedule): lockstep on a CPU, the queue on a GPU (H200, d6b3301: the
+    # suite in 9.6 and 9.7 s after compiling against lockstep's 10.7 s, and 52.0 s with the
+    # compile against 47.5 s).
+    schedule: str = "auto"
     # Queue slots = slack * (estimated total steps / estimated longest episode). 1: the
     # budget-based estimate already overstates that ratio (full suite: 1,447 estimated
     # against 1,177 measured, H100 9419214: 2,288,584 steps, longest episode 1,944).
@@ -76,8 +88,9 @@ class SuiteRequest:
         if self.spare_per_config < 0 or self.replacement_lanes < 1:
             raise ValueError(f"spare_per_config must be >= 0 and replacement_lanes >= 1, got "
                              f"{self.spare_per_config} and {self.replacement_lanes}")
-        if self.schedule not in SCHEDULES:
-            raise ValueError(f"unknown schedule {self.schedule!r}; known: {', '.join(SCHEDULES)}")
+        if self.schedule not in SCHEDULES + ("auto",):
+            raise ValueError(f"unknown schedule {self.schedule!r}; known: "
+                             f"{', '.join(SCHEDULES + ('auto',))}")
         if not self.queue_slack >= 1.0:
             raise ValueError(f"queue_slack must be >= 1, got {self.queue_slack}")
         if not 0 <= self.seed < 2**31:
@@ -296,6 +309,7 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
     slots = [_Slot(j, c, job.per_config) for j, job in enumerate(jobs) for c in job.configs]
     next_seed = request.seed * 10_000_000
     timings = {"rounds": []}
+    schedule = resolve_schedule(request.schedule)
     first = [i for i, s in enumerate(slots) for _ in range(s.needed + request.spare_per_config)]
     width = min(request.replacement_lanes, len(first))
     t_start = time.perf_counter()
@@ -316,7 +330,7 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
                                jnp.int32),
             omega=jnp.asarray([slots[i].config.omega for i in lane_slots], jnp.float32))
         keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, jnp.uint32))
-        queue = request.queue_slack if rnd == 0 and request.schedule == "queue" else None
+        queue = request.queue_slack if rnd == 0 and schedule == "queue" else None
         host, at, n_slots, wall, host_s = _collect_round(collect, env, keys, params, queue)
         t_max = int(host.lengths.max())
         ok = (host.stages_completed == 4) & ~host.nonfinite
@@ -346,8 +360,8 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
     t_write = time.perf_counter()
     entries, missing = write_datasets(root, jobs, slots, overwrite)
     timings["write_s"] = time.perf_counter() - t_write
-    generator = dict(request=dataclasses.asdict(request), device=jax.devices()[0].device_kind,
-                     timings=timings, incomplete=missing)
+    generator = dict(request=dataclasses.asdict(request), schedule=schedule,
+                     device=jax.devices()[0].device_kind, timings=timings, incomplete=missing)
     manifest = fmt.new_manifest(generator, entries)
     fmt.write_manifest(root, manifest, overwrite=True)
     if missing:

@@ -17,7 +17,8 @@ import pytest
 import envs
 from experts import dataset_format as fmt
 from experts.datasets import (SuiteRequest, _collect_round, cached_collector, _queue_plan,
-                              _trajectories, check_output_root, generate_suite, plan)
+                              _trajectories, check_output_root, generate_suite, plan,
+                              resolve_schedule)
 from experts.generate import CollectorConfig, Rollout, fetch_rollout, make_collector
 from experts.sharding import pad_lanes
 from experts import suite
@@ -104,6 +105,9 @@ def test_bad_requests_raise(tmp_path):
         SuiteRequest(train_per_config=0)
     with pytest.raises(ValueError, match="unknown schedule 'fifo'"):
         SuiteRequest(schedule="fifo")
+    assert SuiteRequest().schedule == "auto"
+    assert [resolve_schedule(s) for s in ("auto", "lockstep", "queue")] == (
+        ["lockstep" if jax.default_backend() == "cpu" else "queue", "lockstep", "queue"])
     (tmp_path / "x").write_text("keep")
     with pytest.raises(FileExistsError, match="not empty"):
         check_output_root(str(tmp_path), overwrite=False)
@@ -126,6 +130,7 @@ def test_failed_configs_are_retried_then_reported(tmp_path, env, collect):
     assert len(manifest["generator"]["incomplete"]) == 3
     rounds = manifest["generator"]["timings"]["rounds"]
     assert [r["lanes"] for r in rounds] == [6, 6]  # 3 configs x (1 + 1 spare); width 6
+    assert manifest["generator"]["schedule"] == "lockstep"  # "auto", the default, on a CPU
     assert [r["failed"] for r in rounds] == [6, 6]
     assert all("0/1 after 4 episodes" in m for m in manifest["generator"]["incomplete"])
     assert not os.path.exists(tmp_path / fmt.dataset_path("speed", "source", "fewshot",

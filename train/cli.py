@@ -410,11 +410,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "failure needs no replacement round (default %(default)s; 0 on a CPU "
                    "halves a run of one trajectory per configuration)")
     d.add_argument("--max-steps", type=int, default=0, help="episode cap (default: env's)")
-    d.add_argument("--schedule", default="lockstep",
+    d.add_argument("--schedule", default="auto", choices=("auto", "lockstep", "queue"),
                    help="first round's schedule on the device: lockstep (every episode at "
-                   "once) or queue (longest first through fewer slots; same episodes; for a "
-                   "GPU: on a CPU, where lockstep runs one lane at a time, the queue's "
-                   "vmapped slots are several times slower; default %(default)s)")
+                   "once) or queue (longest first through fewer slots; same episodes; faster "
+                   "on a GPU, but on a CPU, where lockstep runs one lane at a time, the "
+                   "queue's vmapped slots are several times slower); default %(default)s: "
+                   "lockstep on a CPU, queue on a GPU")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--out", default="out/datasets", help="output folder (default %(default)s)")
     d.add_argument("--overwrite", action="store_true", help="write into a non-empty folder")
