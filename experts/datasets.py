@@ -63,8 +63,8 @@ class SuiteRequest:
     # "queue", the lanes longest first (by their stages' time budgets) through fewer slots
     # (experts.generate.make_collector's ``slots``; see _queue_plan). Same episodes either way.
     # "auto" (resolve_schedule): lockstep on a CPU, the queue on a GPU (H200, d6b3301: the
-    # suite in 9.6 and 9.7 s after compiling against lockstep's 10.7 s, and 52.0 s with the
-    # compile against 47.5 s).
+    # suite in 9.6 and 9.7 s after compiling against lockstep's 10.7 and 11.2 s, and the
+    # first suite of a process, compile included, in 52.0 and 49.9 s against 57.8 s).
     schedule: str = "auto"
     # Queue slots = slack * (estimated total steps / estimated longest episode). 1: the
     # budget-based estimate already overstates that ratio (full suite: 1,447 estimated
