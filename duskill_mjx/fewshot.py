@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, NamedTuple, Optional
+from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -116,26 +116,41 @@ def _check_horizon(method: Method, demos: DatasetStack) -> None:
 
 
 def make_fewshot_fit(method: Method, demos: DatasetStack,
-                     config: FewShotConfig = FewShotConfig()):
+                     config: FewShotConfig = FewShotConfig(),
+                     regularizer: Optional[Callable[..., jax.Array]] = None):
     """Few-shot fine-tuning of one run, pure (vmap it for many; the online warm-up uses it).
 
-    Returns ``fit(params, policy, demo_index, key) -> (policy, trace)``: ``config.steps``
-    Adam steps of ``method.fewshot_loss`` on windows of few-shot set ``demo_index`` of
-    ``demos``, ``params`` read behind ``stop_gradient``; ``trace`` holds the loss metrics of
-    every step, leaves (steps,).
+    Returns ``fit(params, policy, demo_index, key, weight=0.0) -> (policy, trace)``:
+    ``config.steps`` Adam steps of ``method.fewshot_loss`` on windows of few-shot set
+    ``demo_index`` of ``demos``, ``params`` read behind ``stop_gradient``; ``trace`` holds
+    the loss metrics of every step, leaves (steps,). With ``regularizer(policy, params,
+    s_t (B, S), key) -> (B,)`` (the online warm-up's: the policy's KL to the prior at the
+    windows' first states), the loss adds ``weight`` (a () float, may be traced) times its
+    mean, and the trace holds that mean as "cost"; the fewshot loss's own key is the same
+    either way, so weight 0 fits exactly as no regularizer does.
     """
     _check_horizon(method, demos)
-    init_opt, update = make_adam_update(method.fewshot_loss,
-                                        config.lr or method.fewshot_lr or method.config.lr)
 
-    def fit(params, policy, demo_index, key):
+    def loss(policy, params, weight, window, key):
+        rec, metrics = method.fewshot_loss(policy, params, window, key)
+        if regularizer is None:
+            return rec, metrics
+        cost = jnp.mean(regularizer(policy, params, window.obs[..., 0, :],
+                                    jax.random.fold_in(key, 1)))
+        return rec + weight * cost, {**metrics, "rec": rec, "cost": cost}
+
+    init_opt, update = make_adam_update(loss, config.lr or method.fewshot_lr or method.config.lr)
+
+    def fit(params, policy, demo_index, key, weight=0.0):
         params = jax.lax.stop_gradient(params)
+        weight = jax.lax.stop_gradient(jnp.asarray(weight, jnp.float32))
 
         def body(carry, _):
             policy, opt_state, key = carry
             key, k_batch, k_loss = jax.random.split(key, 3)
             window = demos.sample(demo_index, k_batch, config.batch_size)
-            policy, opt_state, metrics = update(policy, opt_state, params, window, k_loss)
+            policy, opt_state, metrics = update(policy, opt_state, params, weight, window,
+                                                k_loss)
             return (policy, opt_state, key), metrics
 
         (policy, _, _), trace = jax.lax.scan(body, (policy, init_opt(policy), key), None,

@@ -101,6 +101,10 @@ class SACConfig:
     kl_to_warmup: int = 0  # skill level: 1, KL(pi || the warmed-up policy) instead of
     #   KL(pi || prior) (ours); 0, the priors (SPiRL, the paper). The action level has no
     #   prior (its regularizer is log pi): 1 is refused there (sac_hyper)
+    warmup_kl: float = 0.0  # skill level (ours): the warm-up minimizes L_rec + warmup_kl x
+    #   KL(pi || prior); 0, L_rec alone (the paper's few-shot loss), which on one target
+    #   trajectory put the policy 465 nats from the priors (H200, session 15) against the
+    #   5-nat target_kl. Refused (> 0) at the action level, as kl_to_warmup
 
     def __post_init__(self):
         def fail(name, why):
@@ -128,6 +132,8 @@ class SACConfig:
                 fail(name, "must be in (0, 1]")
         if not is_number(self.target_kl) or self.target_kl < 0:
             fail("target_kl", "must be a finite number >= 0")
+        if not is_number(self.warmup_kl) or self.warmup_kl < 0:
+            fail("warmup_kl", "must be a finite number >= 0")
         if self.target_entropy is not None and not is_number(self.target_entropy):
             fail("target_entropy", "must be None or a finite number")
 
@@ -325,7 +331,7 @@ def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = N
 # SACConfig fields that SACHyper carries, so vmapped runs may differ in them (the others
 # set shapes or the program: sizes, batch, discount, tau).
 SWEEPABLE = ("lr", "actor_lr", "alpha_lr", "init_alpha", "target_kl", "target_entropy",
-             "reward_scale", "actor_start", "kl_to_warmup")
+             "reward_scale", "actor_start", "kl_to_warmup", "warmup_kl")
 
 
 @struct.dataclass
@@ -341,6 +347,8 @@ class SACHyper:
       actor_start: int32 updates before the actor and the temperature move.
       kl_to_warmup: int32 1: the regularizer pulls towards the warmed-up policy (read by
         the online loop's init, which anchors the run's frozen model; not by the update).
+      warmup_kl: float32 weight of KL(pi || prior) in the warm-up's loss (read by the
+        online loop's init).
     """
 
     init_alpha: jax.Array
@@ -351,6 +359,7 @@ class SACHyper:
     cost_target: jax.Array
     actor_start: jax.Array
     kl_to_warmup: jax.Array
+    warmup_kl: jax.Array
 
 
 def check_level(level: str, config: SACConfig) -> None:
@@ -358,11 +367,15 @@ def check_level(level: str, config: SACConfig) -> None:
     Agent's name) agent does not have, before anything is traced or trained.
 
     Raises:
-      ValueError: ``kl_to_warmup`` 1 for the action level (its regularizer has no prior).
+      ValueError: ``kl_to_warmup`` 1 or ``warmup_kl`` > 0 for the action level (its
+        regularizer has no prior).
     """
     if level == "action" and config.kl_to_warmup:
         raise ValueError("SACConfig.kl_to_warmup=1 needs a skill-level agent (DuSkill, "
                          "SPiRL-c); the action level (BC+SAC) regularizes with log pi")
+    if level == "action" and config.warmup_kl:
+        raise ValueError(f"SACConfig.warmup_kl={config.warmup_kl} needs a skill-level agent "
+                         "(DuSkill, SPiRL-c); the action level (BC+SAC) has no prior")
 
 
 def sac_hyper(agent: Agent, config: SACConfig) -> SACHyper:
@@ -385,7 +398,8 @@ def sac_hyper(agent: Agent, config: SACConfig) -> SACHyper:
         alpha_lr=f32(config.lr if config.alpha_lr is None else config.alpha_lr),
         reward_scale=f32(config.reward_scale), cost_target=f32(cost),
         actor_start=jnp.asarray(config.actor_start, jnp.int32),
-        kl_to_warmup=jnp.asarray(config.kl_to_warmup, jnp.int32))
+        kl_to_warmup=jnp.asarray(config.kl_to_warmup, jnp.int32),
+        warmup_kl=f32(config.warmup_kl))
 
 
 @struct.dataclass

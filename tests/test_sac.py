@@ -525,6 +525,44 @@ def test_vmapped_runs_read_their_own_settings():
     assert not np.allclose(both.log_alpha[0], both.log_alpha[1])
 
 
+def test_warmup_kl_keeps_the_warm_up_near_the_prior(skill_setup):
+    """The warm-up's loss L_rec + w x KL(pi || prior): weight 0 fits exactly as the few-shot
+    loss alone does, a positive weight ends nearer the prior; per run in the online init
+    (two runs, the same key and trajectory, weights 0 and 10); refused at the action level."""
+    from duskill_mjx.fewshot import FewShotConfig, make_fewshot_fit
+    from duskill_mjx.methods import make_method
+    from duskill_mjx.sac import sac_hyper
+
+    trainer, params = skill_setup
+    agent, method = trainer.agent, make_method("duskill", TINY_SKILL)
+    demos, cfg = _toy_demos(), FewShotConfig(steps=40, batch_size=8)
+    reg = lambda pol, p, obs, key: agent.sample(pol, p, obs, key)[1]  # noqa: E731
+    start = method.init_policy(params, None, None)
+    key, idx = jax.random.PRNGKey(3), jnp.int32(0)
+    plain, _ = jax.jit(make_fewshot_fit(method, demos, cfg))(params, start, idx, key)
+    fit = jax.jit(make_fewshot_fit(method, demos, cfg, reg))
+    zero, trace0 = fit(params, start, idx, key, 0.0)
+    _, trace1 = fit(params, start, idx, key, 10.0)
+    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(zero)):
+        np.testing.assert_array_equal(a, b)
+    assert float(trace1["cost"][-5:].mean()) < 0.5 * float(trace0["cost"][-5:].mean())
+    np.testing.assert_allclose(trace0["loss"], trace0["rec"])
+
+    hypers = [sac_hyper(agent, dataclasses.replace(SKILL_ONLINE.sac, warmup_kl=w))
+              for w in (0.0, 10.0)]
+    runs = _runs(params, 2).replace(hyper=jax.tree.map(lambda *x: jnp.stack(x), *hypers))
+    init, _ = compiled_programs(trainer)
+    state, warm = init(jnp.stack([jax.random.PRNGKey(5)] * 2), runs)
+    warmed = jax.tree.map(lambda x: np.asarray(x)[:, 0], state.snapshots)  # slot 0, per run
+    assert any(not np.array_equal(x[0], x[1]) for x in jax.tree.leaves(warmed))
+    assert warm["warmup_loss_last"][0] != warm["warmup_loss_last"][1]
+    bc = online_agent("bc", make_bc_method(BC_TOY))
+    with pytest.raises(ValueError, match="warmup_kl=0.5 needs a skill-level agent"):
+        sac_hyper(bc, SACConfig(warmup_kl=0.5))
+    with pytest.raises(ValueError, match="SACConfig.warmup_kl"):
+        SACConfig(warmup_kl=-1.0)
+
+
 def test_sweep_settings_parse_validate_and_combine():
     from duskill_mjx.methods import make_method
     from train.online import (Table2Config, _log_groups, parse_assignments, summarize,

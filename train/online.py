@@ -418,11 +418,16 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         terminal = (state.done > 0) & (t < time_limit)
         return Lanes(state, t, lanes.ret + total), total, over, terminal
 
-    def warmup(policy, params, demo_index, key, demos):
+    # The warm-up's loss at the skill level: L_rec + warmup_kl x KL(pi || prior) (per run;
+    # weight 0, the default, fits as the few-shot loss alone does)
+    regularizer = None if agent.name == "action" else (
+        lambda policy, params, obs, key: agent.sample(policy, params, obs, key)[1])
+
+    def warmup(policy, params, demo_index, key, demos, weight):
         if warm_config is None:
             return policy, {"warmup_loss_first": jnp.float32(0), "warmup_loss_last": jnp.float32(0)}
-        policy, trace = make_fewshot_fit(method, demos, warm_config)(params, policy,
-                                                                     demo_index, key)
+        fit = make_fewshot_fit(method, demos, warm_config, regularizer)
+        policy, trace = fit(params, policy, demo_index, key, weight)
         return policy, {"warmup_loss_first": trace["loss"][0],
                         "warmup_loss_last": trace["loss"][-1]}
 
@@ -460,10 +465,11 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     def init(key, run: RunInputs, demos: Optional[DatasetStack]):
         k_warm, k_sac, k_reset, k_run, k_eval, k_cost = jax.random.split(key, 6)
         start = method.init_policy(run.params, None, None)
-        policy, warm_metrics = warmup(start, run.params, run.demo_index, k_warm, demos)
+        hyper = default_hyper if run.hyper is None else run.hyper
+        policy, warm_metrics = warmup(start, run.params, run.demo_index, k_warm, demos,
+                                      hyper.warmup_kl)
         # kl_to_warmup: the run's frozen model with the warmed-up policy as its prior, so
         # that the regularizer pulls towards it (a per-run select: no recompile per value)
-        hyper = default_hyper if run.hyper is None else run.hyper
         params = jax.tree.map(lambda a, b: jnp.where(hyper.kl_to_warmup > 0, a, b),
                               agent.anchor(run.params, policy), run.params)
         example = Transition(obs=jnp.zeros((S,)), action=jnp.zeros((U,)), reward=jnp.float32(0),
@@ -797,9 +803,9 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     # it, has another log layout); 3: SACState holds the run's SACHyper and bare Adam
     # moments (another leaf layout); 4: snapshots evaluated in the last call; 5: and the
     # policy before the warm-up; 6: every group from the same initial states, and
-    # SACHyper's kl_to_warmup
+    # SACHyper's kl_to_warmup; 7: and its warmup_kl
     identity = {**identity, "online": _jsonable(dataclasses.asdict(trainer.config)), "runs": R,
-                "chunk_program": 6}
+                "chunk_program": 7}
     manager = _manager(checkpoint_dir) if checkpoint_dir else None
     t0 = time.perf_counter()
 
