@@ -32,7 +32,8 @@
 #            level3 --seeds 2 --sweep actor_start=0,5000 --sweep alpha_lr=0.0003,0"), into
 #            /tmp/sw (resumed on a warm machine); its sweep.md and result.json come back.
 #            sw<tag> (e.g. sw1, sw2): the same with SWARGS<tag>, into /tmp/sw<tag>
-# A table step or em on a fresh machine (no /tmp/suite) first runs ds (lockstep only).
+# A table step or em on a fresh machine (no /tmp/suite) first runs ds (the queue only, the
+# GPU default).
 # T1MODELS: pretrained models to bring back from /tmp/t1/models (e.g. "duskill/energy_source",
 # about 6 MB per DuSkill cell), for diagnosing a cell on another machine.
 # LIMIT: seconds for the whole script (keep it below the call's limit).
@@ -61,7 +62,7 @@ for s in ${STEPS}; do
   b=$s; O=$R; X=${XLA_FLAGS:-}
   case $s in *_cb) b=${s%_cb}; O=$R/cb; X="$X $CB" ;; *_at0) b=${s%_at0}; O=$R/at0; X="$X --xla_gpu_autotune_level=0" ;; esac
   case $b in t1*|t2|em|sw*) [ -f /tmp/suite/manifest.json ] || \
-    step ds python benchmarks/datasets.py --out $R --keep /tmp/suite --schedule lockstep ;; esac
+    step ds python benchmarks/datasets.py --out $R --keep /tmp/suite --schedule queue ;; esac
   mkdir -p $O; K=""; [ $O = $R ] && K="--keep /tmp/suite"  # only the plain ds step keeps its suite
   run() { step $s env XLA_FLAGS="$X" "$@"; }
   case $b in

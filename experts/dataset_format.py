@@ -734,8 +734,8 @@ def _check_against_entry(traj: Trajectories, entry: Mapping[str, Any], path: str
 
 __all__ = [
     "ALL_DONE", "FIELDS", "FILE_FIELDS", "FORMAT_VERSION", "MANIFEST_NAME", "NO_SUBTASK",
-    "PAD_VALUES", "Trajectories", "concat_trajectories", "config_from_json", "config_to_json", "dataset_entry",
-    "dataset_path", "find_entry", "load_dataset", "load_npz", "manifest_path", "new_manifest",
-    "pad_trajectories", "read_manifest", "save_npz", "sha256_file", "validate_manifest",
-    "write_manifest",
+    "PAD_VALUES", "Trajectories", "concat_trajectories", "config_from_json", "config_to_json",
+    "dataset_entry", "dataset_path", "find_entry", "load_dataset", "load_npz",
+    "manifest_path", "new_manifest", "pad_trajectories", "read_manifest", "save_npz",
+    "sha256_file", "validate_manifest", "write_manifest",
 ]
