@@ -330,9 +330,10 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
 
     Returns an OnlineTrainer of pure functions (S = obs size, U = agent action size):
       init(key, run: RunInputs, demos) -> (OnlineState, warm-up metrics dict of scalars:
-        warmup_loss_first / _last, and warmup_cost, the mean regularizer c(s) of the
-        warmed-up policy at the first states); ``demos``: the trainer's ``demos()`` (or a
-        stack of the same shapes).
+        warmup_loss_first / _last, the warm-up's loss (L_rec, plus warmup_kl times the KL
+        to the prior where the run's warmup_kl > 0), and warmup_cost, the mean regularizer
+        c(s) of the warmed-up policy at the first states); ``demos``: the trainer's
+        ``demos()`` (or a stack of the same shapes).
       run_chunk(state, iters () int32) -> (state, metrics dict): keeps the policy the state
         holds as the next snapshot, then ``iters`` iterations; with ``iters`` 0 (the last
         call) it instead evaluates every snapshot taken and the start policy (before the
