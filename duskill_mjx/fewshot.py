@@ -143,7 +143,7 @@ def make_fewshot_fit(method: Method, demos: DatasetStack,
 
     def fit(params, policy, demo_index, key, weight=0.0):
         params = jax.lax.stop_gradient(params)
-        weight = jax.lax.stop_gradient(jnp.asarray(weight, jnp.float32))
+        weight = jnp.asarray(weight, jnp.float32)  # (the gradient is the policy's alone)
 
         def body(carry, _):
             policy, opt_state, key = carry

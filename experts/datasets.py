@@ -88,9 +88,9 @@ class SuiteRequest:
         if self.spare_per_config < 0 or self.replacement_lanes < 1:
             raise ValueError(f"spare_per_config must be >= 0 and replacement_lanes >= 1, got "
                              f"{self.spare_per_config} and {self.replacement_lanes}")
-        if self.schedule not in SCHEDULES + ("auto",):
-            raise ValueError(f"unknown schedule {self.schedule!r}; known: "
-                             f"{', '.join(SCHEDULES + ('auto',))}")
+        known = ("auto",) + SCHEDULES
+        if self.schedule not in known:
+            raise ValueError(f"unknown schedule {self.schedule!r}; known: {', '.join(known)}")
         if not self.queue_slack >= 1.0:
             raise ValueError(f"queue_slack must be >= 1, got {self.queue_slack}")
         if not 0 <= self.seed < 2**31:

@@ -410,7 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "failure needs no replacement round (default %(default)s; 0 on a CPU "
                    "halves a run of one trajectory per configuration)")
     d.add_argument("--max-steps", type=int, default=0, help="episode cap (default: env's)")
-    d.add_argument("--schedule", default="auto", choices=("auto", "lockstep", "queue"),
+    d.add_argument("--schedule", default="auto",
                    help="first round's schedule on the device: lockstep (every episode at "
                    "once) or queue (longest first through fewer slots; same episodes; faster "
                    "on a GPU, but on a CPU, where lockstep runs one lane at a time, the "
