@@ -91,9 +91,9 @@ def make_window_sampler(dataset: DeviceDataset, horizon: int, batch_size: int
                         ) -> Callable[[jax.Array], Window]:
     """A pure, jittable ``sample(key) -> Window`` of ``batch_size`` windows of ``horizon`` steps.
 
-    Trajectory i is drawn with probability proportional to its number of windows
-    max(lengths_i - h + 1, 0) and the start uniformly in [0, lengths_i - h], so every
-    window of the dataset is equally likely and none crosses an episode's end.
+    Every window of the dataset is equally likely (trajectory i, with max(lengths_i - h + 1,
+    0) windows, is drawn in proportion to that count, its start uniformly in
+    [0, lengths_i - h]) and none crosses an episode's end.
 
     Raises:
       ValueError: horizon < 1, batch_size < 1, or no trajectory has at least ``horizon``
@@ -112,31 +112,45 @@ def make_window_sampler(dataset: DeviceDataset, horizon: int, batch_size: int
         longest = int(lengths.max()) if lengths.size else 0
         raise ValueError(f"make_window_sampler: no trajectory has at least horizon={horizon} "
                          f"valid steps (N={lengths.size}, longest episode {longest} steps)")
-    logits, num_windows = _window_tables(counts)
+    offsets = _window_offsets(counts)
 
     def sample(key: jax.Array) -> Window:
-        return _gather_windows(dataset, logits, num_windows, key, horizon, batch_size)
+        return _gather_windows(dataset, offsets, key, horizon, batch_size)
 
     return sample
 
 
-def _window_tables(counts: np.ndarray) -> tuple[jax.Array, jax.Array]:
-    """(logits, num_windows) of shape counts.shape: log window count (-inf where none)."""
-    logits = np.where(counts > 0, np.log(np.maximum(counts, 1)), -np.inf)
-    return jnp.asarray(logits, jnp.float32), jnp.asarray(counts, jnp.int32)
+def _window_offsets(counts: np.ndarray) -> jax.Array:
+    """(..., N + 1) int32: the index of each trajectory's first window among all the
+    dataset's windows (an exclusive cumulative sum of ``counts`` (..., N) along its last
+    axis), then the total."""
+    total = np.cumsum(counts, axis=-1)
+    if total.size and total.max() >= 2 ** 31:
+        raise ValueError(f"a dataset has {int(total.max())} windows, more than int32 indexes")
+    zero = np.zeros(counts.shape[:-1] + (1,), total.dtype)
+    return jnp.asarray(np.concatenate([zero, total], axis=-1), jnp.int32)
 
 
-def _gather_windows(dataset: DeviceDataset, logits, num_windows, key, horizon: int,
-                    batch_size: int, index=None) -> Window:
-    """``batch_size`` uniform windows of one dataset (logits / num_windows: (N,)).
+def _gather_windows(dataset: DeviceDataset, offsets, key, horizon: int, batch_size: int,
+                    index=None) -> Window:
+    """``batch_size`` uniform windows of one dataset (``offsets``: (N + 1,), see
+    :func:`_window_offsets`).
+
+    Each window is one uniform draw among all the dataset's windows, then located in its
+    trajectory. Trajectories without windows (short ones, and the padding of a
+    :class:`DatasetStack`) take no draws, so a dataset gives the same windows for a key
+    whatever it is stacked with: a vmapped run trains as it would alone.
 
     With ``index``, ``dataset``'s leaves carry a leading dataset axis and the windows come
     from dataset ``index``; indexing all axes at once keeps a vmapped sampler from copying
     whole datasets per run.
     """
-    k_traj, k_start = jax.random.split(key)
-    traj = jax.random.categorical(k_traj, logits, shape=(batch_size,)).astype(jnp.int32)
-    start = jax.random.randint(k_start, (batch_size,), 0, num_windows[traj], dtype=jnp.int32)
+    flat = jax.random.randint(key, (batch_size,), 0, offsets[-1], dtype=jnp.int32)
+    # the trajectory holding window ``flat``: the last whose first window is <= it (one
+    # (B, N + 1) comparison, no sequential search)
+    traj = jnp.searchsorted(offsets, flat, side="right", method="compare_all").astype(
+        jnp.int32) - 1
+    start = flat - offsets[traj]
     rows = traj[:, None]  # (B, 1)
     steps = start[:, None] + jnp.arange(horizon, dtype=jnp.int32)  # (B, h)
     pre = () if index is None else (index,)
@@ -158,20 +172,24 @@ class DatasetStack:
     Attributes:
       data: a DeviceDataset whose leaves have a leading D axis: (D, N, T+1, 80), ...;
         padding trajectories have length 0 and no windows.
-      logits: (D, N) float32, log of each trajectory's window count (-inf: none).
-      num_windows: (D, N) int32.
+      offsets: (D, N + 1) int32, the index of each trajectory's first window among its
+        dataset's windows, then the dataset's total (padding trajectories: no windows).
       horizon: the window length the tables were built for (static).
     """
 
     data: DeviceDataset
-    logits: jax.Array
-    num_windows: jax.Array
+    offsets: jax.Array
     horizon: int = struct.field(pytree_node=False)
 
+    @property
+    def num_datasets(self) -> int:
+        return int(self.offsets.shape[0])
+
     def sample(self, index: jax.Array, key: jax.Array, batch_size: int) -> Window:
-        """``batch_size`` windows of dataset ``index`` (an int32 scalar; vmappable)."""
-        return _gather_windows(self.data, self.logits[index], self.num_windows[index], key,
-                               self.horizon, batch_size, index=index)
+        """``batch_size`` windows of dataset ``index`` (an int32 scalar; vmappable), the
+        same for a key as the dataset alone would give."""
+        return _gather_windows(self.data, self.offsets[index], key, self.horizon, batch_size,
+                               index=index)
 
 
 def stack_datasets(parts, horizon: int) -> DatasetStack:
@@ -207,8 +225,7 @@ def stack_datasets(parts, horizon: int) -> DatasetStack:
     data = DeviceDataset(**{k: jnp.asarray(np.stack([p[k] for p in padded]))
                             for k in padded[0]})
     counts = np.stack([window_counts(p["lengths"], horizon) for p in padded])
-    logits, num_windows = _window_tables(counts)
-    return DatasetStack(data=data, logits=logits, num_windows=num_windows, horizon=horizon)
+    return DatasetStack(data=data, offsets=_window_offsets(counts), horizon=horizon)
 
 
 __all__ = ["DatasetStack", "DeviceDataset", "Window", "make_window_sampler", "stack_datasets",

@@ -96,6 +96,19 @@ def test_deterministic_per_key_and_same_under_jit(dataset):
         np.asarray(b.traj), np.asarray(d.traj))
 
 
+def test_a_stacked_dataset_draws_the_windows_it_draws_alone(dataset):
+    """Padding a dataset to a larger stack's N and T (trajectories of no windows) changes
+    none of its draws: a vmapped pretraining run samples as it would alone."""
+    bigger = data.to_device(make_traj((9, 2, 6, 8, 10, 4, 7)))
+    stack = data.stack_datasets([dataset, bigger], H)
+    for index, alone in ((0, dataset), (1, bigger)):
+        a = jax.jit(data.make_window_sampler(alone, H, 256))(jax.random.PRNGKey(6))
+        b = jax.jit(lambda k, i=index: stack.sample(jnp.int32(i), k, 256))(jax.random.PRNGKey(6))
+        np.testing.assert_array_equal(np.asarray(a.traj), np.asarray(b.traj))
+        np.testing.assert_array_equal(np.asarray(a.start), np.asarray(b.start))
+        np.testing.assert_array_equal(np.asarray(a.actions), np.asarray(b.actions))
+
+
 def test_horizon_one_covers_every_valid_step(dataset):
     w = jax.jit(data.make_window_sampler(dataset, 1, 4096))(jax.random.PRNGKey(5))
     pairs = set(zip(np.asarray(w.traj).tolist(), np.asarray(w.start).tolist()))

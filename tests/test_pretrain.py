@@ -99,3 +99,17 @@ def test_datasets_are_an_argument_of_the_program_not_a_constant():
     init, run_chunk = make_pretrain(TINY, data, cfg)
     state = init(*run_keys(cfg))
     assert largest_inner_constant(run_chunk, state) < data.actions.size
+
+
+def test_a_run_does_not_depend_on_the_datasets_stacked_beside_it(uninterrupted):
+    """A table pass pretrains every missing cell in one stack, padded to the largest set:
+    a run must train as it would alone (the same windows for its key), so that a cell's
+    models do not depend on which other cells were computed with it."""
+    from duskill_mjx.data import stack_datasets
+
+    alone, _ = uninterrupted
+    bigger = _dataset(n=9, t=24)  # more and longer trajectories: pads the first set
+    both, _ = pretrain(TINY, stack_datasets([_dataset(), bigger], TINY.horizon),
+                       PretrainConfig(chunk=4, seeds=2), log=lambda m: None)
+    for a, b in zip(_leaves(alone), _leaves(both)):
+        np.testing.assert_allclose(a, b[:2], rtol=1e-4, atol=1e-5)

@@ -192,12 +192,12 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
     if steps % config.chunk:
         raise ValueError(f"steps {steps} is not a multiple of PretrainConfig.chunk {config.chunk}")
     init, run_chunk = make_pretrain(method, stack, config)
-    state = _spread_runs(init(*run_keys(config, stack.logits.shape[0])), log)
+    state = _spread_runs(init(*run_keys(config, stack.num_datasets)), log)
     # The run's identity: everything but the number of steps, so a finished run can be
     # extended (no schedule depends on the total).
     schedule = {k: v for k, v in dataclasses.asdict(config).items() if k != "steps"}
     meta = {"model": {"method": method.name, **dataclasses.asdict(method.config)},
-            "pretrain": schedule, "datasets": int(stack.logits.shape[0]), "steps": steps}
+            "pretrain": schedule, "datasets": stack.num_datasets, "steps": steps}
     manager = _manager(config.checkpoint_dir, config) if config.checkpoint_dir else None
     if manager is not None and manager.latest_step() is not None:
         latest = manager.latest_step()
