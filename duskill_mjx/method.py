@@ -58,6 +58,10 @@ class Method(NamedTuple):
       act(params, policy, obs (S,), t () int32 env steps since reset, carry, key) ->
         (action (A,) in [-1, 1], carry). One lane, one env step; the evaluator vmaps it.
       fewshot_lr: Adam learning rate of the few-shot step (None: ``config.lr``).
+      pretrain_name: methods with the same ``pretrain_name`` (and an equal config) pretrain
+        the same program, differing only after it (SPiRL-c and SPiRL-c*, whose "*" only
+        fine-tunes the decoder too): a table run pretrains a cell once for all of them.
+        None: the method's own registry name.
     """
 
     name: str
@@ -70,6 +74,7 @@ class Method(NamedTuple):
     init_carry: Callable[[], Any]
     act: Callable[..., Tuple[jax.Array, Any]]
     fewshot_lr: Optional[float] = None
+    pretrain_name: Optional[str] = None
 
 
 def make_adam_update(loss_fn: Callable[..., Tuple[jax.Array, Metrics]], lr: float, *,

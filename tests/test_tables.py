@@ -84,3 +84,57 @@ def test_missing_dataset_root_fails_before_work(tmp_path):
     cfg = TableConfig(data=str(tmp_path / "none"), out=str(tmp_path / "out"))
     with pytest.raises(FileNotFoundError):
         run_table(cfg, log=lambda m: None)
+
+
+def test_twin_methods_share_a_cells_pretraining(tmp_path):
+    """SPiRL-c* pretrains exactly as SPiRL-c: a table run loads the twin's kept models for a
+    cell of equal pretraining identity instead of training them again, and trains anew
+    where the identity differs (another first seed here)."""
+    import jax
+    import numpy as np
+
+    import envs
+    from duskill_mjx.methods import make_method
+    from duskill_mjx.methods.spirl import SPiRLConfig
+    from experts.suite import TaskConfig
+    from test_data_sampler import make_traj
+
+    traj = make_traj((12, 9, 14, 3, 11))
+    root = str(tmp_path / "data")
+    rel = df.dataset_path("speed", "source", "train")
+    digest = df.save_npz(os.path.join(root, rel), traj)
+    config = TaskConfig("-".join(envs.SUBTASKS[i] for i in traj.sequence[0]),
+                        tuple(map(float, traj.config_omega[0])))
+    df.write_manifest(root, df.new_manifest({"tool": "test"}, [df.dataset_entry(
+        rel, "speed", "source", "train", [config], traj, digest, requested=5, attempts=5,
+        failed=0, success_rate=1.0)]))
+    tiny = SPiRLConfig(hidden=8, depth=1, horizon=3, latent=2, batch_size=4, num_steps=4)
+    out = str(tmp_path / "out")
+
+    def cells(name, seed=0):
+        cfg = TableConfig(data=root, out=out, methods=(name,), domains=("speed",),
+                          levels=("source",), seeds=2, seed=seed, chunk=2,
+                          method_overrides=((name, {"config": tiny}),))
+        method = make_method(name, config=tiny)
+        logs = []
+        params, info = tables.pretrain_cells(cfg, name, method, [("speed", "source")],
+                                             [traj], logs.append)
+        return params, info[0], logs
+
+    plain, info, logs = cells("spirl-c")
+    assert info["pretrained_by"] == "spirl-c" and any("pretraining 1 cell" in m for m in logs)
+    star, info, logs = cells("spirl-c*")
+    assert info["pretrained_by"] == "spirl-c" and not any("pretraining 1" in m for m in logs)
+    assert any("the pretrained models of spirl-c" in m for m in logs)
+    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(star)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    kept = tables.load_models(out, "spirl-c*", "speed", "source", make_method("spirl-c*",
+                                                                              config=tiny))
+    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(kept)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    other, info, logs = cells("spirl-c*", seed=1)  # another identity: trained anew
+    assert info["pretrained_by"] == "spirl-c*" and any("pretraining 1 cell" in m for m in logs)
+    assert not np.array_equal(np.asarray(jax.tree.leaves(other)[0]),
+                              np.asarray(jax.tree.leaves(plain)[0]))
+    _, info, _ = cells("spirl*")  # SPiRL's twin is plain SPiRL (open loop), not SPiRL-c
+    assert info["pretrained_by"] == "spirl*"

@@ -101,6 +101,104 @@ def load_cell(out: str, method: str, domain: str, level: str) -> Optional[dict]:
     return cell
 
 
+def pretrain_identity(cfg: TableConfig, name: str, method, domain: str, level: str,
+                      manifest: dict) -> dict:
+    """What a cell's pretrained models depend on: the pretraining program (the method's
+    ``pretrain_name``, else its registry name, and its config), the schedule (steps, seeds,
+    first seed) and the training set (its sha256). Cells of two methods with equal
+    identities have the same models (a run trains as it would alone: the sampler draws a
+    dataset's windows whatever is stacked beside it)."""
+    from experts.dataset_format import find_entry
+
+    config = json.loads(json.dumps(dataclasses.asdict(method.config), default=str))
+    return dict(pretrain=method.pretrain_name or name.lower(), config=config,
+                steps=cfg.pretrain_steps or method.config.num_steps, seeds=cfg.seeds,
+                seed=cfg.seed, data=find_entry(manifest, domain, level, "train")["sha256"])
+
+
+def _models_path(out: str, name: str, domain: str, level: str) -> str:
+    return os.path.join(out, "models", name.lower(), f"{domain}_{level}")
+
+
+def _models_info(out: str, name: str, domain: str, level: str) -> Optional[dict]:
+    """The record kept beside a cell's models (``<models>.json``: identity, seeds, final
+    loss, who pretrained them), or None where there is none (models of a cell computed
+    before 2026-12, or none at all)."""
+    path = _models_path(out, name, domain, level) + ".json"
+    if not os.path.exists(path):
+        return None
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON ({e}); delete it and its models folder")
+
+
+def _save_models(out: str, name: str, domain: str, level: str, params, info: dict) -> None:
+    """The models first, then their record: a record always names models that exist."""
+    path = _models_path(out, name, domain, level)
+    if os.path.exists(path + ".json"):
+        os.remove(path + ".json")
+    _save_params(path, params)
+    write_json(path + ".json", info)
+
+
+def pretrain_cells(cfg: TableConfig, name: str, method, cells: list[tuple[str, str]],
+                   train_sets: list, log: Callable[[str], None] = print):
+    """The pretrained parameters of ``cells`` for method ``name``: leaves (cells x seeds,
+    ...), cell-major; and per cell a dict (identity, pretrained_by, final_loss, wall_s).
+
+    A cell whose models another method of the same pretraining (a twin: equal
+    :func:`pretrain_identity`) keeps under ``cfg.out/models/`` is loaded from there
+    (SPiRL-c* from SPiRL-c's, and the other way round); the others are pretrained in one
+    program. Either way the cell's models and their record are kept under this method's
+    name before the few-shot step, for the embedding figure, online RL and later twins.
+    """
+    seeds = cfg.seeds
+    manifest = read_manifest(cfg.data)
+    identities = [pretrain_identity(cfg, name, method, d, lv, manifest) for d, lv in cells]
+    twins = [m for m in method_names() if m != name.lower()
+             and (make_method(m).pretrain_name or m) == identities[0]["pretrain"]]
+    info, pieces = {}, {}
+    for c, (d, lv) in enumerate(cells):
+        for twin in twins:
+            kept = _models_info(cfg.out, twin, d, lv)
+            if kept is not None and kept["identity"] == identities[c]:
+                t0 = time.perf_counter()
+                pieces[c] = load_models(cfg.out, twin, d, lv, method)
+                info[c] = dict(identity=identities[c], pretrained_by=kept["pretrained_by"],
+                               final_loss=kept["final_loss"], wall_s=time.perf_counter() - t0)
+                log(f"[{method.name}] {d}/{lv}: the pretrained models of {twin} "
+                    "(the same pretraining)")
+                break
+    own = [c for c in range(len(cells)) if c not in pieces]
+    if own:
+        t0 = time.perf_counter()
+        steps = cfg.pretrain_steps or method.config.num_steps
+        chunk = min(cfg.chunk, steps)
+        if steps % chunk:
+            raise ValueError(f"pretrain_steps {steps} is not a multiple of chunk {chunk}")
+        log(f"[{method.name}] pretraining {len(own)} cell(s) x {seeds} seed(s), {steps} steps")
+        state, plogs = pretrain(method, stack_datasets([train_sets[c] for c in own],
+                                                       method.horizon),
+                                PretrainConfig(steps=steps, chunk=chunk, seeds=seeds,
+                                               seed=cfg.seed),
+                                log=lambda m: log(f"[{method.name}] {m}"))
+        params = jax.block_until_ready(state.params)  # leading axis: cell-major, then seed
+        wall = time.perf_counter() - t0
+        loss = np.asarray(plogs[-1]["loss"]) if plogs else None
+        for i, c in enumerate(own):
+            pieces[c] = jax.tree.map(lambda x: x[i * seeds:(i + 1) * seeds], params)
+            info[c] = dict(identity=identities[c], pretrained_by=name.lower(), wall_s=wall,
+                           final_loss=None if loss is None else float(
+                               np.mean(loss[i * seeds:(i + 1) * seeds])))
+    for c, (d, lv) in enumerate(cells):
+        _save_models(cfg.out, name, d, lv, jax.tree.map(np.asarray, pieces[c]),
+                     dict(info[c], method=name.lower(), seeds=seeds))
+    params = jax.tree.map(lambda *xs: jnp.concatenate(xs), *[pieces[c] for c in range(len(cells))])
+    return params, [info[c] for c in range(len(cells))]
+
+
 def _save_params(path: str, params) -> None:
     import orbax.checkpoint as ocp
 
@@ -147,20 +245,9 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
     device = jax.devices()[0].device_kind
     seeds = cfg.seeds
 
-    # --- 1. pretraining: one run per (cell, seed) ------------------------------------
-    t0 = time.perf_counter()
+    # --- 1. pretraining: one run per (cell, seed), unless a twin method has it ----------
     train_sets = [load_dataset(cfg.data, d, lv, "train") for d, lv in cells]
-    stack = stack_datasets(train_sets, method.horizon)
-    steps = cfg.pretrain_steps or method.config.num_steps
-    chunk = min(cfg.chunk, steps)
-    if steps % chunk:
-        raise ValueError(f"pretrain_steps {steps} is not a multiple of chunk {chunk}")
-    log(f"[{method.name}] pretraining {len(cells)} cell(s) x {seeds} seed(s), {steps} steps")
-    state, plogs = pretrain(method, stack, PretrainConfig(steps=steps, chunk=chunk, seeds=seeds,
-                                                          seed=cfg.seed),
-                            log=lambda m: log(f"[{method.name}] {m}"))
-    params = jax.block_until_ready(state.params)  # leading axis: cell-major, then seed
-    pretrain_s = time.perf_counter() - t0
+    params, pretrained = pretrain_cells(cfg, name, method, cells, train_sets, log)
     if method.name == "DuSkill" and cfg.embeddings:
         _embeddings(cfg, method, cells, train_sets, params, log)
 
@@ -223,20 +310,20 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
             per_target=per_target,
             all_four=float(np.mean(completed[mine] == 4)),
             paper=None if paper is None else dict(mean=paper[0], std=paper[1]),
-            seeds=seeds, episodes_per_target_and_seed=E, pretrain_steps=steps,
+            seeds=seeds, episodes_per_target_and_seed=E,
+            pretrain_steps=pretrained[c]["identity"]["steps"],
             fewshot=dataclasses.asdict(cfg.fewshot),
             fewshot_loss={k: float(v[mine].mean()) for k, v in fm.items()},
-            pretrain_final_loss=float(np.mean(np.asarray(plogs[-1]["loss"])[
-                c * seeds:(c + 1) * seeds])) if plogs else None,
+            pretrain_final_loss=pretrained[c]["final_loss"],
+            pretrained_by=pretrained[c]["pretrained_by"],
+            pretrain_identity=pretrained[c]["identity"],
             nonfinite_episodes=nonfinite,
             outcomes=summarize_outcomes(outcomes, d == "energy", mine),
             config={"method": method.name, **json.loads(json.dumps(
                 dataclasses.asdict(method.config), default=str))},
             device=device, cells_in_pass=len(cells),
-            wall_s=dict(pretrain=pretrain_s, fewshot=fewshot_s, evaluate=eval_s),
+            wall_s=dict(pretrain=pretrained[c]["wall_s"], fewshot=fewshot_s, evaluate=eval_s),
             commit=commit)
-        _save_params(os.path.join(cfg.out, "models", name.lower(), f"{d}_{lv}"),
-                     jax.tree.map(lambda x: np.asarray(x[c * seeds:(c + 1) * seeds]), params))
         write_json(cell_path(cfg.out, name, d, lv), rec)
         records.append(rec)
         o = rec["outcomes"]
@@ -277,14 +364,15 @@ def load_models(out: str, name: str, domain: str, level: str, method=None):
     """
     import orbax.checkpoint as ocp
 
-    cell = load_cell(out, name, domain, level)
-    path = os.path.join(out, "models", name.lower(), f"{domain}_{level}")
-    if cell is None or not os.path.isdir(path):
+    path = _models_path(out, name, domain, level)
+    # their record says how many seeds; models kept before it existed have their cell's
+    kept = _models_info(out, name, domain, level) or load_cell(out, name, domain, level)
+    if kept is None or not os.path.isdir(path):
         raise FileNotFoundError(f"no pretrained models for {name} {domain}/{level} in {out}; "
                                 "run the table for that cell first")
     method = method or make_method(name)
     one = jax.eval_shape(method.init, jax.random.PRNGKey(0))
-    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct((cell["seeds"],) + x.shape, x.dtype),
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct((kept["seeds"],) + x.shape, x.dtype),
                             one)
     with ocp.StandardCheckpointer() as ckpt:
         return ckpt.restore(os.path.abspath(path), abstract)

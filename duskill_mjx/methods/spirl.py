@@ -264,7 +264,9 @@ def make_spirl_method(config: SPiRLConfig = SPiRLConfig(), *, closed_loop: bool,
     return Method(name=name or method_name(closed_loop, finetune_decoder), config=config,
                   horizon=h, init=model.init, pretrain_loss=model.loss,
                   init_policy=init_policy, fewshot_loss=fewshot_loss,
-                  init_carry=init_carry, act=act, fewshot_lr=fewshot_lr)
+                  init_carry=init_carry, act=act, fewshot_lr=fewshot_lr,
+                  # the "*" variants pretrain exactly as the plain ones (registry names)
+                  pretrain_name="spirl-c" if closed_loop else "spirl")
 
 
 __all__ = ["ENCODER_INPUTS", "SPiRL", "SPiRLConfig", "make_spirl", "make_spirl_method",
