@@ -122,8 +122,8 @@ def _models_path(out: str, name: str, domain: str, level: str) -> str:
 
 def _models_info(out: str, name: str, domain: str, level: str) -> Optional[dict]:
     """The record kept beside a cell's models (``<models>.json``: identity, seeds, final
-    loss, who pretrained them), or None where there is none (models of a cell computed
-    before 2026-12, or none at all)."""
+    loss, who pretrained them), or None where there is none (models kept before commit
+    3610f27 have only their cell's record)."""
     path = _models_path(out, name, domain, level) + ".json"
     if not os.path.exists(path):
         return None
