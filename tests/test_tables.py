@@ -88,8 +88,8 @@ def test_missing_dataset_root_fails_before_work(tmp_path):
 
 def test_twin_methods_share_a_cells_pretraining(tmp_path):
     """SPiRL-c* pretrains exactly as SPiRL-c: a table run loads the twin's kept models for a
-    cell of equal pretraining identity instead of training them again, and trains anew
-    where the identity differs (another first seed here)."""
+    cell of equal pretraining identity instead of training them again (and its own, on a
+    rerun), and trains anew where the identity differs (another first seed here)."""
     import jax
     import numpy as np
 
@@ -125,7 +125,7 @@ def test_twin_methods_share_a_cells_pretraining(tmp_path):
     assert info["pretrained_by"] == "spirl-c" and any("pretraining 1 cell" in m for m in logs)
     star, info, logs = cells("spirl-c*")
     assert info["pretrained_by"] == "spirl-c" and not any("pretraining 1" in m for m in logs)
-    assert any("the pretrained models of spirl-c" in m for m in logs)
+    assert any("the pretrained models kept by spirl-c " in m for m in logs)
     for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(star)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     kept = tables.load_models(out, "spirl-c*", "speed", "source", make_method("spirl-c*",
@@ -138,3 +138,8 @@ def test_twin_methods_share_a_cells_pretraining(tmp_path):
                               np.asarray(jax.tree.leaves(plain)[0]))
     _, info, _ = cells("spirl*")  # SPiRL's twin is plain SPiRL (open loop), not SPiRL-c
     assert info["pretrained_by"] == "spirl*"
+    again, info, logs = cells("spirl-c*", seed=1)  # a rerun: its own kept models
+    assert info["pretrained_by"] == "spirl-c*" and not any("pretraining 1" in m for m in logs)
+    assert any("the pretrained models kept by spirl-c* " in m for m in logs)
+    for a, b in zip(jax.tree.leaves(other), jax.tree.leaves(again)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -148,27 +148,31 @@ def pretrain_cells(cfg: TableConfig, name: str, method, cells: list[tuple[str, s
     """The pretrained parameters of ``cells`` for method ``name``: leaves (cells x seeds,
     ...), cell-major; and per cell a dict (identity, pretrained_by, final_loss, wall_s).
 
-    A cell whose models another method of the same pretraining (a twin: equal
-    :func:`pretrain_identity`) keeps under ``cfg.out/models/`` is loaded from there
-    (SPiRL-c* from SPiRL-c's, and the other way round); the others are pretrained in one
-    program. Either way the cell's models and their record are kept under this method's
-    name before the few-shot step, for the embedding figure, online RL and later twins.
+    A cell whose models this method or another of the same pretraining (a twin) keeps
+    under ``cfg.out/models/`` with an equal :func:`pretrain_identity` is loaded from
+    there: SPiRL-c* from SPiRL-c's and the other way round, and a cell whose pass was cut
+    off after its pretraining (or whose cell file was deleted) from its own. The others
+    are pretrained in one program. Every cell's models and their record are kept under
+    this method's name before the few-shot step, for the embedding figure, online RL and
+    later twins; delete a cell's models folder to pretrain it again.
     """
     seeds = cfg.seeds
     manifest = read_manifest(cfg.data)
     identities = [pretrain_identity(cfg, name, method, d, lv, manifest) for d, lv in cells]
-    twins = [m for m in method_names() if m != name.lower()
-             and (make_method(m).pretrain_name or m) == identities[0]["pretrain"]]
-    info, pieces = {}, {}
+    same = identities[0]["pretrain"]
+    holders = [name.lower()] + [m for m in method_names() if m != name.lower()
+                                and (make_method(m).pretrain_name or m) == same]
+    info, pieces, source = {}, {}, {}
     for c, (d, lv) in enumerate(cells):
-        for twin in twins:
-            kept = _models_info(cfg.out, twin, d, lv)
+        for holder in holders:
+            kept = _models_info(cfg.out, holder, d, lv)
             if kept is not None and kept["identity"] == identities[c]:
                 t0 = time.perf_counter()
-                pieces[c] = load_models(cfg.out, twin, d, lv, method)
+                pieces[c] = load_models(cfg.out, holder, d, lv, method)
                 info[c] = dict(identity=identities[c], pretrained_by=kept["pretrained_by"],
                                final_loss=kept["final_loss"], wall_s=time.perf_counter() - t0)
-                log(f"[{method.name}] {d}/{lv}: the pretrained models of {twin} "
+                source[c] = holder
+                log(f"[{method.name}] {d}/{lv}: the pretrained models kept by {holder} "
                     "(the same pretraining)")
                 break
     own = [c for c in range(len(cells)) if c not in pieces]
@@ -193,8 +197,9 @@ def pretrain_cells(cfg: TableConfig, name: str, method, cells: list[tuple[str, s
                            final_loss=None if loss is None else float(
                                np.mean(loss[i * seeds:(i + 1) * seeds])))
     for c, (d, lv) in enumerate(cells):
-        _save_models(cfg.out, name, d, lv, jax.tree.map(np.asarray, pieces[c]),
-                     dict(info[c], method=name.lower(), seeds=seeds))
+        if source.get(c) != name.lower():  # (its own kept models stay as they are)
+            _save_models(cfg.out, name, d, lv, jax.tree.map(np.asarray, pieces[c]),
+                         dict(info[c], method=name.lower(), seeds=seeds))
     params = jax.tree.map(lambda *xs: jnp.concatenate(xs), *[pieces[c] for c in range(len(cells))])
     return params, [info[c] for c in range(len(cells))]
 
@@ -245,7 +250,7 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
     device = jax.devices()[0].device_kind
     seeds = cfg.seeds
 
-    # --- 1. pretraining: one run per (cell, seed), unless a twin method has it ----------
+    # --- 1. pretraining: one run per (cell, seed), unless its models are kept -----------
     train_sets = [load_dataset(cfg.data, d, lv, "train") for d, lv in cells]
     params, pretrained = pretrain_cells(cfg, name, method, cells, train_sets, log)
     if method.name == "DuSkill" and cfg.embeddings:
