@@ -143,3 +143,13 @@ def test_twin_methods_share_a_cells_pretraining(tmp_path):
     assert any("the pretrained models kept by spirl-c* " in m for m in logs)
     for a, b in zip(jax.tree.leaves(other), jax.tree.leaves(again)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_corrupt_models_record_is_refused(root):
+    data, out = root
+    path = os.path.join(out, "models", "spirl-c", "speed_source")
+    os.makedirs(path)
+    with open(path + ".json", "w") as f:
+        f.write("{not json")
+    with pytest.raises(ValueError, match="speed_source.json is not valid JSON"):
+        tables.load_models(out, "spirl-c", "speed", "source")
