@@ -28,11 +28,11 @@ import numpy as np
 import envs
 from duskill_mjx.data import stack_datasets, to_device
 from duskill_mjx.duskill import make_duskill
-from duskill_mjx.fewshot import FewShotConfig, make_fewshot_fit
+from duskill_mjx.fewshot import make_fewshot_fit
 from duskill_mjx.methods import make_method
 from experts import suite
 from experts.dataset_format import load_dataset
-from train.online import OnlineConfig, online_agent
+from train.online import OnlineConfig, online_agent, warmup_config, warmup_regularizer
 from train.pretrain import PretrainConfig, pretrain
 from report import publish, require_positive  # benchmarks/report.py
 
@@ -70,9 +70,8 @@ def main():
     pretrain_s = time.perf_counter() - t0
 
     demos = stack_datasets([jax.tree.map(lambda x: x[:1], to_device(demo))], method.horizon)
-    regularizer = lambda policy, params, obs, key: agent.sample(policy, params, obs, key)[1]
-    fit = make_fewshot_fit(method, demos, FewShotConfig(steps=online.warmup_steps,
-                                                         lr=online.warmup_lr), regularizer)
+    regularizer = warmup_regularizer(agent)
+    fit = make_fewshot_fit(method, demos, warmup_config(online, method), regularizer)
     start = method.init_policy(params, None, None)
     obs = demos.sample(jnp.int32(0), jax.random.PRNGKey(5), 256).obs[:, 0, :]  # (256, S)
     prior_rho = make_duskill(method.config).modules["prior_rho"]

@@ -313,6 +313,25 @@ def chunk_rows(trains: dict, evals: dict) -> dict:
 EPISODE_KEYS = ("episodes", "score", "return", "reward")
 
 
+def warmup_config(config: OnlineConfig, method: Method) -> Optional[FewShotConfig]:
+    """The online warm-up's schedule: few-shot imitation on the single target trajectory
+    (None with ``warmup_steps`` 0)."""
+    if config.warmup_steps == 0:
+        return None
+    return FewShotConfig(steps=config.warmup_steps, lr=config.warmup_lr,
+                         batch_size=config.warmup_batch_size or method.config.batch_size)
+
+
+def warmup_regularizer(agent: Agent) -> Optional[Callable[..., jax.Array]]:
+    """The warm-up loss's regularizer for :func:`duskill_mjx.fewshot.make_fewshot_fit`:
+    at the skill level KL(pi || prior) at the windows' first states, weighted per run by
+    ``warmup_kl`` (weight 0, the default, fits as the few-shot loss alone does); None at
+    the action level, which has no prior."""
+    if agent.name == "action":
+        return None
+    return lambda policy, params, obs, key: agent.sample(policy, params, obs, key)[1]
+
+
 def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
                demos: Optional[DatasetStack] = None) -> OnlineTrainer:
     """Online SAC of ``agent`` for ``method`` in ``env`` (see the module docstring).
@@ -375,10 +394,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     E, Ev, h = config.num_envs, config.eval_envs, agent.horizon
     S, U = env.observation_size, agent.action_size
     max_steps, time_limit = sched.max_steps, env.episode_length
-    # Few-shot imitation on the single target trajectory (none with warmup_steps 0).
-    warm_config = None if config.warmup_steps == 0 else FewShotConfig(
-        steps=config.warmup_steps, lr=config.warmup_lr,
-        batch_size=config.warmup_batch_size or method.config.batch_size)
+    warm_config = warmup_config(config, method)
     B = config.sac.batch_size
     metric = config.score_metric
 
@@ -419,10 +435,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         terminal = (state.done > 0) & (t < time_limit)
         return Lanes(state, t, lanes.ret + total), total, over, terminal
 
-    # The warm-up's loss at the skill level: L_rec + warmup_kl x KL(pi || prior) (per run;
-    # weight 0, the default, fits as the few-shot loss alone does)
-    regularizer = None if agent.name == "action" else (
-        lambda policy, params, obs, key: agent.sample(policy, params, obs, key)[1])
+    regularizer = warmup_regularizer(agent)
 
     def warmup(policy, params, demo_index, key, demos, weight):
         if warm_config is None:
@@ -1613,4 +1626,4 @@ __all__ = ["Lanes", "OnlineConfig", "OnlineState", "OnlineTrainer", "RunInputs",
            "add_online_parsers", "cmd_online", "cmd_table2", "compiled_programs", "draw_curves",
            "level_targets", "make_train", "online_agent", "parse_assignments", "run_method",
            "run_online", "run_table2", "schedule", "summarize", "sweep_table", "sweep_variants",
-           "tiny_preset", "write_table2"]
+           "tiny_preset", "warmup_config", "warmup_regularizer", "write_table2"]

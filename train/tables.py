@@ -178,7 +178,7 @@ def pretrain_cells(cfg: TableConfig, name: str, method, cells: list[tuple[str, s
     own = [c for c in range(len(cells)) if c not in pieces]
     if own:
         t0 = time.perf_counter()
-        steps = cfg.pretrain_steps or method.config.num_steps
+        steps = identities[0]["steps"]
         chunk = min(cfg.chunk, steps)
         if steps % chunk:
             raise ValueError(f"pretrain_steps {steps} is not a multiple of chunk {chunk}")
