@@ -306,7 +306,8 @@ def test_kl_to_warmup_anchors_the_regularizer_at_the_warmed_up_policy(skill_setu
     warmed-up policy in the priors' place (so its KL starts at 0) and the same decoder;
     run 0's is the pretrained model. The action level refuses the setting."""
     from duskill_mjx.sac import sac_hyper
-    from train.online import ONLINE_LEVELS, Table2Config
+    from train.online import ONLINE_LEVELS
+    from train.table2 import Table2Config
 
     trainer, params = skill_setup
     agent = trainer.agent
@@ -565,8 +566,9 @@ def test_warmup_kl_keeps_the_warm_up_near_the_prior(skill_setup):
 
 def test_sweep_settings_parse_validate_and_combine():
     from duskill_mjx.methods import make_method
-    from train.online import (Table2Config, _log_groups, parse_assignments, summarize,
-                              sweep_table, sweep_variants)
+    from train.online import parse_assignments
+    from train.table2 import (Table2Config, _log_groups, summarize, sweep_table,
+                              sweep_variants)
 
     sweep = parse_assignments(["actor_start=0,500", "reward-scale=1,10"], many=True)
     assert sweep == (("actor_start", (0, 500)), ("reward_scale", (1.0, 10.0)))
@@ -625,7 +627,7 @@ def test_table2_outputs_with_a_sweep_and_the_start_policy(tmp_path):
     variant's curve per level goes to sweep_<method>.md, and the policy before the
     warm-up (start_score) gets its own line in both."""
     from duskill_mjx.methods import make_method
-    from train.online import Table2Config, summarize, write_table2
+    from train.table2 import Table2Config, summarize, write_table2
 
     cfg = Table2Config(data="unused", out=str(tmp_path), methods=("duskill",), seeds=2,
                        targets_per_level=1, sweep=(("reward_scale", (1.0, 10.0)),))

@@ -495,7 +495,7 @@ def build_parser() -> argparse.ArgumentParser:
     tb.set_defaults(func=cmd_table1)
 
     from train.embeddings import add_embeddings_parser
-    from train.online import add_online_parsers
+    from train.table2 import add_online_parsers
 
     from train.reproduce import add_reproduce_parser
 

@@ -11,7 +11,7 @@ Layout of ``out``::
     cells/ models/ embeddings/     Table 1 / 3 cells, pretrained parameters, embeddings
     table1.{md,csv,json}           Table 1 (6 methods x 3 domains x 4 levels)
     table3.{md,csv,json}           Table 3 (DU, HDU, DuSkill at Level 3)
-    table2/                        Table 2 and its learning curves (train.online)
+    table2/                        Table 2 and its learning curves (train.table2)
     fewshot_curve.{csv,json,png}   stages completed against few-shot trajectories
     reproduce.json                 what ran, on which card, how long each part took
 """
@@ -83,7 +83,7 @@ def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optiona
         run_table(cfg, log, name="table3")
         record["wall_s"]["table3"] = time.perf_counter() - t0
     if "table2" in parts:
-        from train.online import Table2Config, run_table2, tiny_preset
+        from train.table2 import Table2Config, run_table2, tiny_preset
 
         t0 = time.perf_counter()
         extra = tiny_preset() if preset == "cpu" else {}
@@ -112,7 +112,7 @@ def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optiona
 
 def write_curve(out: str, curves: list[dict], shots) -> None:
     """fewshot_curve.csv / .json / .png from :func:`train.tables.fewshot_curve` records."""
-    from train.online import draw_curves
+    from train.table2 import draw_curves
 
     rows = ["method,domain,level,trajectories,mean,std,seeds,device"]
     for c in curves:
