@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 
 import jax
@@ -36,6 +35,7 @@ from duskill_mjx.methods import make_method
 from duskill_mjx.methods.bc import BCConfig
 from duskill_mjx.sac import SACConfig
 from experts import suite
+from experts.dataset_format import jsonable
 from train.online import (OnlineConfig, RunInputs, compiled_programs, make_train,
                           online_agent)
 from report import publish  # benchmarks/report.py
@@ -164,7 +164,7 @@ def main():
                   f"{r['chunk_median_s']:.1f} s, evaluation {r['final_eval_s']:.1f} s)",
                   flush=True)
     record = dict(device=device, jax=jax.__version__, tiny=args.tiny, cache=args.cache,
-                  online=json.loads(json.dumps(dataclasses.asdict(online), default=str)),
+                  online=jsonable(dataclasses.asdict(online)),
                   rows=rows)
     tag = "sac_tiny" if args.tiny else "sac"
     md = [f"Online SAC on {device} (jax {jax.__version__}); {online.total_env_steps:,} env "

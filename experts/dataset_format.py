@@ -342,6 +342,12 @@ def write_text(path: str, text: str, overwrite: bool = True) -> None:
     write_bytes(path, text.encode("utf-8"), overwrite)
 
 
+def jsonable(obj: Any) -> Any:
+    """``obj`` as :func:`write_json` stores it (non-JSON values via ``str``), read back:
+    plain dicts, lists, strings and numbers, for records and checkpoint metadata."""
+    return json.loads(json.dumps(obj, default=str))
+
+
 def write_json(path: str, obj: Any, overwrite: bool = True) -> None:
     """Atomically writes ``obj`` as indented JSON (non-JSON values via ``str``)."""
     write_text(path, json.dumps(obj, indent=1, default=str) + "\n", overwrite)
@@ -735,7 +741,7 @@ def _check_against_entry(traj: Trajectories, entry: Mapping[str, Any], path: str
 __all__ = [
     "ALL_DONE", "FIELDS", "FILE_FIELDS", "FORMAT_VERSION", "MANIFEST_NAME", "NO_SUBTASK",
     "PAD_VALUES", "Trajectories", "concat_trajectories", "config_from_json", "config_to_json",
-    "dataset_entry", "dataset_path", "find_entry", "load_dataset", "load_npz",
+    "dataset_entry", "dataset_path", "find_entry", "jsonable", "load_dataset", "load_npz",
     "manifest_path", "new_manifest", "pad_trajectories", "read_manifest", "save_npz",
     "sha256_file", "validate_manifest", "write_manifest",
 ]

@@ -69,13 +69,14 @@ import numpy as np
 from flax import struct
 
 from duskill_mjx import replay as replay_lib
-from duskill_mjx.config import DuSkillConfig
+from duskill_mjx.config import DuSkillConfig, is_positive_int
 from duskill_mjx.data import DatasetStack
 from duskill_mjx.fewshot import FewShotConfig, make_fewshot_fit
 from duskill_mjx.method import Method
 from duskill_mjx.sac import (SWEEPABLE, Agent, SACConfig, SACState, Transition,
                              make_action_agent, make_duskill_skill_model, make_sac,
                              make_skill_agent, sac_hyper)
+from experts.dataset_format import jsonable
 from experts.sharding import map_local, select_lanes
 
 
@@ -114,12 +115,12 @@ class OnlineConfig:
     def __post_init__(self):
         for name in ("total_env_steps", "num_envs", "chunk_env_steps", "eval_envs"):
             v = getattr(self, name)
-            if not _is_int(v) or v < 1:
+            if not is_positive_int(v):
                 raise ValueError(f"OnlineConfig.{name} must be an int >= 1, got {v!r}")
         for name in ("updates_per_iteration", "replay_capacity", "max_steps",
                      "warmup_batch_size", "sample_steps", "lanes_per_call"):
             v = getattr(self, name)
-            if v is not None and (not _is_int(v) or v < 1):
+            if v is not None and not is_positive_int(v):
                 raise ValueError(f"OnlineConfig.{name} must be None or an int >= 1, got {v!r}")
         for name in ("learning_starts", "warmup_steps"):
             v = getattr(self, name)
@@ -746,10 +747,6 @@ def _from_saveable(target, saved: dict):
                                      for i, t in enumerate(leaves)])
 
 
-def _jsonable(obj):
-    return json.loads(json.dumps(obj, default=str))
-
-
 @functools.lru_cache(maxsize=8)
 def compiled_programs(trainer: OnlineTrainer):
     """Jitted (init, chunk) over a leading run axis, kept per trainer so that repeated
@@ -804,13 +801,13 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
         from experts.sharding import shard_leading
 
         keys, runs = shard_leading((keys, runs))
-    identity = _jsonable(identity or {})
+    identity = jsonable(identity or {})
     # "chunk_program" 2: evaluations beside training (a checkpoint of 1, evaluations after
     # it, has another log layout); 3: SACState holds the run's SACHyper and bare Adam
     # moments (another leaf layout); 4: snapshots evaluated in the last call; 5: and the
     # policy before the warm-up; 6: every group from the same initial states, and
     # SACHyper's kl_to_warmup; 7: and its warmup_kl
-    identity = {**identity, "online": _jsonable(dataclasses.asdict(trainer.config)), "runs": R,
+    identity = {**identity, "online": jsonable(dataclasses.asdict(trainer.config)), "runs": R,
                 "chunk_program": 7}
     manager = _manager(checkpoint_dir) if checkpoint_dir else None
     t0 = time.perf_counter()
@@ -834,8 +831,8 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     def save(i, state, trains, logs):
         manager.save(i, args=ocp.args.Composite(
             state=ocp.args.StandardSave(_saveable(state)),
-            meta=ocp.args.JsonSave({"identity": identity, "trains": _jsonable(trains),
-                                    "logs": _jsonable(logs), "warmup": _jsonable(warmup),
+            meta=ocp.args.JsonSave({"identity": identity, "trains": jsonable(trains),
+                                    "logs": jsonable(logs), "warmup": jsonable(warmup),
                                     "warm_s": warm_s})))
 
     # Calls 0 .. num_chunks - 1 train chunks 1 .. num_chunks (``trains``: their metrics and

@@ -29,6 +29,7 @@ from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DatasetStack, stack_datasets
 from duskill_mjx.method import Method, make_adam_update
 from duskill_mjx.methods import make_method
+from experts.dataset_format import jsonable
 
 
 @dataclasses.dataclass(frozen=True)
@@ -206,7 +207,7 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
         saved = restored.meta
         for part in ("model", "pretrain", "datasets"):
             if json.dumps(saved.get(part), sort_keys=True, default=str) != json.dumps(
-                    json.loads(json.dumps(meta[part], default=str)), sort_keys=True):
+                    jsonable(meta[part]), sort_keys=True):
                 raise ValueError(f"checkpoint in {config.checkpoint_dir} was made with another "
                                  f"{part} config; use a new checkpoint_dir")
         state = restored.state
@@ -225,7 +226,7 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
         if manager is not None and (chunks_done % config.checkpoint_every == 0 or step >= steps):
             manager.save(step, args=ocp.args.Composite(
                 state=ocp.args.StandardSave(state),
-                meta=ocp.args.JsonSave(json.loads(json.dumps(meta, default=str)))))
+                meta=ocp.args.JsonSave(jsonable(meta))))
         if stop_after_chunks is not None and chunks_done >= stop_after_chunks:
             break
     if manager is not None:

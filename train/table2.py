@@ -32,11 +32,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from duskill_mjx.config import DuSkillConfig
+from duskill_mjx.config import DuSkillConfig, is_positive_int
 from duskill_mjx.method import Method
 from duskill_mjx.sac import SWEEPABLE, SACConfig, check_level, sac_hyper
-from experts.dataset_format import write_bytes, write_text
-from train.online import (ONLINE_LEVELS, OnlineConfig, RunInputs, _is_int, _jsonable,
+from experts.dataset_format import jsonable, write_bytes, write_text
+from train.online import (ONLINE_LEVELS, OnlineConfig, RunInputs,
                           _online_config, make_train, online_agent, parse_assignments,
                           run_online)
 from train.tables import git_commit, load_models
@@ -92,7 +92,7 @@ class Table2Config:
             raise ValueError("Table2Config needs at least one method and one level")
         for name in ("seeds", "pretrain_chunk", "checkpoint_every"):
             v = getattr(self, name)
-            if not _is_int(v) or v < 1:
+            if not is_positive_int(v):
                 raise ValueError(f"Table2Config.{name} must be an int >= 1, got {v!r}")
         if self.targets_per_level is not None and self.targets_per_level < 1:
             raise ValueError(f"Table2Config.targets_per_level must be >= 1, got "
@@ -254,7 +254,7 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
         f"{sch.updates_per_iteration} updates per iteration")
     identity = {"method": name, "model": dataclasses.asdict(method.config),
                 "runs": run_info, "domain": cfg.domain, "pretrain_steps": cfg.pretrain_steps,
-                "models": cfg.models, "sweep": _jsonable(cfg.sweep)}
+                "models": cfg.models, "sweep": jsonable(cfg.sweep)}
     t1 = time.perf_counter()
     _, logs = run_online(trainer, keys, runs,
                          checkpoint_dir=os.path.join(cfg.out, "online", name, "checkpoints"),
@@ -265,8 +265,8 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
     record.update(wall_s=dict(pretrain=pretrain_s, online=online_s,
                               online_first_chunk=logs[1]["wall_s"] if len(logs) > 1 else None),
                   device=jax.devices()[0].device_kind, schedule=sch._asdict(),
-                  online=_jsonable(dataclasses.asdict(cfg.online)),
-                  config={"method": method.name, **_jsonable(dataclasses.asdict(method.config))},
+                  online=jsonable(dataclasses.asdict(cfg.online)),
+                  config={"method": method.name, **jsonable(dataclasses.asdict(method.config))},
                   commit=git_commit(), logs=logs)
     write_text(os.path.join(cfg.out, "online", name, "result.json"),
                   json.dumps(record, indent=1))
@@ -449,7 +449,7 @@ def write_table2(cfg: Table2Config, records: list[dict], wall_s: float) -> dict:
     write_bytes(os.path.join(cfg.out, "curves.png"), png)
     record = dict(format="duskill-mjx-table2-v1", device=device, seeds=cfg.seeds,
                   seed=cfg.seed, domain=cfg.domain, wall_s=wall_s, commit=git_commit(),
-                  online=_jsonable(dataclasses.asdict(cfg.online)),
+                  online=jsonable(dataclasses.asdict(cfg.online)),
                   methods={r["key"]: {k: v for k, v in r.items() if k != "logs"}
                            for r in records})
     write_text(os.path.join(cfg.out, "table2.json"), json.dumps(record, indent=1))

@@ -37,7 +37,7 @@ from duskill_mjx.fewshot import FewShotConfig, init_policies, make_fewshot_train
 from duskill_mjx.methods import TABLE1_METHODS, make_method, method_names
 from envs.tasks import DOMAINS, parse_domain
 from experts import suite
-from experts.dataset_format import load_dataset, read_manifest, write_json, write_text
+from experts.dataset_format import jsonable, load_dataset, read_manifest, write_json, write_text
 from train import paper_results
 from train.pretrain import PretrainConfig, pretrain
 
@@ -86,16 +86,24 @@ def cell_path(out: str, method: str, domain: str, level: str) -> str:
     return os.path.join(out, "cells", method.lower(), f"{domain}_{level}.json")
 
 
-def load_cell(out: str, method: str, domain: str, level: str) -> Optional[dict]:
-    """The cached cell, or None. A corrupt or foreign file raises ValueError naming it."""
-    path = cell_path(out, method, domain, level)
+def _read_json(path: str, remedy: str) -> Optional[dict]:
+    """The JSON file at ``path``, or None where there is none; a corrupt one raises
+    ValueError naming it and ``remedy`` (what to delete)."""
     if not os.path.exists(path):
         return None
     try:
         with open(path) as f:
-            cell = json.load(f)
+            return json.load(f)
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path} is not valid JSON ({e}); delete it to recompute the cell")
+        raise ValueError(f"{path} is not valid JSON ({e}); {remedy}")
+
+
+def load_cell(out: str, method: str, domain: str, level: str) -> Optional[dict]:
+    """The cached cell, or None. A corrupt or foreign file raises ValueError naming it."""
+    path = cell_path(out, method, domain, level)
+    cell = _read_json(path, "delete it to recompute the cell")
+    if cell is None:
+        return None
     if cell.get("format") != CELL_FORMAT:
         raise ValueError(f"{path} is not a {CELL_FORMAT} cell; delete it to recompute")
     return cell
@@ -110,7 +118,7 @@ def pretrain_identity(cfg: TableConfig, name: str, method, domain: str, level: s
     dataset's windows whatever is stacked beside it)."""
     from experts.dataset_format import find_entry
 
-    config = json.loads(json.dumps(dataclasses.asdict(method.config), default=str))
+    config = jsonable(dataclasses.asdict(method.config))
     return dict(pretrain=method.pretrain_name or name.lower(), config=config,
                 steps=cfg.pretrain_steps or method.config.num_steps, seeds=cfg.seeds,
                 seed=cfg.seed, data=find_entry(manifest, domain, level, "train")["sha256"])
@@ -124,14 +132,8 @@ def _models_info(out: str, name: str, domain: str, level: str) -> Optional[dict]
     """The record kept beside a cell's models (``<models>.json``: identity, seeds, final
     loss, who pretrained them), or None where there is none (models kept before commit
     3610f27 have only their cell's record)."""
-    path = _models_path(out, name, domain, level) + ".json"
-    if not os.path.exists(path):
-        return None
-    try:
-        with open(path) as f:
-            return json.load(f)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path} is not valid JSON ({e}); delete it and its models folder")
+    return _read_json(_models_path(out, name, domain, level) + ".json",
+                      "delete it and its models folder")
 
 
 def _save_models(out: str, name: str, domain: str, level: str, params, info: dict) -> None:
@@ -324,8 +326,7 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
             pretrain_identity=pretrained[c]["identity"],
             nonfinite_episodes=nonfinite,
             outcomes=summarize_outcomes(outcomes, d == "energy", mine),
-            config={"method": method.name, **json.loads(json.dumps(
-                dataclasses.asdict(method.config), default=str))},
+            config={"method": method.name, **jsonable(dataclasses.asdict(method.config))},
             device=device, cells_in_pass=len(cells),
             wall_s=dict(pretrain=pretrained[c]["wall_s"], fewshot=fewshot_s, evaluate=eval_s),
             commit=commit)
@@ -523,7 +524,7 @@ def write_tables(cfg: TableConfig, wall_s: float = 0.0, name: str = "table1") ->
                   f"{sorted({str(c.get('commit')) for c in done})}"]
     for ext, text in (("md", lines), ("csv", csv)):
         write_text(os.path.join(cfg.out, f"{name}.{ext}"), "\n".join(text) + "\n")
-    record = dict(config=json.loads(json.dumps(dataclasses.asdict(cfg), default=str)),
+    record = dict(config=jsonable(dataclasses.asdict(cfg)),
                   wall_s=wall_s, drops=drops,
                   cells=[c for c in done])
     write_json(os.path.join(cfg.out, f"{name}.json"), record)
