@@ -1,0 +1,80 @@
+"""The skill-level transitions the online trainer stores, on a toy env whose observations
+say which lane and which step they come from (so every replay row can be checked).
+
+The toy env: obs = [lane id, t, T_end, 0], reward t after step t (1, 2, ...), a true end at
+t == T_end and a time limit at t == episode_length (7). A skill decision spans h = 3 env
+steps, so episodes end inside decisions, at the time limit and at true ends.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import State
+
+from duskill_mjx.config import DuSkillConfig
+from duskill_mjx.methods import make_method
+from duskill_mjx.sac import SACConfig
+from train.online import OnlineConfig, RunInputs, make_train, online_agent
+
+H = 3
+CAP = 7
+
+
+class LaneTaggedEnv:
+    observation_size = 4
+    action_size = 2
+    episode_length = CAP
+
+    def reset_with_params(self, key, params):
+        k1, k2 = jax.random.split(key)
+        uid = jax.random.uniform(k1)
+        end = jax.random.randint(k2, (), 2, 12).astype(jnp.float32)  # > 7: time limit first
+        return State(pipeline_state=(uid, jnp.float32(0), end),
+                     obs=jnp.stack([uid, 0.0, end, 0.0]), reward=jnp.float32(0),
+                     done=jnp.float32(0), metrics={"stages_completed": jnp.float32(0)},
+                     info={})
+
+    def step(self, state, action):
+        uid, t, end = state.pipeline_state
+        t = t + 1
+        done = (t >= end) | (t >= self.episode_length)
+        return state.replace(pipeline_state=(uid, t, end), obs=jnp.stack([uid, t, end, 0.0]),
+                             reward=t, done=done.astype(jnp.float32), metrics=state.metrics)
+
+
+def test_transitions_sum_their_steps_keep_their_lane_and_bootstrap_time_limits():
+    cfg = DuSkillConfig(hidden=16, depth=1, horizon=H, latent_rho=2, latent_sigma=2,
+                        diffusion_steps=3, obs_size=4, action_size=2, batch_size=8)
+    method = make_method("duskill", cfg)
+    envs_, iters = 4, 8
+    online = OnlineConfig(total_env_steps=envs_ * H * iters * 2, num_envs=envs_,
+                          chunk_env_steps=envs_ * H * iters, updates_per_iteration=1,
+                          eval_envs=2, warmup_steps=0,
+                          sac=SACConfig(hidden=16, depth=1, batch_size=8))
+    trainer = make_train(online, LaneTaggedEnv(), method, online_agent("duskill", method, online))
+    run = RunInputs(params=jax.jit(method.init)(jax.random.PRNGKey(0)),
+                    env_params=jnp.zeros(()), demo_index=jnp.int32(0))
+    state, _ = jax.jit(lambda k: trainer.init(k, run, None))(jax.random.PRNGKey(1))
+    state, _ = jax.jit(trainer.run_chunk)(state, jnp.int32(iters))
+    d = jax.device_get(state.replay.data)
+    n = int(state.replay.size)
+    assert n == envs_ * iters  # one row per env and decision, none lost or doubled
+    obs, nxt = np.asarray(d.obs[:n]), np.asarray(d.next_obs[:n])
+    uid, t0, end = obs[:, 0], obs[:, 1], obs[:, 2]
+    t1 = nxt[:, 1]
+    np.testing.assert_array_equal(nxt[:, 0], uid)  # s' is the same lane's episode
+    np.testing.assert_array_equal(nxt[:, 2], end)
+    # a decision runs h steps, or fewer where its episode ends (true end or time limit)
+    stop = np.minimum(np.minimum(t0 + H, end), CAP)
+    np.testing.assert_array_equal(t1, stop)
+    # the reward is the sum of its env steps' rewards (t0 + 1 ... t1), none after the end
+    np.testing.assert_allclose(np.asarray(d.reward[:n]), (t1 * (t1 + 1) - t0 * (t0 + 1)) / 2)
+    # terminal only at a true end; the time limit is bootstrapped through. A true end on
+    # the cap's own step counts as the time limit: the trainer tells them apart by t alone
+    np.testing.assert_array_equal(np.asarray(d.terminal[:n]),
+                                  ((t1 >= end) & (t1 < CAP)).astype(np.float32))
+    # the set holds all three kinds of decision end
+    assert (t1 - t0 == H).any() and ((t1 >= end) & (t1 - t0 < H)).any()
+    assert ((t1 == CAP) & (end > CAP)).any()
+    # a row after an episode's end starts its lane's next episode at t = 0
+    assert (t0 == 0).sum() > envs_
