@@ -49,8 +49,8 @@ and the chunks' metrics; a run resumed from one continues exactly (same device a
 program).
 
 Table 2 and the ``online`` and ``table2`` commands, which drive this trainer, are in
-:mod:`train.table2`; :func:`parse_assignments` and ``_online_config`` here read the
-commands' ``--sac`` / ``--sweep`` values and OnlineConfig flags.
+:mod:`train.table2`; :func:`parse_assignments` here reads the commands' ``--sac`` /
+``--sweep`` values.
 """
 
 from __future__ import annotations
@@ -936,21 +936,6 @@ def parse_assignments(items, many: bool) -> tuple:
         else:
             out.append((name, _sac_value(name, text.strip())))
     return tuple(out)
-
-
-def _online_config(args, base: OnlineConfig) -> OnlineConfig:
-    over = {}
-    for arg, field in (("env_steps", "total_env_steps"), ("num_envs", "num_envs"),
-                       ("chunk_env_steps", "chunk_env_steps"), ("eval_envs", "eval_envs"),
-                       ("max_steps", "max_steps"), ("sample_steps", "sample_steps"),
-                       ("warmup_steps", "warmup_steps"), ("updates", "updates_per_iteration")):
-        v = getattr(args, arg, None)
-        if v is not None:
-            over[field] = v
-    sac = dict(parse_assignments(getattr(args, "sac", None), many=False))
-    if sac:
-        over["sac"] = dataclasses.replace(base.sac, **sac)
-    return dataclasses.replace(base, **over)
 
 
 __all__ = ["Lanes", "OnlineConfig", "OnlineState", "OnlineTrainer", "RunInputs", "Schedule",

@@ -36,9 +36,8 @@ from duskill_mjx.config import DuSkillConfig, is_positive_int
 from duskill_mjx.method import Method
 from duskill_mjx.sac import SWEEPABLE, SACConfig, check_level, sac_hyper
 from experts.dataset_format import jsonable, write_bytes, write_text
-from train.online import (ONLINE_LEVELS, OnlineConfig, RunInputs,
-                          _online_config, make_train, online_agent, parse_assignments,
-                          run_online)
+from train.online import (ONLINE_LEVELS, OnlineConfig, RunInputs, make_train,
+                          online_agent, parse_assignments, run_online)
 from train.tables import git_commit, load_models
 
 RESULT_FORMAT = "duskill-mjx-online-v1"
@@ -544,6 +543,22 @@ def tiny_preset() -> dict:
                        ("bc", BCConfig(hidden=32, depth=2, batch_size=32)),
                        ("spirl-c", SPiRLConfig(hidden=32, depth=2, batch_size=32, latent=8))),
         pretrain_steps=20, pretrain_chunk=10, targets_per_level=1)
+
+
+def _online_config(args, base: OnlineConfig) -> OnlineConfig:
+    """``base`` with the command's OnlineConfig flags and ``--sac`` settings applied."""
+    over = {}
+    for arg, field in (("env_steps", "total_env_steps"), ("num_envs", "num_envs"),
+                       ("chunk_env_steps", "chunk_env_steps"), ("eval_envs", "eval_envs"),
+                       ("max_steps", "max_steps"), ("sample_steps", "sample_steps"),
+                       ("warmup_steps", "warmup_steps"), ("updates", "updates_per_iteration")):
+        v = getattr(args, arg, None)
+        if v is not None:
+            over[field] = v
+    sac = dict(parse_assignments(getattr(args, "sac", None), many=False))
+    if sac:
+        over["sac"] = dataclasses.replace(base.sac, **sac)
+    return dataclasses.replace(base, **over)
 
 
 def _table2_config(args, methods, levels, targets=None) -> Table2Config:
