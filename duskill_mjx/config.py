@@ -19,9 +19,14 @@ def is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
+def is_int(v) -> bool:
+    """A Python int, not a bool."""
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
 def is_positive_int(v) -> bool:
     """A Python int >= 1, not a bool."""
-    return isinstance(v, int) and not isinstance(v, bool) and v >= 1
+    return is_int(v) and v >= 1
 
 
 @dataclasses.dataclass(frozen=True)

@@ -69,7 +69,7 @@ import numpy as np
 from flax import struct
 
 from duskill_mjx import replay as replay_lib
-from duskill_mjx.config import DuSkillConfig, is_positive_int
+from duskill_mjx.config import DuSkillConfig, is_int, is_positive_int
 from duskill_mjx.data import DatasetStack
 from duskill_mjx.fewshot import FewShotConfig, make_fewshot_fit
 from duskill_mjx.method import Method
@@ -78,10 +78,6 @@ from duskill_mjx.sac import (SWEEPABLE, Agent, SACConfig, SACState, Transition,
                              make_skill_agent, sac_hyper)
 from experts.dataset_format import jsonable
 from experts.sharding import map_local, select_lanes
-
-
-def _is_int(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,7 +120,7 @@ class OnlineConfig:
                 raise ValueError(f"OnlineConfig.{name} must be None or an int >= 1, got {v!r}")
         for name in ("learning_starts", "warmup_steps"):
             v = getattr(self, name)
-            if v is not None and (not _is_int(v) or v < 0):
+            if v is not None and (not is_int(v) or v < 0):
                 raise ValueError(f"OnlineConfig.{name} must be an int >= 0, got {v!r}")
         if self.warmup_lr is not None and not (isinstance(self.warmup_lr, (int, float))
                                                and math.isfinite(self.warmup_lr)
