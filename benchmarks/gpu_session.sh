@@ -38,6 +38,9 @@
 # about 6 MB per DuSkill cell), for diagnosing a cell on another machine.
 # LIMIT: seconds for the whole script (keep it below the call's limit).
 set -u
+# T1ARGS names methods such as fist* and spirl*: split it into words without globbing, so
+# a file in the folder whose name matches cannot replace a method's name.
+set -f; T1A=(${T1ARGS:-}); set +f
 T0=$(date +%s); LIMIT=${LIMIT:-570}
 CB="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"  # the *_cb steps: loops in CUDA graphs
 left() { echo $(( LIMIT - ($(date +%s) - T0) )); }
@@ -79,8 +82,8 @@ for s in ${STEPS}; do
     sc) run python benchmarks/sac_compile.py --num-envs 50 --eval-envs 10 ${SCARGS:-} ;;
     jit) run python benchmarks/jitter_tolerance.py --episodes 20 --out $O ${JITARGS:-} ;;
     em) run python benchmarks/energy_measure.py --data /tmp/suite --out $O ${EMARGS:-} ;;
-    t1) run python -m train.cli table1 --data /tmp/suite --out /tmp/t1 ${T1ARGS:-} ;;
-    t1_*) d=${b#t1_}; run python -m train.cli table1 --data /tmp/suite --out /tmp/t1 --domains $d ${T1ARGS:-} ;;
+    t1) run python -m train.cli table1 --data /tmp/suite --out /tmp/t1 "${T1A[@]}" ;;
+    t1_*) d=${b#t1_}; run python -m train.cli table1 --data /tmp/suite --out /tmp/t1 --domains $d "${T1A[@]}" ;;
     t2) m=""; [ -d /tmp/t1/models/duskill/speed_source ] && m="--models /tmp/t1"  # else t2 pretrains
         run python -m train.cli table2 --data /tmp/suite $m --out /tmp/t2 ${T2ARGS:-} ;;
     sw*) v=SWARGS${b#sw}; run python -m train.cli online --data /tmp/suite --out /tmp/$b ${!v:-} ;;

@@ -65,7 +65,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from duskill_mjx.config import DuSkillConfig, is_number, is_positive_int
+from duskill_mjx.config import DuSkillConfig, is_int, is_number, is_positive_int
 from duskill_mjx.duskill import DuSkill, make_duskill
 from duskill_mjx.nets import MLP, Gaussian, GaussianMLP, gaussian_log_prob, kl_diag_gaussian
 
@@ -114,8 +114,7 @@ class SACConfig:
             v = getattr(self, name)
             if not is_positive_int(v):
                 fail(name, "must be an int >= 1")
-        if not (is_positive_int(self.actor_start) or self.actor_start == 0) or isinstance(
-                self.actor_start, bool):
+        if not (is_int(self.actor_start) and self.actor_start >= 0):  # 0.0 too is refused
             fail("actor_start", "must be an int >= 0")
         if self.kl_to_warmup not in (0, 1) or isinstance(self.kl_to_warmup, (bool, float)):
             fail("kl_to_warmup", "must be the int 0 or 1")

@@ -419,6 +419,10 @@ def test_bad_configs_raise():
         schedule(OnlineConfig(total_env_steps=60, chunk_env_steps=30, num_envs=4), 10, 3000)
     with pytest.raises(ValueError, match="discount"):
         SACConfig(discount=1.5)
+    for bad in (0.0, -1, True):  # a float zero and a bool are not ints
+        with pytest.raises(ValueError, match="SACConfig.actor_start must be an int >= 0"):
+            SACConfig(actor_start=bad)
+    assert SACConfig(actor_start=0).actor_start == 0
     with pytest.raises(ValueError, match="demo"):
         method = make_bc_method(BC_TOY)
         make_train(OnlineConfig(warmup_steps=5), PointEnv(), method,
