@@ -23,8 +23,24 @@ import sys
 import time
 
 
-def _enable_compilation_cache() -> None:
-    """JAX's persistent compilation cache: MJX compiles take 20-100 s on a CPU."""
+# XLA's CPU fusion emitters (its default) compile an MJX step about a quarter slower than
+# the elemental emitters they replaced, and run it no faster: 42 s against 34 s for one
+# env step on this project's 2-core CPU, and the test suite's user time fell by 23 %.
+FAST_CPU_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def use_fast_cpu_compiles() -> None:
+    """Adds FAST_CPU_COMPILE_FLAG to XLA_FLAGS unless they already set that option. XLA
+    reads XLA_FLAGS when the first backend starts, so call this before any computation."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if FAST_CPU_COMPILE_FLAG.split("=")[0] not in flags:
+        os.environ["XLA_FLAGS"] = (flags + " " + FAST_CPU_COMPILE_FLAG).strip()
+
+
+def setup_jax() -> None:
+    """JAX's persistent compilation cache (MJX compiles take 20-100 s on a CPU) and the
+    faster-compiling CPU emitters (use_fast_cpu_compiles)."""
+    use_fast_cpu_compiles()
     import jax
 
     cache = os.environ.get("DUSKILL_MJX_CACHE",
@@ -63,7 +79,7 @@ def cmd_quickstart(args) -> int:
     params_list = _parse_task(args)
     png = os.path.join(args.out, "scene.png")
     _check_output(png, args.overwrite)
-    _enable_compilation_cache()
+    setup_jax()
     import jax
     import numpy as np
 
@@ -130,7 +146,7 @@ def cmd_render(args) -> int:
         if not args.video.endswith(".gif"):
             raise SystemExit(f"error: --video writes a GIF; give a path ending in .gif, got {args.video}")
         _check_output(args.video, args.overwrite)
-    _enable_compilation_cache()
+    setup_jax()
     import jax
 
     import envs
@@ -199,7 +215,7 @@ def cmd_datasets(args) -> int:
         check_output_root(args.out, args.overwrite)
     except (ValueError, FileExistsError) as e:
         raise SystemExit(f"error: {e}") from None
-    _enable_compilation_cache()
+    setup_jax()
     import jax
 
     from experts.datasets import generate_suite, plan
@@ -244,7 +260,7 @@ def cmd_pretrain(args) -> int:
     if os.path.isdir(args.out) and os.listdir(args.out) and not os.path.isdir(cfg.checkpoint_dir):
         raise SystemExit(f"error: {args.out} is not empty and holds no checkpoints; choose a new "
                          "folder (an existing run's folder is resumed)")
-    _enable_compilation_cache()
+    setup_jax()
     from duskill_mjx.data import to_device
     from experts.dataset_format import load_dataset
     from train.pretrain import pretrain
@@ -294,7 +310,7 @@ def cmd_table1(args) -> int:
         read_manifest(cfg.data)
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
-    _enable_compilation_cache()
+    setup_jax()
     from train.tables import run_table
 
     t0 = time.time()
@@ -313,7 +329,7 @@ def cmd_fewshot(args) -> int:
         cfg = FewShotConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr or None)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    _enable_compilation_cache()
+    setup_jax()
     from train.adapt import fewshot_run
 
     try:
@@ -327,7 +343,7 @@ def cmd_fewshot(args) -> int:
 
 def cmd_evaluate(args) -> int:
     """Evaluates a `duskill-mjx fewshot` folder on its target in the MJX env."""
-    _enable_compilation_cache()
+    setup_jax()
     from train.adapt import evaluate_run
 
     try:

@@ -147,7 +147,7 @@ def add_reproduce_parser(sub) -> None:
 
 def cmd_reproduce(args) -> int:
     from experts.dataset_format import read_manifest
-    from train.cli import _enable_compilation_cache
+    from train.cli import setup_jax
 
     try:
         read_manifest(args.data)
@@ -155,7 +155,7 @@ def cmd_reproduce(args) -> int:
             read_manifest(args.shots_data)
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
-    _enable_compilation_cache()
+    setup_jax()
     try:
         rec = reproduce(args.data, args.out, preset=args.preset,
                         shots_data=args.shots_data or None, parts=tuple(args.parts),
