@@ -36,9 +36,9 @@ def random_params(key: jax.Array, n: int) -> envs.EnvParams:
 
 def mjx_rate(env: envs.MultiStageEnv, batch: int, steps: int, repeats: int) -> dict:
     params = random_params(jax.random.PRNGKey(1), batch)
-    reset = jax.jit(jax.vmap(env.reset_with_params))
+    reset = envs.jit(jax.vmap(env.reset_with_params))
 
-    @jax.jit
+    @envs.jit
     def rollout(state, key):
         def body(carry, _):
             s, k = carry

@@ -55,7 +55,7 @@ def make_runner(env: envs.MultiStageEnv, max_steps: int, chunk: int = 50):
         s = run_until_done(step, init, max_steps, chunk, state_of=lambda c: c[0])[0]
         return s.pipeline_state.task
 
-    return jax.jit(lambda keys, params, sigma, fed_back: map_lanes(
+    return envs.jit(lambda keys, params, sigma, fed_back: map_lanes(
         one_lane, (keys, params, sigma, fed_back)))
 
 

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from duskill_mjx.method import Method
+import envs
 from envs import MultiStageEnv
 from envs import domains as dom
 from envs.tasks import EnvParams
@@ -91,7 +92,7 @@ def make_method_evaluator(env: MultiStageEnv, method: Method,
         return map_local(lambda k, t: one_episode(params, policy, k, t), (keys, tasks),
                          eval_config.lanes_per_call)
 
-    @jax.jit
+    @envs.jit
     def evaluate(params, policy, keys: jax.Array, env_params: EnvParams):
         return map_lanes(one_run, (params, policy, keys, env_params),
                          eval_config.lanes_per_call)

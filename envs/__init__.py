@@ -3,6 +3,7 @@
 Imports nothing else of this project.
 """
 
+from envs.xla_options import MJX_CPU_COMPILER_OPTIONS, jit, mjx_compiler_options
 from envs.domains import DomainConfig
 from envs.multistage import (
     ACTION_SIZE,
@@ -33,7 +34,8 @@ from envs.tasks import (
 
 __all__ = [
     "ACTION_SIZE", "ALL_SEQUENCES", "DOMAINS", "DomainConfig", "ENV_VERSION", "EnvConfig",
-    "EnvParams", "Layout", "MultiStageEnv", "OBS_SIZE", "OBS_SLICES", "SUBTASKS", "SimState", "TaskState",
-    "check_params", "default_config", "make", "make_params", "parse_domain", "parse_omega",
+    "EnvParams", "Layout", "MJX_CPU_COMPILER_OPTIONS", "MultiStageEnv", "OBS_SIZE",
+    "OBS_SLICES", "SUBTASKS", "SimState", "TaskState", "check_params", "default_config", "jit",
+    "make", "make_params", "mjx_compiler_options", "parse_domain", "parse_omega",
     "parse_sequence", "sequence_name", "stack_params",
 ]

@@ -30,6 +30,7 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh
 
+import envs
 from envs import MultiStageEnv
 from envs.tasks import EnvParams
 from experts.scripted import ExpertConfig, expert_action
@@ -358,7 +359,7 @@ def make_collector(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),
                        subtask=sub_b, omega=om_b, lengths=lengths, stages_completed=stages,
                        nonfinite=nonfinite)
 
-    @functools.partial(jax.jit, static_argnames="slots")
+    @envs.jit(static_argnames="slots")
     def collect(keys: jax.Array, params: EnvParams, expert_omega: jax.Array,
                 slots: Optional[int] = None) -> Rollout:
         """``slots`` None: every lane at once, in lockstep, until the slowest is done.
@@ -400,7 +401,7 @@ def make_episode_runner(env: MultiStageEnv, cfg: CollectorConfig = CollectorConf
         s = run_until_done(step, env.reset_with_params(key, params), max_steps, chunk)
         return s.pipeline_state.task
 
-    @jax.jit
+    @envs.jit
     def run(keys: jax.Array, params: EnvParams, expert_omega: jax.Array):
         return map_lanes(one_lane, (keys, params, expert_omega), cfg.lanes_per_call)
 

@@ -5,9 +5,8 @@ tests/test_sharding.py first asks for it).
 
 MJX compiles take 20-100 s on a CPU, so the compiled functions are module-scoped
 fixtures (session-scoped where several files call the same program, see
-tests/shared_programs.py), the cache (``.cache/jax`` in the repository, or
-$DUSKILL_MJX_CACHE) carries them across runs, and XLA's faster-compiling CPU emitters are
-on (train.cli.use_fast_cpu_compiles).
+tests/shared_programs.py) and the cache (``.cache/jax`` in the repository, or
+$DUSKILL_MJX_CACHE) carries them across runs.
 """
 
 import os
@@ -16,13 +15,10 @@ import tempfile
 
 import pytest
 
-from train.cli import use_fast_cpu_compiles  # imports no jax
-
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       os.environ.get("DUSKILL_MJX_CACHE", os.path.join(_ROOT, ".cache", "jax")))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
-use_fast_cpu_compiles()  # the tests are mostly compile time; the sharding worker inherits it
 
 
 def pytest_collection_modifyitems(config, items):

@@ -24,7 +24,7 @@ def env():
 
 @pytest.fixture(scope="module")
 def fns(env):
-    return jax.jit(env.reset_with_params), jax.jit(env.step)
+    return envs.jit(env.reset_with_params), envs.jit(env.step)
 
 
 def _reset(fns, sequence="drawer-puck-button-door", domain="speed", omega=4.0, seed=0):
@@ -90,7 +90,7 @@ def test_kinematics_reset_steps_like_a_forward_reset(env, fns):
 
     _, step = fns
     s = _reset(fns, domain="wind", seed=4)
-    data = jax.jit(mjx.forward)(env.mjx_model, s.pipeline_state.data)
+    data = envs.jit(mjx.forward)(env.mjx_model, s.pipeline_state.data)
     # jit(forward)'s outputs are committed to the device (env.mjx_model's arrays are) and
     # reset's are not, which would make the shared step compile a second time: pass the
     # same values uncommitted, as reset's.
@@ -261,7 +261,7 @@ def test_nonfinite_physics_is_flagged_and_contained(env, fns):
 def test_brax_wrappers_and_mixed_lanes(env):
     """One vmapped program steps lanes with different sequences and domains."""
     wrapped = AutoResetWrapper(EpisodeWrapper(VmapWrapper(env), episode_length=3, action_repeat=1))
-    reset, step = jax.jit(wrapped.reset), jax.jit(wrapped.step)
+    reset, step = envs.jit(wrapped.reset), envs.jit(wrapped.step)
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     s = reset(keys)
     params = envs.stack_params([envs.make_params("puck-door-button-drawer", "wind", 8.0),
@@ -318,3 +318,24 @@ def test_config_validation():
         envs.EnvConfig(n_substeps=0)
     with pytest.raises(ValueError, match="speed_lo"):
         envs.DomainConfig(speed_lo=0.0)
+
+
+def test_mjx_jit_hands_its_options_to_xla(monkeypatch):
+    """envs.jit is jax.jit plus MJX_CPU_COMPILER_OPTIONS on a CPU: the three call forms
+    compute what jax.jit does, and the options reach XLA's compiler (an option XLA does not
+    know fails the compile, which it could not if they were dropped)."""
+    assert envs.mjx_compiler_options() == (envs.MJX_CPU_COMPILER_OPTIONS
+                                           if jax.default_backend() == "cpu" else None)
+
+    def f(x, n):
+        return x * n
+
+    x = jnp.arange(3.0)
+    for jitted in (envs.jit(f, static_argnames="n"), envs.jit(static_argnames="n")(f)):
+        np.testing.assert_array_equal(jitted(x, n=2), x * 2)
+    np.testing.assert_array_equal(envs.jit(lambda v: v + 1)(x), x + 1)
+    if jax.default_backend() == "cpu":
+        monkeypatch.setattr(envs.xla_options, "MJX_CPU_COMPILER_OPTIONS",
+                            {"xla_no_such_option_of_duskill_mjx": True})
+        with pytest.raises(Exception, match="xla_no_such_option_of_duskill_mjx"):
+            envs.jit(lambda v: v - 1)(x)

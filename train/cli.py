@@ -23,24 +23,8 @@ import sys
 import time
 
 
-# XLA's CPU fusion emitters (its default) compile an MJX step about a quarter slower than
-# the elemental emitters they replaced, and run it no faster: 42 s against 34 s for one
-# env step on this project's 2-core CPU, and the test suite's user time fell by 23 %.
-FAST_CPU_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
-
-
-def use_fast_cpu_compiles() -> None:
-    """Adds FAST_CPU_COMPILE_FLAG to XLA_FLAGS unless they already set that option. XLA
-    reads XLA_FLAGS when the first backend starts, so call this before any computation."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if FAST_CPU_COMPILE_FLAG.split("=")[0] not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " " + FAST_CPU_COMPILE_FLAG).strip()
-
-
-def setup_jax() -> None:
-    """JAX's persistent compilation cache (MJX compiles take 20-100 s on a CPU) and the
-    faster-compiling CPU emitters (use_fast_cpu_compiles)."""
-    use_fast_cpu_compiles()
+def _enable_compilation_cache() -> None:
+    """JAX's persistent compilation cache: MJX compiles take 20-100 s on a CPU."""
     import jax
 
     cache = os.environ.get("DUSKILL_MJX_CACHE",
@@ -79,7 +63,7 @@ def cmd_quickstart(args) -> int:
     params_list = _parse_task(args)
     png = os.path.join(args.out, "scene.png")
     _check_output(png, args.overwrite)
-    setup_jax()
+    _enable_compilation_cache()
     import jax
     import numpy as np
 
@@ -103,7 +87,7 @@ def cmd_quickstart(args) -> int:
 
         return s0, jax.lax.while_loop(cond, body, s0)
 
-    run = jax.jit(episode)
+    run = envs.jit(episode)
     print(f"scene: {envs.ENV_VERSION}, control period {env.dt * 1000:.1f} ms "
           f"({env.config.n_substeps} x {env.config.timestep * 1000:.2f} ms physics steps), "
           f"sequence {args.sequence}, omega {envs.parse_omega(args.omega)}")
@@ -146,7 +130,7 @@ def cmd_render(args) -> int:
         if not args.video.endswith(".gif"):
             raise SystemExit(f"error: --video writes a GIF; give a path ending in .gif, got {args.video}")
         _check_output(args.video, args.overwrite)
-    setup_jax()
+    _enable_compilation_cache()
     import jax
 
     import envs
@@ -154,7 +138,7 @@ def cmd_render(args) -> int:
 
     env = envs.MultiStageEnv(params_list[0])
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.layouts)
-    reset = jax.jit(env.reset)
+    reset = envs.jit(env.reset)
     states = [reset(k) for k in keys]
     frames, kind = _pictures(env, states, args.camera, args)
     save_png(tile(frames, columns=min(len(frames), 3)), args.out, overwrite=args.overwrite)
@@ -169,6 +153,7 @@ def _expert_video(env, params, key, args) -> None:
     import jax
     import numpy as np
 
+    import envs
     from envs.render import render_trajectory, save_gif
     from experts.scripted import make_expert
 
@@ -176,7 +161,7 @@ def _expert_video(env, params, key, args) -> None:
     every = args.frame_every
     n_frames = env.episode_length // every
 
-    @jax.jit
+    @envs.jit
     def record(key, params):
         def frame(s, _):
             def step(s, _):
@@ -215,7 +200,7 @@ def cmd_datasets(args) -> int:
         check_output_root(args.out, args.overwrite)
     except (ValueError, FileExistsError) as e:
         raise SystemExit(f"error: {e}") from None
-    setup_jax()
+    _enable_compilation_cache()
     import jax
 
     from experts.datasets import generate_suite, plan
@@ -260,7 +245,7 @@ def cmd_pretrain(args) -> int:
     if os.path.isdir(args.out) and os.listdir(args.out) and not os.path.isdir(cfg.checkpoint_dir):
         raise SystemExit(f"error: {args.out} is not empty and holds no checkpoints; choose a new "
                          "folder (an existing run's folder is resumed)")
-    setup_jax()
+    _enable_compilation_cache()
     from duskill_mjx.data import to_device
     from experts.dataset_format import load_dataset
     from train.pretrain import pretrain
@@ -310,7 +295,7 @@ def cmd_table1(args) -> int:
         read_manifest(cfg.data)
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
-    setup_jax()
+    _enable_compilation_cache()
     from train.tables import run_table
 
     t0 = time.time()
@@ -329,7 +314,7 @@ def cmd_fewshot(args) -> int:
         cfg = FewShotConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr or None)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    setup_jax()
+    _enable_compilation_cache()
     from train.adapt import fewshot_run
 
     try:
@@ -343,7 +328,7 @@ def cmd_fewshot(args) -> int:
 
 def cmd_evaluate(args) -> int:
     """Evaluates a `duskill-mjx fewshot` folder on its target in the MJX env."""
-    setup_jax()
+    _enable_compilation_cache()
     from train.adapt import evaluate_run
 
     try:

@@ -409,9 +409,9 @@ def cmd_embeddings(args) -> int:
             raise SystemExit(f"error: {path} exists; pass --overwrite to replace it")
     if args.windows < 1:
         raise SystemExit(f"error: --windows must be >= 1, got {args.windows}")
-    from train.cli import setup_jax  # lazy: cli imports this module
+    from train.cli import _enable_compilation_cache  # lazy: cli imports this module
 
-    setup_jax()
+    _enable_compilation_cache()
     from duskill_mjx.data import to_device
     from experts.dataset_format import concat_trajectories, load_dataset
 

@@ -68,6 +68,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+import envs
 from duskill_mjx import replay as replay_lib
 from duskill_mjx.config import DuSkillConfig, is_int, is_positive_int
 from duskill_mjx.data import DatasetStack
@@ -750,9 +751,9 @@ def compiled_programs(trainer: OnlineTrainer):
     a time on a CPU (:func:`experts.sharding.map_local`; a leading axis placed over several
     devices by ``experts.sharding.shard_leading`` is split by GSPMD); ``chunk`` donates its
     state. The warm-up trajectories are an argument of ``init``'s program, bound here."""
-    init = jax.jit(lambda d, k, r: map_local(lambda kk, rr: trainer.init(kk, rr, d), (k, r)))
+    init = envs.jit(lambda d, k, r: map_local(lambda kk, rr: trainer.init(kk, rr, d), (k, r)))
     init = functools.partial(init, trainer.demos())
-    chunk = jax.jit(trainer.run_chunks, donate_argnums=0)
+    chunk = envs.jit(trainer.run_chunks, donate_argnums=0)
     return init, chunk
 
 

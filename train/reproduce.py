@@ -147,7 +147,7 @@ def add_reproduce_parser(sub) -> None:
 
 def cmd_reproduce(args) -> int:
     from experts.dataset_format import read_manifest
-    from train.cli import setup_jax
+    from train.cli import _enable_compilation_cache
 
     try:
         read_manifest(args.data)
@@ -155,7 +155,7 @@ def cmd_reproduce(args) -> int:
             read_manifest(args.shots_data)
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
-    setup_jax()
+    _enable_compilation_cache()
     try:
         rec = reproduce(args.data, args.out, preset=args.preset,
                         shots_data=args.shots_data or None, parts=tuple(args.parts),

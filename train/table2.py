@@ -580,7 +580,7 @@ def _table2_config(args, methods, levels, targets=None) -> Table2Config:
 
 def cmd_online(args) -> int:
     """``duskill-mjx online``: one method on one target, N seeds vmapped."""
-    from train.cli import setup_jax
+    from train.cli import _enable_compilation_cache
 
     try:
         cfg = _table2_config(args, [args.method], [args.level],
@@ -590,7 +590,7 @@ def cmd_online(args) -> int:
         args.target = level_targets(cfg)[args.level][0].name
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    setup_jax()
+    _enable_compilation_cache()
     try:
         rec = run_method(cfg, args.method.lower(), log=lambda m: print(m, flush=True))
     except (ValueError, FileNotFoundError) as e:
@@ -642,14 +642,14 @@ _SWEEP_NOTE = (
 
 def cmd_table2(args) -> int:
     """``duskill-mjx table2``: Table 2 (speed; Source and Target) for each method."""
-    from train.cli import setup_jax
+    from train.cli import _enable_compilation_cache
 
     try:
         cfg = _table2_config(args, args.methods, TABLE2_LEVELS)
         level_targets(cfg)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    setup_jax()
+    _enable_compilation_cache()
     try:
         run_table2(cfg, log=lambda m: print(m, flush=True))
     except (ValueError, FileNotFoundError) as e:
