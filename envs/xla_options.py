@@ -2,13 +2,15 @@
 
 XLA's CPU backend emits fused loops with its "fusion emitters" by default. For MJX's
 programs (large graphs of small gathers, scatters and elementwise ops) they compile about a
-quarter slower than the older elemental emitters and run no faster: on this project's
-2-core CPU one env step compiled in 22.7 s instead of 32.6 s (``lower().compile()``), the
-quick start took 74 s instead of 118 s and the test suite 938 s instead of 1,203 s. For the
-networks alone the fusion emitters win (DuSkill pretraining compiled its first chunk in
-17.4 s against 29.4 s and ran 28.5 against 21.5 steps/s), so the choice is made per
-program, through ``compiler_options``, rather than for the process through ``XLA_FLAGS``.
-On a GPU no option is passed: the programs compile exactly as ``jax.jit`` would.
+quarter slower than the older elemental emitters and run no faster. On this project's
+2-core CPU (fresh compilation caches) one env step compiled in 23.6 s instead of 33.9 s
+(``lower().compile()``); with the option for the whole process (``XLA_FLAGS``) the quick
+start took 73 s instead of 118 s and the test suite 938 s instead of 1,203 s. For the
+networks alone the fusion emitters win: DuSkill pretraining
+(``benchmarks/pretrain.py --seeds 1 --chunk 200 --chunks 2``) compiled its first chunk in
+17.4 s against 29.4 s and ran 28.5 against 21.5 steps/s. So the choice is made per program,
+through ``compiler_options``, not for the process. On a GPU no option is passed: the
+programs compile exactly as ``jax.jit`` would.
 """
 
 import functools
@@ -29,7 +31,27 @@ def mjx_compiler_options() -> Optional[dict]:
 
 def jit(fun: Optional[Callable] = None, **kwargs) -> Callable:
     """``jax.jit(fun, **kwargs)`` with ``compiler_options=mjx_compiler_options()``. Also a
-    decorator, bare (``@envs.jit``) or with arguments (``@envs.jit(static_argnames=...)``)."""
+    decorator, bare (``@envs.jit``) or with arguments (``@envs.jit(static_argnames=...)``).
+
+    JAX takes compiler options only for a program it compiles: traced into another one
+    (called inside a jit, ``jax.eval_shape``, ``jax.make_jaxpr``) a function becomes part of
+    that program, compiled with its options. So where options apply, a call whose arguments
+    hold a tracer runs the plain ``jax.jit(fun, **kwargs)`` instead. (A call traced with no
+    tracer among its arguments, every input a closed-over constant, would stage the optioned
+    program and JAX would refuse it with a ValueError naming ``compiler_options``.) The result
+    has ``lower`` and ``trace`` (the optioned program's) and ``eval_shape``."""
     if fun is None:
         return functools.partial(jit, **kwargs)
-    return jax.jit(fun, compiler_options=mjx_compiler_options(), **kwargs)
+    plain = jax.jit(fun, **kwargs)
+    options = mjx_compiler_options()
+    if options is None:
+        return plain
+    top = jax.jit(fun, compiler_options=options, **kwargs)
+
+    @functools.wraps(fun)
+    def call(*args, **kw):
+        traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kw)))
+        return (plain if traced else top)(*args, **kw)
+
+    call.lower, call.trace, call.eval_shape = top.lower, top.trace, plain.eval_shape
+    return call

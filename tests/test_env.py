@@ -334,6 +334,11 @@ def test_mjx_jit_hands_its_options_to_xla(monkeypatch):
     for jitted in (envs.jit(f, static_argnames="n"), envs.jit(static_argnames="n")(f)):
         np.testing.assert_array_equal(jitted(x, n=2), x * 2)
     np.testing.assert_array_equal(envs.jit(lambda v: v + 1)(x), x + 1)
+    # traced into another program (as run_online's eval_shape of init does): plain jax.jit
+    g = envs.jit(lambda v: v * 3.0)
+    assert jax.eval_shape(g, x).shape == (3,) and g.eval_shape(x).shape == (3,)
+    np.testing.assert_array_equal(jax.jit(lambda v: g(v) + 1)(x), x * 3 + 1)
+    assert "mul" in str(jax.make_jaxpr(g)(x))
     if jax.default_backend() == "cpu":
         monkeypatch.setattr(envs.xla_options, "MJX_CPU_COMPILER_OPTIONS",
                             {"xla_no_such_option_of_duskill_mjx": True})
