@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from duskill_mjx.method import Method
 import envs
+from duskill_mjx.method import Method
 from envs import MultiStageEnv
 from envs import domains as dom
 from envs.tasks import EnvParams

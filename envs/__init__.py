@@ -3,7 +3,6 @@
 Imports nothing else of this project.
 """
 
-from envs.xla_options import MJX_CPU_COMPILER_OPTIONS, jit, mjx_compiler_options
 from envs.domains import DomainConfig
 from envs.multistage import (
     ACTION_SIZE,
@@ -31,6 +30,7 @@ from envs.tasks import (
     sequence_name,
     stack_params,
 )
+from envs.xla_options import MJX_CPU_COMPILER_OPTIONS, jit, mjx_compiler_options
 
 __all__ = [
     "ACTION_SIZE", "ALL_SEQUENCES", "DOMAINS", "DomainConfig", "ENV_VERSION", "EnvConfig",

@@ -4,13 +4,14 @@ XLA's CPU backend emits fused loops with its "fusion emitters" by default. For M
 programs (large graphs of small gathers, scatters and elementwise ops) they compile about a
 quarter slower than the older elemental emitters and run no faster. On this project's
 2-core CPU (fresh compilation caches) one env step compiled in 23.6 s instead of 33.9 s
-(``lower().compile()``); with the option for the whole process (``XLA_FLAGS``) the quick
-start took 73 s instead of 118 s and the test suite 938 s instead of 1,203 s. For the
-networks alone the fusion emitters win: DuSkill pretraining
-(``benchmarks/pretrain.py --seeds 1 --chunk 200 --chunks 2``) compiled its first chunk in
-17.4 s against 29.4 s and ran 28.5 against 21.5 steps/s. So the choice is made per program,
-through ``compiler_options``, not for the process. On a GPU no option is passed: the
-programs compile exactly as ``jax.jit`` would.
+(``lower().compile()``); at 18b4563 against af49137 (before envs.jit), ``duskill-mjx
+quickstart`` took 70 s instead of 118 s, and the test suite (``pytest -n 2 --dist
+loadfile``) 970 s instead of 1,203 s. For the networks
+alone the fusion emitters win: DuSkill pretraining (``benchmarks/pretrain.py --seeds 1
+--chunk 200 --chunks 2``) compiled its first chunk in 17.4 s against 29.4 s and ran 28.5
+against 21.5 steps/s. So the choice is made per program, through ``compiler_options``, not
+for the process. On a GPU no option is passed: the programs compile exactly as
+``jax.jit`` would.
 """
 
 import functools
