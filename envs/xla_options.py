@@ -1,18 +1,18 @@
 """``jax.jit`` for programs that step MJX.
 
 XLA's CPU backend emits fused loops with its "fusion emitters" by default. For MJX's
-programs (large graphs of small gathers, scatters and elementwise ops) they take about
-half again as long to compile as the older elemental emitters, and run no faster. On this
-project's 2-core CPU, ``python benchmarks/mjx_compile_options.py --steps 100`` compiled
-one env step in 33.1 s with ``jax.jit`` and 20.8 s with ``envs.jit``, which then ran
-3.5 ms per step against 4.4 ms. With fresh compilation caches, at 18b4563 against
-af49137 (before envs.jit), ``duskill-mjx quickstart`` took 70 s instead of 118 s, and the
-test suite (``pytest -n 2 --dist loadfile``) 970 s instead of 1,203 s. For the networks
-alone the fusion emitters win: DuSkill pretraining (``benchmarks/pretrain.py --seeds 1 --chunk 200
+programs (large graphs of small gathers, scatters and elementwise ops) they take about half
+again as long to compile as the older elemental emitters, and run no faster. On this
+project's 2-core CPU, ``python benchmarks/mjx_compile_options.py --steps 100`` compiled one
+env step in 33.1 s with ``jax.jit`` and 20.8 s with ``envs.jit``, which then ran 3.5 ms per
+step against 4.4 ms. With fresh compilation caches, at 18b4563 against af49137 (before
+envs.jit), ``duskill-mjx quickstart`` took 70 s instead of 118 s, and the test suite
+(``pytest -n 2 --dist loadfile``) 970 s instead of 1,203 s. For the networks alone the
+fusion emitters win: DuSkill pretraining (``benchmarks/pretrain.py --seeds 1 --chunk 200
 --chunks 2`` with ``XLA_FLAGS=--xla_cpu_use_fusion_emitters=true``, then ``=false``)
-compiled its first chunk in 17.4 s against 29.4 s and ran 28.5 against 21.5 steps/s. So
-the choice is made per program, through ``compiler_options``, not for the process. On a
-GPU no option is passed: the programs compile exactly as ``jax.jit`` would.
+compiled its first chunk in 17.4 s against 29.4 s and ran 28.5 against 21.5 steps/s. So the
+choice is made per program, through ``compiler_options``, not for the process. On a GPU no
+option is passed: the programs compile exactly as ``jax.jit`` would.
 """
 
 import functools
