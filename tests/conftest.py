@@ -6,7 +6,7 @@ tests/test_sharding.py first asks for it).
 MJX compiles take 20-100 s on a CPU, so the compiled functions are module-scoped
 fixtures (session-scoped where several files call the same program, see
 tests/shared_programs.py) and the cache (``.cache/jax`` in the repository, or
-$DUSKILL_MJX_CACHE) carries them across runs.
+$DUSKILL_MJX_CACHE) carries them across runs and between the xdist workers.
 """
 
 import os
@@ -16,8 +16,15 @@ import tempfile
 import pytest
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
-                      os.environ.get("DUSKILL_MJX_CACHE", os.path.join(_ROOT, ".cache", "jax")))
+# One cache folder for the whole run, named in both variables: the CLI's commands (called
+# by tests/test_cli.py and others) point JAX at $DUSKILL_MJX_CACHE, and without it at
+# ~/.cache/duskill_mjx. A switch would also change every later program's cache key (JAX
+# hashes the folder into the compile options), so the process that ran them would no
+# longer find what the other xdist worker compiled (measured: the 1-device collector of
+# tests/test_sharding.py compiled a second time, 71 s).
+_CACHE = (os.environ.get("DUSKILL_MJX_CACHE") or os.environ.get("JAX_COMPILATION_CACHE_DIR")
+          or os.path.join(_ROOT, ".cache", "jax"))
+os.environ["DUSKILL_MJX_CACHE"] = os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 
 
