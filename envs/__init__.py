@@ -6,6 +6,7 @@ Imports nothing else of this project.
 from envs.domains import DomainConfig
 from envs.multistage import (
     ACTION_SIZE,
+    BASE_BODIES,
     ENV_VERSION,
     OBS_SIZE,
     OBS_SLICES,
@@ -14,6 +15,7 @@ from envs.multistage import (
     MultiStageEnv,
     SimState,
     TaskState,
+    base_positions,
     default_config,
     make,
 )
@@ -33,9 +35,9 @@ from envs.tasks import (
 from envs.xla_options import MJX_CPU_COMPILER_OPTIONS, jit, mjx_compiler_options
 
 __all__ = [
-    "ACTION_SIZE", "ALL_SEQUENCES", "DOMAINS", "DomainConfig", "ENV_VERSION", "EnvConfig",
-    "EnvParams", "Layout", "MJX_CPU_COMPILER_OPTIONS", "MultiStageEnv", "OBS_SIZE",
-    "OBS_SLICES", "SUBTASKS", "SimState", "TaskState", "check_params", "default_config", "jit",
-    "make", "make_params", "mjx_compiler_options", "parse_domain", "parse_omega",
-    "parse_sequence", "sequence_name", "stack_params",
+    "ACTION_SIZE", "ALL_SEQUENCES", "BASE_BODIES", "DOMAINS", "DomainConfig", "ENV_VERSION",
+    "EnvConfig", "EnvParams", "Layout", "MJX_CPU_COMPILER_OPTIONS", "MultiStageEnv",
+    "OBS_SIZE", "OBS_SLICES", "SUBTASKS", "SimState", "TaskState", "base_positions",
+    "check_params", "default_config", "jit", "make", "make_params", "mjx_compiler_options",
+    "parse_domain", "parse_omega", "parse_sequence", "sequence_name", "stack_params",
 ]

@@ -2,8 +2,9 @@
 
 The environment follows brax's ``Env`` API (pure ``reset``/``step`` on a ``State``),
 so brax's wrappers work on it. All per-lane variation -- task sequence, domain type,
-omega per stage, object layout -- lives in jax arrays inside the state, never in the
-MJX model, so ``jax.vmap`` over lanes with different tasks never recompiles.
+omega per stage, object layout -- lives in jax arrays inside the state, so ``jax.vmap``
+over lanes with different tasks never recompiles. The layout's object bases reach MJX
+as the model's ``body_pos``, filled from the state in every step (:meth:`lane_model`).
 
 ``State.pipeline_state`` is a :class:`SimState` holding both the MJX data and the
 task book-keeping, so brax's ``AutoResetWrapper`` (which swaps ``pipeline_state`` and
@@ -39,7 +40,10 @@ from envs import domains as dom
 from envs.tasks import NUM_STAGES, EnvParams, check_params, make_params
 
 ASSET_PATH = os.path.join(os.path.dirname(__file__), "assets", "multistage.xml")
-ENV_VERSION = "multistage-v4"  # v4: energy on low-passed commands; v3: energy hand-over not
+ENV_VERSION = "multistage-v5"  # v5: the drawer, button and door move with their randomized
+#   bases (v1-v4 drew the bases as mocap bodies, whose children MJX 3.17 leaves at the
+#   file's positions: those objects never moved, and the door goal was drawn around a
+#   base the door was not on); v4: energy on low-passed commands; v3: energy hand-over not
 #   charged; v2: speed grace 10 (v1: 5)
 """Bumped whenever scene, dynamics, domains or observation change (datasets record it)."""
 
@@ -120,7 +124,8 @@ class Layout:
 
     Attributes:
       puck_goal: (3,) centre of the puck's goal region.
-      drawer_base, button_base, door_base: (3,) positions of the mocap bases.
+      drawer_base, button_base, door_base: (3,) positions of the object bases (the
+        ``body_pos`` of the bodies named so, see :meth:`MultiStageEnv.lane_model`).
     """
 
     puck_goal: jax.Array
@@ -262,18 +267,15 @@ class MultiStageEnv(Env):
         mocap_pos = self._data0.mocap_pos
         mocap_pos = mocap_pos.at[ids.mocap_hand].set(jnp.asarray(cfg.hand_init, jnp.float32))
         mocap_pos = mocap_pos.at[ids.mocap_goal].set(layout.puck_goal)
-        mocap_pos = mocap_pos.at[ids.mocap_drawer].set(layout.drawer_base)
-        mocap_pos = mocap_pos.at[ids.mocap_button].set(layout.button_base)
-        mocap_pos = mocap_pos.at[ids.mocap_door].set(layout.door_base)
         mocap_quat = self._data0.mocap_quat.at[:].set(jnp.array([1.0, 0, 0, 0]))
         data = self._data0.replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat,
                                    ctrl=jnp.asarray([-1.0, 1.0]))
         # Kinematics only: the observation reads positions and orientations alone, and
         # mjx.step recomputes everything else from the state (qpos, qvel, controls, mocap,
-        # warm start), so the episode is bit-identical to one reset with mjx.forward, while
+        # the layout's bases, warm start), so the episode is bit-identical to one reset with mjx.forward, while
         # every program that resets (the SAC chunk loop, the dataset queue's refills, the
         # evaluations) compiles no second copy of collision detection and the solver.
-        data = mjx.kinematics(self.mjx_model, data)
+        data = mjx.kinematics(self.lane_model(layout), data)
 
         frame = self._frame(data)
         geo = self._geometry(data, layout)
@@ -339,8 +341,10 @@ class MultiStageEnv(Env):
         new = data.replace(mocap_pos=data.mocap_pos.at[ids.mocap_hand].set(mocap_hand),
                            ctrl=jnp.stack([a[3], -a[3]]), xfrc_applied=xfrc)
 
+        model = self.lane_model(task.layout)
+
         def substep(d, _):
-            return mjx.step(self.mjx_model, d), None
+            return mjx.step(model, d), None
 
         new, _ = jax.lax.scan(substep, new, None, length=cfg.n_substeps)
         bad = ~(jnp.all(jnp.isfinite(new.qpos)) & jnp.all(jnp.isfinite(new.qvel)))
@@ -414,6 +418,16 @@ class MultiStageEnv(Env):
         metrics = self._metrics(task, r_dense, r_stage, hand_speed, f_wind)
         return state.replace(pipeline_state=SimState(new, task), obs=obs, reward=reward,
                              done=done.astype(jnp.float32), metrics=metrics)
+
+    def lane_model(self, layout: Layout) -> mjx.Model:
+        """``mjx_model`` with the drawer, button and door bases at ``layout``'s positions.
+
+        Under ``vmap`` over lanes the model's ``body_pos`` becomes per lane (a (3, 3)
+        update of a (nbody, 3) array per step); every other field stays shared. C MuJoCo
+        pictures of a lane set the same rows (:func:`envs.render.render_frames`).
+        """
+        return self.mjx_model.replace(
+            body_pos=self.mjx_model.body_pos.at[self._ids.base_bodies].set(base_positions(layout)))
 
     # -- helpers (all per lane) -----------------------------------------------------
     def _frame(self, data: mjx.Data) -> jax.Array:
@@ -534,6 +548,15 @@ DOOR_HANDLE_RADIUS = float(np.hypot(*DOOR_HANDLE_LOCAL))
 DOOR_GAP_OFFSET = 0.035
 
 
+BASE_BODIES = ("drawer_base", "button_base", "door_base")
+"""The bodies whose ``body_pos`` comes from the lane's :class:`Layout`, in this order."""
+
+
+def base_positions(layout: Layout) -> jax.Array:
+    """(..., 3, 3) positions of :data:`BASE_BODIES` in ``layout`` (any leading axes)."""
+    return jnp.stack([layout.drawer_base, layout.button_base, layout.door_base], axis=-2)
+
+
 class _ModelIds:
     """MuJoCo ids and qpos addresses, looked up once."""
 
@@ -555,8 +578,7 @@ class _ModelIds:
         self.button_qadr = qadr("button_slide")
         self.door_qadr = qadr("door_hinge")
         self.mocap_hand, self.mocap_goal = mocap("mocap"), mocap("puck_goal")
-        self.mocap_drawer, self.mocap_button = mocap("drawer_base"), mocap("button_base")
-        self.mocap_door = mocap("door_base")
+        self.base_bodies = np.array([body(n) for n in BASE_BODIES])  # base_positions' rows
 
 
 # A Sawyer posture near the start pose; the settle below refines it.

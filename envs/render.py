@@ -8,10 +8,19 @@ itself (osmesa when no display and nothing is set).
 
 from __future__ import annotations
 
+import copy
 import os
 from typing import Optional, Sequence
 
 import numpy as np
+
+
+def _lane_mj_model(env, bases: np.ndarray):
+    """A copy of ``env.mj_model`` with the object bases at ``bases`` (3, 3), the rows
+    :meth:`envs.MultiStageEnv.lane_model` sets in the MJX model of the lane."""
+    model = copy.copy(env.mj_model)  # MjModel's copy is a deep copy: env's model stays
+    model.body_pos[env._ids.base_bodies] = bases
+    return model
 
 
 def render_frames(env, states: Sequence, camera: str = "front", height: int = 480,
@@ -19,7 +28,12 @@ def render_frames(env, states: Sequence, camera: str = "front", height: int = 48
     """RGB frames (H, W, 3) uint8 of single-lane ``brax State``s of ``env``."""
     import mujoco
 
-    model = env.mj_model
+    from envs.multistage import base_positions
+
+    if not states:
+        return []
+    layouts = [np.asarray(base_positions(s.pipeline_state.task.layout)) for s in states]
+    model = _lane_mj_model(env, layouts[0])
     # a fresh MjData filled with the state's positions: mjx.get_data (mujoco-mjx 3.17)
     # hands back data whose inertia warning is already raised (DOF 13, the door hinge),
     # which C MuJoCo then prints, though the same qpos in a fresh MjData raises none
@@ -33,7 +47,8 @@ def render_frames(env, states: Sequence, camera: str = "front", height: int = 48
             "PYOPENGL_PLATFORM=osmesa (apt-get install libosmesa6) or MUJOCO_GL=egl before "
             "mujoco is imported") from e
     with renderer:
-        for state in states:
+        for state, bases in zip(states, layouts):
+            model.body_pos[env._ids.base_bodies] = bases  # states may come from other lanes
             src = state.pipeline_state.data
             data.qpos[:] = np.asarray(src.qpos)
             data.qvel[:] = np.asarray(src.qvel)
@@ -45,12 +60,17 @@ def render_frames(env, states: Sequence, camera: str = "front", height: int = 48
     return frames
 
 
-def render_trajectory(env, qpos: np.ndarray, mocap_pos: np.ndarray, camera: str = "front",
-                      height: int = 360, width: int = 480) -> list[np.ndarray]:
-    """RGB frames of a recorded lane: qpos (F, nq) and mocap_pos (F, nmocap, 3)."""
+def render_trajectory(env, qpos: np.ndarray, mocap_pos: np.ndarray, bases: np.ndarray,
+                      camera: str = "front", height: int = 360,
+                      width: int = 480) -> list[np.ndarray]:
+    """RGB frames of a recorded lane: qpos (F, nq), mocap_pos (F, nmocap, 3) and the
+    lane's object bases (3, 3) (``envs.multistage.base_positions`` of its layout)."""
     import mujoco
 
-    model = env.mj_model
+    bases = np.asarray(bases)
+    if bases.shape != (3, 3):
+        raise ValueError(f"bases must have shape (3, 3) (drawer, button, door), got {bases.shape}")
+    model = _lane_mj_model(env, bases)
     data = mujoco.MjData(model)
     try:
         renderer = mujoco.Renderer(model, height, width)

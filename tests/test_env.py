@@ -84,26 +84,58 @@ def test_same_key_same_result(fns):
 
 
 def test_kinematics_reset_steps_like_a_forward_reset(env, fns):
-    """reset runs mjx.kinematics, not mjx.forward (a smaller program to compile): the
-    steps from it equal the steps from the same state after a full mjx.forward."""
+    """reset runs mjx.kinematics, not mjx.forward (a smaller program to compile): its
+    positions are C MuJoCo's mj_forward of the same state in the lane's model (the object
+    bases at the layout's positions), and the steps from it equal the steps from C's full
+    forward. C's forward stands in for mjx.forward, which would cost a compile here."""
+    import mujoco
     from mujoco import mjx
+
+    from envs.render import _lane_mj_model
 
     _, step = fns
     s = _reset(fns, domain="wind", seed=4)
-    data = envs.jit(mjx.forward)(env.mjx_model, s.pipeline_state.data)
-    # jit(forward)'s outputs are committed to the device (env.mjx_model's arrays are) and
-    # reset's are not, which would make the shared step compile a second time: pass the
-    # same values uncommitted, as reset's.
-    data = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), data)
+    d = s.pipeline_state.data
+    m = _lane_mj_model(env, np.asarray(envs.base_positions(s.pipeline_state.task.layout)))
+    md = mujoco.MjData(m)
+    for name in ("qpos", "qvel", "ctrl", "mocap_pos", "mocap_quat", "qacc_warmstart"):
+        getattr(md, name)[:] = np.asarray(getattr(d, name))
+    mujoco.mj_forward(m, md)
+    for name in ("xpos", "xquat", "site_xpos"):  # what the observation reads (C computes
+        # in float64: about 1e-7 apart)
+        np.testing.assert_allclose(getattr(md, name), getattr(d, name), atol=1e-6, err_msg=name)
+    # put_data's arrays are committed to the device and reset's are not, which would make
+    # the shared step compile a second time: pass the same values uncommitted, as reset's.
+    data = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), mjx.put_data(m, md))
     f = s.replace(pipeline_state=s.pipeline_state.replace(data=data))
-    for name in ("xpos", "xquat", "site_xpos"):  # what the observation reads (the two
-        # programs round differently: about 1e-7)
-        np.testing.assert_allclose(getattr(data, name), getattr(s.pipeline_state.data, name),
-                                   atol=1e-6, err_msg=name)
     for a in ([1.0, 0.5, -0.5, 1.0], [-0.3, 0.2, 0.8, -1.0], [0.0, -1.0, 0.1, 1.0]):
         s, f = step(s, jnp.array(a)), step(f, jnp.array(a))
         np.testing.assert_array_equal(np.asarray(s.obs), np.asarray(f.obs))
         np.testing.assert_array_equal(np.asarray(s.reward), np.asarray(f.reward))
+
+
+def test_objects_sit_on_their_randomized_bases(env, fns):
+    """The drawer handle, the button cap and the door handle move with the bases the
+    layout draws, at reset and after steps (v1-v4 of the env drew the bases as mocap
+    bodies, which MJX does not move their children with)."""
+    _, step = fns
+    ids = env._ids
+    sites = (ids.drawer_site, ids.button_site, ids.door_site)
+    offsets = []
+    for seed in (0, 1):
+        s = _reset(fns, seed=seed)
+        bases = np.asarray(envs.base_positions(s.pipeline_state.task.layout))
+        for _ in range(2):
+            xs = np.asarray(s.pipeline_state.data.site_xpos)[list(sites)]
+            offsets.append(xs - bases)  # each object's site relative to its base
+            s = step(s, ZERO)
+    np.testing.assert_allclose(offsets, np.broadcast_to(offsets[0], np.shape(offsets)), atol=1e-4)
+    s0, s1 = _reset(fns, seed=0), _reset(fns, seed=1)
+    b0, b1 = (np.asarray(envs.base_positions(x.pipeline_state.task.layout)) for x in (s0, s1))
+    assert np.all(np.abs(b0 - b1)[:, :2].max(axis=1) > 1e-3), (b0, b1)  # every base moved
+    for name in ("drawer_handle_pos", "button_cap_pos", "door_handle_pos"):
+        sl = envs.OBS_SLICES[name]
+        assert np.abs(np.asarray(s0.obs[sl]) - np.asarray(s1.obs[sl])).max() > 1e-3, name
 
 
 def test_wind_moves_hand_by_omega(env, fns):

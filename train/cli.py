@@ -173,15 +173,15 @@ def _expert_video(env, params, key, args) -> None:
 
         s0 = env.reset_with_params(key, params)
         _, rec = jax.lax.scan(frame, s0, None, length=n_frames)
-        return s0.pipeline_state.data, rec
+        return s0.pipeline_state.data, envs.base_positions(s0.pipeline_state.task.layout), rec
 
     print("running the expert episode for the video ...", flush=True)
-    d0, (qpos, mocap, done, completed) = jax.device_get(record(key, params))
+    d0, bases, (qpos, mocap, done, completed) = jax.device_get(record(key, params))
     end = int(np.argmax(done > 0)) + 1 if np.any(done > 0) else len(done)
     qpos = np.concatenate([d0.qpos[None], qpos[:end]])
     mocap = np.concatenate([d0.mocap_pos[None], mocap[:end]])
-    frames = render_trajectory(env, qpos, mocap, camera=args.camera, height=args.height,
-                               width=args.width)
+    frames = render_trajectory(env, qpos, mocap, bases, camera=args.camera,
+                               height=args.height, width=args.width)
     save_gif(frames, args.video, fps=args.fps, overwrite=args.overwrite)
     print(f"wrote {args.video}: {len(frames)} frames, every {every} env steps; the expert "
           f"completed {int(completed[end - 1])}/4 stages")

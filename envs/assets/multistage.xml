@@ -11,9 +11,12 @@
       x ~  0.12            drawer (starts pulled out, closed along +y)
       x ~  0.35            puck, slid along +y into its goal region
 
-  The bases of the drawer, the button and the door are mocap bodies, so their
-  positions are randomized per lane at reset (mjx.Data.mocap_pos) without touching
-  the model. Collisions: every geom has contype = conaffinity = 0 and only the
+  The bases of the drawer, the button and the door are fixed bodies whose positions
+  (body_pos) envs.MultiStageEnv sets per lane from the layout drawn at reset, in the
+  model it hands to every mjx.kinematics and mjx.step. They are not mocap bodies:
+  MJX 3.17's kinematics places a mocap body's children by the model's body_pos, not by
+  mocap_pos, so a drawer on a mocap base would stay where the file puts it.
+  Collisions: every geom has contype = conaffinity = 0 and only the
   explicit <pair>s below are computed (fingers against each object part they push).
   The puck slides on the table through two slide joints whose dry friction
   (frictionloss = mu m g) stands for the puck-table contact.
@@ -144,8 +147,8 @@
       <geom type="cylinder" size="0.07 0.001" rgba="0.1 0.8 0.1 0.35"/>
     </body>
 
-    <!-- drawer: cabinet on a mocap base; the drawer slides along -y when opened -->
-    <body name="drawer_base" mocap="true" pos="0.12 0.90 0">
+    <!-- drawer: cabinet on a base placed per lane; the drawer slides along -y when opened -->
+    <body name="drawer_base" pos="0.12 0.90 0">
       <geom class="visual" type="box" pos="0 0 0.06" size="0.1 0.08 0.06" rgba="0.55 0.4 0.25 1"/>
       <body name="drawer" pos="0 -0.08 0">
         <inertial pos="0 0.07 0.05" mass="0.5" diaginertia="0.002 0.002 0.002"/>
@@ -159,8 +162,8 @@
       </body>
     </body>
 
-    <!-- button: a box on a mocap base; the cap is pressed along +y against a spring -->
-    <body name="button_base" mocap="true" pos="-0.07 0.93 0">
+    <!-- button: a box on a base placed per lane; the cap is pressed along +y against a spring -->
+    <body name="button_base" pos="-0.07 0.93 0">
       <geom class="visual" type="box" pos="0 0 0.1" size="0.06 0.04 0.1" rgba="0.8 0.75 0.1 1"/>
       <body name="button" pos="0 -0.04 0.115">
         <inertial pos="0 -0.02 0" mass="0.05" diaginertia="0.0001 0.0001 0.0001"/>
@@ -170,8 +173,8 @@
       </body>
     </body>
 
-    <!-- door: hinge at the left edge on a mocap base; opening is a negative angle -->
-    <body name="door_base" mocap="true" pos="-0.45 0.90 0">
+    <!-- door: hinge at the left edge on a base placed per lane; opening is a negative angle -->
+    <body name="door_base" pos="-0.45 0.90 0">
       <geom class="visual" type="box" pos="0 0.02 0.15" size="0.015 0.015 0.15" rgba="0.4 0.3 0.2 1"/>
       <body name="door" pos="0 0 0">
         <inertial pos="0.12 0 0.15" mass="1.0" diaginertia="0.02 0.02 0.02"/>
