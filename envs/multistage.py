@@ -272,9 +272,10 @@ class MultiStageEnv(Env):
                                    ctrl=jnp.asarray([-1.0, 1.0]))
         # Kinematics only: the observation reads positions and orientations alone, and
         # mjx.step recomputes everything else from the state (qpos, qvel, controls, mocap,
-        # the layout's bases, warm start), so the episode is bit-identical to one reset with mjx.forward, while
-        # every program that resets (the SAC chunk loop, the dataset queue's refills, the
-        # evaluations) compiles no second copy of collision detection and the solver.
+        # the layout's bases, warm start), so the episode is bit-identical to one reset
+        # with a full forward, while every program that resets (the SAC chunk loop, the
+        # dataset queue's refills, the evaluations) compiles no second copy of collision
+        # detection and the solver.
         data = mjx.kinematics(self.lane_model(layout), data)
 
         frame = self._frame(data)

@@ -49,7 +49,7 @@ Manifest (``root/manifest.json``, format version 2)
 
     {
       "format_version": 2,      # 1: padded files (before 2026-12)
-      "env_version": "multistage-v4",      # envs.ENV_VERSION the data was made with
+      "env_version": "multistage-v5",      # envs.ENV_VERSION the data was made with
       "created": "2025-01-01T00:00:00+00:00",
       "generator": {...},                  # free dict: code revision, settings, ...
       "datasets": [
