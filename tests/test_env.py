@@ -121,17 +121,17 @@ def test_objects_sit_on_their_randomized_bases(env, fns):
     _, step = fns
     ids = env._ids
     sites = (ids.drawer_site, ids.button_site, ids.door_site)
-    offsets = []
+    offsets, starts, bases = [], [], []
     for seed in (0, 1):
         s = _reset(fns, seed=seed)
-        bases = np.asarray(envs.base_positions(s.pipeline_state.task.layout))
+        starts.append(s)
+        bases.append(np.asarray(envs.base_positions(s.pipeline_state.task.layout)))
         for _ in range(2):
             xs = np.asarray(s.pipeline_state.data.site_xpos)[list(sites)]
-            offsets.append(xs - bases)  # each object's site relative to its base
+            offsets.append(xs - bases[-1])  # each object's site relative to its base
             s = step(s, ZERO)
     np.testing.assert_allclose(offsets, np.broadcast_to(offsets[0], np.shape(offsets)), atol=1e-4)
-    s0, s1 = _reset(fns, seed=0), _reset(fns, seed=1)
-    b0, b1 = (np.asarray(envs.base_positions(x.pipeline_state.task.layout)) for x in (s0, s1))
+    (s0, s1), (b0, b1) = starts, bases
     assert np.all(np.abs(b0 - b1)[:, :2].max(axis=1) > 1e-3), (b0, b1)  # every base moved
     for name in ("drawer_handle_pos", "button_cap_pos", "door_handle_pos"):
         sl = envs.OBS_SLICES[name]
