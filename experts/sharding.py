@@ -196,6 +196,26 @@ def replicate(tree, mesh: Optional[Mesh] = None):
     return jax.device_put(tree, NamedSharding(mesh, P()))
 
 
+def as_fresh(tree):
+    """Restored arrays placed as a run's own arrays are, so that a resumed run calls the
+    programs it compiled instead of compiling them again.
+
+    orbax restores every array committed to its device, while a run's arrays on one device
+    are uncommitted (made from host values and computed from them), and ``jax.jit`` compiles
+    a program per placement: a resumed SAC run on a CPU compiled its chunk program twice more
+    (about 8 s each for tests/test_sac.py's tiny trainer, an MJX step and a decoder inside).
+    Leaves on one device become uncommitted copies (through the host, once per restore);
+    leaves placed over several devices (:func:`shard_leading`) are kept, as a run's own
+    sharded arrays are committed too."""
+    def one(x):
+        if (isinstance(x, jax.Array) and getattr(x, "committed", False)
+                and len(x.sharding.device_set) == 1):
+            return jnp.asarray(np.asarray(x))
+        return x
+
+    return jax.tree.map(one, tree)
+
+
 def select_lanes(mask, a, b):
     """Per lane, ``a`` where ``mask`` else ``b``: pytrees whose leaves have the mask's shape
     as their leading axes (a (B,) mask over B lanes; a () mask selects whole pytrees)."""

@@ -25,7 +25,7 @@ import numpy as np
 
 import envs
 from experts.generate import make_collector
-from experts.sharding import LANE_AXIS, lane_mesh, shard_leading, shard_map_lanes
+from experts.sharding import LANE_AXIS, as_fresh, lane_mesh, shard_leading, shard_map_lanes
 from shared_programs import COLLECTOR, LANES
 
 # tests/test_experts.py's collector and lane count, so that the 1-device side reuses its
@@ -93,6 +93,7 @@ def main(out: str) -> None:
         leading_devices=len(seeds["w"].sharding.device_set),
         vmapped_devices=len(step["w"].sharding.device_set),
         vmapped=np.asarray(step["w"]).tolist(),
+        fresh_keeps_sharded=as_fresh(seeds)["w"] is seeds["w"],
     )
     with open(os.path.join(out, "checks.json"), "w") as f:
         json.dump(checks, f)

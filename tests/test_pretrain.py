@@ -58,6 +58,10 @@ def test_resume_equals_uninterrupted(tmp_path, uninterrupted):
     assert [r["step"] for r in logs] == [12]
     for a, b in zip(_leaves(full), _leaves(resumed)):
         np.testing.assert_array_equal(a, b)
+    # placed as the fresh run's state (orbax restores committed arrays), so the resumed
+    # chunks ran the program the fresh run compiled, not one of their own
+    assert ([x.committed for x in jax.tree.leaves(resumed)]
+            == [x.committed for x in jax.tree.leaves(full)])
 
 
 def test_checkpoint_of_another_config_is_refused(tmp_path):

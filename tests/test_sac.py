@@ -279,6 +279,10 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path):
     assert walls == sorted(walls) and walls[0] > 0
     for a, b in zip(_leaves(full), _leaves(resumed)):
         np.testing.assert_array_equal(a, b)
+    # placed as the fresh run's state (orbax restores committed arrays): the resumed calls
+    # ran the chunk program already compiled (else two more compiles, one per placement mix)
+    assert ([x.committed for x in jax.tree.leaves(resumed)]
+            == [x.committed for x in jax.tree.leaves(full)])
     assert [r["eval_score"] for r in rlogs] == [r["eval_score"] for r in logs]
     # the warm-up moved the policy off the prior (KL > 0), and the record survives a resume
     assert all(c > 0 and np.isfinite(c) for c in logs[0]["warmup"]["warmup_cost"])

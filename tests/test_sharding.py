@@ -19,8 +19,8 @@ import pytest
 from jax.sharding import Mesh
 
 from experts.generate import map_lanes
-from experts.sharding import (LANE_AXIS, lane_mesh, map_local, pad_lanes, process_lanes,
-                              replicate, shard_leading)
+from experts.sharding import (LANE_AXIS, as_fresh, lane_mesh, map_local, pad_lanes,
+                              process_lanes, replicate, shard_leading)
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, _HERE)
@@ -86,6 +86,7 @@ def test_shard_leading_spreads_seeds_or_refuses(four_device_results):
     assert "leading axis 3 does not divide by 4 devices" in checks["leading_error"]
     assert checks["leading_devices"] == 4 and checks["vmapped_devices"] == 4
     np.testing.assert_array_equal(checks["vmapped"], np.arange(8.0).reshape(4, 2) * 2 + 1)
+    assert checks["fresh_keeps_sharded"]  # as_fresh leaves arrays over several devices alone
 
 
 def test_one_device_map_lanes_is_the_former_lax_map():
@@ -151,6 +152,13 @@ def test_single_device_helpers():
     placed = shard_leading({"w": jnp.ones((3, 2))}, mesh)
     assert placed["w"].sharding.spec[0] == LANE_AXIS
     assert replicate(jnp.ones(2), mesh).sharding.is_fully_replicated
+    # as_fresh: committed arrays on one device (as orbax restores them) become uncommitted,
+    # as a run's own arrays are; the values and everything else are kept
+    committed = jax.device_put(jnp.arange(3.0), jax.devices()[0])
+    fresh = as_fresh({"a": committed, "b": jnp.ones(2), "n": np.zeros(1)})
+    assert committed.committed and not fresh["a"].committed
+    np.testing.assert_array_equal(fresh["a"], [0.0, 1.0, 2.0])
+    assert fresh["a"].dtype == committed.dtype and isinstance(fresh["n"], np.ndarray)
 
 
 def test_process_lanes_splits_contiguously():

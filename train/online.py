@@ -78,7 +78,7 @@ from duskill_mjx.sac import (SWEEPABLE, Agent, SACConfig, SACState, Transition,
                              make_action_agent, make_duskill_skill_model, make_sac,
                              make_skill_agent, sac_hyper)
 from experts.dataset_format import jsonable
-from experts.sharding import map_local, select_lanes
+from experts.sharding import as_fresh, map_local, select_lanes
 
 
 @dataclasses.dataclass(frozen=True)
@@ -846,7 +846,7 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
                                                                                sort_keys=True):
             raise ValueError(f"checkpoint in {checkpoint_dir} was made by another run "
                              "(configs, methods or targets differ); use a new folder")
-        state = _from_saveable(target, restored.state)
+        state = as_fresh(_from_saveable(target, restored.state))
         trains, logs = restored.meta["trains"], restored.meta["logs"]
         warmup, warm_s = restored.meta["warmup"], restored.meta["warm_s"]
         # wall times go on from the checkpoint's (work lost after it is not counted)

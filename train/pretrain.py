@@ -187,6 +187,8 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
     """
     import orbax.checkpoint as ocp
 
+    from experts.sharding import as_fresh
+
     method = as_method(method)
     stack = as_stack(data, method.horizon)
     steps = config.steps or method.config.num_steps
@@ -210,7 +212,7 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
                     jsonable(meta[part]), sort_keys=True):
                 raise ValueError(f"checkpoint in {config.checkpoint_dir} was made with another "
                                  f"{part} config; use a new checkpoint_dir")
-        state = restored.state
+        state = as_fresh(restored.state)  # placed as a fresh state is: the same programs
         log(f"resumed from step {latest} in {config.checkpoint_dir}")
     logs: list[dict] = []
     chunks_done = 0
