@@ -202,8 +202,9 @@ def as_fresh(tree):
 
     orbax restores every array committed to its device, while a run's arrays on one device
     are uncommitted (made from host values and computed from them), and ``jax.jit`` compiles
-    a program per placement: a resumed SAC run on a CPU compiled its chunk program twice more
-    (about 8 s each for tests/test_sac.py's tiny trainer, an MJX step and a decoder inside).
+    a program per placement: a resumed SAC run compiled its chunk program twice more, a
+    resumed pretraining its chunk program once more (tests/test_sac.py's resume test, cache
+    off: 3 compiles of about 8 s for its tiny trainer; 1 with this).
     Leaves on one device become uncommitted copies (through the host, once per restore);
     leaves placed over several devices (:func:`shard_leading`) are kept, as a run's own
     sharded arrays are committed too."""

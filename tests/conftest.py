@@ -31,9 +31,9 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 # Compiling, not running, is most of the suite's time on a CPU, and these options change how
 # fast a program runs, not what it computes. Measured on this project's 2-core CPU with cold
 # caches: tests/test_duskill.py took 200 CPU-s with XLA's defaults, 127 at level 0 and 101
-# with both; the whole suite (`pytest -n 2 --dist loadfile`, fresh clone) 773 to 902 s with
-# the defaults (744 to 902 s in four runs), 551 s at level 0 and 503 s with both. Set XLA_FLAGS yourself to
-# test with other options (e.g. XLA_FLAGS= for XLA's defaults).
+# with both; the whole suite (`pytest -n 2 --dist loadfile`, fresh clones) 744 to 902 s with
+# the defaults (four runs), 551 s at level 0 and 503 s with both. Set XLA_FLAGS yourself to
+# test with other options (XLA_FLAGS= for XLA's defaults).
 os.environ.setdefault("XLA_FLAGS",
                       "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false")
 
