@@ -67,22 +67,41 @@ def mjx_rate(env: envs.MultiStageEnv, batch: int, steps: int, repeats: int) -> d
 
 
 def c_mujoco_rate(config: envs.EnvConfig, steps: int) -> float:
-    """Single-thread C MuJoCo env steps/s: mocap moves by random actions, same substeps."""
+    """Single-thread C MuJoCo env steps/s: the hand's mocap moves by random actions, same
+    substeps.
+
+    The steps run in C through ``mujoco.rollout`` with one MjData (one thread). A Python
+    loop of ``mj_step`` calls, as before 2026-12-17, ends in the same state but is about
+    1.4 times slower on this small model (9,600 against 13,600 env steps/s, means of three
+    runs of 5,000 steps on this project's 2-core CPU, env v5), which overstated MJX's ratio
+    to C MuJoCo. The mocap target depends on the actions alone (clipped to the hand's box),
+    so it is computed beforehand and fed as an open-loop control.
+    """
+    from mujoco import rollout
+
     env = envs.MultiStageEnv(config=config)
     m = env.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(env._qpos0)
     mujoco.mj_forward(m, d)
-    rng = np.random.default_rng(0)
-    actions = rng.uniform(-1, 1, (steps, 4))
+    actions = np.random.default_rng(0).uniform(-1, 1, (steps, 4))
     low, high = np.asarray(config.hand_low), np.asarray(config.hand_high)
     hid = env._ids.mocap_hand
+    mocap = d.mocap_pos.copy()
+    mocap_seq = np.empty((steps,) + mocap.shape)
+    for i, a in enumerate(actions):
+        mocap[hid] = np.clip(mocap[hid] + a[:3] * config.action_scale, low, high)
+        mocap_seq[i] = mocap
+    ctrl = np.stack([actions[:, 3], -actions[:, 3]], axis=1)
+    # one row per physics step, in mjtState order: ctrl, then mocap_pos
+    control = np.repeat(np.concatenate([ctrl, mocap_seq.reshape(steps, -1)], axis=1),
+                        config.n_substeps, axis=0)[None]
+    spec = mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS
+    full = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state = np.empty(mujoco.mj_stateSize(m, full))
+    mujoco.mj_getState(m, d, state, full)
     t0 = time.perf_counter()
-    for a in actions:
-        d.mocap_pos[hid] = np.clip(d.mocap_pos[hid] + a[:3] * config.action_scale, low, high)
-        d.ctrl[:] = (a[3], -a[3])
-        for _ in range(config.n_substeps):
-            mujoco.mj_step(m, d)
+    rollout.rollout(m, d, state[None], control, control_spec=spec)
     return steps / (time.perf_counter() - t0)
 
 
