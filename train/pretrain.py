@@ -30,6 +30,7 @@ from duskill_mjx.data import DatasetStack, stack_datasets
 from duskill_mjx.method import Method, make_adam_update
 from duskill_mjx.methods import make_method
 from experts.dataset_format import jsonable
+from experts.sharding import as_fresh
 
 
 @dataclasses.dataclass(frozen=True)
@@ -186,8 +187,6 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
     would (for tests of resuming).
     """
     import orbax.checkpoint as ocp
-
-    from experts.sharding import as_fresh
 
     method = as_method(method)
     stack = as_stack(data, method.horizon)
