@@ -17,6 +17,11 @@ from flax import struct
 
 from experts.dataset_format import Trajectories
 
+# States of a window's own episode drawn with it (Window.episode_obs): FIST's distance
+# model takes them as hard negatives. Methods that do not read them pay nothing (jit drops
+# unused gathers).
+EPISODE_STATES = 8
+
 
 @struct.dataclass
 class DeviceDataset:
@@ -54,6 +59,10 @@ class Window:
         obs_T exists for every episode, so it is always valid).
       traj: (B,) int32, trajectory index into the dataset.
       start: (B,) int32, first step t of the window.
+      episode_obs: (B, EPISODE_STATES, 80) float32, states of the window's own episode at
+        steps ``episode_step``, drawn uniformly in [0, length] independently of the window
+        (so some fall inside it); None in hand-built windows.
+      episode_step: (B, EPISODE_STATES) int32, their steps.
     """
 
     obs: jax.Array
@@ -63,6 +72,8 @@ class Window:
     next_obs: jax.Array
     traj: jax.Array
     start: jax.Array
+    episode_obs: jax.Array = None
+    episode_step: jax.Array = None
 
 
 def to_device(traj: Trajectories) -> DeviceDataset:
@@ -145,6 +156,8 @@ def _gather_windows(dataset: DeviceDataset, offsets, key, horizon: int, batch_si
     from dataset ``index``; indexing all axes at once keeps a vmapped sampler from copying
     whole datasets per run.
     """
+    # The episode states draw from their own key, so the other fields are what they were
+    # for a key before those states existed.
     flat = jax.random.randint(key, (batch_size,), 0, offsets[-1], dtype=jnp.int32)
     # the trajectory holding window ``flat``: the last whose first window is <= it (one
     # (B, N + 1) comparison, no sequential search)
@@ -154,6 +167,11 @@ def _gather_windows(dataset: DeviceDataset, offsets, key, horizon: int, batch_si
     rows = traj[:, None]  # (B, 1)
     steps = start[:, None] + jnp.arange(horizon, dtype=jnp.int32)  # (B, h)
     pre = () if index is None else (index,)
+    lengths = dataset.lengths[pre + (traj,)]  # (B,)
+    episode_step = jnp.floor(jax.random.uniform(
+        jax.random.fold_in(key, 1), (batch_size, EPISODE_STATES))
+        * (lengths[:, None] + 1).astype(jnp.float32)).astype(jnp.int32)
+    episode_step = jnp.minimum(episode_step, lengths[:, None])  # float rounding at the top
     return Window(
         obs=dataset.observations[pre + (rows, steps)],
         actions=dataset.actions[pre + (rows, steps)],
@@ -162,6 +180,8 @@ def _gather_windows(dataset: DeviceDataset, offsets, key, horizon: int, batch_si
         next_obs=dataset.observations[pre + (traj, start + horizon)],
         traj=traj,
         start=start,
+        episode_obs=dataset.observations[pre + (rows, episode_step)],
+        episode_step=episode_step,
     )
 
 

@@ -156,7 +156,7 @@ def test_paper_defaults():
     (SPiRLConfig, "encoder_input", "states"), (SPiRLConfig, "log_std_min", 5.0),
     (FISTConfig, "bank_size", 0), (FISTConfig, "bank_stride", 0),
     (FISTConfig, "temperature", 0.0), (FISTConfig, "distance_dim", -1),
-    (FISTConfig, "depth", 0),
+    (FISTConfig, "depth", 0), (FISTConfig, "negatives", "others"),
 ])
 def test_config_rejects_bad_values(cls, field, value):
     with pytest.raises(ValueError, match=field):
@@ -304,6 +304,63 @@ def test_fist_retrieval_returns_the_future_of_the_nearest_stored_state():
         demos_method.init_policy(params, None, SOURCE)
     with pytest.raises(ValueError, match="source"):
         method.init_policy(params, DEMOS, None)
+    # The registry's "fist" is this retrieval, and shares FIST*'s pretraining.
+    registered = make_method("fist", FIST_CFG)
+    assert (registered.name, registered.pretrain_name, method.pretrain_name) == (
+        "FIST", "fist*", "fist*")
+    np.testing.assert_allclose(jax.jit(registered.init_policy)(params, DEMOS, SOURCE)["bank"]
+                               ["futures"], demo_bank["futures"])
+
+
+def test_fist_infonce_takes_same_episode_states_as_negatives():
+    _, _, params, _ = pretrained("fist*")
+    fist = make_fist(FIST_CFG)
+    w = make_window_sampler(SOURCE, H, 16)(jax.random.PRNGKey(5))
+    s_t = w.obs[:, 0]
+    phi = lambda x: np.asarray(fist.embed(params, x), np.float64)
+    e_t, e_f, e_ep = phi(s_t), phi(w.next_obs), phi(w.episode_obs)  # (B, E), (B, E), (B, K, E)
+    far = np.asarray(jnp.abs(w.episode_step - w.start[:, None]) > H)
+    batch = -((e_t[:, None] - e_f[None]) ** 2).sum(-1) / FIST_CFG.temperature  # (B, B)
+    own = -((e_t[:, None] - e_ep) ** 2).sum(-1) / FIST_CFG.temperature  # (B, K)
+    logits = np.concatenate([batch, np.where(far, own, -np.inf)], -1)
+    pos = np.diag(batch)
+    want = np.mean(np.log(np.exp(logits - pos[:, None]).sum(-1)))
+    got, _ = fist.contrastive_loss(params, s_t, w.next_obs, w.episode_obs, jnp.asarray(far))
+    np.testing.assert_allclose(float(got), want, rtol=1e-4)
+    # no negatives from the episode: the batch-only loss
+    none = fist.contrastive_loss(params, s_t, w.next_obs, w.episode_obs, jnp.zeros_like(far))[0]
+    batch_only = float(fist.contrastive_loss(params, s_t, w.next_obs)[0])
+    np.testing.assert_allclose(float(none), batch_only, rtol=1e-6)
+    # no negatives from the batch: the episode-only loss
+    got, _ = fist.contrastive_loss(params, s_t, w.next_obs, w.episode_obs, jnp.asarray(far),
+                                   batch_negatives=False)
+    logits = np.concatenate([pos[:, None], np.where(far, own, -np.inf)], -1)
+    np.testing.assert_allclose(float(got), np.mean(np.log(np.exp(logits - pos[:, None]).sum(-1))),
+                               rtol=1e-4)
+
+    # The pretraining loss masks the states within h steps of t: an exact copy of the
+    # future placed there changes nothing; placed further away it is a negative.
+    k = w.episode_obs.shape[1]
+    w_near = w.replace(episode_obs=jnp.repeat(w.next_obs[:, None], k, 1),
+                       episode_step=jnp.broadcast_to(w.start[:, None] + H, w.episode_step.shape))
+    w_far = w_near.replace(episode_step=w_near.episode_step + H + 1)
+    key = jax.random.PRNGKey(6)
+    spread = np.exp(batch - pos[:, None]).sum(-1)  # (B,) the batch's share, 1 = the positive
+    for negatives, base, far_copies in (
+            ("both", batch_only, np.mean(np.log(spread + k))),
+            ("episode", 0.0, np.log(1.0 + k))):
+        loss = make_fist(dataclasses.replace(FIST_CFG, negatives=negatives)).loss
+        nce = lambda x: float(loss(params, x, key)[1]["infonce"])
+        np.testing.assert_allclose(nce(w_near), base, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(nce(w_far), far_copies, rtol=1e-4, err_msg=negatives)
+    # "batch" ignores the episode states (and takes hand-built windows without them);
+    # the others need them.
+    batch_loss = make_fist(dataclasses.replace(FIST_CFG, negatives="batch")).loss
+    for x in (w_far, w.replace(episode_obs=None, episode_step=None)):
+        np.testing.assert_allclose(float(batch_loss(params, x, key)[1]["infonce"]), batch_only,
+                                   rtol=1e-5)
+    with pytest.raises(ValueError, match="episode states"):
+        fist.loss(params, w.replace(episode_obs=None, episode_step=None), key)
 
 
 def test_fist_bank_is_capped_evenly_and_strided():

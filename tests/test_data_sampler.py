@@ -70,6 +70,16 @@ def test_shapes_and_windows_inside_episodes(dataset):
         [np.broadcast_to(traj[:, None], steps.shape), steps], -1))
     np.testing.assert_array_equal(np.asarray(w.subtask), np.asarray(dataset.subtask)[traj[:, None], steps])
     np.testing.assert_array_equal(np.asarray(w.omega), np.asarray(dataset.omega)[traj[:, None], steps])
+    # The episode states: the window's own episode, steps uniform over [0, length].
+    ep = np.asarray(w.episode_step)
+    assert ep.shape == (4096, data.EPISODE_STATES) and w.episode_obs.shape == ep.shape + (80,)
+    assert (ep >= 0).all() and (ep <= lengths[traj][:, None]).all()
+    np.testing.assert_array_equal(np.asarray(w.episode_obs[..., 0]),
+                                  np.broadcast_to(traj[:, None], ep.shape))
+    np.testing.assert_array_equal(np.asarray(w.episode_obs[..., 1]), ep)
+    for i in (1, 3):  # each step of 0..length about equally often
+        counts = np.bincount(ep[traj == i].ravel(), minlength=LENGTHS[i] + 1)
+        assert counts.size == LENGTHS[i] + 1 and counts.min() > 0.7 * counts.mean()
 
 
 def test_short_trajectories_never_drawn_and_windows_uniform(dataset):

@@ -153,3 +153,49 @@ def test_corrupt_models_record_is_refused(root):
         f.write("{not json")
     with pytest.raises(ValueError, match="speed_source.json is not valid JSON"):
         tables.load_models(out, "spirl-c", "speed", "source")
+
+
+def test_config_overrides_parse_and_refuse_bad_items():
+    from duskill_mjx.methods.fist import FISTConfig
+
+    got = dict(tables.parse_config_overrides(
+        ["fist*.negatives=batch", "FIST*.bank_stride=5", "fist*.temperature=0.5",
+         "duskill.delta=0.25"], ("fist*", "duskill")))
+    assert got["fist*"]["config"] == FISTConfig(negatives="batch", bank_stride=5,
+                                                temperature=0.5)
+    assert got["duskill"]["config"].delta == 0.25
+    assert dict(tables.parse_config_overrides(["fist*.bank_stride=none"], ("fist*",)))[
+        "fist*"]["config"].bank_stride is None
+    for item, match in [("fist*.negatives", "METHOD.FIELD=VALUE"),
+                        ("negatives=batch", "METHOD.FIELD=VALUE"),
+                        ("bc.lr=0.1", "not among --methods"),
+                        ("fist*.nope=1", "no field 'nope'"),
+                        ("fist*.bank_size=big", "bank_size takes int"),
+                        ("fist*.negatives=others", "negatives"),
+                        ("fist*.bank_size=0", "bank_size")]:
+        with pytest.raises(ValueError, match=match):
+            tables.parse_config_overrides([item], ("fist*",))
+    with pytest.raises(ValueError, match="given twice"):
+        tables.parse_config_overrides(["fist*.lr=0.1", "fist*.lr=0.2"], ("fist*",))
+
+
+def test_cached_cell_of_another_config_is_refused_before_work(root, monkeypatch):
+    from duskill_mjx.methods import make_method
+
+    data, out = root
+    calls = []
+    monkeypatch.setattr(tables, "run_method", lambda cfg, name, cells, log=print:
+                        calls.append(name))
+    rec = _cell("FIST*", "speed", "source", 2.0)
+    rec["config"] = tables.cell_config(make_method("fist*"))
+    tables.write_json(cell_path(out, "fist*", "speed", "source"), rec)
+    same = TableConfig(data=data, out=out, methods=("bc", "fist*"), domains=("speed",),
+                       levels=("source",))
+    run_table(same, log=lambda m: None)  # the cached cell matches: only bc is computed
+    assert calls == ["bc"]
+    other = TableConfig(data=data, out=out, methods=("bc", "fist*"), domains=("speed",),
+                        levels=("source",), method_overrides=tables.parse_config_overrides(
+                            ["fist*.negatives=batch"], ("fist*",)))
+    with pytest.raises(ValueError, match="negatives: cached 'episode', now 'batch'"):
+        run_table(other, log=lambda m: None)
+    assert calls == ["bc"]  # refused before bc's cell was computed again

@@ -278,19 +278,20 @@ def cmd_table1(args) -> int:
     from duskill_mjx.fewshot import FewShotConfig
 
     try:
-        from train.tables import TableConfig
+        from train.tables import TableConfig, parse_config_overrides
 
-        overrides = []
+        overrides = {m: dict(kw) for m, kw in parse_config_overrides(args.config, args.methods)}
         if args.sample_steps:
-            overrides = [(m, {"sample_steps": args.sample_steps}) for m in args.methods
-                         if m.lower() in ("duskill", "du", "hdu")]
+            for m in args.methods:
+                if m.lower() in ("duskill", "du", "hdu"):
+                    overrides.setdefault(m.lower(), {})["sample_steps"] = args.sample_steps
         cfg = TableConfig(data=args.data, out=args.out, methods=tuple(args.methods),
                           domains=tuple(args.domains), levels=tuple(args.levels),
                           seeds=args.seeds, episodes=args.episodes,
                           pretrain_steps=args.pretrain_steps or None, chunk=args.chunk,
                           fewshot=FewShotConfig(steps=args.fewshot_steps),
                           max_steps=args.max_steps or None, seed=args.seed,
-                          method_overrides=tuple(overrides))
+                          method_overrides=tuple(overrides.items()))
         from experts.dataset_format import read_manifest
         read_manifest(cfg.data)
     except (ValueError, FileNotFoundError) as e:
@@ -493,6 +494,10 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--sample-steps", type=int, default=0,
                     help="diffusion sampler steps at evaluation (default: the full K)")
     tb.add_argument("--seed", type=int, default=0)
+    tb.add_argument("--config", action="append", metavar="METHOD.FIELD=VALUE",
+                    help="a config field of one of --methods, e.g. fist*.negatives=batch "
+                         "(repeatable; a cached cell of another config is refused, so use a "
+                         "fresh --out)")
     tb.set_defaults(func=cmd_table1)
 
     from train.embeddings import add_embeddings_parser

@@ -109,6 +109,89 @@ def load_cell(out: str, method: str, domain: str, level: str) -> Optional[dict]:
     return cell
 
 
+def cell_config(method) -> dict:
+    """What a cell records of its method: the table name and every config field, as JSON
+    reads them back."""
+    return json.loads(json.dumps({"method": method.name,
+                                  **jsonable(dataclasses.asdict(method.config))}))
+
+
+def check_cached_config(cell: dict, method, path: str) -> None:
+    """Refuses a cached cell computed under another config of its method (another
+    ``--config``, or a default changed since), naming the fields that differ. Cells that
+    record no config (none of the project's own) pass.
+
+    Raises:
+      ValueError: the recorded config differs from ``method``'s.
+    """
+    kept = cell.get("config")
+    if kept is None:
+        return
+    now = cell_config(method)
+    diff = sorted(k for k in set(kept) | set(now) if kept.get(k, "<absent>") != now.get(k, "<absent>"))
+    if diff:
+        shown = ", ".join(f"{k}: cached {kept.get(k, '<absent>')!r}, now {now.get(k, '<absent>')!r}"
+                          for k in diff)
+        raise ValueError(f"{path} was computed with another config of {method.name} ({shown}); "
+                         "use another --out, or delete the cell to recompute it")
+
+
+def parse_config_overrides(items, methods) -> tuple:
+    """((method, {"config": config}), ...) from ``--config METHOD.FIELD=VALUE`` items, each
+    method's paper config with the fields replaced (and validated by its __post_init__).
+    A value is read as the field's current type (int, float, bool, str); "none" gives None.
+
+    Raises:
+      ValueError: an item not METHOD.FIELD=VALUE, a method not in ``methods``, a field its
+        config lacks, a value of the wrong type, or one the config refuses.
+    """
+    names = {m.lower() for m in methods}
+    fields: dict[str, dict] = {}
+    for item in items or ():
+        target, eq, text = item.partition("=")
+        method, dot, field = target.strip().lower().rpartition(".")
+        text = text.strip()
+        if not (eq and dot and method and field and text):
+            raise ValueError(f"--config {item!r}: expected METHOD.FIELD=VALUE")
+        if method not in names:
+            raise ValueError(f"--config {item!r}: method {method!r} is not among --methods "
+                             f"({', '.join(sorted(names))})")
+        base = make_method(method).config
+        known = {f.name for f in dataclasses.fields(base)}
+        if field not in known:
+            raise ValueError(f"--config {item!r}: {type(base).__name__} has no field {field!r}; "
+                             f"known: {', '.join(sorted(known))}")
+        if field in fields.setdefault(method, {}):
+            raise ValueError(f"--config: {method}.{field} is given twice")
+        current = getattr(base, field)
+        try:
+            if text.lower() == "none":
+                value = None
+            elif isinstance(current, bool):
+                if text.lower() not in ("true", "false"):
+                    raise ValueError
+                value = text.lower() == "true"
+            elif isinstance(current, int) or current is None:
+                value = int(text)
+            elif isinstance(current, float):
+                value = float(text)
+            else:
+                value = text
+        except ValueError:
+            kind = "true or false" if isinstance(current, bool) else type(
+                current).__name__ if current is not None else "an int or none"
+            raise ValueError(f"--config {item!r}: {field} takes {kind}") from None
+        fields[method][field] = value
+    out = []
+    for method, changes in fields.items():
+        try:
+            config = dataclasses.replace(make_method(method).config, **changes)
+        except ValueError as e:
+            raise ValueError(f"--config for {method}: {e}") from None
+        out.append((method, {"config": config}))
+    return tuple(out)
+
+
 def pretrain_identity(cfg: TableConfig, name: str, method, domain: str, level: str,
                       manifest: dict) -> dict:
     """What a cell's pretrained models depend on: the pretraining program (the method's
@@ -240,7 +323,7 @@ def _run_id(domain: str, level: str, target: int, seed: int) -> int:
 
 
 def _method(name: str, cfg: TableConfig):
-    overrides = dict(cfg.method_overrides).get(name, {})
+    overrides = {m.lower(): kw for m, kw in cfg.method_overrides}.get(name.lower(), {})
     return make_method(name, **overrides)
 
 
@@ -326,7 +409,7 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
             pretrain_identity=pretrained[c]["identity"],
             nonfinite_episodes=nonfinite,
             outcomes=summarize_outcomes(outcomes, d == "energy", mine),
-            config={"method": method.name, **jsonable(dataclasses.asdict(method.config))},
+            config=cell_config(method),
             device=device, cells_in_pass=len(cells),
             wall_s=dict(pretrain=pretrained[c]["wall_s"], fewshot=fewshot_s, evaluate=eval_s),
             commit=commit)
@@ -459,13 +542,23 @@ def run_table(cfg: TableConfig, log: Callable[[str], None] = print,
     """Computes the missing cells of every method, then writes ``OUT/<name>.*``."""
     read_manifest(cfg.data)  # a missing or corrupt dataset root fails before any work
     t0 = time.perf_counter()
+    # every method's cached cells are checked before any work
+    missing = {}
     for method in cfg.methods:
-        missing = [(d, lv) for d in cfg.domains for lv in cfg.levels
-                   if load_cell(cfg.out, method, d, lv) is None]
-        if not missing:
+        built = _method(method, cfg)
+        missing[method] = []
+        for d in cfg.domains:
+            for lv in cfg.levels:
+                cell = load_cell(cfg.out, method, d, lv)
+                if cell is None:
+                    missing[method].append((d, lv))
+                else:
+                    check_cached_config(cell, built, cell_path(cfg.out, method, d, lv))
+    for method in cfg.methods:
+        if not missing[method]:
             log(f"[{method}] all {len(cfg.domains) * len(cfg.levels)} cells cached")
             continue
-        run_method(cfg, method, missing, log)
+        run_method(cfg, method, missing[method], log)
     return write_tables(cfg, wall_s=time.perf_counter() - t0, name=name)
 
 

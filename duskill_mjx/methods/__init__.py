@@ -20,6 +20,8 @@ _REGISTRY = {
     "spirl-c": ("spirl", "make_spirl_method", {"closed_loop": True, "finetune_decoder": False}),
     "spirl-c*": ("spirl", "make_spirl_method", {"closed_loop": True, "finetune_decoder": True}),
     "fist*": ("fist", "make_fist_method", {}),
+    # the original FIST's retrieval, from the few-shot demonstrations (not a paper column)
+    "fist": ("fist", "make_fist_method", {"retrieval": "demos"}),
     "du": ("ablations", "make_du_method", {}),
     "hdu": ("ablations", "make_hdu_method", {}),
 }

@@ -13,10 +13,23 @@ Model (params {"enc", "prior", "dec", "dist"}; MLPs of ``depth`` x ``hidden`` Re
   d(s, s') = ||phi(s) - phi(s')||^2.
 
 Pretraining loss (means over the batch): SPiRL's L_rec + beta KL(q || N(0, I)), plus
-KL(sg(q) || p(. | s_t, s_{t+h})), plus InfoNCE over the batch: window i's (s_t, s_{t+h})
-is the positive pair, the other windows' s_{t+h} the negatives, with logits
--d(s_t^i, s_{t+h}^j) / temperature. The distance used for training is the one used for
+KL(sg(q) || p(. | s_t, s_{t+h})), plus InfoNCE with logits -d(s_t^i, s') / temperature:
+window i's (s_t, s_{t+h}) is the positive pair, and ``negatives`` picks the negatives:
+"batch" the other windows' s_{t+h}; "episode" (ours, the default) states of window i's own
+episode more than h steps from t (``Window.episode_obs``; those within h steps are neither
+positives nor negatives); "both". The distance used for training is the one used for
 retrieval, so states h steps apart on a trajectory are near.
+
+Why "episode": retrieval needs states of *other* episodes at the same point of the task
+to be near, but with the batch's futures as negatives the loss is solved by telling
+episodes apart, because every observation carries its episode's layout (goal and fixture
+positions). Measured on env v5's speed source set after 20k pretraining steps (this
+project's CPU; for each state of the three Source demos, every h steps, the retrieved
+future against the demo's own s_{t+h}): with "batch", InfoNCE accuracy 0.98 but the
+retrieved future's hand 8 to 11 cm from the demo's (nearest by raw L2 in observation
+space: 2 to 5 cm), and its sub-task the demo's 47 to 57 % of the time; "both" 7 to 8 cm;
+"episode" 3.6 to 3.9 cm, sub-task 60 to 85 %. The Source cell's score barely moved
+(see benchmarks/results/README.md, "FIST*'s distance model").
 
 Retrieval bank (``init_policy``): stored states s_j with their futures s_{j+h} from one
 dataset: ``retrieval="source"`` the pretraining set (what the DuSkill paper's FIST* does,
@@ -51,6 +64,7 @@ from duskill_mjx.nets import MLP, Gaussian, GaussianMLP, gaussian_sample, kl_dia
 
 Params = Dict[str, Any]
 RETRIEVAL_SOURCES = ("source", "demos")
+NEGATIVES = ("batch", "episode", "both")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,13 +73,17 @@ class FISTConfig(SPiRLConfig):
     steps, 5 x 128 MLPs, h 10, latent 32, beta 5e-4: the inherited defaults), plus ours below.
 
     Raises (from ``__post_init__``): as SPiRLConfig, and ValueError naming the field for a
-    non-positive distance_dim / bank_size / bank_stride or temperature.
+    non-positive distance_dim / bank_size / bank_stride or temperature, or an unknown
+    negatives.
     """
 
     distance_dim: int = 32  # ours: size of the distance model's embedding phi(s)
     temperature: float = 1.0  # ours: InfoNCE temperature (phi's scale is learned anyway)
     bank_size: int = 20_000  # ours: retrieval bank cap (evaluation holds it per lane)
     bank_stride: Optional[int] = None  # ours: stored states every bank_stride steps; None = h
+    # ours: InfoNCE's negatives (see the module docstring): "batch" the other windows'
+    # futures, "episode" states of the anchor's own episode more than h steps away, "both"
+    negatives: str = "episode"
 
     def __post_init__(self):
         super().__post_init__()
@@ -82,6 +100,8 @@ class FISTConfig(SPiRLConfig):
             fail("bank_stride", "must be None or an int >= 1")
         if not (is_number(self.temperature) and self.temperature > 0):
             fail("temperature", "must be a finite number > 0")
+        if self.negatives not in NEGATIVES:
+            fail("negatives", f"must be one of {NEGATIVES}")
 
 
 class FIST(NamedTuple):
@@ -105,9 +125,13 @@ def make_fist(config: FISTConfig) -> FIST:
       init(key) -> params {"enc", "prior", "dec", "dist"}.
       prior(params, s_t (B..., S), s_future (B..., S)) -> Gaussian of (B..., L).
       embed(params, s (B..., S)) -> phi(s) (B..., E).
-      contrastive_loss(params, s_t (B, S), s_future (B, S)) -> (InfoNCE scalar, accuracy
-        scalar: the fraction of anchors whose own future is the nearest).
-      loss(params, window, key) -> (scalar, metrics): the pretraining loss.
+      contrastive_loss(params, s_t (B, S), s_future (B, S), episode_obs (B, K, S) or None,
+        episode_negative (B, K) bool or None, batch_negatives=True) -> (InfoNCE scalar,
+        accuracy scalar: the fraction of anchors whose own future is nearer than every
+        negative). Row i's negatives: the other rows' futures (if batch_negatives) and its
+        episode states where episode_negative.
+      loss(params, window, key) -> (scalar, metrics): the pretraining loss. Raises
+        ValueError for negatives "episode" / "both" and a window without episode states.
       build_bank(params, dataset: data.DeviceDataset) -> bank {"keys" (M, E), "futures"
         (M, S), "valid" (M,) float 0/1}, M = bank_size; min(bank_size, N * ceil((T - h + 1) /
         stride)) rows at most are valid.
@@ -146,9 +170,17 @@ def make_fist(config: FISTConfig) -> FIST:
         """(..., E), (M, E) -> (..., M) squared Euclidean distances."""
         return jnp.sum((a[..., None, :] - b) ** 2, axis=-1)
 
-    def contrastive_loss(params, s_t, s_future):
-        logits = -sq_dist(embed(params, s_t), embed(params, s_future)) / cfg.temperature
+    def contrastive_loss(params, s_t, s_future, episode_obs=None, episode_negative=None,
+                         batch_negatives=True):
+        e_t = embed(params, s_t)  # (B, E)
+        logits = -sq_dist(e_t, embed(params, s_future)) / cfg.temperature  # (B, B)
         idx = jnp.arange(logits.shape[0])
+        if not batch_negatives:  # the positive alone of the batch's futures
+            logits = jnp.where(jnp.eye(logits.shape[0], dtype=bool), logits, -jnp.inf)
+        if episode_obs is not None:
+            e_ep = embed(params, episode_obs)  # (B, K, E)
+            own = -jnp.sum((e_t[:, None] - e_ep) ** 2, axis=-1) / cfg.temperature  # (B, K)
+            logits = jnp.concatenate([logits, jnp.where(episode_negative, own, -jnp.inf)], -1)
         nce = jnp.mean(jax.nn.logsumexp(logits, axis=-1) - logits[idx, idx])
         acc = jnp.mean(jnp.argmax(logits, axis=-1) == idx)
         return nce, acc
@@ -159,7 +191,15 @@ def make_fist(config: FISTConfig) -> FIST:
         s_t = window.obs[..., 0, :]
         p = prior(params, s_t, window.next_obs)
         prior_kl = jnp.mean(kl_diag_gaussian(q.mean, q.log_std, p.mean, p.log_std))
-        nce, acc = contrastive_loss(params, s_t, window.next_obs)
+        if cfg.negatives == "batch":
+            nce, acc = contrastive_loss(params, s_t, window.next_obs)
+        else:  # states within h steps of t are neither positives nor negatives
+            if window.episode_obs is None:
+                raise ValueError(f"FIST with negatives={cfg.negatives!r} needs windows with "
+                                 "episode states (data.make_window_sampler's)")
+            far = jnp.abs(window.episode_step - window.start[:, None]) > h
+            nce, acc = contrastive_loss(params, s_t, window.next_obs, window.episode_obs, far,
+                                        batch_negatives=cfg.negatives == "both")
         total = vae + prior_kl + nce
         return total, {**metrics, "loss": total, "prior": prior_kl, "infonce": nce,
                        "infonce_acc": acc}
@@ -208,10 +248,12 @@ def make_fist(config: FISTConfig) -> FIST:
 
 
 def make_fist_method(config: FISTConfig = FISTConfig(), *, retrieval: str = "source",
-                     name: str = "FIST*", fewshot_lr: Optional[float] = None) -> Method:
+                     name: Optional[str] = None, fewshot_lr: Optional[float] = None) -> Method:
     """FIST* as a Method. ``retrieval``: where the bank's states come from, "source" (the
-    pretraining set, as in the DuSkill paper; Table 1) or "demos" (the few-shot set, as in
-    the original FIST).
+    pretraining set, as in the DuSkill paper; Table 1's "FIST*") or "demos" (the few-shot
+    set, as in the original FIST; the registry's "fist"). Both pretrain the same program
+    (``pretrain_name`` "fist*"): a table run that asks for both pretrains once. ``name``:
+    the table name (None: "FIST*" or "FIST").
 
     Policy: {"pi": prior params, "dec": decoder params, "bank": build_bank's dict}.
     Carry: (z (L,),).
@@ -225,6 +267,8 @@ def make_fist_method(config: FISTConfig = FISTConfig(), *, retrieval: str = "sou
     model = make_fist(config)
     skill = model.skill
     h, L = config.horizon, config.latent
+    if name is None:
+        name = "FIST*" if retrieval == "source" else "FIST"
 
     def init_policy(params, demos=None, source=None):
         data = source if retrieval == "source" else demos
@@ -254,7 +298,7 @@ def make_fist_method(config: FISTConfig = FISTConfig(), *, retrieval: str = "sou
     return Method(name=name, config=config, horizon=h, init=model.init,
                   pretrain_loss=model.loss, init_policy=init_policy,
                   fewshot_loss=fewshot_loss, init_carry=init_carry, act=act,
-                  fewshot_lr=fewshot_lr)
+                  fewshot_lr=fewshot_lr, pretrain_name="fist*")
 
 
-__all__ = ["FIST", "FISTConfig", "RETRIEVAL_SOURCES", "make_fist", "make_fist_method"]
+__all__ = ["FIST", "FISTConfig", "NEGATIVES", "RETRIEVAL_SOURCES", "make_fist", "make_fist_method"]
