@@ -128,10 +128,10 @@ def check_cached_config(cell: dict, method, path: str) -> None:
     if kept is None:
         return
     now = cell_config(method)
-    diff = sorted(k for k in set(kept) | set(now) if kept.get(k, "<absent>") != now.get(k, "<absent>"))
+    was = lambda d, k: d.get(k, "<absent>")
+    diff = sorted(k for k in set(kept) | set(now) if was(kept, k) != was(now, k))
     if diff:
-        shown = ", ".join(f"{k}: cached {kept.get(k, '<absent>')!r}, now {now.get(k, '<absent>')!r}"
-                          for k in diff)
+        shown = ", ".join(f"{k}: cached {was(kept, k)!r}, now {was(now, k)!r}" for k in diff)
         raise ValueError(f"{path} was computed with another config of {method.name} ({shown}); "
                          "use another --out, or delete the cell to recompute it")
 
