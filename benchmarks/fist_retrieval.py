@@ -25,7 +25,7 @@ import numpy as np
 
 from duskill_mjx.data import to_device
 from duskill_mjx.methods import make_method
-from duskill_mjx.methods.fist import make_fist
+from duskill_mjx.methods.fist import FISTConfig, make_fist
 from experts import suite
 from experts.dataset_format import load_dataset
 from report import publish  # benchmarks/report.py
@@ -34,26 +34,30 @@ from train.tables import _models_info, load_models
 HAND = slice(0, 3)  # the observation's hand (TCP) position
 
 
-def stored_pairs(traj, h: int):
-    """(states (P, S), futures (P, S)) every h steps of every trajectory with a future."""
-    states, futures = [], []
-    for i in range(traj.num_trajectories):
-        starts = np.arange(0, int(traj.lengths[i]) - h + 1, h)
-        states.append(traj.observations[i, starts])
-        futures.append(traj.observations[i, starts + h])
-    return np.concatenate(states), np.concatenate(futures)
+def h_step_starts(traj, h: int):
+    """(trajectory (P,), step (P,)) of every h-th step t of every trajectory with an
+    s_{t+h} (t + h <= length)."""
+    t_max = traj.actions.shape[1]
+    steps = np.arange(0, t_max - h + 1, h)
+    rows, cols = np.nonzero(steps[None, :] <= np.asarray(traj.lengths)[:, None] - h)
+    return rows, steps[cols]
 
 
 def demo_windows(traj, h: int):
-    """(s_t (P, S), obs windows (P, h, S), actions (P, h, A), own s_{t+h} (P, S))."""
-    s, obs, act, fut = [], [], [], []
-    for i in range(traj.num_trajectories):
-        for t in range(0, int(traj.lengths[i]) - h + 1, h):
-            s.append(traj.observations[i, t])
-            obs.append(traj.observations[i, t:t + h])
-            act.append(traj.actions[i, t:t + h])
-            fut.append(traj.observations[i, t + h])
-    return tuple(np.stack(x) for x in (s, obs, act, fut))
+    """(s_t (P, S), obs windows (P, h, S), actions (P, h, A), own s_{t+h} (P, S)) at
+    :func:`h_step_starts`."""
+    rows, t = h_step_starts(traj, h)
+    window = t[:, None] + np.arange(h)
+    return (traj.observations[rows, t], traj.observations[rows[:, None], window],
+            traj.actions[rows[:, None], window], traj.observations[rows, t + h])
+
+
+def nearest_rows(queries, stored):
+    """(Q,) index of the row of ``stored`` (M, S) nearest to each query (Q, S) by squared
+    L2, without the (Q, M, S) difference array."""
+    q, m = np.asarray(queries, np.float64), np.asarray(stored, np.float64)
+    d = (q * q).sum(-1)[:, None] - 2.0 * q @ m.T + (m * m).sum(-1)[None, :]
+    return np.argmin(d, axis=1)
 
 
 def main():
@@ -67,20 +71,25 @@ def main():
     p.add_argument("--name", default="fist_retrieval", help="output file name")
     p.add_argument("--out", default="benchmarks/results")
     args = p.parse_args()
-    method = make_method("fist*")
-    fist = make_fist(method.config)
+    # the config the models were trained with (models kept before FISTConfig.negatives
+    # existed were trained as "batch")
+    kept = _models_info(args.table, "fist*", args.domain, args.level)
+    if kept is None:
+        p.error(f"no FIST* models for {args.domain}/{args.level} in {args.table}")
+    config = FISTConfig(**{"negatives": "batch", **kept["identity"]["config"]})
+    negatives = config.negatives
+    method = make_method("fist*", config)
+    fist = make_fist(config)
     models = load_models(args.table, "fist*", args.domain, args.level, method)
     seeds = jax.tree.leaves(models)[0].shape[0]
     if not 0 <= args.seed_index < seeds:
         p.error(f"--seed-index {args.seed_index} is outside the cell's {seeds} seed(s)")
     params = jax.tree.map(lambda x: x[args.seed_index], models)
-    # how those models were trained (models kept before FISTConfig.negatives had "batch")
-    kept = _models_info(args.table, "fist*", args.domain, args.level) or {}
-    negatives = kept.get("identity", {}).get("config", {}).get("negatives", "batch")
-    h = method.config.horizon
+    h = config.horizon
     source = load_dataset(args.data, args.domain, args.level, "train")
     bank = jax.jit(fist.build_bank)(params, to_device(source))
-    raw_states, raw_futures = stored_pairs(source, h)
+    rows, t = h_step_starts(source, h)
+    raw_states, raw_futures = source.observations[rows, t], source.observations[rows, t + h]
     retrieve = jax.jit(fist.retrieve)
 
     @jax.jit
@@ -92,15 +101,14 @@ def main():
     subtask = lambda x: np.where(x[:, -4:].sum(-1) > 0, np.argmax(x[:, -4:], -1), -1)
     rows, record = [], {"table": os.path.abspath(args.table), "domain": args.domain,
                         "level": args.level, "seed_index": args.seed_index,
-                        "negatives": negatives, "identity": kept.get("identity"),
+                        "negatives": negatives, "identity": kept["identity"],
                         "bank_valid": int(np.asarray(bank["valid"]).sum()),
                         "device": jax.devices()[0].device_kind, "targets": {}}
     for target in suite.configs(args.level, "fewshot"):
         demos = load_dataset(args.data, args.domain, args.level, "fewshot", target)
         s_t, obs, actions, own = demo_windows(demos, h)
         got = np.asarray(retrieve(params, bank, jnp.asarray(s_t))[0])
-        nearest = np.argmin(((s_t[:, None] - raw_states[None]) ** 2).sum(-1), axis=1)
-        raw = raw_futures[nearest]
+        raw = raw_futures[nearest_rows(s_t, raw_states)]
         err = lambda f: float(np.mean(np.linalg.norm(f[:, HAND] - own[:, HAND], axis=-1)))
         agree = lambda f: float(np.mean(subtask(f) == subtask(own)))
         act = lambda f: float(action_error(obs, actions, jnp.asarray(s_t), jnp.asarray(f)))
