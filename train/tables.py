@@ -146,7 +146,7 @@ def parse_config_overrides(items, methods) -> tuple:
         config lacks, a value of the wrong type, or one the config refuses.
     """
     names = {m.lower() for m in methods}
-    fields: dict[str, dict] = {}
+    bases, fields = {}, {}  # method -> its paper config, method -> {field: value}
     for item in items or ():
         target, eq, text = item.partition("=")
         method, dot, field = target.strip().lower().rpartition(".")
@@ -156,7 +156,9 @@ def parse_config_overrides(items, methods) -> tuple:
         if method not in names:
             raise ValueError(f"--config {item!r}: method {method!r} is not among --methods "
                              f"({', '.join(sorted(names))})")
-        base = make_method(method).config
+        if method not in bases:
+            bases[method] = make_method(method).config
+        base = bases[method]
         known = {f.name for f in dataclasses.fields(base)}
         if field not in known:
             raise ValueError(f"--config {item!r}: {type(base).__name__} has no field {field!r}; "
@@ -185,7 +187,7 @@ def parse_config_overrides(items, methods) -> tuple:
     out = []
     for method, changes in fields.items():
         try:
-            config = dataclasses.replace(make_method(method).config, **changes)
+            config = dataclasses.replace(bases[method], **changes)
         except ValueError as e:
             raise ValueError(f"--config for {method}: {e}") from None
         out.append((method, {"config": config}))
