@@ -26,12 +26,13 @@ import numpy as np
 from duskill_mjx.data import to_device
 from duskill_mjx.methods import make_method
 from duskill_mjx.methods.fist import FISTConfig, make_fist
+from envs import OBS_SLICES
 from experts import suite
 from experts.dataset_format import load_dataset
 from report import publish  # benchmarks/report.py
 from train.tables import _models_info, load_models
 
-HAND = slice(0, 3)  # the observation's hand (TCP) position
+HAND, ACTIVE = OBS_SLICES["hand"], OBS_SLICES["active_subtask"]
 
 
 def h_step_starts(traj, h: int):
@@ -98,12 +99,12 @@ def main():
         pred = fist.skill.decode_window(params, obs, z)
         return jnp.mean(jnp.sum((jnp.clip(pred, -1.0, 1.0) - actions) ** 2, axis=(-2, -1)))
 
-    subtask = lambda x: np.where(x[:, -4:].sum(-1) > 0, np.argmax(x[:, -4:], -1), -1)
-    rows, record = [], {"table": os.path.abspath(args.table), "domain": args.domain,
-                        "level": args.level, "seed_index": args.seed_index,
-                        "negatives": negatives, "identity": kept["identity"],
-                        "bank_valid": int(np.asarray(bank["valid"]).sum()),
-                        "device": jax.devices()[0].device_kind, "targets": {}}
+    subtask = lambda x: np.where(x[:, ACTIVE].sum(-1) > 0, np.argmax(x[:, ACTIVE], -1), -1)
+    table_rows, record = [], {"table": os.path.abspath(args.table), "domain": args.domain,
+                              "level": args.level, "seed_index": args.seed_index,
+                              "negatives": negatives, "identity": kept["identity"],
+                              "bank_valid": int(np.asarray(bank["valid"]).sum()),
+                              "device": jax.devices()[0].device_kind, "targets": {}}
     for target in suite.configs(args.level, "fewshot"):
         demos = load_dataset(args.data, args.domain, args.level, "fewshot", target)
         s_t, obs, actions, own = demo_windows(demos, h)
@@ -117,16 +118,16 @@ def main():
                  action_err_retrieved=act(got), action_err_own=act(own),
                  action_err_raw=act(raw))
         record["targets"][target.name] = r
-        rows.append(f"| {target.name} | {r['states']} | {r['hand_err']:.3f} | "
-                    f"{r['subtask_agree']:.2f} | {r['raw_hand_err']:.3f} | "
-                    f"{r['raw_subtask_agree']:.2f} | {r['action_err_retrieved']:.4f} | "
-                    f"{r['action_err_own']:.4f} | {r['action_err_raw']:.4f} |")
+        table_rows.append(f"| {target.name} | {r['states']} | {r['hand_err']:.3f} | "
+                          f"{r['subtask_agree']:.2f} | {r['raw_hand_err']:.3f} | "
+                          f"{r['raw_subtask_agree']:.2f} | {r['action_err_retrieved']:.4f} | "
+                          f"{r['action_err_own']:.4f} | {r['action_err_raw']:.4f} |")
     lines = [f"FIST* retrieval, {args.domain} / {args.level} (pretrained with negatives="
              f"{negatives!r}; models of {args.table}, seed {args.seed_index}; "
              f"bank of {record['bank_valid']} states; {record['device']})", "",
              "| target | states | hand err (m) | sub-task agree | raw-L2 hand err | raw-L2 agree "
              "| action err, retrieved | own future | raw-L2 |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|", *rows]
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|", *table_rows]
     publish(args.out, args.name, record, lines)
 
 
