@@ -19,7 +19,7 @@ import numpy as np
 import envs
 from experts import suite
 from experts.generate import make_episode_runner
-from report import publish  # benchmarks/report.py
+from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
 
 
 def main():
@@ -28,8 +28,9 @@ def main():
     p.add_argument("--domains", nargs="+", default=list(envs.DOMAINS), choices=envs.DOMAINS)
     p.add_argument("--episodes", type=int, default=1, help="episodes per (domain, config)")
     p.add_argument("--seed", type=int, default=11)
-    p.add_argument("--out", required=True)
+    add_out_arguments(p)
     args = p.parse_args()
+    refuse_overwrite(p, args, "config_check.json", "config_check.md")
     if args.episodes < 1:
         p.error("--episodes must be >= 1")
     configs = list({c.name: c for lv in suite.LEVELS for sp in suite.SPLITS

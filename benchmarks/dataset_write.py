@@ -27,6 +27,7 @@ import numpy as np
 from experts import datasets as D
 from experts.dataset_format import write_json
 from envs.tasks import parse_sequence
+from report import add_out_arguments, refuse_overwrite  # benchmarks/report.py
 
 LONGEST = 1944
 
@@ -60,8 +61,9 @@ def main():
     p.add_argument("--threads", type=int, nargs="+", default=[1, os.cpu_count() or 1])
     p.add_argument("--repeats", type=int, default=2, help="best of this many writes")
     p.add_argument("--tmp", default=None, help="folder to write into (default: system tmp)")
-    p.add_argument("--out", required=True, help="folder for dataset_write.json")
+    add_out_arguments(p, help="folder for dataset_write.json")
     args = p.parse_args()
+    refuse_overwrite(p, args, "dataset_write.json")
     if any(t < 1 for t in args.threads):
         raise SystemExit(f"--threads must be >= 1, got {args.threads}")
     jobs, slots = synthetic_slots()

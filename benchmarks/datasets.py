@@ -26,16 +26,20 @@ import envs
 
 from experts.dataset_format import write_json
 from experts.datasets import SCHEDULES, SuiteRequest, generate_suite
+from report import add_out_arguments, refuse_overwrite  # benchmarks/report.py
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="benchmarks/results")
+    add_out_arguments(p, default="benchmarks/results")
     p.add_argument("--keep", default="", help="folder to keep the first schedule's second "
                    "run's datasets in")
     p.add_argument("--schedule", nargs="+", choices=SCHEDULES, default=list(SCHEDULES),
                    help="round 1's schedules to time, each with its own compile (default: all)")
     args = p.parse_args()
+    refuse_overwrite(p, args, "datasets.json")
+    if args.keep:  # a suite kept there earlier is replaced only with --overwrite too
+        refuse_overwrite(p, args, "manifest.json", folder=args.keep)
     runs = []
     env = envs.MultiStageEnv()  # one env for both runs: the second reuses the compiled collector
     for schedule, seed in [(sc, sd) for sc in args.schedule for sd in (0, 1)]:

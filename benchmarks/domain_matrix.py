@@ -20,7 +20,7 @@ import numpy as np
 
 import envs
 from experts.generate import make_episode_runner
-from report import publish  # benchmarks/report.py
+from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
 
 SOURCE_SEQUENCES = (
     "puck-door-button-drawer", "puck-drawer-door-button", "drawer-puck-door-button",
@@ -59,8 +59,9 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", type=int, default=32, help="episodes per (domain, i, j) cell")
     p.add_argument("--domains", nargs="+", default=list(envs.DOMAINS), choices=envs.DOMAINS)
-    p.add_argument("--out", default="benchmarks/results")
+    add_out_arguments(p, default="benchmarks/results")
     args = p.parse_args()
+    refuse_overwrite(p, args, "domain_matrix.json", "domain_matrix.md", "domain_matrix.png")
     env = envs.MultiStageEnv()
     cfg = env.config
     ids = [envs.parse_domain(d) for d in args.domains]

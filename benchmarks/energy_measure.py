@@ -32,7 +32,7 @@ from experts import suite
 from experts.dataset_format import load_dataset
 from train.pretrain import PretrainConfig, pretrain
 from train.tables import fit_fewshot_runs
-from report import publish, require_positive  # benchmarks/report.py
+from report import add_out_arguments, publish, refuse_overwrite, require_positive  # benchmarks/report.py
 
 MEASURES = {
     "current": dom.DomainConfig(),
@@ -49,8 +49,9 @@ def main():
     p.add_argument("--fewshot-steps", type=int, default=2000)
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--episodes", type=int, default=4, help="per target, seed and measure")
-    p.add_argument("--out", required=True)
+    add_out_arguments(p)
     args = p.parse_args()
+    refuse_overwrite(p, args, "energy_measure.json", "energy_measure.md")
     require_positive(p, args, "steps", "fewshot_steps", "seeds", "episodes")
     t0 = time.perf_counter()
     method = make_method("duskill")

@@ -22,7 +22,7 @@ import mujoco
 import numpy as np
 
 import envs
-from report import publish  # benchmarks/report.py
+from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
 
 
 def random_params(key: jax.Array, n: int) -> envs.EnvParams:
@@ -113,7 +113,7 @@ def main():
     p.add_argument("--iterations", type=int, default=None, help="override solver iterations")
     p.add_argument("--substeps", type=int, default=None,
                    help="override physics steps per env step (timestep scales to keep 12.5 ms)")
-    p.add_argument("--out", default="benchmarks/results")
+    add_out_arguments(p, default="benchmarks/results")
     args = p.parse_args()
     if any(b < 1 for b in args.batch) or args.steps < 1 or args.repeats < 1:
         p.error("--batch, --steps and --repeats must be >= 1")
@@ -125,6 +125,8 @@ def main():
     if args.substeps:
         overrides.update(n_substeps=args.substeps, timestep=base.dt / args.substeps)
     config = envs.EnvConfig(**{**base.__dict__, **overrides})
+    tag = f"it{config.solver_iterations}_sub{config.n_substeps}"
+    refuse_overwrite(p, args, f"env_throughput_{tag}.json", f"env_throughput_{tag}.md")
     env = envs.MultiStageEnv(config=config)
     device = jax.devices()[0]
     c_rate = c_mujoco_rate(config, 5000)
@@ -141,7 +143,6 @@ def main():
         solver_iterations=config.solver_iterations, ls_iterations=config.ls_iterations,
         c_mujoco_env_steps_per_s=c_rate, results=rows,
     )
-    tag = f"it{config.solver_iterations}_sub{config.n_substeps}"
     lines = [f"card: {record['device_kind']}; physics {config.n_substeps} x "
              f"{config.timestep * 1000:.3f} ms, Newton {config.solver_iterations} iterations; "
              f"C MuJoCo single thread: {c_rate:,.0f} env steps/s", "",

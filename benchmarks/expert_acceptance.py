@@ -21,7 +21,7 @@ import numpy as np
 import envs
 from experts import suite
 from experts.generate import make_episode_runner
-from report import publish  # benchmarks/report.py
+from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
 
 OMEGAS = (0.0, 2.0, 4.0, 6.0, 8.0)
 
@@ -31,8 +31,9 @@ def main():
     p.add_argument("--episodes", type=int, default=100, help="episodes per cell")
     p.add_argument("--target", type=float, default=0.95)
     p.add_argument("--domains", nargs="+", default=list(envs.DOMAINS), choices=envs.DOMAINS)
-    p.add_argument("--out", default="benchmarks/results")
+    add_out_arguments(p, default="benchmarks/results")
     args = p.parse_args()
+    refuse_overwrite(p, args, "expert_acceptance.json", "expert_acceptance.md")
     if args.episodes < 1:
         p.error("--episodes must be >= 1")
     env = envs.MultiStageEnv()

@@ -29,7 +29,7 @@ from duskill_mjx.methods.fist import FISTConfig, make_fist
 from envs import OBS_SLICES
 from experts import suite
 from experts.dataset_format import load_dataset
-from report import publish  # benchmarks/report.py
+from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
 from train.tables import _models_info, load_models
 
 HAND, ACTIVE = OBS_SLICES["hand"], OBS_SLICES["active_subtask"]
@@ -70,8 +70,9 @@ def main():
     p.add_argument("--level", default="source")
     p.add_argument("--seed-index", type=int, default=0, help="which of the cell's seeds")
     p.add_argument("--name", default="fist_retrieval", help="output file name")
-    p.add_argument("--out", default="benchmarks/results")
+    add_out_arguments(p, default="benchmarks/results")
     args = p.parse_args()
+    refuse_overwrite(p, args, f"{args.name}.json", f"{args.name}.md")
     # the config the models were trained with (models kept before FISTConfig.negatives
     # existed were trained as "batch")
     kept = _models_info(args.table, "fist*", args.domain, args.level)

@@ -73,7 +73,7 @@ for s in ${STEPS}; do
     acc) run python benchmarks/expert_acceptance.py --episodes 100 --out $O ${ACCARGS:-} ;;
     cfg) run python benchmarks/config_check.py --episodes 20 --out $O ${CFGARGS:-} ;;
     mat) run python benchmarks/domain_matrix.py --episodes 100 --out $O ${MATARGS:-} ;;
-    ds) run python benchmarks/datasets.py --out $O $K ${DSARGS:-} ;;
+    ds) run python benchmarks/datasets.py --out $O $K --overwrite ${DSARGS:-} ;;  # asked for: may replace /tmp/suite
     pre) run python benchmarks/pretrain.py --seeds 1 8 --chunk 1000 --chunks 3 --out $O ${PREARGS:-} ;;
     sac) run python benchmarks/sac.py --out $O ${SACARGS:-} ;;
     sacw) rm -rf /tmp/sac_cache

@@ -31,7 +31,7 @@ import envs
 from envs import domains as dom
 from experts.generate import map_lanes, run_until_done, step_unless_done
 from experts.scripted import expert_action
-from report import publish  # benchmarks/report.py
+from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
 
 SEQUENCE = "puck-drawer-door-button"  # a source sequence of the appendix
 
@@ -69,8 +69,9 @@ def main():
                    choices=["executed", "output"], help="see above")
     p.add_argument("--episodes", type=int, default=1, help="episodes per cell")
     p.add_argument("--seed", type=int, default=5)
-    p.add_argument("--out", required=True)
+    add_out_arguments(p)
     args = p.parse_args()
+    refuse_overwrite(p, args, "jitter_tolerance.json", "jitter_tolerance.md")
     if args.episodes < 1:
         p.error("--episodes must be >= 1")
     for o in args.omegas:

@@ -29,6 +29,7 @@ from duskill_mjx.data import DeviceDataset
 from duskill_mjx.methods import make_method, method_names
 from experts.dataset_format import write_json
 from train.pretrain import PretrainConfig, make_pretrain, run_keys
+from report import add_out_arguments, refuse_overwrite  # benchmarks/report.py
 
 
 def synthetic(n: int = 120, t: int = 1000) -> DeviceDataset:
@@ -54,8 +55,9 @@ def main():
                    "default 1, what the default config resolves to)")
     p.add_argument("--methods", nargs="+", default=["duskill"], help="methods to time "
                    "(default duskill; --fuse-heads applies to DuSkill's rows only)")
-    p.add_argument("--out", default="benchmarks/results")
+    add_out_arguments(p, default="benchmarks/results")
     args = p.parse_args()
+    refuse_overwrite(p, args, "pretrain.json")
     unknown = [m for m in args.methods if m.lower() not in method_names()]
     if unknown:
         p.error(f"unknown method {unknown[0]!r}; known: {', '.join(method_names())}")

@@ -38,7 +38,7 @@ from experts import suite
 from experts.dataset_format import jsonable
 from train.online import (OnlineConfig, RunInputs, compiled_programs, make_train,
                           online_agent)
-from report import publish  # benchmarks/report.py
+from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
 
 
 def synthetic_demo(horizon: int, t: int = 1000) -> DatasetStack:
@@ -130,8 +130,10 @@ def main():
                    help="JAX's persistent compilation cache in this folder, as the CLI keeps "
                    "one: a second process with the same folder times a run whose programs "
                    "are cached (a rerun, another seed or target of the same shapes)")
-    p.add_argument("--out", required=True, help="folder for sac.json and sac.md")
+    add_out_arguments(p, help="folder for sac.json and sac.md (sac_tiny.* with --tiny)")
     args = p.parse_args()
+    tag = "sac_tiny" if args.tiny else "sac"
+    refuse_overwrite(p, args, f"{tag}.json", f"{tag}.md")
     if args.cache:
         jax.config.update("jax_compilation_cache_dir", args.cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
@@ -166,7 +168,6 @@ def main():
     record = dict(device=device, jax=jax.__version__, tiny=args.tiny, cache=args.cache,
                   online=jsonable(dataclasses.asdict(online)),
                   rows=rows)
-    tag = "sac_tiny" if args.tiny else "sac"
     md = [f"Online SAC on {device} (jax {jax.__version__}); {online.total_env_steps:,} env "
           f"steps per run, {online.num_envs} envs per run, evaluation of "
           f"{online.eval_envs} episodes per {online.chunk_env_steps:,} env steps, all in the "

@@ -42,6 +42,8 @@ import sys
 import tempfile
 import time
 
+from report import add_out_arguments, refuse_overwrite  # benchmarks/report.py
+
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -181,7 +183,7 @@ def _markdown(record: dict) -> str:
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="benchmarks/results")
+    add_out_arguments(p, default="benchmarks/results")
     p.add_argument("--devices", type=int, nargs="+", default=[1, 2, 4, 8],
                    help="device counts to measure (those above the machine's are skipped)")
     p.add_argument("--lanes-per-device", type=int, default=4096)
@@ -200,6 +202,7 @@ def main():
     args = p.parse_args()
     if args.child is not None:
         return child(args)
+    refuse_overwrite(p, args, "scaling.json", "scaling.md")
     if min(args.devices) < 1 or args.lanes_per_device < 1 or args.steps < 1 or args.repeats < 1:
         p.error("--devices, --lanes-per-device, --steps and --repeats must be >= 1")
 

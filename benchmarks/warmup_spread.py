@@ -34,7 +34,7 @@ from experts import suite
 from experts.dataset_format import load_dataset
 from train.online import OnlineConfig, online_agent, warmup_config, warmup_regularizer
 from train.pretrain import PretrainConfig, pretrain
-from report import publish, require_positive  # benchmarks/report.py
+from report import add_out_arguments, publish, refuse_overwrite, require_positive  # benchmarks/report.py
 
 
 def main():
@@ -45,8 +45,9 @@ def main():
     p.add_argument("--steps", type=int, default=100_000, help="pretraining steps")
     p.add_argument("--weights", type=float, nargs="+", default=[0.0, 0.001, 0.01, 0.1, 1.0],
                    help="warmup_kl values")
-    p.add_argument("--out", required=True)
+    add_out_arguments(p)
     args = p.parse_args()
+    refuse_overwrite(p, args, "warmup_spread.json", "warmup_spread.md")
     require_positive(p, args, "steps")
     bad = [w for w in args.weights if not (np.isfinite(w) and w >= 0)]
     if bad:
