@@ -30,7 +30,7 @@ from envs import OBS_SLICES
 from experts import suite
 from experts.dataset_format import load_dataset
 from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
-from train.tables import _models_info, load_models
+from train.tables import load_models, models_info
 
 HAND, ACTIVE = OBS_SLICES["hand"], OBS_SLICES["active_subtask"]
 
@@ -75,7 +75,7 @@ def main():
     refuse_overwrite(p, args, f"{args.name}.json", f"{args.name}.md")
     # the config the models were trained with (models kept before FISTConfig.negatives
     # existed were trained as "batch")
-    kept = _models_info(args.table, "fist*", args.domain, args.level)
+    kept = models_info(args.table, "fist*", args.domain, args.level)
     if kept is None:
         p.error(f"no FIST* models for {args.domain}/{args.level} in {args.table}")
     config = FISTConfig(**{"negatives": "batch", **kept["identity"]["config"]})

@@ -213,7 +213,7 @@ def _models_path(out: str, name: str, domain: str, level: str) -> str:
     return os.path.join(out, "models", name.lower(), f"{domain}_{level}")
 
 
-def _models_info(out: str, name: str, domain: str, level: str) -> Optional[dict]:
+def models_info(out: str, name: str, domain: str, level: str) -> Optional[dict]:
     """The record kept beside a cell's models (``<models>.json``: identity, seeds, final
     loss, who pretrained them), or None where there is none (models kept before commit
     3610f27 have only their cell's record)."""
@@ -252,7 +252,7 @@ def pretrain_cells(cfg: TableConfig, name: str, method, cells: list[tuple[str, s
     info, pieces, source = {}, {}, {}
     for c, (d, lv) in enumerate(cells):
         for holder in holders:
-            kept = _models_info(cfg.out, holder, d, lv)
+            kept = models_info(cfg.out, holder, d, lv)
             if kept is not None and kept["identity"] == identities[c]:
                 t0 = time.perf_counter()
                 pieces[c] = load_models(cfg.out, holder, d, lv, method)
@@ -457,7 +457,7 @@ def load_models(out: str, name: str, domain: str, level: str, method=None):
 
     path = _models_path(out, name, domain, level)
     # their record says how many seeds; models kept before it existed have their cell's
-    kept = _models_info(out, name, domain, level) or load_cell(out, name, domain, level)
+    kept = models_info(out, name, domain, level) or load_cell(out, name, domain, level)
     if kept is None or not os.path.isdir(path):
         raise FileNotFoundError(f"no pretrained models for {name} {domain}/{level} in {out}; "
                                 "run the table for that cell first")
