@@ -140,6 +140,55 @@ def stage_outcomes(task, domain_config: dom.DomainConfig = dom.DomainConfig()) -
         energy_ratio=np.where(ended, np.asarray(task.energy) / cap, np.nan))
 
 
+# Mutually exclusive fates of one stage, in the order of :func:`stage_breakdown`'s counts.
+STAGE_FATES: tuple[str, ...] = ("completed", "over_constraint", "timed_out", "cut_off",
+                                "not_begun")
+
+
+def stage_breakdown(task, runs=None) -> dict:
+    """What became of each stage, counted per group of stages (host-side, numpy).
+
+    A cell's per-episode outcomes say how many stages timed out, not which: this groups
+    the stages of all episodes by the stage's omega, its sub-task and its position in the
+    sequence, so that a low cell shows whether, say, its omega-8 stages or its door stages
+    fail.
+
+    Args:
+      task: final TaskState of the episodes (leaves with a leading shape L...; per-stage
+        leaves end in 4).
+      runs: indices into the leading axis to count (None: all).
+    Returns ``{"by_omega": {"0": counts, "2": ...}, "by_subtask": {"puck": counts, ...},
+    "by_position": {"1": counts, ..., "4": counts}}`` (only groups that occur), where
+    counts maps ``"stages"`` and each of :data:`STAGE_FATES` to a plain int. Every stage
+    has exactly one fate: completed (within budget and constraint), over_constraint
+    (reached but broke the speed cap or the energy capacity), timed_out (ended unreached),
+    cut_off (active when the episode cap ended the episode) or not_begun (after a cut-off
+    stage).
+    """
+    pick = (lambda x: x) if runs is None else (lambda x: x[np.asarray(runs)])
+    success, completed = pick(np.asarray(task.success)), pick(np.asarray(task.completed))
+    stage = pick(np.asarray(task.stage))
+    omega = pick(np.asarray(task.params.omega))
+    sequence = pick(np.asarray(task.params.sequence))
+    position = np.broadcast_to(np.arange(success.shape[-1]), success.shape)
+    ended = position < stage[..., None]
+    fates = dict(completed=ended & completed, over_constraint=ended & success & ~completed,
+                 timed_out=ended & ~success, cut_off=position == stage[..., None],
+                 not_begun=position > stage[..., None])
+
+    def group(labels, name) -> dict:
+        out = {}
+        for v in np.unique(labels):
+            sel = labels == v
+            out[name(v)] = dict(stages=int(sel.sum()),
+                                **{f: int((fates[f] & sel).sum()) for f in STAGE_FATES})
+        return out
+
+    return dict(by_omega=group(omega, lambda v: f"{float(v):g}"),
+                by_subtask=group(sequence, lambda v: envs.SUBTASKS[int(v)]),
+                by_position=group(position, lambda v: str(int(v) + 1)))
+
+
 def summarize_outcomes(outcomes: dict, energy: bool, runs=None) -> dict:
     """Means per episode of :func:`stage_outcomes` over the runs ``runs`` (indices into the
     leading axis; None: all), and with ``energy`` the median energy / capacity of the ended
@@ -154,5 +203,5 @@ def summarize_outcomes(outcomes: dict, energy: bool, runs=None) -> dict:
     return out
 
 
-__all__ = ["EvalConfig", "evaluate_runs", "make_method_evaluator", "stage_outcomes",
-           "summarize_outcomes"]
+__all__ = ["EvalConfig", "STAGE_FATES", "evaluate_runs", "make_method_evaluator",
+           "stage_breakdown", "stage_outcomes", "summarize_outcomes"]

@@ -70,3 +70,37 @@ def test_stage_outcomes_explains_failures():
     assert o["cut_off"].tolist() == [False, True]
     np.testing.assert_allclose(o["energy_ratio"][0, 0], 0.5, rtol=1e-6)
     assert np.isnan(o["energy_ratio"][1, 1:]).all()  # stages that never ended
+
+
+def test_stage_breakdown_counts_each_stage_once_by_group():
+    from types import SimpleNamespace
+
+    from duskill_mjx.evaluate import STAGE_FATES, stage_breakdown
+
+    # Episode 0 ended all four stages: completed, over the cap, timed out, completed.
+    # Episode 1 completed its first stage and was cut off in its second. Episode 2 (not
+    # picked below) only feeds the whole-batch count.
+    task = SimpleNamespace(
+        success=np.array([[1, 1, 0, 1], [1, 0, 0, 0], [0, 0, 0, 0]], bool),
+        completed=np.array([[1, 0, 0, 1], [1, 0, 0, 0], [0, 0, 0, 0]], bool),
+        stage=np.array([4, 1, 4]),
+        params=SimpleNamespace(
+            omega=np.array([[0, 4, 8, 0], [8, 8, 4, 0], [2, 2, 2, 2]], np.float32),
+            sequence=np.array([[0, 1, 2, 3], [3, 2, 1, 0], [0, 1, 2, 3]], np.int32)))
+    b = stage_breakdown(task, runs=[0, 1])
+    assert set(b["by_omega"]) == {"0", "4", "8"}  # omega 2 is only in the unpicked episode
+    assert b["by_omega"]["8"] == dict(stages=3, completed=1, over_constraint=0, timed_out=1,
+                                      cut_off=1, not_begun=0)
+    assert b["by_omega"]["4"] == dict(stages=2, completed=0, over_constraint=1, timed_out=0,
+                                      cut_off=0, not_begun=1)
+    assert b["by_subtask"]["door"] == dict(stages=2, completed=2, over_constraint=0,
+                                           timed_out=0, cut_off=0, not_begun=0)
+    assert b["by_subtask"]["button"]["cut_off"] == 1  # episode 1's second stage
+    assert b["by_position"]["4"]["not_begun"] == 1
+    for groups in b.values():  # every stage has exactly one fate
+        for g in groups.values():
+            assert sum(g[f] for f in STAGE_FATES) == g["stages"]
+        assert sum(g["stages"] for g in groups.values()) == 8
+    whole = stage_breakdown(task)
+    assert whole["by_omega"]["2"]["timed_out"] == 4
+    assert sum(g["stages"] for g in whole["by_position"].values()) == 12

@@ -36,6 +36,10 @@ def test_cache_skips_finished_and_recomputes_deleted(root, monkeypatch):
             if d == "wind":  # cells of older commits have no outcomes
                 rec["outcomes"] = dict(reached=3.75, over_constraint=0.0, timed_out=0.25,
                                        cut_off=0.0)
+                g = dict(stages=4, completed=3, over_constraint=0, timed_out=1, cut_off=0,
+                         not_begun=0)
+                rec["stages"] = dict(by_omega={"8": g, "0": dict(g, completed=4, timed_out=0)},
+                                     by_subtask={"door": g}, by_position={"1": g})
             tables.write_json(cell_path(cfg.out, name, d, lv), rec)
             recs.append(rec)
         return recs
@@ -56,6 +60,9 @@ def test_cache_skips_finished_and_recomputes_deleted(root, monkeypatch):
     assert "duskill/speed: 0.0%" in md  # Source -> Level 3 drop
     assert "| DuSkill | wind | level3 | 3.75 | 0.00 | 0.25 |  |" in md  # why stages failed
     assert "| DuSkill | speed |" not in md
+    # which stages failed: omega columns in numeric order, sub-tasks that occur
+    assert "| method | domain | level | omega 0 | omega 8 | door |" in md
+    assert "| DuSkill | wind | level3 | 1.00 (0.00) | 0.75 (0.25) | 0.75 (0.25) |" in md
     record = json.load(open(os.path.join(out, "table1.json")))
     assert len(record["cells"]) == 4
 

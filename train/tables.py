@@ -32,7 +32,8 @@ import numpy as np
 
 import envs
 from duskill_mjx.data import stack_datasets, to_device
-from duskill_mjx.evaluate import EvalConfig, evaluate_runs, stage_outcomes, summarize_outcomes
+from duskill_mjx.evaluate import (EvalConfig, evaluate_runs, stage_breakdown, stage_outcomes,
+                                  summarize_outcomes)
 from duskill_mjx.fewshot import FewShotConfig, init_policies, make_fewshot_trainer
 from duskill_mjx.methods import TABLE1_METHODS, make_method, method_names
 from envs.tasks import DOMAINS, parse_domain
@@ -411,6 +412,7 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
             pretrain_identity=pretrained[c]["identity"],
             nonfinite_episodes=nonfinite,
             outcomes=summarize_outcomes(outcomes, d == "energy", mine),
+            stages=stage_breakdown(final, mine),  # which stages failed, by omega / sub-task
             config=cell_config(method),
             device=device, cells_in_pass=len(cells),
             wall_s=dict(pretrain=pretrained[c]["wall_s"], fewshot=fewshot_s, evaluate=eval_s),
@@ -424,6 +426,8 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
             f"constraint, {o['timed_out']:.2f} timed out"
             + (f", energy / capacity {o['energy_over_capacity_median']:.2f} (median)"
                if o.get("energy_over_capacity_median") is not None else ""))
+        log(f"[{method.name}] {d}/{lv}: stages completed by omega: " + ", ".join(
+            f"{w} {g['completed'] / g['stages']:.2f}" for w, g in rec["stages"]["by_omega"].items()))
     return records
 
 
@@ -564,6 +568,29 @@ def run_table(cfg: TableConfig, log: Callable[[str], None] = print,
     return write_tables(cfg, wall_s=time.perf_counter() - t0, name=name)
 
 
+def stage_lines(cells: dict, names: dict) -> list[str]:
+    """Markdown lines: per cell, the share of stages completed, by the stage's omega and by
+    its sub-task, with the share timed out in parentheses (cells recorded since the
+    per-stage counts were; none: no lines)."""
+    rows = [(m, d, lv, c["stages"]) for (m, d, lv), c in cells.items() if c and c.get("stages")]
+    if not rows:
+        return []
+    omegas = sorted({w for *_, st in rows for w in st["by_omega"]}, key=float)
+    subtasks = [t for t in envs.SUBTASKS if any(t in st["by_subtask"] for *_, st in rows)]
+    share = lambda g: ("" if g is None else
+                       f"{g['completed'] / g['stages']:.2f} ({g['timed_out'] / g['stages']:.2f})")
+    lines = ["", "Per stage: share of stages completed (share timed out), by the stage's omega "
+                 "and by its sub-task.", "",
+             "| method | domain | level | " + " | ".join(f"omega {w}" for w in omegas) + " | "
+             + " | ".join(subtasks) + " |",
+             "|---|---|---|" + "---:|" * (len(omegas) + len(subtasks))]
+    for m, d, lv, st in rows:
+        lines.append(f"| {names.get(m, m)} | {d} | {lv} | "
+                     + " | ".join(share(st["by_omega"].get(w)) for w in omegas) + " | "
+                     + " | ".join(share(st["by_subtask"].get(t)) for t in subtasks) + " |")
+    return lines
+
+
 def write_tables(cfg: TableConfig, wall_s: float = 0.0, name: str = "table1") -> dict:
     """<name>.md / .csv / .json from the cached cells (ours beside the paper's)."""
     cells = {(m.lower(), d, lv): load_cell(cfg.out, m, d, lv)
@@ -612,6 +639,7 @@ def write_tables(cfg: TableConfig, wall_s: float = 0.0, name: str = "table1") ->
             lines.append(f"| {names.get(m, m)} | {d} | {lv} | {o['reached']:.2f} | "
                          f"{o['over_constraint']:.2f} | {o['timed_out']:.2f} | "
                          f"{'' if e is None else f'{e:.2f}'} |")
+    lines += stage_lines(cells, names)
     done = [c for c in cells.values() if c]
     devices = sorted({c["device"] for c in done})
     lines += ["", f"cards: {', '.join(devices) or '—'}; seeds per cell: "
