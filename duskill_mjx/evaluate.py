@@ -158,7 +158,10 @@ def stage_breakdown(task, runs=None) -> dict:
         leaves end in 4).
       runs: indices into the leading axis to count (None: all).
     Returns ``{"by_omega": {"0": counts, "2": ...}, "by_subtask": {"puck": counts, ...},
-    "by_position": {"1": counts, ..., "4": counts}}`` (only groups that occur), where
+    "by_subtask_omega": {"door 2": counts, ...}, "by_position": {"1": counts, ...,
+    "4": counts}}`` (only groups that occur; the pairs tell a sub-task's omega apart from
+    the sub-task, which the two single groupings confound where targets share a
+    sequence), where
     counts maps ``"stages"`` and each of :data:`STAGE_FATES` to a plain int. Every stage
     has exactly one fate: completed (within budget and constraint), over_constraint
     (reached but broke the speed cap or the energy capacity), timed_out (ended unreached),
@@ -176,17 +179,19 @@ def stage_breakdown(task, runs=None) -> dict:
                  timed_out=ended & ~success, cut_off=position == stage[..., None],
                  not_begun=position > stage[..., None])
 
-    def group(labels, name) -> dict:
+    def group(names) -> dict:
         out = {}
-        for v in np.unique(labels):
-            sel = labels == v
-            out[name(v)] = dict(stages=int(sel.sum()),
-                                **{f: int((fates[f] & sel).sum()) for f in STAGE_FATES})
+        for v in sorted(set(names.ravel().tolist())):
+            sel = names == v
+            out[v] = dict(stages=int(sel.sum()),
+                          **{f: int((fates[f] & sel).sum()) for f in STAGE_FATES})
         return out
 
-    return dict(by_omega=group(omega, lambda v: f"{float(v):g}"),
-                by_subtask=group(sequence, lambda v: envs.SUBTASKS[int(v)]),
-                by_position=group(position, lambda v: str(int(v) + 1)))
+    omega_names = np.vectorize(lambda v: f"{float(v):g}", otypes=[object])(omega)
+    subtask_names = np.asarray(envs.SUBTASKS, dtype=object)[sequence]
+    return dict(by_omega=group(omega_names), by_subtask=group(subtask_names),
+                by_subtask_omega=group(subtask_names + " " + omega_names),
+                by_position=group((position + 1).astype(str).astype(object)))
 
 
 def summarize_outcomes(outcomes: dict, energy: bool, runs=None) -> dict:

@@ -97,6 +97,9 @@ def test_stage_breakdown_counts_each_stage_once_by_group():
                                            timed_out=0, cut_off=0, not_begun=0)
     assert b["by_subtask"]["button"]["cut_off"] == 1  # episode 1's second stage
     assert b["by_position"]["4"]["not_begun"] == 1
+    assert b["by_subtask_omega"]["button 8"] == dict(stages=2, completed=0, over_constraint=0,
+                                                     timed_out=1, cut_off=1, not_begun=0)
+    assert b["by_subtask_omega"]["door 0"]["completed"] == 1  # episode 0's last stage
     for groups in b.values():  # every stage has exactly one fate
         for g in groups.values():
             assert sum(g[f] for f in STAGE_FATES) == g["stages"]
