@@ -159,10 +159,9 @@ def stage_breakdown(task, runs=None) -> dict:
       runs: indices into the leading axis to count (None: all).
     Returns ``{"by_omega": {"0": counts, "2": ...}, "by_subtask": {"puck": counts, ...},
     "by_subtask_omega": {"door 2": counts, ...}, "by_position": {"1": counts, ...,
-    "4": counts}}`` (only groups that occur; the pairs tell a sub-task's omega apart from
-    the sub-task, which the two single groupings confound where targets share a
-    sequence), where
-    counts maps ``"stages"`` and each of :data:`STAGE_FATES` to a plain int. Every stage
+    "4": counts}}``, with only the groups that occur. The pairs separate a sub-task from
+    its omega where the targets' sequences tie the two together. ``counts`` maps
+    ``"stages"`` and each of :data:`STAGE_FATES` to a plain int. Every stage
     has exactly one fate: completed (within budget and constraint), over_constraint
     (reached but broke the speed cap or the energy capacity), timed_out (ended unreached),
     cut_off (active when the episode cap ended the episode) or not_begun (after a cut-off

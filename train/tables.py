@@ -426,8 +426,9 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
             f"constraint, {o['timed_out']:.2f} timed out"
             + (f", energy / capacity {o['energy_over_capacity_median']:.2f} (median)"
                if o.get("energy_over_capacity_median") is not None else ""))
+        by_omega = rec["stages"]["by_omega"]
         log(f"[{method.name}] {d}/{lv}: stages completed by omega: " + ", ".join(
-            f"{w} {g['completed'] / g['stages']:.2f}" for w, g in rec["stages"]["by_omega"].items()))
+            f"{w} {g['completed'] / g['stages']:.2f}" for w, g in by_omega.items()))
     return records
 
 
