@@ -115,6 +115,23 @@ def evaluate_runs(env: MultiStageEnv, method: Method, params, policy, tasks: Env
     return jax.block_until_ready(evaluate(params, policy, keys, env_params))
 
 
+# Mutually exclusive fates of one stage, in the order of :func:`stage_breakdown`'s counts.
+STAGE_FATES: tuple[str, ...] = ("completed", "over_constraint", "timed_out", "cut_off",
+                                "not_begun")
+
+
+def _stage_fates(success: np.ndarray, completed: np.ndarray, stage: np.ndarray) -> dict:
+    """One (L..., 4) bool mask per :data:`STAGE_FATES` entry; each stage is in exactly one.
+
+    The env sets a stage's success and completion only in the step that ends it, and
+    advances ``stage`` in that step, so both imply the stage ended."""
+    position = np.arange(success.shape[-1])
+    ended = position < stage[..., None]
+    return dict(completed=completed, over_constraint=success & ~completed,
+                timed_out=ended & ~success, cut_off=position == stage[..., None],
+                not_begun=position > stage[..., None])
+
+
 def stage_outcomes(task, domain_config: dom.DomainConfig = dom.DomainConfig()) -> dict:
     """Why stages were or were not completed, per episode (host-side, numpy).
 
@@ -130,19 +147,14 @@ def stage_outcomes(task, domain_config: dom.DomainConfig = dom.DomainConfig()) -
       energy_ratio (L..., 4): each ended stage's energy over its capacity (NaN for stages
         that did not end; meaningful in the energy domain only).
     """
-    success, completed = np.asarray(task.success), np.asarray(task.completed)
-    stage = np.asarray(task.stage)
-    ended = np.arange(success.shape[-1]) < stage[..., None]
+    success, stage = np.asarray(task.success), np.asarray(task.stage)
+    fates = _stage_fates(success, np.asarray(task.completed), stage)
+    ended = ~(fates["cut_off"] | fates["not_begun"])
     cap = np.asarray(dom.energy_capacity(domain_config, jnp.asarray(task.params.omega)))
     return dict(
-        reached=success.sum(-1), over_constraint=(success & ~completed).sum(-1),
-        timed_out=(ended & ~success).sum(-1), cut_off=stage < success.shape[-1],
+        reached=success.sum(-1), over_constraint=fates["over_constraint"].sum(-1),
+        timed_out=fates["timed_out"].sum(-1), cut_off=stage < success.shape[-1],
         energy_ratio=np.where(ended, np.asarray(task.energy) / cap, np.nan))
-
-
-# Mutually exclusive fates of one stage, in the order of :func:`stage_breakdown`'s counts.
-STAGE_FATES: tuple[str, ...] = ("completed", "over_constraint", "timed_out", "cut_off",
-                                "not_begun")
 
 
 def stage_breakdown(task, runs=None) -> dict:
@@ -168,15 +180,11 @@ def stage_breakdown(task, runs=None) -> dict:
     stage).
     """
     pick = (lambda x: x) if runs is None else (lambda x: x[np.asarray(runs)])
-    success, completed = pick(np.asarray(task.success)), pick(np.asarray(task.completed))
-    stage = pick(np.asarray(task.stage))
+    success = pick(np.asarray(task.success))
+    fates = _stage_fates(success, pick(np.asarray(task.completed)), pick(np.asarray(task.stage)))
     omega = pick(np.asarray(task.params.omega))
     sequence = pick(np.asarray(task.params.sequence))
     position = np.broadcast_to(np.arange(success.shape[-1]), success.shape)
-    ended = position < stage[..., None]
-    fates = dict(completed=ended & completed, over_constraint=ended & success & ~completed,
-                 timed_out=ended & ~success, cut_off=position == stage[..., None],
-                 not_begun=position > stage[..., None])
 
     def group(names) -> dict:
         out = {}

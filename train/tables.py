@@ -379,6 +379,7 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
         jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 2), i), E))(ids)
     final = evaluate_runs(env, method, run_params, policy, envs.stack_params(tasks), ekeys,
                           EvalConfig(max_steps=cfg.max_steps))
+    final = jax.device_get(final)  # one host copy: every cell's counts below index it
     completed = np.asarray(final.completed).sum(-1)  # (R, E)
     outcomes = stage_outcomes(final, env.config.domain)  # why stages failed, (R, E[, 4])
     nonfinite = int(np.asarray(final.nonfinite).sum())
