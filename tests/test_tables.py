@@ -206,3 +206,63 @@ def test_cached_cell_of_another_config_is_refused_before_work(root, monkeypatch)
     with pytest.raises(ValueError, match="negatives: cached 'episode', now 'batch'"):
         run_table(other, log=lambda m: None)
     assert calls == ["bc"]  # refused before bc's cell was computed again
+
+
+def test_gather_cells_makes_one_table_of_several_runs(tmp_path):
+    """Cells of runs made elsewhere join one table; a conflict is refused before any write."""
+    a, b, out = (str(tmp_path / n) for n in ("a", "b", "out"))
+    tables.write_json(cell_path(a, "duskill", "speed", "source"),
+                      _cell("DuSkill", "speed", "source", 3.9))
+    tables.write_json(cell_path(a, "spirl-c*", "speed", "level3"),
+                      _cell("SPiRL-c*", "speed", "level3", 3.2))
+    tables.write_json(cell_path(b, "duskill", "speed", "level3"),
+                      _cell("DuSkill", "speed", "level3", 3.4))
+    # the same cell in two sources with the same bytes is fine
+    tables.write_json(cell_path(b, "spirl-c*", "speed", "level3"),
+                      _cell("SPiRL-c*", "speed", "level3", 3.2))
+    keys = tables.gather_cells([a, b], out)
+    assert keys == [("duskill", "speed", "level3"), ("duskill", "speed", "source"),
+                    ("spirl-c*", "speed", "level3")]
+    tables.write_tables(TableConfig(data="-", out=out, methods=("spirl-c*", "duskill"),
+                                    domains=("speed",)))
+    md = open(os.path.join(out, "table1.md")).read()
+    assert "| speed | level3 | 3.20 ± 0.10 | 3.12 ± 0.22 | 3.40 ± 0.10 | 3.81 ± 0.06 |" in md
+    assert "duskill/speed: 12.8%" in md  # 1 - 3.4 / 3.9, across the two sources
+
+    c = tmp_path / "c"  # another run's different copy of a cell already gathered
+    tables.write_json(cell_path(str(c), "duskill", "speed", "level3"),
+                      _cell("DuSkill", "speed", "level3", 2.0))
+    tables.write_json(cell_path(str(c), "duskill", "wind", "level3"),
+                      _cell("DuSkill", "wind", "level3", 2.0))
+    with pytest.raises(ValueError, match="different content"):
+        tables.gather_cells([b, str(c)], str(tmp_path / "out2"))
+    assert not (tmp_path / "out2").exists()
+    with pytest.raises(ValueError, match="exists and differs"):
+        tables.gather_cells([str(c)], out)
+    assert load_cell(out, "duskill", "wind", "level3") is None  # nothing written
+    tables.gather_cells([str(c)], out, overwrite=True)
+    assert load_cell(out, "duskill", "speed", "level3")["mean"] == 2.0
+
+    bad = tmp_path / "bad" / "cells" / "duskill"
+    bad.mkdir(parents=True)
+    (bad / "speed-source.json").write_text("{}")
+    with pytest.raises(ValueError, match="speed-source.json is not a cell"):
+        tables.gather_cells([str(tmp_path / "bad")], out)
+    with pytest.raises(ValueError, match="has no cells/ folder"):
+        tables.gather_cells([str(tmp_path / "nothing")], out)
+
+
+def test_tables_command_refuses_to_overwrite_a_table(tmp_path, capsys):
+    from train.cli import main
+
+    src, out = str(tmp_path / "src"), str(tmp_path / "out")
+    tables.write_json(cell_path(src, "bc", "wind", "source"), _cell("BC", "wind", "source", 3.9))
+    assert main(["tables", src, "--out", out, "--domains", "wind"]) == 0
+    md = open(os.path.join(out, "table1.md")).read()
+    assert "| wind | source | 3.90 ± 0.10 | 3.32 ± 0.41 |" in md
+    with pytest.raises(SystemExit, match="table1.md exists; pass --overwrite"):
+        main(["tables", src, "--out", out])
+    with pytest.raises(SystemExit, match="unknown level 'level9'"):
+        main(["tables", src, "--out", str(tmp_path / "o2"), "--levels", "level9"])
+    assert not (tmp_path / "o2").exists()
+    assert main(["tables", src, "--out", out, "--overwrite", "--domains", "wind"]) == 0

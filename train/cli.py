@@ -9,6 +9,7 @@ Subcommands:
   fewshot     fine-tune a pretraining run's policies on one target's few-shot set.
   evaluate    evaluate a few-shot folder's policies in the MJX env.
   table1      the few-shot imitation table (Table 1; Table 3 with the ablations).
+  tables      one table from the cells of table runs made elsewhere (no computing).
   embeddings  figure and linear probes of a pretrained DuSkill's z_rho / z_sigma.
   online      one online-RL run (SAC with skill priors, or BC+SAC) on a target.
   table2      the online-RL table (Table 2, speed domain) and its learning curves.
@@ -307,6 +308,36 @@ def cmd_table1(args) -> int:
     return 0
 
 
+def cmd_tables(args) -> int:
+    """Gathers the cells of several table runs into --out and writes one table of them."""
+    from duskill_mjx.methods import method_names
+    from train.tables import TableConfig, gather_cells, write_tables
+
+    try:
+        paths = [os.path.join(args.out, f"{args.name}.{ext}") for ext in ("md", "csv", "json")]
+        there = [p for p in paths if os.path.exists(p)]
+        if there and not args.overwrite:
+            raise ValueError(f"{there[0]} exists; pass --overwrite to write the table again")
+        # --methods, --domains and --levels are checked before any cell is copied
+        TableConfig(data="-", out=args.out, methods=tuple(args.methods or ["duskill"]),
+                    domains=tuple(args.domains), levels=tuple(args.levels))
+        keys = gather_cells(args.sources, args.out, overwrite=args.overwrite)
+        if not keys:
+            raise ValueError(f"no cells in {', '.join(args.sources)}")
+        found = {m for m, _, _ in keys}
+        methods = args.methods or [m for m in method_names() if m in found]
+        cfg = TableConfig(data="-", out=args.out, methods=tuple(methods),
+                          domains=tuple(args.domains), levels=tuple(args.levels))
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"error: {e}") from None
+    write_tables(cfg, name=args.name)
+    with open(paths[0]) as f:
+        print(f.read())
+    print(f"gathered {len(keys)} cells into {args.out}/cells; wrote {args.out}/{args.name}.md, "
+          f".csv, .json")
+    return 0
+
+
 def cmd_fewshot(args) -> int:
     """Few-shot fine-tuning of a pretraining run's seeds on one target."""
     from duskill_mjx.fewshot import FewShotConfig
@@ -499,6 +530,24 @@ def build_parser() -> argparse.ArgumentParser:
                          "(repeatable; a cached cell of another config is refused, so use a "
                          "fresh --out)")
     tb.set_defaults(func=cmd_table1)
+
+    ts = sub.add_parser("tables", help="one table from the cells of several table runs",
+                        description="Copies the cells of table runs made elsewhere (each "
+                        "SOURCE a `table1 --out` folder, or any folder with a cells/ inside) "
+                        "into OUT/cells and writes OUT/NAME.{md,csv,json} from them, as "
+                        "`table1` would; nothing is computed. A cell found twice with "
+                        "different content is refused.")
+    ts.add_argument("sources", nargs="+", metavar="SOURCE", help="folders holding cells/")
+    ts.add_argument("--out", required=True, help="output folder (cells/ and the table files)")
+    ts.add_argument("--methods", nargs="+", default=None,
+                    help="the table's columns, in order (default: every method found)")
+    ts.add_argument("--domains", nargs="+", default=list(DOMAINS), help="default: all")
+    ts.add_argument("--levels", nargs="+", default=list(LEVELS), help="default: all")
+    ts.add_argument("--name", default="table1", help="file name (default %(default)s; e.g. "
+                    "table3 with --methods du hdu duskill --levels level3)")
+    ts.add_argument("--overwrite", action="store_true",
+                    help="replace the table files and cells of OUT that differ")
+    ts.set_defaults(func=cmd_tables)
 
     from train.embeddings import add_embeddings_parser
     from train.table2 import add_online_parsers

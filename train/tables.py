@@ -593,6 +593,65 @@ def stage_lines(cells: dict, names: dict) -> list[str]:
     return lines
 
 
+def gather_cells(sources, out: str, overwrite: bool = False) -> list[tuple[str, str, str]]:
+    """Copies the cells of table runs made elsewhere (other machines, other calls) into
+    ``out/cells/``, so that :func:`write_tables` can make one table of them all.
+
+    Args:
+      sources: folders that each hold a ``cells/`` folder (a table run's ``--out``).
+      out: the folder to gather into (created if missing; may be one of ``sources``).
+      overwrite: replace a cell that ``out`` already holds with different content.
+
+    Returns:
+      (method key, domain, level) of every cell now in ``out`` from ``sources``, sorted.
+
+    Raises:
+      ValueError, before anything is written: a source without ``cells/``; a file under
+        it that is not ``<method>/<domain>_<level>.json`` of a known method, domain and
+        level; a corrupt or foreign cell; one cell in two sources with different
+        content; or, without ``overwrite``, a different cell already in ``out``.
+    """
+    found = {}  # (method, domain, level) -> (path, text)
+    for src in sources:
+        root = os.path.join(src, "cells")
+        if not os.path.isdir(root):
+            raise ValueError(f"{src} has no cells/ folder (it should be a table run's --out)")
+        for method in sorted(os.listdir(root)):
+            if method.lower() not in method_names() or not os.path.isdir(
+                    os.path.join(root, method)):
+                raise ValueError(f"{os.path.join(root, method)}: not a folder of a known "
+                                 f"method ({', '.join(method_names())})")
+            for fname in sorted(os.listdir(os.path.join(root, method))):
+                stem, ext = os.path.splitext(fname)
+                domain, _, level = stem.partition("_")
+                path = os.path.join(root, method, fname)
+                try:
+                    if ext != ".json":
+                        raise ValueError("not a .json file")
+                    parse_domain(domain)
+                    suite.parse_level(level)
+                except ValueError as e:
+                    raise ValueError(f"{path} is not a cell <domain>_<level>.json ({e})") from None
+                load_cell(src, method, domain, level)  # refuses corrupt and foreign files
+                with open(path) as f:
+                    text = f.read()
+                key = (method.lower(), domain, level)
+                if key in found and found[key][1] != text:
+                    raise ValueError(f"{found[key][0]} and {path} are the same cell with "
+                                     f"different content; gather from one of them")
+                found.setdefault(key, (path, text))
+    for key, (path, text) in found.items():
+        dest = cell_path(out, *key)
+        if not overwrite and os.path.exists(dest):
+            with open(dest) as f:
+                if f.read() != text:
+                    raise ValueError(f"{dest} exists and differs from {path}; pass overwrite "
+                                     f"to replace it")
+    for key, (_, text) in found.items():
+        write_text(cell_path(out, *key), text)
+    return sorted(found)
+
+
 def write_tables(cfg: TableConfig, wall_s: float = 0.0, name: str = "table1") -> dict:
     """<name>.md / .csv / .json from the cached cells (ours beside the paper's)."""
     cells = {(m.lower(), d, lv): load_cell(cfg.out, m, d, lv)
@@ -657,4 +716,5 @@ def write_tables(cfg: TableConfig, wall_s: float = 0.0, name: str = "table1") ->
 
 
 __all__ = ["TableConfig", "cell_path", "fewshot_curve", "fit_fewshot_runs", "first_trajectories",
-           "load_cell", "load_models", "run_method", "run_table", "write_tables", "TABLE1_METHODS"]
+           "gather_cells", "load_cell", "load_models", "run_method", "run_table", "write_tables",
+           "TABLE1_METHODS"]
