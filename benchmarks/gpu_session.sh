@@ -45,6 +45,10 @@ T0=$(date +%s); LIMIT=${LIMIT:-570}
 CB="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"  # the *_cb steps: loops in CUDA graphs
 left() { echo $(( LIMIT - ($(date +%s) - T0) )); }
 R=/tmp/gpu_session/r; rm -rf $R; mkdir -p $R  # outside $OUT: only the tarballs go back
+# A second run in the same call (another T1ARGS) keeps the first's tarball as results.1.tgz
+# (then results.2.tgz, ...) instead of overwriting it.
+if [ -e $OUT/results.tgz ]; then n=1; while [ -e $OUT/results.$n.tgz ]; do n=$((n + 1)); done
+  mv $OUT/results.tgz $OUT/results.$n.tgz; fi
 (nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; git log --oneline -1; python -c "import jax; print(jax.__version__, jax.devices())") > $R/card.txt 2>&1
 collect() {  # the table runs' outputs into $R, then $R into partial.tgz
   mkdir -p $R/t1 $R/t2 && cp -r /tmp/t1/cells /tmp/t1/embeddings /tmp/t1/table1.* $R/t1/ 2>/dev/null
