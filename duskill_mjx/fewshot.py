@@ -1,4 +1,5 @@
-"""Few-shot imitation: fine-tune the high-level policy through the frozen decoder.
+"""Few-shot imitation: fine-tune the high-level policy through the guided decoder,
+frozen as in the paper (or, for the diagnostic DuSkill*, fine-tuned too).
 
 The policy pi(z_rho, z_sigma | s_t) = pi_rho(z_rho | s_t) pi_sigma(z_sigma | z_rho) has
 the priors' architecture and starts from their parameters (paper, "Downstream Policy
@@ -6,6 +7,9 @@ Learning"). Its loss is L_rec of the paper: the guided decoder's noise-predictio
 on the target's actions, with (z_rho, z_sigma) drawn from the policy at the window's
 first state (reparameterized, so the gradient reaches the policy). The skill model's
 parameters are an argument that is never updated and sits behind ``stop_gradient``.
+With ``finetune_decoder`` (DuSkill*, ours, not a paper column) the policy also holds a
+copy of the decoder's two noise networks (``DECODER_NAMES``), overlaid on the skill
+parameters wherever the policy acts or is scored, and trained by the same loss.
 
 :func:`make_fewshot_trainer` is the shared driver: it fine-tunes any Method's policy on
 its few-shot set, many runs in one jitted program.
@@ -27,6 +31,9 @@ from duskill_mjx.duskill import DuSkill, make_duskill
 from duskill_mjx.method import Method, make_adam_update
 
 Params = Any
+# The guided decoder's parameters (duskill.MODULE_NAMES' noise networks): what
+# ``finetune_decoder`` adds to the policy.
+DECODER_NAMES = ("eps_rho", "eps_sigma")
 
 
 class FewShot(NamedTuple):
@@ -37,31 +44,48 @@ class FewShot(NamedTuple):
     act_latents: Any
     loss: Any
     update: Any
+    merge: Any
 
 
 def make_fewshot(config: DuSkillConfig, model: Optional[DuSkill] = None,
-                 lr: Optional[float] = None) -> FewShot:
+                 lr: Optional[float] = None, *, finetune_decoder: bool = False) -> FewShot:
     """Few-shot imitation for a pretrained DuSkill.
 
     Returns a FewShot of:
       init_policy(skill_params) -> policy_params: {"pi_rho", "pi_sigma"} copied from the
-        priors.
+        priors; with ``finetune_decoder`` also {"eps_rho", "eps_sigma"} copied from the
+        decoder.
       init_opt_state(policy_params) -> Adam(lr, default config.lr) state.
       act_latents(policy_params, skill_params, s_t (B, S), key) -> (z_rho (B, Zr),
         z_sigma (B, Zs)): the policy's skill choice.
       loss(policy_params, skill_params, window, key) -> (L_rec, metrics).
       update(policy_params, opt_state, skill_params, window, key) ->
         (policy_params, opt_state, metrics). skill_params is read, never changed.
+      merge(policy_params, skill_params) -> the skill params the policy acts with:
+        ``skill_params`` behind stop_gradient, its priors replaced by the policy's and,
+        with ``finetune_decoder``, its noise networks by the policy's (decode with these).
+
+    Raises:
+      ValueError: ``finetune_decoder`` not a bool.
     """
+    if not isinstance(finetune_decoder, bool):
+        raise ValueError(f"make_fewshot: finetune_decoder must be a bool, got "
+                         f"{finetune_decoder!r}")
     model = make_duskill(config) if model is None else model
 
     def init_policy(skill_params: Params) -> Params:
-        return {"pi_rho": skill_params["prior_rho"], "pi_sigma": skill_params["prior_sigma"]}
+        policy = {"pi_rho": skill_params["prior_rho"], "pi_sigma": skill_params["prior_sigma"]}
+        if finetune_decoder:
+            policy.update({n: skill_params[n] for n in DECODER_NAMES})
+        return policy
 
     def _as_prior(policy_params, skill_params):
         frozen = jax.lax.stop_gradient(skill_params)
-        return {**frozen, "prior_rho": policy_params["pi_rho"],
-                "prior_sigma": policy_params["pi_sigma"]}
+        merged = {**frozen, "prior_rho": policy_params["pi_rho"],
+                  "prior_sigma": policy_params["pi_sigma"]}
+        if finetune_decoder:
+            merged.update({n: policy_params[n] for n in DECODER_NAMES})
+        return merged
 
     def act_latents(policy_params, skill_params, s_t, key):
         z = model.prior(_as_prior(policy_params, skill_params), s_t, key)
@@ -84,7 +108,7 @@ def make_fewshot(config: DuSkillConfig, model: Optional[DuSkill] = None,
         return rec, {"rec": rec, "pi_rho_std": jnp.mean(jnp.exp(z.p_rho.log_std))}
 
     init_opt_state, update = make_adam_update(loss, config.lr if lr is None else lr)
-    return FewShot(init_policy, init_opt_state, act_latents, loss, update)
+    return FewShot(init_policy, init_opt_state, act_latents, loss, update, _as_prior)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,5 +1,5 @@
-"""Baselines and ablations (SPiRL, SPiRL*, SPiRL-c, SPiRL-c*, FIST*, DU, HDU) as Methods:
-tiny models on a synthetic dataset, CPU only."""
+"""Baselines and ablations (SPiRL, SPiRL*, SPiRL-c, SPiRL-c*, FIST*, DU, HDU) as Methods, and
+DuSkill / DuSkill*'s few-shot: tiny models on a synthetic dataset, CPU only."""
 
 import dataclasses
 import functools
@@ -30,7 +30,8 @@ TABLE_NAMES = {"spirl": "SPiRL", "spirl*": "SPiRL*", "spirl-c": "SPiRL-c",
 
 
 def config_of(name):
-    return {"fist*": FIST_CFG, "du": DU_CFG, "hdu": DU_CFG}.get(name, SPIRL_CFG)
+    return {"fist*": FIST_CFG, "du": DU_CFG, "hdu": DU_CFG, "duskill": DU_CFG,
+            "duskill*": DU_CFG}.get(name, SPIRL_CFG)
 
 
 def synthetic_dataset(seed, n=6, t_max=24, shift=0.0):
@@ -416,3 +417,58 @@ def test_fewshot_moves_the_decoder_only_in_star_variants(name):
     if name == "fist*":  # the bank gets zero updates
         for a, b in zip(jax.tree.leaves(policy["bank"]), jax.tree.leaves(policy0["bank"])):
             np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("name", ("duskill", "duskill*"))
+def test_fewshot_moves_duskills_decoder_only_in_duskill_star(name):
+    method, _, params, _ = pretrained(name)
+    star = name == "duskill*"
+    assert (method.name, method.pretrain_name) == (("DuSkill*", "duskill") if star
+                                                   else ("DuSkill", None))
+    if star:  # the same pretraining program as DuSkill's: the same models
+        for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(pretrained("duskill")[2])):
+            np.testing.assert_array_equal(a, b)
+    policy0, policy, losses = finetuned(name)
+    assert np.all(np.isfinite(losses))
+    assert losses[-20:].mean() < losses[:20].mean(), name
+    assert _differ(policy["pi_rho"], policy0["pi_rho"])  # the policy learned
+    decoder = {"eps_rho", "eps_sigma"}
+    assert set(policy) == {"pi_rho", "pi_sigma"} | (decoder if star else set())
+    if star:  # started from the pretrained decoder, then moved
+        for n in decoder:
+            for a, b in zip(jax.tree.leaves(policy0[n]), jax.tree.leaves(params[n])):
+                np.testing.assert_array_equal(a, b)
+        assert _differ(policy["eps_rho"], policy0["eps_rho"])
+    # The decoder that act uses: off a skill boundary (t % h != 0) act decodes the carried
+    # latents, so only the decoder can tell the fine-tuned policy from the initial one.
+    act = jax.jit(jax.vmap(method.act, in_axes=(None, None, 0, None, 0, 0)))
+    n = 8
+    obs = jax.random.normal(jax.random.PRNGKey(10), (n, S))
+    carry = (jax.random.normal(jax.random.PRNGKey(11), (n, DU_CFG.latent_rho)),
+             jax.random.normal(jax.random.PRNGKey(12), (n, DU_CFG.latent_sigma)))
+    keys = jax.random.split(jax.random.PRNGKey(13), n)
+    t = jnp.int32(1)
+    before, carry0 = act(params, policy0, obs, t, carry, keys)
+    after, carry1 = act(params, policy, obs, t, carry, keys)
+    for a, b, c in zip(carry0, carry1, carry):  # the carried latents, kept
+        np.testing.assert_array_equal(a, c)
+        np.testing.assert_array_equal(b, c)
+    if star:
+        assert float(jnp.max(jnp.abs(after - before))) > 1e-4
+    else:
+        np.testing.assert_array_equal(after, before)
+    # The pretrained params are read, never changed: the few-shot loss has no gradient
+    # with respect to them.
+    window = make_window_sampler(DEMOS, H, 16)(jax.random.PRNGKey(14))
+    grads = jax.grad(lambda p: method.fewshot_loss(policy, p, window,
+                                                   jax.random.PRNGKey(15))[0])(params)
+    assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads))
+
+
+def test_duskill_finetune_decoder_must_be_a_bool():
+    from duskill_mjx.fewshot import make_fewshot
+
+    with pytest.raises(ValueError, match="finetune_decoder must be a bool"):
+        make_method("duskill", DU_CFG, finetune_decoder=1)
+    with pytest.raises(ValueError, match="finetune_decoder must be a bool"):
+        make_fewshot(DU_CFG, finetune_decoder="yes")

@@ -14,6 +14,9 @@ from duskill_mjx.method import Method
 # name -> (module in this package, factory name, keyword arguments)
 _REGISTRY = {
     "duskill": ("duskill", "make_duskill_method", {}),
+    # DuSkill whose few-shot also fine-tunes the guided decoder (a diagnostic, ours, not a
+    # paper column); it loads DuSkill's pretrained models
+    "duskill*": ("duskill", "make_duskill_method", {"finetune_decoder": True}),
     "bc": ("bc", "make_bc_method", {}),
     "spirl": ("spirl", "make_spirl_method", {"closed_loop": False, "finetune_decoder": False}),
     "spirl*": ("spirl", "make_spirl_method", {"closed_loop": False, "finetune_decoder": True}),

@@ -4,9 +4,16 @@ Pretraining: Algorithm 1's loss (L_DHVAE + L_prior). Few-shot: the high-level po
 pi_rho(z_rho | s) pi_sigma(z_sigma | z_rho), started from the priors, fine-tuned with
 L_rec through the frozen guided decoder (:mod:`duskill_mjx.fewshot`). Acting: every h
 steps the policy picks (z_rho, z_sigma) from s_t; every step the decoder samples a_t.
+
+DuSkill* (``finetune_decoder=True``; ours, a diagnostic, not a paper column): the same
+pretraining (it loads DuSkill's models), but its few-shot also fine-tunes a copy of the
+decoder's noise networks eps_rho / eps_sigma, as SPiRL-c* does its decoder, and it acts
+with that decoder.
 """
 
 from __future__ import annotations
+
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -17,12 +24,25 @@ from duskill_mjx.fewshot import make_fewshot
 from duskill_mjx.method import Method
 
 
-def make_duskill_method(config: DuSkillConfig = DuSkillConfig(), *, name: str = "DuSkill",
-                        sample_steps=None, fewshot_lr=None) -> Method:
+def make_duskill_method(config: DuSkillConfig = DuSkillConfig(), *,
+                        name: Optional[str] = None, sample_steps=None, fewshot_lr=None,
+                        finetune_decoder: bool = False) -> Method:
     """DuSkill's Method. ``sample_steps`` (static) overrides the decoder's sampler steps at
-    evaluation (None: ``config.sample_steps``, the full K-step DDPM by default)."""
+    evaluation (None: ``config.sample_steps``, the full K-step DDPM by default).
+    ``finetune_decoder`` makes DuSkill*: the policy also holds {"eps_rho", "eps_sigma"},
+    fine-tuned with it; it pretrains as DuSkill (``pretrain_name`` "duskill"). ``name``:
+    the table name (None: "DuSkill" or "DuSkill*").
+
+    Raises:
+      ValueError: ``finetune_decoder`` not a bool.
+    """
+    if not isinstance(finetune_decoder, bool):
+        raise ValueError(f"make_duskill_method: finetune_decoder must be a bool, got "
+                         f"{finetune_decoder!r}")
+    if name is None:
+        name = "DuSkill*" if finetune_decoder else "DuSkill"
     model = make_duskill(config)
-    fs = make_fewshot(config, model, lr=fewshot_lr)
+    fs = make_fewshot(config, model, lr=fewshot_lr, finetune_decoder=finetune_decoder)
     h = config.horizon
 
     def pretrain_loss(params, window, key):
@@ -40,11 +60,15 @@ def make_duskill_method(config: DuSkillConfig = DuSkillConfig(), *, name: str = 
         pick = (t % h) == 0
         z_rho = jnp.where(pick, new_rho[0], carry[0])
         z_sigma = jnp.where(pick, new_sigma[0], carry[1])
-        a = model.decode(params, obs[None], z_rho[None], z_sigma[None], k_dec,
+        # DuSkill decodes with the pretrained params; DuSkill* with its fine-tuned decoder.
+        decoder = fs.merge(policy, params) if finetune_decoder else params
+        a = model.decode(decoder, obs[None], z_rho[None], z_sigma[None], k_dec,
                          steps=sample_steps)[0]
         return a, (z_rho, z_sigma)
 
     return Method(name=name, config=config, horizon=h, init=model.init,
                   pretrain_loss=pretrain_loss, init_policy=init_policy,
                   fewshot_loss=fs.loss, init_carry=init_carry, act=act,
-                  fewshot_lr=fewshot_lr)
+                  fewshot_lr=fewshot_lr,
+                  # DuSkill* pretrains exactly as DuSkill (registry name)
+                  pretrain_name="duskill" if finetune_decoder else None)
