@@ -640,15 +640,19 @@ def gather_cells(sources, out: str, overwrite: bool = False) -> list[tuple[str, 
                     raise ValueError(f"{found[key][0]} and {path} are the same cell with "
                                      f"different content; gather from one of them")
                 found.setdefault(key, (path, text))
+    pending = []  # (dest, text): the cells out lacks or holds with other content
     for key, (path, text) in found.items():
         dest = cell_path(out, *key)
-        if not overwrite and os.path.exists(dest):
+        if os.path.exists(dest):
             with open(dest) as f:
-                if f.read() != text:
-                    raise ValueError(f"{dest} exists and differs from {path}; pass overwrite "
-                                     f"to replace it")
-    for key, (_, text) in found.items():
-        write_text(cell_path(out, *key), text)
+                if f.read() == text:
+                    continue  # already there (e.g. out is one of the sources)
+            if not overwrite:
+                raise ValueError(f"{dest} exists and differs from {path}; pass overwrite "
+                                 f"to replace it")
+        pending.append((dest, text))
+    for dest, text in pending:
+        write_text(dest, text)
     return sorted(found)
 
 
