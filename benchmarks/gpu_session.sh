@@ -28,6 +28,10 @@
 #            duskill --levels source"); t1_<domain> the same on one domain
 #   t2       Table 2 (T2ARGS), reusing /tmp/t1's speed models where they exist, else
 #            pretraining
+#   curve    the few-shot sample-efficiency curve (speed Level 3, 1 to 20 trajectories) into
+#            /tmp/t1, sharing its cells and models; first generates /tmp/shots (20 few-shot
+#            trajectories per speed Level-3 target) if missing. CURVEARGS, e.g.
+#            "--curve-methods duskill spirl-c"
 #   sw       a SAC sweep, `duskill-mjx online` with SWARGS (e.g. "--method duskill --level
 #            level3 --seeds 2 --sweep actor_start=0,5000 --sweep alpha_lr=0.0003,0"), into
 #            /tmp/sw (resumed on a warm machine); its sweep.md and result.json come back.
@@ -52,6 +56,7 @@ if [ -e $OUT/results.tgz ]; then n=1; while [ -e $OUT/results.$n.tgz ]; do n=$((
 (nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; git log --oneline -1; python -c "import jax; print(jax.__version__, jax.devices())") > $R/card.txt 2>&1
 collect() {  # the table runs' outputs into $R, then $R into partial.tgz
   mkdir -p $R/t1 $R/t2 && cp -r /tmp/t1/cells /tmp/t1/embeddings /tmp/t1/table1.* $R/t1/ 2>/dev/null
+  cp /tmp/t1/fewshot_curve.* $R/t1/ 2>/dev/null
   cp /tmp/t2/table2.* /tmp/t2/curves.* /tmp/t2/sweep_*.md $R/t2/ 2>/dev/null
   mkdir -p $R/sw  # each method's online record, also before the table exists
   for f in /tmp/t2/online/*/result.json /tmp/sw*/online/*/sweep.md /tmp/sw*/online/*/result.json; do
@@ -68,7 +73,7 @@ for s in ${STEPS}; do
   # <step>_cb / <step>_at0: the same step with the CB flags / autotuning off, into $R/cb / $R/at0.
   b=$s; O=$R; X=${XLA_FLAGS:-}
   case $s in *_cb) b=${s%_cb}; O=$R/cb; X="$X $CB" ;; *_at0) b=${s%_at0}; O=$R/at0; X="$X --xla_gpu_autotune_level=0" ;; esac
-  case $b in t1*|t2|em|sw*) [ -f /tmp/suite/manifest.json ] || \
+  case $b in t1*|t2|em|sw*|curve) [ -f /tmp/suite/manifest.json ] || \
     step ds python benchmarks/datasets.py --out $R --keep /tmp/suite --schedule queue ;; esac
   mkdir -p $O; K=""; [ $O = $R ] && K="--keep /tmp/suite"  # only the plain ds step keeps its suite
   run() { step $s env XLA_FLAGS="$X" "$@"; }
@@ -90,6 +95,11 @@ for s in ${STEPS}; do
     t1_*) d=${b#t1_}; run python -m train.cli table1 --data /tmp/suite --out /tmp/t1 --domains $d "${T1A[@]}" ;;
     t2) m=""; [ -d /tmp/t1/models/duskill/speed_source ] && m="--models /tmp/t1"  # else t2 pretrains
         run python -m train.cli table2 --data /tmp/suite $m --out /tmp/t2 ${T2ARGS:-} ;;
+    curve) [ -f /tmp/shots/manifest.json ] || step shots python -m train.cli datasets \
+          --out /tmp/shots --domains speed --levels level3 --splits fewshot \
+          --fewshot-per-config 20 --spare-per-config 2
+        run python -m train.cli reproduce --data /tmp/suite --shots-data /tmp/shots \
+          --out /tmp/t1 --parts curve ${CURVEARGS:-} ;;
     sw*) v=SWARGS${b#sw}; run python -m train.cli online --data /tmp/suite --out /tmp/$b ${!v:-} ;;
     *) echo "unknown step $s" >> $R/steps.txt ;;
   esac

@@ -30,6 +30,7 @@ def test_help_for_each_command(capsys):
     (["fewshot", "--checkpoint", "/nonexistent", "--data", "/nonexistent",
       "--target", "nope"], "unknown target 'nope'"),
     (["reproduce", "--data", "/nonexistent"], "manifest.json does not exist"),
+    (["reproduce", "--data", "/nonexistent", "--curve-methods", "dusk"], "unknown method 'dusk'"),
     # online/table2 leave --max-steps at None: their defaults must get past the CLI checks
     (["table2", "--data", "/nonexistent", "--methods", "duskill"], "manifest.json does not exist"),
     (["table2", "--data", "/nonexistent", "--targets-per-level", "0"], "targets_per_level"),

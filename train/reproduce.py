@@ -60,16 +60,20 @@ def table_config(data: str, out: str, preset: str, methods, levels) -> TableConf
 
 def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optional[str] = None,
               shots=(1, 3, 5, 10, 20), parts=("table1", "table3", "table2", "curve"),
-              log: Callable[[str], None] = print) -> dict:
+              curve_methods=CURVE_METHODS, log: Callable[[str], None] = print) -> dict:
     """Runs the requested ``parts`` into ``out`` (see the module doc); returns the record.
 
     ``shots_data``: a dataset root with >= max(shots) few-shot trajectories per target
     (``duskill-mjx datasets --splits fewshot --fewshot-per-config 20``); the curve is
-    skipped without it.
+    skipped without it. ``curve_methods``: the curve's methods (default the paper's figure's,
+    :data:`CURVE_METHODS`), e.g. a subset that fits one GPU call.
     """
     unknown = set(parts) - {"table1", "table3", "table2", "curve"}
     if unknown:
         raise ValueError(f"unknown parts {sorted(unknown)}; known: table1 table3 table2 curve")
+    curve_methods = tuple(curve_methods)
+    if "curve" in parts:  # a bad method name fails here, before any table runs
+        table_config(data, out, "paper", curve_methods, ("level3",))
     record = dict(preset=preset, device=jax.devices()[0].device_kind, wall_s={})
     if "table1" in parts:
         t0 = time.perf_counter()
@@ -99,11 +103,11 @@ def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optiona
             log("sample-efficiency curve skipped: no --shots-data")
         else:
             t0 = time.perf_counter()
-            cfg = table_config(data, out, preset, CURVE_METHODS, ("level3",))
+            cfg = table_config(data, out, preset, curve_methods, ("level3",))
             if preset == "cpu":
                 shots = tuple(k for k in shots if k <= 2) or (1,)
             curves = [fewshot_curve(cfg, m, "speed", "level3", shots_data, shots, log)
-                      for m in CURVE_METHODS]
+                      for m in curve_methods]
             write_curve(out, curves, shots)
             record["wall_s"]["curve"] = time.perf_counter() - t0
     write_json(os.path.join(out, "reproduce.json"), record)
@@ -142,6 +146,9 @@ def add_reproduce_parser(sub) -> None:
                    help="paper: the paper's protocol (GPU); cpu: tiny networks and budgets "
                    "on speed Source / Level 3 (a smoke test, not a result)")
     p.add_argument("--parts", nargs="+", default=["table1", "table3", "table2", "curve"])
+    p.add_argument("--curve-methods", nargs="+", default=list(CURVE_METHODS),
+                   help="the sample-efficiency curve's methods (default: the paper's figure's, "
+                   "%(default)s)")
     p.set_defaults(func=cmd_reproduce)
 
 
@@ -150,6 +157,8 @@ def cmd_reproduce(args) -> int:
     from train.cli import _enable_compilation_cache
 
     try:
+        if "curve" in args.parts:  # a bad method name, before reading any data
+            table_config(args.data, args.out, "paper", args.curve_methods, ("level3",))
         read_manifest(args.data)
         if args.shots_data:
             read_manifest(args.shots_data)
@@ -159,6 +168,7 @@ def cmd_reproduce(args) -> int:
     try:
         rec = reproduce(args.data, args.out, preset=args.preset,
                         shots_data=args.shots_data or None, parts=tuple(args.parts),
+                        curve_methods=tuple(args.curve_methods),
                         log=lambda m: print(m, flush=True))
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
