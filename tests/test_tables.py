@@ -266,3 +266,20 @@ def test_tables_command_refuses_to_overwrite_a_table(tmp_path, capsys):
         main(["tables", src, "--out", str(tmp_path / "o2"), "--levels", "level9"])
     assert not (tmp_path / "o2").exists()
     assert main(["tables", src, "--out", out, "--overwrite", "--domains", "wind"]) == 0
+
+
+def test_write_curve_writes_every_point_of_every_method(tmp_path):
+    from train.reproduce import write_curve
+
+    curves = [dict(method=m, domain="speed", level="level3", seeds=3, device="cpu",
+                   curve={1: (1.5 + i, 0.25), 3: (2.0 + i, 0.5), 20: (3.5, 0.0)})
+              for i, m in enumerate(("DuSkill", "SPiRL-c"))]
+    write_curve(str(tmp_path), curves, (1, 3, 20))
+    rows = (tmp_path / "fewshot_curve.csv").read_text().splitlines()
+    assert rows[0] == "method,domain,level,trajectories,mean,std,seeds,device"
+    assert rows[1:] == [f"{m},speed,level3,{k},{mean:.4f},{std:.4f},3,cpu"
+                        for c in curves for m in [c["method"]]
+                        for k, (mean, std) in c["curve"].items()]
+    back = json.loads((tmp_path / "fewshot_curve.json").read_text())
+    assert [c["method"] for c in back] == ["DuSkill", "SPiRL-c"]
+    assert (tmp_path / "fewshot_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
