@@ -237,6 +237,13 @@ def test_gather_cells_makes_one_table_of_several_runs(tmp_path):
     with pytest.raises(ValueError, match="different content"):
         tables.gather_cells([b, str(c)], str(tmp_path / "out2"))
     assert not (tmp_path / "out2").exists()
+    # a selection gathers only its cells: the conflict outside it neither blocks nor travels
+    assert tables.gather_cells([b, str(c)], str(tmp_path / "out3"), domains=("wind",)) == [
+        ("duskill", "wind", "level3")]
+    assert tables.gather_cells([a, b], str(tmp_path / "out3"), methods=("spirl-c*",),
+                               levels=("level3",)) == [("spirl-c*", "speed", "level3")]
+    assert sorted(os.listdir(tmp_path / "out3" / "cells")) == ["duskill", "spirl-c*"]
+    assert load_cell(str(tmp_path / "out3"), "duskill", "speed", "level3") is None
     with pytest.raises(ValueError, match="exists and differs"):
         tables.gather_cells([str(c)], out)
     assert load_cell(out, "duskill", "wind", "level3") is None  # nothing written

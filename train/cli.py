@@ -321,7 +321,10 @@ def cmd_tables(args) -> int:
         # --methods, --domains and --levels are checked before any cell is copied
         TableConfig(data="-", out=args.out, methods=tuple(args.methods or ["duskill"]),
                     domains=tuple(args.domains), levels=tuple(args.levels))
-        keys = gather_cells(args.sources, args.out, overwrite=args.overwrite)
+        keys = gather_cells(args.sources, args.out, overwrite=args.overwrite,
+                            methods=tuple(m.lower() for m in args.methods or ()) or None,
+                            domains=tuple(args.domains),
+                            levels=tuple(args.levels))
         if not keys:
             raise ValueError(f"no cells in {', '.join(args.sources)}")
         found = {m for m, _, _ in keys}

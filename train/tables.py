@@ -593,7 +593,8 @@ def stage_lines(cells: dict, names: dict) -> list[str]:
     return lines
 
 
-def gather_cells(sources, out: str, overwrite: bool = False) -> list[tuple[str, str, str]]:
+def gather_cells(sources, out: str, overwrite: bool = False, methods=None, domains=None,
+                 levels=None) -> list[tuple[str, str, str]]:
     """Copies the cells of table runs made elsewhere (other machines, other calls) into
     ``out/cells/``, so that :func:`write_tables` can make one table of them all.
 
@@ -601,6 +602,9 @@ def gather_cells(sources, out: str, overwrite: bool = False) -> list[tuple[str, 
       sources: folders that each hold a ``cells/`` folder (a table run's ``--out``).
       out: the folder to gather into (created if missing; may be one of ``sources``).
       overwrite: replace a cell that ``out`` already holds with different content.
+      methods, domains, levels: gather only the cells of these method keys, domains and
+        levels (None: every one). The others are still checked but neither copied nor
+        compared, so a source may hold cells of another table.
 
     Returns:
       (method key, domain, level) of every cell now in ``out`` from ``sources``, sorted.
@@ -636,6 +640,9 @@ def gather_cells(sources, out: str, overwrite: bool = False) -> list[tuple[str, 
                 with open(path) as f:
                     text = f.read()
                 key = (method.lower(), domain, level)
+                if any(sel is not None and k not in sel
+                       for k, sel in zip(key, (methods, domains, levels))):
+                    continue
                 if key in found and found[key][1] != text:
                     raise ValueError(f"{found[key][0]} and {path} are the same cell with "
                                      f"different content; gather from one of them")
