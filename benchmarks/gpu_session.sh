@@ -31,7 +31,8 @@
 #   curve    the few-shot sample-efficiency curve (speed Level 3, 1 to 20 trajectories) into
 #            /tmp/t1, sharing its cells and models; first generates /tmp/shots (20 few-shot
 #            trajectories per speed Level-3 target) if missing. CURVEARGS, e.g.
-#            "--curve-methods duskill spirl-c"
+#            "--curve-methods duskill spirl-c": each method's points are cached in
+#            /tmp/t1/curves, so a later call on the warm machine adds a method
 #   sw       a SAC sweep, `duskill-mjx online` with SWARGS (e.g. "--method duskill --level
 #            level3 --seeds 2 --sweep actor_start=0,5000 --sweep alpha_lr=0.0003,0"), into
 #            /tmp/sw (resumed on a warm machine); its sweep.md and result.json come back.
@@ -56,7 +57,7 @@ if [ -e $OUT/results.tgz ]; then n=1; while [ -e $OUT/results.$n.tgz ]; do n=$((
 (nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; git log --oneline -1; python -c "import jax; print(jax.__version__, jax.devices())") > $R/card.txt 2>&1
 collect() {  # the table runs' outputs into $R, then $R into partial.tgz
   mkdir -p $R/t1 $R/t2 && cp -r /tmp/t1/cells /tmp/t1/embeddings /tmp/t1/table1.* $R/t1/ 2>/dev/null
-  cp /tmp/t1/fewshot_curve.* $R/t1/ 2>/dev/null
+  cp -r /tmp/t1/curves /tmp/t1/fewshot_curve.* $R/t1/ 2>/dev/null
   cp /tmp/t2/table2.* /tmp/t2/curves.* /tmp/t2/sweep_*.md $R/t2/ 2>/dev/null
   mkdir -p $R/sw  # each method's online record, also before the table exists
   for f in /tmp/t2/online/*/result.json /tmp/sw*/online/*/sweep.md /tmp/sw*/online/*/result.json; do

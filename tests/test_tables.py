@@ -290,3 +290,39 @@ def test_write_curve_writes_every_point_of_every_method(tmp_path):
     back = json.loads((tmp_path / "fewshot_curve.json").read_text())
     assert [c["method"] for c in back] == ["DuSkill", "SPiRL-c"]
     assert (tmp_path / "fewshot_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_curve_cache_computes_each_method_once_and_refuses_other_settings(root, monkeypatch):
+    from train import reproduce
+
+    data, out = root
+    shots = os.path.join(os.path.dirname(data), "shots")
+    df.write_manifest(shots, df.new_manifest({"tool": "test"}, []))
+    computed = []
+
+    def fake_run_method(cfg, name, cells, log=print):  # the Level-3 cell the curve needs
+        rec = _cell(name, "speed", "level3", 3.0)
+        rec["pretrain_identity"] = {"pretrain": name, "steps": cfg.pretrain_steps}
+        tables.write_json(cell_path(cfg.out, name, "speed", "level3"), rec)
+
+    def fake_curve(cfg, name, domain, level, shots_data, ks, log=print):
+        computed.append(name)
+        return dict(method=name, domain=domain, level=level, seeds=3, device="test",
+                    curve={k: (1.0 + k / 10, 0.1) for k in ks})
+
+    monkeypatch.setattr(reproduce, "run_method", fake_run_method)
+    monkeypatch.setattr(reproduce, "fewshot_curve", fake_curve)
+    cfg = TableConfig(data=data, out=out, methods=("duskill", "spirl-c"), levels=("level3",))
+    first = reproduce.cached_curve(cfg, "duskill", shots, (1, 5), log=lambda m: None)
+    again = reproduce.cached_curve(cfg, "duskill", shots, (1, 5), log=lambda m: None)
+    assert computed == ["duskill"] and again["curve"] == first["curve"] == {1: (1.1, 0.1),
+                                                                            5: (1.5, 0.1)}
+    reproduce.cached_curve(cfg, "spirl-c", shots, (1, 5), log=lambda m: None)
+    assert computed == ["duskill", "spirl-c"]  # a method added later computes alone
+    with pytest.raises(ValueError, match=r"other settings \(shots\)"):
+        reproduce.cached_curve(cfg, "duskill", shots, (1, 3, 5), log=lambda m: None)
+    other = TableConfig(data=data, out=out, methods=("duskill",), levels=("level3",),
+                        episodes=5)
+    with pytest.raises(ValueError, match=r"other settings \(episodes\)"):
+        reproduce.cached_curve(other, "duskill", shots, (1, 5), log=lambda m: None)
+    assert computed == ["duskill", "spirl-c"]

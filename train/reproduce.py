@@ -12,6 +12,7 @@ Layout of ``out``::
     table1.{md,csv,json}           Table 1 (6 methods x 3 domains x 4 levels)
     table3.{md,csv,json}           Table 3 (DU, HDU, DuSkill at Level 3)
     table2/                        Table 2 and its learning curves (train.table2)
+    curves/                        each method's curve points, cached like the cells
     fewshot_curve.{csv,json,png}   stages completed against few-shot trajectories
     reproduce.json                 what ran, on which card, how long each part took
 """
@@ -19,6 +20,7 @@ Layout of ``out``::
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import time
@@ -28,8 +30,9 @@ import jax
 
 from duskill_mjx.fewshot import FewShotConfig
 from duskill_mjx.methods import TABLE1_METHODS, TABLE3_METHODS, make_method
-from experts.dataset_format import write_bytes, write_json, write_text
-from train.tables import TableConfig, fewshot_curve, run_table
+from experts.dataset_format import jsonable, write_bytes, write_json, write_text
+from train.tables import (TableConfig, _read_json, fewshot_curve, load_cell, run_method,
+                          run_table)
 
 # The paper's sample-efficiency figure compares these (FIST: our FIST*).
 CURVE_METHODS = ("duskill", "spirl-c", "spirl-c*", "fist*")
@@ -106,12 +109,48 @@ def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optiona
             cfg = table_config(data, out, preset, curve_methods, ("level3",))
             if preset == "cpu":
                 shots = tuple(k for k in shots if k <= 2) or (1,)
-            curves = [fewshot_curve(cfg, m, "speed", "level3", shots_data, shots, log)
-                      for m in curve_methods]
+            curves = [cached_curve(cfg, m, shots_data, shots, log) for m in curve_methods]
             write_curve(out, curves, shots)
             record["wall_s"]["curve"] = time.perf_counter() - t0
     write_json(os.path.join(out, "reproduce.json"), record)
     return record
+
+
+def cached_curve(cfg: TableConfig, name: str, shots_data: str, shots,
+                 log: Callable[[str], None] = print) -> dict:
+    """Method ``name``'s sample-efficiency record (:func:`train.tables.fewshot_curve`, speed
+    Level 3), cached in ``cfg.out/curves/`` so that a rerun, or a later call that adds
+    another method, computes only the missing curves.
+
+    The cache holds what the points depend on: the shots, episodes, episode cap, seed,
+    few-shot schedule, the few-shot data (its manifest's sha256) and the Level-3 cell's
+    pretraining identity (its cell is computed first where it is missing).
+
+    Raises:
+      ValueError: a corrupt cache file, or one made under other settings (naming them).
+    """
+    if load_cell(cfg.out, name, "speed", "level3") is None:
+        run_method(cfg, name, [("speed", "level3")], log)
+    with open(os.path.join(shots_data, "manifest.json"), "rb") as f:
+        shots_sha = hashlib.sha256(f.read()).hexdigest()
+    settings = json.loads(json.dumps(jsonable(dict(
+        shots=list(shots), episodes=cfg.episodes, max_steps=cfg.max_steps, seed=cfg.seed,
+        fewshot=dataclasses.asdict(cfg.fewshot), shots_data=shots_sha,
+        pretrain_identity=load_cell(cfg.out, name, "speed", "level3").get("pretrain_identity")))))
+    path = os.path.join(cfg.out, "curves", f"{name.lower()}_speed_level3.json")
+    kept = _read_json(path, "delete it to recompute the curve")
+    if kept is not None:
+        was = kept.get("settings", {})
+        diff = sorted(k for k in set(was) | set(settings) if was.get(k) != settings.get(k))
+        if diff:
+            raise ValueError(f"{path} was computed with other settings ({', '.join(diff)}); "
+                             "use another --out, or delete it to recompute the curve")
+        log(f"[{kept['method']}] few-shot curve cached in {path}")
+        return {**kept, "curve": {int(k): tuple(v) for k, v in kept["curve"].items()}}
+    rec = fewshot_curve(cfg, name, "speed", "level3", shots_data, shots, log)
+    write_json(path, {**rec, "curve": {str(k): list(v) for k, v in rec["curve"].items()},
+                      "settings": settings})
+    return rec
 
 
 def write_curve(out: str, curves: list[dict], shots) -> None:
@@ -176,4 +215,5 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
-__all__ = ["CURVE_METHODS", "add_reproduce_parser", "reproduce", "table_config", "write_curve"]
+__all__ = ["CURVE_METHODS", "add_reproduce_parser", "cached_curve", "reproduce", "table_config",
+           "write_curve"]

@@ -531,7 +531,8 @@ def fewshot_curve(cfg: TableConfig, name: str, domain: str, level: str, shots_da
             f"{curve[k][0]:.2f} +- {curve[k][1]:.2f}")
     return dict(method=method.name, domain=domain, level=level, seeds=seeds,
                 episodes_per_target_and_seed=E, curve=curve,
-                wall_s=time.perf_counter() - t0, device=jax.devices()[0].device_kind)
+                wall_s=time.perf_counter() - t0, device=jax.devices()[0].device_kind,
+                commit=git_commit())
 
 
 def git_commit() -> Optional[str]:
