@@ -326,7 +326,8 @@ def cmd_tables(args) -> int:
                             domains=tuple(args.domains),
                             levels=tuple(args.levels))
         if not keys:
-            raise ValueError(f"no cells in {', '.join(args.sources)}")
+            raise ValueError(f"no cells of the selected methods, domains and levels in "
+                             f"{', '.join(args.sources)}")
         found = {m for m, _, _ in keys}
         methods = args.methods or [m for m in method_names() if m in found]
         cfg = TableConfig(data="-", out=args.out, methods=tuple(methods),
