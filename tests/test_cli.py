@@ -40,6 +40,8 @@ def test_help_for_each_command(capsys):
     (["online", "--data", "/nonexistent", "--sweep", "actor_start=0,-5"], "actor_start"),
     (["table2", "--data", "/nonexistent", "--sac", "alpha_lr=-1"], "alpha_lr"),
     (["table2", "--data", "/nonexistent", "--sac", "target_kl"], "NAME=VALUE"),
+    (["table2", "--data", "/nonexistent", "--records", "/nonexistent.json"],
+     "not a readable online record"),
 ])
 def test_bad_input_is_a_clear_error(argv, match):
     with pytest.raises(SystemExit) as e:

@@ -659,3 +659,60 @@ def test_table2_outputs_with_a_sweep_and_the_start_policy(tmp_path):
     assert "| reward_scale=10.0 | 4.00 | 4.00 | 4.00 ± 0.00 |" in sweep  # Source
     assert "| reward_scale=10.0 | 4.00 | 2.50 | 2.50 ± 0.50 |" in sweep  # Level 3
     assert "DuSkill, level3, 2 seed(s)" in sweep and "DuSkill Target 0.50 ± 0.50" in sweep
+
+
+def test_table2_records_made_elsewhere_join_the_table(tmp_path, monkeypatch):
+    """--records: a finished method's record of another call or machine fills its column
+    without recomputing it; a record that does not fit this table is refused, naming why."""
+    import json
+
+    from duskill_mjx.methods import make_method
+    from experts.dataset_format import jsonable
+    from train import table2
+    from train.table2 import Table2Config, level_targets, load_records, run_table2, summarize
+
+    cfg = Table2Config(data="unused", out=str(tmp_path / "out"), methods=("duskill", "bc"),
+                       seeds=2, targets_per_level=1)
+
+    def record(name, device, cfg=cfg):
+        method = make_method(name)
+        runs = [dict(level=lv, target=t.name, seed=cfg.seed + s, demo_trajectory=s)
+                for lv, ts in level_targets(cfg).items() for t in ts for s in range(cfg.seeds)]
+        logs = [{"env_steps": [k * 50_000] * len(runs), "eval_score": [4.0 - k / 2] * len(runs)}
+                for k in range(7)]
+        rec = summarize(cfg, name, method, runs, logs)
+        return dict(rec, device=device, online=jsonable(dataclasses.asdict(cfg.online)),
+                    config={"method": method.name,
+                            **jsonable(dataclasses.asdict(method.config))})
+
+    path = tmp_path / "duskill_result.json"
+    path.write_text(json.dumps(record("duskill", "GPU-A")))
+    computed = []
+    monkeypatch.setattr(table2, "run_method", lambda cfg, name, log=print: (
+        computed.append(name), record(name, "GPU-B"))[1])
+    run_table2(cfg, log=lambda m: None, records=[str(path)])
+    assert computed == ["bc"]  # DuSkill's column came from its record
+    md = (tmp_path / "out" / "table2.md").read_text()
+    assert "| Source | 1.00 ± 0.00 | 0.00 ± 0.00 | not run | 4.00 ± 0.00 | 1.00 ± 0.00 |" in md
+    assert "Cards: GPU-A, GPU-B" in md and f"duskill from {path} on GPU-A" in md
+    out = json.loads((tmp_path / "out" / "table2.json").read_text())
+    assert out["methods"]["duskill"]["record_from"] == str(path)
+    assert "record_from" not in out["methods"]["bc"]
+
+    def refused(rec, match, cfg=cfg):
+        p = tmp_path / "bad.json"
+        p.write_text(json.dumps(rec))
+        with pytest.raises(ValueError, match=match):
+            load_records(cfg, [str(p)])
+
+    refused(record("duskill", "GPU-A", dataclasses.replace(cfg, seeds=3)),
+            r"other settings \(seeds, runs\)")
+    refused(dict(record("duskill", "GPU-A"), online={}), r"other settings \(online\)")
+    refused(dict(record("duskill", "GPU-A"), finished=False), "unfinished")
+    refused(record("spirl-c", "GPU-A"), "which --methods lacks")
+    refused({"format": "something else"}, "is not a duskill-mjx-online-v1 record")
+    with pytest.raises(ValueError, match="two records of 'duskill'"):
+        load_records(cfg, [str(path), str(path)])
+    with pytest.raises(ValueError, match="cannot be combined with a sweep"):
+        load_records(dataclasses.replace(cfg, sweep=(("reward_scale", (1.0, 10.0)),)),
+                     [str(path)])

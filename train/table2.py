@@ -416,13 +416,18 @@ def write_table2(cfg: Table2Config, records: list[dict], wall_s: float) -> dict:
             cells.append("—" if pm is None else _fmt(*pm))
         md.append("| " + " | ".join(cells) + " |")
     device = jax.devices()[0].device_kind
+    cards = sorted({r.get("device", device) for r in records})
+    given = [r for r in records if "_path" in r]  # from load_records, not computed here
+    elsewhere = "; ".join(f"{r['key']} from {r['_path']} on {r['device']}" for r in given)
     note = (f"\nMean stages completed (0..4) at the last evaluation "
             f"({cfg.online.total_env_steps:,} env steps), {cfg.online.eval_envs} episodes per "
             f"run; mean ± std over {cfg.seeds} seed(s), each seed averaged over its targets. "
             f"Speed domain; Source = source level, Target = Level 3. Targets: "
             + "; ".join(f"{ROW_NAMES.get(lv, lv)} {', '.join(t.name for t in ts)}"
                         for lv, ts in level_targets(cfg).items())
-            + f". Card: {device}; wall {wall_s:.0f} s.\n"
+            + f". Card{'s' if len(cards) > 1 else ''}: {', '.join(cards)}; wall {wall_s:.0f} s"
+            + (f" (records made elsewhere: {elsewhere})" if given else "")
+            + ".\n"
             + (f"SAC settings: the sweep's first variant ({sweep_variants(cfg)[0][0]}); every "
                f"variant in sweep_<method>.md.\n" if cfg.sweep else "")
             + _start_note(records, cfg.levels))
@@ -446,10 +451,11 @@ def write_table2(cfg: Table2Config, records: list[dict], wall_s: float) -> dict:
     png = draw_curves(series, [ROW_NAMES.get(lv, lv) for lv in cfg.levels], list(cfg.levels),
                       cfg.online.total_env_steps)
     write_bytes(os.path.join(cfg.out, "curves.png"), png)
-    record = dict(format="duskill-mjx-table2-v1", device=device, seeds=cfg.seeds,
+    record = dict(format="duskill-mjx-table2-v1", device=device, cards=cards, seeds=cfg.seeds,
                   seed=cfg.seed, domain=cfg.domain, wall_s=wall_s, commit=git_commit(),
                   online=jsonable(dataclasses.asdict(cfg.online)),
-                  methods={r["key"]: {k: v for k, v in r.items() if k != "logs"}
+                  methods={r["key"]: {**{k: v for k, v in r.items() if k not in ("logs", "_path")},
+                                      **({"record_from": r["_path"]} if "_path" in r else {})}
                            for r in records})
     write_text(os.path.join(cfg.out, "table2.json"), json.dumps(record, indent=1))
     return record
@@ -517,11 +523,71 @@ def draw_curves(series, titles, levels, max_steps: int, width: int = 900,
     return buf.getvalue()
 
 
-def run_table2(cfg: Table2Config, log: Callable[[str], None] = print) -> dict:
-    """Every method of ``cfg`` (one program each), then the table, curves and record."""
+def load_records(cfg: Table2Config, paths) -> dict:
+    """Finished methods' records made elsewhere (``online/<method>/result.json`` of another
+    run, e.g. another GPU call or machine), checked against ``cfg`` so that they join its
+    table: {method key: record}.
+
+    A record must be finished, of one of ``cfg.methods`` (one record per method), and made
+    with the same domain, seeds, levels x targets x seeds, online settings and model config
+    as ``cfg`` would use. Its few-shot data is not checked: a record of another machine was
+    made on that machine's dataset suite, as with ``duskill-mjx tables``.
+
+    Raises:
+      ValueError: before any work, naming the file and what differs.
+    """
+    if paths and cfg.sweep:
+        raise ValueError("--records cannot be combined with a sweep")
+    targets = level_targets(cfg)
+    expected = [[lv, t.name, cfg.seed + s] for lv in cfg.levels for t in targets[lv]
+                for s in range(cfg.seeds)]
+    online = json.loads(json.dumps(jsonable(dataclasses.asdict(cfg.online))))
+    methods = [m.lower() for m in cfg.methods]
+    out = {}
+    for path in paths:
+        try:
+            with open(path) as f:
+                rec = json.load(f)
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"{path}: not a readable online record ({e})") from None
+        if not isinstance(rec, dict) or rec.get("format") != RESULT_FORMAT:
+            raise ValueError(f"{path} is not a {RESULT_FORMAT} record")
+        key = rec.get("key")
+        if key not in methods:
+            raise ValueError(f"{path} is a record of {key!r}, which --methods lacks "
+                             f"({', '.join(methods)})")
+        if key in out:
+            raise ValueError(f"two records of {key!r}: {out[key]['_path']} and {path}")
+        if not rec.get("finished"):
+            raise ValueError(f"{path} is an unfinished run; finish it (run table2 on its "
+                             "folder again) first")
+        method = _method(cfg, key)
+        want = dict(domain=cfg.domain, seeds=cfg.seeds, online=online,
+                    config={"method": method.name,
+                            **json.loads(json.dumps(jsonable(dataclasses.asdict(
+                                method.config))))},
+                    runs=expected)
+        have = dict(rec, runs=[[r["level"], r["target"], r["seed"]] for r in rec["runs"]])
+        diff = [k for k in want if have.get(k) != want[k]]
+        if diff:
+            raise ValueError(f"{path} was made with other settings ({', '.join(diff)}) than "
+                             "this table's; pass the same --targets-per-level, --seeds and "
+                             "online settings as its run")
+        out[key] = {**rec, "_path": path}
+    return out
+
+
+def run_table2(cfg: Table2Config, log: Callable[[str], None] = print, records=()) -> dict:
+    """Every method of ``cfg`` (one program each), then the table, curves and record.
+    ``records``: paths of finished methods' records made elsewhere (:func:`load_records`),
+    used instead of computing those methods."""
     t0 = time.perf_counter()
-    records = [run_method(cfg, m.lower(), log) for m in cfg.methods]
-    return write_table2(cfg, records, time.perf_counter() - t0)
+    given = load_records(cfg, records)
+    for k, r in given.items():
+        log(f"[{r['method']}] record of {r['device']} from {r['_path']}")
+    done = [given[m.lower()] if m.lower() in given else run_method(cfg, m.lower(), log)
+            for m in cfg.methods]
+    return write_table2(cfg, done, time.perf_counter() - t0)
 
 
 # ---- presets and CLI ---------------------------------------------------------------------
@@ -647,11 +713,12 @@ def cmd_table2(args) -> int:
     try:
         cfg = _table2_config(args, args.methods, TABLE2_LEVELS)
         level_targets(cfg)
+        load_records(cfg, args.records)  # refused before any work
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     _enable_compilation_cache()
     try:
-        run_table2(cfg, log=lambda m: print(m, flush=True))
+        run_table2(cfg, log=lambda m: print(m, flush=True), records=args.records)
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
     with open(os.path.join(cfg.out, "table2.md")) as f:
@@ -723,11 +790,15 @@ def add_online_parsers(subparsers) -> None:
     t.add_argument("--targets-per-level", type=int, default=None,
                    help="run only each level's first N few-shot targets (default: all, "
                         "Source 3 and Level 3 9)")
+    t.add_argument("--records", nargs="+", default=[], metavar="RESULT_JSON",
+                   help="finished methods' records made elsewhere (another call's or "
+                        "machine's online/<method>/result.json), used instead of computing "
+                        "those methods; each must match this run's settings")
     t.add_argument("--out", default="out/table2", help="output folder (default %(default)s)")
     t.set_defaults(func=cmd_table2)
 
 
 __all__ = ["TABLE2_COLUMNS", "TABLE2_LEVELS", "TABLE2_METHODS", "Table2Config",
            "add_online_parsers", "cmd_online", "cmd_table2", "draw_curves", "level_targets",
-           "run_method", "run_table2", "summarize", "sweep_table", "sweep_variants",
+           "load_records", "run_method", "run_table2", "summarize", "sweep_table", "sweep_variants",
            "tiny_preset", "write_table2"]
