@@ -709,6 +709,9 @@ def test_table2_records_made_elsewhere_join_the_table(tmp_path, monkeypatch):
             r"other settings \(seeds, runs\)")
     refused(dict(record("duskill", "GPU-A"), online={}), r"other settings \(online\)")
     refused(dict(record("duskill", "GPU-A"), finished=False), "unfinished")
+    refused(dict(record("duskill", "GPU-A"), pretrain_steps=20_000),
+            r"other settings \(pretrain_steps\)")
+    refused(dict(record("duskill", "GPU-A"), runs=[{"level": "source"}]), "runs are not")
     refused(record("spirl-c", "GPU-A"), "which --methods lacks")
     refused({"format": "something else"}, "is not a duskill-mjx-online-v1 record")
     with pytest.raises(ValueError, match="two records of 'duskill'"):

@@ -261,7 +261,8 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
                          log=lambda m: log(f"[{method.name}] {m}"), groups=_log_groups(run_info))
     online_s = time.perf_counter() - t1
     record = summarize(cfg, name, method, run_info, logs)
-    record.update(wall_s=dict(pretrain=pretrain_s, online=online_s,
+    record.update(pretrain_steps=cfg.pretrain_steps or method.config.num_steps,
+                  wall_s=dict(pretrain=pretrain_s, online=online_s,
                               online_first_chunk=logs[1]["wall_s"] if len(logs) > 1 else None),
                   device=jax.devices()[0].device_kind, schedule=sch._asdict(),
                   online=jsonable(dataclasses.asdict(cfg.online)),
@@ -530,7 +531,8 @@ def load_records(cfg: Table2Config, paths) -> dict:
 
     A record must be finished, of one of ``cfg.methods`` (one record per method), and made
     with the same domain, seeds, levels x targets x seeds, online settings and model config
-    as ``cfg`` would use. Its few-shot data is not checked: a record of another machine was
+    as ``cfg`` would use, and the same pretraining steps where it records them (records
+    made before that field existed do not). Its few-shot data is not checked: a record of another machine was
     made on that machine's dataset suite, as with ``duskill-mjx tables``.
 
     Raises:
@@ -567,7 +569,13 @@ def load_records(cfg: Table2Config, paths) -> dict:
                             **json.loads(json.dumps(jsonable(dataclasses.asdict(
                                 method.config))))},
                     runs=expected)
-        have = dict(rec, runs=[[r["level"], r["target"], r["seed"]] for r in rec["runs"]])
+        if "pretrain_steps" in rec:  # recorded since session 33's runs
+            want["pretrain_steps"] = cfg.pretrain_steps or method.config.num_steps
+        try:
+            have = dict(rec, runs=[[r["level"], r["target"], r["seed"]] for r in rec["runs"]])
+        except (KeyError, TypeError):
+            raise ValueError(f"{path}: its runs are not a list of level/target/seed "
+                             "records") from None
         diff = [k for k in want if have.get(k) != want[k]]
         if diff:
             raise ValueError(f"{path} was made with other settings ({', '.join(diff)}) than "
