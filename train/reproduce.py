@@ -129,14 +129,16 @@ def cached_curve(cfg: TableConfig, name: str, shots_data: str, shots,
     Raises:
       ValueError: a corrupt cache file, or one made under other settings (naming them).
     """
-    if load_cell(cfg.out, name, "speed", "level3") is None:
+    cell = load_cell(cfg.out, name, "speed", "level3")
+    if cell is None:
         run_method(cfg, name, [("speed", "level3")], log)
+        cell = load_cell(cfg.out, name, "speed", "level3")
     with open(os.path.join(shots_data, "manifest.json"), "rb") as f:
         shots_sha = hashlib.sha256(f.read()).hexdigest()
     settings = json.loads(json.dumps(jsonable(dict(
         shots=list(shots), episodes=cfg.episodes, max_steps=cfg.max_steps, seed=cfg.seed,
         fewshot=dataclasses.asdict(cfg.fewshot), shots_data=shots_sha,
-        pretrain_identity=load_cell(cfg.out, name, "speed", "level3").get("pretrain_identity")))))
+        pretrain_identity=cell.get("pretrain_identity")))))
     path = os.path.join(cfg.out, "curves", f"{name.lower()}_speed_level3.json")
     kept = _read_json(path, "delete it to recompute the curve")
     if kept is not None:

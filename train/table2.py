@@ -38,7 +38,7 @@ from duskill_mjx.sac import SWEEPABLE, SACConfig, check_level, sac_hyper
 from experts.dataset_format import jsonable, write_bytes, write_text
 from train.online import (ONLINE_LEVELS, OnlineConfig, RunInputs, make_train,
                           online_agent, parse_assignments, run_online)
-from train.tables import git_commit, load_models
+from train.tables import cell_config, git_commit, load_models
 
 RESULT_FORMAT = "duskill-mjx-online-v1"
 
@@ -565,10 +565,7 @@ def load_records(cfg: Table2Config, paths) -> dict:
                              "folder again) first")
         method = _method(cfg, key)
         want = dict(domain=cfg.domain, seeds=cfg.seeds, online=online,
-                    config={"method": method.name,
-                            **json.loads(json.dumps(jsonable(dataclasses.asdict(
-                                method.config))))},
-                    runs=expected)
+                    config=cell_config(method), runs=expected)
         if "pretrain_steps" in rec:  # recorded since session 33's runs
             want["pretrain_steps"] = cfg.pretrain_steps or method.config.num_steps
         try:

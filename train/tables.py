@@ -638,12 +638,12 @@ def gather_cells(sources, out: str, overwrite: bool = False, methods=None, domai
                 except ValueError as e:
                     raise ValueError(f"{path} is not a cell <domain>_<level>.json ({e})") from None
                 load_cell(src, method, domain, level)  # refuses corrupt and foreign files
-                with open(path) as f:
-                    text = f.read()
                 key = (method.lower(), domain, level)
                 if any(sel is not None and k not in sel
                        for k, sel in zip(key, (methods, domains, levels))):
                     continue
+                with open(path) as f:
+                    text = f.read()
                 if key in found and found[key][1] != text:
                     raise ValueError(f"{found[key][0]} and {path} are the same cell with "
                                      f"different content; gather from one of them")
