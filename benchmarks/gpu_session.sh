@@ -50,6 +50,17 @@ T0=$(date +%s); LIMIT=${LIMIT:-570}
 CB="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"  # the *_cb steps: loops in CUDA graphs
 left() { echo $(( LIMIT - ($(date +%s) - T0) )); }
 R=/tmp/gpu_session/r; rm -rf $R; mkdir -p $R  # outside $OUT: only the tarballs go back
+# JAX's persistent compilation cache of the CLI steps (t1*, t2, curve and its shots, sw*):
+# /tmp/jaxcache, so a later call on the warm machine loads what an earlier one compiled.
+# Each run also brings it back as $OUT/jaxcache_<card>.tgz (where under 15 MiB); kept here
+# as the git-ignored .jaxcache/<card>.tgz and carried (carry ".jaxcache"), it seeds a fresh
+# machine of that card. A stale cache only misses: JAX's key holds the jax version, the
+# card and the program. The benchmark steps do not read it: they time cold compiles.
+CARD=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | awk '{print tolower($2)}')
+CARD=${CARD:-none}; export DUSKILL_MJX_CACHE=/tmp/jaxcache
+if [ ! -d /tmp/jaxcache ] && [ -f .jaxcache/$CARD.tgz ]; then
+  tar xzf .jaxcache/$CARD.tgz -C /tmp && echo "# compilation cache seeded from .jaxcache/$CARD.tgz: \
+$(ls /tmp/jaxcache | wc -l) entries" >> $R/steps.txt; fi
 # A second run in the same call (another T1ARGS) keeps the first's tarball as results.1.tgz
 # (then results.2.tgz, ...) instead of overwriting it.
 if [ -e $OUT/results.tgz ]; then n=1; while [ -e $OUT/results.$n.tgz ]; do n=$((n + 1)); done
@@ -106,5 +117,9 @@ for s in ${STEPS}; do
   esac
 done
 collect
-# Only results.tgz comes back (the tool returns at most 8 files).
+if [ -d /tmp/jaxcache ]; then  # the compilation cache, for a later fresh machine of this card
+  tar czf /tmp/jaxcache_$CARD.tgz -C /tmp jaxcache; z=$(stat -c %s /tmp/jaxcache_$CARD.tgz)
+  if [ $z -le 15728640 ]; then mv /tmp/jaxcache_$CARD.tgz $OUT/
+  else echo "# compilation cache: $z bytes compressed, over 15 MiB, not brought back" >> $R/steps.txt; fi; fi
+# Only results.tgz (and the cache) comes back (the tool returns at most 8 files).
 cd $R/.. && tar czf $OUT/results.tgz r && rm -f $OUT/partial.tgz && cat r/steps.txt && tail -n 4 r/log_*.txt | cut -c1-400
