@@ -37,8 +37,9 @@
 #            level3 --seeds 2 --sweep actor_start=0,5000 --sweep alpha_lr=0.0003,0"), into
 #            /tmp/sw (resumed on a warm machine); its sweep.md and result.json come back.
 #            sw<tag> (e.g. sw1, sw2): the same with SWARGS<tag>, into /tmp/sw<tag>
-# A table step or em on a fresh machine (no /tmp/suite) first runs ds (the queue only, the
-# GPU default).
+# A table step or em on a fresh machine (no /tmp/suite) first generates the suite that ds
+# keeps (`duskill-mjx datasets --seed 1 --schedule queue`: its second run alone, without
+# ds's timing run, and through the compilation cache below), logged as step `suite`.
 # T1MODELS: pretrained models to bring back from /tmp/t1/models (e.g. "duskill/energy_source",
 # about 6 MB per DuSkill cell), for diagnosing a cell on another machine.
 # LIMIT: seconds for the whole script (keep it below the call's limit).
@@ -50,7 +51,7 @@ T0=$(date +%s); LIMIT=${LIMIT:-570}
 CB="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"  # the *_cb steps: loops in CUDA graphs
 left() { echo $(( LIMIT - ($(date +%s) - T0) )); }
 R=/tmp/gpu_session/r; rm -rf $R; mkdir -p $R  # outside $OUT: only the tarballs go back
-# JAX's persistent compilation cache of the CLI steps (t1*, t2, curve and its shots, sw*):
+# JAX's persistent compilation cache of the CLI steps (suite, t1*, t2, curve, shots, sw*):
 # /tmp/jaxcache, so a later call on the warm machine loads what an earlier one compiled.
 # Each run also brings it back as $OUT/jaxcache_<card>.tgz (where under 15 MiB); kept here
 # as the git-ignored .jaxcache/<card>.tgz and carried (carry ".jaxcache"), it seeds a fresh
@@ -85,8 +86,10 @@ for s in ${STEPS}; do
   # <step>_cb / <step>_at0: the same step with the CB flags / autotuning off, into $R/cb / $R/at0.
   b=$s; O=$R; X=${XLA_FLAGS:-}
   case $s in *_cb) b=${s%_cb}; O=$R/cb; X="$X $CB" ;; *_at0) b=${s%_at0}; O=$R/at0; X="$X --xla_gpu_autotune_level=0" ;; esac
-  case $b in t1*|t2|em|sw*|curve) [ -f /tmp/suite/manifest.json ] || \
-    step ds python benchmarks/datasets.py --out $R --keep /tmp/suite --schedule queue ;; esac
+  # the suite the ds step keeps (seed 1, queue), alone and through the compilation cache;
+  # a folder without a manifest is a cut-off generation's, replaced
+  case $b in t1*|t2|em|sw*|curve) [ -f /tmp/suite/manifest.json ] || { rm -rf /tmp/suite
+    step suite python -m train.cli datasets --out /tmp/suite --seed 1 --schedule queue; } ;; esac
   mkdir -p $O; K=""; [ $O = $R ] && K="--keep /tmp/suite"  # only the plain ds step keeps its suite
   run() { step $s env XLA_FLAGS="$X" "$@"; }
   case $b in
