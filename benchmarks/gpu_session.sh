@@ -82,14 +82,16 @@ collect() {  # the table runs' outputs into $R, then $R into partial.tgz
 step() { local name=$1; shift; local t=$(left); if [ $t -le 20 ]; then echo "skip $name" >> $R/steps.txt; return; fi
   local s=$(date +%s); timeout $((t - 15)) "$@" > $R/log_$name.txt 2>&1; echo "$name rc=$? $(( $(date +%s) - s ))s" >> $R/steps.txt
   collect; }  # what is done survives a call cut short
+datasets() {  # step NAME: `duskill-mjx datasets` into DIR unless DIR holds a finished one
+  # (a manifest); a folder without one is a cut-off generation's, replaced
+  local name=$1 dir=$2; shift 2; [ -f $dir/manifest.json ] && return; rm -rf $dir
+  step $name python -m train.cli datasets --out $dir "$@"; }
 for s in ${STEPS}; do
   # <step>_cb / <step>_at0: the same step with the CB flags / autotuning off, into $R/cb / $R/at0.
   b=$s; O=$R; X=${XLA_FLAGS:-}
   case $s in *_cb) b=${s%_cb}; O=$R/cb; X="$X $CB" ;; *_at0) b=${s%_at0}; O=$R/at0; X="$X --xla_gpu_autotune_level=0" ;; esac
-  # the suite the ds step keeps (seed 1, queue), alone and through the compilation cache;
-  # a folder without a manifest is a cut-off generation's, replaced
-  case $b in t1*|t2|em|sw*|curve) [ -f /tmp/suite/manifest.json ] || { rm -rf /tmp/suite
-    step suite python -m train.cli datasets --out /tmp/suite --seed 1 --schedule queue; } ;; esac
+  # the suite the ds step keeps (seed 1, queue), alone and through the compilation cache
+  case $b in t1*|t2|em|sw*|curve) datasets suite /tmp/suite --seed 1 --schedule queue ;; esac
   mkdir -p $O; K=""; [ $O = $R ] && K="--keep /tmp/suite"  # only the plain ds step keeps its suite
   run() { step $s env XLA_FLAGS="$X" "$@"; }
   case $b in
@@ -110,8 +112,7 @@ for s in ${STEPS}; do
     t1_*) d=${b#t1_}; run python -m train.cli table1 --data /tmp/suite --out /tmp/t1 --domains $d "${T1A[@]}" ;;
     t2) m=""; [ -d /tmp/t1/models/duskill/speed_source ] && m="--models /tmp/t1"  # else t2 pretrains
         run python -m train.cli table2 --data /tmp/suite $m --out /tmp/t2 ${T2ARGS:-} ;;
-    curve) [ -f /tmp/shots/manifest.json ] || step shots python -m train.cli datasets \
-          --out /tmp/shots --domains speed --levels level3 --splits fewshot \
+    curve) datasets shots /tmp/shots --domains speed --levels level3 --splits fewshot \
           --fewshot-per-config 20 --spare-per-config 2
         run python -m train.cli reproduce --data /tmp/suite --shots-data /tmp/shots \
           --out /tmp/t1 --parts curve ${CURVEARGS:-} ;;
