@@ -74,6 +74,24 @@ def test_checkpoint_of_another_config_is_refused(tmp_path):
         pretrain(other, data, cfg, log=lambda m: None)
 
 
+def test_moved_checkpoint_resumes(tmp_path):
+    """The checkpoints' folder and bookkeeping are not the run's identity: a run folder
+    copied elsewhere, resumed with another checkpoint_every, goes on from its step."""
+    import shutil
+
+    data = _dataset()
+    first = str(tmp_path / "a")
+    pretrain(TINY, data, PretrainConfig(chunk=4, seeds=2, checkpoint_dir=first),
+             log=lambda m: None, stop_after_chunks=1)
+    moved = str(tmp_path / "b")
+    shutil.copytree(first, moved)
+    msgs = []
+    state, logs = pretrain(TINY, data, PretrainConfig(chunk=4, seeds=2, checkpoint_dir=moved,
+                                                      checkpoint_every=2), log=msgs.append)
+    assert any("resumed from step 4" in m for m in msgs)
+    assert [r["step"] for r in logs] == [8, 12]
+
+
 def test_bad_schedule_raises():
     with pytest.raises(ValueError, match="chunk"):
         PretrainConfig(chunk=0)

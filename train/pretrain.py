@@ -57,6 +57,11 @@ class PretrainConfig:
             raise ValueError(f"PretrainConfig.steps must be >= 1, got {self.steps}")
 
 
+# PretrainConfig fields that a run's parameters do not depend on: left out of the identity
+# that a resumed checkpoint must match.
+_NOT_IDENTITY = ("steps", "checkpoint_dir", "checkpoint_every", "max_to_keep")
+
+
 @struct.dataclass
 class TrainingState:
     """Everything the runs carry; leading axis = run (R = datasets x seeds).
@@ -195,9 +200,10 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
         raise ValueError(f"steps {steps} is not a multiple of PretrainConfig.chunk {config.chunk}")
     init, run_chunk = make_pretrain(method, stack, config)
     state = _spread_runs(init(*run_keys(config, stack.num_datasets)), log)
-    # The run's identity: everything but the number of steps, so a finished run can be
-    # extended (no schedule depends on the total).
-    schedule = {k: v for k, v in dataclasses.asdict(config).items() if k != "steps"}
+    # The run's identity: what the parameters depend on. Not the number of steps, so a
+    # finished run can be extended (no schedule depends on the total), and not the
+    # checkpoints' bookkeeping, so a run folder that was moved or copied still resumes.
+    schedule = {k: v for k, v in dataclasses.asdict(config).items() if k not in _NOT_IDENTITY}
     meta = {"model": {"method": method.name, **dataclasses.asdict(method.config)},
             "pretrain": schedule, "datasets": stack.num_datasets, "steps": steps}
     manager = _manager(config.checkpoint_dir, config) if config.checkpoint_dir else None
@@ -206,6 +212,9 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
         restored = manager.restore(latest, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(state), meta=ocp.args.JsonRestore()))
         saved = restored.meta
+        if isinstance(saved.get("pretrain"), dict):  # older checkpoints saved every field
+            saved["pretrain"] = {k: v for k, v in saved["pretrain"].items()
+                                 if k not in _NOT_IDENTITY}
         for part in ("model", "pretrain", "datasets"):
             if json.dumps(saved.get(part), sort_keys=True, default=str) != json.dumps(
                     jsonable(meta[part]), sort_keys=True):
