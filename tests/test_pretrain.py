@@ -86,8 +86,8 @@ def test_moved_checkpoint_resumes(tmp_path):
     moved = str(tmp_path / "b")
     shutil.copytree(first, moved)
     msgs = []
-    state, logs = pretrain(TINY, data, PretrainConfig(chunk=4, seeds=2, checkpoint_dir=moved,
-                                                      checkpoint_every=2), log=msgs.append)
+    _, logs = pretrain(TINY, data, PretrainConfig(chunk=4, seeds=2, checkpoint_dir=moved,
+                                                  checkpoint_every=2), log=msgs.append)
     assert any("resumed from step 4" in m for m in msgs)
     assert [r["step"] for r in logs] == [8, 12]
 

@@ -62,6 +62,11 @@ class PretrainConfig:
 _NOT_IDENTITY = ("steps", "checkpoint_dir", "checkpoint_every", "max_to_keep")
 
 
+def _schedule_identity(fields: dict) -> dict:
+    """PretrainConfig's fields (as a dict) less those of ``_NOT_IDENTITY``."""
+    return {k: v for k, v in fields.items() if k not in _NOT_IDENTITY}
+
+
 @struct.dataclass
 class TrainingState:
     """Everything the runs carry; leading axis = run (R = datasets x seeds).
@@ -203,7 +208,7 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
     # The run's identity: what the parameters depend on. Not the number of steps, so a
     # finished run can be extended (no schedule depends on the total), and not the
     # checkpoints' bookkeeping, so a run folder that was moved or copied still resumes.
-    schedule = {k: v for k, v in dataclasses.asdict(config).items() if k not in _NOT_IDENTITY}
+    schedule = _schedule_identity(dataclasses.asdict(config))
     meta = {"model": {"method": method.name, **dataclasses.asdict(method.config)},
             "pretrain": schedule, "datasets": stack.num_datasets, "steps": steps}
     manager = _manager(config.checkpoint_dir, config) if config.checkpoint_dir else None
@@ -213,8 +218,7 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
             state=ocp.args.StandardRestore(state), meta=ocp.args.JsonRestore()))
         saved = restored.meta
         if isinstance(saved.get("pretrain"), dict):  # older checkpoints saved every field
-            saved["pretrain"] = {k: v for k, v in saved["pretrain"].items()
-                                 if k not in _NOT_IDENTITY}
+            saved["pretrain"] = _schedule_identity(saved["pretrain"])
         for part in ("model", "pretrain", "datasets"):
             if json.dumps(saved.get(part), sort_keys=True, default=str) != json.dumps(
                     jsonable(meta[part]), sort_keys=True):
