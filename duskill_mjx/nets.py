@@ -69,18 +69,21 @@ def timestep_embedding(k: jax.Array, dim: int, max_period: float = 10_000.0) -> 
 
 
 class MLP(nn.Module):
-    """``depth`` hidden Dense(features) layers with ``activation``, then an optional
-    linear Dense(out_features). (..., d_in) -> (..., out_features or features)."""
+    """``depth`` hidden Dense(features) layers with ``activation`` (each with a LayerNorm
+    before the activation if ``layer_norm``), then an optional linear Dense(out_features).
+    (..., d_in) -> (..., out_features or features)."""
 
     features: int
     depth: int
     out_features: Optional[int] = None
     activation: Callable[[jax.Array], jax.Array] = nn.relu
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for _ in range(self.depth):
-            x = self.activation(nn.Dense(self.features)(x))
+            x = nn.Dense(self.features)(x)
+            x = self.activation(nn.LayerNorm()(x) if self.layer_norm else x)
         if self.out_features is not None:
             x = nn.Dense(self.out_features)(x)
         return x

@@ -89,6 +89,8 @@ class SACConfig:
     batch_size: int = 64  # paper: batch size 64
     hidden: int = 128  # paper: critic "5 layers of 128 size MLP"
     depth: int = 5  # paper: 5 layers; ours: 5 hidden Dense layers + a linear output
+    critic_layer_norm: int = 0  # ours: 1, a LayerNorm before each hidden activation of the
+    #   critics (RLPD's remedy for Q extrapolating to actions off the data); 0, plain MLPs
     discount: float = 0.99  # ours (SAC's and SPiRL's default), per decision: per env step at
     #   the action level, per h-step skill at the skill level (as SPiRL)
     tau: float = 0.005  # ours: Polyak rate of the target critics (the SAC paper's)
@@ -116,8 +118,10 @@ class SACConfig:
                 fail(name, "must be an int >= 1")
         if not (is_int(self.actor_start) and self.actor_start >= 0):  # 0.0 too is refused
             fail("actor_start", "must be an int >= 0")
-        if self.kl_to_warmup not in (0, 1) or isinstance(self.kl_to_warmup, (bool, float)):
-            fail("kl_to_warmup", "must be the int 0 or 1")
+        for name in ("kl_to_warmup", "critic_layer_norm"):
+            v = getattr(self, name)
+            if v not in (0, 1) or isinstance(v, (bool, float)):
+                fail(name, "must be the int 0 or 1")
         for name in ("lr", "init_alpha", "reward_scale"):
             if not is_number(getattr(self, name)) or getattr(self, name) <= 0:
                 fail(name, "must be a finite number > 0")
@@ -450,7 +454,8 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SA
         state before the step), then the Polyak update; settings from ``state.hyper``.
       q_values(critic, obs (B, S), u (B, U)) -> (2, B).
     """
-    critic_mod = MLP(config.hidden, config.depth, 1, nn.relu)
+    critic_mod = MLP(config.hidden, config.depth, 1, nn.relu,
+                     layer_norm=bool(config.critic_layer_norm))
     # Adam's moments; each learner scales them by its own (traced, per-run) step size, as
     # optax.adam(lr) would with a constant one
     tx = optax.scale_by_adam()

@@ -435,6 +435,29 @@ def test_bad_configs_raise():
         online_agent("fist*", make_bc_method(BC_TOY))
 
 
+def test_critic_layer_norm_bounds_q_off_the_data():
+    """critic_layer_norm=1: a LayerNorm before each hidden activation, so Q(s, u) stays
+    bounded as |u| grows (the plain MLP's Q grows linearly with it): the critic cannot
+    promise ever more value far from the latents it was trained on."""
+    from duskill_mjx.sac import make_action_agent, make_sac, tanh_gaussian_actor
+
+    actor = tanh_gaussian_actor(2, hidden=16, depth=2)
+    agent = make_action_agent(actor, 2)
+    obs, u = jnp.ones((1, 4)), jnp.array([[0.6, -0.8]])
+    for norm in (0, 1):
+        sac = make_sac(agent, 4, SACConfig(hidden=16, depth=2, critic_layer_norm=norm))
+        state = sac.init(jax.random.PRNGKey(0), actor.init(jax.random.PRNGKey(1), obs)["params"])
+        assert ("LayerNorm_0" in state.critic) == bool(norm)
+        q = [float(jnp.abs(sac.q_values(state.critic, obs, s * u)).max())
+             for s in (1e3, 1e6)]
+        if norm:
+            assert q[1] < 2.0 * q[0] + 1.0, q  # saturates
+        else:
+            assert q[1] > 100.0 * q[0], q  # linear in |u|
+    with pytest.raises(ValueError, match="SACConfig.critic_layer_norm"):
+        SACConfig(critic_layer_norm=2)
+
+
 def test_spirl_c_skill_model_starts_at_its_prior():
     from duskill_mjx.methods.spirl import SPiRLConfig, make_spirl, make_spirl_skill_model
 
@@ -582,6 +605,10 @@ def test_sweep_settings_parse_validate_and_combine():
     assert sweep == (("actor_start", (0, 500)), ("reward_scale", (1.0, 10.0)))
     assert parse_assignments(["target_kl=2"], many=False) == (("target_kl", 2.0),)
     assert parse_assignments(["kl_to_warmup=0,1"], many=True) == (("kl_to_warmup", (0, 1)),)
+    # a setting that shapes the program is one value for every run: --sac, not --sweep
+    assert parse_assignments(["critic_layer_norm=1"], many=False) == (("critic_layer_norm", 1),)
+    with pytest.raises(ValueError, match="one value for every run"):
+        parse_assignments(["critic_layer_norm=0,1"], many=True)
     for bad, match in ((["discount=0.9"], "unknown SAC setting 'discount'"),
                        (["actor_start=1.5"], "must be an int"), (["lr"], "NAME=VALUE"),
                        (["lr=1", "lr=2"], "twice")):
@@ -708,6 +735,15 @@ def test_table2_records_made_elsewhere_join_the_table(tmp_path, monkeypatch):
     refused(record("duskill", "GPU-A", dataclasses.replace(cfg, seeds=3)),
             r"other settings \(seeds, runs\)")
     refused(dict(record("duskill", "GPU-A"), online={}), r"other settings \(online\)")
+    # a record made before SACConfig.critic_layer_norm existed joins (its runs had none);
+    # one of a run with it, or a table that asks for it, does not
+    old = record("duskill", "GPU-A")
+    del old["online"]["sac"]["critic_layer_norm"]
+    path.write_text(json.dumps(old))
+    assert list(load_records(cfg, [str(path)])) == ["duskill"]
+    normed = dataclasses.replace(cfg, online=dataclasses.replace(
+        cfg.online, sac=dataclasses.replace(cfg.online.sac, critic_layer_norm=1)))
+    refused(old, r"other settings \(online\)", normed)
     refused(dict(record("duskill", "GPU-A"), finished=False), "unfinished")
     refused(dict(record("duskill", "GPU-A"), pretrain_steps=20_000),
             r"other settings \(pretrain_steps\)")

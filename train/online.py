@@ -842,8 +842,9 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
         target = jax.eval_shape(init, keys, runs)[0]
         restored = manager.restore(latest, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(_saveable(target)), meta=ocp.args.JsonRestore()))
-        if json.dumps(restored.meta["identity"], sort_keys=True) != json.dumps(identity,
-                                                                               sort_keys=True):
+        saved = dict(restored.meta["identity"])
+        saved["online"] = upgraded_online(saved.get("online"))
+        if json.dumps(saved, sort_keys=True) != json.dumps(identity, sort_keys=True):
             raise ValueError(f"checkpoint in {checkpoint_dir} was made by another run "
                              "(configs, methods or targets differ); use a new folder")
         state = as_fresh(_from_saveable(target, restored.state))
@@ -895,15 +896,37 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     return state, logs
 
 
+# SACConfig fields added after online records and checkpoints were first written, with the
+# value every run before them had: a saved config that lacks one gets it before it is
+# compared, so that those runs still resume and their records still join a table
+SAC_ADDED = {"critic_layer_norm": 0}
+
+
+def upgraded_online(online):
+    """A saved (JSON) OnlineConfig dict with the SAC_ADDED fields it lacks filled in;
+    anything else is returned as it is (and then fails the comparison that reads it)."""
+    if isinstance(online, dict) and isinstance(online.get("sac"), dict):
+        return {**online, "sac": {**SAC_ADDED, **online["sac"]}}
+    return online
+
+
 # ---- CLI values of OnlineConfig and SACConfig --------------------------------------------
 
-def _sac_value(name: str, text: str):
-    """A --sac / --sweep value of SACConfig field ``name`` (int for actor_start and
-    kl_to_warmup, else a float); ValueError naming both if ``name`` is not per-run or
-    ``text`` no number."""
-    if name not in SWEEPABLE:
-        raise ValueError(f"unknown SAC setting {name!r}; known: {', '.join(SWEEPABLE)}")
-    integer = name in ("actor_start", "kl_to_warmup")
+# SACConfig fields that shape the compiled program (one value for all runs of a command):
+# --sac takes them, --sweep does not
+STATIC_SAC = ("critic_layer_norm",)
+
+
+def _sac_value(name: str, text: str, many: bool = False):
+    """A --sac / --sweep (``many``) value of SACConfig field ``name`` (int for
+    actor_start, kl_to_warmup and critic_layer_norm, else a float); ValueError naming both
+    if ``name`` is no setting of that flag or ``text`` no number."""
+    known = SWEEPABLE if many else SWEEPABLE + STATIC_SAC
+    if name not in known:
+        extra = (f" ({name} is one value for every run: give it with --sac)"
+                 if name in STATIC_SAC else "")
+        raise ValueError(f"unknown SAC setting {name!r}{extra}; known: {', '.join(known)}")
+    integer = name in ("actor_start", "kl_to_warmup", "critic_layer_norm")
     try:
         return int(text) if integer else float(text)
     except ValueError:
@@ -929,12 +952,14 @@ def parse_assignments(items, many: bool) -> tuple:
             raise ValueError(f"{name} is given twice")
         seen.add(name)
         if many:
-            out.append((name, tuple(_sac_value(name, t.strip()) for t in text.split(","))))
+            out.append((name, tuple(_sac_value(name, t.strip(), True)
+                                    for t in text.split(","))))
         else:
             out.append((name, _sac_value(name, text.strip())))
     return tuple(out)
 
 
 __all__ = ["Lanes", "OnlineConfig", "OnlineState", "OnlineTrainer", "RunInputs", "Schedule",
-           "compiled_programs", "make_train", "online_agent", "parse_assignments",
-           "run_online", "schedule", "warmup_config", "warmup_regularizer"]
+           "SAC_ADDED", "STATIC_SAC", "compiled_programs", "make_train", "online_agent",
+           "parse_assignments", "run_online", "schedule", "upgraded_online", "warmup_config",
+           "warmup_regularizer"]

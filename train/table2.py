@@ -36,8 +36,8 @@ from duskill_mjx.config import DuSkillConfig, is_positive_int
 from duskill_mjx.method import Method
 from duskill_mjx.sac import SWEEPABLE, SACConfig, check_level, sac_hyper
 from experts.dataset_format import jsonable, write_bytes, write_text
-from train.online import (ONLINE_LEVELS, OnlineConfig, RunInputs, make_train,
-                          online_agent, parse_assignments, run_online)
+from train.online import (ONLINE_LEVELS, STATIC_SAC, OnlineConfig, RunInputs, make_train,
+                          online_agent, parse_assignments, run_online, upgraded_online)
 from train.tables import cell_config, git_commit, load_models
 
 RESULT_FORMAT = "duskill-mjx-online-v1"
@@ -569,7 +569,8 @@ def load_records(cfg: Table2Config, paths) -> dict:
         if "pretrain_steps" in rec:  # recorded since session 33's runs
             want["pretrain_steps"] = cfg.pretrain_steps or method.config.num_steps
         try:
-            have = dict(rec, runs=[[r["level"], r["target"], r["seed"]] for r in rec["runs"]])
+            have = dict(rec, runs=[[r["level"], r["target"], r["seed"]] for r in rec["runs"]],
+                        online=upgraded_online(rec.get("online")))
         except (KeyError, TypeError):
             raise ValueError(f"{path}: its runs are not a list of level/target/seed "
                              "records") from None
@@ -752,7 +753,8 @@ def _common_args(p) -> None:
     p.add_argument("--updates", type=int, default=None, help="SAC updates per iteration")
     p.add_argument("--checkpoint-every", type=int, default=1, help="chunks between checkpoints")
     p.add_argument("--sac", action="append", metavar="NAME=VALUE",
-                   help="a SAC setting for every run (repeatable): " + ", ".join(SWEEPABLE))
+                   help="a SAC setting for every run (repeatable): "
+                   + ", ".join(SWEEPABLE + STATIC_SAC))
     p.add_argument("--sweep", action="append", metavar="NAME=V1,V2",
                    help="run every combination of these SAC settings side by side in one "
                         "program, the same seeds in each (repeatable; names as --sac); "
