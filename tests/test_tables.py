@@ -326,3 +326,22 @@ def test_curve_cache_computes_each_method_once_and_refuses_other_settings(root, 
     with pytest.raises(ValueError, match=r"other settings \(episodes\)"):
         reproduce.cached_curve(other, "duskill", shots, (1, 5), log=lambda m: None)
     assert computed == ["duskill", "spirl-c"]
+
+
+def test_git_commit_marks_a_tree_that_differs_from_its_commit(monkeypatch):
+    """A record's commit says "-dirty" where tracked files were changed, so a result of
+    uncommitted code (or of a device copy whose .git lags its files) does not pass for
+    that commit's."""
+    import subprocess
+    import types
+
+    status = {"out": ""}
+
+    def fake_run(cmd, **kw):
+        out = "abc1234" if "rev-parse" in cmd else status["out"]
+        return types.SimpleNamespace(stdout=out + "\n")
+
+    monkeypatch.setattr(subprocess, "run", fake_run)
+    assert tables.git_commit() == "abc1234"
+    status["out"] = " M train/tables.py"
+    assert tables.git_commit() == "abc1234-dirty"

@@ -536,12 +536,21 @@ def fewshot_curve(cfg: TableConfig, name: str, domain: str, level: str, shots_da
 
 
 def git_commit() -> Optional[str]:
-    """The checkout's short commit, recorded with every result (None outside a checkout)."""
+    """The checkout's short commit, recorded with every result, with "-dirty" appended
+    where tracked files differ from it (the code that ran is then not that commit's);
+    None outside a checkout."""
     try:
         import subprocess
+
+        def git(*args):
+            return subprocess.run(["git", "-C", root, *args], capture_output=True, text=True,
+                                  timeout=5).stdout.strip()
+
         root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-        return subprocess.run(["git", "-C", root, "rev-parse", "--short", "HEAD"],
-                              capture_output=True, text=True, timeout=5).stdout.strip() or None
+        commit = git("rev-parse", "--short", "HEAD") or None
+        if commit and git("status", "--porcelain", "--untracked-files=no"):
+            commit += "-dirty"
+        return commit
     except Exception:  # not a checkout: the record just has no commit
         return None
 
