@@ -445,9 +445,9 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SA
 
     Returns a SAC of pure, jittable (and vmappable) functions:
       init(key, actor_params, hyper=None) -> SACState: fresh twin critics (MLP ``depth`` x
-        ``hidden`` on [s, u] -> 1), targets equal to them, log_alpha =
-        log(hyper.init_alpha); ``hyper`` (a SACHyper, may be traced: a run's own settings)
-        defaults to ``config``'s (:func:`sac_hyper`).
+        ``hidden`` on [s, u] -> 1, LayerNorm'd with ``critic_layer_norm``), targets equal
+        to them, log_alpha = log(hyper.init_alpha); ``hyper`` (a SACHyper, may be traced:
+        a run's own settings) defaults to ``config``'s (:func:`sac_hyper`).
       update(state, frozen, batch: Transition with (B, ...) leaves, key) -> (state, metrics
         dict of scalars): one gradient step of the critics and, from update
         ``state.hyper.actor_start`` on, of the actor and temperature (all computed from the
