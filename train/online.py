@@ -912,21 +912,25 @@ def upgraded_online(online):
 
 # ---- CLI values of OnlineConfig and SACConfig --------------------------------------------
 
-# SACConfig fields that shape the compiled program (one value for all runs of a command):
-# --sac takes them, --sweep does not
+# SACConfig fields outside SWEEPABLE that --sac also sets: like the sizes, batch, discount
+# and tau they shape the compiled program, so they are one value for all runs of a
+# command and --sweep refuses them
 STATIC_SAC = ("critic_layer_norm",)
+# SACConfig's int fields (annotations are strings here: ``from __future__ import
+# annotations``); every other --sac / --sweep value is a float
+_INT_SAC = frozenset(f.name for f in dataclasses.fields(SACConfig) if f.type == "int")
 
 
 def _sac_value(name: str, text: str, many: bool = False):
-    """A --sac / --sweep (``many``) value of SACConfig field ``name`` (int for
-    actor_start, kl_to_warmup and critic_layer_norm, else a float); ValueError naming both
-    if ``name`` is no setting of that flag or ``text`` no number."""
+    """A --sac / --sweep (``many``) value of SACConfig field ``name`` (an int for its int
+    fields, else a float); ValueError naming both if ``name`` is no setting of that flag
+    or ``text`` no number."""
     known = SWEEPABLE if many else SWEEPABLE + STATIC_SAC
     if name not in known:
         extra = (f" ({name} is one value for every run: give it with --sac)"
                  if name in STATIC_SAC else "")
         raise ValueError(f"unknown SAC setting {name!r}{extra}; known: {', '.join(known)}")
-    integer = name in ("actor_start", "kl_to_warmup", "critic_layer_norm")
+    integer = name in _INT_SAC
     try:
         return int(text) if integer else float(text)
     except ValueError:
