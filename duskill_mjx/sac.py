@@ -17,6 +17,10 @@ With ``c(s)`` the agent's regularizer (log pi or KL to the prior) and alpha = ex
     critic: y = r + gamma (1 - terminal) [min_i Q'_i(s', u') - alpha c(s')],  u' ~ pi(. | s')
             L_Q = sum_i mean (Q_i(s, u) - y)^2
     actor:  L_pi = mean [alpha c(s) - min_i Q_i(s, u)],  u ~ pi(. | s) (reparameterized)
+            or, with awac_beta > 0 (ours, AWAC's advantage-weighted regression), on the
+            replayed actions u_D:
+            L_pi = mean [alpha c(s) - w log pi(u_D | s)],
+            w = B softmax_batch(A / awac_beta),  A = min_i Q_i(s, u_D) - min_i Q_i(s, u)
     alpha:  L_alpha = mean [log_alpha * sg(c_target - c(s))]
             (alpha grows while c exceeds c_target: the entropy is below its target, or the
             KL is above the target divergence)
@@ -40,6 +44,15 @@ hierarchical prior p_rho(z_rho | s) p_sigma(z_sigma | z_rho):
     KL(pi || p)(s) = KL(pi_rho || p_rho)(s) + E_{z_rho ~ pi_rho}[KL(pi_sigma || p_sigma)(z_rho)]
 
 closed form per level, the outer expectation with the single z_rho the action uses.
+
+**Which actor update** (``SACConfig.awac_beta``, per run): 0, SAC's reparameterized one,
+which follows the critics' gradient in u wherever it leads, also to latents no replayed
+transition has (at Level 3 the actor left the warm-up's latents within 50k env steps,
+session 36); > 0 (ours), AWAC's (Nair et al. 2020) weighted log-likelihood of the replayed
+latents, weighted by their advantage over the policy's own (one-sample V(s)): the actor
+only moves towards latents that were tried, so the decoder never sees a latent far from
+the ones it already decoded. The weights are normalized over the batch (mean 1), as CRR and
+AWAC's implementations do, so that a large advantage cannot overflow exp.
 
 **Which policy the KL pulls towards** (``SACConfig.kl_to_warmup``, per run): 0, the
 learned priors, as in SPiRL and the paper; 1 (ours), the policy SAC starts from, i.e. a
@@ -100,6 +113,9 @@ class SACConfig:
     target_kl: float = 5.0  # skill level: target KL(pi || prior) in nats (ours; SPiRL tunes
     #   alpha towards a target divergence of this order)
     reward_scale: float = 1.0  # ours: rewards as the env gives them
+    awac_beta: float = 0.0  # ours: 0, SAC's reparameterized actor update; > 0, AWAC's
+    #   advantage-weighted regression onto the replayed actions with this temperature
+    #   (smaller: weights more peaked on the best replayed actions)
     kl_to_warmup: int = 0  # skill level: 1, KL(pi || the warmed-up policy) instead of
     #   KL(pi || prior) (ours); 0, the priors (SPiRL, the paper). The action level has no
     #   prior (its regularizer is log pi): 1 is refused there (sac_hyper)
@@ -137,6 +153,8 @@ class SACConfig:
             fail("target_kl", "must be a finite number >= 0")
         if not is_number(self.warmup_kl) or self.warmup_kl < 0:
             fail("warmup_kl", "must be a finite number >= 0")
+        if not is_number(self.awac_beta) or self.awac_beta < 0:
+            fail("awac_beta", "must be a finite number >= 0")
         if self.target_entropy is not None and not is_number(self.target_entropy):
             fail("target_entropy", "must be None or a finite number")
 
@@ -171,6 +189,8 @@ class Agent(NamedTuple):
       sample(actor, frozen, obs (B, S), key) -> (u (B, U), c (B,)): a reparameterized
         action and the regularizer c(s) (log pi(u | s), or KL(pi || prior)(s)).
       mode(actor, frozen, obs (B, S)) -> u (B, U): the deterministic action (evaluation).
+      log_prob(actor, frozen, obs (B, S), u (B, U)) -> (B,): log pi(u | s) of given actions
+        (the replayed ones, for the advantage-weighted actor update).
       low_level(frozen, obs (B, S), u (B, U), k () int32 step within the decision, key)
         -> a (B, A) in [-1, 1]: the env action at each of the ``horizon`` env steps.
       anchor(frozen, actor) -> frozen: the frozen model whose regularizer pulls towards
@@ -187,6 +207,7 @@ class Agent(NamedTuple):
     mode: Callable[..., jax.Array]
     low_level: Callable[..., jax.Array]
     anchor: Callable[..., Any]
+    log_prob: Callable[..., jax.Array]
 
 
 # ---- action level ----------------------------------------------------------------------
@@ -232,7 +253,11 @@ def make_action_agent(actor: GaussianMLP, action_size: int) -> Agent:
     def low_level(frozen, obs, u, k, key):
         return u
 
-    return Agent("action", 1, action_size, sample, mode, low_level, lambda frozen, actor: frozen)
+    def log_prob(actor_params, frozen, obs, u):
+        return tanh_gaussian_log_prob(actor.apply({"params": actor_params}, obs), u)
+
+    return Agent("action", 1, action_size, sample, mode, low_level,
+                 lambda frozen, actor: frozen, log_prob)
 
 
 # ---- skill level -----------------------------------------------------------------------
@@ -254,6 +279,7 @@ class SkillModel(NamedTuple):
         (closed-loop decoders ignore k; an open-loop one would index its action sequence).
       anchor(skill_params, policy) -> skill_params: ``policy`` in the prior's place (the
         inverse of ``init_policy``), so that ``sample_policy``'s KL is to ``policy``.
+      log_prob_policy(policy, skill_params, obs (B, S), z (B, Z)) -> (B,): log pi(z | s).
     ``skill_params`` are never trained here (they sit behind ``stop_gradient``).
     """
 
@@ -264,6 +290,7 @@ class SkillModel(NamedTuple):
     mode_policy: Callable[..., jax.Array]
     decode: Callable[..., jax.Array]
     anchor: Callable[[Params, Params], Params]
+    log_prob_policy: Callable[..., jax.Array]
 
 
 def make_skill_agent(skill_model: SkillModel) -> Agent:
@@ -281,8 +308,11 @@ def make_skill_agent(skill_model: SkillModel) -> Agent:
     def low_level(skill_params, obs, z, k, key):
         return skill_model.decode(sg(skill_params), obs, z, k, key)
 
+    def log_prob(policy, skill_params, obs, z):
+        return skill_model.log_prob_policy(policy, sg(skill_params), obs, z)
+
     return Agent("skill", skill_model.horizon, skill_model.latent_size, sample, mode,
-                 low_level, skill_model.anchor)
+                 low_level, skill_model.anchor, log_prob)
 
 
 def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = None, *,
@@ -325,8 +355,14 @@ def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = N
     def anchor(skill_params, policy):
         return {**skill_params, "prior_rho": policy["pi_rho"], "prior_sigma": policy["pi_sigma"]}
 
+    def log_prob_policy(policy, skill_params, obs, z):
+        z_rho = z[..., :lr]
+        pi_rho = rho_mod.apply({"params": policy["pi_rho"]}, obs)
+        pi_sigma = sigma_mod.apply({"params": policy["pi_sigma"]}, z_rho)
+        return gaussian_log_prob(pi_rho, z_rho) + gaussian_log_prob(pi_sigma, z[..., lr:])
+
     return SkillModel(config.horizon, config.latent_rho + config.latent_sigma, init_policy,
-                      sample_policy, mode_policy, decode, anchor)
+                      sample_policy, mode_policy, decode, anchor, log_prob_policy)
 
 
 # ---- the SAC core ----------------------------------------------------------------------
@@ -334,7 +370,7 @@ def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = N
 # SACConfig fields that SACHyper carries, so vmapped runs may differ in them (the others
 # set shapes or the program: sizes, batch, discount, tau).
 SWEEPABLE = ("lr", "actor_lr", "alpha_lr", "init_alpha", "target_kl", "target_entropy",
-             "reward_scale", "actor_start", "kl_to_warmup", "warmup_kl")
+             "reward_scale", "actor_start", "kl_to_warmup", "warmup_kl", "awac_beta")
 
 
 @struct.dataclass
@@ -352,6 +388,8 @@ class SACHyper:
         the online loop's init, which anchors the run's frozen model; not by the update).
       warmup_kl: float32 weight of KL(pi || prior) in the warm-up's loss (read by the
         online loop's init).
+      awac_beta: float32 0: the reparameterized actor update; > 0: the advantage-weighted
+        one with this temperature.
     """
 
     init_alpha: jax.Array
@@ -363,6 +401,7 @@ class SACHyper:
     actor_start: jax.Array
     kl_to_warmup: jax.Array
     warmup_kl: jax.Array
+    awac_beta: jax.Array
 
 
 def check_level(level: str, config: SACConfig) -> None:
@@ -402,7 +441,7 @@ def sac_hyper(agent: Agent, config: SACConfig) -> SACHyper:
         reward_scale=f32(config.reward_scale), cost_target=f32(cost),
         actor_start=jnp.asarray(config.actor_start, jnp.int32),
         kl_to_warmup=jnp.asarray(config.kl_to_warmup, jnp.int32),
-        warmup_kl=f32(config.warmup_kl))
+        warmup_kl=f32(config.warmup_kl), awac_beta=f32(config.awac_beta))
 
 
 @struct.dataclass
@@ -495,12 +534,21 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SA
 
         (l_q, q), g_q = jax.value_and_grad(critic_loss, has_aux=True)(state.critic)
 
+        awac = hp.awac_beta > 0
+        beta = jnp.where(awac, hp.awac_beta, 1.0)  # no 0 divisor in the unused branch
+
         def actor_loss(actor):
             u, c = agent.sample(actor, frozen, batch.obs, k_pi)
             q_pi = jnp.min(q_values(sg(state.critic), batch.obs, u), axis=0)
-            return jnp.mean(sg(alpha) * c - q_pi), c
+            reparam = jnp.mean(sg(alpha) * c - q_pi)
+            # AWAC: advantage of the replayed action over the policy's sample (V(s))
+            adv = sg(jnp.min(q, axis=0) - q_pi)
+            w = sg(adv.shape[0] * jax.nn.softmax(adv / beta))  # (B,), mean 1
+            logp = agent.log_prob(actor, frozen, batch.obs, batch.action)
+            weighted = jnp.mean(sg(alpha) * c - w * logp)
+            return jnp.where(awac, weighted, reparam), (c, jnp.max(w))
 
-        (l_pi, c), g_pi = jax.value_and_grad(actor_loss, has_aux=True)(state.actor)
+        (l_pi, (c, w_max)), g_pi = jax.value_and_grad(actor_loss, has_aux=True)(state.actor)
 
         def alpha_loss(log_alpha):
             return jnp.mean(log_alpha * sg(hp.cost_target - c))
@@ -521,7 +569,8 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SA
                        steps=state.steps + 1, hyper=hp)
         metrics = {"critic_loss": l_q, "actor_loss": l_pi, "alpha": alpha, "cost": jnp.mean(c),
                    "q": jnp.mean(q), "target_q": jnp.mean(y), "alpha_loss": l_alpha,
-                   "actor_on": on.astype(jnp.float32)}
+                   "actor_on": on.astype(jnp.float32),
+                   "awac_weight_max": jnp.where(awac, w_max, 0.0)}
         return new, metrics
 
     return SAC(agent, config, init, update, q_values)

@@ -140,6 +140,44 @@ def test_hierarchical_kl_to_prior_matches_monte_carlo():
     assert np.max(np.abs(np.asarray(kl_rho_only) - monte)) > 4 * se.max()
 
 
+def test_policy_log_probs_match_the_closed_form_kl():
+    """log_prob_policy (the advantage-weighted update's likelihood) is the density that
+    sample_policy samples: E_pi[log pi(z | s) - log p(z | s)], both terms from
+    log_prob_policy (p: the prior as a policy), equals the closed-form KL, for DuSkill's
+    hierarchical policy and SPiRL-c's; the action level's log_prob is its sampler's."""
+    from duskill_mjx.methods.bc import bc_actor
+    from duskill_mjx.methods.spirl import SPiRLConfig, make_spirl, make_spirl_skill_model
+    from duskill_mjx.sac import make_action_agent
+
+    spirl_cfg = SPiRLConfig(hidden=16, depth=2, latent=4, horizon=3, obs_size=4, action_size=2)
+    cases = [(make_duskill_skill_model(KL_CFG), make_duskill(KL_CFG).init),
+             (make_spirl_skill_model(spirl_cfg), make_spirl(spirl_cfg, closed_loop=True).init)]
+    obs = jax.random.normal(jax.random.PRNGKey(1), (3, 4))
+    n = 20000
+    for sm, init in cases:
+        skill = jax.jit(init)(jax.random.PRNGKey(0))
+        prior = sm.init_policy(skill)
+        leaves, tree = jax.tree.flatten(prior)
+        keys = jax.random.split(jax.random.PRNGKey(7), len(leaves))
+        policy = jax.tree.unflatten(tree, [x + 0.3 * jax.random.normal(k, x.shape)
+                                           for x, k in zip(leaves, keys)])
+
+        def one(k):
+            z, kl = sm.sample_policy(policy, skill, obs, k)
+            return kl, (sm.log_prob_policy(policy, skill, obs, z)
+                        - sm.log_prob_policy(prior, skill, obs, z))
+
+        kl, ratio = jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(3), n))
+        closed, monte = np.asarray(kl.mean(0)), np.asarray(ratio.mean(0))
+        se = np.asarray(ratio.std(0)) / np.sqrt(n)
+        assert np.all(closed > 0.05)  # not vacuous
+        np.testing.assert_allclose(closed, monte, atol=float(4 * se.max() + 1e-3))
+    agent = make_action_agent(bc_actor(BC_TOY), 2)
+    actor = make_bc_method(BC_TOY).init(jax.random.PRNGKey(0))["policy"]
+    a, logp = agent.sample(actor, None, obs, jax.random.PRNGKey(5))
+    np.testing.assert_allclose(agent.log_prob(actor, None, obs, a), logp, rtol=1e-4, atol=1e-4)
+
+
 def _kl_rho(policy, skill, obs, rho):
     from duskill_mjx.nets import kl_diag_gaussian
 
@@ -555,6 +593,44 @@ def test_vmapped_runs_read_their_own_settings():
         for a, b in zip(jax.tree.leaves(s), jax.tree.leaves(jax.tree.map(lambda x: x[r], both))):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
     assert not np.allclose(both.log_alpha[0], both.log_alpha[1])
+
+
+def test_awac_actor_moves_only_towards_replayed_actions():
+    """awac_beta > 0: the actor regresses onto the replayed action with the larger
+    advantage and stops there; the reparameterized update (awac_beta 0) follows the
+    critic's gradient past every replayed action. Two runs (one per setting) under one
+    vmap on a fixed one-step batch: half the rows a = -0.5 with reward 0, half a = +0.5
+    with reward 1, every row terminal (Q's target is the reward)."""
+    from duskill_mjx.methods.bc import bc_actor
+    from duskill_mjx.sac import Transition, make_action_agent, make_sac, sac_hyper
+
+    n = 32
+    obs = jnp.ones((n, 4))
+    batch = Transition(obs=obs, action=jnp.repeat(jnp.array([[-0.5], [0.5]]), n // 2, 0)
+                       * jnp.ones((1, 2)), reward=jnp.repeat(jnp.array([0.0, 1.0]), n // 2),
+                       terminal=jnp.ones((n,)), next_obs=obs)
+    agent = make_action_agent(bc_actor(BC_TOY), 2)
+    base = SACConfig(hidden=32, depth=2, batch_size=n, lr=1e-3, init_alpha=1e-3, alpha_lr=0.0)
+    sac = make_sac(agent, 4, base)
+    actor = make_bc_method(BC_TOY).init(jax.random.PRNGKey(0))["policy"]
+    hyper = jax.tree.map(lambda *x: jnp.stack(x), *[
+        sac_hyper(agent, dataclasses.replace(base, awac_beta=b)) for b in (0.0, 0.1)])
+
+    def train(h):
+        def body(s, i):
+            return sac.update(s, None, batch, jax.random.fold_in(jax.random.PRNGKey(2), i))
+        s, m = jax.lax.scan(body, sac.init(jax.random.PRNGKey(1), actor, h), jnp.arange(1000))
+        return agent.mode(s.actor, None, obs[:1])[0], m["awac_weight_max"][-1]
+
+    mode, w_max = jax.jit(jax.vmap(train))(hyper)
+    mode = np.asarray(mode)
+    assert np.all(mode[0] > 0.8), mode  # reparameterized: past the best replayed action
+    np.testing.assert_allclose(mode[1], 0.5, atol=0.05)  # AWAC: at it
+    # the weights' metric: 0 where the update is off; about 2 (the weight on half the rows,
+    # shared unevenly since V(s) is one sample of pi per row)
+    assert float(w_max[0]) == 0.0 and 1.5 < float(w_max[1]) < 3.0
+    with pytest.raises(ValueError, match="SACConfig.awac_beta"):
+        SACConfig(awac_beta=-0.1)
 
 
 def test_warmup_kl_keeps_the_warm_up_near_the_prior(skill_setup):

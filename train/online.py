@@ -803,9 +803,10 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     # it, has another log layout); 3: SACState holds the run's SACHyper and bare Adam
     # moments (another leaf layout); 4: snapshots evaluated in the last call; 5: and the
     # policy before the warm-up; 6: every group from the same initial states, and
-    # SACHyper's kl_to_warmup; 7: and its warmup_kl
+    # SACHyper's kl_to_warmup; 7: and its warmup_kl; 8: and its awac_beta (and the
+    # update's awac_weight_max metric)
     identity = {**identity, "online": jsonable(dataclasses.asdict(trainer.config)), "runs": R,
-                "chunk_program": 7}
+                "chunk_program": 8}
     manager = _manager(checkpoint_dir) if checkpoint_dir else None
     t0 = time.perf_counter()
 
@@ -899,7 +900,7 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
 # SACConfig fields added after online records and checkpoints were first written, with the
 # value every run before them had: a saved config that lacks one gets it before it is
 # compared, so that those runs still resume and their records still join a table
-SAC_ADDED = {"critic_layer_norm": 0}
+SAC_ADDED = {"critic_layer_norm": 0, "awac_beta": 0.0}
 
 
 def upgraded_online(online):

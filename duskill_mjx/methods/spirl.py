@@ -41,7 +41,8 @@ import jax.numpy as jnp
 
 from duskill_mjx.config import is_number, is_positive_int
 from duskill_mjx.method import Method
-from duskill_mjx.nets import MLP, Gaussian, GaussianMLP, gaussian_sample, kl_diag_gaussian
+from duskill_mjx.nets import (MLP, Gaussian, GaussianMLP, gaussian_log_prob, gaussian_sample,
+                             kl_diag_gaussian)
 
 Params = Dict[str, Any]
 ENCODER_INPUTS = ("states_actions", "actions")
@@ -302,5 +303,8 @@ def make_spirl_skill_model(config: SPiRLConfig = SPiRLConfig()):
     def anchor(skill_params, policy):
         return {**skill_params, "prior": policy["pi"]}
 
+    def log_prob_policy(policy, skill_params, obs, z):
+        return gaussian_log_prob(model.prior(merge_policy(skill_params, policy), obs), z)
+
     return SkillModel(config.horizon, config.latent, init_policy, sample_policy, mode_policy,
-                      decode, anchor)
+                      decode, anchor, log_prob_policy)
