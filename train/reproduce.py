@@ -169,7 +169,7 @@ def write_curve(out: str, curves: list[dict], shots) -> None:
     series = [(c["method"], c["level"], [(k, m, s) for k, (m, s) in c["curve"].items()])
               for c in curves]
     png = draw_curves(series, ["few-shot imitation, speed"], [curves[0]["level"]],
-                      max(shots), x_label="few-shot trajectories")
+                      max(shots), x_label="few-shot trajectories", x_ticks=sorted(shots))
     write_bytes(os.path.join(out, "fewshot_curve.png"), png)
 
 

@@ -467,12 +467,14 @@ _COLORS = {"BC+SAC": (214, 39, 40), "SPiRL-c": (31, 119, 180), "DuSkill": (44, 1
 
 
 def draw_curves(series, titles, levels, max_steps: int, width: int = 900,
-                height: int = 380, x_label: str = "env steps") -> bytes:
+                height: int = 380, x_label: str = "env steps", x_ticks=None) -> bytes:
     """PNG (bytes) of learning curves: one panel per level, stages completed (0..4)
     against ``x_label`` (env steps; few-shot trajectories for the few-shot curve), a line
-    per method with a band of +- std over seeds.
+    per method with a band of +- std over seeds. Every band is drawn before every line,
+    so that no method's band hides another's line, and the legend sits above the plot.
 
     ``series``: [(method column, level, [(env_steps, mean, std), ...]), ...].
+    ``x_ticks``: the x values to mark (None: 7 evenly spaced from 0 to ``max_steps``).
     """
     from PIL import Image, ImageDraw
 
@@ -482,7 +484,7 @@ def draw_curves(series, titles, levels, max_steps: int, width: int = 900,
     pw = width // n
     for p, (lv, title) in enumerate(zip(levels, titles)):
         x0, x1 = p * pw + 55, (p + 1) * pw - 15
-        y0, y1 = 30, height - 50
+        y0, y1 = 46, height - 50
 
         def xy(s, v):
             return (x0 + (x1 - x0) * s / max(max_steps, 1), y1 - (y1 - y0) * v / 4.0)
@@ -492,8 +494,8 @@ def draw_curves(series, titles, levels, max_steps: int, width: int = 900,
             y = xy(0, v)[1]
             d.line([x0, y, x1, y], fill=(225, 225, 225))
             d.text((x0 - 18, y - 6), str(v), fill=(0, 0, 0))
-        for k in range(7):
-            s = max_steps * k / 6
+        ticks = [max_steps * k / 6 for k in range(7)] if x_ticks is None else x_ticks
+        for s in ticks:
             x = xy(s, 0)[0]
             d.line([x, y1, x, y1 + 4], fill=(0, 0, 0))
             d.text((x - 12, y1 + 8), f"{s / 1000:.0f}k" if max_steps >= 6000 else f"{s:.3g}",
@@ -501,24 +503,24 @@ def draw_curves(series, titles, levels, max_steps: int, width: int = 900,
         d.text(((x0 + x1) // 2 - 30, 10), f"{title} ({lv})", fill=(0, 0, 0))
         d.text(((x0 + x1) // 2 - 25, height - 22), x_label, fill=(0, 0, 0))
         d.text((p * pw + 2, (y0 + y1) // 2), "stages", fill=(0, 0, 0))
-        legend_y = y0 + 6
-        for col, slv, pts in series:
-            if slv != lv or not pts:
-                continue
-            color = _COLORS.get(col, (90, 90, 90))
+        shown = [(col, pts, _COLORS.get(col, (90, 90, 90))) for col, slv, pts in series
+                 if slv == lv and pts]
+        for col, pts, color in shown:
             light = tuple(int(c + (255 - c) * 0.75) for c in color)
             band = [xy(s, min(4, m + sd)) for s, m, sd in pts] + \
                    [xy(s, max(0, m - sd)) for s, m, sd in reversed(pts)]
             if len(pts) > 1:
                 d.polygon(band, fill=light)
+        legend_x = x0
+        for col, pts, color in shown:
             line = [xy(s, m) for s, m, _ in pts]
             if len(line) > 1:
                 d.line(line, fill=color, width=2)
             for q in line:
                 d.ellipse([q[0] - 2, q[1] - 2, q[0] + 2, q[1] + 2], fill=color)
-            d.line([x1 - 90, legend_y + 6, x1 - 70, legend_y + 6], fill=color, width=2)
-            d.text((x1 - 65, legend_y), col, fill=(0, 0, 0))
-            legend_y += 14
+            d.line([legend_x, 32, legend_x + 20, 32], fill=color, width=2)  # one row above
+            d.text((legend_x + 25, 26), col, fill=(0, 0, 0))
+            legend_x += 40 + 7 * len(col)
     buf = io.BytesIO()
     img.save(buf, format="PNG")
     return buf.getvalue()
