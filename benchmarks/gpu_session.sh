@@ -54,8 +54,9 @@ R=/tmp/gpu_session/r; rm -rf $R; mkdir -p $R  # outside $OUT: only the tarballs 
 # JAX's persistent compilation cache of the CLI steps (suite, t1*, t2, curve, shots, sw*):
 # /tmp/jaxcache, so a later call on the warm machine loads what an earlier one compiled.
 # Each run also brings it back as $OUT/jaxcache_<card>.tgz (where under 15 MiB); kept here
-# as the git-ignored .jaxcache/<card>.tgz and carried (carry ".jaxcache/h100.tgz": one card's,
-# since .whl with both is over the 64-MiB carry limit), it seeds a fresh machine of that card. A stale cache only misses: JAX's key holds the jax version, the
+# as the git-ignored .jaxcache/<card>.tgz and carried (carry ".jaxcache/h100.tgz": one
+# card's, since .whl with both is over the 64-MiB carry limit), it seeds a fresh machine
+# of that card. A stale cache only misses: JAX's key holds the jax version, the
 # card and the program. The benchmark steps do not read it: they time cold compiles.
 CARD=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -1 | awk '{print tolower($2)}')
 CARD=${CARD:-none}; export DUSKILL_MJX_CACHE=/tmp/jaxcache

@@ -345,3 +345,23 @@ def test_git_commit_marks_a_tree_that_differs_from_its_commit(monkeypatch):
     assert tables.git_commit() == "abc1234"
     status["out"] = " M train/tables.py"
     assert tables.git_commit() == "abc1234-dirty"
+
+
+def test_curves_draw_every_band_under_every_line():
+    """A later method's std band must not hide an earlier method's line (the session-36
+    few-shot figure lost DuSkill's line under SPiRL-c*'s band): DuSkill's line at 2.0
+    lies inside SPiRL-c's band (2.5 +- 1) and keeps its own colour."""
+    import io
+
+    from PIL import Image
+
+    from train.table2 import _COLORS, draw_curves
+
+    pts = lambda m, s: [(x, m, s) for x in (0, 10, 20)]  # noqa: E731
+    series = [("DuSkill", "level3", pts(2.0, 0.0)), ("SPiRL-c", "level3", pts(2.5, 1.0))]
+    png = draw_curves(series, ["t"], ["level3"], 20, x_ticks=[0, 10, 20])
+    img = Image.open(io.BytesIO(png)).convert("RGB")
+    w, h = img.size
+    # the panel's plot box: x from 55 to w - 15, y from 46 (stage 4) to h - 50 (stage 0)
+    x, y = (55 + w - 15) // 2 + 7, round(h - 50 - (h - 50 - 46) * 2.0 / 4.0)
+    assert img.getpixel((x, y)) == _COLORS["DuSkill"]
