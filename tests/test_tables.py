@@ -349,8 +349,8 @@ def test_git_commit_marks_a_tree_that_differs_from_its_commit(monkeypatch):
 
 def test_curves_draw_every_band_under_every_line():
     """A later method's std band must not hide an earlier method's line (session 37's
-    device-drawn few-shot figure lost DuSkill's line under SPiRL-c*'s band): DuSkill's line at 2.0
-    lies inside SPiRL-c's band (2.5 +- 1) and keeps its own colour."""
+    device-drawn few-shot figure lost DuSkill's line under SPiRL-c*'s band): DuSkill's
+    line at 2.0 lies inside SPiRL-c's band (2.5 +- 1) and keeps its own colour."""
     import io
 
     from PIL import Image
