@@ -149,12 +149,9 @@ class SACConfig:
             v = getattr(self, name)
             if not is_number(v) or not 0.0 < v <= 1.0:
                 fail(name, "must be in (0, 1]")
-        if not is_number(self.target_kl) or self.target_kl < 0:
-            fail("target_kl", "must be a finite number >= 0")
-        if not is_number(self.warmup_kl) or self.warmup_kl < 0:
-            fail("warmup_kl", "must be a finite number >= 0")
-        if not is_number(self.awac_beta) or self.awac_beta < 0:
-            fail("awac_beta", "must be a finite number >= 0")
+        for name in ("target_kl", "warmup_kl", "awac_beta"):
+            if not is_number(getattr(self, name)) or getattr(self, name) < 0:
+                fail(name, "must be a finite number >= 0")
         if self.target_entropy is not None and not is_number(self.target_entropy):
             fail("target_entropy", "must be None or a finite number")
 

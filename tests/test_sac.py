@@ -145,9 +145,7 @@ def test_policy_log_probs_match_the_closed_form_kl():
     sample_policy samples: E_pi[log pi(z | s) - log p(z | s)], both terms from
     log_prob_policy (p: the prior as a policy), equals the closed-form KL, for DuSkill's
     hierarchical policy and SPiRL-c's; the action level's log_prob is its sampler's."""
-    from duskill_mjx.methods.bc import bc_actor
     from duskill_mjx.methods.spirl import SPiRLConfig, make_spirl, make_spirl_skill_model
-    from duskill_mjx.sac import make_action_agent
 
     spirl_cfg = SPiRLConfig(hidden=16, depth=2, latent=4, horizon=3, obs_size=4, action_size=2)
     cases = [(make_duskill_skill_model(KL_CFG), make_duskill(KL_CFG).init),
@@ -172,7 +170,7 @@ def test_policy_log_probs_match_the_closed_form_kl():
         se = np.asarray(ratio.std(0)) / np.sqrt(n)
         assert np.all(closed > 0.05)  # not vacuous
         np.testing.assert_allclose(closed, monte, atol=float(4 * se.max() + 1e-3))
-    agent = make_action_agent(bc_actor(BC_TOY), 2)
+    agent, _ = _core(SACConfig())
     actor = make_bc_method(BC_TOY).init(jax.random.PRNGKey(0))["policy"]
     a, logp = agent.sample(actor, None, obs, jax.random.PRNGKey(5))
     np.testing.assert_allclose(agent.log_prob(actor, None, obs, a), logp, rtol=1e-4, atol=1e-4)
@@ -601,17 +599,15 @@ def test_awac_actor_moves_only_towards_replayed_actions():
     critic's gradient past every replayed action. Two runs (one per setting) under one
     vmap on a fixed one-step batch: half the rows a = -0.5 with reward 0, half a = +0.5
     with reward 1, every row terminal (Q's target is the reward)."""
-    from duskill_mjx.methods.bc import bc_actor
-    from duskill_mjx.sac import Transition, make_action_agent, make_sac, sac_hyper
+    from duskill_mjx.sac import Transition, sac_hyper
 
     n = 32
     obs = jnp.ones((n, 4))
     batch = Transition(obs=obs, action=jnp.repeat(jnp.array([[-0.5], [0.5]]), n // 2, 0)
                        * jnp.ones((1, 2)), reward=jnp.repeat(jnp.array([0.0, 1.0]), n // 2),
                        terminal=jnp.ones((n,)), next_obs=obs)
-    agent = make_action_agent(bc_actor(BC_TOY), 2)
     base = SACConfig(hidden=32, depth=2, batch_size=n, lr=1e-3, init_alpha=1e-3, alpha_lr=0.0)
-    sac = make_sac(agent, 4, base)
+    agent, sac = _core(base)
     actor = make_bc_method(BC_TOY).init(jax.random.PRNGKey(0))["policy"]
     hyper = jax.tree.map(lambda *x: jnp.stack(x), *[
         sac_hyper(agent, dataclasses.replace(base, awac_beta=b)) for b in (0.0, 0.1)])
