@@ -19,6 +19,9 @@
 #   sac      online SAC throughput (SACARGS)
 #   sacw     sac twice in two processes sharing a fresh persistent compilation cache: cold
 #            (into $R/cold) and with every program cached (into $R/warm)
+#   sacab    sac twice in two fresh processes: the chunk program compiled in the first
+#            chunk call (--ahead 0, into $R/ahead0), then beside init (--ahead 1, into
+#            $R/ahead1), the A/B of run_online's compile overlap
 #   sc       the SAC chunk program's trace and compile times alone, at sac.py's 50 envs and
 #            10 evaluation episodes (SCARGS); sc_at0 gives autotuning's share
 #   <step>_cb  any step with XLA's while loops and conditionals in CUDA graphs (the
@@ -106,6 +109,8 @@ for s in ${STEPS}; do
     sacw) rm -rf /tmp/sac_cache
       for w in cold warm; do step sacw_$w env XLA_FLAGS="$X" python benchmarks/sac.py \
         --out $O/$w --cache /tmp/sac_cache ${SACARGS:-}; done ;;
+    sacab) for a in 0 1; do step sacab_$a env XLA_FLAGS="$X" python benchmarks/sac.py \
+        --out $O/ahead$a --ahead $a ${SACARGS:-}; done ;;
     sc) run python benchmarks/sac_compile.py --num-envs 50 --eval-envs 10 ${SCARGS:-} ;;
     jit) run python benchmarks/jitter_tolerance.py --episodes 20 --out $O ${JITARGS:-} ;;
     em) run python benchmarks/energy_measure.py --data /tmp/suite --out $O ${EMARGS:-} ;;

@@ -16,6 +16,12 @@ Reported per (method, runs): compile + warm-up (init), compile + the first train
 each chunk, the last call's evaluation of all eight policies, env steps/s per run and in
 all (over the chunks after the first), and the wall time of the whole run (everything from
 init to the end of the evaluation, compiles included).
+
+By default (``--ahead 1``) the chunk program compiles on a thread beside init, as
+``run_online`` does since session 38: the init column then overlaps that compile, and the
+first chunk's column includes waiting for whatever of it is left. ``--ahead 0`` compiles it
+in the first chunk call instead, after init, the earlier way; the two in fresh processes
+are the A/B of that overlap.
 """
 
 from __future__ import annotations
@@ -36,8 +42,8 @@ from duskill_mjx.methods.bc import BCConfig
 from duskill_mjx.sac import SACConfig
 from experts import suite
 from experts.dataset_format import jsonable
-from train.online import (OnlineConfig, RunInputs, compiled_programs, make_train,
-                          online_agent)
+from train.online import (OnlineConfig, RunInputs, chunk_program_ahead, compiled_programs,
+                          make_train, online_agent)
 from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
 
 
@@ -67,23 +73,27 @@ def setup(name: str, runs: int, online: OnlineConfig, model_config):
     return method, agent, trainer, jax.random.split(jax.random.PRNGKey(1), runs), inputs
 
 
-def bench(name: str, runs: int, online: OnlineConfig, model_config, log=print) -> dict:
+def bench(name: str, runs: int, online: OnlineConfig, model_config, log=print,
+          ahead: bool = True) -> dict:
     method, agent, trainer, keys, inputs = setup(name, runs, online, model_config)
     sch = trainer.schedule
-    init, chunk = compiled_programs(trainer)
+    init, jitted = compiled_programs(trainer)
     t_start = time.perf_counter()
+    # ``ahead``: the chunk program compiles beside init, as run_online does; else in the
+    # first chunk call, after init (run_online before session 38)
+    chunk = chunk_program_ahead(trainer, keys, inputs) if ahead else lambda: jitted
     state, _ = jax.block_until_ready(init(keys, inputs))
     t_init = time.perf_counter() - t_start
     walls = []
     iters = jnp.int32(sch.iterations_per_chunk)
     for c in range(sch.num_chunks):  # the first call compiles the program
         t0 = time.perf_counter()
-        state, m = jax.block_until_ready(chunk(state, iters))
+        state, m = jax.block_until_ready(chunk()(state, iters))
         walls.append(time.perf_counter() - t0)
         log(f"  {name} x{runs}: chunk {c + 1}/{sch.num_chunks} {walls[-1]:.2f} s, train score "
             f"{float(np.mean(np.asarray(m['train_score']))):.2f}")
     t0 = time.perf_counter()
-    state, m = jax.block_until_ready(chunk(state, jnp.int32(0)))
+    state, m = jax.block_until_ready(chunk()(state, jnp.int32(0)))
     t_eval = time.perf_counter() - t0
     log(f"  {name} x{runs}: evaluation of {sch.num_chunks + 2} policies {t_eval:.2f} s, "
         f"mean length {float(np.mean(np.asarray(m['eval_length']))):.0f} steps")
@@ -126,6 +136,9 @@ def main():
     p.add_argument("--fuse-heads", type=int, choices=[0, 1], default=None,
                    help="DuSkillConfig.fuse_heads: 1 the eps heads as one batched MLP, 0 two "
                    "calls (default: the config's, fused when the latent sizes are equal)")
+    p.add_argument("--ahead", type=int, choices=[0, 1], default=1,
+                   help="1 (run_online's way): the chunk program compiles on a thread beside "
+                   "init and the warm-up; 0: in the first chunk call, after them")
     p.add_argument("--cache", default=None,
                    help="JAX's persistent compilation cache in this folder, as the CLI keeps "
                    "one: a second process with the same folder times a run whose programs "
@@ -157,7 +170,7 @@ def main():
     for name in args.methods:
         for runs in args.runs:
             rows.append(bench(name, runs, online, configs[name],
-                              log=lambda m: print(m, flush=True)))
+                              log=lambda m: print(m, flush=True), ahead=bool(args.ahead)))
             r = rows[-1]
             print(f"{r['method']} x{runs}: {r['env_steps_per_s_per_run']:,.0f} env steps/s per "
                   f"run ({r['env_steps_per_s_all_runs']:,.0f} in all), run wall "
@@ -166,12 +179,15 @@ def main():
                   f"{r['chunk_median_s']:.1f} s, evaluation {r['final_eval_s']:.1f} s)",
                   flush=True)
     record = dict(device=device, jax=jax.__version__, tiny=args.tiny, cache=args.cache,
+                  chunk_compiled_ahead=bool(args.ahead),
                   online=jsonable(dataclasses.asdict(online)),
                   rows=rows)
     md = [f"Online SAC on {device} (jax {jax.__version__}); {online.total_env_steps:,} env "
           f"steps per run, {online.num_envs} envs per run, evaluation of "
           f"{online.eval_envs} episodes per {online.chunk_env_steps:,} env steps, all in the "
-          "last call" + (f"; persistent compilation cache {args.cache}." if args.cache else "."),
+          "last call; the chunk program compiled "
+          + ("beside init" if args.ahead else "in the first chunk call")
+          + (f"; persistent compilation cache {args.cache}." if args.cache else "."),
           "", "| method | runs | env steps/s per run | all runs | compile+warm-up (s) | "
           "compile+first chunk (s) | chunk (s, median) | evaluation (s) | run wall (s) |",
           "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]

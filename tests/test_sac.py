@@ -22,8 +22,8 @@ from duskill_mjx.nets import gaussian_log_prob
 from duskill_mjx.sac import (SACConfig, make_duskill_skill_model,
                              tanh_gaussian_log_prob, tanh_gaussian_sample)
 from duskill_mjx.nets import Gaussian
-from train.online import (OnlineConfig, RunInputs, compiled_programs, make_train,
-                          online_agent, run_online, schedule)
+from train.online import (OnlineConfig, RunInputs, chunk_program_ahead, compiled_programs,
+                          make_train, online_agent, run_online, schedule)
 
 
 class PointEnv:
@@ -339,6 +339,27 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path):
     with pytest.raises(ValueError, match="another run"):
         run_online(trainer, keys, runs, checkpoint_dir=ckpt, log=lambda m: None,
                    identity={"method": "other"})
+
+
+def test_chunk_compiled_ahead_equals_the_jitted_chunk(skill_setup):
+    """run_online's chunk program, compiled on a thread beside init for init's output
+    shapes, gives what the jitted chunk gives from the same state, training and in the
+    last (evaluation) call; it is built once per trainer and shapes (so that a resume in
+    the same process reuses it)."""
+    trainer, params = skill_setup
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)  # the resume test's runs: its program
+    runs = _runs(params, 2)
+    ready = chunk_program_ahead(trainer, keys, runs)
+    init, chunk = compiled_programs(trainer)
+    state, _ = init(keys, runs)
+    for iters in (trainer.schedule.iterations_per_chunk, 0):
+        twin = jax.tree.map(jnp.copy, state)  # both programs donate their state
+        ahead, m_ahead = ready()(state, jnp.int32(iters))
+        jitted, m_jitted = chunk(twin, jnp.int32(iters))
+        for a, b in zip(_leaves((ahead, m_ahead)), _leaves((jitted, m_jitted))):
+            np.testing.assert_array_equal(a, b)
+        state = ahead
+    assert chunk_program_ahead(trainer, keys, runs)() is ready()
 
 
 def test_kl_to_warmup_anchors_the_regularizer_at_the_warmed_up_policy(skill_setup):

@@ -55,6 +55,7 @@ Table 2 and the ``online`` and ``table2`` commands, which drive this trainer, ar
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import json
@@ -757,6 +758,48 @@ def compiled_programs(trainer: OnlineTrainer):
     return init, chunk
 
 
+@functools.lru_cache(maxsize=8)
+def _chunk_executable(trainer: OnlineTrainer, state_shapes: tuple):
+    """``compiled_programs(trainer)``'s chunk program compiled for states of
+    ``state_shapes`` ((treedef, leaf ShapeDtypeStructs)) and an int32 ``iters``; kept per
+    trainer and shapes, so that a resume in the same process reuses it."""
+    tree, leaves = state_shapes
+    _, chunk = compiled_programs(trainer)
+    return chunk.lower(jax.tree.unflatten(tree, list(leaves)),
+                       jax.ShapeDtypeStruct((), jnp.int32)).compile()
+
+
+def chunk_program_ahead(trainer: OnlineTrainer, keys: jax.Array,
+                        runs: RunInputs) -> Callable[[], Callable]:
+    """Starts building the chunk program of ``trainer`` for the state that
+    ``compiled_programs(trainer)``'s ``init(keys, runs)`` returns, on a background thread;
+    returns a function that waits for it and returns the compiled program, called as
+    ``chunk(state, iters)`` is (same donation, same results).
+
+    The chunk program is most of a cold run's compile (about 70 s of a 141-s DuSkill run
+    on the H100, README "Performance"). Built beside ``init``, its tracing, lowering and XLA
+    compile overlap init's compile and warm-up instead of following them. On several
+    devices, where ``run_online`` splits the runs over them, the returned function gives
+    the jitted ``chunk`` itself: a compiled program would fix one placement of its input.
+    """
+    if jax.local_device_count() > 1:
+        _, chunk = compiled_programs(trainer)
+        return lambda: chunk
+
+    def build():
+        init, _ = compiled_programs(trainer)
+        leaves, tree = jax.tree.flatten(jax.eval_shape(init, keys, runs)[0])
+        return _chunk_executable(trainer, (tree, tuple(
+            jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type) for x in leaves)))
+
+    # A worker of a pool, not a daemon thread: at exit Python waits for a compile in
+    # flight instead of tearing the thread down inside XLA.
+    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="chunk-compile")
+    future = pool.submit(build)
+    pool.shutdown(wait=False)
+    return future.result
+
+
 def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
                checkpoint_dir: Optional[str] = None, checkpoint_every: int = 1,
                identity: Optional[dict] = None, log: Callable[[str], None] = print,
@@ -792,12 +835,13 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     if jax.tree.leaves(runs)[0].shape[0] != R:
         raise ValueError(f"run_online: {R} keys but {jax.tree.leaves(runs)[0].shape[0]} runs")
     sched = trainer.schedule
-    init, chunk = compiled_programs(trainer)
+    init, _ = compiled_programs(trainer)
     n_dev = jax.local_device_count()
     if n_dev > 1 and R % n_dev == 0:  # several GPUs: each holds R / n_dev whole runs
         from experts.sharding import shard_leading
 
         keys, runs = shard_leading((keys, runs))
+    chunk_ready = chunk_program_ahead(trainer, keys, runs)  # compiles beside init
     identity = jsonable(identity or {})
     # "chunk_program" 2: evaluations beside training (a checkpoint of 1, evaluations after
     # it, has another log layout); 3: SACState holds the run's SACHyper and bare Adam
@@ -868,7 +912,7 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
         if stop_after_chunks is not None and done_here >= stop_after_chunks:
             stopped = True
             break
-        state, metrics = chunk(state, iters)
+        state, metrics = chunk_ready()(state, iters)
         m = {k: np.asarray(v).tolist() for k, v in metrics.items() if k not in EVAL_OUTPUTS}
         wall = time.perf_counter() - t0
         trains.append({**m, "wall_s": wall})
@@ -877,7 +921,7 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
         if manager is not None and len(trains) % checkpoint_every == 0:
             save(len(trains), state, trains, [])
     if not logs and not stopped:
-        state, metrics = chunk(state, jnp.int32(0))
+        state, metrics = chunk_ready()(state, jnp.int32(0))
         walls = [warm_s] + [t["wall_s"] for t in trains]
         stacked = {k: np.asarray([t[k] for t in trains]) for k in trains[0] if k != "wall_s"}
         rows = chunk_rows(stacked, {k: np.asarray(v) for k, v in metrics.items()})
@@ -965,6 +1009,6 @@ def parse_assignments(items, many: bool) -> tuple:
 
 
 __all__ = ["Lanes", "OnlineConfig", "OnlineState", "OnlineTrainer", "RunInputs", "Schedule",
-           "SAC_ADDED", "STATIC_SAC", "compiled_programs", "make_train", "online_agent",
-           "parse_assignments", "run_online", "schedule", "upgraded_online", "warmup_config",
-           "warmup_regularizer"]
+           "SAC_ADDED", "STATIC_SAC", "chunk_program_ahead", "compiled_programs", "make_train",
+           "online_agent", "parse_assignments", "run_online", "schedule", "upgraded_online",
+           "warmup_config", "warmup_regularizer"]
