@@ -274,7 +274,7 @@ def _leaves(state):
     return [np.asarray(x) for x in jax.tree.leaves(state)]
 
 
-def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path):
+def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path, monkeypatch):
     trainer, params = skill_setup
     keys = jax.random.split(jax.random.PRNGKey(5), 2)  # two runs side by side
     runs = _runs(params, 2)
@@ -320,6 +320,16 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path):
     assert ([x.committed for x in jax.tree.leaves(resumed)]
             == [x.committed for x in jax.tree.leaves(full)])
     assert [r["eval_score"] for r in rlogs] == [r["eval_score"] for r in logs]
+    # a finished checkpoint returns its logs without starting a compile
+    import train.online
+
+    def no_compile(*args):
+        raise AssertionError("a finished run started compiling its chunk program")
+
+    monkeypatch.setattr(train.online, "chunk_program_ahead", no_compile)
+    _, again = run_online(trainer, keys, runs, checkpoint_dir=ckpt, log=lambda m: None)
+    assert [r["eval_score"] for r in again] == [r["eval_score"] for r in logs]
+    monkeypatch.undo()
     # the warm-up moved the policy off the prior (KL > 0), and the record survives a resume
     assert all(c > 0 and np.isfinite(c) for c in logs[0]["warmup"]["warmup_cost"])
     # snapshot 0 is the warmed-up policy, slot P the one before the warm-up: the prior

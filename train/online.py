@@ -841,7 +841,6 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
         from experts.sharding import shard_leading
 
         keys, runs = shard_leading((keys, runs))
-    chunk_ready = chunk_program_ahead(trainer, keys, runs)  # compiles beside init
     identity = jsonable(identity or {})
     # "chunk_program" 2: evaluations beside training (a checkpoint of 1, evaluations after
     # it, has another log layout); 3: SACState holds the run's SACHyper and bare Adam
@@ -882,7 +881,8 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     # is the number of calls done.
     trains: list[dict] = []
     logs: list[dict] = []
-    if manager is not None and manager.latest_step() is not None:
+    resume = manager is not None and manager.latest_step() is not None
+    if resume:
         latest = manager.latest_step()
         target = jax.eval_shape(init, keys, runs)[0]
         restored = manager.restore(latest, args=ocp.args.Composite(
@@ -898,7 +898,14 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
         # wall times go on from the checkpoint's (work lost after it is not counted)
         t0 = time.perf_counter() - (trains[-1]["wall_s"] if trains else warm_s)
         log(f"resumed after chunk {latest} from {checkpoint_dir}")
+    # The chunk program compiles on a thread beside init, but only where a training call
+    # may follow: a finished checkpoint needs no call, and its process would wait for the
+    # compile at exit. (With stop_after_chunks=0, a last call still due compiles in it.)
+    if not logs and stop_after_chunks != 0:
+        chunk_ready = chunk_program_ahead(trainer, keys, runs)
     else:
+        chunk_ready = lambda: compiled_programs(trainer)[1]  # noqa: E731
+    if not resume:
         state, warm = init(keys, runs)
         warmup = {k: np.asarray(v).tolist() for k, v in warm.items()}
         log("warm-up: " + ", ".join(f"{k} {np.mean(v):.4f}" for k, v in warmup.items()))
