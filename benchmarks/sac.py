@@ -86,7 +86,7 @@ def bench(name: str, runs: int, online: OnlineConfig, model_config, log=print,
     t_init = time.perf_counter() - t_start
     walls = []
     iters = jnp.int32(sch.iterations_per_chunk)
-    for c in range(sch.num_chunks):  # the first call compiles the program
+    for c in range(sch.num_chunks):  # the first call compiles, or waits for, the program
         t0 = time.perf_counter()
         state, m = jax.block_until_ready(chunk()(state, iters))
         walls.append(time.perf_counter() - t0)
