@@ -772,8 +772,9 @@ def _chunk_executable(trainer: OnlineTrainer, state_shapes: tuple):
 def chunk_program_ahead(trainer: OnlineTrainer, keys: jax.Array,
                         runs: RunInputs) -> Callable[[], Callable]:
     """Starts building the chunk program of ``trainer`` for the state that
-    ``compiled_programs(trainer)``'s ``init(keys, runs)`` returns, on a background thread;
-    returns a function that waits for it and returns the compiled program, called as
+    ``compiled_programs(trainer)``'s ``init(keys, runs)`` returns, on a background thread
+    (init is traced for its shapes here first, a trace its call then reuses); returns a
+    function that waits for it and returns the compiled program, called as
     ``chunk(state, iters)`` is (same donation, same results).
 
     The chunk program is most of a cold run's compile (about 70 s of a 141-s DuSkill run
@@ -786,16 +787,16 @@ def chunk_program_ahead(trainer: OnlineTrainer, keys: jax.Array,
         _, chunk = compiled_programs(trainer)
         return lambda: chunk
 
-    def build():
-        init, _ = compiled_programs(trainer)
-        leaves, tree = jax.tree.flatten(jax.eval_shape(init, keys, runs)[0])
-        return _chunk_executable(trainer, (tree, tuple(
-            jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type) for x in leaves)))
-
+    # init's output shapes, traced here: jit keeps the trace, so the init call that follows
+    # reuses it instead of tracing again beside the worker's (tracing holds the GIL)
+    init, _ = compiled_programs(trainer)
+    leaves, tree = jax.tree.flatten(jax.eval_shape(init, keys, runs)[0])
+    shapes = (tree, tuple(jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type)
+                          for x in leaves))
     # A worker of a pool, not a daemon thread: at exit Python waits for a compile in
     # flight instead of tearing the thread down inside XLA.
     pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="chunk-compile")
-    future = pool.submit(build)
+    future = pool.submit(_chunk_executable, trainer, shapes)
     pool.shutdown(wait=False)
     return future.result
 
