@@ -313,6 +313,8 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path, monkeypa
     assert any("resumed after chunk 1" in m for m in msgs)
     walls = [r["wall_s"] for r in rlogs]  # the resumed run's clock goes on from chunk 1's
     assert walls == sorted(walls) and walls[0] > 0
+    # the whole run's time, both calls, to the end of the last call's evaluation
+    assert rlogs[0]["run_wall_s"] > walls[-1] and logs[0]["run_wall_s"] > logs[-1]["wall_s"]
     for a, b in zip(_leaves(full), _leaves(resumed)):
         np.testing.assert_array_equal(a, b)
     # placed as the fresh run's state (orbax restores committed arrays): the resumed calls
@@ -329,6 +331,7 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path, monkeypa
     monkeypatch.setattr(train.online, "chunk_program_ahead", no_compile)
     _, again = run_online(trainer, keys, runs, checkpoint_dir=ckpt, log=lambda m: None)
     assert [r["eval_score"] for r in again] == [r["eval_score"] for r in logs]
+    assert again[0]["run_wall_s"] == rlogs[0]["run_wall_s"]  # the saved run's, not this call's
     monkeypatch.undo()
     # the warm-up moved the policy off the prior (KL > 0), and the record survives a resume
     assert all(c > 0 and np.isfinite(c) for c in logs[0]["warmup"]["warmup_cost"])

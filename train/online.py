@@ -824,7 +824,9 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     runs, plus ``chunk`` (i) and ``wall_s`` (seconds since the run started when chunk i's
     training ended, or the warm-up for row 0; the first chunk's includes compiling; a
     resumed run counts the time up to its checkpoint, then this call's); row 0
-    also holds ``warmup``, init's warm-up metrics (lists over runs). ``[]`` if stopped
+    also holds ``warmup``, init's warm-up metrics (lists over runs), and ``run_wall_s``,
+    the same clock at the end of the last call's evaluation: the whole run's seconds over
+    all its calls (absent in checkpoints finished before session 39). ``[]`` if stopped
     early.
 
     Raises:
@@ -937,6 +939,7 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
                  **{k: np.asarray(v[j]).tolist() for k, v in rows.items()}}
                 for j in range(sched.num_chunks + 1)]
         logs[0]["warmup"] = warmup
+        logs[0]["run_wall_s"] = time.perf_counter() - t0
         log("evaluation after each chunk (mean stages over runs): " + "  ".join(
             f"{int(np.max(r['env_steps']))}: {np.mean(r['eval_score']):.2f}" for r in logs)
             + f"; before the warm-up {np.mean(logs[0]['start_score']):.2f}"
