@@ -113,6 +113,10 @@ class SACConfig:
     target_kl: float = 5.0  # skill level: target KL(pi || prior) in nats (ours; SPiRL tunes
     #   alpha towards a target divergence of this order)
     reward_scale: float = 1.0  # ours: rewards as the env gives them
+    dense_reward: float = 1.0  # ours: weight of the env's shaping reward (its metric
+    #   reward_dense) in a transition's reward, beside the +1 per completed stage
+    #   (reward_stage); 1, the env's reward; 0, the completions alone (sparse, as SPiRL's
+    #   +1 per sub-task). The online loop composes it while collecting
     awac_beta: float = 0.0  # ours: 0, SAC's reparameterized actor update; > 0, AWAC's
     #   advantage-weighted regression onto the replayed actions with this temperature
     #   (smaller: weights more peaked on the best replayed actions)
@@ -149,7 +153,7 @@ class SACConfig:
             v = getattr(self, name)
             if not is_number(v) or not 0.0 < v <= 1.0:
                 fail(name, "must be in (0, 1]")
-        for name in ("target_kl", "warmup_kl", "awac_beta"):
+        for name in ("target_kl", "warmup_kl", "awac_beta", "dense_reward"):
             if not is_number(getattr(self, name)) or getattr(self, name) < 0:
                 fail(name, "must be a finite number >= 0")
         if self.target_entropy is not None and not is_number(self.target_entropy):
@@ -367,7 +371,8 @@ def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = N
 # SACConfig fields that SACHyper carries, so vmapped runs may differ in them (the others
 # set shapes or the program: sizes, batch, discount, tau).
 SWEEPABLE = ("lr", "actor_lr", "alpha_lr", "init_alpha", "target_kl", "target_entropy",
-             "reward_scale", "actor_start", "kl_to_warmup", "warmup_kl", "awac_beta")
+             "reward_scale", "actor_start", "kl_to_warmup", "warmup_kl", "awac_beta",
+             "dense_reward")
 
 
 @struct.dataclass
@@ -387,6 +392,8 @@ class SACHyper:
         online loop's init).
       awac_beta: float32 0: the reparameterized actor update; > 0: the advantage-weighted
         one with this temperature.
+      dense_reward: float32 weight of the env's shaping reward in the transitions' rewards
+        (read by the online loop's collection, not by the update).
     """
 
     init_alpha: jax.Array
@@ -399,6 +406,7 @@ class SACHyper:
     kl_to_warmup: jax.Array
     warmup_kl: jax.Array
     awac_beta: jax.Array
+    dense_reward: jax.Array
 
 
 def check_level(level: str, config: SACConfig) -> None:
@@ -438,7 +446,8 @@ def sac_hyper(agent: Agent, config: SACConfig) -> SACHyper:
         reward_scale=f32(config.reward_scale), cost_target=f32(cost),
         actor_start=jnp.asarray(config.actor_start, jnp.int32),
         kl_to_warmup=jnp.asarray(config.kl_to_warmup, jnp.int32),
-        warmup_kl=f32(config.warmup_kl), awac_beta=f32(config.awac_beta))
+        warmup_kl=f32(config.warmup_kl), awac_beta=f32(config.awac_beta),
+        dense_reward=f32(config.dense_reward))
 
 
 @struct.dataclass

@@ -414,7 +414,10 @@ class MultiStageEnv(Env):
             nonfinite=nonfinite,
         )
         obs = self._obs(frame, prev_frame, geo, task)
-        reward = jnp.where(bad, 0.0, r_dense + r_stage)
+        # the metrics' parts are those of the reward given (a lane that blew up gets none)
+        r_dense = jnp.where(bad, 0.0, r_dense)
+        r_stage = jnp.where(bad, 0.0, r_stage)
+        reward = r_dense + r_stage
         done = (stage >= NUM_STAGES) | nonfinite | (t >= cfg.episode_length)
         metrics = self._metrics(task, r_dense, r_stage, hand_speed, f_wind)
         return state.replace(pipeline_state=SimState(new, task), obs=obs, reward=reward,

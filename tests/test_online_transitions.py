@@ -31,7 +31,8 @@ class LaneTaggedEnv:
         end = jax.random.randint(k2, (), 2, 12).astype(jnp.float32)  # > 7: time limit first
         return State(pipeline_state=(uid, jnp.float32(0), end),
                      obs=jnp.stack([uid, 0.0, end, 0.0]), reward=jnp.float32(0),
-                     done=jnp.float32(0), metrics={"stages_completed": jnp.float32(0)},
+                     done=jnp.float32(0),
+                     metrics={"stages_completed": jnp.float32(0), "reward_dense": jnp.float32(0)},
                      info={})
 
     def step(self, state, action):

@@ -38,7 +38,8 @@ class PointEnv:
         # the empty array stands for MJX Data's zero-size fields, which orbax cannot save
         return State(pipeline_state=(pos, goal, jnp.int32(0), jnp.zeros((0, 3))), obs=jnp.concatenate([pos, goal]),
                      reward=jnp.float32(0), done=jnp.float32(0),
-                     metrics={"stages_completed": jnp.float32(0)}, info={})
+                     metrics={"stages_completed": jnp.float32(0), "reward_dense": jnp.float32(0)},
+                     info={})
 
     def step(self, state, action):
         pos, goal, t, empty = state.pipeline_state
@@ -47,7 +48,9 @@ class PointEnv:
         t = t + 1
         return state.replace(pipeline_state=(pos, goal, t, empty), obs=jnp.concatenate([pos, goal]),
                              reward=-dist, done=(t >= self.episode_length).astype(jnp.float32),
-                             metrics={"stages_completed": (dist < 0.1).astype(jnp.float32)})
+                             # all of its reward is shaping (MultiStageEnv's part of it)
+                             metrics={"stages_completed": (dist < 0.1).astype(jnp.float32),
+                                      "reward_dense": -dist})
 
 
 ENV_PARAMS = jnp.zeros(())  # the point task has no per-lane parameters
@@ -352,6 +355,31 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path, monkeypa
     with pytest.raises(ValueError, match="another run"):
         run_online(trainer, keys, runs, checkpoint_dir=ckpt, log=lambda m: None,
                    identity={"method": "other"})
+
+
+def test_dense_reward_weighs_the_shaping_part_of_the_replayed_reward(skill_setup):
+    """Two runs from the same key and warm-up with the actor frozen (actor_start past the
+    chunk), so on the same trajectories: dense_reward 0.5 replays half of the point env's
+    reward (all of it shaping, its reward_dense metric); the returns stay the env's."""
+    from duskill_mjx.sac import sac_hyper
+
+    trainer, params = skill_setup
+    hypers = [sac_hyper(trainer.agent, dataclasses.replace(
+        SKILL_ONLINE.sac, dense_reward=w, actor_start=10 ** 6)) for w in (1.0, 0.5)]
+    runs = _runs(params, 2).replace(hyper=jax.tree.map(lambda *x: jnp.stack(x), *hypers))
+    init, chunk = compiled_programs(trainer)
+    state, _ = init(jnp.stack([jax.random.PRNGKey(5)] * 2), runs)
+    state, m = chunk(state, jnp.int32(trainer.schedule.iterations_per_chunk))
+    n = int(np.asarray(state.replay.size)[0])
+    r = np.asarray(state.replay.data.reward)[:, :n]
+    assert n > 0 and np.any(r[0] != 0)
+    np.testing.assert_allclose(r[1], 0.5 * r[0], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(m["train_reward"])[1],
+                               0.5 * np.asarray(m["train_reward"])[0], rtol=1e-6)
+    ret = np.asarray(state.lanes.ret)
+    np.testing.assert_array_equal(ret[0], ret[1])
+    with pytest.raises(ValueError, match="SACConfig.dense_reward"):
+        SACConfig(dense_reward=-1.0)
 
 
 def test_chunk_compiled_ahead_equals_the_jitted_chunk(skill_setup):

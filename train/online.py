@@ -335,8 +335,9 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     Args:
       config: the schedule and SAC settings.
       env: a brax-style env with ``reset_with_params(key, env_params)``, ``step(state,
-        action)``, ``observation_size``, ``episode_length``, and ``metrics[score_metric]``
-        (envs.MultiStageEnv, or a toy env in tests).
+        action)``, ``observation_size``, ``episode_length``, ``metrics[score_metric]`` and
+        ``metrics["reward_dense"]``, the shaping part of each step's reward, which the
+        runs' ``dense_reward`` weighs (envs.MultiStageEnv, or a toy env in tests).
       method: the Method whose ``init_policy`` / ``fewshot_loss`` give the policy and its
         warm-up; its policy layout must be the agent's actor.
       agent: from :func:`online_agent` (or ``sac.make_*_agent``).
@@ -355,8 +356,9 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         warm-up), ``eval_envs`` episodes each, all at once (one lanes program: num_envs +
         G * eval_envs lanes, G = P + 1, P = num_chunks + 1).
         Metrics, scalars: env_steps (after the iterations), train_episodes / train_score
-        / train_return (episodes that ended in the chunk), train_reward (the env's reward
-        per training transition, one decision, in the chunk: it needs no episode to end),
+        / train_return (episodes that ended in the chunk), train_reward (the replayed reward
+        per training transition, one decision, in the chunk: the env's, its shaping part
+        weighted by the run's dense_reward; it needs no episode to end),
         updates, and the means of the SAC update metrics; (G,), zeros but in the last
         call: eval_env_steps (each snapshot's env steps), eval_score (mean score_metric
         at episode end), eval_return, eval_length, eval_all (fraction of episodes with
@@ -410,26 +412,29 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     def run_decision(u, params, lanes: Lanes, key, frozen=None):
         """The h env steps of one decision ``u`` (n, U) per lane; lanes already over (or
         ``frozen`` (n,) bool) stay as they are.
-        Returns (lanes, reward (n,) summed, over (n,), terminal (n,))."""
+        Returns (lanes, reward (n,) summed, over (n,), terminal (n,), dense (n,): the
+        shaping part of that reward, the env's metric ``reward_dense``, summed)."""
         over0 = finished(lanes) if frozen is None else finished(lanes) | frozen
         u = jax.lax.stop_gradient(u)
 
         def one(carry, xs):
-            state, t, total, over = carry
+            state, t, total, dense, over = carry
             k, kk = xs
             a = agent.low_level(params, state.obs, u, k, kk)
             nxt = step_lanes(state, a)
             state = select_lanes(over, state, nxt)
             total = total + jnp.where(over, 0.0, nxt.reward)
+            dense = dense + jnp.where(over, 0.0, nxt.metrics["reward_dense"])
             t = t + (~over).astype(jnp.int32)
             over = over | (nxt.done > 0) | (t >= max_steps)
-            return (state, t, total, over), None
+            return (state, t, total, dense, over), None
 
-        carry = (lanes.state, lanes.t, jnp.zeros_like(lanes.ret), over0)
-        (state, t, total, over), _ = jax.lax.scan(
+        zero = jnp.zeros_like(lanes.ret)
+        carry = (lanes.state, lanes.t, zero, zero, over0)
+        (state, t, total, dense, over), _ = jax.lax.scan(
             one, carry, (jnp.arange(h, dtype=jnp.int32), jax.random.split(key, h)))
         terminal = (state.done > 0) & (t < time_limit)
-        return Lanes(state, t, lanes.ret + total), total, over, terminal
+        return Lanes(state, t, lanes.ret + total), total, over, terminal, dense
 
     regularizer = warmup_regularizer(agent)
 
@@ -535,9 +540,12 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         u = jnp.concatenate([agent.sample(state.sac.actor, state.params, obs[:E], k_pi)[0],
                              u_eval])
         frozen = jnp.arange(L) < jnp.where(training, 0, E)
-        moved, reward, over, terminal = run_decision(
+        moved, reward, over, terminal, dense = run_decision(
             window(u), state.params, jax.tree.map(window, lanes), k_dec, window(frozen))
         nxt = put(lanes, moved)
+        # the run's transition reward: the shaping reward weighted by its dense_reward
+        # (+ 0 at the default 1: the env's reward, bit for bit); returns stay the env's
+        reward = reward + (state.sac.hyper.dense_reward - 1.0) * dense
         # the training lanes' transition (window [0, W) in training; unused in the last
         # call, whose window starts elsewhere)
         step = (u[:E], obs[:E], reward[:E], over[:E], terminal[:E], moved.state.obs[:E],
@@ -850,9 +858,9 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     # moments (another leaf layout); 4: snapshots evaluated in the last call; 5: and the
     # policy before the warm-up; 6: every group from the same initial states, and
     # SACHyper's kl_to_warmup; 7: and its warmup_kl; 8: and its awac_beta (and the
-    # update's awac_weight_max metric)
+    # update's awac_weight_max metric); 9: and its dense_reward
     identity = {**identity, "online": jsonable(dataclasses.asdict(trainer.config)), "runs": R,
-                "chunk_program": 8}
+                "chunk_program": 9}
     manager = _manager(checkpoint_dir) if checkpoint_dir else None
     t0 = time.perf_counter()
 
@@ -955,7 +963,7 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
 # SACConfig fields added after online records and checkpoints were first written, with the
 # value every run before them had: a saved config that lacks one gets it before it is
 # compared, so that those runs still resume and their records still join a table
-SAC_ADDED = {"critic_layer_norm": 0, "awac_beta": 0.0}
+SAC_ADDED = {"critic_layer_norm": 0, "awac_beta": 0.0, "dense_reward": 1.0}
 
 
 def upgraded_online(online):
