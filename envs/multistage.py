@@ -519,6 +519,9 @@ class MultiStageEnv(Env):
     def _metrics(self, task: TaskState, r_dense, r_stage, hand_speed, f_wind) -> dict[str, Any]:
         m = {
             "stages_completed": jnp.sum(task.completed).astype(jnp.float32),
+            # stages whose goal was reached, within the domain's constraint or not (so
+            # stages_reached - stages_completed is what the constraint cost)
+            "stages_reached": jnp.sum(task.success).astype(jnp.float32),
             "stage": task.stage.astype(jnp.float32),
             "reward_dense": jnp.asarray(r_dense, jnp.float32),
             "reward_stage": jnp.asarray(r_stage, jnp.float32),

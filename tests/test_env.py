@@ -169,6 +169,7 @@ def test_stage_counts_within_speed_cap_and_budget(env, fns):
     assert bool(t.success[0]) and bool(t.completed[0])
     assert int(t.stage) == 1
     assert float(s.metrics["stages_completed"]) == 1.0
+    assert float(s.metrics["stages_reached"]) == 1.0
     assert float(s.metrics["reward_stage"]) == 1.0
     # The next stage's sub-task is the puck now.
     np.testing.assert_array_equal(s.obs[envs.OBS_SLICES["active_subtask"]], [1, 0, 0, 0])
@@ -191,6 +192,9 @@ def test_speed_breach_voids_the_stage(env, fns):
     t = s.pipeline_state.task
     assert bool(t.success[0]) and not bool(t.completed[0])
     assert int(t.stage) == 1 and float(s.metrics["stages_completed"]) == 0.0
+    # reached all the same (what online evaluation reports beside the score), with the
+    # stage's shaping but not its +1
+    assert float(s.metrics["stages_reached"]) == 1.0 and float(s.metrics["reward_stage"]) == 0.0
     assert not bool(t.speed_breach)  # reset for the next stage
 
 

@@ -32,7 +32,8 @@ class LaneTaggedEnv:
         return State(pipeline_state=(uid, jnp.float32(0), end),
                      obs=jnp.stack([uid, 0.0, end, 0.0]), reward=jnp.float32(0),
                      done=jnp.float32(0),
-                     metrics={"stages_completed": jnp.float32(0), "reward_dense": jnp.float32(0)},
+                     metrics={"stages_completed": jnp.float32(0), "stages_reached": jnp.float32(0),
+                              "reward_dense": jnp.float32(0)},
                      info={})
 
     def step(self, state, action):

@@ -38,8 +38,8 @@ class PointEnv:
         # the empty array stands for MJX Data's zero-size fields, which orbax cannot save
         return State(pipeline_state=(pos, goal, jnp.int32(0), jnp.zeros((0, 3))), obs=jnp.concatenate([pos, goal]),
                      reward=jnp.float32(0), done=jnp.float32(0),
-                     metrics={"stages_completed": jnp.float32(0), "reward_dense": jnp.float32(0)},
-                     info={})
+                     metrics={"stages_completed": jnp.float32(0), "stages_reached": jnp.float32(0),
+                              "reward_dense": jnp.float32(0)}, info={})
 
     def step(self, state, action):
         pos, goal, t, empty = state.pipeline_state
@@ -50,6 +50,7 @@ class PointEnv:
                              reward=-dist, done=(t >= self.episode_length).astype(jnp.float32),
                              # all of its reward is shaping (MultiStageEnv's part of it)
                              metrics={"stages_completed": (dist < 0.1).astype(jnp.float32),
+                                      "stages_reached": (dist < 0.1).astype(jnp.float32),
                                       "reward_dense": -dist})
 
 
@@ -325,6 +326,9 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path, monkeypa
     assert ([x.committed for x in jax.tree.leaves(resumed)]
             == [x.committed for x in jax.tree.leaves(full)])
     assert [r["eval_score"] for r in rlogs] == [r["eval_score"] for r in logs]
+    # the point env reaches exactly what it completes (it has no constraint)
+    assert [r["eval_reached"] for r in logs] == [r["eval_score"] for r in logs]
+    assert logs[0]["start_reached"] == logs[0]["start_score"]
     # a finished checkpoint returns its logs without starting a compile
     import train.online
 
@@ -771,23 +775,26 @@ def test_sweep_settings_parse_validate_and_combine():
     assert finals == [1.0, 2.0, 3.0, 3.0] and rec["levels"]["level3"]["mean"] == 1.0
     assert rec["variants"][3]["levels"]["level3"]["std"] == 1.0
     table = sweep_table({**rec, "device": "cpu"}, "level3")
-    # final - 0: per run, so (4 - 1, 2 - 1) for the last variant's two seeds
+    # final - 0: per run, so (4 - 1, 2 - 1) for the last variant's two seeds; a record
+    # without eval_reached (before session 39) has no reached columns
     assert ("| actor_start=500 reward_scale=10.0 | 1.00 | 3.00 | 3.00 ± 1.00 | 2.00 ± 1.00 "
-            "| — |") in table
+            "| — | — | — |") in table
     # with the learner's metrics, their medians over the variant's runs
-    # (train: over the runs where a training episode ended; none did in variant 0)
+    # (train: over the runs where a training episode ended; none did in variant 0), and
+    # the stages reached, in or out of the constraint: the variant's mean, start and final
     logs[1].update(train_episodes=[0, 0] + [3] * 6, train_score=[0.0] * 6 + [1.0, 2.0],
                    train_reward=[0.25] * 8, alpha=[0.1] * 6 + [0.2, 0.4], cost=[5.0] * 8,
-                   q=[1.0] * 8, critic_loss=[0.5] * 8)
+                   q=[1.0] * 8, critic_loss=[0.5] * 8, eval_reached=[1, 1, 2, 2, 3, 3, 4, 3])
+    logs[0]["eval_reached"] = [0.0] * 6 + [2.0, 1.0]
     rec = summarize(cfg, "duskill", make_method("duskill", TINY_SKILL), runs, logs)
     assert rec["variants"][3]["levels"]["level3"]["learner"] == dict(
         train_score=1.5, train_reward=0.25, alpha=pytest.approx(0.3), cost=5.0, q=1.0,
         critic_loss=0.5)
-    assert "| 3.00 ± 1.00 | 2.00 ± 1.00 | 1.5 | 0.25 | 0.3 | 5 | 1 | 0.5 |" in sweep_table(
-        {**rec, "device": "cpu"}, "level3")
+    assert ("| 3.00 ± 1.00 | 2.00 ± 1.00 | 1.50 | 3.50 | 1.5 | 0.25 | 0.3 | 5 | 1 | 0.5 |"
+            in sweep_table({**rec, "device": "cpu"}, "level3"))
     assert rec["variants"][0]["levels"]["level3"]["learner"]["train_score"] is None
-    assert "| 1.00 ± 0.00 | 1.00 ± 0.00 | — | 0.25 |" in sweep_table({**rec, "device": "cpu"},
-                                                                      "level3")
+    assert "| 1.00 ± 0.00 | 1.00 ± 0.00 | 0.00 | 1.00 | — | 0.25 |" in sweep_table(
+        {**rec, "device": "cpu"}, "level3")
     assert "card: cpu" in table
 
 

@@ -275,7 +275,7 @@ def _map_env_lanes(fn, xs, lanes_per_call: Optional[int]):
     return map_local(fn, xs, lanes_per_call)
 
 
-EVAL_KEYS = ("eval_score", "eval_return", "eval_length", "eval_all")
+EVAL_KEYS = ("eval_score", "eval_return", "eval_length", "eval_all", "eval_reached")
 EVAL_OUTPUTS = EVAL_KEYS + ("eval_env_steps",)  # the chunk call's evaluation metrics
 
 
@@ -292,8 +292,8 @@ def chunk_rows(trains: dict, evals: dict) -> dict:
         the warm-up).
     Returns the rows, every leaf (P = C + 1, ...): row j is policy j's evaluation and chunk
     j's training metrics (zeros for row 0); ``env_steps`` is the evaluated policy's;
-    ``start_score``, ``start_return``, ``start_length``, ``start_all`` (START_KEYS) are the
-    start policy's evaluation, the same in every row.
+    ``start_score``, ``start_return``, ``start_length``, ``start_all``, ``start_reached``
+    (START_KEYS) are the start policy's evaluation, the same in every row.
     """
     P = jax.tree.leaves(trains)[0].shape[0] + 1
     row = {k: jnp.concatenate([jnp.zeros_like(v[:1]), v]) for k, v in trains.items()
@@ -335,9 +335,11 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     Args:
       config: the schedule and SAC settings.
       env: a brax-style env with ``reset_with_params(key, env_params)``, ``step(state,
-        action)``, ``observation_size``, ``episode_length``, ``metrics[score_metric]`` and
+        action)``, ``observation_size``, ``episode_length``, ``metrics[score_metric]``,
         ``metrics["reward_dense"]``, the shaping part of each step's reward, which the
-        runs' ``dense_reward`` weighs (envs.MultiStageEnv, or a toy env in tests).
+        runs' ``dense_reward`` weighs, and ``metrics["stages_reached"]``, the stages
+        whose goal was reached in or out of their constraint (envs.MultiStageEnv, or a
+        toy env in tests).
       method: the Method whose ``init_policy`` / ``fewshot_loss`` give the policy and its
         warm-up; its policy layout must be the agent's actor.
       agent: from :func:`online_agent` (or ``sac.make_*_agent``).
@@ -362,7 +364,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         updates, and the means of the SAC update metrics; (G,), zeros but in the last
         call: eval_env_steps (each snapshot's env steps), eval_score (mean score_metric
         at episode end), eval_return, eval_length, eval_all (fraction of episodes with
-        score 4). A run is
+        score 4), eval_reached (mean stages_reached at episode end). A run is
         ``num_chunks`` calls with the chunk's iterations and a last call with 0;
         :func:`chunk_rows` makes the log rows of them.
       run_chunks(states, iters) -> (states, metrics): run_chunk of R runs stacked on a
@@ -656,6 +658,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
             "eval_score": jnp.mean(score, -1), "eval_return": jnp.mean(ret, -1),
             "eval_length": jnp.mean(length, -1),
             "eval_all": jnp.mean((score >= 4).astype(jnp.float32), -1),
+            "eval_reached": jnp.mean(ev(lanes.state.metrics["stages_reached"][:, E:]
+                                        .astype(jnp.float32)), -1),
             "env_steps": states.env_steps, "train_episodes": n_ep,
             "train_score": acc["episodes"]["score"] / jnp.maximum(n_ep, 1.0),
             "train_return": acc["episodes"]["return"] / jnp.maximum(n_ep, 1.0),
@@ -858,9 +862,10 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     # moments (another leaf layout); 4: snapshots evaluated in the last call; 5: and the
     # policy before the warm-up; 6: every group from the same initial states, and
     # SACHyper's kl_to_warmup; 7: and its warmup_kl; 8: and its awac_beta (and the
-    # update's awac_weight_max metric); 9: and its dense_reward
+    # update's awac_weight_max metric); 9: and its dense_reward; 10: and the
+    # evaluations' eval_reached (another log layout)
     identity = {**identity, "online": jsonable(dataclasses.asdict(trainer.config)), "runs": R,
-                "chunk_program": 9}
+                "chunk_program": 10}
     manager = _manager(checkpoint_dir) if checkpoint_dir else None
     t0 = time.perf_counter()
 
@@ -948,8 +953,10 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
                 for j in range(sched.num_chunks + 1)]
         logs[0]["warmup"] = warmup
         logs[0]["run_wall_s"] = time.perf_counter() - t0
-        log("evaluation after each chunk (mean stages over runs): " + "  ".join(
-            f"{int(np.max(r['env_steps']))}: {np.mean(r['eval_score']):.2f}" for r in logs)
+        log("evaluation after each chunk (mean stages over runs, and reached in or out of "
+            "the constraint): " + "  ".join(
+            f"{int(np.max(r['env_steps']))}: {np.mean(r['eval_score']):.2f} "
+            f"({np.mean(r['eval_reached']):.2f})" for r in logs)
             + f"; before the warm-up {np.mean(logs[0]['start_score']):.2f}"
             + f"  [{time.perf_counter() - t0:.1f} s]")
         if manager is not None:

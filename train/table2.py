@@ -343,6 +343,11 @@ def _level_stats(cfg: Table2Config, name: str, run_info: list, logs: list, varia
             # final minus the warmed-up policy's score, per run (the same initial states)
             change=stats(final.astype(np.float64)
                          - np.asarray(logs[0]["eval_score"], np.float64), runs),
+            # stages whose goal the warmed-up and the final policy reached, within the
+            # domain's constraint or not (records before session 39 have none)
+            reached=(dict(start=stats(logs[0]["eval_reached"], runs),
+                          final=stats(logs[-1]["eval_reached"], runs))
+                     if "eval_reached" in logs[-1] else None),
             paper=(dict(mean=paper[row][0], std=paper[row][1])
                    if paper is not None and row is not None else None))
     return levels
@@ -693,7 +698,7 @@ def sweep_table(record: dict, level: str) -> str:
     the learner at the last training chunk (medians over the variant's runs)."""
     steps = record["env_steps"]
     head = ["variant"] + [f"{s // 1000}k" if s % 1000 == 0 and s else str(s) for s in steps] \
-        + ["final", "final - 0"] + list(LEARNER_COLUMNS.values())
+        + ["final", "final - 0", "reached 0", "reached"] + list(LEARNER_COLUMNS.values())
     lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     for v in record["variants"]:
         c = v["levels"][level]
@@ -701,6 +706,8 @@ def sweep_table(record: dict, level: str) -> str:
         lines.append("| " + " | ".join(
             [v["label"]] + [f"{p['mean']:.2f}" for p in c["curve"]] + [_fmt(c["mean"], c["std"])]
             + [_fmt(c["change"]["mean"], c["change"]["std"]) if c.get("change") else "—"]
+            + ([f"{c['reached'][k]['mean']:.2f}" for k in ("start", "final")]
+               if c.get("reached") else ["—", "—"])
             + [f"{learner[k]:.3g}" if learner and learner[k] is not None else "—"
                for k in LEARNER_KEYS]) + " |")
     note = _SWEEP_NOTE.format(column=record["column"], level=level, seeds=record["seeds"],
@@ -712,9 +719,12 @@ def sweep_table(record: dict, level: str) -> str:
 _SWEEP_NOTE = (
     "{column}, {level}, {seeds} seed(s) per variant, {episodes} evaluation episodes per run "
     "and evaluation; final - 0: the final score minus the warmed-up policy's, per run, on "
-    "the same initial states (mean ± std over seeds); train (the sampling policy's mean "
-    "stages in the training episodes that ended in the last chunk), reward (its env reward "
-    "per transition), alpha, c(s) (the regularizer: KL to the prior, or to the warmed-up "
+    "the same initial states (mean ± std over seeds); reached 0, reached: the stages whose "
+    "goal the warmed-up and the final policy reached, within the domain's constraint or "
+    "not (reached minus the score: the stages the constraint cost); train (the sampling "
+    "policy's mean stages in the training episodes that ended in the last chunk), reward "
+    "(its replayed reward per transition: the env's, the shaping part weighted by "
+    "dense_reward), alpha, c(s) (the regularizer: KL to the prior, or to the warmed-up "
     "policy with kl_to_warmup=1), Q and critic loss: the last training chunk's means, median "
     "over the variant's runs; card: {card}.")
 
