@@ -48,7 +48,8 @@ class PointEnv:
         t = t + 1
         return state.replace(pipeline_state=(pos, goal, t, empty), obs=jnp.concatenate([pos, goal]),
                              reward=-dist, done=(t >= self.episode_length).astype(jnp.float32),
-                             # all of its reward is shaping (MultiStageEnv's part of it)
+                             # all of its reward is shaping (reward_dense, MultiStageEnv's
+                             # name for that part of a reward)
                              metrics={"stages_completed": (dist < 0.1).astype(jnp.float32),
                                       "stages_reached": (dist < 0.1).astype(jnp.float32),
                                       "reward_dense": -dist})

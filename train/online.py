@@ -838,8 +838,7 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     resumed run counts the time up to its checkpoint, then this call's); row 0
     also holds ``warmup``, init's warm-up metrics (lists over runs), and ``run_wall_s``,
     the same clock at the end of the last call's evaluation: the whole run's seconds over
-    all its calls (absent in checkpoints finished before session 39). ``[]`` if stopped
-    early.
+    all its calls. ``[]`` if stopped early.
 
     Raises:
       ValueError: a checkpoint of another identity, or keys/runs of different lengths.

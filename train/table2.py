@@ -263,10 +263,10 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
     record = summarize(cfg, name, method, run_info, logs)
     record.update(pretrain_steps=cfg.pretrain_steps or method.config.num_steps,
                   # online: the run's whole wall time over every call that trained it
-                  # (a resumed run's counts the calls before this one); this_call: this
-                  # call's alone (a finished checkpoint's reload, say)
+                  # (a resumed run's counts the calls before this one); online_this_call:
+                  # this call's alone (a finished checkpoint's reload, say)
                   wall_s=dict(pretrain=pretrain_s,
-                              online=logs[0].get("run_wall_s", online_s) if logs else online_s,
+                              online=logs[0]["run_wall_s"] if logs else online_s,
                               online_this_call=online_s,
                               online_first_chunk=logs[1]["wall_s"] if len(logs) > 1 else None),
                   device=jax.devices()[0].device_kind, schedule=sch._asdict(),
