@@ -799,6 +799,41 @@ def test_sweep_settings_parse_validate_and_combine():
     assert "card: cpu" in table
 
 
+def test_sac_presets_apply_before_the_sac_items_and_reach_reproduce(tmp_path):
+    import argparse
+
+    from train.online import SAC_PRESETS, OnlineConfig, sac_preset
+    from train.reproduce import reproduce
+    from train.table2 import _common_args, _online_config
+
+    p = argparse.ArgumentParser()
+    _common_args(p)
+    paper = _online_config(p.parse_args(["--data", "d"]), OnlineConfig())
+    assert paper.sac == SACConfig()
+    awac = _online_config(p.parse_args(["--data", "d", "--sac-preset", "awac"]),
+                          OnlineConfig())
+    assert {k: getattr(awac.sac, k) for k in SAC_PRESETS["awac"]} == SAC_PRESETS["awac"]
+    assert awac.sac.awac_beta == 0.1 and awac.sac.dense_reward == 0.0
+    # the preset's settings are what the explicit --sac items give (Table 2's records of
+    # session 40 were made with the items, and a run with the preset resumes them)
+    items = [f"{k}={v}" for k, v in SAC_PRESETS["awac"].items()]
+    explicit = _online_config(p.parse_args(["--data", "d"] + sum((["--sac", i] for i in items),
+                                                                 [])), OnlineConfig())
+    assert explicit == awac
+    # a --sac item overrides the preset's value; the other fields keep the base's
+    over = _online_config(p.parse_args(["--data", "d", "--sac-preset", "awac", "--sac",
+                                        "actor_lr=0.001"]),
+                          OnlineConfig(sac=SACConfig(hidden=32)))
+    assert over.sac.actor_lr == 0.001 and over.sac.awac_beta == 0.1 and over.sac.hidden == 32
+    with pytest.raises(SystemExit):  # argparse refuses an unknown name
+        p.parse_args(["--data", "d", "--sac-preset", "fast"])
+    with pytest.raises(ValueError, match="unknown SAC preset 'fast'; known: paper, awac"):
+        sac_preset("fast", SACConfig())
+    with pytest.raises(ValueError, match="unknown SAC preset 'fast'"):  # before any part runs
+        reproduce(str(tmp_path / "missing"), str(tmp_path / "out"), sac_preset="fast")
+    assert not (tmp_path / "out").exists()
+
+
 def test_table2_outputs_with_a_sweep_and_the_start_policy(tmp_path):
     """write_table2 with a sweep: table2.md shows the first variant and says so, every
     variant's curve per level goes to sweep_<method>.md, and the policy before the

@@ -1008,6 +1008,28 @@ def _sac_value(name: str, text: str, many: bool = False):
         raise ValueError(f"{name}={text!r}: the value must be {kind}") from None
 
 
+# Named bundles of SACConfig settings (``--sac-preset``; ``--sac`` items then override
+# them). "paper": SACConfig's defaults, the paper's and SPiRL's SAC. "awac": the setting
+# that held the warmed-up policies of Table 2 on the H100 in session 40 (the main README,
+# "Table 2 on env v5 with the AWAC preset"), where the paper's let every method's fall:
+# AWAC's actor update at a near-zero, fixed temperature (so the regularizer does not
+# enter the critics' target), critics alone for the first 5,000 updates, a 10x smaller
+# actor step, and the completions alone as the replayed reward.
+SAC_PRESETS = {
+    "paper": {},
+    "awac": dict(awac_beta=0.1, init_alpha=1e-8, alpha_lr=0.0, actor_start=5000,
+                 actor_lr=3e-5, dense_reward=0.0),
+}
+
+
+def sac_preset(name: str, base: SACConfig) -> SACConfig:
+    """``base`` with the settings of :data:`SAC_PRESETS` ``name``; ValueError naming it
+    if it is unknown."""
+    if name not in SAC_PRESETS:
+        raise ValueError(f"unknown SAC preset {name!r}; known: {', '.join(SAC_PRESETS)}")
+    return dataclasses.replace(base, **SAC_PRESETS[name])
+
+
 def parse_assignments(items, many: bool) -> tuple:
     """((name, value), ...) from ``--sac NAME=VALUE`` items, or ((name, (value, ...)), ...)
     from ``--sweep NAME=V1,V2`` items (``many``).
@@ -1034,6 +1056,6 @@ def parse_assignments(items, many: bool) -> tuple:
 
 
 __all__ = ["Lanes", "OnlineConfig", "OnlineState", "OnlineTrainer", "RunInputs", "Schedule",
-           "SAC_ADDED", "STATIC_SAC", "chunk_program_ahead", "compiled_programs", "make_train",
-           "online_agent", "parse_assignments", "run_online", "schedule", "upgraded_online",
-           "warmup_config", "warmup_regularizer"]
+           "SAC_ADDED", "SAC_PRESETS", "STATIC_SAC", "chunk_program_ahead", "compiled_programs",
+           "make_train", "online_agent", "parse_assignments", "run_online", "sac_preset",
+           "schedule", "upgraded_online", "warmup_config", "warmup_regularizer"]

@@ -31,6 +31,8 @@ import jax
 from duskill_mjx.fewshot import FewShotConfig
 from duskill_mjx.methods import TABLE1_METHODS, TABLE3_METHODS, make_method
 from experts.dataset_format import jsonable, write_bytes, write_json, write_text
+from train.online import SAC_PRESETS, OnlineConfig
+from train.online import sac_preset as apply_sac_preset  # the name sac_preset is reproduce's
 from train.tables import (TableConfig, _read_json, fewshot_curve, load_cell, run_method,
                           run_table)
 
@@ -63,21 +65,25 @@ def table_config(data: str, out: str, preset: str, methods, levels) -> TableConf
 
 def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optional[str] = None,
               shots=(1, 3, 5, 10, 20), parts=("table1", "table3", "table2", "curve"),
-              curve_methods=CURVE_METHODS, log: Callable[[str], None] = print) -> dict:
+              curve_methods=CURVE_METHODS, sac_preset: str = "paper",
+              log: Callable[[str], None] = print) -> dict:
     """Runs the requested ``parts`` into ``out`` (see the module doc); returns the record.
 
     ``shots_data``: a dataset root with >= max(shots) few-shot trajectories per target
     (``duskill-mjx datasets --splits fewshot --fewshot-per-config 20``); the curve is
     skipped without it. ``curve_methods``: the curve's methods (default the paper's figure's,
-    :data:`CURVE_METHODS`), e.g. a subset that fits one GPU call.
+    :data:`CURVE_METHODS`), e.g. a subset that fits one GPU call. ``sac_preset``: Table 2's
+    SAC settings (:data:`train.online.SAC_PRESETS`).
     """
     unknown = set(parts) - {"table1", "table3", "table2", "curve"}
     if unknown:
         raise ValueError(f"unknown parts {sorted(unknown)}; known: table1 table3 table2 curve")
     curve_methods = tuple(curve_methods)
+    apply_sac_preset(sac_preset, OnlineConfig().sac)  # an unknown name fails before any work
     if "curve" in parts:  # a bad method name fails here, before any table runs
         table_config(data, out, "paper", curve_methods, ("level3",))
-    record = dict(preset=preset, device=jax.devices()[0].device_kind, wall_s={})
+    record = dict(preset=preset, sac_preset=sac_preset, device=jax.devices()[0].device_kind,
+                  wall_s={})
     if "table1" in parts:
         t0 = time.perf_counter()
         cfg = table_config(data, out, preset, TABLE1_METHODS, ("source", "level1", "level2",
@@ -96,6 +102,9 @@ def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optiona
         extra = tiny_preset() if preset == "cpu" else {}
         if preset == "cpu":
             extra = {**extra, "targets_per_level": 1, "seeds": 2}
+        online = extra.get("online", OnlineConfig())
+        extra["online"] = dataclasses.replace(online,
+                                              sac=apply_sac_preset(sac_preset, online.sac))
         # The paper preset reuses Table 1's speed models; the CPU preset's tiny networks
         # differ from Table 2's tiny preset, so it pretrains its own.
         run_table2(Table2Config(data=data, out=os.path.join(out, "table2"),
@@ -187,6 +196,9 @@ def add_reproduce_parser(sub) -> None:
                    help="paper: the paper's protocol (GPU); cpu: tiny networks and budgets "
                    "on speed Source / Level 3 (a smoke test, not a result)")
     p.add_argument("--parts", nargs="+", default=["table1", "table3", "table2", "curve"])
+    p.add_argument("--sac-preset", default="paper", choices=list(SAC_PRESETS),
+                   help="Table 2's SAC settings: paper (the default) or awac (see `duskill-mjx "
+                   "table2 --help`)")
     p.add_argument("--curve-methods", nargs="+", default=list(CURVE_METHODS),
                    help="the sample-efficiency curve's methods (default: the paper's figure's, "
                    "%(default)s)")
@@ -210,7 +222,7 @@ def cmd_reproduce(args) -> int:
         rec = reproduce(args.data, args.out, preset=args.preset,
                         shots_data=args.shots_data or None, parts=tuple(args.parts),
                         curve_methods=tuple(args.curve_methods),
-                        log=lambda m: print(m, flush=True))
+                        sac_preset=args.sac_preset, log=lambda m: print(m, flush=True))
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
     print(json.dumps(rec, indent=1))

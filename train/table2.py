@@ -36,8 +36,9 @@ from duskill_mjx.config import DuSkillConfig, is_positive_int
 from duskill_mjx.method import Method
 from duskill_mjx.sac import SWEEPABLE, SACConfig, check_level, sac_hyper
 from experts.dataset_format import jsonable, write_bytes, write_text
-from train.online import (ONLINE_LEVELS, STATIC_SAC, OnlineConfig, RunInputs, make_train,
-                          online_agent, parse_assignments, run_online, upgraded_online)
+from train.online import (ONLINE_LEVELS, SAC_PRESETS, STATIC_SAC, OnlineConfig, RunInputs,
+                          make_train, online_agent, parse_assignments, run_online, sac_preset,
+                          upgraded_online)
 from train.tables import cell_config, git_commit, load_models
 
 RESULT_FORMAT = "duskill-mjx-online-v1"
@@ -639,9 +640,10 @@ def _online_config(args, base: OnlineConfig) -> OnlineConfig:
         v = getattr(args, arg, None)
         if v is not None:
             over[field] = v
-    sac = dict(parse_assignments(getattr(args, "sac", None), many=False))
-    if sac:
-        over["sac"] = dataclasses.replace(base.sac, **sac)
+    # the preset first, so that a --sac item overrides one of its settings
+    sac = sac_preset(getattr(args, "sac_preset", "paper"), base.sac)
+    over["sac"] = dataclasses.replace(sac, **dict(parse_assignments(getattr(args, "sac", None),
+                                                                    many=False)))
     return dataclasses.replace(base, **over)
 
 
@@ -769,6 +771,11 @@ def _common_args(p) -> None:
     p.add_argument("--warmup-steps", type=int, default=None, help="warm-up updates (1000)")
     p.add_argument("--updates", type=int, default=None, help="SAC updates per iteration")
     p.add_argument("--checkpoint-every", type=int, default=1, help="chunks between checkpoints")
+    p.add_argument("--sac-preset", default="paper", choices=list(SAC_PRESETS),
+                   help="a bundle of SAC settings, applied before --sac: paper (the default, "
+                   "the paper's SAC) or awac (" + ", ".join(
+                       f"{k}={v:g}" for k, v in SAC_PRESETS["awac"].items())
+                   + ": the setting that held the warm-up in Table 2 on the H100)")
     p.add_argument("--sac", action="append", metavar="NAME=VALUE",
                    help="a SAC setting for every run (repeatable): "
                    + ", ".join(SWEEPABLE + STATIC_SAC))
