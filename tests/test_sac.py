@@ -858,11 +858,38 @@ def test_table2_outputs_with_a_sweep_and_the_start_policy(tmp_path):
     table = (tmp_path / "table2.md").read_text()
     assert "| Source | not run | 4.00 ± 0.00 | 3.00 ± 0.00 |" in table  # the first variant
     assert "sweep's first variant (reward_scale=1.0)" in table
+    assert "SAC: the paper's settings (reward_scale: the variant's).\n" in table
     assert "DuSkill Source 1.50 ± 0.50; DuSkill Target 0.50 ± 0.50" in table
     sweep = (tmp_path / "sweep_duskill.md").read_text()
     assert "| reward_scale=10.0 | 4.00 | 4.00 | 4.00 ± 0.00 |" in sweep  # Source
     assert "| reward_scale=10.0 | 4.00 | 2.50 | 2.50 ± 0.50 |" in sweep  # Level 3
     assert "DuSkill, level3, 2 seed(s)" in sweep and "DuSkill Target 0.50 ± 0.50" in sweep
+
+
+def test_settings_note_names_what_differs_from_the_paper_and_the_preset():
+    from experts.dataset_format import jsonable
+    from train.online import OnlineConfig, sac_preset
+    from train.table2 import settings_note
+
+    def note(online, swept=()):
+        return settings_note(jsonable(dataclasses.asdict(online)), swept)
+
+    assert note(OnlineConfig()) == "SAC: the paper's settings.\n"
+    awac = OnlineConfig(sac=sac_preset("awac", SACConfig()))
+    assert note(awac) == ("SAC settings other than the paper's: actor_lr=3e-05, alpha_lr=0, "
+                          "actor_start=5000, init_alpha=1e-08, dense_reward=0, awac_beta=0.1 "
+                          "(--sac-preset awac).\n")
+    # one setting off the preset: no longer named as it; a swept name is the variants'
+    off = dataclasses.replace(awac, updates_per_iteration=100,
+                              sac=dataclasses.replace(awac.sac, actor_start=10000))
+    assert note(off, ("actor_lr",)) == (
+        "SAC settings other than the paper's: alpha_lr=0, actor_start=10000, init_alpha=1e-08, "
+        "dense_reward=0, awac_beta=0.1 (actor_lr: the variant's); schedule other than the "
+        "default: updates_per_iteration=100.\n")
+    # an older record without a newer field reads it as its default
+    old = jsonable(dataclasses.asdict(OnlineConfig()))
+    del old["sac"]["dense_reward"]
+    assert settings_note(old) == "SAC: the paper's settings.\n"
 
 
 def test_table2_records_made_elsewhere_join_the_table(tmp_path, monkeypatch):

@@ -384,6 +384,30 @@ def _fmt(m, s) -> str:
     return f"{m:.2f} ± {s:.2f}"
 
 
+def settings_note(online: dict, swept=()) -> str:
+    """One line naming the online settings of ``online`` (a record's ``online``:
+    ``jsonable(asdict(OnlineConfig))``) that differ from the defaults, the paper's, and the
+    SAC preset they are, so that a table read alone says what it ran under. ``swept``: SAC
+    names a sweep's variants set, left out (each variant's label gives them). A field an
+    older record lacks counts as its default."""
+    base = jsonable(dataclasses.asdict(OnlineConfig()))
+    sac = {k: v for k, v in (online.get("sac") or {}).items()
+           if k in base["sac"] and k not in swept and v != base["sac"][k]}
+    rest = {k: v for k, v in online.items()
+            if k != "sac" and k in base and v != base[k]}
+    preset = next((n for n, p in SAC_PRESETS.items() if p and p == sac), None)
+    fmt = lambda d: ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"  # noqa: E731
+                              for k, v in d.items())
+    line = ("SAC: the paper's settings" if not sac else
+            f"SAC settings other than the paper's: {fmt(sac)}"
+            + (f" (--sac-preset {preset})" if preset else ""))
+    if swept:
+        line += f" ({', '.join(swept)}: the variant's)"
+    if rest:
+        line += f"; schedule other than the default: {fmt(rest)}"
+    return line + ".\n"
+
+
 def _start_note(records: list[dict], levels) -> str:
     """A line with each method's policy before the warm-up (the priors, or BC's pretrained
     policy; what the regularizer pulls towards unless kl_to_warmup), per level."""
@@ -439,7 +463,8 @@ def write_table2(cfg: Table2Config, records: list[dict], wall_s: float) -> dict:
                         for lv, ts in level_targets(cfg).items())
             + f". Card{'s' if len(cards) > 1 else ''}: {', '.join(cards)}; wall {wall_s:.0f} s"
             + (f" (records made elsewhere: {elsewhere})" if given else "")
-            + ".\n"
+            + ".\n" + settings_note(jsonable(dataclasses.asdict(cfg.online)),
+                                     tuple(name for name, _ in cfg.sweep))
             + (f"SAC settings: the sweep's first variant ({sweep_variants(cfg)[0][0]}); every "
                f"variant in sweep_<method>.md.\n" if cfg.sweep else "")
             + _start_note(records, cfg.levels))
@@ -714,7 +739,10 @@ def sweep_table(record: dict, level: str) -> str:
                for k in LEARNER_KEYS]) + " |")
     note = _SWEEP_NOTE.format(column=record["column"], level=level, seeds=record["seeds"],
                               episodes=record["eval_episodes_per_run"], card=record["device"])
-    return "\n".join(lines) + "\n\n" + note + "\n" + _start_note([record], [level])
+    return ("\n".join(lines) + "\n\n" + note + "\n"
+            + (settings_note(record["online"], tuple(record["variants"][0]["values"]))
+               if "online" in record else "")
+            + _start_note([record], [level]))
 
 
 # The sweep table's footnote: what each column is (filled in by sweep_table).
