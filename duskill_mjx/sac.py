@@ -497,6 +497,10 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SA
         dict of scalars): one gradient step of the critics and, from update
         ``state.hyper.actor_start`` on, of the actor and temperature (all computed from the
         state before the step), then the Polyak update; settings from ``state.hyper``.
+        Metrics: critic_loss, actor_loss, alpha, cost (mean c(s)), q, target_q, alpha_loss,
+        actor_on, awac_weight_max (0 without AWAC), policy_spread (mean |u - mode(s)| of
+        the policy's samples) and replay_gap (mean |u_D - mode(s)| of the replayed
+        actions), per action dim, the policy's before the step.
       q_values(critic, obs (B, S), u (B, U)) -> (2, B).
     """
     critic_mod = MLP(config.hidden, config.depth, 1, nn.relu,
@@ -552,9 +556,16 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SA
             w = sg(adv.shape[0] * jax.nn.softmax(adv / beta))  # (B,), mean 1
             logp = agent.log_prob(actor, frozen, batch.obs, batch.action)
             weighted = jnp.mean(sg(alpha) * c - w * logp)
-            return jnp.where(awac, weighted, reparam), (c, jnp.max(w))
+            return jnp.where(awac, weighted, reparam), (c, jnp.max(w), u)
 
-        (l_pi, (c, w_max)), g_pi = jax.value_and_grad(actor_loss, has_aux=True)(state.actor)
+        (l_pi, (c, w_max, u_pi)), g_pi = jax.value_and_grad(actor_loss, has_aux=True)(
+            state.actor)
+        # The policy's reach, per action dim: its samples' spread about its mode, and the
+        # replayed actions' distance from that mode (AWAC moves the mode only towards
+        # replayed actions, so a narrow policy explores and moves little)
+        mode = sg(agent.mode(state.actor, frozen, batch.obs))
+        spread = jnp.mean(jnp.abs(sg(u_pi) - mode))
+        gap = jnp.mean(jnp.abs(batch.action - mode))
 
         def alpha_loss(log_alpha):
             return jnp.mean(log_alpha * sg(hp.cost_target - c))
@@ -576,7 +587,8 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SA
         metrics = {"critic_loss": l_q, "actor_loss": l_pi, "alpha": alpha, "cost": jnp.mean(c),
                    "q": jnp.mean(q), "target_q": jnp.mean(y), "alpha_loss": l_alpha,
                    "actor_on": on.astype(jnp.float32),
-                   "awac_weight_max": jnp.where(awac, w_max, 0.0)}
+                   "awac_weight_max": jnp.where(awac, w_max, 0.0),
+                   "policy_spread": spread, "replay_gap": gap}
         return new, metrics
 
     return SAC(agent, config, init, update, q_values)

@@ -683,10 +683,15 @@ def test_awac_actor_moves_only_towards_replayed_actions():
         def body(s, i):
             return sac.update(s, None, batch, jax.random.fold_in(jax.random.PRNGKey(2), i))
         s, m = jax.lax.scan(body, sac.init(jax.random.PRNGKey(1), actor, h), jnp.arange(1000))
-        return agent.mode(s.actor, None, obs[:1])[0], m["awac_weight_max"][-1]
+        return (agent.mode(s.actor, None, obs[:1])[0], m["awac_weight_max"][-1],
+                m["replay_gap"][-1], m["policy_spread"][-1])
 
-    mode, w_max = jax.jit(jax.vmap(train))(hyper)
+    mode, w_max, gap, spread = jax.jit(jax.vmap(train))(hyper)
     mode = np.asarray(mode)
+    # the replay's gap from the mode: half the rows at -0.5, half at +0.5, so the mean
+    # distance is the mode's own value once it is past 0.5, and 0.5 at AWAC's 0.5
+    np.testing.assert_allclose(np.asarray(gap), mode.mean(axis=1), atol=0.05)
+    assert np.all(np.asarray(spread) > 0)
     assert np.all(mode[0] > 0.8), mode  # reparameterized: past the best replayed action
     np.testing.assert_allclose(mode[1], 0.5, atol=0.05)  # AWAC: at it
     # the weights' metric: 0 where the update is off; about 2 (the weight on half the rows,
@@ -788,11 +793,15 @@ def test_sweep_settings_parse_validate_and_combine():
                    q=[1.0] * 8, critic_loss=[0.5] * 8, eval_reached=[1, 1, 2, 2, 3, 3, 4, 3])
     logs[0]["eval_reached"] = [0.0] * 6 + [2.0, 1.0]
     rec = summarize(cfg, "duskill", make_method("duskill", TINY_SKILL), runs, logs)
+    # (logs made before policy_spread and replay_gap: "—" for those two alone)
     assert rec["variants"][3]["levels"]["level3"]["learner"] == dict(
         train_score=1.5, train_reward=0.25, alpha=pytest.approx(0.3), cost=5.0, q=1.0,
-        critic_loss=0.5)
-    assert ("| 3.00 ± 1.00 | 2.00 ± 1.00 | 1.50 | 3.50 | 1.5 | 0.25 | 0.3 | 5 | 1 | 0.5 |"
-            in sweep_table({**rec, "device": "cpu"}, "level3"))
+        critic_loss=0.5, policy_spread=None, replay_gap=None)
+    assert ("| 3.00 ± 1.00 | 2.00 ± 1.00 | 1.50 | 3.50 | 1.5 | 0.25 | 0.3 | 5 | 1 | 0.5 | — "
+            "| — |" in sweep_table({**rec, "device": "cpu"}, "level3"))
+    logs[1].update(policy_spread=[0.1] * 6 + [0.2, 0.4], replay_gap=[0.3] * 8)
+    rec_new = summarize(cfg, "duskill", make_method("duskill", TINY_SKILL), runs, logs)
+    assert ("| 0.5 | 0.3 | 0.3 |" in sweep_table({**rec_new, "device": "cpu"}, "level3"))
     assert rec["variants"][0]["levels"]["level3"]["learner"]["train_score"] is None
     assert "| 1.00 ± 0.00 | 1.00 ± 0.00 | 0.00 | 1.00 | — | 0.25 |" in sweep_table(
         {**rec, "device": "cpu"}, "level3")

@@ -862,9 +862,10 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     # policy before the warm-up; 6: every group from the same initial states, and
     # SACHyper's kl_to_warmup; 7: and its warmup_kl; 8: and its awac_beta (and the
     # update's awac_weight_max metric); 9: and its dense_reward; 10: and the
-    # evaluations' eval_reached (another log layout)
+    # evaluations' eval_reached (another log layout); 11: and the update's policy_spread
+    # and replay_gap
     identity = {**identity, "online": jsonable(dataclasses.asdict(trainer.config)), "runs": R,
-                "chunk_program": 10}
+                "chunk_program": 11}
     manager = _manager(checkpoint_dir) if checkpoint_dir else None
     t0 = time.perf_counter()
 
@@ -876,7 +877,8 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
         m = {k: np.asarray(v)[idx] for k, v in m.items()}
         return (f"train {np.mean(m['train_score']):.2f} ({int(np.sum(m['train_episodes']))} "
                 f"ep)  reward {spread(m['train_reward'])}  alpha {spread(m['alpha'])}  cost "
-                f"{spread(m['cost'])}  critic {spread(m['critic_loss'])}")
+                f"{spread(m['cost'])}  critic {spread(m['critic_loss'])}  spread "
+                f"{spread(m['policy_spread'])}  gap {spread(m['replay_gap'])}")
 
     def show(c, m, wall):
         log(f"chunk {c:>3d} env steps {int(np.max(m['env_steps'])):>8d}  "

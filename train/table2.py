@@ -359,22 +359,27 @@ def _level_stats(cfg: Table2Config, name: str, run_info: list, logs: list, varia
 # last chunk; reward per transition), which tells "explores nothing useful" from "learns
 # the wrong thing"
 LEARNER_COLUMNS = {"train_score": "train", "train_reward": "reward", "alpha": "alpha",
-                   "cost": "c(s)", "q": "Q", "critic_loss": "critic loss"}
+                   "cost": "c(s)", "q": "Q", "critic_loss": "critic loss",
+                   "policy_spread": "spread", "replay_gap": "gap"}
 LEARNER_KEYS = tuple(LEARNER_COLUMNS)
+# learner columns that records made before session 40 lack ("—" there)
+_LEARNER_ADDED = ("policy_spread", "replay_gap")
 
 
 def _learner_medians(logs: list, runs: list) -> Optional[dict]:
     """Median over ``runs`` (indices) of the last training chunk's training score (over
     the runs where a training episode ended; None if none did), reward per transition,
-    temperature, regularizer c(s) (KL to the prior, or log pi), Q and critic loss (means
-    over the chunk); None without a trained chunk or those metrics."""
+    temperature, regularizer c(s) (KL to the prior, or log pi), Q, critic loss, and the
+    policy's spread and the replay's gap from its mode (means over the chunk; None for the
+    last two in records that predate them); None without a trained chunk or the others."""
     if len(logs) < 2 or not runs:
         return None
     last = logs[-1]
-    if any(k not in last for k in LEARNER_KEYS + ("train_episodes",)):
+    if any(k not in last for k in LEARNER_KEYS + ("train_episodes",)
+           if k not in _LEARNER_ADDED):
         return None
     # the training score over the runs where an episode ended, the rest over all runs
-    over = {k: runs for k in LEARNER_KEYS}
+    over = {k: runs if k in last else [] for k in LEARNER_KEYS}
     over["train_score"] = [i for i in runs if last["train_episodes"][i] > 0]
     return {k: float(np.median([last[k][i] for i in over[k]])) if over[k] else None
             for k in LEARNER_KEYS}
@@ -755,8 +760,9 @@ _SWEEP_NOTE = (
     "policy's mean stages in the training episodes that ended in the last chunk), reward "
     "(its replayed reward per transition: the env's, the shaping part weighted by "
     "dense_reward), alpha, c(s) (the regularizer: KL to the prior, or to the warmed-up "
-    "policy with kl_to_warmup=1), Q and critic loss: the last training chunk's means, median "
-    "over the variant's runs; card: {card}.")
+    "policy with kl_to_warmup=1), Q, critic loss, spread (the mean |u - mode| of the "
+    "policy's samples, per action dim) and gap (the replayed actions' mean |u - mode|): the "
+    "last training chunk's means, median over the variant's runs; card: {card}.")
 
 
 def cmd_table2(args) -> int:
