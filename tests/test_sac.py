@@ -194,6 +194,28 @@ def _kl_rho(policy, skill, obs, rho):
 BC_TOY = BCConfig(obs_size=4, action_size=2, hidden=64, depth=2)
 
 
+def test_an_env_without_the_online_metrics_is_refused_by_name():
+    """make_train's env contract: an env whose metrics lack one it reads fails at the init's
+    trace (before any compile or online work) with a ValueError naming it."""
+
+    class NoReached(PointEnv):
+        def reset_with_params(self, key, params):
+            s = super().reset_with_params(key, params)
+            return s.replace(metrics={k: v for k, v in s.metrics.items()
+                                      if k != "stages_reached"})
+
+    method = make_bc_method(BC_TOY)
+    cfg = OnlineConfig(total_env_steps=16, num_envs=2, chunk_env_steps=8,
+                       updates_per_iteration=1, eval_envs=1, warmup_steps=0,
+                       sac=SACConfig(hidden=8, depth=1, batch_size=4))
+    trainer = make_train(cfg, NoReached(), method, online_agent("bc", method, cfg))
+    params = method.init(jax.random.PRNGKey(0))
+    run = jax.tree.map(lambda x: x[0], _runs(params))
+    with pytest.raises(ValueError, match="metrics lack stages_reached; it has reward_dense, "
+                                         "stages_completed"):
+        jax.eval_shape(trainer.init, jax.random.PRNGKey(1), run, None)
+
+
 def test_action_level_sac_learns_point_task():
     """1,600 env steps (200 iterations of 8 envs, 800 updates) from an untrained actor."""
     env = PointEnv()

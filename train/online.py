@@ -339,7 +339,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         ``metrics["reward_dense"]``, the shaping part of each step's reward, which the
         runs' ``dense_reward`` weighs, and ``metrics["stages_reached"]``, the stages
         whose goal was reached in or out of their constraint (envs.MultiStageEnv, or a
-        toy env in tests).
+        toy env in tests); an env whose metrics lack one of them fails the init's trace
+        with a ValueError naming it.
       method: the Method whose ``init_policy`` / ``fewshot_loss`` give the policy and its
         warm-up; its policy layout must be the agent's actor.
       agent: from :func:`online_agent` (or ``sac.make_*_agent``).
@@ -401,6 +402,14 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     def reset_lanes(keys, env_params) -> Lanes:
         states = _map_env_lanes(lambda k: env.reset_with_params(k, env_params), (keys,),
                                 config.lanes_per_call)
+        # the env contract's metrics, named at trace time (the init traces this first)
+        missing = [k for k in dict.fromkeys((metric, "reward_dense", "stages_reached"))
+                   if k not in states.metrics]
+        if missing:
+            raise ValueError(f"make_train: the env's metrics lack {', '.join(missing)}; it "
+                             f"has {', '.join(sorted(states.metrics)) or 'none'} (online "
+                             f"training reads score_metric={metric!r}, reward_dense and "
+                             f"stages_reached)")
         n = keys.shape[0]
         return Lanes(states, jnp.zeros((n,), jnp.int32), jnp.zeros((n,), jnp.float32))
 
