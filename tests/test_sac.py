@@ -846,7 +846,7 @@ def test_sac_presets_apply_before_the_sac_items_and_reach_reproduce(tmp_path):
     assert {k: getattr(awac.sac, k) for k in SAC_PRESETS["awac"]} == SAC_PRESETS["awac"]
     assert awac.sac.awac_beta == 0.1 and awac.sac.dense_reward == 0.0
     # the preset's settings are what the explicit --sac items give (Table 2's records of
-    # session 40 were made with the items, and a run with the preset resumes them)
+    # session 40 were made with the items, and they join a table run with the preset: --records)
     items = [f"{k}={v}" for k, v in SAC_PRESETS["awac"].items()]
     explicit = _online_config(p.parse_args(["--data", "d"] + sum((["--sac", i] for i in items),
                                                                  [])), OnlineConfig())
