@@ -393,11 +393,14 @@ def settings_note(online: dict, swept=()) -> str:
     """One line naming the online settings of ``online`` (a record's ``online``:
     ``jsonable(asdict(OnlineConfig))``) that differ from the defaults, the paper's, and the
     SAC preset they are, so that a table read alone says what it ran under. ``swept``: SAC
-    names a sweep's variants set, left out (each variant's label gives them). A field an
-    older record lacks counts as its default."""
+    names a sweep's variants set, left out (each variant's label gives them). An older
+    record is read as :func:`load_records` reads it (``upgraded_online``: the historical
+    value of a SAC field added since); any other field it lacks counts as its default."""
     base = jsonable(dataclasses.asdict(OnlineConfig()))
-    sac = {k: v for k, v in (online.get("sac") or {}).items()
-           if k in base["sac"] and k not in swept and v != base["sac"][k]}
+    online = upgraded_online(online)
+    have = online.get("sac") or {}
+    sac = {k: have[k] for k in base["sac"]  # SACConfig's field order
+           if k in have and k not in swept and have[k] != base["sac"][k]}
     rest = {k: v for k, v in online.items()
             if k != "sac" and k in base and v != base[k]}
     preset = next((n for n, p in SAC_PRESETS.items() if p and p == sac), None)
