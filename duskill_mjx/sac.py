@@ -62,6 +62,12 @@ priors know no omega (p_sigma(z_sigma | z_rho)), so at a target far from the sou
 domains they pull the policy away from what the warm-up taught it; the warmed-up policy
 is the target's own.
 
+**How far collection explores** (``SACConfig.explore_noise``, per run; ours): the online
+loop adds Gaussian noise of this std to the training lanes' sampled actions (:func:`explore`)
+and replays the noisy ones. With AWAC the policy moves only towards replayed actions, and a
+warmed-up policy's own samples stay next to its mode (0.07 per latent dim on the CPU's
+seed 2, session 40, against the encoder's posterior std of 0.15 to 0.40).
+
 Shapes: B = batch, S = observation size, U = SAC action size (env action size A at the
 action level; latent size Z at the skill level), A = env action size.
 """
@@ -113,6 +119,11 @@ class SACConfig:
     target_kl: float = 5.0  # skill level: target KL(pi || prior) in nats (ours; SPiRL tunes
     #   alpha towards a target divergence of this order)
     reward_scale: float = 1.0  # ours: rewards as the env gives them
+    explore_noise: float = 0.0  # ours: std of Gaussian noise added, per dim, to the
+    #   training lanes' sampled actions in collection (clipped to [-1, 1] at the action
+    #   level), so that the replay holds actions farther from the policy's mode than its
+    #   own std reaches; 0, the policy's samples as they are (SAC, SPiRL). The updates do
+    #   not read it: the actor's samples and c(s) are the policy's own
     dense_reward: float = 1.0  # ours: weight of the env's shaping reward (its metric
     #   reward_dense) in a transition's reward, beside the +1 per completed stage
     #   (reward_stage); 1, the env's reward; 0, the completions alone (sparse, as SPiRL's
@@ -153,7 +164,7 @@ class SACConfig:
             v = getattr(self, name)
             if not is_number(v) or not 0.0 < v <= 1.0:
                 fail(name, "must be in (0, 1]")
-        for name in ("target_kl", "warmup_kl", "awac_beta", "dense_reward"):
+        for name in ("target_kl", "warmup_kl", "awac_beta", "dense_reward", "explore_noise"):
             if not is_number(getattr(self, name)) or getattr(self, name) < 0:
                 fail(name, "must be a finite number >= 0")
         if self.target_entropy is not None and not is_number(self.target_entropy):
@@ -197,6 +208,9 @@ class Agent(NamedTuple):
       anchor(frozen, actor) -> frozen: the frozen model whose regularizer pulls towards
         ``actor`` (the skill level: ``actor`` in the prior's place; the action level: as
         it is, None).
+      bound: the bound b of the SAC action's box [-b, b] (1.0 at the action level, whose
+        actions are tanh-squashed), or None where it is unbounded (skill latents); the
+        collection's exploration noise (``SACConfig.explore_noise``) is clipped to it.
     ``frozen`` is the pretrained model the agent reads and never trains (None at the
     action level).
     """
@@ -209,6 +223,15 @@ class Agent(NamedTuple):
     low_level: Callable[..., jax.Array]
     anchor: Callable[..., Any]
     log_prob: Callable[..., jax.Array]
+    bound: Optional[float] = None
+
+
+def explore(agent: Agent, u: jax.Array, noise_std: jax.Array, key: jax.Array) -> jax.Array:
+    """Actions u (B, U) of ``agent`` with N(0, noise_std^2) added per dim (noise_std: a ()
+    float, a run's ``explore_noise``), clipped to the agent's bound; u exactly where
+    noise_std is 0 (the clip is a no-op on the policy's own samples)."""
+    u = u + noise_std * jax.random.normal(key, u.shape, u.dtype)
+    return u if agent.bound is None else jnp.clip(u, -agent.bound, agent.bound)
 
 
 # ---- action level ----------------------------------------------------------------------
@@ -258,7 +281,7 @@ def make_action_agent(actor: GaussianMLP, action_size: int) -> Agent:
         return tanh_gaussian_log_prob(actor.apply({"params": actor_params}, obs), u)
 
     return Agent("action", 1, action_size, sample, mode, low_level,
-                 lambda frozen, actor: frozen, log_prob)
+                 lambda frozen, actor: frozen, log_prob, bound=1.0)
 
 
 # ---- skill level -----------------------------------------------------------------------
@@ -372,7 +395,7 @@ def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = N
 # set shapes or the program: sizes, batch, discount, tau).
 SWEEPABLE = ("lr", "actor_lr", "alpha_lr", "init_alpha", "target_kl", "target_entropy",
              "reward_scale", "actor_start", "kl_to_warmup", "warmup_kl", "awac_beta",
-             "dense_reward")
+             "dense_reward", "explore_noise")
 
 
 @struct.dataclass
@@ -394,6 +417,8 @@ class SACHyper:
         one with this temperature.
       dense_reward: float32 weight of the env's shaping reward in the transitions' rewards
         (read by the online loop's collection, not by the update).
+      explore_noise: float32 std of the noise on the training lanes' actions (read by the
+        online loop's collection, not by the update).
     """
 
     init_alpha: jax.Array
@@ -407,6 +432,7 @@ class SACHyper:
     warmup_kl: jax.Array
     awac_beta: jax.Array
     dense_reward: jax.Array
+    explore_noise: jax.Array
 
 
 def check_level(level: str, config: SACConfig) -> None:
@@ -447,7 +473,7 @@ def sac_hyper(agent: Agent, config: SACConfig) -> SACHyper:
         actor_start=jnp.asarray(config.actor_start, jnp.int32),
         kl_to_warmup=jnp.asarray(config.kl_to_warmup, jnp.int32),
         warmup_kl=f32(config.warmup_kl), awac_beta=f32(config.awac_beta),
-        dense_reward=f32(config.dense_reward))
+        dense_reward=f32(config.dense_reward), explore_noise=f32(config.explore_noise))
 
 
 @struct.dataclass
@@ -595,6 +621,6 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SA
 
 
 __all__ = ["Agent", "SAC", "SACConfig", "SACHyper", "SACState", "SWEEPABLE", "SkillModel",
-           "Transition", "make_action_agent", "make_duskill_skill_model", "make_sac",
+           "Transition", "explore", "make_action_agent", "make_duskill_skill_model", "make_sac",
            "make_skill_agent", "sac_hyper", "tanh_gaussian_actor", "tanh_gaussian_log_prob",
            "tanh_gaussian_sample"]

@@ -409,6 +409,36 @@ def test_dense_reward_weighs_the_shaping_part_of_the_replayed_reward(skill_setup
         SACConfig(dense_reward=-1.0)
 
 
+def test_explore_noise_moves_only_the_replayed_training_actions(skill_setup):
+    """Two runs from the same key and warm-up with the actor frozen: explore_noise 0.5
+    replays, at the first decision (the same states and policy samples in both runs), the
+    noise-free run's latents plus noise of about that std; the policy itself and its
+    evaluation are untouched. The action level's noisy actions stay in [-1, 1]."""
+    from duskill_mjx.sac import explore, sac_hyper
+
+    trainer, params = skill_setup
+    hypers = [sac_hyper(trainer.agent, dataclasses.replace(
+        SKILL_ONLINE.sac, explore_noise=w, actor_start=10 ** 6)) for w in (0.0, 0.5)]
+    runs = _runs(params, 2).replace(hyper=jax.tree.map(lambda *x: jnp.stack(x), *hypers))
+    init, chunk = compiled_programs(trainer)
+    state, _ = init(jnp.stack([jax.random.PRNGKey(5)] * 2), runs)
+    state, _ = chunk(state, jnp.int32(trainer.schedule.iterations_per_chunk))
+    data = state.replay.data
+    e = SKILL_ONLINE.num_envs  # the first decision's rows
+    np.testing.assert_array_equal(np.asarray(data.obs)[0, :e], np.asarray(data.obs)[1, :e])
+    diff = (np.asarray(data.action)[1, :e] - np.asarray(data.action)[0, :e]).ravel()
+    assert np.all(diff != 0) and 0.15 < np.std(diff) < 1.0, diff
+    for leaf in jax.tree.leaves(jax.tree.map(lambda x: x[0] - x[1], state.sac.actor)):
+        assert not np.any(np.asarray(leaf))  # one policy: only the replayed actions moved
+    with pytest.raises(ValueError, match="SACConfig.explore_noise"):
+        SACConfig(explore_noise=-0.1)
+    bc = online_agent("bc", make_bc_method(BC_TOY), SKILL_ONLINE)
+    u = jnp.array([[0.9, -0.2], [-1.0, 0.0]])
+    np.testing.assert_array_equal(explore(bc, u, jnp.float32(0.0), jax.random.PRNGKey(0)), u)
+    noisy = np.asarray(explore(bc, u, jnp.float32(5.0), jax.random.PRNGKey(0)))
+    assert np.all(np.abs(noisy) <= 1.0) and np.any(np.abs(noisy) == 1.0)
+
+
 def test_chunk_compiled_ahead_equals_the_jitted_chunk(skill_setup):
     """run_online's chunk program, compiled on a thread beside init for init's output
     shapes, gives what the jitted chunk gives from the same state, training and in the

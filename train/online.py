@@ -76,7 +76,7 @@ from duskill_mjx.data import DatasetStack
 from duskill_mjx.fewshot import FewShotConfig, make_fewshot_fit
 from duskill_mjx.method import Method
 from duskill_mjx.sac import (SWEEPABLE, Agent, SACConfig, SACState, Transition,
-                             make_action_agent, make_duskill_skill_model, make_sac,
+                             explore, make_action_agent, make_duskill_skill_model, make_sac,
                              make_skill_agent, sac_hyper)
 from experts.dataset_format import jsonable
 from experts.sharding import as_fresh, map_local, select_lanes
@@ -548,8 +548,11 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         obs = lanes.state.obs
         u_eval = jax.vmap(lambda pol, ob: agent.mode(pol, state.params, ob))(
             state.snapshots, obs[E:].reshape(G, Ev, S)).reshape(G * Ev, U)
-        u = jnp.concatenate([agent.sample(state.sac.actor, state.params, obs[:E], k_pi)[0],
-                             u_eval])
+        # the training lanes' actions, with the run's exploration noise (a key folded
+        # from k_pi: at noise 0 the actions and the random stream are as without it)
+        u_train = explore(agent, agent.sample(state.sac.actor, state.params, obs[:E], k_pi)[0],
+                          state.sac.hyper.explore_noise, jax.random.fold_in(k_pi, 1))
+        u = jnp.concatenate([u_train, u_eval])
         frozen = jnp.arange(L) < jnp.where(training, 0, E)
         moved, reward, over, terminal, dense = run_decision(
             window(u), state.params, jax.tree.map(window, lanes), k_dec, window(frozen))
@@ -872,9 +875,9 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     # SACHyper's kl_to_warmup; 7: and its warmup_kl; 8: and its awac_beta (and the
     # update's awac_weight_max metric); 9: and its dense_reward; 10: and the
     # evaluations' eval_reached (another log layout); 11: and the update's policy_spread
-    # and replay_gap
+    # and replay_gap; 12: and SACHyper's explore_noise
     identity = {**identity, "online": jsonable(dataclasses.asdict(trainer.config)), "runs": R,
-                "chunk_program": 11}
+                "chunk_program": 12}
     manager = _manager(checkpoint_dir) if checkpoint_dir else None
     t0 = time.perf_counter()
 
@@ -980,7 +983,8 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
 # SACConfig fields added after online records and checkpoints were first written, with the
 # value every run before them had: a saved config that lacks one gets it before it is
 # compared, so that those runs still resume and their records still join a table
-SAC_ADDED = {"critic_layer_norm": 0, "awac_beta": 0.0, "dense_reward": 1.0}
+SAC_ADDED = {"critic_layer_norm": 0, "awac_beta": 0.0, "dense_reward": 1.0,
+             "explore_noise": 0.0}
 
 
 def upgraded_online(online):
