@@ -347,6 +347,37 @@ def test_git_commit_marks_a_tree_that_differs_from_its_commit(monkeypatch):
     assert tables.git_commit() == "abc1234-dirty"
 
 
+def test_source_digest_follows_the_code_files_and_nothing_else(tmp_path):
+    """The digest recorded beside the commit changes with a code or asset file's bytes or
+    name, not with bytecode, other files or timestamps, and a copy of a tree has its
+    tree's; this checkout's is 12 hex digits."""
+    import os
+    import shutil
+
+    for top in tables.SOURCE_DIRS:
+        (tmp_path / "a" / top / "sub").mkdir(parents=True)
+        (tmp_path / "a" / top / "m.py").write_text(f"X = '{top}'\n")
+    (tmp_path / "a" / "envs" / "sub" / "scene.xml").write_text("<mujoco/>\n")
+    a = str(tmp_path / "a")
+    base = tables.source_digest(a)
+    shutil.copytree(a, tmp_path / "b")
+    assert tables.source_digest(str(tmp_path / "b")) == base
+    (tmp_path / "a" / "train" / "__pycache__").mkdir()
+    (tmp_path / "a" / "train" / "__pycache__" / "m.cpython-311.pyc").write_bytes(b"\0")
+    (tmp_path / "a" / "train" / "notes.txt").write_text("not code")
+    (tmp_path / "a" / "README.md").write_text("docs")
+    os.utime(tmp_path / "a" / "envs" / "m.py", (0, 0))
+    assert tables.source_digest(a) == base
+    (tmp_path / "a" / "envs" / "sub" / "scene.xml").write_text("<mujoco />\n")
+    assert tables.source_digest(a) != base
+    (tmp_path / "a" / "envs" / "sub" / "scene.xml").write_text("<mujoco/>\n")
+    assert tables.source_digest(a) == base
+    os.rename(tmp_path / "a" / "train" / "m.py", tmp_path / "a" / "train" / "n.py")
+    assert tables.source_digest(a) != base
+    mine = tables.source_digest()
+    assert len(mine) == 12 and int(mine, 16) >= 0
+
+
 def test_curves_draw_every_band_under_every_line():
     """A later method's std band must not hide an earlier method's line (session 37's
     device-drawn few-shot figure lost DuSkill's line under SPiRL-c*'s band): DuSkill's

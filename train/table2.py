@@ -39,7 +39,7 @@ from experts.dataset_format import jsonable, write_bytes, write_text
 from train.online import (ONLINE_LEVELS, SAC_PRESETS, STATIC_SAC, OnlineConfig, RunInputs,
                           make_train, online_agent, parse_assignments, run_online, sac_preset,
                           upgraded_online)
-from train.tables import cell_config, git_commit, load_models
+from train.tables import cell_config, git_commit, load_models, source_digest
 
 RESULT_FORMAT = "duskill-mjx-online-v1"
 
@@ -273,7 +273,7 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
                   device=jax.devices()[0].device_kind, schedule=sch._asdict(),
                   online=jsonable(dataclasses.asdict(cfg.online)),
                   config={"method": method.name, **jsonable(dataclasses.asdict(method.config))},
-                  commit=git_commit(), logs=logs)
+                  commit=git_commit(), source=source_digest(), logs=logs)
     write_text(os.path.join(cfg.out, "online", name, "result.json"),
                   json.dumps(record, indent=1))
     return record
@@ -498,6 +498,7 @@ def write_table2(cfg: Table2Config, records: list[dict], wall_s: float) -> dict:
     write_bytes(os.path.join(cfg.out, "curves.png"), png)
     record = dict(format="duskill-mjx-table2-v1", device=device, cards=cards, seeds=cfg.seeds,
                   seed=cfg.seed, domain=cfg.domain, wall_s=wall_s, commit=git_commit(),
+                  source=source_digest(),
                   online=jsonable(dataclasses.asdict(cfg.online)),
                   methods={r["key"]: {**{k: v for k, v in r.items() if k not in ("logs", "_path")},
                                       **({"record_from": r["_path"]} if "_path" in r else {})}

@@ -388,7 +388,7 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
 
     # --- records ----------------------------------------------------------------------
     records = []
-    commit = git_commit()
+    commit, source = git_commit(), source_digest()
     fm = {k: np.asarray(v) for k, v in fmetrics.items()}
     for c, (d, lv) in enumerate(cells):
         mine = [i for i, r in enumerate(runs) if r["cell"] == c]
@@ -417,7 +417,7 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
             config=cell_config(method),
             device=device, cells_in_pass=len(cells),
             wall_s=dict(pretrain=pretrained[c]["wall_s"], fewshot=fewshot_s, evaluate=eval_s),
-            commit=commit)
+            commit=commit, source=source)
         write_json(cell_path(cfg.out, name, d, lv), rec)
         records.append(rec)
         o = rec["outcomes"]
@@ -532,7 +532,7 @@ def fewshot_curve(cfg: TableConfig, name: str, domain: str, level: str, shots_da
     return dict(method=method.name, domain=domain, level=level, seeds=seeds,
                 episodes_per_target_and_seed=E, curve=curve,
                 wall_s=time.perf_counter() - t0, device=jax.devices()[0].device_kind,
-                commit=git_commit())
+                commit=git_commit(), source=source_digest())
 
 
 def git_commit() -> Optional[str]:
@@ -553,6 +553,37 @@ def git_commit() -> Optional[str]:
         return commit
     except Exception:  # not a checkout: the record just has no commit
         return None
+
+
+# The folders whose files make a result (the library, its layers below and the entry
+# points) and which of their files count: the code and the MJCF assets
+SOURCE_DIRS = ("envs", "experts", "duskill_mjx", "train")
+SOURCE_SUFFIXES = (".py", ".xml")
+
+
+def source_digest(root: Optional[str] = None) -> str:
+    """The first 12 hex digits of SHA-256 over the code that made a result: every
+    SOURCE_SUFFIXES file under SOURCE_DIRS of ``root`` (default: this checkout), by its
+    path relative to ``root`` and its bytes, in sorted order. Recorded beside
+    :func:`git_commit`, because a device machine's copy of ``.git`` can lag its files
+    (session 41 recorded "87033d1-dirty" for b415c93's code): the digest of a checkout of
+    the right commit matches the record's. ``python -c "from train.tables import
+    source_digest; print(source_digest())"`` in a checkout prints it."""
+    import hashlib
+
+    root = root or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    h = hashlib.sha256()
+    for top in SOURCE_DIRS:
+        for dirpath, dirnames, filenames in os.walk(os.path.join(root, top)):
+            dirnames[:] = sorted(d for d in dirnames if d != "__pycache__")
+            for f in sorted(filenames):
+                if f.endswith(SOURCE_SUFFIXES):
+                    path = os.path.join(dirpath, f)
+                    rel = os.path.relpath(path, root).replace(os.sep, "/")
+                    with open(path, "rb") as fh:
+                        data = fh.read()
+                    h.update(f"{rel}\0{len(data)}\0".encode() + data)
+    return h.hexdigest()[:12]
 
 
 def run_table(cfg: TableConfig, log: Callable[[str], None] = print,
@@ -726,7 +757,8 @@ def write_tables(cfg: TableConfig, wall_s: float = 0.0, name: str = "table1") ->
     devices = sorted({c["device"] for c in done})
     lines += ["", f"cards: {', '.join(devices) or '—'}; seeds per cell: "
                   f"{sorted({c['seeds'] for c in done})}; commits: "
-                  f"{sorted({str(c.get('commit')) for c in done})}"]
+                  f"{sorted({str(c.get('commit')) for c in done})}; sources: "
+                  f"{sorted({str(c.get('source')) for c in done})}"]
     for ext, text in (("md", lines), ("csv", csv)):
         write_text(os.path.join(cfg.out, f"{name}.{ext}"), "\n".join(text) + "\n")
     record = dict(config=jsonable(dataclasses.asdict(cfg)),
