@@ -20,7 +20,9 @@ With ``c(s)`` the agent's regularizer (log pi or KL to the prior) and alpha = ex
             or, with awac_beta > 0 (ours, AWAC's advantage-weighted regression), on the
             replayed actions u_D:
             L_pi = mean [alpha c(s) - w log pi(u_D | s)],
-            w = B softmax_batch(A / awac_beta),  A = min_i Q_i(s, u_D) - min_i Q_i(s, u)
+            w = B softmax_batch(A / awac_beta),  A = min_i Q_i(s, u_D) - V(s),
+            V(s) = mean_j min_i Q_i(s, u_j),  u_1 = u, u_2 .. u_n ~ pi(. | s)
+            (n = awac_value_samples, 1 by default)
     alpha:  L_alpha = mean [log_alpha * sg(c_target - c(s))]
             (alpha grows while c exceeds c_target: the entropy is below its target, or the
             KL is above the target divergence)
@@ -49,7 +51,8 @@ closed form per level, the outer expectation with the single z_rho the action us
 which follows the critics' gradient in u wherever it leads, also to latents no replayed
 transition has (at Level 3 the actor left the warm-up's latents within 50k env steps,
 session 36); > 0 (ours), AWAC's (Nair et al. 2020) weighted log-likelihood of the replayed
-latents, weighted by their advantage over the policy's own (one-sample V(s)): the actor
+latents, weighted by their advantage over the policy's own (V(s) from
+``awac_value_samples`` policy samples, one by default): the actor
 only moves towards latents that were tried, so the decoder never sees a latent far from
 the ones it already decoded. The weights are normalized over the batch (mean 1), as CRR and
 AWAC's implementations do, so that a large advantage cannot overflow exp.
@@ -131,6 +134,10 @@ class SACConfig:
     awac_beta: float = 0.0  # ours: 0, SAC's reparameterized actor update; > 0, AWAC's
     #   advantage-weighted regression onto the replayed actions with this temperature
     #   (smaller: weights more peaked on the best replayed actions)
+    awac_value_samples: int = 1  # ours: policy samples whose mean min_i Q_i(s, u) is
+    #   AWAC's V(s) in the advantage (1: the reparameterized update's own sample, as
+    #   before this field); more lower the advantage's variance. Shapes the program: one
+    #   value for all runs of a command
     kl_to_warmup: int = 0  # skill level: 1, KL(pi || the warmed-up policy) instead of
     #   KL(pi || prior) (ours); 0, the priors (SPiRL, the paper). The action level has no
     #   prior (its regularizer is log pi): 1 is refused there (sac_hyper)
@@ -143,7 +150,7 @@ class SACConfig:
         def fail(name, why):
             raise ValueError(f"SACConfig.{name} {why}, got {getattr(self, name)!r}")
 
-        for name in ("batch_size", "hidden", "depth"):
+        for name in ("batch_size", "hidden", "depth", "awac_value_samples"):
             v = getattr(self, name)
             if not is_positive_int(v):
                 fail(name, "must be an int >= 1")
@@ -573,12 +580,22 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SA
         awac = hp.awac_beta > 0
         beta = jnp.where(awac, hp.awac_beta, 1.0)  # no 0 divisor in the unused branch
 
+        n_v = config.awac_value_samples
+
         def actor_loss(actor):
             u, c = agent.sample(actor, frozen, batch.obs, k_pi)
             q_pi = jnp.min(q_values(sg(state.critic), batch.obs, u), axis=0)
             reparam = jnp.mean(sg(alpha) * c - q_pi)
-            # AWAC: advantage of the replayed action over the policy's sample (V(s))
-            adv = sg(jnp.min(q, axis=0) - q_pi)
+            # AWAC: advantage of the replayed action over V(s), the mean over the
+            # policy's sample u and n_v - 1 more (keys folded from k_pi: u as with n_v 1)
+            v = q_pi
+            if n_v > 1:
+                more = jax.vmap(lambda j: jnp.min(q_values(
+                    sg(state.critic), batch.obs,
+                    agent.sample(actor, frozen, batch.obs, jax.random.fold_in(k_pi, j))[0]),
+                    axis=0))(jnp.arange(1, n_v))  # (n_v - 1, B)
+                v = (q_pi + jnp.sum(more, axis=0)) / n_v
+            adv = sg(jnp.min(q, axis=0) - v)
             w = sg(adv.shape[0] * jax.nn.softmax(adv / beta))  # (B,), mean 1
             logp = agent.log_prob(actor, frozen, batch.obs, batch.action)
             weighted = jnp.mean(sg(alpha) * c - w * logp)

@@ -753,6 +753,44 @@ def test_awac_actor_moves_only_towards_replayed_actions():
         SACConfig(awac_beta=-0.1)
 
 
+def test_awac_value_samples_average_v_and_leave_the_rest_alone():
+    """AWAC's V(s) from more policy samples: on a batch of one state and two replayed
+    actions, rows of one action share Q(s, u_D), so their weights differ only by V(s)'s
+    noise; with 32 samples the largest weight is nearer the exact-V value than with 1.
+    The reparameterized update (awac_beta 0) and the critics' step do not read it."""
+    from duskill_mjx.sac import Transition
+
+    n = 32
+    obs = jnp.ones((n, 4))
+    batch = Transition(obs=obs, action=jnp.repeat(jnp.array([[-0.5], [0.5]]), n // 2, 0)
+                       * jnp.ones((1, 2)), reward=jnp.repeat(jnp.array([0.0, 1.0]), n // 2),
+                       terminal=jnp.ones((n,)), next_obs=obs)
+    actor = make_bc_method(BC_TOY).init(jax.random.PRNGKey(0))["policy"]
+
+    def one_update(beta, samples):
+        _, sac = _core(SACConfig(hidden=16, depth=2, batch_size=n, awac_beta=beta,
+                                 awac_value_samples=samples))
+        state = sac.init(jax.random.PRNGKey(1), actor)
+        return (*jax.jit(sac.update)(state, None, batch, jax.random.PRNGKey(2)),
+                jnp.min(sac.q_values(state.critic, obs[:2], batch.action[jnp.array([0, -1])]),
+                        axis=0))
+
+    (s1, m1, q), (_, m4, _), (s32, m32, _) = (one_update(0.1, k) for k in (1, 4, 32))
+    # exact V: each row of one action weighs the same, the better action's rows
+    # 2 r / (1 + r), r = exp(|Q(s, -0.5) - Q(s, 0.5)| / awac_beta) (B / (n / 2) = 2 at most)
+    r = float(np.exp(abs(float(q[0] - q[1])) / 0.1))
+    exact = 2 * r / (1 + r)
+    w = [float(m["awac_weight_max"]) for m in (m1, m4, m32)]
+    assert w[0] > w[1] > w[2] > exact and w[2] - exact < (w[0] - exact) / 3, (w, exact)
+    for a, b in zip(jax.tree.leaves(s1.critic), jax.tree.leaves(s32.critic)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    (r1, _, _), (r32, _, _) = one_update(0.0, 1), one_update(0.0, 32)
+    for a, b in zip(jax.tree.leaves(r1), jax.tree.leaves(r32)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="SACConfig.awac_value_samples"):
+        SACConfig(awac_value_samples=0)
+
+
 def test_warmup_kl_keeps_the_warm_up_near_the_prior(skill_setup):
     """The warm-up's loss L_rec + w x KL(pi || prior): weight 0 fits exactly as the few-shot
     loss alone does, a positive weight ends nearer the prior; per run in the online init
@@ -803,6 +841,9 @@ def test_sweep_settings_parse_validate_and_combine():
     assert parse_assignments(["kl_to_warmup=0,1"], many=True) == (("kl_to_warmup", (0, 1)),)
     # a setting that shapes the program is one value for every run: --sac, not --sweep
     assert parse_assignments(["critic_layer_norm=1"], many=False) == (("critic_layer_norm", 1),)
+    assert parse_assignments(["awac_value_samples=4"], many=False) == (("awac_value_samples", 4),)
+    with pytest.raises(ValueError, match="awac_value_samples is one value for every run"):
+        parse_assignments(["awac_value_samples=1,4"], many=True)
     with pytest.raises(ValueError, match="one value for every run"):
         parse_assignments(["critic_layer_norm=0,1"], many=True)
     for bad, match in ((["discount=0.9"], "unknown SAC setting 'discount'"),

@@ -984,7 +984,7 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
 # value every run before them had: a saved config that lacks one gets it before it is
 # compared, so that those runs still resume and their records still join a table
 SAC_ADDED = {"critic_layer_norm": 0, "awac_beta": 0.0, "dense_reward": 1.0,
-             "explore_noise": 0.0}
+             "explore_noise": 0.0, "awac_value_samples": 1}
 
 
 def upgraded_online(online):
@@ -1000,7 +1000,7 @@ def upgraded_online(online):
 # SACConfig fields outside SWEEPABLE that --sac also sets: like the sizes, batch, discount
 # and tau they shape the compiled program, so they are one value for all runs of a
 # command and --sweep refuses them
-STATIC_SAC = ("critic_layer_norm",)
+STATIC_SAC = ("critic_layer_norm", "awac_value_samples")
 # SACConfig's int fields (annotations are strings here: ``from __future__ import
 # annotations``); every other --sac / --sweep value is a float
 _INT_SAC = frozenset(f.name for f in dataclasses.fields(SACConfig) if f.type == "int")
