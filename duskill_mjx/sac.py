@@ -67,9 +67,10 @@ is the target's own.
 
 **How far collection explores** (``SACConfig.explore_noise``, per run; ours): the online
 loop adds Gaussian noise of this std to the training lanes' sampled actions (:func:`explore`)
-and replays the noisy ones. With AWAC the policy moves only towards replayed actions, and a
-warmed-up policy's own samples stay next to its mode (0.07 per latent dim on the CPU's
-seed 2, session 40, against the encoder's posterior std of 0.15 to 0.40).
+and replays the noisy ones. With AWAC the policy moves only towards replayed actions, and on
+the CPU's seed 2 a warmed-up policy's own samples stayed 0.07 per latent dim from its mode
+(session 40). On the GPU's seeds they lay 0.27 from it, and noise of 0.1 and 0.3 lowered
+the score: AWAC's likelihood of the noisy latents widened the policy (session 41).
 
 Shapes: B = batch, S = observation size, U = SAC action size (env action size A at the
 action level; latent size Z at the skill level), A = env action size.

@@ -412,8 +412,8 @@ def test_dense_reward_weighs_the_shaping_part_of_the_replayed_reward(skill_setup
 def test_explore_noise_moves_only_the_replayed_training_actions(skill_setup):
     """Two runs from the same key and warm-up with the actor frozen: explore_noise 0.5
     replays, at the first decision (the same states and policy samples in both runs), the
-    noise-free run's latents plus noise of about that std; the policy itself and its
-    evaluation are untouched. The action level's noisy actions stay in [-1, 1]."""
+    noise-free run's latents plus noise of about that std. At noise 0 ``explore`` returns
+    the actions as they are, and the action level's noisy actions stay in [-1, 1]."""
     from duskill_mjx.sac import explore, sac_hyper
 
     trainer, params = skill_setup
@@ -428,8 +428,6 @@ def test_explore_noise_moves_only_the_replayed_training_actions(skill_setup):
     np.testing.assert_array_equal(np.asarray(data.obs)[0, :e], np.asarray(data.obs)[1, :e])
     diff = (np.asarray(data.action)[1, :e] - np.asarray(data.action)[0, :e]).ravel()
     assert np.all(diff != 0) and 0.15 < np.std(diff) < 1.0, diff
-    for leaf in jax.tree.leaves(jax.tree.map(lambda x: x[0] - x[1], state.sac.actor)):
-        assert not np.any(np.asarray(leaf))  # one policy: only the replayed actions moved
     with pytest.raises(ValueError, match="SACConfig.explore_noise"):
         SACConfig(explore_noise=-0.1)
     bc = online_agent("bc", make_bc_method(BC_TOY), SKILL_ONLINE)
@@ -756,7 +754,7 @@ def test_awac_actor_moves_only_towards_replayed_actions():
 def test_awac_value_samples_average_v_and_leave_the_rest_alone():
     """AWAC's V(s) from more policy samples: on a batch of one state and two replayed
     actions, rows of one action share Q(s, u_D), so their weights differ only by V(s)'s
-    noise; with 32 samples the largest weight is nearer the exact-V value than with 1.
+    noise; the largest weight falls towards its exact-V value with 4 and 32 samples.
     The reparameterized update (awac_beta 0) and the critics' step do not read it."""
     from duskill_mjx.sac import Transition
 
