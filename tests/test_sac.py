@@ -384,19 +384,26 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path, monkeypa
                    identity={"method": "other"})
 
 
-def test_dense_reward_weighs_the_shaping_part_of_the_replayed_reward(skill_setup):
-    """Two runs from the same key and warm-up with the actor frozen (actor_start past the
-    chunk), so on the same trajectories: dense_reward 0.5 replays half of the point env's
-    reward (all of it shaping, its reward_dense metric); the returns stay the env's."""
+def _two_frozen_runs(skill_setup, name, values):
+    """One training chunk of two runs from the same key and warm-up, their SAC setting
+    ``name`` at each of ``values`` and the actor frozen (actor_start past the chunk), so
+    they differ only where that setting acts: (state, chunk metrics), every leaf (2, ...)."""
     from duskill_mjx.sac import sac_hyper
 
     trainer, params = skill_setup
     hypers = [sac_hyper(trainer.agent, dataclasses.replace(
-        SKILL_ONLINE.sac, dense_reward=w, actor_start=10 ** 6)) for w in (1.0, 0.5)]
+        SKILL_ONLINE.sac, **{name: v}, actor_start=10 ** 6)) for v in values]
     runs = _runs(params, 2).replace(hyper=jax.tree.map(lambda *x: jnp.stack(x), *hypers))
     init, chunk = compiled_programs(trainer)
     state, _ = init(jnp.stack([jax.random.PRNGKey(5)] * 2), runs)
-    state, m = chunk(state, jnp.int32(trainer.schedule.iterations_per_chunk))
+    return chunk(state, jnp.int32(trainer.schedule.iterations_per_chunk))
+
+
+def test_dense_reward_weighs_the_shaping_part_of_the_replayed_reward(skill_setup):
+    """Two runs from the same key and warm-up with the actor frozen (actor_start past the
+    chunk), so on the same trajectories: dense_reward 0.5 replays half of the point env's
+    reward (all of it shaping, its reward_dense metric); the returns stay the env's."""
+    state, m = _two_frozen_runs(skill_setup, "dense_reward", (1.0, 0.5))
     n = int(np.asarray(state.replay.size)[0])
     r = np.asarray(state.replay.data.reward)[:, :n]
     assert n > 0 and np.any(r[0] != 0)
@@ -414,15 +421,9 @@ def test_explore_noise_moves_only_the_replayed_training_actions(skill_setup):
     replays, at the first decision (the same states and policy samples in both runs), the
     noise-free run's latents plus noise of about that std. At noise 0 ``explore`` returns
     the actions as they are, and the action level's noisy actions stay in [-1, 1]."""
-    from duskill_mjx.sac import explore, sac_hyper
+    from duskill_mjx.sac import explore
 
-    trainer, params = skill_setup
-    hypers = [sac_hyper(trainer.agent, dataclasses.replace(
-        SKILL_ONLINE.sac, explore_noise=w, actor_start=10 ** 6)) for w in (0.0, 0.5)]
-    runs = _runs(params, 2).replace(hyper=jax.tree.map(lambda *x: jnp.stack(x), *hypers))
-    init, chunk = compiled_programs(trainer)
-    state, _ = init(jnp.stack([jax.random.PRNGKey(5)] * 2), runs)
-    state, _ = chunk(state, jnp.int32(trainer.schedule.iterations_per_chunk))
+    state, _ = _two_frozen_runs(skill_setup, "explore_noise", (0.0, 0.5))
     data = state.replay.data
     e = SKILL_ONLINE.num_envs  # the first decision's rows
     np.testing.assert_array_equal(np.asarray(data.obs)[0, :e], np.asarray(data.obs)[1, :e])
