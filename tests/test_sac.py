@@ -335,6 +335,31 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path, monkeypa
     part, _ = run_online(trainer, keys, runs, checkpoint_dir=ckpt, log=lambda m: None,
                          stop_after_chunks=1)  # "killed" after chunk 1
     assert int(np.asarray(part.iteration)[0]) == 4
+    # as if written before the SAC_ADDED fields existed: the saved config lacks them, and
+    # the resume reads them at their historical values (upgraded_online), which are this
+    # run's defaults
+    import json
+    import os
+
+    from train.online import SAC_ADDED
+
+    edited = 0
+    for d, _, files in os.walk(ckpt):
+        for f in files:
+            try:
+                with open(os.path.join(d, f)) as fh:
+                    meta = json.load(fh)
+            except (UnicodeDecodeError, json.JSONDecodeError):
+                continue
+            if isinstance(meta, dict) and "identity" in meta:
+                sac = meta["identity"]["online"]["sac"]
+                assert all(sac[k] == v for k, v in SAC_ADDED.items())
+                for k in SAC_ADDED:
+                    del sac[k]
+                with open(os.path.join(d, f), "w") as fh:
+                    json.dump(meta, fh)
+                edited += 1
+    assert edited == 1
     msgs = []
     resumed, rlogs = run_online(trainer, keys, runs, checkpoint_dir=ckpt, log=msgs.append)
     assert any("resumed after chunk 1" in m for m in msgs)
