@@ -31,6 +31,11 @@
 #            duskill --levels source"); t1_<domain> the same on one domain
 #   t2       Table 2 (T2ARGS), reusing /tmp/t1's speed models where they exist, else
 #            pretraining
+#   t2v<tag> a variant of t2 on t2's models (e.g. t2va with T2ARGSa="--methods duskill
+#            --warmup-steps 3000"): table2 with T2ARGS<tag> into /tmp/t2v<tag>, after copying
+#            /tmp/t2/pretrain there (t2 ran first, in this call or an earlier one on the warm
+#            machine), so that the variants' online runs start from the same pretrained
+#            models; its tables and records come back in $R/t2v<tag>
 #   curve    the few-shot sample-efficiency curve (speed Level 3, 1 to 20 trajectories) into
 #            /tmp/t1, sharing its cells and models; first generates /tmp/shots (20 few-shot
 #            trajectories per speed Level-3 target) if missing. CURVEARGS, e.g.
@@ -54,7 +59,7 @@ T0=$(date +%s); LIMIT=${LIMIT:-570}
 CB="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"  # the *_cb steps: loops in CUDA graphs
 left() { echo $(( LIMIT - ($(date +%s) - T0) )); }
 R=/tmp/gpu_session/r; rm -rf $R; mkdir -p $R  # outside $OUT: only the tarballs go back
-# JAX's persistent compilation cache of the CLI steps (suite, t1*, t2, curve, shots, sw*):
+# JAX's persistent compilation cache of the CLI steps (suite, t1*, t2*, curve, shots, sw*):
 # /tmp/jaxcache, so a later call on the warm machine loads what an earlier one compiled.
 # Each run also brings it back as $OUT/jaxcache_<card>.tgz (where under 15 MiB); kept here
 # as the git-ignored .jaxcache/<card>.tgz and carried (carry ".jaxcache/h100.tgz": one
@@ -74,11 +79,13 @@ if [ -e $OUT/results.tgz ]; then n=1; while [ -e $OUT/results.$n.tgz ]; do n=$((
 collect() {  # the table runs' outputs into $R, then $R into partial.tgz
   mkdir -p $R/t1 $R/t2 && cp -r /tmp/t1/cells /tmp/t1/embeddings /tmp/t1/table1.* $R/t1/ 2>/dev/null
   cp -r /tmp/t1/curves /tmp/t1/fewshot_curve.* $R/t1/ 2>/dev/null
-  cp /tmp/t2/table2.* /tmp/t2/curves.* /tmp/t2/sweep_*.md $R/t2/ 2>/dev/null
+  for t in /tmp/t2 /tmp/t2v*; do [ -d $t ] || continue; mkdir -p $R/${t#/tmp/}
+    cp $t/table2.* $t/curves.* $t/sweep_*.md $R/${t#/tmp/}/ 2>/dev/null; done
   mkdir -p $R/sw  # each method's online record, also before the table exists
-  for f in /tmp/t2/online/*/result.json /tmp/sw*/online/*/sweep.md /tmp/sw*/online/*/result.json; do
-    [ -e $f ] || continue; g=${f#/tmp/}; g=${g%%/*}  # t2, sw, sw1, ...
-    d=$R/sw; [ $g = t2 ] && d=$R/t2
+  for f in /tmp/t2/online/*/result.json /tmp/t2v*/online/*/result.json \
+      /tmp/sw*/online/*/sweep.md /tmp/sw*/online/*/result.json; do
+    [ -e $f ] || continue; g=${f#/tmp/}; g=${g%%/*}  # t2, t2va, sw, sw1, ...
+    d=$R/sw; case $g in t2*) d=$R/$g ;; esac
     cp $f $d/${g}_$(basename $(dirname $f))_$(basename $f); done
   for m in ${T1MODELS:-}; do [ -e /tmp/t1/models/$m ] && mkdir -p $R/t1/models/$(dirname $m) \
     && cp -r /tmp/t1/models/$m $R/t1/models/$m; done
@@ -95,7 +102,7 @@ for s in ${STEPS}; do
   b=$s; O=$R; X=${XLA_FLAGS:-}
   case $s in *_cb) b=${s%_cb}; O=$R/cb; X="$X $CB" ;; *_at0) b=${s%_at0}; O=$R/at0; X="$X --xla_gpu_autotune_level=0" ;; esac
   # the suite the ds step keeps (seed 1, queue), alone and through the compilation cache
-  case $b in t1*|t2|em|sw*|curve) datasets suite /tmp/suite --seed 1 --schedule queue ;; esac
+  case $b in t1*|t2*|em|sw*|curve) datasets suite /tmp/suite --seed 1 --schedule queue ;; esac
   mkdir -p $O; K=""; [ $O = $R ] && K="--keep /tmp/suite"  # only the plain ds step keeps its suite
   run() { step $s env XLA_FLAGS="$X" "$@"; }
   case $b in
@@ -118,6 +125,11 @@ for s in ${STEPS}; do
     t1_*) d=${b#t1_}; run python -m train.cli table1 --data /tmp/suite --out /tmp/t1 --domains $d "${T1A[@]}" ;;
     t2) m=""; [ -d /tmp/t1/models/duskill/speed_source ] && m="--models /tmp/t1"  # else t2 pretrains
         run python -m train.cli table2 --data /tmp/suite $m --out /tmp/t2 ${T2ARGS:-} ;;
+    t2v*) v=T2ARGS${b#t2v}; m=""; [ -d /tmp/t1/models/duskill/speed_source ] && m="--models /tmp/t1"
+        if [ -z "$m" ] && [ ! -d /tmp/t2/pretrain ]; then
+          echo "skip $s: no /tmp/t2/pretrain to start from (run t2 first)" >> $R/steps.txt; continue; fi
+        mkdir -p /tmp/$b; [ -z "$m" ] && [ ! -d /tmp/$b/pretrain ] && cp -r /tmp/t2/pretrain /tmp/$b/
+        run python -m train.cli table2 --data /tmp/suite $m --out /tmp/$b ${!v:-} ;;
     curve) datasets shots /tmp/shots --domains speed --levels level3 --splits fewshot \
           --fewshot-per-config 20 --spare-per-config 2
         run python -m train.cli reproduce --data /tmp/suite --shots-data /tmp/shots \
