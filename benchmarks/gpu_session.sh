@@ -97,6 +97,8 @@ datasets() {  # step NAME: `duskill-mjx datasets` into DIR unless DIR holds a fi
   # (a manifest); a folder without one is a cut-off generation's, replaced
   local name=$1 dir=$2; shift 2; [ -f $dir/manifest.json ] && return; rm -rf $dir
   step $name python -m train.cli datasets --out $dir "$@"; }
+t1_models() {  # table2's --models where /tmp/t1 kept Table 1's speed models, else nothing
+  [ -d /tmp/t1/models/duskill/speed_source ] && echo "--models /tmp/t1"; }
 for s in ${STEPS}; do
   # <step>_cb / <step>_at0: the same step with the CB flags / autotuning off, into $R/cb / $R/at0.
   b=$s; O=$R; X=${XLA_FLAGS:-}
@@ -123,9 +125,9 @@ for s in ${STEPS}; do
     em) run python benchmarks/energy_measure.py --data /tmp/suite --out $O ${EMARGS:-} ;;
     t1) run python -m train.cli table1 --data /tmp/suite --out /tmp/t1 "${T1A[@]}" ;;
     t1_*) d=${b#t1_}; run python -m train.cli table1 --data /tmp/suite --out /tmp/t1 --domains $d "${T1A[@]}" ;;
-    t2) m=""; [ -d /tmp/t1/models/duskill/speed_source ] && m="--models /tmp/t1"  # else t2 pretrains
+    t2) m=$(t1_models)  # else t2 pretrains
         run python -m train.cli table2 --data /tmp/suite $m --out /tmp/t2 ${T2ARGS:-} ;;
-    t2v*) v=T2ARGS${b#t2v}; m=""; [ -d /tmp/t1/models/duskill/speed_source ] && m="--models /tmp/t1"
+    t2v*) v=T2ARGS${b#t2v}; m=$(t1_models)
         if [ -z "$m" ] && [ ! -d /tmp/t2/pretrain ]; then
           echo "skip $s: no /tmp/t2/pretrain to start from (run t2 first)" >> $R/steps.txt; continue; fi
         mkdir -p /tmp/$b; [ -z "$m" ] && [ ! -d /tmp/$b/pretrain ] && cp -r /tmp/t2/pretrain /tmp/$b/

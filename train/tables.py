@@ -535,6 +535,11 @@ def fewshot_curve(cfg: TableConfig, name: str, domain: str, level: str, shots_da
                 commit=git_commit(), source=source_digest())
 
 
+# The checkout's root (this file is train/tables.py in it): where git_commit asks git and
+# source_digest reads the code
+_CHECKOUT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
 def git_commit() -> Optional[str]:
     """The checkout's short commit, recorded with every result, with "-dirty" appended
     where tracked files differ from it (the code that ran is then not that commit's);
@@ -543,10 +548,9 @@ def git_commit() -> Optional[str]:
         import subprocess
 
         def git(*args):
-            return subprocess.run(["git", "-C", root, *args], capture_output=True, text=True,
-                                  timeout=5).stdout.strip()
+            return subprocess.run(["git", "-C", _CHECKOUT, *args], capture_output=True,
+                                  text=True, timeout=5).stdout.strip()
 
-        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         commit = git("rev-parse", "--short", "HEAD") or None
         if commit and git("status", "--porcelain", "--untracked-files=no"):
             commit += "-dirty"
@@ -571,7 +575,7 @@ def source_digest(root: Optional[str] = None) -> str:
     source_digest; print(source_digest())"`` in a checkout prints it."""
     import hashlib
 
-    root = root or os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    root = root or _CHECKOUT
     h = hashlib.sha256()
     for top in SOURCE_DIRS:
         for dirpath, dirnames, filenames in os.walk(os.path.join(root, top)):
