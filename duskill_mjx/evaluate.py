@@ -16,6 +16,7 @@ the run's device (:func:`experts.sharding.map_local`).
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import Optional
 
 import jax
@@ -101,18 +102,27 @@ def make_method_evaluator(env: MultiStageEnv, method: Method,
 
 
 def evaluate_runs(env: MultiStageEnv, method: Method, params, policy, tasks: EnvParams,
-                  keys: jax.Array, eval_config: EvalConfig = EvalConfig()):
+                  keys: jax.Array, eval_config: EvalConfig = EvalConfig(),
+                  times: Optional[dict] = None):
     """Every run plays ``E`` episodes of its own task; returns the final TaskState (R, E).
 
     ``tasks``: EnvParams with a leading R axis (one task per run); ``keys``: (R, E, 2),
     one per episode (E = keys.shape[1]); params / policy as for
-    :func:`make_method_evaluator`.
+    :func:`make_method_evaluator`. ``times``, where given, receives ``compile_s`` (tracing,
+    lowering and compiling the program, or loading it from the persistent cache) and
+    ``run_s`` (the episodes), so that a table can say which of the two its time is.
     """
     episodes = keys.shape[1]
     env_params = jax.tree.map(
         lambda x: jnp.broadcast_to(x[:, None], (x.shape[0], episodes) + x.shape[1:]), tasks)
-    evaluate = make_method_evaluator(env, method, eval_config)
-    return jax.block_until_ready(evaluate(params, policy, keys, env_params))
+    args = (params, policy, keys, env_params)
+    t0 = time.perf_counter()
+    evaluate = make_method_evaluator(env, method, eval_config).lower(*args).compile()
+    t1 = time.perf_counter()
+    final = jax.block_until_ready(evaluate(*args))
+    if times is not None:
+        times.update(compile_s=t1 - t0, run_s=time.perf_counter() - t1)
+    return final
 
 
 # Mutually exclusive fates of one stage, in the order of :func:`stage_breakdown`'s counts.

@@ -67,6 +67,28 @@ def test_cache_skips_finished_and_recomputes_deleted(root, monkeypatch):
     assert len(record["cells"]) == 4
 
 
+def test_time_lines_count_each_pass_and_its_pretraining_once():
+    """A pass's cells share its pretraining program and its few-shot and evaluation times:
+    the time table counts each once per pass, and a twin's loaded models by their loading."""
+    def cell(method, pretrained_by, pretrain, fewshot, evaluate, first=None):
+        w = dict(pretrain=pretrain, fewshot=fewshot, evaluate=evaluate, evaluate_compile=5.0)
+        if first is not None:
+            w["pretrain_first_chunk_s"] = first
+        return dict(method=method, pretrained_by=pretrained_by, wall_s=w)
+
+    cells = {("spirl-c", "speed", "source"): cell("SPiRL-c", "spirl-c", 100.0, 10.0, 50.0, 20.0),
+             ("spirl-c", "speed", "level3"): cell("SPiRL-c", "spirl-c", 100.0, 10.0, 50.0, 20.0),
+             ("spirl-c", "wind", "source"): cell("SPiRL-c", "spirl-c", 80.0, 9.0, 40.0, 15.0),
+             ("spirl-c*", "speed", "source"): cell("SPiRL-c*", "spirl-c", 1.0, 12.0, 60.0),
+             ("spirl-c*", "speed", "level3"): cell("SPiRL-c*", "spirl-c", 2.0, 12.0, 60.0),
+             ("bc", "speed", "source"): None}
+    lines = tables.time_lines(cells, {"spirl-c": "SPiRL-c", "spirl-c*": "SPiRL-c*"})
+    assert "| SPiRL-c | 2 | 3 | 180 (35) | 19 | 90 (10) | 289 |" in lines
+    assert "| SPiRL-c* | 1 | 2 | 3 (0) | 12 | 60 (5) | 75 |" in lines
+    assert "| all | 3 | 5 | 183 (35) | 31 | 150 (15) | 364 |" in lines
+    assert tables.time_lines({("bc", "speed", "source"): None}, {}) == []
+
+
 def test_corrupt_cell_is_refused(root):
     data, out = root
     path = cell_path(out, "duskill", "speed", "source")

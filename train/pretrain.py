@@ -235,7 +235,8 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
         row = {"step": step, "wall_s": time.perf_counter() - t0,
                **{k: np.asarray(v).tolist() for k, v in metrics.items()}}
         logs.append(row)
-        log(" ".join([f"step {step:>7d}"] + [f"{k} {np.mean(v):.4f}" for k, v in metrics.items()]))
+        log(" ".join([f"step {step:>7d}"] + [f"{k} {np.mean(v):.4f}" for k, v in metrics.items()]
+                     + [f"({row['wall_s']:.1f} s)"]))  # the first chunk's holds the compile
         chunks_done += 1
         if manager is not None and (chunks_done % config.checkpoint_every == 0 or step >= steps):
             manager.save(step, args=ocp.args.Composite(

@@ -279,11 +279,16 @@ def pretrain_cells(cfg: TableConfig, name: str, method, cells: list[tuple[str, s
         params = jax.block_until_ready(state.params)  # leading axis: cell-major, then seed
         wall = time.perf_counter() - t0
         loss = np.asarray(plogs[-1]["loss"]) if plogs else None
+        # The first chunk's time holds the program's compile; the median of the others is
+        # one chunk's steady cost (the cell's wall_s shows which of the two dominates).
+        chunk_s = np.diff([0.0] + [r["wall_s"] for r in plogs])
+        split = dict(first_chunk_s=float(chunk_s[0]) if len(chunk_s) else None,
+                     chunk_s=float(np.median(chunk_s[1:])) if len(chunk_s) > 1 else None)
         for i, c in enumerate(own):
             pieces[c] = jax.tree.map(lambda x: x[i * seeds:(i + 1) * seeds], params)
             info[c] = dict(identity=identities[c], pretrained_by=name.lower(), wall_s=wall,
                            final_loss=None if loss is None else float(
-                               np.mean(loss[i * seeds:(i + 1) * seeds])))
+                               np.mean(loss[i * seeds:(i + 1) * seeds])), **split)
     for c, (d, lv) in enumerate(cells):
         if source.get(c) != name.lower():  # (its own kept models stay as they are)
             _save_models(cfg.out, name, d, lv, jax.tree.map(np.asarray, pieces[c]),
@@ -377,14 +382,16 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
         tasks.append(envs.make_params(t.sequence, d, list(t.omega)))
     ekeys = jax.vmap(lambda i: jax.random.split(
         jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 2), i), E))(ids)
+    eval_times = {}
     final = evaluate_runs(env, method, run_params, policy, envs.stack_params(tasks), ekeys,
-                          EvalConfig(max_steps=cfg.max_steps))
+                          EvalConfig(max_steps=cfg.max_steps), times=eval_times)
     final = jax.device_get(final)  # one host copy: every cell's counts below index it
     completed = np.asarray(final.completed).sum(-1)  # (R, E)
     outcomes = stage_outcomes(final, env.config.domain)  # why stages failed, (R, E[, 4])
     nonfinite = int(np.asarray(final.nonfinite).sum())
     eval_s = time.perf_counter() - t0
-    log(f"[{method.name}] evaluation: {len(runs)} x {E} episodes in {eval_s:.1f} s")
+    log(f"[{method.name}] evaluation: {len(runs)} x {E} episodes in {eval_s:.1f} s (compile "
+        f"{eval_times['compile_s']:.1f} s, episodes {eval_times['run_s']:.1f} s)")
 
     # --- records ----------------------------------------------------------------------
     records = []
@@ -416,7 +423,12 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
             stages=stage_breakdown(final, mine),  # which stages failed, by omega / sub-task
             config=cell_config(method),
             device=device, cells_in_pass=len(cells),
-            wall_s=dict(pretrain=pretrained[c]["wall_s"], fewshot=fewshot_s, evaluate=eval_s),
+            # pretrain_*: this pass's whole pretraining program (all its cells), the first
+            # chunk (with its compile) and a later one's median; absent for loaded models
+            wall_s=dict(pretrain=pretrained[c]["wall_s"], fewshot=fewshot_s, evaluate=eval_s,
+                        evaluate_compile=eval_times["compile_s"],
+                        **{f"pretrain_{k}": pretrained[c][k] for k in ("first_chunk_s", "chunk_s")
+                           if pretrained[c].get(k) is not None}),
             commit=commit, source=source)
         write_json(cell_path(cfg.out, name, d, lv), rec)
         records.append(rec)
@@ -708,6 +720,61 @@ def gather_cells(sources, out: str, overwrite: bool = False, methods=None, domai
     return sorted(found)
 
 
+def passes(cells: dict) -> dict:
+    """The cells grouped by the pass (one ``run_method`` call) that computed them:
+    {(method, pass index): [cells]}. A pass's cells share its few-shot and evaluation
+    times, which are measured once per pass."""
+    out: dict = {}
+    for (m, _, _), c in cells.items():
+        if c and "wall_s" in c:  # (records made by hand, as in tests, may have no times)
+            w = c["wall_s"]
+            out.setdefault((m, w.get("fewshot"), w.get("evaluate")), []).append(c)
+    return {(m, i): v for i, ((m, *_), v) in enumerate(out.items())}
+
+
+def time_lines(cells: dict, names: dict) -> list[str]:
+    """Markdown lines: the table's time by method and phase, summed over its passes
+    (pretraining counted once per pass, with its first chunk, which holds the compile;
+    evaluation with its compile)."""
+    rows, total = [], dict(pretrain=0.0, first=0.0, fewshot=0.0, evaluate=0.0, compile=0.0)
+    by_method: dict = {}
+    for (m, _), group in passes(cells).items():
+        w = group[0]["wall_s"]
+        # The pass's own pretraining program is one time shared by its cells; loaded
+        # models (a twin's) each took their own loading time.
+        mine = lambda c: c.get("pretrained_by", m) == m
+        program = {c["wall_s"]["pretrain"]: c["wall_s"].get("pretrain_first_chunk_s", 0.0)
+                   for c in group if mine(c)}
+        t = by_method.setdefault(m, dict(passes=0, cells=0, **{k: 0.0 for k in total}))
+        t["passes"] += 1
+        t["cells"] += len(group)
+        t["pretrain"] += sum(program.keys()) + sum(c["wall_s"]["pretrain"] for c in group
+                                                   if not mine(c))
+        t["first"] += sum(program.values())
+        t["fewshot"] += w["fewshot"]
+        t["evaluate"] += w["evaluate"]
+        t["compile"] += w.get("evaluate_compile") or 0.0
+    if not by_method:
+        return []
+    lines = ["", "Time (s) by phase, summed over each method's passes; pretraining's first "
+                 "chunk holds its compile, evaluation's compile is its program's tracing and "
+                 "compiling (process start, data loading and the embedding figure are "
+                 "not counted):", "",
+             "| method | passes | cells | pretrain (first chunk) | few-shot | evaluation "
+             "(compile) | total |", "|---|---:|---:|---:|---:|---:|---:|"]
+    for m, t in by_method.items():
+        for k in total:
+            total[k] += t[k]
+        rows.append((names.get(m, m), t))
+    for label, t in rows + [("all", dict(passes=sum(r["passes"] for _, r in rows),
+                                         cells=sum(r["cells"] for _, r in rows), **total))]:
+        lines.append(f"| {label} | {t['passes']} | {t['cells']} | {t['pretrain']:.0f} "
+                     f"({t['first']:.0f}) | {t['fewshot']:.0f} | {t['evaluate']:.0f} "
+                     f"({t['compile']:.0f}) | "
+                     f"{t['pretrain'] + t['fewshot'] + t['evaluate']:.0f} |")
+    return lines
+
+
 def write_tables(cfg: TableConfig, wall_s: float = 0.0, name: str = "table1") -> dict:
     """<name>.md / .csv / .json from the cached cells (ours beside the paper's)."""
     cells = {(m.lower(), d, lv): load_cell(cfg.out, m, d, lv)
@@ -757,6 +824,7 @@ def write_tables(cfg: TableConfig, wall_s: float = 0.0, name: str = "table1") ->
                          f"{o['over_constraint']:.2f} | {o['timed_out']:.2f} | "
                          f"{'' if e is None else f'{e:.2f}'} |")
     lines += stage_lines(cells, names)
+    lines += time_lines(cells, names)
     done = [c for c in cells.values() if c]
     devices = sorted({c["device"] for c in done})
     lines += ["", f"cards: {', '.join(devices) or '—'}; seeds per cell: "
