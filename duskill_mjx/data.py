@@ -93,6 +93,17 @@ def to_device(traj: Trajectories) -> DeviceDataset:
     )
 
 
+def device_dataset_spec(traj: Trajectories) -> DeviceDataset:
+    """The shapes and dtypes of ``to_device(traj)`` as ``jax.ShapeDtypeStruct`` leaves,
+    without copying anything (for ``jax.eval_shape`` of what reads the dataset)."""
+    s = lambda x, dtype: jax.ShapeDtypeStruct(np.shape(x), dtype)
+    return DeviceDataset(
+        observations=s(traj.observations, jnp.float32), actions=s(traj.actions, jnp.float32),
+        valid=s(traj.valid, jnp.bool_), omega=s(traj.omega, jnp.float32),
+        subtask=s(traj.subtask, jnp.int32), stage=s(traj.stage, jnp.int32),
+        lengths=s(traj.lengths, jnp.int32))
+
+
 def window_counts(lengths: np.ndarray, horizon: int) -> np.ndarray:
     """(N,) int64 number of h-step windows inside each episode: max(length - h + 1, 0)."""
     return np.maximum(np.asarray(lengths, np.int64) - horizon + 1, 0)
@@ -248,5 +259,5 @@ def stack_datasets(parts, horizon: int) -> DatasetStack:
     return DatasetStack(data=data, offsets=_window_offsets(counts), horizon=horizon)
 
 
-__all__ = ["DatasetStack", "DeviceDataset", "Window", "make_window_sampler", "stack_datasets",
-           "to_device", "window_counts"]
+__all__ = ["DatasetStack", "DeviceDataset", "Window", "device_dataset_spec", "make_window_sampler",
+           "stack_datasets", "to_device", "window_counts"]

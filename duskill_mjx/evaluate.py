@@ -15,9 +15,10 @@ the run's device (:func:`experts.sharding.map_local`).
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import time
-from typing import Optional
+from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -101,23 +102,62 @@ def make_method_evaluator(env: MultiStageEnv, method: Method,
     return evaluate
 
 
+def _episode_params(tasks: EnvParams, episodes: int) -> EnvParams:
+    """Each run's task (leading R) repeated for its ``episodes`` lanes: leading (R, E)."""
+    return jax.tree.map(
+        lambda x: jnp.broadcast_to(x[:, None], (x.shape[0], episodes) + x.shape[1:]), tasks)
+
+
+def evaluation_program_ahead(env: MultiStageEnv, method: Method, params, policy,
+                             tasks: EnvParams, keys, eval_config: EvalConfig = EvalConfig()
+                             ) -> Callable[[], Callable]:
+    """Starts compiling :func:`evaluate_runs`'s program on a background thread; returns a
+    function that waits for it and gives the compiled ``evaluate(params, policy, keys,
+    env_params)``, for ``program=`` of :func:`evaluate_runs`.
+
+    ``params`` / ``policy``: the runs' parameters and fine-tuned policies, or any pytrees of
+    their shapes and dtypes (``jax.ShapeDtypeStruct``, leading R): a table knows them before
+    it has pretrained, so the compile (about a minute per method on an H100) overlaps the
+    pretraining and few-shot instead of following them. ``tasks`` / ``keys``: as for
+    :func:`evaluate_runs` (arrays or shapes). On several devices it gives the jitted
+    program itself, which places its inputs as they come (a compiled one fixes one
+    placement).
+    """
+    evaluate = make_method_evaluator(env, method, eval_config)
+    if jax.local_device_count() > 1:
+        return lambda: evaluate
+    spec = lambda tree: jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
+    episodes = keys.shape[1]
+    args = (spec(params), spec(policy), spec(keys),
+            jax.eval_shape(lambda t: _episode_params(t, episodes), spec(tasks)))
+    # A worker of a pool, not a daemon thread: at exit Python waits for a compile in
+    # flight instead of tearing the thread down inside XLA (as train.online does).
+    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="eval-compile")
+    future = pool.submit(lambda: evaluate.lower(*args).compile())
+    pool.shutdown(wait=False)
+    return future.result
+
+
 def evaluate_runs(env: MultiStageEnv, method: Method, params, policy, tasks: EnvParams,
                   keys: jax.Array, eval_config: EvalConfig = EvalConfig(),
-                  times: Optional[dict] = None):
+                  times: Optional[dict] = None,
+                  program: Optional[Callable[[], Callable]] = None):
     """Every run plays ``E`` episodes of its own task; returns the final TaskState (R, E).
 
     ``tasks``: EnvParams with a leading R axis (one task per run); ``keys``: (R, E, 2),
     one per episode (E = keys.shape[1]); params / policy as for
-    :func:`make_method_evaluator`. ``times``, where given, receives ``compile_s`` (tracing,
-    lowering and compiling the program, or loading it from the persistent cache) and
-    ``run_s`` (the episodes), so that a table can say which of the two its time is.
+    :func:`make_method_evaluator`. ``program``: what :func:`evaluation_program_ahead`
+    returned for these shapes (else the program is compiled here). ``times``, where given,
+    receives ``compile_s`` (the wait for the program: tracing, lowering and compiling it,
+    or loading it from the persistent cache, less what ran ahead) and ``run_s`` (the
+    episodes), so that a table can say which of the two its time is.
     """
-    episodes = keys.shape[1]
-    env_params = jax.tree.map(
-        lambda x: jnp.broadcast_to(x[:, None], (x.shape[0], episodes) + x.shape[1:]), tasks)
-    args = (params, policy, keys, env_params)
+    args = (params, policy, keys, _episode_params(tasks, keys.shape[1]))
     t0 = time.perf_counter()
-    evaluate = make_method_evaluator(env, method, eval_config).lower(*args).compile()
+    if program is None:
+        evaluate = make_method_evaluator(env, method, eval_config).lower(*args).compile()
+    else:
+        evaluate = program()
     t1 = time.perf_counter()
     final = jax.block_until_ready(evaluate(*args))
     if times is not None:
@@ -225,5 +265,5 @@ def summarize_outcomes(outcomes: dict, energy: bool, runs=None) -> dict:
     return out
 
 
-__all__ = ["EvalConfig", "STAGE_FATES", "evaluate_runs", "make_method_evaluator",
-           "stage_breakdown", "stage_outcomes", "summarize_outcomes"]
+__all__ = ["EvalConfig", "STAGE_FATES", "evaluate_runs", "evaluation_program_ahead",
+           "make_method_evaluator", "stage_breakdown", "stage_outcomes", "summarize_outcomes"]

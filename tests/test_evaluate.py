@@ -6,7 +6,8 @@ import pytest
 
 import envs
 from duskill_mjx.config import DuSkillConfig
-from duskill_mjx.evaluate import EvalConfig, make_method_evaluator
+from duskill_mjx.evaluate import (EvalConfig, evaluate_runs, evaluation_program_ahead,
+                                  make_method_evaluator)
 from duskill_mjx.methods import make_method
 
 CFG = DuSkillConfig(hidden=8, depth=1, horizon=4, latent_rho=2, latent_sigma=2,
@@ -21,8 +22,8 @@ def test_evaluator_runs_and_is_deterministic():
     # Two runs (leading axis R = 2, vmapped as every level is on a GPU: lanes_per_call 2)
     # playing one episode each (E = 1: map_local runs a single lane unbatched), so the trace
     # batches the MJX step once, over the runs.
-    evaluate = make_method_evaluator(env, method,
-                                     EvalConfig(max_steps=8, chunk=4, lanes_per_call=2))
+    config = EvalConfig(max_steps=8, chunk=4, lanes_per_call=2)
+    evaluate = make_method_evaluator(env, method, config)
     params, policy = jax.tree.map(lambda x: np.broadcast_to(x, (2,) + x.shape), (skill, policy))
     task = envs.make_params("drawer-puck-button-door", "wind", 2.0)
     tasks = jax.tree.map(lambda x: np.broadcast_to(x, (2, 1) + x.shape), task)
@@ -34,6 +35,18 @@ def test_evaluator_runs_and_is_deterministic():
     assert not np.array_equal(a.prev_frame[0, 0], a.prev_frame[1, 0])  # each its own key
     assert np.all(np.isfinite(a.prev_frame)) and np.all(np.abs(a.prev_action) <= 1.0)
     assert not np.any(a.nonfinite)
+
+    # The program compiled ahead from shapes alone (as a table does before it pretrains)
+    # plays the same episodes as the one compiled for the arrays themselves.
+    spec = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype)
+    run_tasks = jax.tree.map(lambda x: np.broadcast_to(x, (2,) + x.shape), task)
+    program = evaluation_program_ahead(env, method, jax.tree.map(spec, params),
+                                       jax.tree.map(spec, policy), run_tasks, spec(keys), config)
+    times = {}
+    c = jax.device_get(evaluate_runs(env, method, params, policy, run_tasks, keys, config,
+                                     times=times, program=program))
+    np.testing.assert_array_equal(a.prev_frame, c.prev_frame)
+    assert sorted(times) == ["compile_s", "run_s"] and min(times.values()) >= 0.0
 
 
 def test_size_mismatch_raises():

@@ -31,9 +31,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from duskill_mjx.data import stack_datasets, to_device
-from duskill_mjx.evaluate import (EvalConfig, evaluate_runs, stage_breakdown, stage_outcomes,
-                                  summarize_outcomes)
+from duskill_mjx.data import device_dataset_spec, stack_datasets, to_device
+from duskill_mjx.evaluate import (EvalConfig, evaluate_runs, evaluation_program_ahead,
+                                  stage_breakdown, stage_outcomes, summarize_outcomes)
 from duskill_mjx.fewshot import FewShotConfig, init_policies, make_fewshot_trainer
 from duskill_mjx.methods import TABLE1_METHODS, make_method, method_names
 from envs.tasks import DOMAINS, parse_domain
@@ -335,6 +335,20 @@ def _method(name: str, cfg: TableConfig):
     return make_method(name, **overrides)
 
 
+def _run_shapes(method, runs: list[dict], demo_sets, train_sets):
+    """The shapes and dtypes (``jax.ShapeDtypeStruct`` leaves, leading axis R = runs) of
+    the parameters and fine-tuned policies that the evaluation of ``runs`` will take: the
+    method's fresh parameters (pretraining keeps their structure) and its initial policy
+    (the few-shot step keeps its structure), traced, not computed."""
+    one = jax.eval_shape(method.init, jax.random.PRNGKey(0))
+    policy = jax.eval_shape(method.init_policy, one,
+                            device_dataset_spec(demo_sets[runs[0]["demo"]]),
+                            device_dataset_spec(train_sets[runs[0]["cell"]]))
+    lead = lambda tree: jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct((len(runs),) + x.shape, x.dtype), tree)
+    return lead(one), lead(policy)
+
+
 def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
                log: Callable[[str], None] = print) -> list[dict]:
     """Computes ``cells`` ((domain, level) pairs) of one method; returns the cell records."""
@@ -343,27 +357,40 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
     device = jax.devices()[0].device_kind
     seeds = cfg.seeds
 
-    # --- 1. pretraining: one run per (cell, seed), unless its models are kept -----------
+    # --- 0. the runs, their tasks and keys: one few-shot run per (cell, target, seed) ---
     train_sets = [load_dataset(cfg.data, d, lv, "train") for d, lv in cells]
-    params, pretrained = pretrain_cells(cfg, name, method, cells, train_sets, log)
-    if method.name == "DuSkill" and cfg.embeddings:
-        _embeddings(cfg, method, cells, train_sets, params, log)
-
-    # --- 2. few-shot: one run per (cell, target, seed) -------------------------------
-    t0 = time.perf_counter()
     targets = {lv: suite.configs(lv, "fewshot") for _, lv in cells}
-    runs, demo_sets = [], []
+    runs, demo_sets, tasks = [], [], []
     for c, (d, lv) in enumerate(cells):
         for j, target in enumerate(targets[lv]):
             demo_sets.append(load_dataset(cfg.data, d, lv, "fewshot", target))
             for s in range(seeds):
                 runs.append(dict(cell=c, target=j, seed=s, demo=len(demo_sets) - 1,
                                  pretrain_run=c * seeds + s))
-    source_dev = [to_device(t) for t in train_sets]
+                tasks.append(envs.make_params(target.sequence, d, list(target.omega)))
     # Keys from each run's identity, not its position in this pass, so a cell's result does
     # not depend on which other cells were computed with it.
     ids = jnp.asarray([_run_id(*cells[r["cell"]], r["target"], r["seed"]) for r in runs])
     fkeys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), i))(ids)
+    E = cfg.episodes
+    ekeys = jax.vmap(lambda i: jax.random.split(
+        jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 2), i), E))(ids)
+    tasks = envs.stack_params(tasks)
+    # The evaluation program depends on shapes alone, known now: it compiles on a thread
+    # beside the pretraining and few-shot (about a minute per method on an H100).
+    eval_config = EvalConfig(max_steps=cfg.max_steps)
+    program = evaluation_program_ahead(
+        env, method, *_run_shapes(method, runs, demo_sets, train_sets), tasks, ekeys,
+        eval_config)
+
+    # --- 1. pretraining: one run per (cell, seed), unless its models are kept -----------
+    params, pretrained = pretrain_cells(cfg, name, method, cells, train_sets, log)
+    if method.name == "DuSkill" and cfg.embeddings:
+        _embeddings(cfg, method, cells, train_sets, params, log)
+
+    # --- 2. few-shot ----------------------------------------------------------------
+    t0 = time.perf_counter()
+    source_dev = [to_device(t) for t in train_sets]
     run_params, policy, fmetrics = fit_fewshot_runs(
         method, cfg.fewshot, params, runs, demo_sets,
         [source_dev[r["cell"]] for r in runs], fkeys)
@@ -374,24 +401,16 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
 
     # --- 3. evaluation: E episodes per few-shot run ----------------------------------
     t0 = time.perf_counter()
-    E = cfg.episodes
-    tasks = []
-    for r in runs:
-        d, lv = cells[r["cell"]]
-        t = targets[lv][r["target"]]
-        tasks.append(envs.make_params(t.sequence, d, list(t.omega)))
-    ekeys = jax.vmap(lambda i: jax.random.split(
-        jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 2), i), E))(ids)
     eval_times = {}
-    final = evaluate_runs(env, method, run_params, policy, envs.stack_params(tasks), ekeys,
-                          EvalConfig(max_steps=cfg.max_steps), times=eval_times)
+    final = evaluate_runs(env, method, run_params, policy, tasks, ekeys, eval_config,
+                          times=eval_times, program=program)
     final = jax.device_get(final)  # one host copy: every cell's counts below index it
     completed = np.asarray(final.completed).sum(-1)  # (R, E)
     outcomes = stage_outcomes(final, env.config.domain)  # why stages failed, (R, E[, 4])
     nonfinite = int(np.asarray(final.nonfinite).sum())
     eval_s = time.perf_counter() - t0
-    log(f"[{method.name}] evaluation: {len(runs)} x {E} episodes in {eval_s:.1f} s (compile "
-        f"{eval_times['compile_s']:.1f} s, episodes {eval_times['run_s']:.1f} s)")
+    log(f"[{method.name}] evaluation: {len(runs)} x {E} episodes in {eval_s:.1f} s (waiting "
+        f"for its program {eval_times['compile_s']:.1f} s, episodes {eval_times['run_s']:.1f} s)")
 
     # --- records ----------------------------------------------------------------------
     records = []
@@ -735,7 +754,7 @@ def passes(cells: dict) -> dict:
 def time_lines(cells: dict, names: dict) -> list[str]:
     """Markdown lines: the table's time by method and phase, summed over its passes
     (pretraining counted once per pass, with its first chunk, which holds the compile;
-    evaluation with its compile)."""
+    evaluation with the wait for its program, compiled ahead)."""
     rows, total = [], dict(pretrain=0.0, first=0.0, fewshot=0.0, evaluate=0.0, compile=0.0)
     by_method: dict = {}
     for (m, _), group in passes(cells).items():
@@ -757,9 +776,10 @@ def time_lines(cells: dict, names: dict) -> list[str]:
     if not by_method:
         return []
     lines = ["", "Time (s) by phase, summed over each method's passes; pretraining's first "
-                 "chunk holds its compile, evaluation's compile is its program's tracing and "
-                 "compiling (process start, data loading and the embedding figure are "
-                 "not counted):", "",
+                 "chunk holds its compile, evaluation's compile is the wait for its program "
+                 "(compiled on a thread beside the pretraining and few-shot, so only what "
+                 "they did not cover; process start, data loading and the embedding figure "
+                 "are not counted):", "",
              "| method | passes | cells | pretrain (first chunk) | few-shot | evaluation "
              "(compile) | total |", "|---|---:|---:|---:|---:|---:|---:|"]
     for m, t in by_method.items():
