@@ -76,32 +76,28 @@ class Window:
     episode_step: jax.Array = None
 
 
+# DeviceDataset's fields and their device dtypes: to_device and device_dataset_spec both
+# read this, so that a spec always matches what to_device gives.
+_DEVICE_DTYPES = dict(observations=jnp.float32, actions=jnp.float32, valid=jnp.bool_,
+                      omega=jnp.float32, subtask=jnp.int32, stage=jnp.int32,
+                      lengths=jnp.int32)
+
+
 def to_device(traj: Trajectories) -> DeviceDataset:
     """Validates ``traj`` and puts the fields the models use on the default device.
 
     Sub-task and stage ids are widened from int8 to int32.
     """
     traj.validate()
-    return DeviceDataset(
-        observations=jnp.asarray(traj.observations, jnp.float32),
-        actions=jnp.asarray(traj.actions, jnp.float32),
-        valid=jnp.asarray(traj.valid, jnp.bool_),
-        omega=jnp.asarray(traj.omega, jnp.float32),
-        subtask=jnp.asarray(traj.subtask, jnp.int32),
-        stage=jnp.asarray(traj.stage, jnp.int32),
-        lengths=jnp.asarray(traj.lengths, jnp.int32),
-    )
+    return DeviceDataset(**{f: jnp.asarray(getattr(traj, f), dtype)
+                            for f, dtype in _DEVICE_DTYPES.items()})
 
 
 def device_dataset_spec(traj: Trajectories) -> DeviceDataset:
     """The shapes and dtypes of ``to_device(traj)`` as ``jax.ShapeDtypeStruct`` leaves,
     without copying anything (for ``jax.eval_shape`` of what reads the dataset)."""
-    s = lambda x, dtype: jax.ShapeDtypeStruct(np.shape(x), dtype)
-    return DeviceDataset(
-        observations=s(traj.observations, jnp.float32), actions=s(traj.actions, jnp.float32),
-        valid=s(traj.valid, jnp.bool_), omega=s(traj.omega, jnp.float32),
-        subtask=s(traj.subtask, jnp.int32), stage=s(traj.stage, jnp.int32),
-        lengths=s(traj.lengths, jnp.int32))
+    return DeviceDataset(**{f: jax.ShapeDtypeStruct(np.shape(getattr(traj, f)), dtype)
+                            for f, dtype in _DEVICE_DTYPES.items()})
 
 
 def window_counts(lengths: np.ndarray, horizon: int) -> np.ndarray:

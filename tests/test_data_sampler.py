@@ -50,6 +50,10 @@ def test_to_device_dtypes(dataset):
     assert dataset.observations.shape == (5, 11, 80) and dataset.observations.dtype == jnp.float32
     assert dataset.subtask.dtype == jnp.int32 and dataset.stage.dtype == jnp.int32
     assert dataset.valid.dtype == jnp.bool_ and dataset.lengths.dtype == jnp.int32
+    # the spec a table compiles its evaluation for before loading anything to the device
+    spec = data.device_dataset_spec(make_traj(LENGTHS))
+    assert jax.tree.map(lambda x: (x.shape, x.dtype), spec) == jax.tree.map(
+        lambda x: (x.shape, x.dtype), dataset)
 
 
 def test_shapes_and_windows_inside_episodes(dataset):
