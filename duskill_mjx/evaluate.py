@@ -15,7 +15,6 @@ the run's device (:func:`experts.sharding.map_local`).
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import time
 from typing import Callable, Optional
@@ -130,12 +129,7 @@ def evaluation_program_ahead(env: MultiStageEnv, method: Method, params, policy,
     episodes = keys.shape[1]
     args = (spec(params), spec(policy), spec(keys),
             jax.eval_shape(lambda t: _episode_params(t, episodes), spec(tasks)))
-    # A worker of a pool, not a daemon thread: at exit Python waits for a compile in
-    # flight instead of tearing the thread down inside XLA (as train.online does).
-    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="eval-compile")
-    future = pool.submit(lambda: evaluate.lower(*args).compile())
-    pool.shutdown(wait=False)
-    return future.result
+    return envs.in_background(lambda: evaluate.lower(*args).compile(), name="eval-compile")
 
 
 def evaluate_runs(env: MultiStageEnv, method: Method, params, policy, tasks: EnvParams,

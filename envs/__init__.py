@@ -32,12 +32,12 @@ from envs.tasks import (
     sequence_name,
     stack_params,
 )
-from envs.xla_options import MJX_CPU_COMPILER_OPTIONS, jit, mjx_compiler_options
+from envs.xla_options import MJX_CPU_COMPILER_OPTIONS, in_background, jit, mjx_compiler_options
 
 __all__ = [
     "ACTION_SIZE", "ALL_SEQUENCES", "BASE_BODIES", "DOMAINS", "DomainConfig", "ENV_VERSION",
     "EnvConfig", "EnvParams", "Layout", "MJX_CPU_COMPILER_OPTIONS", "MultiStageEnv",
     "OBS_SIZE", "OBS_SLICES", "SUBTASKS", "SimState", "TaskState", "base_positions",
-    "check_params", "default_config", "jit", "make", "make_params", "mjx_compiler_options",
+    "check_params", "default_config", "in_background", "jit", "make", "make_params", "mjx_compiler_options",
     "parse_domain", "parse_omega", "parse_sequence", "sequence_name", "stack_params",
 ]

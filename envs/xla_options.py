@@ -15,8 +15,9 @@ choice is made per program, through ``compiler_options``, not for the process. O
 option is passed: the programs compile exactly as ``jax.jit`` would.
 """
 
+import concurrent.futures
 import functools
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 import jax
 
@@ -57,3 +58,17 @@ def jit(fun: Optional[Callable] = None, **kwargs) -> Callable:
 
     call.lower, call.trace, call.eval_shape = top.lower, top.trace, plain.eval_shape
     return call
+
+
+def in_background(fn: Callable[..., Any], *args, name: str = "compile") -> Callable[[], Any]:
+    """Starts ``fn(*args)`` (a program's lowering and compile, say) on a worker thread and
+    returns a function that waits for it and returns its result, or raises its error.
+
+    For a compile that overlaps other work (``duskill_mjx.evaluate.evaluation_program_ahead``
+    beside Table 1's pretraining, ``train.online.chunk_program_ahead`` beside SAC's init).
+    A pool's worker, not a daemon thread: at exit Python waits for a compile in flight
+    instead of tearing the thread down inside XLA. ``name`` prefixes the thread's name."""
+    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=name)
+    future = pool.submit(fn, *args)
+    pool.shutdown(wait=False)  # the worker ends when fn returns; nothing else is submitted
+    return future.result

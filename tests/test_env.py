@@ -380,3 +380,32 @@ def test_mjx_jit_hands_its_options_to_xla(monkeypatch):
                             {"xla_no_such_option_of_duskill_mjx": True})
         with pytest.raises(Exception, match="xla_no_such_option_of_duskill_mjx"):
             envs.jit(lambda v: v - 1)(x)
+
+
+def test_in_background_returns_the_result_or_raises_its_error():
+    """envs.in_background runs its function on another thread at once (the caller goes on
+    before the result is asked for) and gives back its result, or raises its error."""
+    import threading
+
+    started, release, names = threading.Event(), threading.Event(), []
+
+    def work(a, b):
+        names.append(threading.current_thread().name)
+        started.set()
+        assert release.wait(10), "the caller never released the worker"
+        return a + b
+
+    result = envs.in_background(work, 2, 3, name="test-compile")
+    assert started.wait(10), "the worker did not start before its result was asked for"
+    release.set()
+    assert result() == 5 and names[0].startswith("test-compile")
+    assert names[0] != threading.current_thread().name
+    x = jnp.arange(3.0)
+    compiled = envs.in_background(lambda: jax.jit(lambda v: v * 2).lower(x).compile())()
+    np.testing.assert_array_equal(compiled(x), x * 2)
+
+    def fail():
+        raise ValueError("bad shape 7")
+
+    with pytest.raises(ValueError, match="bad shape 7"):
+        envs.in_background(fail)()

@@ -55,7 +55,6 @@ Table 2 and the ``online`` and ``table2`` commands, which drive this trainer, ar
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import functools
 import json
@@ -817,12 +816,7 @@ def chunk_program_ahead(trainer: OnlineTrainer, keys: jax.Array,
     leaves, tree = jax.tree.flatten(jax.eval_shape(init, keys, runs)[0])
     shapes = (tree, tuple(jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type)
                           for x in leaves))
-    # A worker of a pool, not a daemon thread: at exit Python waits for a compile in
-    # flight instead of tearing the thread down inside XLA.
-    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="chunk-compile")
-    future = pool.submit(_chunk_executable, trainer, shapes)
-    pool.shutdown(wait=False)
-    return future.result
+    return envs.in_background(_chunk_executable, trainer, shapes, name="chunk-compile")
 
 
 def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
