@@ -230,6 +230,65 @@ def test_cached_cell_of_another_config_is_refused_before_work(root, monkeypatch)
     assert calls == ["bc"]  # refused before bc's cell was computed again
 
 
+def _manifest_with_speed_source(root, traj, fewshot_sha="b" * 64):
+    """A manifest (no files) of speed/source's train set and its 3 few-shot targets, every
+    few-shot entry with the sha256 ``fewshot_sha``: what cell_protocol reads."""
+    from experts import suite
+
+    rel = df.dataset_path("speed", "source", "train")
+    entry = lambda rel, split, configs, sha: df.dataset_entry(
+        rel, "speed", "source", split, configs, traj, sha, requested=5, attempts=5, failed=0,
+        success_rate=1.0)
+    entries = [entry(rel, "train", list(suite.configs("source", "train")), "a" * 64)]
+    for t in suite.configs("source", "fewshot"):
+        entries.append(entry(df.dataset_path("speed", "source", "fewshot", t), "fewshot", [t],
+                             fewshot_sha))
+    df.write_manifest(root, df.new_manifest({"tool": "test"}, entries), overwrite=True)
+
+
+def test_cached_cell_computed_under_other_settings_is_refused_before_work(tmp_path,
+                                                                           monkeypatch):
+    """A cached cell is reused only under the settings it was computed with: another seed
+    count, first seed, episode count or cap, pretraining length, few-shot schedule or
+    few-shot dataset is refused, naming the field, before any cell is computed; a cell of
+    an older commit, which records fewer of these fields, is compared on those it has."""
+    from duskill_mjx.fewshot import FewShotConfig
+    from duskill_mjx.methods import make_method
+    from test_data_sampler import make_traj
+
+    root, out = str(tmp_path / "data"), str(tmp_path / "out")
+    traj = make_traj((12, 9, 14))
+    _manifest_with_speed_source(root, traj)
+    calls = []
+    monkeypatch.setattr(tables, "run_method", lambda cfg, name, cells, log=print:
+                        calls.append(name))
+    base = dict(data=root, out=out, domains=("speed",), levels=("source",))
+    cfg = TableConfig(methods=("bc",), **base)
+    rec = dict(_cell("BC", "speed", "source", 3.0), config=tables.cell_config(make_method("bc")),
+               **tables.cell_protocol(cfg, "bc", make_method("bc"), "speed", "source",
+                                      df.read_manifest(root)))
+    tables.write_json(cell_path(out, "bc", "speed", "source"), rec)
+    run_table(cfg, log=lambda m: None)
+    assert calls == []  # the same settings: cached
+    for change, field in [(dict(seeds=2), "pretrain_identity"),
+                          (dict(seed=1), "pretrain_identity"),
+                          (dict(pretrain_steps=1000), "pretrain_identity"),
+                          (dict(episodes=3), "episodes_per_target_and_seed"),
+                          (dict(max_steps=100), "max_steps"),
+                          (dict(fewshot=FewShotConfig(steps=20)), "fewshot")]:
+        other = TableConfig(methods=("duskill", "bc"), **base, **change)
+        with pytest.raises(ValueError, match=f"other settings \\({field}: cached"):
+            run_table(other, log=lambda m: None)
+    _manifest_with_speed_source(root, traj, fewshot_sha="c" * 64)  # the shots regenerated
+    with pytest.raises(ValueError, match="fewshot_data: cached"):
+        run_table(TableConfig(methods=("duskill", "bc"), **base), log=lambda m: None)
+    assert calls == []  # each refused before DuSkill's cells were computed
+    old = {k: v for k, v in rec.items() if k not in ("max_steps", "fewshot_data")}
+    tables.write_json(cell_path(out, "bc", "speed", "source"), old)  # an older commit's cell
+    run_table(cfg, log=lambda m: None)
+    assert calls == []
+
+
 def test_gather_cells_makes_one_table_of_several_runs(tmp_path):
     """Cells of runs made elsewhere join one table; a conflict is refused before any write."""
     a, b, out = (str(tmp_path / n) for n in ("a", "b", "out"))

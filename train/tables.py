@@ -137,6 +137,55 @@ def check_cached_config(cell: dict, method, path: str) -> None:
                          "use another --out, or delete the cell to recompute it")
 
 
+def _protocol_parts(cfg: TableConfig, name: str, method, domain: str, level: str,
+                    manifest: dict) -> dict:
+    """:func:`cell_protocol`'s fields, each as a function that computes it (a check asks
+    only for the fields a cached cell records)."""
+    from experts.dataset_format import find_entry
+
+    return dict(
+        pretrain_identity=lambda: pretrain_identity(cfg, name, method, domain, level, manifest),
+        episodes_per_target_and_seed=lambda: cfg.episodes,
+        max_steps=lambda: cfg.max_steps,
+        fewshot=lambda: dataclasses.asdict(cfg.fewshot),
+        fewshot_data=lambda: {t.name: find_entry(manifest, domain, level, "fewshot", t)["sha256"]
+                              for t in suite.configs(level, "fewshot")})
+
+
+def cell_protocol(cfg: TableConfig, name: str, method, domain: str, level: str,
+                  manifest: dict) -> dict:
+    """What a cell's numbers depend on beside its method's config, as its record keeps them
+    (JSON values): the pretraining identity (program, config, steps, seeds, first seed,
+    training set), the evaluation episodes per target and seed and their cap
+    (``max_steps``, None: the env's), the few-shot schedule, and the sha256 of each
+    target's few-shot set (``fewshot_data``)."""
+    parts = _protocol_parts(cfg, name, method, domain, level, manifest)
+    return {k: jsonable(f()) for k, f in parts.items()}
+
+
+def check_cached_cell(cell: dict, cfg: TableConfig, name: str, method, domain: str,
+                      level: str, manifest: dict) -> None:
+    """Refuses a cached cell that this run would not compute the same way: another config
+    of its method (:func:`check_cached_config`), or another :func:`cell_protocol` (a
+    ``--seeds``, ``--seed``, ``--episodes``, ``--pretrain-steps``, ``--max-steps``, few-shot
+    setting or dataset other than the cell's), naming what differs. A field the cell does
+    not record (cells of older commits lack ``max_steps`` and ``fewshot_data``) is not
+    compared.
+
+    Raises:
+      ValueError: the cell was computed otherwise.
+    """
+    path = cell_path(cfg.out, name, domain, level)
+    check_cached_config(cell, method, path)
+    parts = _protocol_parts(cfg, name, method, domain, level, manifest)
+    now = {k: jsonable(f()) for k, f in parts.items() if k in cell}
+    diff = sorted(k for k in now if cell[k] != now[k])
+    if diff:
+        shown = "; ".join(f"{k}: cached {cell[k]!r}, now {now[k]!r}" for k in diff)
+        raise ValueError(f"{path} was computed under other settings ({shown}); use another "
+                         "--out, or delete the cell to recompute it")
+
+
 def parse_config_overrides(items, methods) -> tuple:
     """((method, {"config": config}), ...) from ``--config METHOD.FIELD=VALUE`` items, each
     method's paper config with the fields replaced (and validated by its __post_init__).
@@ -358,6 +407,7 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
     seeds = cfg.seeds
 
     # --- 0. the runs, their tasks and keys: one few-shot run per (cell, target, seed) ---
+    manifest = read_manifest(cfg.data)
     train_sets = [load_dataset(cfg.data, d, lv, "train") for d, lv in cells]
     targets = {lv: suite.configs(lv, "fewshot") for _, lv in cells}
     runs, demo_sets, tasks = [], [], []
@@ -430,13 +480,12 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
             per_target=per_target,
             all_four=float(np.mean(completed[mine] == 4)),
             paper=None if paper is None else dict(mean=paper[0], std=paper[1]),
-            seeds=seeds, episodes_per_target_and_seed=E,
-            pretrain_steps=pretrained[c]["identity"]["steps"],
-            fewshot=dataclasses.asdict(cfg.fewshot),
+            seeds=seeds, pretrain_steps=pretrained[c]["identity"]["steps"],
+            # what a later run checks before it reuses this cell (check_cached_cell)
+            **cell_protocol(cfg, name, method, d, lv, manifest),
             fewshot_loss={k: float(v[mine].mean()) for k, v in fm.items()},
             pretrain_final_loss=pretrained[c]["final_loss"],
             pretrained_by=pretrained[c]["pretrained_by"],
-            pretrain_identity=pretrained[c]["identity"],
             nonfinite_episodes=nonfinite,
             outcomes=summarize_outcomes(outcomes, d == "energy", mine),
             stages=stage_breakdown(final, mine),  # which stages failed, by omega / sub-task
@@ -624,7 +673,7 @@ def source_digest(root: Optional[str] = None) -> str:
 def run_table(cfg: TableConfig, log: Callable[[str], None] = print,
               name: str = "table1") -> dict:
     """Computes the missing cells of every method, then writes ``OUT/<name>.*``."""
-    read_manifest(cfg.data)  # a missing or corrupt dataset root fails before any work
+    manifest = read_manifest(cfg.data)  # a missing or corrupt root fails before any work
     t0 = time.perf_counter()
     # every method's cached cells are checked before any work
     missing = {}
@@ -637,7 +686,7 @@ def run_table(cfg: TableConfig, log: Callable[[str], None] = print,
                 if cell is None:
                     missing[method].append((d, lv))
                 else:
-                    check_cached_config(cell, built, cell_path(cfg.out, method, d, lv))
+                    check_cached_cell(cell, cfg, method, built, d, lv, manifest)
     for method in cfg.methods:
         if not missing[method]:
             log(f"[{method}] all {len(cfg.domains) * len(cfg.levels)} cells cached")
