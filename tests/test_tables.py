@@ -279,6 +279,10 @@ def test_cached_cell_computed_under_other_settings_is_refused_before_work(tmp_pa
         other = TableConfig(methods=("duskill", "bc"), **base, **change)
         with pytest.raises(ValueError, match=f"other settings \\({field}: cached"):
             run_table(other, log=lambda m: None)
+    from train import cli  # the command refuses it as a plain error, before any work
+    with pytest.raises(SystemExit, match="^error: .*max_steps: cached None, now 100"):
+        cli.main(["table1", "--data", root, "--out", out, "--methods", "duskill", "bc",
+                  "--domains", "speed", "--levels", "source", "--max-steps", "100"])
     _manifest_with_speed_source(root, traj, fewshot_sha="c" * 64)  # the shots regenerated
     with pytest.raises(ValueError, match="fewshot_data: cached"):
         run_table(TableConfig(methods=("duskill", "bc"), **base), log=lambda m: None)

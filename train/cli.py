@@ -293,12 +293,11 @@ def cmd_table1(args) -> int:
                           fewshot=FewShotConfig(steps=args.fewshot_steps),
                           max_steps=args.max_steps or None, seed=args.seed,
                           method_overrides=tuple(overrides.items()))
-        from experts.dataset_format import read_manifest
-        read_manifest(cfg.data)
+        from train.tables import missing_cells, run_table
+        missing_cells(cfg)  # the dataset root and every cached cell, checked before any work
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
     _enable_compilation_cache()
-    from train.tables import run_table
 
     t0 = time.time()
     run_table(cfg, log=lambda m: print(m, flush=True))

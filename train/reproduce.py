@@ -33,8 +33,8 @@ from duskill_mjx.methods import TABLE1_METHODS, TABLE3_METHODS, make_method
 from experts.dataset_format import jsonable, write_bytes, write_json, write_text
 from train.online import SAC_PRESETS, OnlineConfig
 from train.online import sac_preset as apply_sac_preset  # the name sac_preset is reproduce's
-from train.tables import (TableConfig, _read_json, fewshot_curve, load_cell, run_method,
-                          run_table)
+from train.tables import (TableConfig, _read_json, fewshot_curve, load_cell, missing_cells,
+                          run_method, run_table)
 
 # The paper's sample-efficiency figure compares these (FIST: our FIST*).
 CURVE_METHODS = ("duskill", "spirl-c", "spirl-c*", "fist*")
@@ -82,18 +82,22 @@ def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optiona
     apply_sac_preset(sac_preset, OnlineConfig().sac)  # an unknown name fails before any work
     if "curve" in parts:  # a bad method name fails here, before any table runs
         table_config(data, out, "paper", curve_methods, ("level3",))
+    # both tables' cached cells are checked before either computes (missing_cells refuses
+    # one of other settings), so Table 3's cannot stop the run after Table 1's work
+    cells = {"table1": (TABLE1_METHODS, ("source", "level1", "level2", "level3")),
+             "table3": (TABLE3_METHODS, ("level3",))}  # (methods, levels)
+    for part in ("table1", "table3"):
+        if part in parts:
+            missing_cells(table_config(data, out, preset, *cells[part]))
     record = dict(preset=preset, sac_preset=sac_preset, device=jax.devices()[0].device_kind,
                   wall_s={})
     if "table1" in parts:
         t0 = time.perf_counter()
-        cfg = table_config(data, out, preset, TABLE1_METHODS, ("source", "level1", "level2",
-                                                                "level3"))
-        run_table(cfg, log)
+        run_table(table_config(data, out, preset, *cells["table1"]), log)
         record["wall_s"]["table1"] = time.perf_counter() - t0
     if "table3" in parts:
         t0 = time.perf_counter()
-        cfg = table_config(data, out, preset, TABLE3_METHODS, ("level3",))
-        run_table(cfg, log, name="table3")
+        run_table(table_config(data, out, preset, *cells["table3"]), log, name="table3")
         record["wall_s"]["table3"] = time.perf_counter() - t0
     if "table2" in parts:
         from train.table2 import Table2Config, run_table2, tiny_preset

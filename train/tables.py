@@ -670,12 +670,16 @@ def source_digest(root: Optional[str] = None) -> str:
     return h.hexdigest()[:12]
 
 
-def run_table(cfg: TableConfig, log: Callable[[str], None] = print,
-              name: str = "table1") -> dict:
-    """Computes the missing cells of every method, then writes ``OUT/<name>.*``."""
-    manifest = read_manifest(cfg.data)  # a missing or corrupt root fails before any work
-    t0 = time.perf_counter()
-    # every method's cached cells are checked before any work
+def missing_cells(cfg: TableConfig) -> dict[str, list[tuple[str, str]]]:
+    """Each method's (domain, level) cells that ``cfg.out`` does not hold yet, after checking
+    every cached one (:func:`check_cached_cell`) and the dataset root: what
+    :func:`run_table` computes. The CLI calls it first, so that a refusal is a plain error.
+
+    Raises:
+      ValueError: a corrupt or foreign cell, or one computed otherwise; FileNotFoundError /
+        ValueError: a missing or corrupt dataset root.
+    """
+    manifest = read_manifest(cfg.data)
     missing = {}
     for method in cfg.methods:
         built = _method(method, cfg)
@@ -687,6 +691,14 @@ def run_table(cfg: TableConfig, log: Callable[[str], None] = print,
                     missing[method].append((d, lv))
                 else:
                     check_cached_cell(cell, cfg, method, built, d, lv, manifest)
+    return missing
+
+
+def run_table(cfg: TableConfig, log: Callable[[str], None] = print,
+              name: str = "table1") -> dict:
+    """Computes the missing cells of every method, then writes ``OUT/<name>.*``."""
+    t0 = time.perf_counter()
+    missing = missing_cells(cfg)
     for method in cfg.methods:
         if not missing[method]:
             log(f"[{method}] all {len(cfg.domains) * len(cfg.levels)} cells cached")
