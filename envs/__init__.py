@@ -38,6 +38,7 @@ __all__ = [
     "ACTION_SIZE", "ALL_SEQUENCES", "BASE_BODIES", "DOMAINS", "DomainConfig", "ENV_VERSION",
     "EnvConfig", "EnvParams", "Layout", "MJX_CPU_COMPILER_OPTIONS", "MultiStageEnv",
     "OBS_SIZE", "OBS_SLICES", "SUBTASKS", "SimState", "TaskState", "base_positions",
-    "check_params", "default_config", "in_background", "jit", "make", "make_params", "mjx_compiler_options",
-    "parse_domain", "parse_omega", "parse_sequence", "sequence_name", "stack_params",
+    "check_params", "default_config", "in_background", "jit", "make", "make_params",
+    "mjx_compiler_options", "parse_domain", "parse_omega", "parse_sequence", "sequence_name",
+    "stack_params",
 ]
