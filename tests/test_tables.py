@@ -481,3 +481,35 @@ def test_curves_draw_every_band_under_every_line():
     # the panel's plot box: x from 55 to w - 15, y from 46 (stage 4) to h - 50 (stage 0)
     x, y = (55 + w - 15) // 2 + 7, round(h - 50 - (h - 50 - 46) * 2.0 / 4.0)
     assert img.getpixel((x, y)) == _COLORS["DuSkill"]
+
+
+def test_table_names_the_settings_its_cells_were_computed_under(tmp_path):
+    """A table of cells from several runs says where their settings differ; cells of older
+    commits (no protocol fields) add nothing."""
+    out = str(tmp_path / "out")
+    fewshot = dict(steps=2000, batch_size=128, lr=None)
+    for level, steps, episodes in (("source", 100000, 10), ("level3", 100, 1)):
+        cell = _cell("DuSkill", "speed", level, 3.5)
+        cell.update(episodes_per_target_and_seed=episodes, max_steps=None, fewshot=fewshot,
+                    pretrain_identity=dict(pretrain="duskill", config={}, steps=steps, seeds=3,
+                                           seed=0, data="sha"))
+        tables.write_json(cell_path(out, "duskill", "speed", level), cell)
+    tables.write_json(cell_path(out, "bc", "speed", "source"), _cell("BC", "speed", "source", 3.9))
+    cfg = TableConfig(data="-", out=out, methods=("bc", "duskill"), domains=("speed",),
+                      levels=("source", "level3"))
+    tables.write_tables(cfg)
+    md = open(os.path.join(out, "table1.md")).read()
+    assert "episodes per target and seed: 1 / 10" in md
+    assert "evaluation cap (steps): env's" in md
+    assert "DuSkill pretraining steps: 100 / 100000; DuSkill first seed: 0" in md
+    assert ("different settings** (episodes per target and seed, DuSkill pretraining steps)"
+            in md)
+    assert "BC pretraining" not in md  # its cell records no protocol
+
+    tables.write_json(cell_path(out, "duskill", "speed", "level3"),
+                      json.load(open(cell_path(out, "duskill", "speed", "source"))) | dict(
+                          level="level3"))
+    tables.write_tables(cfg)
+    md = open(os.path.join(out, "table1.md")).read()
+    assert "settings: episodes per target and seed: 10;" in md
+    assert "different settings" not in md

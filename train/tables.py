@@ -856,6 +856,44 @@ def time_lines(cells: dict, names: dict) -> list[str]:
     return lines
 
 
+def settings_lines(cells: dict, names: dict) -> list:
+    """Markdown lines naming the settings the table's cells were computed under (from each
+    cell's :func:`cell_protocol`), so that a table gathered from several runs
+    (:func:`gather_cells`) says where they differ: the evaluation episodes per target and
+    seed, their cap, the few-shot schedule, and each method's pretraining steps and first
+    seed. A setting no cell records (cells of older commits) is left out.
+
+    Args:
+      cells: (method key, domain, level) -> the cell's record, or None where missing.
+      names: method key -> the method's display name.
+    """
+    done = {k: c for k, c in cells.items() if c}
+    shown = lambda v: "env's" if v is None else json.dumps(v, sort_keys=True)
+    order = lambda values: sorted(values, key=lambda v: (len(v), v))  # 2 before 10
+    parts, differ = [], []
+    for field, label in (("episodes_per_target_and_seed", "episodes per target and seed"),
+                         ("max_steps", "evaluation cap (steps)"), ("fewshot", "few-shot")):
+        values = order({shown(c[field]) for c in done.values() if field in c})
+        if values:
+            parts.append(f"{label}: {' / '.join(values)}")
+            differ += [label] if len(values) > 1 else []
+    for m in dict.fromkeys(k[0] for k in done):
+        ids = [c["pretrain_identity"] for k, c in done.items()
+               if k[0] == m and "pretrain_identity" in c]
+        for field, label in (("steps", "pretraining steps"), ("seed", "first seed")):
+            values = order({str(i[field]) for i in ids})
+            if values:
+                parts.append(f"{names.get(m, m)} {label}: {' / '.join(values)}")
+                differ += [f"{names.get(m, m)} {label}"] if len(values) > 1 else []
+    if not parts:
+        return []
+    lines = ["", "settings: " + "; ".join(parts)]
+    if differ:
+        lines.append(f"**The cells were computed under different settings** ({', '.join(differ)}): "
+                     "compare them with care, or recompute the odd ones.")
+    return lines
+
+
 def write_tables(cfg: TableConfig, wall_s: float = 0.0, name: str = "table1") -> dict:
     """<name>.md / .csv / .json from the cached cells (ours beside the paper's)."""
     cells = {(m.lower(), d, lv): load_cell(cfg.out, m, d, lv)
@@ -912,6 +950,7 @@ def write_tables(cfg: TableConfig, wall_s: float = 0.0, name: str = "table1") ->
                   f"{sorted({c['seeds'] for c in done})}; commits: "
                   f"{sorted({str(c.get('commit')) for c in done})}; sources: "
                   f"{sorted({str(c.get('source')) for c in done})}"]
+    lines += settings_lines(cells, names)
     for ext, text in (("md", lines), ("csv", csv)):
         write_text(os.path.join(cfg.out, f"{name}.{ext}"), "\n".join(text) + "\n")
     record = dict(config=jsonable(dataclasses.asdict(cfg)),
