@@ -52,3 +52,85 @@ def test_script_stops_before_its_run(tmp_path):
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert "expert_acceptance.md exists" in proc.stderr
     assert (tmp_path / "expert_acceptance.md").read_text() == "published\n"
+
+
+def _git(repo, *args):
+    return subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True,
+                          check=True).stdout.strip()
+
+
+def _tarball(path, files):
+    """A gpu_session.sh-like tarball: ``files`` maps paths under r/ to their text."""
+    import io
+    import tarfile
+
+    with tarfile.open(path, "w:gz") as t:
+        for name, text in files.items():
+            data = text.encode()
+            info = tarfile.TarInfo(f"r/{name}")
+            info.size = len(data)
+            t.addfile(info, io.BytesIO(data))
+        empty = tarfile.TarInfo("r/t2")  # a step that did not run leaves an empty folder
+        empty.type = tarfile.DIRTYPE
+        t.addfile(empty)
+
+
+def test_keep_call_files_each_run_of_a_call_and_refuses_other_code(tmp_path, monkeypatch,
+                                                                   capsys):
+    """keep_call.py puts every run's tarball of one call into its own callK folder under
+    <card>_<the code's last commit>, commits them when asked, and refuses records of other
+    code (by their source digest) or a dirty checkout before writing anything."""
+    import json
+
+    import keep_call
+    from train.tables import source_digest
+
+    for k in ("AUTHOR", "COMMITTER"):  # a CI clone may have no git identity
+        monkeypatch.setenv(f"GIT_{k}_NAME", "test")
+        monkeypatch.setenv(f"GIT_{k}_EMAIL", "test@example.com")
+    repo = tmp_path / "repo"
+    (repo / "train").mkdir(parents=True)
+    (repo / "train" / "x.py").write_text("x = 1\n")
+    _git(repo, "init", "-q")
+    _git(repo, "add", ".")
+    _git(repo, "commit", "-q", "-m", "code")
+    code, digest = _git(repo, "rev-parse", "--short", "HEAD"), source_digest(str(repo))
+    (repo / "README.md").write_text("notes\n")  # a commit that leaves the code as it was
+    _git(repo, "add", ".")
+    _git(repo, "commit", "-q", "-m", "notes")
+    cell = json.dumps(dict(mean=3.5, source=digest))
+    card = "NVIDIA H100 80GB HBM3, 81559 MiB\nabc1234 lagging commit\n"
+    call = tmp_path / "files"
+    call.mkdir()
+    _tarball(call / "results.1.tgz", {"card.txt": card, "steps.txt": "t1 rc=0 300s\n",
+                                      "t1/cells/bc/speed_source.json": cell})
+    _tarball(call / "partial.tgz", {"card.txt": card, "steps.txt": "suite rc=0 79s\n"})
+    (call / "jaxcache_h100.tgz").write_bytes(b"cache")
+
+    written = keep_call.main([str(call), "--checkout", str(repo), "--commit"])
+    base = f"benchmarks/results/h100_{code}"
+    assert written == [f"{base}/call1", f"{base}/call2"]
+    assert json.loads((repo / base / "call1/t1/cells/bc/speed_source.json").read_text()) == {
+        "mean": 3.5, "source": digest}
+    assert (repo / base / "call2/steps.txt").read_text() == "suite rc=0 79s\n"
+    assert not (repo / base / "call1/t2").exists()  # empty folders pruned
+    assert (repo / ".jaxcache/h100.tgz").read_bytes() == b"cache"
+    assert _git(repo, "status", "--porcelain", "--", "benchmarks") == ""  # committed
+    assert _git(repo, "log", "-1", "--format=%s").startswith("GPU call results kept")
+
+    # A second call of the same code goes on numbering; records of other code are refused.
+    other = tmp_path / "other"
+    other.mkdir()
+    _tarball(other / "results.tgz", {"card.txt": card, "steps.txt": "",
+                                     "t1/cells/bc/speed_level1.json":
+                                         json.dumps(dict(source="0123456789ab"))})
+    with pytest.raises(SystemExit):
+        keep_call.main([str(other), "--checkout", str(repo)])
+    assert f"source digest ['0123456789ab'] is not this checkout's {digest}" in (
+        capsys.readouterr().err)
+    assert not (repo / base / "call3").exists()
+    (repo / "train" / "x.py").write_text("x = 2\n")  # dirty: which commit ran is unknown
+    with pytest.raises(SystemExit):
+        keep_call.main([str(call), "--checkout", str(repo)])
+    assert "uncommitted changes" in capsys.readouterr().err
+    assert not (repo / base / "call3").exists()

@@ -1,0 +1,164 @@
+"""Keeps one GPU call's results in the repository, right after the call: session 42's were
+lost with its machine before anyone copied them out of the device tool's files folder.
+
+    .venv/bin/python benchmarks/keep_call.py FILES_AT [--commit]
+
+FILES_AT is the `run` reply's ``files_at``: what `benchmarks/gpu_session.sh` left under
+``$OUT``. Every ``results.tgz`` in it (and ``results.N.tgz``, the earlier runs of a call
+that ran the script twice; else ``partial.tgz``, a call cut short) is unpacked into its
+own ``benchmarks/results/<card>_<commit>/callK/``, K the next free number, the layout of
+the folders already there (``card.txt``, ``steps.txt``, ``log_*.txt``, ``t1/cells/...``).
+``<card>`` is read from the call's ``card.txt`` (``h100``, ``h200``). ``<commit>`` is the
+last commit of this checkout that changed the code (``train.tables.SOURCE_DIRS``), so that
+the calls of one session land in one folder though README commits come between them; the
+checkout has to be clean, and the records' ``source`` digests equal to its own (a
+record's ``commit`` can lag, since the device machine's ``.git`` does), else nothing is
+written.
+``jaxcache_<card>.tgz`` (the compilation cache) goes to the git-ignored
+``.jaxcache/<card>.tgz``, replacing an older one there: it is a cache, and the newer holds
+the current code's programs. ``--commit`` commits the new folders.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tarfile
+import tempfile
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def git(checkout: str, *args: str) -> str:
+    return subprocess.run(["git", "-C", checkout, *args], capture_output=True, text=True,
+                          check=True).stdout.strip()
+
+
+def tarballs(files_at: str) -> list[str]:
+    """The call's result tarballs in the order its runs made them: results.1.tgz,
+    results.2.tgz, ..., then results.tgz (the last run, finished) or partial.tgz (the last
+    run, cut short: a finished run deletes it)."""
+    numbered = [p for p in glob.glob(os.path.join(files_at, "results.*.tgz"))
+                if re.search(r"results\.\d+\.tgz$", p)]
+    numbered.sort(key=lambda p: int(re.search(r"results\.(\d+)\.tgz$", p).group(1)))
+    last = [os.path.join(files_at, f) for f in ("results.tgz", "partial.tgz")]
+    return numbered + [p for p in last if os.path.isfile(p)]
+
+
+def card_of(folder: str, tarball: str) -> str:
+    """``h100`` / ``h200`` from the run's card.txt (nvidia-smi's name on its first line)."""
+    path = os.path.join(folder, "card.txt")
+    if not os.path.isfile(path):
+        raise SystemExit(f"{tarball} has no r/card.txt: not a benchmarks/gpu_session.sh result")
+    with open(path) as f:
+        first = f.readline()
+    m = re.search(r"\b([A-Z]\d{2,3})", first)  # "NVIDIA H100 80GB HBM3, 81559 MiB"
+    if not m:
+        raise SystemExit(f"{path}: no card name in its first line {first.strip()!r}")
+    return m.group(1).lower()
+
+
+def sources_of(folder: str) -> set[str]:
+    """The ``source`` digests the run's records hold (table cells, online results)."""
+    out = set()
+    for path in glob.glob(os.path.join(folder, "**", "*.json"), recursive=True):
+        try:
+            with open(path) as f:
+                rec = json.load(f)
+        except (OSError, ValueError):
+            continue
+        if isinstance(rec, dict) and isinstance(rec.get("source"), str):
+            out.add(rec["source"])
+    return out
+
+
+def prune_empty(folder: str) -> None:
+    """Removes the empty folders gpu_session.sh makes for steps that did not run."""
+    for dirpath, _, _ in sorted(os.walk(folder), key=lambda w: -len(w[0])):
+        if dirpath != folder and not os.listdir(dirpath):
+            os.rmdir(dirpath)
+
+
+def main(argv: list[str] | None = None) -> list[str]:
+    """Returns the folders written (relative to the checkout)."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("files_at", help="the run reply's files_at folder")
+    p.add_argument("--checkout", default=ROOT,
+                   help="the checkout whose code the call carried (default: this one)")
+    p.add_argument("--commit", action="store_true", help="git-commit the new folders")
+    args = p.parse_args(argv)
+    root = os.path.abspath(args.checkout)
+    results = os.path.join(root, "benchmarks", "results")
+
+    if not os.path.isdir(args.files_at):
+        p.error(f"{args.files_at} is not a folder")
+    found = tarballs(args.files_at)
+    if not found:
+        p.error(f"{args.files_at} holds no results.tgz, results.N.tgz or partial.tgz")
+    if git(root, "status", "--porcelain", "--untracked-files=no"):
+        p.error("this checkout has uncommitted changes: commit the code the call carried "
+                "first, so that the folder's name is that code's commit")
+    from train.tables import SOURCE_DIRS, source_digest  # imports jax: after the checks above
+    commit = git(root, "log", "-1", "--format=%h", "--", *SOURCE_DIRS)
+    here = source_digest(root)
+
+    written = []
+    with tempfile.TemporaryDirectory() as tmp:
+        unpacked = []
+        for i, tgz in enumerate(found):  # unpack and check every one before writing any
+            dest = os.path.join(tmp, str(i))
+            try:
+                with tarfile.open(tgz) as t:
+                    for m in t.getmembers():  # plain files and folders under r/ alone
+                        parts = m.name.split("/")
+                        if (os.path.isabs(m.name) or ".." in parts or parts[0] != "r"
+                                or not (m.isfile() or m.isdir())):
+                            p.error(f"{tgz}: unexpected member {m.name!r}")
+                    if hasattr(tarfile, "data_filter"):  # Python >= 3.11.4
+                        t.extractall(dest, filter="data")
+                    else:
+                        t.extractall(dest)
+            except (tarfile.TarError, OSError) as e:
+                p.error(f"{tgz} is not a readable tarball: {e}")
+            folder = os.path.join(dest, "r")
+            if not os.path.isdir(folder):
+                p.error(f"{tgz} has no r/ folder: not a benchmarks/gpu_session.sh result")
+            other = sources_of(folder) - {here}
+            if other:
+                p.error(f"{tgz}: its records' source digest {sorted(other)} is not this "
+                        f"checkout's {here}: check out the commit the call carried")
+            unpacked.append((tgz, folder, card_of(folder, tgz)))
+        for tgz, folder, card in unpacked:
+            base = os.path.join(results, f"{card}_{commit}")
+            k = 1
+            while os.path.exists(os.path.join(base, f"call{k}")):
+                k += 1
+            dest = os.path.join(base, f"call{k}")
+            os.makedirs(base, exist_ok=True)
+            prune_empty(folder)
+            shutil.move(folder, dest)
+            written.append(os.path.relpath(dest, root))
+            print(f"{os.path.basename(tgz)} -> {written[-1]}")
+    for cache in glob.glob(os.path.join(args.files_at, "jaxcache_*.tgz")):
+        kept = os.path.join(root, ".jaxcache", os.path.basename(cache)[len("jaxcache_"):])
+        os.makedirs(os.path.dirname(kept), exist_ok=True)
+        shutil.copyfile(cache, kept + ".part")
+        os.replace(kept + ".part", kept)
+        print(f"{os.path.basename(cache)} -> {os.path.relpath(kept, root)} (git-ignored)")
+    if args.commit:
+        git(root, "add", "--", *written)
+        git(root, "commit", "-q", "-m", f"GPU call results kept: {', '.join(written)}",
+            "--", *written)
+        print(f"committed as {git(root, 'rev-parse', '--short', 'HEAD')}")
+    return written
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, ROOT)
+    main()
