@@ -13,7 +13,7 @@ last commit of this checkout that changed the code (``train.tables.SOURCE_DIRS``
 the calls of one session land in one folder though README commits come between them; the
 checkout has to be clean, and the records' ``source`` digests equal to its own (a
 record's ``commit`` can lag, since the device machine's ``.git`` does), else nothing is
-written.
+written; so is nothing where a run's files equal a ``callK`` kept already.
 ``jaxcache_<card>.tgz`` (the compilation cache) goes to the git-ignored
 ``.jaxcache/<card>.tgz``, replacing an older one there: it is a cache, and the newer holds
 the current code's programs. ``--commit`` commits the new folders.
@@ -78,6 +78,20 @@ def sources_of(folder: str) -> set[str]:
     return out
 
 
+def tree_digest(folder: str) -> str:
+    """SHA-256 over every file's path (relative to ``folder``) and bytes."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for dirpath, dirnames, filenames in os.walk(folder):
+        dirnames.sort()
+        for f in sorted(filenames):
+            path = os.path.join(dirpath, f)
+            with open(path, "rb") as fh:
+                h.update(os.path.relpath(path, folder).encode() + b"\0" + fh.read() + b"\0")
+    return h.hexdigest()
+
+
 def prune_empty(folder: str) -> None:
     """Removes the empty folders gpu_session.sh makes for steps that did not run."""
     for dirpath, _, _ in sorted(os.walk(folder), key=lambda w: -len(w[0])):
@@ -133,15 +147,20 @@ def main(argv: list[str] | None = None) -> list[str]:
             if other:
                 p.error(f"{tgz}: its records' source digest {sorted(other)} is not this "
                         f"checkout's {here}: check out the commit the call carried")
-            unpacked.append((tgz, folder, card_of(folder, tgz)))
-        for tgz, folder, card in unpacked:
+            card = card_of(folder, tgz)
+            prune_empty(folder)
             base = os.path.join(results, f"{card}_{commit}")
+            mine = tree_digest(folder)
+            for kept in sorted(glob.glob(os.path.join(base, "call*"))):
+                if tree_digest(kept) == mine:
+                    p.error(f"{tgz} is kept already, as {os.path.relpath(kept, root)}")
+            unpacked.append((tgz, folder, base))
+        for tgz, folder, base in unpacked:
             k = 1
             while os.path.exists(os.path.join(base, f"call{k}")):
                 k += 1
             dest = os.path.join(base, f"call{k}")
             os.makedirs(base, exist_ok=True)
-            prune_empty(folder)
             shutil.move(folder, dest)
             written.append(os.path.relpath(dest, root))
             print(f"{os.path.basename(tgz)} -> {written[-1]}")

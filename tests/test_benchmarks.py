@@ -79,7 +79,8 @@ def test_keep_call_files_each_run_of_a_call_and_refuses_other_code(tmp_path, mon
                                                                    capsys):
     """keep_call.py puts every run's tarball of one call into its own callK folder under
     <card>_<the code's last commit>, commits them when asked, and refuses records of other
-    code (by their source digest) or a dirty checkout before writing anything."""
+    code (by their source digest), a call kept already, or a dirty checkout before writing
+    anything."""
     import json
 
     import keep_call
@@ -118,7 +119,12 @@ def test_keep_call_files_each_run_of_a_call_and_refuses_other_code(tmp_path, mon
     assert _git(repo, "status", "--porcelain", "--", "benchmarks") == ""  # committed
     assert _git(repo, "log", "-1", "--format=%s").startswith("GPU call results kept")
 
-    # A second call of the same code goes on numbering; records of other code are refused.
+    with pytest.raises(SystemExit):  # the same files again: kept already, not twice
+        keep_call.main([str(call), "--checkout", str(repo)])
+    assert f"results.1.tgz is kept already, as {base}/call1" in capsys.readouterr().err
+    assert not (repo / base / "call3").exists()
+
+    # Records of other code are refused.
     other = tmp_path / "other"
     other.mkdir()
     _tarball(other / "results.tgz", {"card.txt": card, "steps.txt": "",
