@@ -36,8 +36,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def git(checkout: str, *args: str) -> str:
-    return subprocess.run(["git", "-C", checkout, *args], capture_output=True, text=True,
-                          check=True).stdout.strip()
+    proc = subprocess.run(["git", "-C", checkout, *args], capture_output=True, text=True)
+    if proc.returncode:
+        raise SystemExit(f"git {' '.join(args)} in {checkout} failed: {proc.stderr.strip()}")
+    return proc.stdout.strip()
 
 
 def tarballs(files_at: str) -> list[str]:
