@@ -120,13 +120,16 @@ def main(argv: list[str] | None = None) -> list[str]:
     if git(root, "status", "--porcelain", "--untracked-files=no"):
         p.error("this checkout has uncommitted changes: commit the code the call carried "
                 "first, so that the folder's name is that code's commit")
-    from train.tables import SOURCE_DIRS, source_digest  # imports jax: after the checks above
+    # imports jax: after the checks above
+    from experts.dataset_format import write_bytes
+    from train.tables import SOURCE_DIRS, source_digest
     commit = git(root, "log", "-1", "--format=%h", "--", *SOURCE_DIRS)
     here = source_digest(root)
 
     written = []
     with tempfile.TemporaryDirectory() as tmp:
         unpacked = []
+        kept_digests = {}  # base folder -> {callK folder: tree_digest}, each read once
         for i, tgz in enumerate(found):  # unpack and check every one before writing any
             dest = os.path.join(tmp, str(i))
             try:
@@ -152,9 +155,12 @@ def main(argv: list[str] | None = None) -> list[str]:
             card = card_of(folder, tgz)
             prune_empty(folder)
             base = os.path.join(results, f"{card}_{commit}")
+            if base not in kept_digests:
+                kept_digests[base] = {kept: tree_digest(kept) for kept in
+                                      sorted(glob.glob(os.path.join(base, "call*")))}
             mine = tree_digest(folder)
-            for kept in sorted(glob.glob(os.path.join(base, "call*"))):
-                if tree_digest(kept) == mine:
+            for kept, digest in kept_digests[base].items():
+                if digest == mine:
                     p.error(f"{tgz} is kept already, as {os.path.relpath(kept, root)}")
             unpacked.append((tgz, folder, base))
         for tgz, folder, base in unpacked:
@@ -168,9 +174,8 @@ def main(argv: list[str] | None = None) -> list[str]:
             print(f"{os.path.basename(tgz)} -> {written[-1]}")
     for cache in glob.glob(os.path.join(args.files_at, "jaxcache_*.tgz")):
         kept = os.path.join(root, ".jaxcache", os.path.basename(cache)[len("jaxcache_"):])
-        os.makedirs(os.path.dirname(kept), exist_ok=True)
-        shutil.copyfile(cache, kept + ".part")
-        os.replace(kept + ".part", kept)
+        with open(cache, "rb") as f:  # at most 15 MiB (gpu_session.sh)
+            write_bytes(kept, f.read())
         print(f"{os.path.basename(cache)} -> {os.path.relpath(kept, root)} (git-ignored)")
     if args.commit:
         git(root, "add", "--", *written)
