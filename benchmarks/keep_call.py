@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import glob
+import hashlib
 import json
 import os
 import re
@@ -46,11 +47,11 @@ def tarballs(files_at: str) -> list[str]:
     """The call's result tarballs in the order its runs made them: results.1.tgz,
     results.2.tgz, ..., then results.tgz (the last run, finished) or partial.tgz (the last
     run, cut short: a finished run deletes it)."""
-    numbered = [p for p in glob.glob(os.path.join(files_at, "results.*.tgz"))
-                if re.search(r"results\.\d+\.tgz$", p)]
-    numbered.sort(key=lambda p: int(re.search(r"results\.(\d+)\.tgz$", p).group(1)))
+    numbered = sorted((int(m.group(1)), p)
+                      for p in glob.glob(os.path.join(files_at, "results.*.tgz"))
+                      if (m := re.search(r"results\.(\d+)\.tgz$", p)))
     last = [os.path.join(files_at, f) for f in ("results.tgz", "partial.tgz")]
-    return numbered + [p for p in last if os.path.isfile(p)]
+    return [p for _, p in numbered] + [p for p in last if os.path.isfile(p)]
 
 
 def card_of(folder: str, tarball: str) -> str:
@@ -82,8 +83,6 @@ def sources_of(folder: str) -> set[str]:
 
 def tree_digest(folder: str) -> str:
     """SHA-256 over every file's path (relative to ``folder``) and bytes."""
-    import hashlib
-
     h = hashlib.sha256()
     for dirpath, dirnames, filenames in os.walk(folder):
         dirnames.sort()
