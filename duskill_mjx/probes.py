@@ -382,23 +382,36 @@ def _conditional_p(d2: jax.Array, perplexity: float) -> jax.Array:
     return probs(0.5 * (lo + hi))[0]
 
 
+def _dot(a: jax.Array, b: jax.Array) -> jax.Array:
+    """a @ b in full float32. GPUs run a default-precision float32 matmul in TF32 (a 10-bit
+    mantissa), and t-SNE's distances (|a|^2 + |b|^2 - 2 a.b) and gradient (a difference
+    of two such sums) cancel: on an H100/H200 a few points were flung thousands of units
+    out, or every point went NaN (the embedding figures before this fix)."""
+    return jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST)
+
+
+def _sq_dists(a: jax.Array) -> jax.Array:
+    """(N, D) -> (N, N) squared Euclidean distances, >= 0; centred first, which leaves the
+    distances as they are and shrinks the terms that cancel."""
+    a = a - jnp.mean(a, axis=0)
+    sq = jnp.sum(a ** 2, axis=1)
+    return jnp.maximum(sq[:, None] + sq[None, :] - 2.0 * _dot(a, a.T), 0.0)
+
+
 @partial(jax.jit, static_argnames=("steps", "exaggeration_steps"))
 def _tsne(x, y0, perplexity, steps, exaggeration, exaggeration_steps, learning_rate):
     n = x.shape[0]
-    sq = jnp.sum(x ** 2, axis=1)
-    d2 = jnp.maximum(sq[:, None] + sq[None, :] - 2.0 * x @ x.T, 0.0)
-    p = _conditional_p(d2, perplexity)
+    p = _conditional_p(_sq_dists(x), perplexity)
     p = jnp.maximum((p + p.T) / (2.0 * n), 1e-12)
     off = ~jnp.eye(n, dtype=bool)
 
     def step(carry, t):
         y, update, gains = carry
-        ysq = jnp.sum(y ** 2, axis=1)
-        num = jnp.where(off, 1.0 / (1.0 + ysq[:, None] + ysq[None, :] - 2.0 * y @ y.T), 0.0)
+        num = jnp.where(off, 1.0 / (1.0 + _sq_dists(y)), 0.0)
         q = jnp.maximum(num / jnp.sum(num), 1e-12)
         pe = jnp.where(t < exaggeration_steps, exaggeration, 1.0) * p
         w = (pe - q) * num
-        grad = 4.0 * (jnp.sum(w, axis=1, keepdims=True) * y - w @ y)  # exact KL gradient
+        grad = 4.0 * (jnp.sum(w, axis=1, keepdims=True) * y - _dot(w, y))  # exact KL gradient
         # Delta-bar-delta gains and momentum as in van der Maaten's reference code.
         same = jnp.sign(grad) == jnp.sign(update)
         gains = jnp.maximum(jnp.where(same, gains * 0.8, gains + 0.2), 0.01)

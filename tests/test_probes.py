@@ -98,6 +98,38 @@ def test_tsne_and_pca_keep_clusters_apart():
         probes.tsne_2d(x, perplexity=50.0)
 
 
+def _walks(trajectories=100, steps=20, dim=32, offset=5.0, seed=0):
+    """Encoder-mean-like points: overlapping windows' means drift slowly along each
+    trajectory, away from the origin (where float32 distances cancel)."""
+    rng = np.random.default_rng(seed)
+    start = rng.normal(size=(trajectories, 1, dim)) * 3 + offset
+    drift = np.cumsum(0.05 * rng.normal(size=(trajectories, steps, dim)), axis=1)
+    return (start + drift).reshape(-1, dim).astype(np.float32)
+
+
+def test_tsne_matmuls_ask_for_full_float32():
+    """A GPU runs a default-precision float32 matmul in TF32, and t-SNE's distances and
+    gradient cancel: on the H100/H200 a few points were flung thousands of units out, or
+    all went NaN. So every matmul of the program asks for HIGHEST (no TF32 on a CPU to
+    show the failure itself; the gpu test below does)."""
+    text = str(jax.make_jaxpr(
+        lambda x, y0: probes._tsne(x, y0, 2.0, 3, 12.0, 1, 50.0))(jnp.ones((8, 3)),
+                                                                 jnp.ones((8, 2))))
+    dots = text.count("dot_general[")
+    assert dots >= 3
+    assert text.count("precision=(Precision.HIGHEST, Precision.HIGHEST)") == dots
+
+
+@pytest.mark.gpu
+def test_tsne_on_the_gpu_keeps_every_point_near_the_layout():
+    """Session 48's H200 figures had points 10^3 units out or NaN (TF32 matmuls); on a CPU
+    the same kind of data spreads to a radius of about 40 to 70 with no stragglers."""
+    y = np.asarray(probes.tsne_2d(_walks(), perplexity=30.0))
+    assert np.all(np.isfinite(y))
+    r = np.linalg.norm(y - np.median(y, axis=0), axis=1)
+    assert r.max() < 3.0 * np.percentile(r, 50), (np.percentile(r, [50, 99, 100]))
+
+
 def _staged_dataset(n=8, stage_len=10, tail=4, seed=0, cfg=TINY):
     """Trajectories of 4 stages of stage_len steps each, then ``tail`` steps with no stage."""
     rng = np.random.default_rng(seed)
