@@ -383,16 +383,17 @@ def _conditional_p(d2: jax.Array, perplexity: float) -> jax.Array:
 
 
 def _dot(a: jax.Array, b: jax.Array) -> jax.Array:
-    """a @ b in full float32. GPUs run a default-precision float32 matmul in TF32 (a 10-bit
-    mantissa), and t-SNE's distances (|a|^2 + |b|^2 - 2 a.b) and gradient (a difference
-    of two such sums) cancel: on an H100/H200 a few points were flung thousands of units
-    out, or every point went NaN (the embedding figures before this fix)."""
+    """a @ b in full float32: a GPU runs a default-precision float32 matmul in TF32 (a
+    10-bit mantissa), which moves t-SNE's layout away from a CPU's."""
     return jnp.dot(a, b, precision=jax.lax.Precision.HIGHEST)
 
 
 def _sq_dists(a: jax.Array) -> jax.Array:
-    """(N, D) -> (N, N) squared Euclidean distances, >= 0; centred first, which leaves the
-    distances as they are and shrinks the terms that cancel."""
+    """(N, D) -> (N, N) squared Euclidean distances, clamped at 0: |a|^2 + |b|^2 - 2 a.b
+    cancels, and the map's distances used to go unclamped, so under TF32 some fell below
+    -1 and the kernel 1 / (1 + d) blew up (points flung thousands of units out, or NaN, in
+    every GPU figure before; benchmarks/results/cpu_checks/tsne_tf32/). Centred first,
+    which leaves the distances as they are and shrinks the terms that cancel."""
     a = a - jnp.mean(a, axis=0)
     sq = jnp.sum(a ** 2, axis=1)
     return jnp.maximum(sq[:, None] + sq[None, :] - 2.0 * _dot(a, a.T), 0.0)

@@ -108,10 +108,10 @@ def _walks(trajectories=100, steps=20, dim=32, offset=5.0, seed=0):
 
 
 def test_tsne_matmuls_ask_for_full_float32():
-    """A GPU runs a default-precision float32 matmul in TF32, and t-SNE's distances and
-    gradient cancel: on the H100/H200 a few points were flung thousands of units out, or
-    all went NaN. So every matmul of the program asks for HIGHEST (no TF32 on a CPU to
-    show the failure itself; the gpu test below does)."""
+    """A GPU runs a default-precision float32 matmul in TF32, which moves the layout away
+    from a CPU's (and, with the map's distances unclamped, flung points out or made them
+    NaN on the H100/H200). So every matmul of the program asks for HIGHEST (no TF32 on a
+    CPU to show the difference; the gpu test below checks the layout there)."""
     text = str(jax.make_jaxpr(
         lambda x, y0: probes._tsne(x, y0, 2.0, 3, 12.0, 1, 50.0))(jnp.ones((8, 3)),
                                                                  jnp.ones((8, 2))))
@@ -122,8 +122,9 @@ def test_tsne_matmuls_ask_for_full_float32():
 
 @pytest.mark.gpu
 def test_tsne_on_the_gpu_keeps_every_point_near_the_layout():
-    """Session 48's H200 figures had points 10^3 units out or NaN (TF32 matmuls); on a CPU
-    the same kind of data spreads to a radius of about 40 to 70 with no stragglers."""
+    """Session 48's H200 figures had points 10^3 units out or NaN (TF32 matmuls, unclamped
+    map distances); on a CPU the same kind of data spreads to a radius of about 40 to 70
+    with no stragglers."""
     y = np.asarray(probes.tsne_2d(_walks(), perplexity=30.0))
     assert np.all(np.isfinite(y))
     r = np.linalg.norm(y - np.median(y, axis=0), axis=1)
