@@ -60,9 +60,10 @@ def test_cache_skips_finished_and_recomputes_deleted(root, monkeypatch):
     assert "duskill/speed: 0.0%" in md  # Source -> Level 3 drop
     assert "| DuSkill | wind | level3 | 3.75 | 0.00 | 0.25 |  |" in md  # why stages failed
     assert "| DuSkill | speed |" not in md
-    # which stages failed: omega columns in numeric order, sub-tasks that occur
-    assert "| method | domain | level | omega 0 | omega 8 | door |" in md
-    assert "| DuSkill | wind | level3 | 1.00 (0.00) | 0.75 (0.25) | 0.75 (0.25) |" in md
+    # which stages failed: omega columns in numeric order, sub-tasks that occur, positions
+    assert "| method | domain | level | omega 0 | omega 8 | door | stage 1 |" in md
+    assert ("| DuSkill | wind | level3 | 1.00 (0.00) | 0.75 (0.25) | 0.75 (0.25) | "
+            "0.75 (0.25) |") in md
     record = json.load(open(os.path.join(out, "table1.json")))
     assert len(record["cells"]) == 4
 
@@ -349,15 +350,24 @@ def test_tables_command_refuses_to_overwrite_a_table(tmp_path, capsys):
 
     src, out = str(tmp_path / "src"), str(tmp_path / "out")
     tables.write_json(cell_path(src, "bc", "wind", "source"), _cell("BC", "wind", "source", 3.9))
-    assert main(["tables", src, "--out", out, "--domains", "wind"]) == 0
+    src2 = str(tmp_path / "src2")  # a run that wrote its own table, with its time
+    tables.write_json(cell_path(src2, "bc", "wind", "level1"), _cell("BC", "wind", "level1", 3.7))
+    tables.write_json(os.path.join(src2, "table1.json"), {"wall_s": 412.5})
+    assert main(["tables", src, src2, "--out", out, "--domains", "wind"]) == 0
     md = open(os.path.join(out, "table1.md")).read()
     assert "| wind | source | 3.90 ± 0.10 | 3.32 ± 0.41 |" in md
+    assert f"gathered from (each run's wall time): {src} (—); {src2} (412.5 s)" in md
+    record = json.load(open(os.path.join(out, "table1.json")))
+    assert record["wall_s"] is None and record["gathered_from"] == {src: None, src2: 412.5}
     with pytest.raises(SystemExit, match="table1.md exists; pass --overwrite"):
         main(["tables", src, "--out", out])
     with pytest.raises(SystemExit, match="unknown level 'level9'"):
         main(["tables", src, "--out", str(tmp_path / "o2"), "--levels", "level9"])
     assert not (tmp_path / "o2").exists()
     assert main(["tables", src, "--out", out, "--overwrite", "--domains", "wind"]) == 0
+    (tmp_path / "src2" / "table1.json").write_text("{")
+    with pytest.raises(SystemExit, match="table1.json is not valid JSON"):
+        main(["tables", src2, "--out", out, "--overwrite", "--domains", "wind"])
 
 
 def test_write_curve_writes_every_point_of_every_method(tmp_path):

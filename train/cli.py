@@ -310,14 +310,16 @@ def cmd_table1(args) -> int:
 def cmd_tables(args) -> int:
     """Gathers the cells of several table runs into --out and writes one table of them."""
     from duskill_mjx.methods import method_names
-    from train.tables import TableConfig, gather_cells, write_tables
+    from train.tables import TableConfig, gather_cells, source_wall, write_tables
 
     try:
         paths = [os.path.join(args.out, f"{args.name}.{ext}") for ext in ("md", "csv", "json")]
         there = [p for p in paths if os.path.exists(p)]
         if there and not args.overwrite:
             raise ValueError(f"{there[0]} exists; pass --overwrite to write the table again")
-        # --methods, --domains and --levels are checked before any cell is copied
+        # --methods, --domains, --levels and the sources' own tables are checked before
+        # any cell is copied
+        walls = {src: source_wall(src, args.name) for src in args.sources}
         TableConfig(data="-", out=args.out, methods=tuple(args.methods or ["duskill"]),
                     domains=tuple(args.domains), levels=tuple(args.levels))
         keys = gather_cells(args.sources, args.out, overwrite=args.overwrite,
@@ -333,7 +335,7 @@ def cmd_tables(args) -> int:
                           domains=tuple(args.domains), levels=tuple(args.levels))
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
-    write_tables(cfg, name=args.name)
+    write_tables(cfg, wall_s=None, name=args.name, gathered_from=walls)
     with open(paths[0]) as f:
         print(f.read())
     print(f"gathered {len(keys)} cells into {args.out}/cells; wrote {args.out}/{args.name}.md, "

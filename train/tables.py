@@ -708,26 +708,38 @@ def run_table(cfg: TableConfig, log: Callable[[str], None] = print,
 
 
 def stage_lines(cells: dict, names: dict) -> list[str]:
-    """Markdown lines: per cell, the share of stages completed, by the stage's omega and by
-    its sub-task, with the share timed out in parentheses (cells recorded since the
-    per-stage counts were; none: no lines)."""
+    """Markdown lines: per cell, the share of stages completed, by the stage's omega, by
+    its sub-task and by its position in the sequence (1 to 4), with the share timed out in
+    parentheses (cells recorded since the per-stage counts were; none: no lines)."""
     rows = [(m, d, lv, c["stages"]) for (m, d, lv), c in cells.items() if c and c.get("stages")]
     if not rows:
         return []
     omegas = sorted({w for *_, st in rows for w in st["by_omega"]}, key=float)
     subtasks = [t for t in envs.SUBTASKS if any(t in st["by_subtask"] for *_, st in rows)]
+    positions = sorted({p for *_, st in rows for p in st.get("by_position", {})}, key=int)
     share = lambda g: ("" if g is None else
                        f"{g['completed'] / g['stages']:.2f} ({g['timed_out'] / g['stages']:.2f})")
-    lines = ["", "Per stage: share of stages completed (share timed out), by the stage's omega "
-                 "and by its sub-task.", "",
-             "| method | domain | level | " + " | ".join(f"omega {w}" for w in omegas) + " | "
-             + " | ".join(subtasks) + " |",
-             "|---|---|---|" + "---:|" * (len(omegas) + len(subtasks))]
+    lines = ["", "Per stage: share of stages completed (share timed out), by the stage's "
+                 "omega, by its sub-task and by its position in the sequence.", "",
+             "| method | domain | level | " + " | ".join(
+                 [f"omega {w}" for w in omegas] + subtasks + [f"stage {p}" for p in positions])
+             + " |",
+             "|---|---|---|" + "---:|" * (len(omegas) + len(subtasks) + len(positions))]
     for m, d, lv, st in rows:
+        groups = ([st["by_omega"].get(w) for w in omegas]
+                  + [st["by_subtask"].get(t) for t in subtasks]
+                  + [st.get("by_position", {}).get(p) for p in positions])
         lines.append(f"| {names.get(m, m)} | {d} | {lv} | "
-                     + " | ".join(share(st["by_omega"].get(w)) for w in omegas) + " | "
-                     + " | ".join(share(st["by_subtask"].get(t)) for t in subtasks) + " |")
+                     + " | ".join(share(g) for g in groups) + " |")
     return lines
+
+
+def source_wall(src: str, name: str = "table1") -> Optional[float]:
+    """The ``wall_s`` of the table that the run in ``src`` wrote (``src/<name>.json``), or
+    None where it wrote none or was itself gathered. A corrupt file raises ValueError."""
+    record = _read_json(os.path.join(src, f"{name}.json"), "delete it or gather without it")
+    wall = (record or {}).get("wall_s")
+    return float(wall) if isinstance(wall, (int, float)) else None
 
 
 def gather_cells(sources, out: str, overwrite: bool = False, methods=None, domains=None,
@@ -894,8 +906,17 @@ def settings_lines(cells: dict, names: dict) -> list:
     return lines
 
 
-def write_tables(cfg: TableConfig, wall_s: float = 0.0, name: str = "table1") -> dict:
-    """<name>.md / .csv / .json from the cached cells (ours beside the paper's)."""
+def write_tables(cfg: TableConfig, wall_s: Optional[float] = 0.0, name: str = "table1",
+                 gathered_from: Optional[dict] = None) -> dict:
+    """<name>.md / .csv / .json from the cached cells (ours beside the paper's).
+
+    Args:
+      wall_s: the run's seconds, recorded in the JSON; None for a gathered table, whose
+        cells were computed by other runs.
+      gathered_from: for a gathered table, each source folder's own ``wall_s`` (None where
+        the source holds no ``<name>.json``), recorded in the JSON and listed in the
+        Markdown, so that the table's time is the sum of its runs'.
+    """
     cells = {(m.lower(), d, lv): load_cell(cfg.out, m, d, lv)
              for m in cfg.methods for d in cfg.domains for lv in cfg.levels}
     names = {m.lower(): (c or {}).get("method", m) for (m, _, _), c in cells.items() if c}
@@ -951,15 +972,20 @@ def write_tables(cfg: TableConfig, wall_s: float = 0.0, name: str = "table1") ->
                   f"{sorted({str(c.get('commit')) for c in done})}; sources: "
                   f"{sorted({str(c.get('source')) for c in done})}"]
     lines += settings_lines(cells, names)
+    if gathered_from:
+        lines += ["", "gathered from (each run's wall time): " + "; ".join(
+            f"{src} ({'—' if w is None else f'{w:.1f} s'})" for src, w in gathered_from.items())]
     for ext, text in (("md", lines), ("csv", csv)):
         write_text(os.path.join(cfg.out, f"{name}.{ext}"), "\n".join(text) + "\n")
     record = dict(config=jsonable(dataclasses.asdict(cfg)),
                   wall_s=wall_s, drops=drops,
                   cells=[c for c in done])
+    if gathered_from is not None:
+        record["gathered_from"] = dict(gathered_from)
     write_json(os.path.join(cfg.out, f"{name}.json"), record)
     return record
 
 
 __all__ = ["TableConfig", "cell_path", "fewshot_curve", "fit_fewshot_runs", "first_trajectories",
-           "gather_cells", "load_cell", "load_models", "run_method", "run_table", "write_tables",
-           "TABLE1_METHODS"]
+           "gather_cells", "load_cell", "load_models", "run_method", "run_table", "source_wall",
+           "write_tables", "TABLE1_METHODS"]
