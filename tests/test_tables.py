@@ -423,6 +423,45 @@ def test_curve_cache_computes_each_method_once_and_refuses_other_settings(root, 
     assert computed == ["duskill", "spirl-c"]
 
 
+def _shots_manifest(root, trajectories, skip_last=False):
+    """A manifest listing a few-shot set of ``trajectories`` per speed Level-3 target."""
+    from experts import suite
+
+    targets = suite.configs("level3", "fewshot")
+    entries = [dict(file=df.dataset_path("speed", "level3", "fewshot", t), domain="speed",
+                    level="level3", split="fewshot", configs=[df.config_to_json(t)],
+                    trajectories=trajectories, requested=trajectories, attempts=trajectories,
+                    failed=0, success_rate=1.0, seeds=list(range(trajectories)),
+                    sha256="0" * 64, shape={"T": 10})
+               for t in targets[:len(targets) - skip_last]]
+    df.write_manifest(root, df.new_manifest({"tool": "test"}, entries))
+    return root
+
+
+def test_reproduce_refuses_short_shots_data_before_any_table_runs(root, tmp_path, monkeypatch):
+    """The curve's few-shot folder is checked against max(shots) up front, so a folder made
+    with the default 3 few-shot trajectories fails at once, not after Tables 1 to 3."""
+    from train import reproduce
+
+    data, out = root
+    ran = []
+    monkeypatch.setattr(reproduce, "run_table", lambda *a, **k: ran.append("table"))
+    short = _shots_manifest(str(tmp_path / "short"), 3)
+    with pytest.raises(ValueError, match=r"short/manifest.json: speed/level3/fewshot/.*\.npz "
+                                         r"has 3 trajectories, the curve needs 20"):
+        reproduce.reproduce(data, out, shots_data=short, parts=("table1", "curve"))
+    gap = _shots_manifest(str(tmp_path / "gap"), 20, skip_last=True)
+    with pytest.raises(ValueError, match=r"gap/manifest.json: speed/level3/fewshot has no config"):
+        reproduce.reproduce(data, out, shots_data=gap, parts=("table1", "curve"))
+    with pytest.raises(ValueError, match="unknown preset 'gpu'"):
+        reproduce.reproduce(data, out, preset="gpu", parts=("table2",))
+    assert ran == [] and not os.path.exists(out)
+    reproduce.check_shots_data(short, reproduce.curve_shots("cpu", (1, 3, 5, 10, 20)))  # <= 2
+    reproduce.check_shots_data(_shots_manifest(str(tmp_path / "full"), 20), (1, 20))
+    with pytest.raises(ValueError, match="at least 1"):
+        reproduce.check_shots_data(short, (0, 2))
+
+
 def test_git_commit_marks_a_tree_that_differs_from_its_commit(monkeypatch):
     """A record's commit says "-dirty" where tracked files were changed, so a result of
     uncommitted code (or of a device copy whose .git lags its files) does not pass for

@@ -78,10 +78,14 @@ def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optiona
     unknown = set(parts) - {"table1", "table3", "table2", "curve"}
     if unknown:
         raise ValueError(f"unknown parts {sorted(unknown)}; known: table1 table3 table2 curve")
+    if preset not in PRESETS:  # Table 2 alone would otherwise run the paper's preset
+        raise ValueError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
     curve_methods = tuple(curve_methods)
     apply_sac_preset(sac_preset, OnlineConfig().sac)  # an unknown name fails before any work
-    if "curve" in parts:  # a bad method name fails here, before any table runs
+    if "curve" in parts:  # a bad method name or short shots data fails before any table runs
         table_config(data, out, "paper", curve_methods, ("level3",))
+        if shots_data is not None:
+            check_shots_data(shots_data, curve_shots(preset, shots))
     # both tables' cached cells are checked before either computes (missing_cells refuses
     # one of other settings), so Table 3's cannot stop the run after Table 1's work
     cells = {"table1": (TABLE1_METHODS, ("source", "level1", "level2", "level3")),
@@ -120,13 +124,43 @@ def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optiona
         else:
             t0 = time.perf_counter()
             cfg = table_config(data, out, preset, curve_methods, ("level3",))
-            if preset == "cpu":
-                shots = tuple(k for k in shots if k <= 2) or (1,)
+            shots = curve_shots(preset, shots)
             curves = [cached_curve(cfg, m, shots_data, shots, log) for m in curve_methods]
             write_curve(out, curves, shots)
             record["wall_s"]["curve"] = time.perf_counter() - t0
     write_json(os.path.join(out, "reproduce.json"), record)
     return record
+
+
+def curve_shots(preset: str, shots) -> tuple[int, ...]:
+    """The curve's trajectory counts under ``preset`` (the CPU preset keeps those <= 2)."""
+    shots = tuple(int(k) for k in shots)
+    if preset == "cpu":
+        shots = tuple(k for k in shots if k <= 2) or (1,)
+    return shots
+
+
+def check_shots_data(shots_data: str, shots) -> None:
+    """Raises ValueError, naming the file, unless ``shots_data``'s manifest lists a few-shot
+    set of at least max(shots) trajectories for every speed Level-3 target (what the curve
+    fine-tunes on), so that a short or wrong folder fails before the tables run, not after.
+    """
+    from experts import suite
+    from experts.dataset_format import find_entry, manifest_path, read_manifest
+
+    if not shots or min(shots) < 1:
+        raise ValueError(f"shots {list(shots)}: every count must be at least 1")
+    manifest = read_manifest(shots_data)
+    for target in suite.configs("level3", "fewshot"):
+        try:
+            entry = find_entry(manifest, "speed", "level3", "fewshot", target)
+        except ValueError as e:
+            raise ValueError(f"{manifest_path(shots_data)}: {e}") from None
+        if entry["trajectories"] < max(shots):
+            raise ValueError(
+                f"{manifest_path(shots_data)}: {entry['file']} has {entry['trajectories']} "
+                f"trajectories, the curve needs {max(shots)} (`duskill-mjx datasets --splits "
+                f"fewshot --fewshot-per-config {max(shots)}`)")
 
 
 def cached_curve(cfg: TableConfig, name: str, shots_data: str, shots,
