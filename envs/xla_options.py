@@ -17,6 +17,7 @@ option is passed: the programs compile exactly as ``jax.jit`` would.
 
 import concurrent.futures
 import functools
+import warnings
 from typing import Any, Callable, Optional
 
 import jax
@@ -25,11 +26,36 @@ MJX_CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 """XLA options of an MJX program compiled for a CPU."""
 
 
+@functools.lru_cache(maxsize=None)
+def _cpu_takes(options: tuple) -> bool:
+    """Whether this jaxlib's CPU compiler takes ``options`` ((name, value) pairs).
+
+    XLA renames and drops options between releases, and a compile that passes one it does
+    not know fails. The options only make MJX's programs compile faster, so where a jaxlib
+    lacks one, envs.jit compiles with XLA's defaults instead and says so. (Measured: jaxlib
+    0.10.2 takes them. In session 49 a process given them, and XLA's LLVM level, as
+    XLA_FLAGS on jax 0.11.2 with CUDA ended at once; which one that XLA refused is not
+    measured.) One tiny compile per process."""
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=dict(options)).lower(
+            jax.ShapeDtypeStruct((), "float32")).compile()
+        return True
+    except Exception as e:  # XLA's INVALID_ARGUMENT ("No such compile option"), by release
+        warnings.warn(f"this jaxlib ({jax.__version__}) does not take the CPU compiler options "
+                      f"{dict(options)} ({type(e).__name__}: {str(e)[:200]}); MJX programs "
+                      "compile with XLA's defaults (slower to compile, same results)")
+        return False
+
+
 def mjx_compiler_options() -> Optional[dict]:
     """The ``compiler_options`` for a program that steps MJX on the default backend:
-    MJX_CPU_COMPILER_OPTIONS on a CPU, None (XLA's defaults) elsewhere. It asks for the
-    default backend, so call it when the program is built, not at import."""
-    return dict(MJX_CPU_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else None
+    MJX_CPU_COMPILER_OPTIONS on a CPU whose jaxlib takes them, None (XLA's defaults)
+    elsewhere. It asks for the default backend, so call it when the program is built, not
+    at import."""
+    if jax.default_backend() != "cpu":
+        return None
+    options = dict(MJX_CPU_COMPILER_OPTIONS)
+    return options if _cpu_takes(tuple(sorted(options.items()))) else None
 
 
 def jit(fun: Optional[Callable] = None, **kwargs) -> Callable:

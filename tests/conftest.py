@@ -34,8 +34,39 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 # with both; the whole suite (`pytest -n 2 --dist loadfile`, fresh clones) 744 to 902 s with
 # the defaults (four runs), 551 s at level 0 and 503 s with both. Set XLA_FLAGS yourself to
 # test with other options (XLA_FLAGS= for XLA's defaults).
-os.environ.setdefault("XLA_FLAGS",
-                      "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false")
+# They are CPU options, measured with a CPU-only jaxlib 0.10, so they are set only there:
+# XLA ends the process with status 1 on an XLA_FLAGS flag it does not take, and under
+# pytest's output capture that leaves no message at all (seen here with
+# `XLA_FLAGS=--xla_bogus_flag=1`). That is how `pytest -m gpu` ended on session 49's H200
+# (jax 0.11.2 with its CUDA plugin): status 1, nothing printed. Elsewhere the tests run
+# with XLA's defaults, only slower to compile.
+
+
+def _gpu_plugin_installed() -> bool:
+    """Whether a GPU PJRT plugin of jax (jax-cuda*-plugin, jax-rocm*-plugin) is installed,
+    so that jax would run the tests on a GPU. Read from the installed packages' metadata,
+    since importing jax here would fix its options before XLA_FLAGS is set."""
+    from importlib import metadata
+
+    names = ((d.metadata["Name"] or "").lower().replace("_", "-")
+             for d in metadata.distributions())
+    return any(n.startswith(("jax-cuda", "jax-rocm")) and n.endswith("-plugin") for n in names)
+
+
+def _jaxlib_measured() -> bool:
+    """Whether the installed jaxlib is of the release line the flags were measured with."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("jaxlib").startswith("0.10.")
+    except metadata.PackageNotFoundError:
+        return False
+
+
+if _jaxlib_measured() and (os.environ.get("JAX_PLATFORMS", "").strip().lower() == "cpu"
+                           or not _gpu_plugin_installed()):
+    os.environ.setdefault("XLA_FLAGS",
+                          "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -358,10 +358,12 @@ def test_config_validation():
 
 def test_mjx_jit_hands_its_options_to_xla(monkeypatch):
     """envs.jit is jax.jit plus MJX_CPU_COMPILER_OPTIONS on a CPU: the three call forms
-    compute what jax.jit does, and the options reach XLA's compiler (an option XLA does not
-    know fails the compile, which it could not if they were dropped)."""
-    assert envs.mjx_compiler_options() == (envs.MJX_CPU_COMPILER_OPTIONS
-                                           if jax.default_backend() == "cpu" else None)
+    compute what jax.jit does, the options reach XLA's compiler (an option XLA does not
+    know fails the compile, which it could not if they were dropped), and where this
+    jaxlib does not take one, envs.jit warns and compiles with XLA's defaults."""
+    taken = jax.default_backend() == "cpu" and envs.xla_options._cpu_takes(
+        tuple(sorted(envs.MJX_CPU_COMPILER_OPTIONS.items())))  # False where a jaxlib lacks one
+    assert envs.mjx_compiler_options() == (envs.MJX_CPU_COMPILER_OPTIONS if taken else None)
 
     def f(x, n):
         return x * n
@@ -376,10 +378,17 @@ def test_mjx_jit_hands_its_options_to_xla(monkeypatch):
     np.testing.assert_array_equal(jax.jit(lambda v: g(v) + 1)(x), x * 3 + 1)
     assert "mul" in str(jax.make_jaxpr(g)(x))
     if jax.default_backend() == "cpu":
-        monkeypatch.setattr(envs.xla_options, "MJX_CPU_COMPILER_OPTIONS",
-                            {"xla_no_such_option_of_duskill_mjx": True})
+        bogus = {"xla_no_such_option_of_duskill_mjx": True}
+        monkeypatch.setattr(envs.xla_options, "MJX_CPU_COMPILER_OPTIONS", bogus)
+        # an option this jaxlib does not take is dropped, with a warning naming it ...
+        with pytest.warns(UserWarning, match="xla_no_such_option_of_duskill_mjx"):
+            assert envs.mjx_compiler_options() is None
+        np.testing.assert_array_equal(envs.jit(lambda v: v - 1)(x), x - 1)
+        # ... and one it takes reaches XLA's compiler: told that the bogus one is taken,
+        # envs.jit hands it on and the compile fails on it
+        monkeypatch.setattr(envs.xla_options, "_cpu_takes", lambda options: True)
         with pytest.raises(Exception, match="xla_no_such_option_of_duskill_mjx"):
-            envs.jit(lambda v: v - 1)(x)
+            envs.jit(lambda v: v - 2)(x)
 
 
 def test_in_background_returns_the_result_or_raises_its_error():
