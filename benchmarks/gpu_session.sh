@@ -9,6 +9,7 @@
 #       bash benchmarks/gpu_session.sh
 #
 # STEPS (space-separated, run in order; the *ARGS variables are passed through):
+#   gt       the GPU-marked tests (`python -m pytest -v -rA -m gpu tests`), log in $R/log_gt.txt
 #   env      env throughput (ENVARGS replaces its batch list, e.g. "--batch 2556 4096")
 #   acc      expert acceptance (ACCARGS)       cfg  every appendix configuration (CFGARGS)
 #   mat      domain matrix (MATARGS)           ds   dataset suite timing, both round-1
@@ -108,6 +109,7 @@ for s in ${STEPS}; do
   mkdir -p $O; K=""; [ $O = $R ] && K="--keep /tmp/suite"  # only the plain ds step keeps its suite
   run() { step $s env XLA_FLAGS="$X" "$@"; }
   case $b in
+    gt) run python -m pytest -v -rA -m gpu tests -p no:cacheprovider ;;
     env) run python benchmarks/env_throughput.py --steps 100 --repeats 2 --out $O ${ENVARGS:---batch 4096 16384 65536} ;;
     acc) run python benchmarks/expert_acceptance.py --episodes 100 --out $O ${ACCARGS:-} ;;
     cfg) run python benchmarks/config_check.py --episodes 20 --out $O ${CFGARGS:-} ;;
