@@ -169,7 +169,8 @@ def split_indices(key: jax.Array, n: int, test_fraction: float,
 @partial(jax.jit, static_argnames=("num_classes", "steps"))
 def fit_logistic(x: jax.Array, y: jax.Array, weight: jax.Array, *, num_classes: int,
                  l2: float, lr: float, steps: int) -> tuple[jax.Array, jax.Array]:
-    """Multinomial logistic regression by full-batch Adam from zero weights.
+    """Multinomial logistic regression by full-batch Adam from zero weights, its matmuls in
+    full float32 on every backend.
 
     Minimises sum_i w_i CE(softmax(x_i W + b), y_i) / sum_i w_i + 0.5 * l2 * ||W||^2
     (weights let callers pad rows with w = 0 to a common shape; a strongly convex
@@ -191,7 +192,8 @@ def fit_logistic(x: jax.Array, y: jax.Array, weight: jax.Array, *, num_classes: 
     onehot = jax.nn.one_hot(y, num_classes)
 
     def loss(p):
-        logits = x @ p["w"] + p["b"]
+        # full float32 (_dot), so that a GPU's TF32 does not move the probe off a CPU's fit
+        logits = _dot(x, p["w"]) + p["b"]
         ce = -jnp.sum(weight * jnp.sum(onehot * jax.nn.log_softmax(logits), axis=-1))
         ce = ce / jnp.maximum(jnp.sum(weight), 1.0)
         return ce + 0.5 * l2 * jnp.sum(p["w"] ** 2)

@@ -120,6 +120,17 @@ def test_tsne_matmuls_ask_for_full_float32():
     assert text.count("precision=(Precision.HIGHEST, Precision.HIGHEST)") == dots
 
 
+def test_probe_fit_matmuls_ask_for_full_float32():
+    """The probe's fit (forward and gradient) asks for HIGHEST too, so that its accuracy on
+    a GPU is not a TF32 one."""
+    text = str(jax.make_jaxpr(
+        lambda x: probes.fit_logistic(x, jnp.zeros(8, jnp.int32), jnp.ones(8), num_classes=3,
+                                      l2=1e-3, lr=0.1, steps=2))(jnp.ones((8, 3))))
+    dots = text.count("dot_general[")
+    assert dots >= 2  # the logits and their gradient
+    assert text.count("precision=(Precision.HIGHEST, Precision.HIGHEST)") == dots
+
+
 @pytest.mark.gpu
 def test_tsne_on_the_gpu_keeps_every_point_near_the_layout():
     """Session 48's H200 figures had points 10^3 units out or NaN (TF32 matmuls, unclamped
