@@ -135,4 +135,20 @@ class DuSkillConfig:
         return self.fuse_heads
 
 
-__all__ = ["DuSkillConfig"]
+SAMPLER_FIELDS = ("zeta", "sample_steps", "clip_x0")
+"""DuSkillConfig fields that only the reverse-diffusion sampler reads (evaluation and
+online rollouts): pretraining and the few-shot step compute the same with any values of
+them, so models pretrained under one sampler serve every other."""
+
+
+def pretraining_view(config):
+    """``config`` with its :data:`SAMPLER_FIELDS` (where it has them) at their defaults: what
+    a pretraining identity records, so that e.g. a DDIM evaluation reuses the models of the
+    full sampler's. A config without those fields is returned as it is."""
+    names = {f.name: f for f in dataclasses.fields(config)}
+    reset = {n: names[n].default for n in SAMPLER_FIELDS
+             if n in names and names[n].default is not dataclasses.MISSING}
+    return dataclasses.replace(config, **reset) if reset else config
+
+
+__all__ = ["DuSkillConfig", "SAMPLER_FIELDS", "pretraining_view"]

@@ -294,6 +294,76 @@ def test_cached_cell_computed_under_other_settings_is_refused_before_work(tmp_pa
     assert calls == []
 
 
+def test_sampler_is_a_recorded_config_field_that_pretraining_ignores(tmp_path, monkeypatch):
+    """--sample-steps sets the diffusion methods' config field, so a cell records its
+    sampler and a cached cell of another sampler is refused; the pretraining identity holds
+    the sampler fields at their defaults, so a DDIM cell loads the full sampler's models;
+    bad values fail before any work."""
+    import jax
+    import jax.numpy as jnp
+
+    from duskill_mjx.config import DuSkillConfig, pretraining_view
+    from duskill_mjx.methods import make_method
+    from duskill_mjx.methods.spirl import SPiRLConfig
+    from test_data_sampler import make_traj
+
+    root, out = str(tmp_path / "data"), str(tmp_path / "out")
+    _manifest_with_speed_source(root, make_traj((12, 9, 14)))
+    manifest = df.read_manifest(root)
+    cfg = TableConfig(data=root, out=out, methods=("duskill",), domains=("speed",),
+                      levels=("source",))
+    ident = lambda config: tables.pretrain_identity(
+        cfg, "duskill", make_method("duskill", config=config), "speed", "source", manifest)
+    full = ident(DuSkillConfig())
+    assert full["config"]["sample_steps"] is None
+    for sampler in (dict(sample_steps=10), dict(zeta=0.5), dict(clip_x0=False)):
+        assert ident(DuSkillConfig(**sampler)) == full
+    assert ident(DuSkillConfig(delta=0.25)) != full  # guidance is trained: not a sampler field
+    assert pretraining_view(SPiRLConfig(latent=3)) == SPiRLConfig(latent=3)
+
+    items = tables.sampler_items(("bc", "duskill", "DuSkill*", "du", "hdu", "spirl-c"), 10)
+    assert items == ["duskill.sample_steps=10", "duskill*.sample_steps=10",
+                     "du.sample_steps=10", "hdu.sample_steps=10"]
+    assert tables.sampler_items(("duskill",), None) == []
+    for methods, steps, match in [(("duskill",), 0, "must be an int >= 1, got 0"),
+                                  (("bc", "spirl-c"), 5, "none of the methods")]:
+        with pytest.raises(ValueError, match=match):
+            tables.sampler_items(methods, steps)
+
+    # the method decodes with its config's sampler: a scan of 5 steps, not the full 50
+    tiny = dict(hidden=8, depth=1, time_embed_dim=4, horizon=2, latent_rho=2, latent_sigma=2,
+                obs_size=3)
+    for steps, length in ((5, "length=5"), (None, "length=50")):
+        m = make_method("duskill", config=DuSkillConfig(sample_steps=steps, **tiny))
+        params = m.init(jax.random.PRNGKey(0))
+        policy = m.init_policy(params)
+        text = str(jax.make_jaxpr(lambda o: m.act(params, policy, o, 0, m.init_carry(),
+                                                  jax.random.PRNGKey(1))[0])(jnp.zeros(3)))
+        assert length in text, steps
+
+    from train import cli
+    calls = []
+    monkeypatch.setattr(tables, "run_method", lambda cfg, name, cells, log=print:
+                        calls.append(name))
+    method = make_method("duskill")
+    rec = dict(_cell("DuSkill", "speed", "source", 3.0), config=tables.cell_config(method),
+               **tables.cell_protocol(cfg, "duskill", method, "speed", "source", manifest))
+    tables.write_json(cell_path(out, "duskill", "speed", "source"), rec)
+    args = ["table1", "--data", root, "--out", out, "--methods", "duskill", "--domains",
+            "speed", "--levels", "source"]
+    assert cli.main(args) == 0 and calls == []  # the full sampler's cell: cached
+    with pytest.raises(SystemExit, match="another config of DuSkill \\(sample_steps: "
+                                         "cached None, now 10\\)"):
+        cli.main(args + ["--sample-steps", "10"])
+    for extra, match in [(["--sample-steps", "0"], "must be an int >= 1"),
+                         (["--sample-steps", "60"], "sample_steps must be None or an int in"),
+                         (["--sample-steps", "5", "--config", "duskill.sample_steps=5"],
+                          "given twice")]:
+        with pytest.raises(SystemExit, match=match):
+            cli.main(args + extra)
+    assert calls == []
+
+
 def test_gather_cells_makes_one_table_of_several_runs(tmp_path):
     """Cells of runs made elsewhere join one table; a conflict is refused before any write."""
     a, b, out = (str(tmp_path / n) for n in ("a", "b", "out"))

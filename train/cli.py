@@ -279,13 +279,10 @@ def cmd_table1(args) -> int:
     from duskill_mjx.fewshot import FewShotConfig
 
     try:
-        from train.tables import TableConfig, parse_config_overrides
+        from train.tables import TableConfig, parse_config_overrides, sampler_items
 
-        overrides = {m: dict(kw) for m, kw in parse_config_overrides(args.config, args.methods)}
-        if args.sample_steps:
-            for m in args.methods:
-                if m.lower() in ("duskill", "du", "hdu"):
-                    overrides.setdefault(m.lower(), {})["sample_steps"] = args.sample_steps
+        items = list(args.config or []) + sampler_items(args.methods, args.sample_steps)
+        overrides = {m: dict(kw) for m, kw in parse_config_overrides(items, args.methods)}
         cfg = TableConfig(data=args.data, out=args.out, methods=tuple(args.methods),
                           domains=tuple(args.domains), levels=tuple(args.levels),
                           seeds=args.seeds, episodes=args.episodes,
@@ -527,8 +524,11 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--chunk", type=int, default=5000, help="pretraining steps per chunk")
     tb.add_argument("--fewshot-steps", type=int, default=2000, help="default 2000")
     tb.add_argument("--max-steps", type=int, default=0, help="evaluation episode cap")
-    tb.add_argument("--sample-steps", type=int, default=0,
-                    help="diffusion sampler steps at evaluation (default: the full K)")
+    tb.add_argument("--sample-steps", type=int, default=None,
+                    help="the diffusion decoders' sampler steps at evaluation (DuSkill, "
+                         "DuSkill*, DU, HDU; default: the full K-step DDPM, fewer: DDIM): "
+                         "METHOD.sample_steps=N of --config for each of them, so the cells "
+                         "record it, and they load the full sampler's pretrained models")
     tb.add_argument("--seed", type=int, default=0)
     tb.add_argument("--config", action="append", metavar="METHOD.FIELD=VALUE",
                     help="a config field of one of --methods, e.g. fist*.negatives=batch "

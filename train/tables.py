@@ -61,7 +61,7 @@ class TableConfig:
     fewshot: FewShotConfig = FewShotConfig()
     max_steps: Optional[int] = None  # evaluation episode cap; None: the env's 3000
     seed: int = 0
-    method_overrides: tuple = ()  # ((method, {factory kwargs}), ...), e.g. sample_steps
+    method_overrides: tuple = ()  # ((method, {factory kwargs}), ...), e.g. a config
     embeddings: bool = True  # DuSkill: embedding figure + probes per non-source cell
 
     def __post_init__(self):
@@ -244,16 +244,41 @@ def parse_config_overrides(items, methods) -> tuple:
     return tuple(out)
 
 
+def sampler_items(methods, steps: Optional[int]) -> list[str]:
+    """``--config`` items that set ``sample_steps`` = ``steps`` for every method of
+    ``methods`` whose config has that field (the diffusion decoders'); none for ``steps``
+    None. Being a config field, the sampler is recorded in the cells (a cached cell of
+    another sampler is refused), while :func:`pretrain_identity` ignores it.
+
+    Raises:
+      ValueError: ``steps`` < 1, or no method of ``methods`` samples a diffusion decoder.
+    """
+    if steps is None:
+        return []
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"--sample-steps must be an int >= 1, got {steps!r}")
+    takers = [m for m in methods
+              if "sample_steps" in {f.name for f in dataclasses.fields(make_method(m).config)}]
+    if not takers:
+        raise ValueError(f"--sample-steps {steps}: none of the methods ({', '.join(methods)}) "
+                         "has a diffusion decoder (those that do: duskill, duskill*, du, hdu)")
+    return [f"{m.lower()}.sample_steps={steps}" for m in takers]
+
+
 def pretrain_identity(cfg: TableConfig, name: str, method, domain: str, level: str,
                       manifest: dict) -> dict:
     """What a cell's pretrained models depend on: the pretraining program (the method's
     ``pretrain_name``, else its registry name, and its config), the schedule (steps, seeds,
     first seed) and the training set (its sha256). Cells of two methods with equal
     identities have the same models (a run trains as it would alone: the sampler draws a
-    dataset's windows whatever is stacked beside it)."""
+    dataset's windows whatever is stacked beside it). The config's sampler fields
+    (:data:`duskill_mjx.config.SAMPLER_FIELDS`) are recorded at their defaults, since
+    pretraining does not read them: a cell evaluated with a DDIM sampler loads the models
+    of the full sampler's cell."""
+    from duskill_mjx.config import pretraining_view
     from experts.dataset_format import find_entry
 
-    config = jsonable(dataclasses.asdict(method.config))
+    config = jsonable(dataclasses.asdict(pretraining_view(method.config)))
     return dict(pretrain=method.pretrain_name or name.lower(), config=config,
                 steps=cfg.pretrain_steps or method.config.num_steps, seeds=cfg.seeds,
                 seed=cfg.seed, data=find_entry(manifest, domain, level, "train")["sha256"])
@@ -987,5 +1012,5 @@ def write_tables(cfg: TableConfig, wall_s: Optional[float] = 0.0, name: str = "t
 
 
 __all__ = ["TableConfig", "cell_path", "fewshot_curve", "fit_fewshot_runs", "first_trajectories",
-           "gather_cells", "load_cell", "load_models", "run_method", "run_table", "source_wall",
-           "write_tables", "TABLE1_METHODS"]
+           "gather_cells", "load_cell", "load_models", "run_method", "run_table", "sampler_items",
+           "source_wall", "write_tables", "TABLE1_METHODS"]

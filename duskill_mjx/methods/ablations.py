@@ -160,7 +160,7 @@ def make_plain_diffusion(config: DuSkillConfig, hierarchical: bool) -> PlainDiff
 
 
 def _make_method(config: DuSkillConfig, hierarchical: bool, name: str,
-                 sample_steps: Optional[int], fewshot_lr: Optional[float]) -> Method:
+                 fewshot_lr: Optional[float]) -> Method:
     model = make_plain_diffusion(config, hierarchical)
     h = config.horizon
     priors = ("prior_rho", "prior_sigma") if hierarchical else ("prior_rho",)
@@ -192,7 +192,7 @@ def _make_method(config: DuSkillConfig, hierarchical: bool, name: str,
         new = model.latents(skill, obs, k_pi)
         pick = (t % h) == 0
         zs = tuple(jnp.where(pick, n, c) for n, c in zip(new, carry))
-        return model.decode(skill, obs, zs, k_dec, steps=sample_steps), zs
+        return model.decode(skill, obs, zs, k_dec), zs
 
     return Method(name=name, config=config, horizon=h, init=model.init,
                   pretrain_loss=model.loss, init_policy=init_policy,
@@ -201,18 +201,16 @@ def _make_method(config: DuSkillConfig, hierarchical: bool, name: str,
 
 
 def make_du_method(config: DuSkillConfig = DuSkillConfig(), *, name: str = "DU",
-                   sample_steps: Optional[int] = None,
                    fewshot_lr: Optional[float] = None) -> Method:
-    """DU as a Method. Policy {"pi_rho"}; carry (z (Lr,),). ``sample_steps`` (static)
-    overrides the decoder's sampler steps at evaluation, as for DuSkill."""
-    return _make_method(config, False, name, sample_steps, fewshot_lr)
+    """DU as a Method. Policy {"pi_rho"}; carry (z (Lr,),). Its decoder samples as
+    ``config.sample_steps`` says, as DuSkill's does."""
+    return _make_method(config, False, name, fewshot_lr)
 
 
 def make_hdu_method(config: DuSkillConfig = DuSkillConfig(), *, name: str = "HDU",
-                    sample_steps: Optional[int] = None,
                     fewshot_lr: Optional[float] = None) -> Method:
     """HDU as a Method. Policy {"pi_rho", "pi_sigma"}; carry (z_rho (Lr,), z_sigma (Ls,))."""
-    return _make_method(config, True, name, sample_steps, fewshot_lr)
+    return _make_method(config, True, name, fewshot_lr)
 
 
 __all__ = ["PlainDiffusionSkill", "make_du_method", "make_hdu_method", "make_plain_diffusion"]

@@ -25,11 +25,11 @@ from duskill_mjx.method import Method
 
 
 def make_duskill_method(config: DuSkillConfig = DuSkillConfig(), *,
-                        name: Optional[str] = None, sample_steps=None, fewshot_lr=None,
+                        name: Optional[str] = None, fewshot_lr=None,
                         finetune_decoder: bool = False) -> Method:
-    """DuSkill's Method. ``sample_steps`` (static) overrides the decoder's sampler steps at
-    evaluation (None: ``config.sample_steps``, the full K-step DDPM by default).
-    ``finetune_decoder`` makes DuSkill*: the policy also holds {"eps_rho", "eps_sigma"},
+    """DuSkill's Method. Its decoder samples as ``config`` says (``sample_steps``: the full
+    K-step DDPM by default, a DDIM of fewer steps otherwise), so that a table cell's
+    recorded config names its sampler. ``finetune_decoder`` makes DuSkill*: the policy also holds {"eps_rho", "eps_sigma"},
     fine-tuned with it; it pretrains as DuSkill (``pretrain_name`` "duskill"). ``name``:
     the table name (None: "DuSkill" or "DuSkill*").
 
@@ -62,8 +62,7 @@ def make_duskill_method(config: DuSkillConfig = DuSkillConfig(), *,
         z_sigma = jnp.where(pick, new_sigma[0], carry[1])
         # DuSkill decodes with the pretrained params; DuSkill* with its fine-tuned decoder.
         decoder = fs.merge(policy, params) if finetune_decoder else params
-        a = model.decode(decoder, obs[None], z_rho[None], z_sigma[None], k_dec,
-                         steps=sample_steps)[0]
+        a = model.decode(decoder, obs[None], z_rho[None], z_sigma[None], k_dec)[0]
         return a, (z_rho, z_sigma)
 
     return Method(name=name, config=config, horizon=h, init=model.init,
