@@ -30,6 +30,11 @@
 #   <step>_at0 any step with XLA's GPU autotuning off (its share of the compile), into $R/at0
 #   t1       the Table-1 runner on every domain in one program (T1ARGS, e.g. "--methods
 #            duskill --levels source"); t1_<domain> the same on one domain
+#   t1s<N>   t1 with the DDIM sampler of N steps (e.g. t1s10) on t1's models: table1 with
+#            T1ARGS and --sample-steps N into /tmp/t1s<N>, after copying /tmp/t1/models
+#            there (t1 ran first, in this call or an earlier one on the warm machine); the
+#            cells load those models, so the pair differs in the sampler alone. Its
+#            cells and table come back in $R/t1s<N>
 #   t2       Table 2 (T2ARGS), reusing /tmp/t1's speed models where they exist, else
 #            pretraining
 #   t2v<tag> a variant of t2 on t2's models (e.g. t2va with T2ARGSa="--methods duskill
@@ -80,6 +85,8 @@ if [ -e $OUT/results.tgz ]; then n=1; while [ -e $OUT/results.$n.tgz ]; do n=$((
 collect() {  # the table runs' outputs into $R, then $R into partial.tgz
   mkdir -p $R/t1 $R/t2 && cp -r /tmp/t1/cells /tmp/t1/embeddings /tmp/t1/table1.* $R/t1/ 2>/dev/null
   cp -r /tmp/t1/curves /tmp/t1/fewshot_curve.* $R/t1/ 2>/dev/null
+  for t in /tmp/t1s*; do [ -d $t ] || continue; mkdir -p $R/${t#/tmp/}
+    cp -r $t/cells $t/table1.* $R/${t#/tmp/}/ 2>/dev/null; done
   for t in /tmp/t2 /tmp/t2v*; do [ -d $t ] || continue; mkdir -p $R/${t#/tmp/}
     cp $t/table2.* $t/curves.* $t/sweep_*.md $R/${t#/tmp/}/ 2>/dev/null; done
   mkdir -p $R/sw  # each method's online record, also before the table exists
@@ -127,6 +134,11 @@ for s in ${STEPS}; do
     em) run python benchmarks/energy_measure.py --data /tmp/suite --out $O ${EMARGS:-} ;;
     t1) run python -m train.cli table1 --data /tmp/suite --out /tmp/t1 "${T1A[@]}" ;;
     t1_*) d=${b#t1_}; run python -m train.cli table1 --data /tmp/suite --out /tmp/t1 --domains $d "${T1A[@]}" ;;
+    t1s*) n=${b#t1s}
+        if [ ! -d /tmp/t1/models ]; then
+          echo "skip $s: no /tmp/t1/models to start from (run t1 first)" >> $R/steps.txt; continue; fi
+        mkdir -p /tmp/$b; [ -d /tmp/$b/models ] || cp -r /tmp/t1/models /tmp/$b/
+        run python -m train.cli table1 --data /tmp/suite --out /tmp/$b "${T1A[@]}" --sample-steps $n ;;
     t2) m=$(t1_models)  # else t2 pretrains
         run python -m train.cli table2 --data /tmp/suite $m --out /tmp/t2 ${T2ARGS:-} ;;
     t2v*) v=T2ARGS${b#t2v}; m=$(t1_models)
