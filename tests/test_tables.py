@@ -551,6 +551,16 @@ def test_git_commit_marks_a_tree_that_differs_from_its_commit(monkeypatch):
     assert tables.git_commit() == "abc1234-dirty"
 
 
+def test_records_name_the_code_loaded_not_the_checkout_at_the_end(monkeypatch):
+    """Results take the commit and digest of the code when train.tables was imported: a
+    commit made in the checkout while a run goes on must not be named by its records."""
+    loaded = tables.loaded_code()
+    assert loaded == tables._LOADED and len(loaded[1]) == 12
+    monkeypatch.setattr(tables, "git_commit", lambda: "later00")
+    monkeypatch.setattr(tables, "source_digest", lambda root=None: "0" * 12)
+    assert tables.loaded_code() == loaded
+
+
 def test_source_digest_follows_the_code_files_and_nothing_else(tmp_path):
     """The digest recorded beside the commit changes with a code or asset file's bytes or
     name, not with bytecode, other files or timestamps, and a copy of a tree has its

@@ -39,7 +39,7 @@ from experts.dataset_format import jsonable, write_bytes, write_text
 from train.online import (ONLINE_LEVELS, SAC_PRESETS, STATIC_SAC, OnlineConfig, RunInputs,
                           make_train, online_agent, parse_assignments, run_online, sac_preset,
                           upgraded_online)
-from train.tables import cell_config, git_commit, load_models, source_digest
+from train.tables import cell_config, load_models, loaded_code
 
 RESULT_FORMAT = "duskill-mjx-online-v1"
 
@@ -262,6 +262,7 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
                          log=lambda m: log(f"[{method.name}] {m}"), groups=_log_groups(run_info))
     online_s = time.perf_counter() - t1
     record = summarize(cfg, name, method, run_info, logs)
+    commit, source = loaded_code()
     record.update(pretrain_steps=cfg.pretrain_steps or method.config.num_steps,
                   # online: the run's whole wall time over every call that trained it
                   # (a resumed run's counts the calls before this one); online_this_call:
@@ -273,7 +274,7 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
                   device=jax.devices()[0].device_kind, schedule=sch._asdict(),
                   online=jsonable(dataclasses.asdict(cfg.online)),
                   config={"method": method.name, **jsonable(dataclasses.asdict(method.config))},
-                  commit=git_commit(), source=source_digest(), logs=logs)
+                  commit=commit, source=source, logs=logs)
     write_text(os.path.join(cfg.out, "online", name, "result.json"),
                   json.dumps(record, indent=1))
     return record
@@ -496,9 +497,10 @@ def write_table2(cfg: Table2Config, records: list[dict], wall_s: float) -> dict:
     png = draw_curves(series, [ROW_NAMES.get(lv, lv) for lv in cfg.levels], list(cfg.levels),
                       cfg.online.total_env_steps)
     write_bytes(os.path.join(cfg.out, "curves.png"), png)
+    commit, source = loaded_code()
     record = dict(format="duskill-mjx-table2-v1", device=device, cards=cards, seeds=cfg.seeds,
-                  seed=cfg.seed, domain=cfg.domain, wall_s=wall_s, commit=git_commit(),
-                  source=source_digest(),
+                  seed=cfg.seed, domain=cfg.domain, wall_s=wall_s, commit=commit,
+                  source=source,
                   online=jsonable(dataclasses.asdict(cfg.online)),
                   methods={r["key"]: {**{k: v for k, v in r.items() if k not in ("logs", "_path")},
                                       **({"record_from": r["_path"]} if "_path" in r else {})}

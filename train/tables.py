@@ -489,7 +489,7 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
 
     # --- records ----------------------------------------------------------------------
     records = []
-    commit, source = git_commit(), source_digest()
+    commit, source = loaded_code()
     fm = {k: np.asarray(v) for k, v in fmetrics.items()}
     for c, (d, lv) in enumerate(cells):
         mine = [i for i, r in enumerate(runs) if r["cell"] == c]
@@ -634,10 +634,11 @@ def fewshot_curve(cfg: TableConfig, name: str, domain: str, level: str, shots_da
         curve[k] = (float(np.mean(per_seed)), float(np.std(per_seed)))
         log(f"[{method.name}] {domain}/{level} with {k} trajectories: "
             f"{curve[k][0]:.2f} +- {curve[k][1]:.2f}")
+    commit, source = loaded_code()
     return dict(method=method.name, domain=domain, level=level, seeds=seeds,
                 episodes_per_target_and_seed=E, curve=curve,
                 wall_s=time.perf_counter() - t0, device=jax.devices()[0].device_kind,
-                commit=git_commit(), source=source_digest())
+                commit=commit, source=source)
 
 
 # The checkout's root (this file is train/tables.py in it): where git_commit asks git and
@@ -693,6 +694,18 @@ def source_digest(root: Optional[str] = None) -> str:
                         data = fh.read()
                     h.update(f"{rel}\0{len(data)}\0".encode() + data)
     return h.hexdigest()[:12]
+
+
+def loaded_code() -> tuple[Optional[str], str]:
+    """(commit, source digest) of the code this process runs: :func:`git_commit` and
+    :func:`source_digest` as they stood when this module was first imported, which is what
+    every record takes. Asked at the end of a run instead, they would name a commit made
+    in the checkout while the run was going (seen in session 50: a 10-minute CPU table
+    recorded the two commits made during it)."""
+    return _LOADED
+
+
+_LOADED = (git_commit(), source_digest())
 
 
 def missing_cells(cfg: TableConfig) -> dict[str, list[tuple[str, str]]]:
@@ -1012,5 +1025,5 @@ def write_tables(cfg: TableConfig, wall_s: Optional[float] = 0.0, name: str = "t
 
 
 __all__ = ["TableConfig", "cell_path", "fewshot_curve", "fit_fewshot_runs", "first_trajectories",
-           "gather_cells", "load_cell", "load_models", "run_method", "run_table", "sampler_items",
-           "source_wall", "write_tables", "TABLE1_METHODS"]
+           "gather_cells", "load_cell", "load_models", "loaded_code", "run_method", "run_table",
+           "sampler_items", "source_wall", "write_tables", "TABLE1_METHODS"]
