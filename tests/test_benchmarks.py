@@ -140,3 +140,46 @@ def test_keep_call_files_each_run_of_a_call_and_refuses_other_code(tmp_path, mon
         keep_call.main([str(call), "--checkout", str(repo)])
     assert "uncommitted changes" in capsys.readouterr().err
     assert not (repo / base / "call3").exists()
+
+
+def test_sampler_steps_pairs_cells_by_target_and_refuses_other_models(tmp_path):
+    """sampler_steps.py compares table runs cell by cell, the change being the mean of the
+    per-target changes with its standard error over targets; a run whose cell came from
+    other pretrained models (or any other setting but the sampler) is refused."""
+    import json
+
+    import sampler_steps
+
+    def run(name, steps, per_target, identity="models-a"):
+        cell = dict(key="duskill", method="DuSkill", domain="speed", level="level3",
+                    mean=sum(per_target.values()) / len(per_target), per_target=per_target,
+                    config={"sample_steps": steps}, pretrain_identity=identity,
+                    episodes_per_target_and_seed=5, max_steps=None, fewshot={}, fewshot_data={},
+                    seeds=1, outcomes={"over_constraint": 0.1, "timed_out": 0.2},
+                    wall_s={"evaluate": 10.0}, commit="abc", source="def", device="cpu")
+        folder = tmp_path / name / "cells" / "duskill"
+        folder.mkdir(parents=True)
+        (folder / "speed_level3.json").write_text(json.dumps(cell))
+        return str(tmp_path / name)
+
+    full = run("full", None, {"a": 4.0, "b": 3.0, "c": 2.0})
+    ddim = run("ddim", 10, {"a": 3.0, "b": 3.0, "c": 2.5})
+    rows = sampler_steps.compare([full, ddim])["rows"]
+    assert [r["sample_steps"] for r in rows] == [None, 10]
+    assert rows[0]["change"] == 0.0
+    assert abs(rows[1]["change"] - (-1.0 + 0.0 + 0.5) / 3) < 1e-12
+    # diffs -1, 0, 0.5 around their mean -1/6: sample std / sqrt(3)
+    d = [-1.0, 0.0, 0.5]
+    m = sum(d) / 3
+    assert abs(rows[1]["change_se"] - (sum((x - m) ** 2 for x in d) / 2 / 3) ** 0.5) < 1e-12
+    other = run("other", 5, {"a": 4.0, "b": 3.0, "c": 2.0}, identity="models-b")
+    with pytest.raises(ValueError, match="differs from the reference's in \\['pretrain_identity"):
+        sampler_steps.compare([full, other])
+    with pytest.raises(ValueError, match="holds no cells"):
+        sampler_steps.compare([str(tmp_path / "empty")])
+    out = tmp_path / "out"
+    assert sampler_steps.main([full, ddim, "--out", str(out)]) == 0
+    assert "| DuSkill | speed | level3 | DDIM 10 | 2.83 | -0.17 (0.44) |" in (
+        out / "sampler_steps.md").read_text()
+    with pytest.raises(SystemExit):  # published: refused without --overwrite
+        sampler_steps.main([full, ddim, "--out", str(out)])
