@@ -31,7 +31,8 @@
 #   t1       the Table-1 runner on every domain in one program (T1ARGS, e.g. "--methods
 #            duskill --levels source"); t1_<domain> the same on one domain
 #   t1s<N>   t1 with the DDIM sampler of N steps (e.g. t1s10) on t1's models: table1 with
-#            T1ARGS and --sample-steps N into /tmp/t1s<N>, after copying /tmp/t1/models
+#            T1SARGS (default T1ARGS; e.g. "--methods duskill" in a call whose T1ARGS name
+#            other methods) and --sample-steps N into /tmp/t1s<N>, after copying /tmp/t1/models
 #            there (t1 ran first, in this call or an earlier one on the warm machine); the
 #            cells load those models, so the pair differs in the sampler alone. Its
 #            cells and table come back in $R/t1s<N>
@@ -60,7 +61,7 @@
 set -u
 # T1ARGS names methods such as fist* and spirl*: split it into words without globbing, so
 # a file in the folder whose name matches cannot replace a method's name.
-set -f; T1A=(${T1ARGS:-}); set +f
+set -f; T1A=(${T1ARGS:-}); T1S=(${T1SARGS:-${T1ARGS:-}}); set +f
 T0=$(date +%s); LIMIT=${LIMIT:-570}
 CB="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"  # the *_cb steps: loops in CUDA graphs
 left() { echo $(( LIMIT - ($(date +%s) - T0) )); }
@@ -138,7 +139,7 @@ for s in ${STEPS}; do
         if [ ! -d /tmp/t1/models ]; then
           echo "skip $s: no /tmp/t1/models to start from (run t1 first)" >> $R/steps.txt; continue; fi
         mkdir -p /tmp/$b; [ -d /tmp/$b/models ] || cp -r /tmp/t1/models /tmp/$b/
-        run python -m train.cli table1 --data /tmp/suite --out /tmp/$b "${T1A[@]}" --sample-steps $n ;;
+        run python -m train.cli table1 --data /tmp/suite --out /tmp/$b "${T1S[@]}" --sample-steps $n ;;
     t2) m=$(t1_models)  # else t2 pretrains
         run python -m train.cli table2 --data /tmp/suite $m --out /tmp/t2 ${T2ARGS:-} ;;
     t2v*) v=T2ARGS${b#t2v}; m=$(t1_models)
