@@ -215,8 +215,9 @@ def stage_breakdown(task, runs=None) -> dict:
       runs: indices into the leading axis to count (None: all).
     Returns ``{"by_omega": {"0": counts, "2": ...}, "by_subtask": {"puck": counts, ...},
     "by_subtask_omega": {"door 2": counts, ...}, "by_position": {"1": counts, ...,
-    "4": counts}}``, with only the groups that occur. The pairs separate a sub-task from
-    its omega where the targets' sequences tie the two together. ``counts`` maps
+    "4": counts}, "by_subtask_position": {"door 4": counts, ...}}``, with only the groups
+    that occur. The pairs separate a sub-task from its omega, or from its position, where
+    the targets' sequences tie the two together. ``counts`` maps
     ``"stages"`` and each of :data:`STAGE_FATES` to a plain int. Every stage
     has exactly one fate: completed (within budget and constraint), over_constraint
     (reached but broke the speed cap or the energy capacity), timed_out (ended unreached),
@@ -240,9 +241,11 @@ def stage_breakdown(task, runs=None) -> dict:
 
     omega_names = np.vectorize(lambda v: f"{float(v):g}", otypes=[object])(omega)
     subtask_names = np.asarray(envs.SUBTASKS, dtype=object)[sequence]
+    position_names = (position + 1).astype(str).astype(object)
     return dict(by_omega=group(omega_names), by_subtask=group(subtask_names),
                 by_subtask_omega=group(subtask_names + " " + omega_names),
-                by_position=group((position + 1).astype(str).astype(object)))
+                by_position=group(position_names),
+                by_subtask_position=group(subtask_names + " " + position_names))
 
 
 def summarize_outcomes(outcomes: dict, energy: bool, runs=None) -> dict:

@@ -113,6 +113,11 @@ def test_stage_breakdown_counts_each_stage_once_by_group():
     assert b["by_subtask_omega"]["button 8"] == dict(stages=2, completed=0, over_constraint=0,
                                                      timed_out=1, cut_off=1, not_begun=0)
     assert b["by_subtask_omega"]["door 0"]["completed"] == 1  # episode 0's last stage
+    # sequences 0-1-2-3 and 3-2-1-0: the door (3) 4th in episode 0, 1st in episode 1
+    assert set(b["by_subtask_position"]) == {"puck 1", "drawer 2", "button 3", "door 4",
+                                             "door 1", "button 2", "drawer 3", "puck 4"}
+    assert b["by_subtask_position"]["door 4"]["completed"] == 1
+    assert b["by_subtask_position"]["button 2"]["cut_off"] == 1
     for groups in b.values():  # every stage has exactly one fate
         for g in groups.values():
             assert sum(g[f] for f in STAGE_FATES) == g["stages"]
