@@ -183,3 +183,24 @@ def test_sampler_steps_pairs_cells_by_target_and_refuses_other_models(tmp_path):
         out / "sampler_steps.md").read_text()
     with pytest.raises(SystemExit):  # published: refused without --overwrite
         sampler_steps.main([full, ddim, "--out", str(out)])
+
+
+def test_sequence_position_takes_each_configurations_own_first_trajectories():
+    """sequence_position.py's demonstrations for a training sequence are the first k
+    trajectories of that sequence at those omegas, and too few of them is an error."""
+    import numpy as np
+
+    import envs
+    import sequence_position
+    from experts.suite import TaskConfig
+    from test_data_sampler import make_traj
+
+    traj = make_traj((5, 6, 7, 8, 9))  # sequence 2-0-3-1, omegas 2-0-6-8 in every row
+    traj.sequence[[1, 3]] = [0, 1, 2, 3]  # rows 1 and 3: another sequence
+    traj.config_omega[4] = [2.0, 0.0, 6.0, 6.0]  # row 4: the same sequence, other omegas
+    name = "-".join(envs.SUBTASKS[i] for i in (2, 0, 3, 1))
+    config = TaskConfig(name, (2.0, 0.0, 6.0, 8.0))
+    got = sequence_position._config_trajectories(traj, config, 2)
+    np.testing.assert_array_equal(got.lengths, [5, 7])  # rows 0 and 2
+    with pytest.raises(ValueError, match="holds 2 trajectories of .*, fewer than 3"):
+        sequence_position._config_trajectories(traj, config, 3)

@@ -605,7 +605,7 @@ def fewshot_curve(cfg: TableConfig, name: str, domain: str, level: str, shots_da
     seeds = jax.tree.leaves(params)[0].shape[0]
     targets = suite.configs(level, "fewshot")
     full = [load_dataset(shots_data, domain, level, "fewshot", t) for t in targets]
-    source = to_device(load_dataset(cfg.data, domain, level, "train"))
+    source_set = to_device(load_dataset(cfg.data, domain, level, "train"))
     runs, demo_sets = [], []
     for k in shots:
         for j, t in enumerate(targets):
@@ -617,7 +617,7 @@ def fewshot_curve(cfg: TableConfig, name: str, domain: str, level: str, shots_da
     fkeys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 3), i))(
         jnp.arange(len(runs)))
     run_params, policy, _ = fit_fewshot_runs(method, cfg.fewshot, params, runs, demo_sets,
-                                             [source] * len(runs), fkeys)
+                                             [source_set] * len(runs), fkeys)
     E = cfg.episodes
     tasks = envs.stack_params([envs.make_params(targets[r["target"]].sequence, domain,
                                                 list(targets[r["target"]].omega)) for r in runs])
