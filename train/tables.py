@@ -701,7 +701,7 @@ def loaded_code() -> tuple[Optional[str], str]:
     :func:`source_digest` as they stood when this module was first imported, which is what
     every record takes. Asked at the end of a run instead, they would name a commit made
     in the checkout while the run was going (seen in session 50: a 10-minute CPU table
-    recorded the two commits made during it)."""
+    named the later of two commits made during it)."""
     return _LOADED
 
 

@@ -29,9 +29,10 @@ def make_duskill_method(config: DuSkillConfig = DuSkillConfig(), *,
                         finetune_decoder: bool = False) -> Method:
     """DuSkill's Method. Its decoder samples as ``config`` says (``sample_steps``: the full
     K-step DDPM by default, a DDIM of fewer steps otherwise), so that a table cell's
-    recorded config names its sampler. ``finetune_decoder`` makes DuSkill*: the policy also holds {"eps_rho", "eps_sigma"},
-    fine-tuned with it; it pretrains as DuSkill (``pretrain_name`` "duskill"). ``name``:
-    the table name (None: "DuSkill" or "DuSkill*").
+    recorded config names its sampler. ``finetune_decoder`` makes DuSkill*: the policy
+    also holds {"eps_rho", "eps_sigma"}, fine-tuned with it; it pretrains as DuSkill
+    (``pretrain_name`` "duskill"). ``name``: the table name (None: "DuSkill" or
+    "DuSkill*").
 
     Raises:
       ValueError: ``finetune_decoder`` not a bool.
