@@ -36,6 +36,8 @@
 #            there (t1 ran first, in this call or an earlier one on the warm machine); the
 #            cells load those models, so the pair differs in the sampler alone. Its
 #            cells and table come back in $R/t1s<N>
+#   sp       benchmarks/sequence_position.py on /tmp/t1's models (t1 ran first; SPARGS, e.g.
+#            "--level level3"; default speed source), into $R/sp
 #   t2       Table 2 (T2ARGS), reusing /tmp/t1's speed models where they exist, else
 #            pretraining
 #   t2v<tag> a variant of t2 on t2's models (e.g. t2va with T2ARGSa="--methods duskill
@@ -113,7 +115,7 @@ for s in ${STEPS}; do
   b=$s; O=$R; X=${XLA_FLAGS:-}
   case $s in *_cb) b=${s%_cb}; O=$R/cb; X="$X $CB" ;; *_at0) b=${s%_at0}; O=$R/at0; X="$X --xla_gpu_autotune_level=0" ;; esac
   # the suite the ds step keeps (seed 1, queue), alone and through the compilation cache
-  case $b in t1*|t2*|em|sw*|curve) datasets suite /tmp/suite --seed 1 --schedule queue ;; esac
+  case $b in t1*|t2*|em|sw*|sp|curve) datasets suite /tmp/suite --seed 1 --schedule queue ;; esac
   mkdir -p $O; K=""; [ $O = $R ] && K="--keep /tmp/suite"  # only the plain ds step keeps its suite
   run() { step $s env XLA_FLAGS="$X" "$@"; }
   case $b in
@@ -140,6 +142,8 @@ for s in ${STEPS}; do
           echo "skip $s: no /tmp/t1/models to start from (run t1 first)" >> $R/steps.txt; continue; fi
         mkdir -p /tmp/$b; [ -d /tmp/$b/models ] || cp -r /tmp/t1/models /tmp/$b/
         run python -m train.cli table1 --data /tmp/suite --out /tmp/$b "${T1S[@]}" --sample-steps $n ;;
+    sp) run python benchmarks/sequence_position.py --table /tmp/t1 --data /tmp/suite \
+          --out $O/sp --overwrite ${SPARGS:-} ;;
     t2) m=$(t1_models)  # else t2 pretrains
         run python -m train.cli table2 --data /tmp/suite $m --out /tmp/t2 ${T2ARGS:-} ;;
     t2v*) v=T2ARGS${b#t2v}; m=$(t1_models)
