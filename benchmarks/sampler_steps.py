@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import glob
-import json
 import math
 import os
 import sys
@@ -34,14 +33,14 @@ SHARED = ("pretrain_identity", "episodes_per_target_and_seed", "max_steps", "few
 
 
 def load_run(folder: str) -> dict:
-    """{(method key, domain, level): cell} of a table run's ``cells/``."""
+    """{(method key, domain, level): cell} of a table run's ``cells/``, each read by
+    :func:`train.tables.load_cell` (a corrupt or foreign file raises ValueError)."""
+    from train.tables import load_cell
+
     cells = {}
     for path in sorted(glob.glob(os.path.join(folder, "cells", "*", "*.json"))):
-        with open(path) as f:
-            try:
-                c = json.load(f)
-            except json.JSONDecodeError as e:
-                raise ValueError(f"{path} is not valid JSON ({e})") from None
+        domain, _, level = os.path.splitext(os.path.basename(path))[0].partition("_")
+        c = load_cell(folder, os.path.basename(os.path.dirname(path)), domain, level)
         cells[(c["key"], c["domain"], c["level"])] = c
     if not cells:
         raise ValueError(f"{folder} holds no cells (expected {folder}/cells/<method>/*.json)")

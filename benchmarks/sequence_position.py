@@ -37,10 +37,10 @@ def _config_trajectories(traj, config, k: int):
     """The first ``k`` trajectories of ``traj`` whose sequence and omegas are ``config``'s."""
     import numpy as np
 
+    from envs import parse_sequence
     from experts.dataset_format import Trajectories
-    from envs import SUBTASKS
 
-    seq = np.asarray([SUBTASKS.index(t) for t in config.sequence.split("-")])
+    seq = np.asarray(parse_sequence(config.sequence))
     mine = np.flatnonzero((traj.sequence == seq).all(-1)
                           & np.isclose(traj.config_omega, config.omega).all(-1))
     if mine.size < k:
@@ -114,7 +114,7 @@ def evaluate_sets(table: str, data: str, method_name: str, domain: str, level: s
     commit, source_digest = loaded_code()
     return dict(table=table, data=data, method=method.name, domain=domain, level=level,
                 seeds=seeds, repeats=repeats, episodes_per_run=episodes, seed=seed,
-                policy=("fine-tuned on 3 demonstrations per configuration"
+                policy=(f"fine-tuned on {demos} demonstrations per configuration"
                         if policy_kind == "fewshot" else "priors (no few-shot)"),
                 fewshot=dataclasses.asdict(FewShotConfig()) if policy_kind == "fewshot" else None,
                 sets=out, wall_s=dict(fewshot=fewshot_s, evaluate=eval_s),

@@ -151,7 +151,10 @@ def test_sampler_steps_pairs_cells_by_target_and_refuses_other_models(tmp_path):
     import sampler_steps
 
     def run(name, steps, per_target, identity="models-a"):
-        cell = dict(key="duskill", method="DuSkill", domain="speed", level="level3",
+        from train.tables import CELL_FORMAT
+
+        cell = dict(format=CELL_FORMAT, key="duskill", method="DuSkill", domain="speed",
+                    level="level3",
                     mean=sum(per_target.values()) / len(per_target), per_target=per_target,
                     config={"sample_steps": steps}, pretrain_identity=identity,
                     episodes_per_target_and_seed=5, max_steps=None, fewshot={}, fewshot_data={},
