@@ -13,7 +13,10 @@ last commit of this checkout that changed the code (``train.tables.SOURCE_DIRS``
 the calls of one session land in one folder though README commits come between them; the
 checkout has to be clean, and the records' ``source`` digests equal to its own (a
 record's ``commit`` can lag, since the device machine's ``.git`` does), else nothing is
-written; so is nothing where a run's files equal a ``callK`` kept already.
+written; so is nothing where a run's files equal a ``callK`` kept already. A step's folder
+(``t1/``, ``t2va/``, ...) whose files equal the same folder of an earlier ``callK`` (a
+warm machine's later calls bring back what its earlier ones left in ``/tmp``) is not kept
+twice: the call's ``carried.txt`` names the earlier copy.
 ``jaxcache_<card>.tgz`` (the compilation cache) goes to the git-ignored
 ``.jaxcache/<card>.tgz``, replacing an older one there: it is a cache, and the newer holds
 the current code's programs. ``--commit`` commits the new folders.
@@ -81,16 +84,74 @@ def sources_of(folder: str) -> set[str]:
     return out
 
 
-def tree_digest(folder: str) -> str:
-    """SHA-256 over every file's path (relative to ``folder``) and bytes."""
+def tree_digest(folder: str, skip: frozenset[str] = frozenset()) -> str:
+    """SHA-256 over every file's path (relative to ``folder``) and bytes, leaving out the
+    top-level entries named in ``skip``."""
     h = hashlib.sha256()
     for dirpath, dirnames, filenames in os.walk(folder):
+        if dirpath == folder:
+            dirnames[:] = [d for d in dirnames if d not in skip]
+            filenames = [f for f in filenames if f not in skip]
         dirnames.sort()
         for f in sorted(filenames):
             path = os.path.join(dirpath, f)
             with open(path, "rb") as fh:
                 h.update(os.path.relpath(path, folder).encode() + b"\0" + fh.read() + b"\0")
     return h.hexdigest()
+
+
+def carried(folder: str, earlier: list[tuple[str, str]]) -> dict[str, str]:
+    """The top-level folders of ``folder`` whose files equal the same-named folder of one
+    of ``earlier`` ((name, path) of callK folders, oldest first): {folder: that callK}."""
+    out = {}
+    for name in sorted(os.listdir(folder)):
+        mine = os.path.join(folder, name)
+        if not os.path.isdir(mine):
+            continue
+        digest = tree_digest(mine)
+        for label, kept in earlier:
+            theirs = os.path.join(kept, name)
+            if os.path.isdir(theirs) and tree_digest(theirs) == digest:
+                out[name] = label
+                break
+    return out
+
+
+def carried_text(dropped: dict[str, str]) -> str:
+    return "".join(f"{name}/: the same files as {label}/{name}/\n"
+                   for name, label in sorted(dropped.items()))
+
+
+def kept_digest(folder: str, dropped: dict[str, str] | None = None) -> str:
+    """A digest of what a callK folder holds once its carried folders are dropped:
+    ``dropped`` None for a kept folder (read from its carried.txt), else the folders
+    ``drop_carried`` would drop from ``folder``."""
+    if dropped is None:
+        path = os.path.join(folder, "carried.txt")
+        text = open(path).read() if os.path.isfile(path) else ""
+        skip = frozenset({"carried.txt"})
+    else:
+        text, skip = carried_text(dropped), frozenset(dropped) | {"carried.txt"}
+    return hashlib.sha256((tree_digest(folder, skip) + "\0" + text).encode()).hexdigest()
+
+
+def drop_carried(folder: str, earlier: list[tuple[str, str]]) -> dict[str, str]:
+    """Removes the folders ``carried`` finds and names them in ``folder/carried.txt``."""
+    dropped = carried(folder, earlier)
+    for name in dropped:
+        shutil.rmtree(os.path.join(folder, name))
+    if dropped:
+        with open(os.path.join(folder, "carried.txt"), "w") as f:
+            f.write(carried_text(dropped))
+    return dropped
+
+
+def kept_calls(base: str) -> list[tuple[str, str]]:
+    """(name, path) of the callK folders under ``base``, in K's order."""
+    found = [(int(m.group(1)), os.path.join(base, d)) for d in
+             (os.listdir(base) if os.path.isdir(base) else [])
+             if (m := re.fullmatch(r"call(\d+)", d))]
+    return [(f"call{k}", path) for k, path in sorted(found)]
 
 
 def prune_empty(folder: str) -> None:
@@ -128,7 +189,8 @@ def main(argv: list[str] | None = None) -> list[str]:
     written = []
     with tempfile.TemporaryDirectory() as tmp:
         unpacked = []
-        kept_digests = {}  # base folder -> {callK folder: tree_digest}, each read once
+        calls = {}  # base folder -> [(callK, folder)]: those kept, then this run's
+        kept_digests = {}  # base folder -> [(callK folder, tree_digest, kept_digest)]
         for i, tgz in enumerate(found):  # unpack and check every one before writing any
             dest = os.path.join(tmp, str(i))
             try:
@@ -154,20 +216,27 @@ def main(argv: list[str] | None = None) -> list[str]:
             card = card_of(folder, tgz)
             prune_empty(folder)
             base = os.path.join(results, f"{card}_{commit}")
-            if base not in kept_digests:
-                kept_digests[base] = {kept: tree_digest(kept) for kept in
-                                      sorted(glob.glob(os.path.join(base, "call*")))}
-            mine = tree_digest(folder)
-            for kept, digest in kept_digests[base].items():
-                if digest == mine:
+            if base not in calls:
+                calls[base] = kept_calls(base)
+                kept_digests[base] = [(kept, tree_digest(kept), kept_digest(kept))
+                                      for _, kept in calls[base]]
+            # Kept already: as it came (the folders kept before drop_carried existed hold
+            # their carried folders), or as it would have been kept after those before.
+            raw = tree_digest(folder)
+            for j, (kept, digest, reduced) in enumerate(kept_digests[base]):
+                if raw == digest or reduced == kept_digest(
+                        folder, carried(folder, calls[base][:j])):
                     p.error(f"{tgz} is kept already, as {os.path.relpath(kept, root)}")
-            unpacked.append((tgz, folder, base))
-        for tgz, folder, base in unpacked:
-            k = 1
-            while os.path.exists(os.path.join(base, f"call{k}")):
+            drop_carried(folder, calls[base])
+            k = 1  # the next free K: not on disk, nor taken by an earlier tarball here
+            while os.path.exists(os.path.join(base, f"call{k}")) or any(
+                    n == f"call{k}" for n, _ in calls[base]):
                 k += 1
-            dest = os.path.join(base, f"call{k}")
-            os.makedirs(base, exist_ok=True)
+            name = f"call{k}"
+            calls[base].append((name, folder))
+            unpacked.append((tgz, folder, os.path.join(base, name)))
+        for tgz, folder, dest in unpacked:
+            os.makedirs(os.path.dirname(dest), exist_ok=True)
             shutil.move(folder, dest)
             written.append(os.path.relpath(dest, root))
             print(f"{os.path.basename(tgz)} -> {written[-1]}")

@@ -3,6 +3,7 @@ stops, naming the file, before any work, unless --overwrite is given."""
 
 import argparse
 import os
+import shutil
 import subprocess
 import sys
 
@@ -123,6 +124,22 @@ def test_keep_call_files_each_run_of_a_call_and_refuses_other_code(tmp_path, mon
         keep_call.main([str(call), "--checkout", str(repo)])
     assert f"results.1.tgz is kept already, as {base}/call1" in capsys.readouterr().err
     assert not (repo / base / "call3").exists()
+
+    # A later call on the warm machine brings back call1's t1/ again: kept once.
+    later = tmp_path / "later"
+    later.mkdir()
+    _tarball(later / "results.tgz", {"card.txt": card, "steps.txt": "t2 rc=0 200s\n",
+                                     "t1/cells/bc/speed_source.json": cell,
+                                     "t2/table2.md": "| table |\n"})
+    assert keep_call.main([str(later), "--checkout", str(repo)]) == [f"{base}/call3"]
+    assert not (repo / base / "call3/t1").exists()
+    assert (repo / base / "call3/t2/table2.md").read_text() == "| table |\n"
+    assert (repo / base / "call3/carried.txt").read_text() == (
+        "t1/: the same files as call1/t1/\n")
+    with pytest.raises(SystemExit):  # and it too is known once kept
+        keep_call.main([str(later), "--checkout", str(repo)])
+    assert f"results.tgz is kept already, as {base}/call3" in capsys.readouterr().err
+    shutil.rmtree(repo / base / "call3")
 
     # Records of other code are refused.
     other = tmp_path / "other"
