@@ -127,8 +127,10 @@ def kept_digest(folder: str, dropped: dict[str, str] | None = None) -> str:
     ``dropped`` None for a kept folder (read from its carried.txt), else the folders
     ``drop_carried`` would drop from ``folder``."""
     if dropped is None:
-        path = os.path.join(folder, "carried.txt")
-        text = open(path).read() if os.path.isfile(path) else ""
+        path, text = os.path.join(folder, "carried.txt"), ""
+        if os.path.isfile(path):
+            with open(path) as f:
+                text = f.read()
         skip = frozenset({"carried.txt"})
     else:
         text, skip = carried_text(dropped), frozenset(dropped) | {"carried.txt"}
