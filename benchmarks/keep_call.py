@@ -100,24 +100,27 @@ def tree_digest(folder: str, skip: frozenset[str] = frozenset()) -> str:
     return h.hexdigest()
 
 
-def carried(folder: str, earlier: list[tuple[str, str]]) -> dict[str, str]:
+def first_copies(folder: str, earlier: list[tuple[str, str]]) -> dict[str, int]:
     """The top-level folders of ``folder`` whose files equal the same-named folder of one
-    of ``earlier`` ((name, path) of callK folders, oldest first): {folder: that callK}."""
+    of ``earlier`` ((name, path) of callK folders, oldest first): {folder: the index in
+    ``earlier`` of the first such callK}. Those before index j are what ``folder`` would
+    carry after ``earlier[:j]`` alone."""
     out = {}
     for name in sorted(os.listdir(folder)):
         mine = os.path.join(folder, name)
         if not os.path.isdir(mine):
             continue
         digest = tree_digest(mine)
-        for label, kept in earlier:
+        for i, (_, kept) in enumerate(earlier):
             theirs = os.path.join(kept, name)
             if os.path.isdir(theirs) and tree_digest(theirs) == digest:
-                out[name] = label
+                out[name] = i
                 break
     return out
 
 
 def carried_text(dropped: dict[str, str]) -> str:
+    """carried.txt's lines for ``dropped`` ({folder: the callK holding its files})."""
     return "".join(f"{name}/: the same files as {label}/{name}/\n"
                    for name, label in sorted(dropped.items()))
 
@@ -125,7 +128,7 @@ def carried_text(dropped: dict[str, str]) -> str:
 def kept_digest(folder: str, dropped: dict[str, str] | None = None) -> str:
     """A digest of what a callK folder holds once its carried folders are dropped:
     ``dropped`` None for a kept folder (read from its carried.txt), else the folders
-    ``drop_carried`` would drop from ``folder``."""
+    ``drop_carried`` would drop from ``folder`` ({folder: callK})."""
     if dropped is None:
         path, text = os.path.join(folder, "carried.txt"), ""
         if os.path.isfile(path):
@@ -137,15 +140,14 @@ def kept_digest(folder: str, dropped: dict[str, str] | None = None) -> str:
     return hashlib.sha256((tree_digest(folder, skip) + "\0" + text).encode()).hexdigest()
 
 
-def drop_carried(folder: str, earlier: list[tuple[str, str]]) -> dict[str, str]:
-    """Removes the folders ``carried`` finds and names them in ``folder/carried.txt``."""
-    dropped = carried(folder, earlier)
+def drop_carried(folder: str, dropped: dict[str, str]) -> None:
+    """Removes the folders of ``dropped`` ({folder: callK}) from ``folder`` and names them
+    in ``folder/carried.txt``."""
     for name in dropped:
         shutil.rmtree(os.path.join(folder, name))
     if dropped:
         with open(os.path.join(folder, "carried.txt"), "w") as f:
             f.write(carried_text(dropped))
-    return dropped
 
 
 def kept_calls(base: str) -> list[tuple[str, str]]:
@@ -225,11 +227,12 @@ def main(argv: list[str] | None = None) -> list[str]:
             # Kept already: as it came (the folders kept before drop_carried existed hold
             # their carried folders), or as it would have been kept after those before.
             raw = tree_digest(folder)
+            firsts = first_copies(folder, calls[base])
             for j, (kept, digest, reduced) in enumerate(kept_digests[base]):
-                if raw == digest or reduced == kept_digest(
-                        folder, carried(folder, calls[base][:j])):
+                before = {n: calls[base][i][0] for n, i in firsts.items() if i < j}
+                if raw == digest or reduced == kept_digest(folder, before):
                     p.error(f"{tgz} is kept already, as {os.path.relpath(kept, root)}")
-            drop_carried(folder, calls[base])
+            drop_carried(folder, {n: calls[base][i][0] for n, i in firsts.items()})
             k = 1  # the next free K: not on disk, nor taken by an earlier tarball here
             while os.path.exists(os.path.join(base, f"call{k}")) or any(
                     n == f"call{k}" for n, _ in calls[base]):
