@@ -123,7 +123,7 @@ def evaluate_sets(table: str, data: str, method_name: str, domain: str, level: s
 
 
 def markdown(record: dict) -> list[str]:
-    share = lambda g: f"{g['completed'] / g['stages']:.2f} ({g['timed_out'] / g['stages']:.2f})"
+    from train.tables import stage_share as share
     lines = [f"{record['method']} {record['domain']}/{record['level']}, {record['policy']}, "
              f"{record['seeds']} seed(s) x {record['repeats']} few-shot run(s) x "
              f"{record['episodes_per_run']} episodes per configuration; share of stages "

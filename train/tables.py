@@ -745,6 +745,13 @@ def run_table(cfg: TableConfig, log: Callable[[str], None] = print,
     return write_tables(cfg, wall_s=time.perf_counter() - t0, name=name)
 
 
+def stage_share(group: dict) -> str:
+    """"completed (timed out)": a stage group's shares of its stages
+    (:func:`duskill_mjx.evaluate.stage_breakdown`'s counts), as the tables print them."""
+    return (f"{group['completed'] / group['stages']:.2f} "
+            f"({group['timed_out'] / group['stages']:.2f})")
+
+
 def stage_lines(cells: dict, names: dict) -> list[str]:
     """Markdown lines: per cell, the share of stages completed, by the stage's omega, by
     its sub-task and by its position in the sequence (1 to 4), with the share timed out in
@@ -755,8 +762,7 @@ def stage_lines(cells: dict, names: dict) -> list[str]:
     omegas = sorted({w for *_, st in rows for w in st["by_omega"]}, key=float)
     subtasks = [t for t in envs.SUBTASKS if any(t in st["by_subtask"] for *_, st in rows)]
     positions = sorted({p for *_, st in rows for p in st.get("by_position", {})}, key=int)
-    share = lambda g: ("" if g is None else
-                       f"{g['completed'] / g['stages']:.2f} ({g['timed_out'] / g['stages']:.2f})")
+    share = lambda g: "" if g is None else stage_share(g)
     lines = ["", "Per stage: share of stages completed (share timed out), by the stage's "
                  "omega, by its sub-task and by its position in the sequence.", "",
              "| method | domain | level | " + " | ".join(
@@ -1026,4 +1032,4 @@ def write_tables(cfg: TableConfig, wall_s: Optional[float] = 0.0, name: str = "t
 
 __all__ = ["TableConfig", "cell_path", "fewshot_curve", "fit_fewshot_runs", "first_trajectories",
            "gather_cells", "load_cell", "load_models", "loaded_code", "run_method", "run_table",
-           "sampler_items", "source_wall", "write_tables", "TABLE1_METHODS"]
+           "sampler_items", "source_wall", "stage_share", "write_tables", "TABLE1_METHODS"]
