@@ -36,6 +36,9 @@
 #            there (t1 ran first, in this call or an earlier one on the warm machine); the
 #            cells load those models, so the pair differs in the sampler alone. Its
 #            cells and table come back in $R/t1s<N>
+#   ps       benchmarks/pretrain_setup.py on /tmp/suite (PSARGS, e.g. "--method spirl-c"; default
+#            DuSkill's 12 cells x 3 seeds): what a Table-1 pass spends before its first
+#            pretraining chunk, part by part, into $R/ps
 #   sp       benchmarks/sequence_position.py on /tmp/t1's models (t1 ran first; SPARGS, e.g.
 #            "--level level3"; default speed source), into $R/sp
 #   t2       Table 2 (T2ARGS), reusing /tmp/t1's speed models where they exist, else
@@ -54,7 +57,7 @@
 #            level3 --seeds 2 --sweep actor_start=0,5000 --sweep alpha_lr=0.0003,0"), into
 #            /tmp/sw (resumed on a warm machine); its sweep.md and result.json come back.
 #            sw<tag> (e.g. sw1, sw2): the same with SWARGS<tag>, into /tmp/sw<tag>
-# A table step or em on a fresh machine (no /tmp/suite) first generates the suite that ds
+# A table step, em or ps on a fresh machine (no /tmp/suite) first generates the suite that ds
 # keeps (`duskill-mjx datasets --seed 1 --schedule queue`: its second run alone, without
 # ds's timing run, and through the compilation cache below), logged as step `suite`.
 # T1MODELS: pretrained models to bring back from /tmp/t1/models (e.g. "duskill/energy_source",
@@ -115,7 +118,7 @@ for s in ${STEPS}; do
   b=$s; O=$R; X=${XLA_FLAGS:-}
   case $s in *_cb) b=${s%_cb}; O=$R/cb; X="$X $CB" ;; *_at0) b=${s%_at0}; O=$R/at0; X="$X --xla_gpu_autotune_level=0" ;; esac
   # the suite the ds step keeps (seed 1, queue), alone and through the compilation cache
-  case $b in t1*|t2*|em|sw*|sp|curve) datasets suite /tmp/suite --seed 1 --schedule queue ;; esac
+  case $b in t1*|t2*|em|sw*|sp|ps|curve) datasets suite /tmp/suite --seed 1 --schedule queue ;; esac
   mkdir -p $O; K=""; [ $O = $R ] && K="--keep /tmp/suite"  # only the plain ds step keeps its suite
   run() { step $s env XLA_FLAGS="$X" "$@"; }
   case $b in
@@ -142,6 +145,7 @@ for s in ${STEPS}; do
           echo "skip $s: no /tmp/t1/models to start from (run t1 first)" >> $R/steps.txt; continue; fi
         mkdir -p /tmp/$b; [ -d /tmp/$b/models ] || cp -r /tmp/t1/models /tmp/$b/
         run python -m train.cli table1 --data /tmp/suite --out /tmp/$b "${T1S[@]}" --sample-steps $n ;;
+    ps) run python benchmarks/pretrain_setup.py --data /tmp/suite --out $O/ps --overwrite ${PSARGS:-} ;;
     sp) run python benchmarks/sequence_position.py --table /tmp/t1 --data /tmp/suite \
           --out $O/sp --overwrite ${SPARGS:-} ;;
     t2) m=$(t1_models)  # else t2 pretrains

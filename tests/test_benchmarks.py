@@ -224,3 +224,51 @@ def test_sequence_position_takes_each_configurations_own_first_trajectories():
     np.testing.assert_array_equal(got.lengths, [5, 7])  # rows 0 and 2
     with pytest.raises(ValueError, match="holds 2 trajectories of .*, fewer than 3"):
         sequence_position._config_trajectories(traj, config, 3)
+
+
+def test_pretrain_setup_candidate_stack_equals_stack_datasets_and_the_script_runs(tmp_path):
+    """pretrain_setup.py's host-side candidate builds the same padded arrays as
+    stack_datasets from sets of different N and T, and the script times every part of a
+    two-cell setup (BC, one seed) into its record."""
+    import dataclasses
+    import json
+
+    import envs
+    import pretrain_setup
+    from duskill_mjx.data import DeviceDataset, device_dataset_spec, stack_datasets
+    from experts import dataset_format as df
+    from experts.suite import TaskConfig
+    from test_data_sampler import make_traj
+
+    sets = {"source": make_traj((12, 9, 14)), "level1": make_traj((5, 20, 7, 11, 16))}
+    dtypes = {f.name: getattr(device_dataset_spec(sets["source"]), f.name).dtype
+              for f in dataclasses.fields(DeviceDataset)}
+    ref = stack_datasets(list(sets.values()), 3).data
+    got = pretrain_setup.host_stack(list(sets.values()), dtypes)
+    for f in dataclasses.fields(DeviceDataset):
+        a, b = getattr(ref, f.name), getattr(got, f.name)
+        assert a.shape == b.shape and a.dtype == b.dtype, f.name
+        assert (a == b).all(), f.name
+    root, entries = str(tmp_path / "data"), []
+    for level, traj in sets.items():
+        rel = df.dataset_path("speed", level, "train")
+        digest = df.save_npz(os.path.join(root, rel), traj)
+        config = TaskConfig("-".join(envs.SUBTASKS[i] for i in traj.sequence[0]),
+                            tuple(map(float, traj.config_omega[0])))
+        entries.append(df.dataset_entry(rel, "speed", level, "train", [config], traj, digest,
+                                        requested=traj.num_trajectories,
+                                        attempts=traj.num_trajectories, failed=0,
+                                        success_rate=1.0))
+    df.write_manifest(root, df.new_manifest({"tool": "test"}, entries))
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, os.path.join(_BENCH, "pretrain_setup.py"),
+                           "--data", root, "--method", "bc", "--domains", "speed",
+                           "--levels", "source", "level1", "--seeds", "1", "--out", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    record = json.loads((out / "pretrain_setup.json").read_text())
+    assert record["runs"] == 2 and record["stacked_shape"] == [2, 5, 21, envs.OBS_SIZE]
+    for part in ("load_s", "stack_s", "host_stack_s", "stack_again_s", "host_stack_again_s",
+                 "make_s", "init_compile_s", "init_run_s"):
+        assert record[part] >= 0, part
+    assert "| init_compile |" in (out / "pretrain_setup.md").read_text()
