@@ -104,9 +104,9 @@ def main():
             sys.exit(f"error: the candidate's {f.name} differs from stack_datasets' "
                      f"({a.shape} {a.dtype} against {b.shape} {b.dtype})")
     del candidate
-    # The first call pays what any first pass over that much memory pays (on this
-    # project's CPU 15.4 s cold against 3.3 s again, at the suite's shapes), so each is
-    # timed again after both ran once: the pair's difference is the candidate's saving.
+    # The first call also pays for the process's first pass over that much memory, so
+    # each is timed again after both ran once: that pair's difference is the candidate's
+    # saving, and stack_s is what a table pass pays.
     _, stack_again_s = timed(lambda: stack_datasets(sets, method.horizon).data)
     _, host_stack_again_s = timed(lambda: host_stack(sets, dtypes))
     cfg = PretrainConfig(steps=method.config.num_steps, seeds=args.seeds)
