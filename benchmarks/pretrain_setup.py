@@ -38,8 +38,8 @@ import numpy as np
 
 from duskill_mjx.data import DeviceDataset, device_dataset_spec, stack_datasets
 from duskill_mjx.methods import make_method, method_names
-from experts.dataset_format import load_dataset
 from envs.tasks import DOMAINS
+from experts.dataset_format import load_dataset
 from experts.suite import LEVELS
 from report import add_out_arguments, publish, refuse_overwrite, require_positive  # benchmarks/report.py
 
