@@ -57,6 +57,9 @@
 #            level3 --seeds 2 --sweep actor_start=0,5000 --sweep alpha_lr=0.0003,0"), into
 #            /tmp/sw (resumed on a warm machine); its sweep.md and result.json come back.
 #            sw<tag> (e.g. sw1, sw2): the same with SWARGS<tag>, into /tmp/sw<tag>
+#   cc       benchmarks/critic_check.py on the finished sw run (SWARGS, so the same run); cc<tag>
+#            on sw<tag>'s: each run's critics against its replay's realized returns, into
+#            $R/cc<tag>
 # A table step, em or ps on a fresh machine (no /tmp/suite) first generates the suite that ds
 # keeps (`duskill-mjx datasets --seed 1 --schedule queue`: its second run alone, without
 # ds's timing run, and through the compilation cache below), logged as step `suite`.
@@ -160,6 +163,11 @@ for s in ${STEPS}; do
         run python -m train.cli reproduce --data /tmp/suite --shots-data /tmp/shots \
           --out /tmp/t1 --parts curve ${CURVEARGS:-} ;;
     sw*) v=SWARGS${b#sw}; run python -m train.cli online --data /tmp/suite --out /tmp/$b ${!v:-} ;;
+    cc*) t=${b#cc}; v=SWARGS$t
+        if [ ! -f /tmp/sw$t/online/*/result.json ]; then
+          echo "skip $s: no finished /tmp/sw$t run (run sw$t first)" >> $R/steps.txt; continue; fi
+        run python benchmarks/critic_check.py --data /tmp/suite --out /tmp/sw$t ${!v:-} \
+          --check-out $O/cc$t --overwrite ;;
     *) echo "unknown step $s" >> $R/steps.txt ;;
   esac
 done

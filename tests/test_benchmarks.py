@@ -272,3 +272,96 @@ def test_pretrain_setup_candidate_stack_equals_stack_datasets_and_the_script_run
                  "make_s", "init_compile_s", "init_run_s"):
         assert record[part] >= 0, part
     assert "| init_compile |" in (out / "pretrain_setup.md").read_text()
+
+
+def test_critic_check_rebuilds_episodes_and_their_returns_from_interleaved_rows():
+    """critic_check.py's episode_returns finds each lane's episodes in rows laid out
+    iteration-major (an episode ends where the next row of the lane does not continue it,
+    or at a terminal row), sums their discounted rewards, and leaves the lane's still-open
+    last episode out; awac_gain is positive where the weights favour high returns and
+    negative where they favour low ones."""
+    import numpy as np
+
+    import critic_check
+
+    # 2 lanes x 5 iterations; lane 0: an episode of 3 rows (ended by a reset), then 2
+    # open rows; lane 1: a terminal episode of 2 rows, then one of 3 ending at a reset
+    # that the buffer does not show (still open)
+    s = 4
+    obs = np.zeros((5, 2, s))
+    nxt = np.zeros((5, 2, s))
+    obs[:, 0, 0] = [1, 2, 3, 10, 11]
+    nxt[:, 0, 0] = [2, 3, 99, 11, 12]  # row 2: its next state is not row 3's (a reset)
+    obs[:, 1, 0] = [5, 6, 20, 21, 22]
+    nxt[:, 1, 0] = [6, 7, 21, 22, 23]  # row 1 is terminal (7 is not row 2's 20 either)
+    reward = np.asarray([[1.0, 0.0], [0.0, 1.0], [1.0, 0.0], [1.0, 1.0], [0.0, 0.0]])
+    terminal = np.zeros((5, 2))
+    terminal[1, 1] = 1.0
+    g, complete, end, cont = critic_check.episode_returns(
+        obs.reshape(10, s), nxt.reshape(10, s), reward.reshape(10), terminal.reshape(10),
+        lanes=2, discount=0.5)
+    g, complete, end = g.reshape(5, 2), complete.reshape(5, 2), end.reshape(5, 2)
+    np.testing.assert_array_equal(end[:, 0], [False, False, True, False, False])
+    np.testing.assert_array_equal(end[:, 1], [False, True, False, False, False])
+    np.testing.assert_array_equal(complete[:, 0], [True, True, True, False, False])
+    np.testing.assert_array_equal(complete[:, 1], [True, True, False, False, False])
+    np.testing.assert_allclose(g[:3, 0], [1 + 0.5 * 0 + 0.25 * 1, 0 + 0.5 * 1, 1])
+    np.testing.assert_allclose(g[:2, 1], [0 + 0.5 * 1, 1])
+    assert cont == 6 / 8  # lane 0 breaks once, lane 1 once, of 4 joins each
+    with pytest.raises(ValueError, match="not a whole number of iterations"):
+        critic_check.episode_returns(obs.reshape(10, s)[:9], nxt.reshape(10, s)[:9],
+                                     reward.reshape(10)[:9], terminal.reshape(10)[:9],
+                                     lanes=2, discount=0.5)
+    rng = np.random.default_rng(0)
+    returns = rng.normal(size=500)
+    up = critic_check.awac_gain(returns, returns, 0.1, 64, 200, rng)[0]
+    down = critic_check.awac_gain(returns, -returns, 0.1, 64, 200, rng)[0]
+    assert up > 0.5 and down < -0.5
+    assert np.isnan(critic_check.awac_gain(returns, returns, 0.0, 64, 200, rng)[0])
+    assert critic_check.spearman(np.arange(5.0), np.arange(5.0) ** 3) == pytest.approx(1.0)
+    assert critic_check.spearman(np.arange(5.0), -np.arange(5.0)) == pytest.approx(-1.0)
+    # ties share their mean rank: ranks of (0, 0, 1) are (0.5, 0.5, 2)
+    assert critic_check.spearman([0.0, 0.0, 1.0], [1.0, 2.0, 3.0]) == pytest.approx(
+        np.corrcoef([0.5, 0.5, 2.0], [0.0, 1.0, 2.0])[0, 1])
+    assert np.isnan(critic_check.spearman([0.0, 0.0], [1.0, 2.0]))
+
+
+def test_critic_check_reads_a_finished_online_run_and_leaves_its_folder_as_it_was(tmp_path):
+    """critic_check.py refuses a run that has not finished, then loads the finished one
+    (a tiny CPU run: 2 lanes, 40-step episodes of 4 decisions, 20 iterations) from a copy
+    of its folder: 40 rows per run, of which the 8 episodes that ended hold 32 (each
+    lane's last is still open), and the run's own files are untouched."""
+    import json
+
+    data, run, out = tmp_path / "data", tmp_path / "run", tmp_path / "check"
+
+    def call(*argv, check=True):
+        proc = subprocess.run([sys.executable, *argv], capture_output=True, text=True,
+                              timeout=600)
+        assert proc.returncode == 0 or not check, proc.stderr[-2000:]
+        return proc
+
+    call("-m", "train.cli", "datasets", "--domains", "speed", "--levels", "level3",
+         "--train-per-config", "1", "--fewshot-per-config", "1", "--spare-per-config", "0",
+         "--out", str(data))
+    args = ["--data", str(data), "--out", str(run), "--tiny", "--seeds", "2", "--sac-preset",
+            "awac", "--env-steps", "400", "--chunk-env-steps", "200"]
+    script = os.path.join(_BENCH, "critic_check.py")
+    proc = call(script, *args, "--check-out", str(out), check=False)
+    assert proc.returncode == 2 and "result.json does not exist" in proc.stderr
+    call("-m", "train.cli", "online", *args)
+
+    def files():
+        return {os.path.relpath(os.path.join(d, p), run): (os.path.getsize(os.path.join(d, p)),
+                                                            os.path.getmtime(os.path.join(d, p)))
+                for d, _, fs in os.walk(run) for p in fs}
+
+    before = files()
+    call(script, *args, "--check-out", str(out))
+    assert files() == before
+    record = json.loads((out / "critic_check.json").read_text())
+    assert [r["seed"] for r in record["runs"]] == [0, 1]
+    for r in record["runs"]:
+        assert (r["rows"], r["complete_rows"], r["episodes"]) == (40, 32, 8), r
+        assert r["continuity"] == pytest.approx(30 / 38)  # 2 lanes x 19 joins, 8 resets
+        assert r["awac_beta"] == pytest.approx(0.1)
