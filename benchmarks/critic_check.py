@@ -118,10 +118,15 @@ def awac_gain(g, a, beta: float, batch: int, batches: int, rng) -> tuple[float, 
 
 
 def run_rows(state, run: int):
-    """Run ``run``'s written replay rows as host arrays."""
+    """Run ``run``'s written replay rows as host arrays, oldest first (a buffer that
+    wrapped, with ``OnlineConfig.replay_capacity`` under the run's transitions, starts
+    at its next insert)."""
     rep = state.replay
-    size = int(np.asarray(rep.size)[run])
-    return {f.name: np.asarray(getattr(rep.data, f.name)[run, :size])
+    size, insert = int(np.asarray(rep.size)[run]), int(np.asarray(rep.insert)[run])
+    capacity = jax.tree.leaves(rep.data)[0].shape[1]  # (runs, C, ...) leaves
+    start = insert if size == capacity else 0
+    return {f.name: np.roll(np.asarray(getattr(rep.data, f.name)[run, :size]), -start,
+                            axis=0)
             for f in dataclasses.fields(rep.data)}
 
 

@@ -324,6 +324,22 @@ def test_critic_check_rebuilds_episodes_and_their_returns_from_interleaved_rows(
     assert critic_check.spearman([0.0, 0.0, 1.0], [1.0, 2.0, 3.0]) == pytest.approx(
         np.corrcoef([0.5, 0.5, 2.0], [0.0, 1.0, 2.0])[0, 1])
     assert np.isnan(critic_check.spearman([0.0, 0.0], [1.0, 2.0]))
+    # a full buffer that wrapped is read oldest first; one still filling as it is
+    import types
+
+    import jax.numpy as jnp
+    from duskill_mjx.replay import ReplayState
+    from duskill_mjx.sac import Transition
+
+    col = jnp.arange(6.0)[None, :, None]  # one run, capacity 6
+    data = Transition(obs=col, action=col, reward=col[..., 0], terminal=col[..., 0],
+                      next_obs=col)
+    full = types.SimpleNamespace(replay=ReplayState(data=data, insert=jnp.asarray([2]),
+                                                    size=jnp.asarray([6])))
+    np.testing.assert_array_equal(critic_check.run_rows(full, 0)["reward"], [2, 3, 4, 5, 0, 1])
+    part = types.SimpleNamespace(replay=ReplayState(data=data, insert=jnp.asarray([4]),
+                                                    size=jnp.asarray([4])))
+    np.testing.assert_array_equal(critic_check.run_rows(part, 0)["reward"], [0, 1, 2, 3])
 
 
 def test_critic_check_reads_a_finished_online_run_and_leaves_its_folder_as_it_was(tmp_path):
