@@ -39,7 +39,7 @@ def main():
     args = p.parse_args()
     refuse_overwrite(p, args, "datasets.json")
     if args.keep:  # a suite kept there earlier is replaced only with --overwrite too
-        refuse_overwrite(p, args, "manifest.json", folder=args.keep)
+        refuse_overwrite(p, args, "manifest.json", folder=args.keep, option="--keep")
     runs = []
     env = envs.MultiStageEnv()  # one env for both runs: the second reuses the compiled collector
     for schedule, seed in [(sc, sd) for sc in args.schedule for sd in (0, 1)]:

@@ -31,9 +31,10 @@ def add_out_arguments(parser: argparse.ArgumentParser, default: str | None = Non
 
 
 def refuse_overwrite(parser: argparse.ArgumentParser, args: argparse.Namespace,
-                     *names: str, folder: str | None = None) -> None:
+                     *names: str, folder: str | None = None, option: str = "--out") -> None:
     """A usage error (``parser.error``) naming the first of ``names`` (file names in
-    ``folder``, default ``args.out``) that exists, unless ``--overwrite`` was given. Scripts call it before
+    ``folder``, default ``args.out``) that exists, unless ``--overwrite`` was given;
+    ``option`` is the flag that chose ``folder``, which the error suggests changing. Scripts call it before
     any work: several default to ``benchmarks/results``, which holds published records, so
     a rerun there must not replace them unasked nor find out only after the run."""
     if args.overwrite:
@@ -42,7 +43,7 @@ def refuse_overwrite(parser: argparse.ArgumentParser, args: argparse.Namespace,
         path = os.path.join(args.out if folder is None else folder, name)
         if os.path.exists(path):
             parser.error(f"{path} exists; pass --overwrite to replace it, or choose another "
-                         "--out")
+                         f"{option}")
 
 
 def publish(out: str, name: str, record: dict, lines: list[str]) -> None:
