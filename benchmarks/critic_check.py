@@ -51,7 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from report import publish  # benchmarks/report.py
+from report import publish, refuse_overwrite, require_positive  # benchmarks/report.py
 
 
 def episode_returns(obs, next_obs, reward, terminal, lanes: int, discount: float):
@@ -106,7 +106,8 @@ def spearman(x, y) -> float:
 
 def awac_gain(g, a, beta: float, batch: int, batches: int, rng) -> tuple[float, float]:
     """Mean over ``batches`` random batches (rows drawn with replacement, as the replay
-    samples) of sum(w G) / B - mean(G), w = B softmax(A / beta); and its standard error."""
+    samples) of sum(w G) / B - mean(G), w = B softmax(A / beta); and its standard error
+    (``batches`` >= 2)."""
     if beta <= 0 or len(g) == 0:
         return float("nan"), float("nan")
     idx = rng.integers(0, len(g), (batches, batch))
@@ -114,7 +115,7 @@ def awac_gain(g, a, beta: float, batch: int, batches: int, rng) -> tuple[float, 
     w = np.exp(ab - ab.max(axis=1, keepdims=True))
     w /= w.sum(axis=1, keepdims=True)
     d = (w * gb).sum(axis=1) - gb.mean(axis=1)
-    return float(d.mean()), float(d.std(ddof=1) / np.sqrt(batches)) if batches > 1 else 0.0
+    return float(d.mean()), float(d.std(ddof=1) / np.sqrt(batches))
 
 
 def run_rows(state, run: int):
@@ -157,7 +158,7 @@ def check(trainer, state, record: dict, samples: int, batches: int, seed: int) -
     lanes = trainer.config.num_envs
     batch = trainer.config.sac.batch_size
     beta = np.asarray(state.sac.hyper.awac_beta)
-    runs = record.get("runs") or [{} for _ in range(len(beta))]
+    runs = record["runs"]  # run_method's run_info, one per run of the state
     rng = np.random.default_rng(seed)
     values = make_values(trainer, samples)
     out = []
@@ -174,9 +175,9 @@ def check(trainer, state, record: dict, samples: int, batches: int, seed: int) -
         a = q - v
         m = complete
         gain, gain_se = awac_gain(g[m], a[m], float(beta[r]), batch, batches, rng)
-        info = runs[r] if r < len(runs) else {}
-        out.append(dict(run=r, variant=info.get("variant"), seed=info.get("seed"),
-                        target=info.get("target") or info.get("name"),
+        info = runs[r]
+        out.append(dict(run=r, variant=info.get("variant"), seed=info["seed"],
+                        target=info["target"],
                         rows=int(len(g)), complete_rows=int(m.sum()),
                         episodes=int((end & m).sum()), continuity=cont,
                         mean_g=float(g[m].mean()) if m.any() else float("nan"),
@@ -209,13 +210,11 @@ def load_finished(argv: list[str]):
     o.add_argument("--overwrite", action="store_true",
                    help="replace critic_check.json/.md in --check-out")
     args = p.parse_args(["online"] + argv)
-    if args.value_samples < 1 or args.batches < 2:
-        o.error("--value-samples must be >= 1 and --batches >= 2")
-    for f in ("critic_check.json", "critic_check.md"):
-        path = os.path.join(args.check_out, f)
-        if os.path.exists(path) and not args.overwrite:
-            o.error(f"{path} exists; pass --overwrite to replace it, or choose another "
-                    "--check-out")
+    require_positive(o, args, "value_samples")
+    if args.batches < 2:  # a standard error needs two
+        o.error(f"--batches must be >= 2, got {args.batches}")
+    refuse_overwrite(o, args, "critic_check.json", "critic_check.md", folder=args.check_out,
+                     option="--check-out")
     name = args.method.lower()
     result = os.path.join(args.out, "online", name, "result.json")
     if not os.path.isfile(result):
