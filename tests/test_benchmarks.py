@@ -236,9 +236,7 @@ def test_pretrain_setup_candidate_stack_equals_stack_datasets_and_the_script_run
     import envs
     import pretrain_setup
     from duskill_mjx.data import DeviceDataset, device_dataset_spec, stack_datasets
-    from experts import dataset_format as df
-    from experts.suite import TaskConfig
-    from test_data_sampler import make_traj
+    from test_data_sampler import make_traj, write_train_root
 
     sets = {"source": make_traj((12, 9, 14)), "level1": make_traj((5, 20, 7, 11, 16))}
     dtypes = {f.name: getattr(device_dataset_spec(sets["source"]), f.name).dtype
@@ -249,17 +247,8 @@ def test_pretrain_setup_candidate_stack_equals_stack_datasets_and_the_script_run
         a, b = getattr(ref, f.name), getattr(got, f.name)
         assert a.shape == b.shape and a.dtype == b.dtype, f.name
         assert (a == b).all(), f.name
-    root, entries = str(tmp_path / "data"), []
-    for level, traj in sets.items():
-        rel = df.dataset_path("speed", level, "train")
-        digest = df.save_npz(os.path.join(root, rel), traj)
-        config = TaskConfig("-".join(envs.SUBTASKS[i] for i in traj.sequence[0]),
-                            tuple(map(float, traj.config_omega[0])))
-        entries.append(df.dataset_entry(rel, "speed", level, "train", [config], traj, digest,
-                                        requested=traj.num_trajectories,
-                                        attempts=traj.num_trajectories, failed=0,
-                                        success_rate=1.0))
-    df.write_manifest(root, df.new_manifest({"tool": "test"}, entries))
+    root = str(tmp_path / "data")
+    write_train_root(root, {("speed", level): traj for level, traj in sets.items()})
     out = tmp_path / "out"
     proc = subprocess.run([sys.executable, os.path.join(_BENCH, "pretrain_setup.py"),
                            "--data", root, "--method", "bc", "--domains", "speed",

@@ -41,6 +41,25 @@ def make_traj(lengths) -> df.Trajectories:
     ).validate()
 
 
+def write_train_root(root: str, sets: dict) -> None:
+    """A dataset root holding ``sets`` ({(domain, level): Trajectories}) as training sets,
+    each listed in the manifest under its first trajectory's configuration."""
+    import os
+
+    from experts.suite import TaskConfig
+
+    entries = []
+    for (domain, level), traj in sets.items():
+        rel = df.dataset_path(domain, level, "train")
+        digest = df.save_npz(os.path.join(root, rel), traj)
+        config = TaskConfig("-".join(envs.SUBTASKS[i] for i in traj.sequence[0]),
+                            tuple(map(float, traj.config_omega[0])))
+        n = traj.num_trajectories
+        entries.append(df.dataset_entry(rel, domain, level, "train", [config], traj, digest,
+                                        requested=n, attempts=n, failed=0, success_rate=1.0))
+    df.write_manifest(root, df.new_manifest({"tool": "test"}, entries))
+
+
 @pytest.fixture(scope="module")
 def dataset():
     return data.to_device(make_traj(LENGTHS))

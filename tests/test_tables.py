@@ -123,21 +123,13 @@ def test_twin_methods_share_a_cells_pretraining(tmp_path):
     import jax
     import numpy as np
 
-    import envs
     from duskill_mjx.methods import make_method
     from duskill_mjx.methods.spirl import SPiRLConfig
-    from experts.suite import TaskConfig
-    from test_data_sampler import make_traj
+    from test_data_sampler import make_traj, write_train_root
 
-    traj = make_traj((12, 9, 14, 3, 11))
     root = str(tmp_path / "data")
-    rel = df.dataset_path("speed", "source", "train")
-    digest = df.save_npz(os.path.join(root, rel), traj)
-    config = TaskConfig("-".join(envs.SUBTASKS[i] for i in traj.sequence[0]),
-                        tuple(map(float, traj.config_omega[0])))
-    df.write_manifest(root, df.new_manifest({"tool": "test"}, [df.dataset_entry(
-        rel, "speed", "source", "train", [config], traj, digest, requested=5, attempts=5,
-        failed=0, success_rate=1.0)]))
+    traj = make_traj((12, 9, 14, 3, 11))
+    write_train_root(root, {("speed", "source"): traj})
     tiny = SPiRLConfig(hidden=8, depth=1, horizon=3, latent=2, batch_size=4, num_steps=4)
     out = str(tmp_path / "out")
 
