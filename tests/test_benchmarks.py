@@ -226,27 +226,16 @@ def test_sequence_position_takes_each_configurations_own_first_trajectories():
         sequence_position._config_trajectories(traj, config, 3)
 
 
-def test_pretrain_setup_candidate_stack_equals_stack_datasets_and_the_script_runs(tmp_path):
-    """pretrain_setup.py's host-side candidate builds the same padded arrays as
-    stack_datasets from sets of different N and T, and the script times every part of a
-    two-cell setup (BC, one seed) into its record."""
-    import dataclasses
+def test_pretrain_setup_times_every_part_of_a_two_cell_setup(tmp_path):
+    """pretrain_setup.py times every part of a two-cell setup (BC, one seed, sets of
+    different N and T) into its record. (stack_datasets' arrays are checked in
+    test_data_sampler.)"""
     import json
 
     import envs
-    import pretrain_setup
-    from duskill_mjx.data import DeviceDataset, device_dataset_spec, stack_datasets
     from test_data_sampler import make_traj, write_train_root
 
     sets = {"source": make_traj((12, 9, 14)), "level1": make_traj((5, 20, 7, 11, 16))}
-    dtypes = {f.name: getattr(device_dataset_spec(sets["source"]), f.name).dtype
-              for f in dataclasses.fields(DeviceDataset)}
-    ref = stack_datasets(list(sets.values()), 3).data
-    got = pretrain_setup.host_stack(list(sets.values()), dtypes)
-    for f in dataclasses.fields(DeviceDataset):
-        a, b = getattr(ref, f.name), getattr(got, f.name)
-        assert a.shape == b.shape and a.dtype == b.dtype, f.name
-        assert (a == b).all(), f.name
     root = str(tmp_path / "data")
     write_train_root(root, {("speed", level): traj for level, traj in sets.items()})
     out = tmp_path / "out"
@@ -257,8 +246,8 @@ def test_pretrain_setup_candidate_stack_equals_stack_datasets_and_the_script_run
     assert proc.returncode == 0, proc.stderr[-2000:]
     record = json.loads((out / "pretrain_setup.json").read_text())
     assert record["runs"] == 2 and record["stacked_shape"] == [2, 5, 21, envs.OBS_SIZE]
-    for part in ("load_s", "stack_s", "host_stack_s", "stack_again_s", "host_stack_again_s",
-                 "make_s", "init_compile_s", "init_run_s"):
+    for part in ("load_s", "stack_s", "stack_again_s", "make_s", "init_compile_s",
+                 "init_run_s"):
         assert record[part] >= 0, part
     assert "| init_compile |" in (out / "pretrain_setup.md").read_text()
 

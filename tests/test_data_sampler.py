@@ -142,6 +142,35 @@ def test_a_stacked_dataset_draws_the_windows_it_draws_alone(dataset):
         np.testing.assert_array_equal(np.asarray(a.actions), np.asarray(b.actions))
 
 
+def test_stack_datasets_pads_every_set_as_to_device_then_padding_would():
+    """stack_datasets builds its stack on the host in one copy per field; its arrays equal
+    what each set gives through to_device, padded on its own to the stack's N and T
+    (zeros, sub-task -1), for Trajectories and DeviceDatasets of different N and T alike;
+    and a set with no window is refused by its index."""
+    import dataclasses
+
+    sets = [make_traj((12, 9, 14)), make_traj((5, 20, 7, 11, 16)),
+            data.to_device(make_traj((4, 6)))]
+    got = data.stack_datasets(sets, 3)
+    n, t = 5, 20
+    for f in dataclasses.fields(data.DeviceDataset):
+        rows = []
+        for part in sets:
+            x = np.asarray(getattr(part if isinstance(part, data.DeviceDataset)
+                                   else data.to_device(part), f.name))
+            widths = [(0, n - x.shape[0])] + [(0, 0)] * (x.ndim - 1)
+            if x.ndim >= 2:
+                widths[1] = (0, t + (f.name == "observations") - x.shape[1])
+            rows.append(np.pad(x, widths, constant_values=-1 if f.name == "subtask" else 0))
+        want, have = np.stack(rows), getattr(got.data, f.name)
+        assert have.dtype == want.dtype and have.shape == want.shape, f.name
+        np.testing.assert_array_equal(np.asarray(have), want, err_msg=f.name)
+    # each set's window total: (12-2)+(9-2)+(14-2), (5-2)+(20-2)+(7-2)+(11-2)+(16-2), 2+4
+    np.testing.assert_array_equal(np.asarray(got.offsets)[:, -1], [29, 49, 6])
+    with pytest.raises(ValueError, match="dataset 1 has no window of horizon=3"):
+        data.stack_datasets([sets[0], make_traj((2, 1))], 3)
+
+
 def test_horizon_one_covers_every_valid_step(dataset):
     w = jax.jit(data.make_window_sampler(dataset, 1, 4096))(jax.random.PRNGKey(5))
     pairs = set(zip(np.asarray(w.traj).tolist(), np.asarray(w.start).tolist()))
