@@ -191,10 +191,9 @@ def load_finished(argv: list[str]):
     """(trainer, state, record, args) of the finished run that ``argv`` (the run's own
     ``online`` arguments) names, loaded from a temporary copy of its folder.
 
-    It runs ``train.table2.run_method`` as ``duskill-mjx online`` does: the pretraining
-    and the online run resume from their finished checkpoints, so nothing trains.
-    ``run_method`` returns only the record, so its call of ``run_online`` is wrapped here
-    to keep the loaded state."""
+    It runs ``train.table2.train_method`` (``duskill-mjx online``'s ``run_method``, which
+    also returns the trainer and the state): the pretraining and the online run resume
+    from their finished checkpoints, so nothing trains."""
     import train.table2 as t2
 
     p = argparse.ArgumentParser(prog="critic_check.py", add_help=False)
@@ -228,22 +227,10 @@ def load_finished(argv: list[str]):
                                 targets=(args.target,) if args.target else None)
         if not args.target:
             cfg = dataclasses.replace(cfg, targets_per_level=1)
-        captured = {}
-        run_online = t2.run_online
-
-        def capture(trainer, keys, runs, **kw):  # the state run_method does not return
-            state, logs = run_online(trainer, keys, runs, **kw)
-            captured.update(trainer=trainer, state=state)
-            return state, logs
-
-        t2.run_online = capture
-        try:
-            record = t2.run_method(cfg, name, log=lambda m: print(m, flush=True))
-        finally:
-            t2.run_online = run_online
+        record, trainer, state = t2.train_method(cfg, name, log=lambda m: print(m, flush=True))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return captured["trainer"], captured["state"], record, args
+    return trainer, state, record, args
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -217,6 +217,14 @@ def _method(cfg: Table2Config, name: str) -> Method:
 def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print) -> dict:
     """All online runs of one method (levels x targets x seeds, one program); writes and
     returns its record (``online/<method>/result.json``)."""
+    return train_method(cfg, name, log)[0]
+
+
+def train_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print):
+    """:func:`run_method`, returning also what its record cannot hold: ``(record,
+    trainer, state)``, the :class:`train.online.OnlineTrainer` and the final state of
+    its runs (leading axis: run, in the record's ``runs`` order), for diagnostics that
+    read the critics or the replay (``benchmarks/critic_check.py``)."""
     import envs
 
     method = _method(cfg, name)
@@ -256,10 +264,10 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
                 "runs": run_info, "domain": cfg.domain, "pretrain_steps": cfg.pretrain_steps,
                 "models": cfg.models, "sweep": jsonable(cfg.sweep)}
     t1 = time.perf_counter()
-    _, logs = run_online(trainer, keys, runs,
-                         checkpoint_dir=os.path.join(cfg.out, "online", name, "checkpoints"),
-                         checkpoint_every=cfg.checkpoint_every, identity=identity,
-                         log=lambda m: log(f"[{method.name}] {m}"), groups=_log_groups(run_info))
+    state, logs = run_online(
+        trainer, keys, runs, checkpoint_dir=os.path.join(cfg.out, "online", name, "checkpoints"),
+        checkpoint_every=cfg.checkpoint_every, identity=identity,
+        log=lambda m: log(f"[{method.name}] {m}"), groups=_log_groups(run_info))
     online_s = time.perf_counter() - t1
     record = summarize(cfg, name, method, run_info, logs)
     commit, source = loaded_code()
@@ -277,7 +285,7 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
                   commit=commit, source=source, logs=logs)
     write_text(os.path.join(cfg.out, "online", name, "result.json"),
                   json.dumps(record, indent=1))
-    return record
+    return record, trainer, state
 
 
 def _log_groups(run_info: list) -> list[tuple[str, list[int]]]:
@@ -874,4 +882,4 @@ def add_online_parsers(subparsers) -> None:
 __all__ = ["TABLE2_COLUMNS", "TABLE2_LEVELS", "TABLE2_METHODS", "Table2Config",
            "add_online_parsers", "cmd_online", "cmd_table2", "draw_curves", "level_targets",
            "load_records", "run_method", "run_table2", "summarize", "sweep_table", "sweep_variants",
-           "tiny_preset", "write_table2"]
+           "tiny_preset", "train_method", "write_table2"]
