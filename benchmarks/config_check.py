@@ -15,11 +15,11 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
 
 import envs
 from experts import suite
 from experts.generate import make_episode_runner
-from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
 
 
 def main():

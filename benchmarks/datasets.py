@@ -21,12 +21,11 @@ import tempfile
 import time
 
 import jax
+from report import add_out_arguments, refuse_overwrite  # benchmarks/report.py
 
 import envs
-
-from experts.dataset_format import write_json
+from duskill_base.files import write_json
 from experts.datasets import SCHEDULES, SuiteRequest, generate_suite
-from report import add_out_arguments, refuse_overwrite  # benchmarks/report.py
 
 
 def main():

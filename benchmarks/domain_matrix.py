@@ -17,10 +17,10 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
 
 import envs
 from experts.generate import make_episode_runner
-from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
 
 SOURCE_SEQUENCES = (
     "puck-door-button-drawer", "puck-drawer-door-button", "drawer-puck-door-button",

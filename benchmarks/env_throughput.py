@@ -20,9 +20,10 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
 
 import envs
-from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
+from duskill_base import xla
 
 
 def random_params(key: jax.Array, n: int) -> envs.EnvParams:
@@ -36,9 +37,9 @@ def random_params(key: jax.Array, n: int) -> envs.EnvParams:
 
 def mjx_rate(env: envs.MultiStageEnv, batch: int, steps: int, repeats: int) -> dict:
     params = random_params(jax.random.PRNGKey(1), batch)
-    reset = envs.jit(jax.vmap(env.reset_with_params))
+    reset = xla.jit(jax.vmap(env.reset_with_params))
 
-    @envs.jit
+    @xla.jit
     def rollout(state, key):
         def body(carry, _):
             s, k = carry

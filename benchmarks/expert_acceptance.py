@@ -17,11 +17,11 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
 
 import envs
 from experts import suite
 from experts.generate import make_episode_runner
-from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
 
 OMEGAS = (0.0, 2.0, 4.0, 6.0, 8.0)
 

@@ -23,13 +23,13 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from report import add_out_arguments, refuse_overwrite  # benchmarks/report.py
 
+from duskill_base.files import write_json
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DeviceDataset
 from duskill_mjx.methods import make_method, method_names
-from experts.dataset_format import write_json
 from train.pretrain import PretrainConfig, make_pretrain, run_keys
-from report import add_out_arguments, refuse_overwrite  # benchmarks/report.py
 
 
 def synthetic(n: int = 120, t: int = 1000) -> DeviceDataset:

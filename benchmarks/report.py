@@ -49,7 +49,7 @@ def refuse_overwrite(parser: argparse.ArgumentParser, args: argparse.Namespace,
 def publish(out: str, name: str, record: dict, lines: list[str]) -> None:
     """Writes ``out/name.json`` (``record``) and ``out/name.md`` (``lines``, one per line),
     creating ``out`` if needed, and prints the table."""
-    from experts.dataset_format import write_json, write_text  # imports jax: not at the top
+    from duskill_base.files import write_json, write_text
 
     os.makedirs(out, exist_ok=True)
     write_json(os.path.join(out, f"{name}.json"), record)

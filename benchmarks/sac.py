@@ -33,18 +33,24 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
 
 import envs
+from duskill_base.files import jsonable
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DatasetStack, DeviceDataset, stack_datasets
 from duskill_mjx.methods import make_method
 from duskill_mjx.methods.bc import BCConfig
 from duskill_mjx.sac import SACConfig
 from experts import suite
-from experts.dataset_format import jsonable
-from train.online import (OnlineConfig, RunInputs, chunk_program_ahead, compiled_programs,
-                          make_train, online_agent)
-from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/report.py
+from train.online import (
+    OnlineConfig,
+    RunInputs,
+    chunk_program_ahead,
+    compiled_programs,
+    make_train,
+    online_agent,
+)
 
 
 def synthetic_demo(horizon: int, t: int = 1000) -> DatasetStack:

@@ -142,7 +142,7 @@ def child(args) -> None:
     """Measures on every device this process sees; prints one JSON line."""
     import jax
 
-    from experts.sharding import lane_mesh
+    from duskill_base.lanes import lane_mesh
 
     # A fresh persistent compile cache: each run's first compile is real, and the suite's
     # second run (a new jit of the same program inside generate_suite) reuses it.
@@ -233,7 +233,7 @@ def main():
                                     else "XLA_FLAGS=--xla_force_host_platform_device_count"),
                   results=results)
     os.makedirs(args.out, exist_ok=True)
-    from experts.dataset_format import write_json, write_text  # imports jax: not at the top
+    from duskill_base.files import write_json, write_text
 
     write_json(os.path.join(args.out, "scaling.json"), record)
     md = _markdown(record)

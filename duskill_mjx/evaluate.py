@@ -24,12 +24,13 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from duskill_base import xla
+from duskill_base.lanes import map_lanes, map_local
 from duskill_mjx.method import Method
 from envs import MultiStageEnv
 from envs import domains as dom
 from envs.tasks import EnvParams
-from experts.generate import map_lanes, run_until_done, step_unless_done
-from experts.sharding import map_local
+from experts.generate import run_until_done, step_unless_done
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,7 +94,7 @@ def make_method_evaluator(env: MultiStageEnv, method: Method,
         return map_local(lambda k, t: one_episode(params, policy, k, t), (keys, tasks),
                          eval_config.lanes_per_call)
 
-    @envs.jit
+    @xla.jit
     def evaluate(params, policy, keys: jax.Array, env_params: EnvParams):
         return map_lanes(one_run, (params, policy, keys, env_params),
                          eval_config.lanes_per_call)
@@ -129,7 +130,7 @@ def evaluation_program_ahead(env: MultiStageEnv, method: Method, params, policy,
     episodes = keys.shape[1]
     args = (spec(params), spec(policy), spec(keys),
             jax.eval_shape(lambda t: _episode_params(t, episodes), spec(tasks)))
-    return envs.in_background(lambda: evaluate.lower(*args).compile(), name="eval-compile")
+    return xla.in_background(lambda: evaluate.lower(*args).compile(), name="eval-compile")
 
 
 def evaluate_runs(env: MultiStageEnv, method: Method, params, policy, tasks: EnvParams,

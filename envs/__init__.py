@@ -32,7 +32,7 @@ from envs.tasks import (
     sequence_name,
     stack_params,
 )
-from envs.xla_options import MJX_CPU_COMPILER_OPTIONS, in_background, jit, mjx_compiler_options
+from duskill_base.xla import MJX_CPU_COMPILER_OPTIONS, in_background, jit, mjx_compiler_options
 
 __all__ = [
     "ACTION_SIZE", "ALL_SEQUENCES", "BASE_BODIES", "DOMAINS", "DomainConfig", "ENV_VERSION",

@@ -79,17 +79,17 @@ fsynced and moved into place with ``os.replace``, so a reader never sees half a 
 from __future__ import annotations
 
 import datetime
-import hashlib
 import json
 import os
 import re
 import struct as _struct
 import zipfile
-from typing import Any, Callable, Mapping, Optional, Sequence, Union
+from typing import Any, Mapping, Optional, Sequence, Union
 
 import numpy as np
 from flax import struct
 
+from duskill_base.files import atomic_write, sha256_file
 from envs.multistage import ACTION_SIZE, ENV_VERSION, OBS_SIZE
 from envs.tasks import DOMAINS, NUM_STAGES, SUBTASKS, parse_domain, parse_omega, parse_sequence
 from experts.suite import LEVELS, SPLITS, TaskConfig, parse_level, parse_split
@@ -294,65 +294,6 @@ def concat_trajectories(parts: Sequence[Trajectories]) -> Trajectories:
 # ----------------------------------------------------------------------------- files
 
 
-def sha256_file(path: Union[str, os.PathLike]) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _atomic_write(path: str, write: Callable[[Any], None], overwrite: bool) -> None:
-    """Writes via ``write(fileobj)`` to ``path + '.tmp-<pid>'``, fsyncs, renames into place."""
-    if os.path.exists(path) and not overwrite:
-        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    tmp = f"{path}.tmp-{os.getpid()}"
-    try:
-        with open(tmp, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    try:  # make the rename itself durable
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def write_bytes(path: str, data: bytes, overwrite: bool = True) -> None:
-    """Atomically writes ``data`` to ``path`` (the project's one way to write a result file)."""
-    _atomic_write(str(path), lambda f: f.write(data), overwrite)
-
-
-def write_text(path: str, text: str, overwrite: bool = True) -> None:
-    """Atomically writes UTF-8 ``text`` to ``path``."""
-    write_bytes(path, text.encode("utf-8"), overwrite)
-
-
-def jsonable(obj: Any) -> Any:
-    """``obj`` as :func:`write_json` stores it (non-JSON values via ``str``), read back:
-    plain dicts, lists, strings and numbers, for records and checkpoint metadata."""
-    return json.loads(json.dumps(obj, default=str))
-
-
-def write_json(path: str, obj: Any, overwrite: bool = True) -> None:
-    """Atomically writes ``obj`` as indented JSON (non-JSON values via ``str``)."""
-    write_text(path, json.dumps(obj, indent=1, default=str) + "\n", overwrite)
-
-
 def save_npz(path: Union[str, os.PathLike], traj: Trajectories, overwrite: bool = False) -> str:
     """Validates ``traj`` and writes it atomically as an uncompressed ``.npz`` of each
     trajectory's own steps (module docstring; the padding is not stored).
@@ -366,7 +307,7 @@ def save_npz(path: Union[str, os.PathLike], traj: Trajectories, overwrite: bool 
     path = os.fspath(path)
     traj.validate()
     arrays = _pack(traj)
-    _atomic_write(path, lambda f: np.savez(f, **arrays), overwrite)
+    atomic_write(path, lambda f: np.savez(f, **arrays), overwrite)
     return sha256_file(path)
 
 
@@ -597,7 +538,7 @@ def write_manifest(root: Union[str, os.PathLike], manifest: Mapping[str, Any],
     validate_manifest(manifest)
     path = manifest_path(root)
     data = (json.dumps(manifest, indent=2) + "\n").encode("utf-8")
-    _atomic_write(path, lambda f: f.write(data), overwrite)
+    atomic_write(path, lambda f: f.write(data), overwrite)
     return path
 
 
@@ -741,7 +682,7 @@ def _check_against_entry(traj: Trajectories, entry: Mapping[str, Any], path: str
 __all__ = [
     "ALL_DONE", "FIELDS", "FILE_FIELDS", "FORMAT_VERSION", "MANIFEST_NAME", "NO_SUBTASK",
     "PAD_VALUES", "Trajectories", "concat_trajectories", "config_from_json", "config_to_json",
-    "dataset_entry", "dataset_path", "find_entry", "jsonable", "load_dataset", "load_npz",
+    "dataset_entry", "dataset_path", "find_entry", "load_dataset", "load_npz",
     "manifest_path", "new_manifest", "pad_trajectories", "read_manifest", "save_npz",
-    "sha256_file", "validate_manifest", "write_manifest",
+    "validate_manifest", "write_manifest",
 ]

@@ -6,7 +6,7 @@ lane resets with its own params, the scripted expert acts, and the per-step reco
 The episode loop is a ``lax.while_loop`` over chunks of ``lax.scan`` that stops once every
 lane is done, so a batch whose slowest lane needs 1,500 steps does not run 3,000.
 
-Lanes are split over every local device (:mod:`experts.sharding`, ``jax.shard_map``) and
+Lanes are split over every local device (:mod:`duskill_base.lanes`, ``jax.shard_map``) and
 each device maps its share with ``jax.lax.map(..., batch_size=lanes_per_call)``: all its
 lanes in one ``vmap`` on a GPU; one lane at a time on a CPU, where MJX under ``vmap`` is
 about 20 times slower per lane than a single lane.
@@ -28,13 +28,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from jax.sharding import Mesh
 
-import envs
+from duskill_base import xla
+from duskill_base.lanes import map_lanes, select_lanes, shard_map_local
 from envs import MultiStageEnv
 from envs.tasks import EnvParams
 from experts.scripted import ExpertConfig, expert_action
-from experts.sharding import select_lanes, shard_map_lanes, shard_map_local
 
 
 @struct.dataclass
@@ -175,20 +174,6 @@ class CollectorConfig:
                              f"{self.chunk} and {self.refill_chunk}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"CollectorConfig.max_steps must be >= 1, got {self.max_steps}")
-
-
-def map_lanes(one_lane, xs, lanes_per_call: Optional[int] = None,
-              mesh: Optional[Mesh] = None):
-    """``one_lane`` over the leading (lane) axis of the tuple pytree ``xs``, the lanes split
-    over every local device (or ``mesh``, see :func:`experts.sharding.lane_mesh`).
-
-    Per device: all its lanes in one ``vmap`` on a GPU, one lane at a time on a CPU (where
-    MJX under vmap is ~20x slower per lane), or in batches of ``lanes_per_call``. A lane
-    count that does not divide by the device count is padded with copies of the last lane,
-    and the padding is trimmed from the result. With one device this is the former
-    ``lax.map`` over all lanes; a lane's result never depends on the device count.
-    """
-    return shard_map_lanes(one_lane, xs, mesh=mesh, lanes_per_call=lanes_per_call)
 
 
 def run_until_done(step, carry, max_steps: int, chunk: int, state_of=lambda c: c):
@@ -359,7 +344,7 @@ def make_collector(env: MultiStageEnv, cfg: CollectorConfig = CollectorConfig(),
                        subtask=sub_b, omega=om_b, lengths=lengths, stages_completed=stages,
                        nonfinite=nonfinite)
 
-    @envs.jit(static_argnames="slots")
+    @xla.jit(static_argnames="slots")
     def collect(keys: jax.Array, params: EnvParams, expert_omega: jax.Array,
                 slots: Optional[int] = None) -> Rollout:
         """``slots`` None: every lane at once, in lockstep, until the slowest is done.
@@ -401,7 +386,7 @@ def make_episode_runner(env: MultiStageEnv, cfg: CollectorConfig = CollectorConf
         s = run_until_done(step, env.reset_with_params(key, params), max_steps, chunk)
         return s.pipeline_state.task
 
-    @envs.jit
+    @xla.jit
     def run(keys: jax.Array, params: EnvParams, expert_omega: jax.Array):
         return map_lanes(one_lane, (keys, params, expert_omega), cfg.lanes_per_call)
 

@@ -22,11 +22,11 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+from shared_programs import COLLECTOR, LANES
 
 import envs
+from duskill_base.lanes import LANE_AXIS, as_fresh, lane_mesh, map_lanes, shard_leading
 from experts.generate import make_collector
-from experts.sharding import LANE_AXIS, as_fresh, lane_mesh, shard_leading, shard_map_lanes
-from shared_programs import COLLECTOR, LANES
 
 # tests/test_experts.py's collector and lane count, so that the 1-device side reuses its
 # compile (conftest.py's expert_collect).
@@ -71,10 +71,10 @@ def main(out: str) -> None:
              **{f.name: np.asarray(getattr(roll, f.name)) for f in roll.__dataclass_fields__.values()})
 
     # Which device ran each lane (inside jit, as the collector calls it).
-    where = jax.jit(lambda x: shard_map_lanes(lambda _: jax.lax.axis_index(LANE_AXIS), (x,)))
+    where = jax.jit(lambda x: map_lanes(lambda _: jax.lax.axis_index(LANE_AXIS), (x,)))
     lane_device = np.asarray(where(jnp.arange(N_LANES))).tolist()
     # lanes_per_call batches per device, with padding: 10 lanes -> 12, 3 per device.
-    sq = jax.jit(lambda x: shard_map_lanes(lambda v: v * v, (x,), lanes_per_call=2))
+    sq = jax.jit(lambda x: map_lanes(lambda v: v * v, (x,), lanes_per_call=2))
     squares = np.asarray(sq(jnp.arange(10.0))).tolist()
 
     try:

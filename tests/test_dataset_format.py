@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import envs
+from duskill_base.files import sha256_file
 from experts import dataset_format as df
 from experts.suite import TaskConfig, configs
 
@@ -198,7 +199,7 @@ def test_existing_output_is_not_overwritten(tmp_path):
         df.save_npz(path, traj)
     assert path.read_bytes() == b"keep"
     digest = df.save_npz(path, traj, overwrite=True)
-    assert digest == df.sha256_file(path)
+    assert digest == sha256_file(path)
     assert_same(df.load_npz(path), traj)
 
     manifest = df.new_manifest({}, [])

@@ -13,16 +13,24 @@ import os
 import jax
 import numpy as np
 import pytest
+from shared_programs import COLLECTOR, LANES
 
 import envs
+from duskill_base.lanes import pad_lanes
 from experts import dataset_format as fmt
-from experts.datasets import (SuiteRequest, _collect_round, cached_collector, _queue_plan,
-                              _trajectories, check_output_root, generate_suite, plan,
-                              resolve_schedule)
-from experts.generate import CollectorConfig, Rollout, fetch_rollout, make_collector
-from experts.sharding import pad_lanes
 from experts import suite
-from shared_programs import COLLECTOR, LANES
+from experts.datasets import (
+    SuiteRequest,
+    _collect_round,
+    _queue_plan,
+    _trajectories,
+    cached_collector,
+    check_output_root,
+    generate_suite,
+    plan,
+    resolve_schedule,
+)
+from experts.generate import CollectorConfig, Rollout, fetch_rollout, make_collector
 
 HORIZON = COLLECTOR.max_steps  # 150
 

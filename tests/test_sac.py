@@ -18,12 +18,23 @@ from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DeviceDataset, stack_datasets
 from duskill_mjx.duskill import make_duskill
 from duskill_mjx.methods.bc import BCConfig, make_bc_method
-from duskill_mjx.nets import gaussian_log_prob
-from duskill_mjx.sac import (SACConfig, make_duskill_skill_model,
-                             tanh_gaussian_log_prob, tanh_gaussian_sample)
-from duskill_mjx.nets import Gaussian
-from train.online import (OnlineConfig, RunInputs, chunk_program_ahead, compiled_programs,
-                          make_train, online_agent, run_online, schedule)
+from duskill_mjx.nets import Gaussian, gaussian_log_prob
+from duskill_mjx.sac import (
+    SACConfig,
+    make_duskill_skill_model,
+    tanh_gaussian_log_prob,
+    tanh_gaussian_sample,
+)
+from train.online import (
+    OnlineConfig,
+    RunInputs,
+    chunk_program_ahead,
+    compiled_programs,
+    make_train,
+    online_agent,
+    run_online,
+    schedule,
+)
 
 
 class PointEnv:
@@ -856,8 +867,7 @@ def test_warmup_kl_keeps_the_warm_up_near_the_prior(skill_setup):
 def test_sweep_settings_parse_validate_and_combine():
     from duskill_mjx.methods import make_method
     from train.online import parse_assignments
-    from train.table2 import (Table2Config, _log_groups, summarize, sweep_table,
-                              sweep_variants)
+    from train.table2 import Table2Config, _log_groups, summarize, sweep_table, sweep_variants
 
     sweep = parse_assignments(["actor_start=0,500", "reward-scale=1,10"], many=True)
     assert sweep == (("actor_start", (0, 500)), ("reward_scale", (1.0, 10.0)))
@@ -993,7 +1003,7 @@ def test_table2_outputs_with_a_sweep_and_the_start_policy(tmp_path):
 
 
 def test_settings_note_names_what_differs_from_the_paper_and_the_preset():
-    from experts.dataset_format import jsonable
+    from duskill_base.files import jsonable
     from train.online import OnlineConfig, sac_preset
     from train.table2 import settings_note
 
@@ -1023,8 +1033,8 @@ def test_table2_records_made_elsewhere_join_the_table(tmp_path, monkeypatch):
     without recomputing it; a record that does not fit this table is refused, naming why."""
     import json
 
+    from duskill_base.files import jsonable
     from duskill_mjx.methods import make_method
-    from experts.dataset_format import jsonable
     from train import table2
     from train.table2 import Table2Config, level_targets, load_records, run_table2, summarize
 

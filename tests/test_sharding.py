@@ -18,9 +18,17 @@ import numpy as np
 import pytest
 from jax.sharding import Mesh
 
-from experts.generate import map_lanes
-from experts.sharding import (LANE_AXIS, as_fresh, lane_mesh, map_local, pad_lanes,
-                              process_lanes, replicate, shard_leading)
+from duskill_base.lanes import (
+    LANE_AXIS,
+    as_fresh,
+    lane_mesh,
+    map_lanes,
+    map_local,
+    pad_lanes,
+    process_lanes,
+    replicate,
+    shard_leading,
+)
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, _HERE)

@@ -524,66 +524,6 @@ def test_reproduce_refuses_short_shots_data_before_any_table_runs(root, tmp_path
         reproduce.check_shots_data(short, (0, 2))
 
 
-def test_git_commit_marks_a_tree_that_differs_from_its_commit(monkeypatch):
-    """A record's commit says "-dirty" where tracked files were changed, so a result of
-    uncommitted code (or of a device copy whose .git lags its files) does not pass for
-    that commit's."""
-    import subprocess
-    import types
-
-    status = {"out": ""}
-
-    def fake_run(cmd, **kw):
-        out = "abc1234" if "rev-parse" in cmd else status["out"]
-        return types.SimpleNamespace(stdout=out + "\n")
-
-    monkeypatch.setattr(subprocess, "run", fake_run)
-    assert tables.git_commit() == "abc1234"
-    status["out"] = " M train/tables.py"
-    assert tables.git_commit() == "abc1234-dirty"
-
-
-def test_records_name_the_code_loaded_not_the_checkout_at_the_end(monkeypatch):
-    """Results take the commit and digest of the code when train.tables was imported: a
-    commit made in the checkout while a run goes on must not be named by its records."""
-    loaded = tables.loaded_code()
-    assert loaded == tables._LOADED and len(loaded[1]) == 12
-    monkeypatch.setattr(tables, "git_commit", lambda: "later00")
-    monkeypatch.setattr(tables, "source_digest", lambda root=None: "0" * 12)
-    assert tables.loaded_code() == loaded
-
-
-def test_source_digest_follows_the_code_files_and_nothing_else(tmp_path):
-    """The digest recorded beside the commit changes with a code or asset file's bytes or
-    name, not with bytecode, other files or timestamps, and a copy of a tree has its
-    tree's; this checkout's is 12 hex digits."""
-    import os
-    import shutil
-
-    for top in tables.SOURCE_DIRS:
-        (tmp_path / "a" / top / "sub").mkdir(parents=True)
-        (tmp_path / "a" / top / "m.py").write_text(f"X = '{top}'\n")
-    (tmp_path / "a" / "envs" / "sub" / "scene.xml").write_text("<mujoco/>\n")
-    a = str(tmp_path / "a")
-    base = tables.source_digest(a)
-    shutil.copytree(a, tmp_path / "b")
-    assert tables.source_digest(str(tmp_path / "b")) == base
-    (tmp_path / "a" / "train" / "__pycache__").mkdir()
-    (tmp_path / "a" / "train" / "__pycache__" / "m.cpython-311.pyc").write_bytes(b"\0")
-    (tmp_path / "a" / "train" / "notes.txt").write_text("not code")
-    (tmp_path / "a" / "README.md").write_text("docs")
-    os.utime(tmp_path / "a" / "envs" / "m.py", (0, 0))
-    assert tables.source_digest(a) == base
-    (tmp_path / "a" / "envs" / "sub" / "scene.xml").write_text("<mujoco />\n")
-    assert tables.source_digest(a) != base
-    (tmp_path / "a" / "envs" / "sub" / "scene.xml").write_text("<mujoco/>\n")
-    assert tables.source_digest(a) == base
-    os.rename(tmp_path / "a" / "train" / "m.py", tmp_path / "a" / "train" / "n.py")
-    assert tables.source_digest(a) != base
-    mine = tables.source_digest()
-    assert len(mine) == 12 and int(mine, 16) >= 0
-
-
 def test_curves_draw_every_band_under_every_line():
     """A later method's std band must not hide an earlier method's line (session 37's
     device-drawn few-shot figure lost DuSkill's line under SPiRL-c*'s band): DuSkill's

@@ -23,15 +23,8 @@ import os
 import sys
 import time
 
-
-def _enable_compilation_cache() -> None:
-    """JAX's persistent compilation cache: MJX compiles take 20-100 s on a CPU."""
-    import jax
-
-    cache = os.environ.get("DUSKILL_MJX_CACHE",
-                           os.path.join(os.path.expanduser("~"), ".cache", "duskill_mjx", "jax"))
-    jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+from duskill_base import xla
+from duskill_base.xla import enable_compilation_cache
 
 
 def _check_output(path: str, overwrite: bool) -> None:
@@ -64,7 +57,7 @@ def cmd_quickstart(args) -> int:
     params_list = _parse_task(args)
     png = os.path.join(args.out, "scene.png")
     _check_output(png, args.overwrite)
-    _enable_compilation_cache()
+    enable_compilation_cache()
     import jax
     import numpy as np
 
@@ -88,7 +81,7 @@ def cmd_quickstart(args) -> int:
 
         return s0, jax.lax.while_loop(cond, body, s0)
 
-    run = envs.jit(episode)
+    run = xla.jit(episode)
     print(f"scene: {envs.ENV_VERSION}, control period {env.dt * 1000:.1f} ms "
           f"({env.config.n_substeps} x {env.config.timestep * 1000:.2f} ms physics steps), "
           f"sequence {args.sequence}, omega {envs.parse_omega(args.omega)}")
@@ -131,7 +124,7 @@ def cmd_render(args) -> int:
         if not args.video.endswith(".gif"):
             raise SystemExit(f"error: --video writes a GIF; give a path ending in .gif, got {args.video}")
         _check_output(args.video, args.overwrite)
-    _enable_compilation_cache()
+    enable_compilation_cache()
     import jax
 
     import envs
@@ -139,7 +132,7 @@ def cmd_render(args) -> int:
 
     env = envs.MultiStageEnv(params_list[0])
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.layouts)
-    reset = envs.jit(env.reset)
+    reset = xla.jit(env.reset)
     states = [reset(k) for k in keys]
     frames, kind = _pictures(env, states, args.camera, args)
     save_png(tile(frames, columns=min(len(frames), 3)), args.out, overwrite=args.overwrite)
@@ -162,7 +155,7 @@ def _expert_video(env, params, key, args) -> None:
     every = args.frame_every
     n_frames = env.episode_length // every
 
-    @envs.jit
+    @xla.jit
     def record(key, params):
         def frame(s, _):
             def step(s, _):
@@ -201,7 +194,7 @@ def cmd_datasets(args) -> int:
         check_output_root(args.out, args.overwrite)
     except (ValueError, FileExistsError) as e:
         raise SystemExit(f"error: {e}") from None
-    _enable_compilation_cache()
+    enable_compilation_cache()
     import jax
 
     from experts.datasets import generate_suite, plan
@@ -246,7 +239,7 @@ def cmd_pretrain(args) -> int:
     if os.path.isdir(args.out) and os.listdir(args.out) and not os.path.isdir(cfg.checkpoint_dir):
         raise SystemExit(f"error: {args.out} is not empty and holds no checkpoints; choose a new "
                          "folder (an existing run's folder is resumed)")
-    _enable_compilation_cache()
+    enable_compilation_cache()
     from duskill_mjx.data import to_device
     from experts.dataset_format import load_dataset
     from train.pretrain import pretrain
@@ -267,7 +260,7 @@ def cmd_pretrain(args) -> int:
         with open(log_path) as f:
             earlier = json.load(f)
         logs = [r for r in earlier if r["step"] < (logs[0]["step"] if logs else 1 << 62)] + logs
-    from experts.dataset_format import write_json
+    from duskill_base.files import write_json
 
     write_json(log_path, logs)
     print(f"checkpoints in {cfg.checkpoint_dir}; log in {log_path}")
@@ -294,7 +287,7 @@ def cmd_table1(args) -> int:
         missing_cells(cfg)  # the dataset root and every cached cell, checked before any work
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
-    _enable_compilation_cache()
+    enable_compilation_cache()
 
     t0 = time.time()
     run_table(cfg, log=lambda m: print(m, flush=True))
@@ -348,7 +341,7 @@ def cmd_fewshot(args) -> int:
         cfg = FewShotConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr or None)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    _enable_compilation_cache()
+    enable_compilation_cache()
     from train.adapt import fewshot_run
 
     try:
@@ -362,7 +355,7 @@ def cmd_fewshot(args) -> int:
 
 def cmd_evaluate(args) -> int:
     """Evaluates a `duskill-mjx fewshot` folder on its target in the MJX env."""
-    _enable_compilation_cache()
+    enable_compilation_cache()
     from train.adapt import evaluate_run
 
     try:
@@ -371,7 +364,7 @@ def cmd_evaluate(args) -> int:
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
     if args.out:
-        from experts.dataset_format import write_json
+        from duskill_base.files import write_json
 
         _check_output(args.out, args.overwrite)
         write_json(args.out, out)
@@ -555,9 +548,8 @@ def build_parser() -> argparse.ArgumentParser:
     ts.set_defaults(func=cmd_tables)
 
     from train.embeddings import add_embeddings_parser
-    from train.table2 import add_online_parsers
-
     from train.reproduce import add_reproduce_parser
+    from train.table2 import add_online_parsers
 
     add_embeddings_parser(sub)
     add_online_parsers(sub)

@@ -25,12 +25,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from duskill_base.files import write_bytes, write_text
 from duskill_mjx import probes
 from duskill_mjx.config import DuSkillConfig, is_positive_int
 from duskill_mjx.data import DeviceDataset, window_counts
 from duskill_mjx.duskill import make_duskill
 from envs.tasks import SUBTASKS
-from experts.dataset_format import write_bytes, write_text
 
 OUTPUT_FILES = ("embeddings.png", "embeddings.json", "embeddings.md")
 PROJECTIONS = ("tsne", "pca")
@@ -409,9 +409,9 @@ def cmd_embeddings(args) -> int:
             raise SystemExit(f"error: {path} exists; pass --overwrite to replace it")
     if args.windows < 1:
         raise SystemExit(f"error: --windows must be >= 1, got {args.windows}")
-    from train.cli import _enable_compilation_cache  # lazy: cli imports this module
+    from duskill_base.xla import enable_compilation_cache
 
-    _enable_compilation_cache()
+    enable_compilation_cache()
     from duskill_mjx.data import to_device
     from experts.dataset_format import concat_trajectories, load_dataset
 

@@ -68,17 +68,27 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-import envs
+from duskill_base import xla
+from duskill_base.files import jsonable
+from duskill_base.lanes import as_fresh, map_local, select_lanes
 from duskill_mjx import replay as replay_lib
 from duskill_mjx.config import DuSkillConfig, is_int, is_positive_int
 from duskill_mjx.data import DatasetStack
 from duskill_mjx.fewshot import FewShotConfig, make_fewshot_fit
 from duskill_mjx.method import Method
-from duskill_mjx.sac import (SWEEPABLE, Agent, SACConfig, SACState, Transition,
-                             explore, make_action_agent, make_duskill_skill_model, make_sac,
-                             make_skill_agent, sac_hyper)
-from experts.dataset_format import jsonable
-from experts.sharding import as_fresh, map_local, select_lanes
+from duskill_mjx.sac import (
+    SWEEPABLE,
+    Agent,
+    SACConfig,
+    SACState,
+    Transition,
+    explore,
+    make_action_agent,
+    make_duskill_skill_model,
+    make_sac,
+    make_skill_agent,
+    sac_hyper,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -775,9 +785,9 @@ def compiled_programs(trainer: OnlineTrainer):
     a time on a CPU (:func:`experts.sharding.map_local`; a leading axis placed over several
     devices by ``experts.sharding.shard_leading`` is split by GSPMD); ``chunk`` donates its
     state. The warm-up trajectories are an argument of ``init``'s program, bound here."""
-    init = envs.jit(lambda d, k, r: map_local(lambda kk, rr: trainer.init(kk, rr, d), (k, r)))
+    init = xla.jit(lambda d, k, r: map_local(lambda kk, rr: trainer.init(kk, rr, d), (k, r)))
     init = functools.partial(init, trainer.demos())
-    chunk = envs.jit(trainer.run_chunks, donate_argnums=0)
+    chunk = xla.jit(trainer.run_chunks, donate_argnums=0)
     return init, chunk
 
 
@@ -816,7 +826,7 @@ def chunk_program_ahead(trainer: OnlineTrainer, keys: jax.Array,
     leaves, tree = jax.tree.flatten(jax.eval_shape(init, keys, runs)[0])
     shapes = (tree, tuple(jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type)
                           for x in leaves))
-    return envs.in_background(_chunk_executable, trainer, shapes, name="chunk-compile")
+    return xla.in_background(_chunk_executable, trainer, shapes, name="chunk-compile")
 
 
 def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
@@ -858,7 +868,7 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     init, _ = compiled_programs(trainer)
     n_dev = jax.local_device_count()
     if n_dev > 1 and R % n_dev == 0:  # several GPUs: each holds R / n_dev whole runs
-        from experts.sharding import shard_leading
+        from duskill_base.lanes import shard_leading
 
         keys, runs = shard_leading((keys, runs))
     identity = jsonable(identity or {})

@@ -25,12 +25,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from duskill_base.files import jsonable
+from duskill_base.lanes import as_fresh
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DatasetStack, stack_datasets
 from duskill_mjx.method import Method, make_adam_update
 from duskill_mjx.methods import make_method
-from experts.dataset_format import jsonable
-from experts.sharding import as_fresh
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,7 +163,7 @@ def run_keys(config: PretrainConfig, num_datasets: int = 1) -> tuple[jax.Array, 
 def _spread_runs(state: TrainingState, log: Callable[[str], None]) -> TrainingState:
     """Places the runs over the local devices (each run then trains where it lives) when
     their number divides by the device count; else keeps them on the default device."""
-    from experts.sharding import lane_mesh, shard_leading
+    from duskill_base.lanes import lane_mesh, shard_leading
 
     devices = jax.local_devices()
     runs = int(state.step.shape[0])

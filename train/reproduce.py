@@ -28,13 +28,12 @@ from typing import Callable, Optional
 
 import jax
 
+from duskill_base.files import jsonable, read_json, write_bytes, write_json, write_text
 from duskill_mjx.fewshot import FewShotConfig
 from duskill_mjx.methods import TABLE1_METHODS, TABLE3_METHODS, make_method
-from experts.dataset_format import jsonable, write_bytes, write_json, write_text
 from train.online import SAC_PRESETS, OnlineConfig
 from train.online import sac_preset as apply_sac_preset  # the name sac_preset is reproduce's
-from train.tables import (TableConfig, _read_json, fewshot_curve, load_cell, missing_cells,
-                          run_method, run_table)
+from train.tables import TableConfig, fewshot_curve, load_cell, missing_cells, run_method, run_table
 
 # The paper's sample-efficiency figure compares these (FIST: our FIST*).
 CURVE_METHODS = ("duskill", "spirl-c", "spirl-c*", "fist*")
@@ -187,7 +186,7 @@ def cached_curve(cfg: TableConfig, name: str, shots_data: str, shots,
         fewshot=dataclasses.asdict(cfg.fewshot), shots_data=shots_sha,
         pretrain_identity=cell.get("pretrain_identity")))))
     path = os.path.join(cfg.out, "curves", f"{name.lower()}_speed_level3.json")
-    kept = _read_json(path, "delete it to recompute the curve")
+    kept = read_json(path, "delete it to recompute the curve")
     if kept is not None:
         was = kept.get("settings", {})
         diff = sorted(k for k in set(was) | set(settings) if was.get(k) != settings.get(k))
@@ -244,8 +243,8 @@ def add_reproduce_parser(sub) -> None:
 
 
 def cmd_reproduce(args) -> int:
+    from duskill_base.xla import enable_compilation_cache
     from experts.dataset_format import read_manifest
-    from train.cli import _enable_compilation_cache
 
     try:
         if "curve" in args.parts:  # a bad method name, before reading any data
@@ -255,7 +254,7 @@ def cmd_reproduce(args) -> int:
             read_manifest(args.shots_data)
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
-    _enable_compilation_cache()
+    enable_compilation_cache()
     try:
         rec = reproduce(args.data, args.out, preset=args.preset,
                         shots_data=args.shots_data or None, parts=tuple(args.parts),

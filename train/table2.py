@@ -32,14 +32,25 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from duskill_base.files import jsonable, write_bytes, write_text
+from duskill_base.provenance import loaded_code
 from duskill_mjx.config import DuSkillConfig, is_positive_int
 from duskill_mjx.method import Method
 from duskill_mjx.sac import SWEEPABLE, SACConfig, check_level, sac_hyper
-from experts.dataset_format import jsonable, write_bytes, write_text
-from train.online import (ONLINE_LEVELS, SAC_PRESETS, STATIC_SAC, OnlineConfig, RunInputs,
-                          make_train, online_agent, parse_assignments, run_online, sac_preset,
-                          upgraded_online)
-from train.tables import cell_config, load_models, loaded_code
+from train.online import (
+    ONLINE_LEVELS,
+    SAC_PRESETS,
+    STATIC_SAC,
+    OnlineConfig,
+    RunInputs,
+    make_train,
+    online_agent,
+    parse_assignments,
+    run_online,
+    sac_preset,
+    upgraded_online,
+)
+from train.tables import cell_config, load_models
 
 RESULT_FORMAT = "duskill-mjx-online-v1"
 
@@ -710,7 +721,7 @@ def _table2_config(args, methods, levels, targets=None) -> Table2Config:
 
 def cmd_online(args) -> int:
     """``duskill-mjx online``: one method on one target, N seeds vmapped."""
-    from train.cli import _enable_compilation_cache
+    from duskill_base.xla import enable_compilation_cache
 
     try:
         cfg = _table2_config(args, [args.method], [args.level],
@@ -720,7 +731,7 @@ def cmd_online(args) -> int:
         args.target = level_targets(cfg)[args.level][0].name
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    _enable_compilation_cache()
+    enable_compilation_cache()
     try:
         rec = run_method(cfg, args.method.lower(), log=lambda m: print(m, flush=True))
     except (ValueError, FileNotFoundError) as e:
@@ -783,7 +794,7 @@ _SWEEP_NOTE = (
 
 def cmd_table2(args) -> int:
     """``duskill-mjx table2``: Table 2 (speed; Source and Target) for each method."""
-    from train.cli import _enable_compilation_cache
+    from duskill_base.xla import enable_compilation_cache
 
     try:
         cfg = _table2_config(args, args.methods, TABLE2_LEVELS)
@@ -791,7 +802,7 @@ def cmd_table2(args) -> int:
         load_records(cfg, args.records)  # refused before any work
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    _enable_compilation_cache()
+    enable_compilation_cache()
     try:
         run_table2(cfg, log=lambda m: print(m, flush=True), records=args.records)
     except (ValueError, FileNotFoundError) as e:

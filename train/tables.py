@@ -31,14 +31,22 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from duskill_base.files import jsonable, read_json, write_json, write_text
+from duskill_base.provenance import loaded_code
 from duskill_mjx.data import device_dataset_spec, stack_datasets, to_device
-from duskill_mjx.evaluate import (EvalConfig, evaluate_runs, evaluation_program_ahead,
-                                  stage_breakdown, stage_outcomes, summarize_outcomes)
+from duskill_mjx.evaluate import (
+    EvalConfig,
+    evaluate_runs,
+    evaluation_program_ahead,
+    stage_breakdown,
+    stage_outcomes,
+    summarize_outcomes,
+)
 from duskill_mjx.fewshot import FewShotConfig, init_policies, make_fewshot_trainer
 from duskill_mjx.methods import TABLE1_METHODS, make_method, method_names
 from envs.tasks import DOMAINS, parse_domain
 from experts import suite
-from experts.dataset_format import jsonable, load_dataset, read_manifest, write_json, write_text
+from experts.dataset_format import load_dataset, read_manifest
 from train import paper_results
 from train.pretrain import PretrainConfig, pretrain
 
@@ -87,22 +95,10 @@ def cell_path(out: str, method: str, domain: str, level: str) -> str:
     return os.path.join(out, "cells", method.lower(), f"{domain}_{level}.json")
 
 
-def _read_json(path: str, remedy: str) -> Optional[dict]:
-    """The JSON file at ``path``, or None where there is none; a corrupt one raises
-    ValueError naming it and ``remedy`` (what to delete)."""
-    if not os.path.exists(path):
-        return None
-    try:
-        with open(path) as f:
-            return json.load(f)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path} is not valid JSON ({e}); {remedy}")
-
-
 def load_cell(out: str, method: str, domain: str, level: str) -> Optional[dict]:
     """The cached cell, or None. A corrupt or foreign file raises ValueError naming it."""
     path = cell_path(out, method, domain, level)
-    cell = _read_json(path, "delete it to recompute the cell")
+    cell = read_json(path, "delete it to recompute the cell")
     if cell is None:
         return None
     if cell.get("format") != CELL_FORMAT:
@@ -292,7 +288,7 @@ def models_info(out: str, name: str, domain: str, level: str) -> Optional[dict]:
     """The record kept beside a cell's models (``<models>.json``: identity, seeds, final
     loss, who pretrained them), or None where there is none (models kept before commit
     3610f27 have only their cell's record)."""
-    return _read_json(_models_path(out, name, domain, level) + ".json",
+    return read_json(_models_path(out, name, domain, level) + ".json",
                       "delete it and its models folder")
 
 
@@ -641,73 +637,6 @@ def fewshot_curve(cfg: TableConfig, name: str, domain: str, level: str, shots_da
                 commit=commit, source=source)
 
 
-# The checkout's root (this file is train/tables.py in it): where git_commit asks git and
-# source_digest reads the code
-_CHECKOUT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def git_commit() -> Optional[str]:
-    """The checkout's short commit, recorded with every result, with "-dirty" appended
-    where tracked files differ from it (the code that ran is then not that commit's);
-    None outside a checkout."""
-    try:
-        import subprocess
-
-        def git(*args):
-            return subprocess.run(["git", "-C", _CHECKOUT, *args], capture_output=True,
-                                  text=True, timeout=5).stdout.strip()
-
-        commit = git("rev-parse", "--short", "HEAD") or None
-        if commit and git("status", "--porcelain", "--untracked-files=no"):
-            commit += "-dirty"
-        return commit
-    except Exception:  # not a checkout: the record just has no commit
-        return None
-
-
-# The folders whose files make a result (the library, its layers below and the entry
-# points) and which of their files count: the code and the MJCF assets
-SOURCE_DIRS = ("envs", "experts", "duskill_mjx", "train")
-SOURCE_SUFFIXES = (".py", ".xml")
-
-
-def source_digest(root: Optional[str] = None) -> str:
-    """The first 12 hex digits of SHA-256 over the code that made a result: every
-    SOURCE_SUFFIXES file under SOURCE_DIRS of ``root`` (default: this checkout), by its
-    path relative to ``root`` and its bytes, in sorted order. Recorded beside
-    :func:`git_commit`, because a device machine's copy of ``.git`` can lag its files
-    (session 41 recorded "87033d1-dirty" for b415c93's code): the digest of a checkout of
-    the right commit matches the record's. ``python -c "from train.tables import
-    source_digest; print(source_digest())"`` in a checkout prints it."""
-    import hashlib
-
-    root = root or _CHECKOUT
-    h = hashlib.sha256()
-    for top in SOURCE_DIRS:
-        for dirpath, dirnames, filenames in os.walk(os.path.join(root, top)):
-            dirnames[:] = sorted(d for d in dirnames if d != "__pycache__")
-            for f in sorted(filenames):
-                if f.endswith(SOURCE_SUFFIXES):
-                    path = os.path.join(dirpath, f)
-                    rel = os.path.relpath(path, root).replace(os.sep, "/")
-                    with open(path, "rb") as fh:
-                        data = fh.read()
-                    h.update(f"{rel}\0{len(data)}\0".encode() + data)
-    return h.hexdigest()[:12]
-
-
-def loaded_code() -> tuple[Optional[str], str]:
-    """(commit, source digest) of the code this process runs: :func:`git_commit` and
-    :func:`source_digest` as they stood when this module was first imported, which is what
-    every record takes. Asked at the end of a run instead, they would name a commit made
-    in the checkout while the run was going (seen in session 50: a 10-minute CPU table
-    named the later of two commits made during it)."""
-    return _LOADED
-
-
-_LOADED = (git_commit(), source_digest())
-
-
 def missing_cells(cfg: TableConfig) -> dict[str, list[tuple[str, str]]]:
     """Each method's (domain, level) cells that ``cfg.out`` does not hold yet, after checking
     every cached one (:func:`check_cached_cell`) and the dataset root: what
@@ -781,7 +710,7 @@ def stage_lines(cells: dict, names: dict) -> list[str]:
 def source_wall(src: str, name: str = "table1") -> Optional[float]:
     """The ``wall_s`` of the table that the run in ``src`` wrote (``src/<name>.json``), or
     None where it wrote none or was itself gathered. A corrupt file raises ValueError."""
-    record = _read_json(os.path.join(src, f"{name}.json"), "delete it or gather without it")
+    record = read_json(os.path.join(src, f"{name}.json"), "delete it or gather without it")
     wall = (record or {}).get("wall_s")
     return float(wall) if isinstance(wall, (int, float)) else None
 
@@ -1031,5 +960,5 @@ def write_tables(cfg: TableConfig, wall_s: Optional[float] = 0.0, name: str = "t
 
 
 __all__ = ["TableConfig", "cell_path", "fewshot_curve", "fit_fewshot_runs", "first_trajectories",
-           "gather_cells", "load_cell", "load_models", "loaded_code", "run_method", "run_table",
+           "gather_cells", "load_cell", "load_models", "run_method", "run_table",
            "sampler_items", "source_wall", "stage_share", "write_tables", "TABLE1_METHODS"]

@@ -5,14 +5,14 @@ A *lane* is one independent episode (dataset generation, evaluation, SAC collect
 with no communication between its entries, so the plan is plain data parallelism on a
 1-D :class:`~jax.sharding.Mesh` whose single axis is :data:`LANE_AXIS`:
 
-* :func:`shard_map_lanes` (used by :func:`experts.generate.map_lanes`) runs a per-lane
+* :func:`map_lanes` runs a per-lane
   function under ``jax.shard_map``: device d gets lanes ``[d * m, (d + 1) * m)`` of the
   (padded) batch and maps them with ``lax.map`` in batches of ``lanes_per_call``.
 * :func:`shard_leading` places a pytree's leading axis (vmapped seeds, SAC runs) over
   the mesh with a :class:`~jax.sharding.NamedSharding`; a jitted ``vmap`` over that axis
   then runs each device's share where it lives (GSPMD splits element-wise work along it).
 
-Batches that do not divide by the device count: :func:`shard_map_lanes` pads the lane axis
+Batches that do not divide by the device count: :func:`map_lanes` pads the lane axis
 with copies of the last lane and trims the result, so callers never see the padding (a
 copy finishes when the lane it copies does, so on a GPU it costs no extra loop
 iterations); :func:`shard_leading` raises a ``ValueError`` instead, since a padded seed
@@ -33,7 +33,8 @@ from typing import Callable, Optional, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 LANE_AXIS = "lanes"
 
@@ -117,8 +118,8 @@ def map_local(one_lane, xs, lanes_per_call: Optional[int] = None):
     return jax.tree.map(lambda y: y.reshape((n,) + y.shape[2:]), out)
 
 
-def shard_map_lanes(one_lane: Callable, xs, mesh: Optional[Mesh] = None,
-                    lanes_per_call: Optional[int] = None):
+def map_lanes(one_lane: Callable, xs, lanes_per_call: Optional[int] = None,
+              mesh: Optional[Mesh] = None):
     """``one_lane(*x)`` for every lane x of the tuple pytree ``xs``, the lanes split over
     ``mesh`` (default :func:`lane_mesh`).
 
@@ -134,8 +135,8 @@ def shard_map_lanes(one_lane: Callable, xs, mesh: Optional[Mesh] = None,
     Args:
       one_lane: per-lane function of ``len(xs)`` arguments, returning a pytree.
       xs: tuple of pytrees with a common leading axis n >= 1.
-      mesh: 1-D mesh with axis :data:`LANE_AXIS`.
       lanes_per_call: ``lax.map`` batch size per device, >= 1.
+      mesh: 1-D mesh with axis :data:`LANE_AXIS`.
     Returns:
       ``one_lane``'s pytree with a leading axis n.
     Raises:
@@ -150,8 +151,8 @@ def shard_map_lanes(one_lane: Callable, xs, mesh: Optional[Mesh] = None,
 def shard_map_local(local: Callable, xs, mesh: Optional[Mesh] = None):
     """``local(x)`` on each device's block x of the lanes of ``xs`` (a tuple of pytrees with a
     common leading axis n), the results concatenated along the lane axis: the per-device
-    half of :func:`shard_map_lanes`, for functions that batch their block themselves (the
-    dataset collector's slot queue). Pads as :func:`shard_map_lanes` does; ``local`` must
+    half of :func:`map_lanes`, for functions that batch their block themselves (the
+    dataset collector's slot queue). Pads as :func:`map_lanes` does; ``local`` must
     return one row per lane of its block, each row depending on that lane alone. A padded
     copy there is an extra episode (in lockstep it costs no extra loop iterations, in a
     queue it takes a slot).

@@ -1,22 +1,20 @@
-"""``jax.jit`` for programs that step MJX.
+"""XLA's options for the project's programs: ``jit`` for programs that step MJX, the
+background compile, and the persistent compilation cache.
 
 XLA's CPU backend emits fused loops with its "fusion emitters" by default. For MJX's
 programs (large graphs of small gathers, scatters and elementwise ops) they take about half
-again as long to compile as the older elemental emitters, and run no faster. On this
-project's 2-core CPU, ``python benchmarks/mjx_compile_options.py --steps 100`` compiled one
-env step in 33.1 s with ``jax.jit`` and 20.8 s with ``envs.jit``, which then ran 3.5 ms per
-step against 4.4 ms. With fresh compilation caches, at 18b4563 against af49137 (before
-envs.jit), ``duskill-mjx quickstart`` took 70 s instead of 118 s, and the test suite
-(``pytest -n 2 --dist loadfile``) 970 s instead of 1,203 s. For the networks alone the
-fusion emitters win: DuSkill pretraining (``benchmarks/pretrain.py --seeds 1 --chunk 200
---chunks 2`` with ``XLA_FLAGS=--xla_cpu_use_fusion_emitters=true``, then ``=false``)
-compiled its first chunk in 17.4 s against 29.4 s and ran 28.5 against 21.5 steps/s. So the
-choice is made per program, through ``compiler_options``, not for the process. On a GPU no
-option is passed: the programs compile exactly as ``jax.jit`` would.
+again as long to compile as the older elemental emitters, and run no faster: on a 2-core
+CPU one env step compiled in 33.1 s with ``jax.jit`` and 20.8 s with :func:`jit`, then ran
+3.5 ms per step against 4.4 ms, and the test suite took 970 s instead of 1,203 s. For the
+networks alone the fusion emitters win (DuSkill pretraining compiled its first chunk in
+17.4 s against 29.4 s and ran 28.5 against 21.5 steps/s), so the choice is made per
+program, through ``compiler_options``, not for the process. On a GPU no option is passed:
+the programs compile exactly as ``jax.jit`` would.
 """
 
 import concurrent.futures
 import functools
+import os
 import warnings
 from typing import Any, Callable, Optional
 
@@ -32,10 +30,8 @@ def _cpu_takes(options: tuple) -> bool:
 
     XLA renames and drops options between releases, and a compile that passes one it does
     not know fails. The options only make MJX's programs compile faster, so where a jaxlib
-    lacks one, envs.jit compiles with XLA's defaults instead and says so. (Measured: jaxlib
-    0.10.2 takes them. In session 49 a process given them, and XLA's LLVM level, as
-    XLA_FLAGS on jax 0.11.2 with CUDA ended at once; which one that XLA refused is not
-    measured.) One tiny compile per process."""
+    lacks one, :func:`jit` compiles with XLA's defaults instead and says so (jaxlib 0.10.2
+    takes them). One tiny compile per process."""
     try:
         jax.jit(lambda x: x + 1, compiler_options=dict(options)).lower(
             jax.ShapeDtypeStruct((), "float32")).compile()
@@ -60,7 +56,7 @@ def mjx_compiler_options() -> Optional[dict]:
 
 def jit(fun: Optional[Callable] = None, **kwargs) -> Callable:
     """``jax.jit(fun, **kwargs)`` with ``compiler_options=mjx_compiler_options()``. Also a
-    decorator, bare (``@envs.jit``) or with arguments (``@envs.jit(static_argnames=...)``).
+    decorator, bare (``@jit``) or with arguments (``@jit(static_argnames=...)``).
 
     JAX takes compiler options only for a program it compiles: traced into another one
     (called inside a jit, ``jax.eval_shape``, ``jax.make_jaxpr``) a function becomes part of
@@ -90,11 +86,25 @@ def in_background(fn: Callable[..., Any], *args, name: str = "compile") -> Calla
     """Starts ``fn(*args)`` (a program's lowering and compile, say) on a worker thread and
     returns a function that waits for it and returns its result, or raises its error.
 
-    For a compile that overlaps other work (``duskill_mjx.evaluate.evaluation_program_ahead``
-    beside Table 1's pretraining, ``train.online.chunk_program_ahead`` beside SAC's init).
+    For a compile that overlaps other work (the evaluation program beside Table 1's
+    pretraining, the online trainer's chunk program beside SAC's init).
     A pool's worker, not a daemon thread: at exit Python waits for a compile in flight
     instead of tearing the thread down inside XLA. ``name`` prefixes the thread's name."""
     pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=name)
     future = pool.submit(fn, *args)
     pool.shutdown(wait=False)  # the worker ends when fn returns; nothing else is submitted
     return future.result
+
+
+def enable_compilation_cache() -> None:
+    """Points JAX's persistent compilation cache at ``$DUSKILL_MJX_CACHE`` (default
+    ``~/.cache/duskill_mjx/jax``), keeping programs that took over a second to compile:
+    MJX compiles take 20-100 s on a CPU, so every command of the CLI calls this first."""
+    cache = os.environ.get("DUSKILL_MJX_CACHE",
+                           os.path.join(os.path.expanduser("~"), ".cache", "duskill_mjx", "jax"))
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+__all__ = ["MJX_CPU_COMPILER_OPTIONS", "enable_compilation_cache", "in_background", "jit",
+           "mjx_compiler_options"]

@@ -1,0 +1,94 @@
+"""duskill_base: atomic files and JSON, provenance (the commit and source digest of
+records)."""
+
+import hashlib
+import json
+import os
+import re
+import shutil
+import subprocess
+import types
+
+import pytest
+
+from duskill_base import files, provenance
+
+
+def test_atomic_write_replaces_whole_files_and_refuses_unasked(tmp_path):
+    """A write lands whole or not at all (no temporary file left behind, even when the
+    writer fails midway), and an existing file is kept unless overwrite is asked for."""
+    path = str(tmp_path / "sub" / "r.json")
+    files.write_json(path, {"a": 1})
+    assert json.load(open(path)) == {"a": 1}
+    with pytest.raises(FileExistsError, match="r.json exists"):
+        files.write_json(path, {"a": 2}, overwrite=False)
+
+    def broken(f):
+        f.write(b"half")
+        raise RuntimeError("killed")
+
+    with pytest.raises(RuntimeError):
+        files.atomic_write(path, broken, overwrite=True)
+    assert json.load(open(path)) == {"a": 1}
+    assert os.listdir(tmp_path / "sub") == ["r.json"]
+    files.write_json(path, {"a": 3})
+    assert files.read_json(path, "delete it") == {"a": 3}
+    assert files.read_json(str(tmp_path / "none.json"), "x") is None
+    (tmp_path / "bad.json").write_text("{")
+    with pytest.raises(ValueError, match="bad.json is not valid JSON.*delete it"):
+        files.read_json(str(tmp_path / "bad.json"), "delete it")
+    assert files.sha256_file(path) == hashlib.sha256(open(path, "rb").read()).hexdigest()
+    assert files.jsonable({"t": (1, 2), "p": tmp_path}) == {"t": [1, 2], "p": str(tmp_path)}
+
+
+def test_git_commit_marks_a_tree_that_differs_from_its_commit(monkeypatch):
+    """A record's commit says "-dirty" where tracked files were changed, so a result of
+    uncommitted code (or of a device copy whose .git lags its files) does not pass for
+    that commit's."""
+    status = {"out": ""}
+
+    def fake_run(cmd, **kw):
+        out = "abc1234" if "rev-parse" in cmd else status["out"]
+        return types.SimpleNamespace(stdout=out + "\n")
+
+    monkeypatch.setattr(subprocess, "run", fake_run)
+    assert provenance.git_commit() == "abc1234"
+    status["out"] = " M train/provenance.py"
+    assert provenance.git_commit() == "abc1234-dirty"
+
+
+def test_records_name_the_code_loaded_not_the_checkout_at_the_end(monkeypatch):
+    """Results take the commit and digest of the code at the process's first ask: a commit
+    made in the checkout while a run goes on must not be named by its records."""
+    loaded = provenance.loaded_code()
+    assert loaded == provenance._LOADED and len(loaded[1]) == 12
+    monkeypatch.setattr(provenance, "git_commit", lambda: "later00")
+    monkeypatch.setattr(provenance, "source_digest", lambda root=None: "0" * 12)
+    assert provenance.loaded_code() == loaded
+
+
+def test_source_digest_follows_the_code_files_and_nothing_else(tmp_path):
+    """The digest recorded beside the commit changes with a code or asset file's bytes or
+    name, not with bytecode, other files or timestamps, and a copy of a tree has its
+    tree's; this checkout's is 12 hex digits."""
+    for top in provenance.SOURCE_DIRS:
+        (tmp_path / "a" / top / "sub").mkdir(parents=True)
+        (tmp_path / "a" / top / "m.py").write_text(f"X = '{top}'\n")
+    (tmp_path / "a" / "envs" / "sub" / "scene.xml").write_text("<mujoco/>\n")
+    a = str(tmp_path / "a")
+    base = provenance.source_digest(a)
+    shutil.copytree(a, tmp_path / "b")
+    assert provenance.source_digest(str(tmp_path / "b")) == base
+    (tmp_path / "a" / "train" / "__pycache__").mkdir()
+    (tmp_path / "a" / "train" / "__pycache__" / "m.cpython-311.pyc").write_bytes(b"\0")
+    (tmp_path / "a" / "train" / "notes.txt").write_text("not code")
+    (tmp_path / "a" / "README.md").write_text("docs")
+    os.utime(tmp_path / "a" / "envs" / "m.py", (0, 0))
+    assert provenance.source_digest(a) == base
+    (tmp_path / "a" / "envs" / "sub" / "scene.xml").write_text("<mujoco />\n")
+    assert provenance.source_digest(a) != base
+    (tmp_path / "a" / "envs" / "sub" / "scene.xml").write_text("<mujoco/>\n")
+    assert provenance.source_digest(a) == base
+    os.rename(tmp_path / "a" / "train" / "m.py", tmp_path / "a" / "train" / "n.py")
+    assert provenance.source_digest(a) != base
+    assert re.fullmatch("[0-9a-f]{12}", provenance.source_digest())
