@@ -16,10 +16,10 @@ and ``x = omega / 8`` in [0, 1].
   low-passed with a time constant of tau steps: d_t = d_{t-1} + (a_t[:3] - d_{t-1}) / tau
   (action units). The drive restarts at the stage's first action, d = a[:3], and that
   hand-over is not charged, so the sum starts at the stage's second step. The filter keeps
-  i.i.d. action noise from dominating E (it divides its charge by about 120 at tau = 8;
-  v3 charged the raw command changes) and halves a smooth expert profile's cost, so the
-  capacities are half of v3's. A time budget with the nominal speed
-  u(omega) = u_lo * (u_hi / u_lo) ** x. Low omega: little energy and a long budget; high
+  i.i.d. action noise from dominating E (it divides its charge by about 120 at tau = 8,
+  against the squared raw command changes) and halves a smooth expert profile's cost, so
+  the capacities are half of those the raw changes would need. A time budget with the
+  nominal speed u(omega) = u_lo * (u_hi / u_lo) ** x. Low omega: little energy and a long budget; high
   omega: much energy, a short budget.
 * wind: a force f(omega, t) = F * (omega - 4) / 4 * g(t) newtons along +x on the hand,
   where g(t) = GUSTS[(t // K) mod len(GUSTS)] changes every K env steps (t counts from
@@ -49,8 +49,8 @@ class DomainConfig:
     speed_hi: float = 0.60  # m/s, speed cap at omega 8
     budget_base: int = 30  # T0: steps granted on top of the path time
     budget_margin: float = 2.0  # m: path time multiplier
-    energy_lo: float = 0.01  # capacity at omega 0 (action units^2; v3: 0.02 on raw changes)
-    energy_hi: float = 0.36  # capacity at omega 8 (v3: 0.72)
+    energy_lo: float = 0.01  # capacity at omega 0 (action units^2; 0.02 on raw changes)
+    energy_hi: float = 0.36  # capacity at omega 8 (0.72 on raw changes)
     energy_speed_lo: float = 0.10  # m/s, nominal speed of the energy budget at omega 0
     energy_speed_hi: float = 0.60  # m/s, at omega 8
     energy_filter_steps: float = 8.0  # tau: drive time constant, env steps (0.1 s; ours)

@@ -55,11 +55,19 @@ def parse_sequence(sequence: SequenceLike) -> tuple[int, ...]:
 
     Raises:
       ValueError: unknown or repeated sub-task, or not exactly four of them.
+      TypeError: a sequence that is neither a string nor a list of names or ids.
     """
     if isinstance(sequence, str):
         items: list = [s.strip() for s in sequence.split("-")]
-    else:
+    elif isinstance(sequence, np.ndarray):
+        items = sequence.tolist() if sequence.ndim == 1 else [sequence.tolist()]
+    elif hasattr(sequence, "__iter__") and not isinstance(sequence, (bytes, dict)):
         items = list(sequence)
+    else:
+        raise TypeError(
+            f"sequence must be a string like 'puck-drawer-button-door' or a list of four "
+            f"sub-task names or ids, got {sequence!r}"
+        )
     ids = []
     for item in items:
         if isinstance(item, (int, np.integer)) and not isinstance(item, bool):
@@ -106,35 +114,72 @@ def parse_domain(domain: Union[str, int]) -> int:
 
 
 def parse_omega(omega: OmegaLike) -> tuple[float, ...]:
-    """omega for the four stages: one float (used for all) or four, each in [0, 8].
+    """omega for the four stages: one number (used for all) or four, each in [0, 8].
 
-    Accepts the paper's ``'2-6-2-6'`` notation too.
+    Accepts the paper's ``'2-6-2-6'`` notation too (a value's own minus sign included, as
+    in ``'-1'``, which is then out of range).
+
+    Raises:
+      TypeError: omega is no number, string or list of numbers (a bool is no number).
+      ValueError: a string that is no number or 'a-b-c-d', a value outside [0, 8], or a
+        count other than 1 or 4.
     """
     if isinstance(omega, str):
         try:
-            values = [float(v) for v in omega.split("-")]
+            values = [float(omega)]  # one number ('4', '-1', '1e-3')
         except ValueError:
-            raise ValueError(f"omega {omega!r} is not a number or 'a-b-c-d'") from None
+            values = [_parse_omega_value(v, omega) for v in _omega_tokens(omega)]
     else:
-        arr = np.asarray(omega, dtype=np.float64)
+        items = list(omega) if isinstance(omega, (list, tuple)) else [omega]
+        for v in items:
+            if isinstance(v, (bool, np.bool_)) or v is None or isinstance(v, (str, bytes)):
+                raise TypeError(f"omega must be a number in [{OMEGA_MIN:g}, {OMEGA_MAX:g}], "
+                                f"four of them or 'a-b-c-d', got {omega!r}")
+        try:
+            arr = np.asarray(omega, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise TypeError(f"omega must be a number in [{OMEGA_MIN:g}, {OMEGA_MAX:g}], four "
+                            f"of them or 'a-b-c-d', got {omega!r}") from None
+        if np.asarray(omega).dtype == bool:
+            raise TypeError(f"omega must be a number in [{OMEGA_MIN:g}, {OMEGA_MAX:g}], not a "
+                            f"bool, got {omega!r}")
         if arr.ndim == 0:
-            values = [float(arr)] * NUM_STAGES
+            values = [float(arr)]
         elif arr.ndim == 1:
             values = [float(v) for v in arr]
         else:
             raise ValueError(f"omega must be a float or {NUM_STAGES} floats, got shape {arr.shape}")
-    if len(values) == 1:
-        values = values * NUM_STAGES
-    if len(values) != NUM_STAGES:
+    if len(values) not in (1, NUM_STAGES):
         raise ValueError(
             f"omega {omega!r} has {len(values)} values; give one or {NUM_STAGES} (one per stage)"
         )
     for v in values:
         if not np.isfinite(v) or not OMEGA_MIN <= v <= OMEGA_MAX:
-            raise ValueError(
-                f"omega value {v!r} in {omega!r} is outside [{OMEGA_MIN:g}, {OMEGA_MAX:g}]"
-            )
-    return tuple(values)
+            where = f" in {omega!r}" if len(values) > 1 else ""
+            raise ValueError(f"omega {v:g}{where} is outside the range "
+                             f"[{OMEGA_MIN:g}, {OMEGA_MAX:g}]")
+    return tuple(values) * (NUM_STAGES // len(values))
+
+
+def _omega_tokens(text: str) -> list[str]:
+    """'2-6-2-6' -> ['2', '6', '2', '6']; a minus after a separator (or at the start) is
+    the value's sign: '-1' -> ['-1'], '2--1-3-4' -> ['2', '-1', '3', '4']."""
+    parts, out, sign = text.split("-"), [], ""
+    for i, part in enumerate(parts):
+        if part.strip() == "" and i < len(parts) - 1 and not sign:
+            sign = "-"  # an empty part before another: the next value is negative
+            continue
+        out.append(sign + part.strip())
+        sign = ""
+    return out
+
+
+def _parse_omega_value(token: str, omega: str) -> float:
+    try:
+        return float(token)
+    except ValueError:
+        raise ValueError(f"omega {omega!r} is not a number or 'a-b-c-d' "
+                         f"(numbers in [{OMEGA_MIN:g}, {OMEGA_MAX:g}])") from None
 
 
 def make_params(
@@ -178,4 +223,5 @@ def check_params(params: EnvParams) -> None:
         parse_domain(int(d))
     bad = om[~((om >= OMEGA_MIN) & (om <= OMEGA_MAX))]
     if bad.size:
-        raise ValueError(f"omega value {float(bad[0])!r} is outside [{OMEGA_MIN:g}, {OMEGA_MAX:g}]")
+        raise ValueError(f"omega value {float(bad[0]):g} is outside the range "
+                         f"[{OMEGA_MIN:g}, {OMEGA_MAX:g}]")

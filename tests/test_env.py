@@ -9,7 +9,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper, VmapWrapper
 
 import envs
 from envs import domains as dom
@@ -294,29 +293,124 @@ def test_nonfinite_physics_is_flagged_and_contained(env, fns):
     assert np.all(np.isfinite(np.asarray(s.obs)))
 
 
-def test_brax_wrappers_and_mixed_lanes(env):
-    """One vmapped program steps lanes with different sequences and domains."""
-    wrapped = AutoResetWrapper(EpisodeWrapper(VmapWrapper(env), episode_length=3, action_repeat=1))
-    reset, step = envs.jit(wrapped.reset), envs.jit(wrapped.step)
-    keys = jax.random.split(jax.random.PRNGKey(0), 2)
-    s = reset(keys)
-    params = envs.stack_params([envs.make_params("puck-door-button-drawer", "wind", 8.0),
-                                envs.make_params("door-drawer-button-puck", "energy", "0-2-4-6")])
-    sim = s.pipeline_state.replace(task=s.pipeline_state.task.replace(params=params))
-    s = s.replace(pipeline_state=sim, info={**s.info, "first_pipeline_state": sim})
-    x0 = np.asarray(s.obs[:, 0])
-    for _ in range(2):
-        s = step(s, jnp.zeros((2, 4)))
-    assert s.obs.shape == (2, envs.OBS_SIZE)
-    np.testing.assert_array_equal(s.obs[:, 76:80], [[1, 0, 0, 0], [0, 0, 0, 1]])
-    dx = np.asarray(s.obs[:, 0]) - x0
-    assert dx[0] > 1e-3 and abs(dx[1]) < 1e-3  # only the wind lane drifts
-    assert np.asarray(s.pipeline_state.task.t).tolist() == [2, 2]
-    s = step(s, jnp.zeros((2, 4)))  # third step: the episode wrapper ends both lanes
-    assert np.asarray(s.done).tolist() == [1.0, 1.0]
-    # AutoReset restored the stage machine too (task.t back to 0) and kept the params.
-    assert np.asarray(s.pipeline_state.task.t).tolist() == [0, 0]
-    np.testing.assert_array_equal(s.pipeline_state.task.params.domain, [2, 1])
+def test_step_limit_is_a_truncation(env, fns):
+    """The env's own step limit ends the episode as brax's EpisodeWrapper does: done 1 and
+    info['truncation'] 1; a true termination keeps truncation 0, on the limit's step too."""
+    _, step = fns
+    limit = env.config.episode_length
+    s = _reset(fns)
+    assert float(s.info["truncation"]) == 0.0
+    s1 = step(s, ZERO)
+    assert float(s1.done) == 0.0 and float(s1.info["truncation"]) == 0.0
+    s1 = step(_set_task(s, t=jnp.int32(limit - 1)), ZERO)
+    assert int(s1.pipeline_state.task.t) == limit
+    assert float(s1.done) == 1.0 and float(s1.info["truncation"]) == 1.0
+    # the last stage ends on the limit's step: a termination
+    s1 = step(_set_task(s, t=jnp.int32(limit - 1), stage=jnp.int32(3), stage_budget=jnp.int32(1)),
+              ZERO)
+    assert float(s1.done) == 1.0 and float(s1.info["truncation"]) == 0.0
+    # ... and before it
+    s1 = step(_set_task(s, stage=jnp.int32(3), stage_budget=jnp.int32(1)), ZERO)
+    assert float(s1.done) == 1.0 and float(s1.info["truncation"]) == 0.0
+    # info entries of outer wrappers pass through
+    s1 = step(s.replace(info={**s.info, "steps": jnp.float32(5)}), ZERO)
+    assert float(s1.info["steps"]) == 5.0
+
+
+def _privileged(env, s):
+    p = np.asarray(env.privileged_state(s))
+    assert p.shape == (envs.PRIVILEGED_SIZE,) == (env.privileged_size,) and p.dtype == np.float32
+    return {name: p[sl] for name, sl in envs.PRIVILEGED_SLICES.items()}
+
+
+def test_privileged_state_layout():
+    sizes = [sl.stop - sl.start for sl in envs.PRIVILEGED_SLICES.values()]
+    starts = [sl.start for sl in envs.PRIVILEGED_SLICES.values()]
+    assert starts == list(np.cumsum([0] + sizes[:-1])) and sum(sizes) == envs.PRIVILEGED_SIZE
+    assert set(envs.PRIVILEGED_SLICES) >= {"stage_time_used", "speed_breach", "energy_used",
+                                           "stage_omega", "wind_force"}
+
+
+def test_privileged_state_fields_follow_the_stage_machine(env, fns):
+    """Each field of the privileged state against the env's own state: the time used in
+    the stage over its budget, the breach latch, the energy over the capacity, the stage's
+    omega, the wind force the next step applies, and the task; across a stage hand-over."""
+    _, step = fns
+    cfg, dcfg = env.config, env.config.domain
+    omegas = np.array([2.0, 6.0, 1.0, 7.0], np.float32)
+    for domain in ("speed", "energy", "wind"):
+        s = _reset(fns, domain=domain, omega="2-6-1-7", seed=5)
+        obs0 = np.asarray(s.obs)
+        p = _privileged(env, s)
+        np.testing.assert_array_equal(np.asarray(s.obs), obs0)  # the observation is unchanged
+        for i, a in enumerate(([0.5, -0.3, 0.2, 1.0], [-0.4, 0.6, 0.1, -1.0], [0.2, 0.2, -0.6, 0.0])):
+            s = step(s, jnp.array(a))
+            t, p = s.pipeline_state.task, _privileged(env, s)
+            k = int(t.stage)
+            assert k == 0
+            d = envs.DOMAINS.index(domain)
+            np.testing.assert_allclose(p["stage_time_used"], int(t.stage_step) / int(t.stage_budget),
+                                       rtol=1e-6)
+            np.testing.assert_allclose(p["stage_time_left"],
+                                       (int(t.stage_budget) - int(t.stage_step)) * cfg.dt, rtol=1e-6)
+            assert p["speed_breach"][0] == float(t.speed_breach) == 0.0
+            assert p["speed_checked"][0] == float(int(t.stage_step) >= cfg.speed_grace_steps)
+            np.testing.assert_allclose(p["speed_limit"], float(dom.speed_cap(dcfg, omegas[k]))
+                                       * (1 + cfg.speed_tolerance), rtol=1e-6)
+            np.testing.assert_allclose(p["energy_used"], float(t.stage_energy)
+                                       / float(dom.energy_capacity(dcfg, omegas[k])), rtol=1e-5)
+            np.testing.assert_array_equal(p["drive"], np.asarray(t.drive))
+            np.testing.assert_allclose(p["stage_omega"], omegas[k] / 8)
+            np.testing.assert_allclose(p["episode_time"], (i + 1) / cfg.episode_length, rtol=1e-6)
+            np.testing.assert_array_equal(p["stage"], np.eye(5)[k])
+            np.testing.assert_array_equal(p["domain"], np.eye(3)[d])
+            np.testing.assert_array_equal(p["sequence"], np.eye(4)[[1, 0, 2, 3]].reshape(-1))
+            np.testing.assert_allclose(p["omega"], omegas / 8)
+            np.testing.assert_array_equal(p["completed"], 0.0)
+            data = s.pipeline_state.data
+            np.testing.assert_allclose(p["hand_target_offset"], np.asarray(
+                data.mocap_pos[env._ids.mocap_hand] - data.site_xpos[env._ids.tcp_site]), atol=1e-7)
+            assert p["nonfinite"][0] == 0.0
+        assert (p["energy_used"][0] > 0) and (p["drive"] != 0).any()
+        # the wind force field is the force the next step applies
+        s_next = step(s, ZERO)
+        np.testing.assert_allclose(p["wind_force"] * dcfg.wind_force,
+                                   float(s_next.metrics["wind_force"]), rtol=1e-6, atol=1e-7)
+        assert (p["wind_force"][0] != 0) == (domain == "wind")
+        # the drawer closed: stage 0 completes and stage 1 (the puck, omega 6) begins
+        s = step(_set_qpos(env, s, "drawer_slide", 0.0), ZERO)
+        t, p = s.pipeline_state.task, _privileged(env, s)
+        assert int(t.stage) == 1 and bool(t.success[0])
+        np.testing.assert_array_equal(p["stage"], np.eye(5)[1])
+        np.testing.assert_array_equal(p["completed"], np.asarray(t.completed, np.float32))
+        assert p["stage_time_used"][0] == 0.0 and p["energy_used"][0] == 0.0
+        np.testing.assert_allclose(p["stage_time_left"], int(t.stage_budget) * cfg.dt, rtol=1e-6)
+        np.testing.assert_allclose(p["stage_omega"], omegas[1] / 8)
+
+
+def test_privileged_state_breach_batch_and_end(env, fns):
+    """The breach latch shows; a batch of lanes gives each lane's own; once all stages are
+    over the time fields are 0 and the stage one-hot says so."""
+    _, step = fns
+    grace = env.config.speed_grace_steps
+    s = _reset(fns, omega=2.0)
+    prev = s.pipeline_state.task.prev_frame
+    sb = step(_set_task(s, prev_frame=prev.at[0].add(-0.1), stage_step=jnp.int32(grace)), ZERO)
+    assert bool(sb.pipeline_state.task.speed_breach)
+    p = _privileged(env, sb)
+    assert p["speed_breach"][0] == 1.0 and p["speed_checked"][0] == 1.0
+    s_end = step(_set_task(s, stage=jnp.int32(3), stage_budget=jnp.int32(1)), ZERO)
+    p_end = _privileged(env, s_end)
+    np.testing.assert_array_equal(p_end["stage"], np.eye(5)[4])
+    assert p_end["stage_time_used"][0] == 0.0 and p_end["stage_time_left"][0] == 0.0
+    # batched: (2, P), each row the lane's own (a State or its pipeline state)
+    both = jax.tree.map(lambda x, y: jnp.stack([x, y]), sb, s_end)
+    pb = np.asarray(env.privileged_state(both))
+    assert pb.shape == (2, envs.PRIVILEGED_SIZE)
+    np.testing.assert_array_equal(pb[0], np.asarray(env.privileged_state(sb)))
+    np.testing.assert_array_equal(pb[1], np.asarray(env.privileged_state(s_end.pipeline_state)))
+    with pytest.raises(TypeError, match="privileged_state takes a State"):
+        env.privileged_state(s.obs)
 
 
 @pytest.mark.parametrize("kwargs, match", [
@@ -324,15 +418,37 @@ def test_brax_wrappers_and_mixed_lanes(env):
     (dict(sequence="puck-drawer-button-puck"), "repeats sub-task"),
     (dict(sequence="puck-drawer-button"), "has 3 sub-tasks"),
     (dict(domain="gravity"), "unknown domain 'gravity'"),
-    (dict(omega=8.5), "outside"),
-    (dict(omega=-1.0), "outside"),
+    (dict(omega=8.5), r"omega 8.5 is outside the range \[0, 8\]"),
+    (dict(omega=-1.0), r"omega -1 is outside the range \[0, 8\]"),
+    (dict(omega=-1), r"omega -1 is outside the range \[0, 8\]"),
+    (dict(omega="-1"), r"omega -1 is outside the range \[0, 8\]"),  # the CLI's --omega -1
+    (dict(omega="2-6--1-6"), r"omega -1 in '2-6--1-6' is outside the range \[0, 8\]"),
     (dict(omega=[1.0, 2.0, 3.0]), "has 3 values"),
-    (dict(omega="2-6-x-6"), "not a number"),
+    (dict(omega="2-6-x-6"), "'2-6-x-6' is not a number"),
     (dict(omega=float("nan")), "outside"),
 ])
 def test_bad_input_raises(kwargs, match):
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(ValueError, match=match) as e:
         envs.make(**kwargs)
+    assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(sequence=None), "sequence must be a string .* got None"),
+    (dict(sequence=7), "sequence must be a string .* got 7"),
+    (dict(config="x"), "config must be an envs.EnvConfig .* got 'x'"),
+    (dict(omega=True), "omega must be a number .* got True"),
+    (dict(omega=[1.0, False, 2.0, 3.0]), "omega must be a number .* got \\[1.0, False"),
+    (dict(omega=None), "omega must be a number .* got None"),
+])
+def test_bad_input_type_raises(kwargs, match):
+    """A value of the wrong kind is a one-line TypeError naming it, never taken as another
+    (True is no omega of 1)."""
+    with pytest.raises(TypeError, match=match) as e:
+        envs.make(**kwargs)
+    assert "\n" not in str(e.value)
+    with pytest.raises(TypeError, match="params must be an envs.EnvParams"):
+        envs.MultiStageEnv(params="puck-drawer-button-door")
 
 
 def test_bad_action_shape_raises(env, fns):
@@ -361,7 +477,9 @@ def test_mjx_jit_hands_its_options_to_xla(monkeypatch):
     compute what jax.jit does, the options reach XLA's compiler (an option XLA does not
     know fails the compile, which it could not if they were dropped), and where this
     jaxlib does not take one, envs.jit warns and compiles with XLA's defaults."""
-    taken = jax.default_backend() == "cpu" and envs.xla_options._cpu_takes(
+    from duskill_base import xla
+
+    taken = jax.default_backend() == "cpu" and xla._cpu_takes(
         tuple(sorted(envs.MJX_CPU_COMPILER_OPTIONS.items())))  # False where a jaxlib lacks one
     assert envs.mjx_compiler_options() == (envs.MJX_CPU_COMPILER_OPTIONS if taken else None)
 
@@ -379,14 +497,14 @@ def test_mjx_jit_hands_its_options_to_xla(monkeypatch):
     assert "mul" in str(jax.make_jaxpr(g)(x))
     if jax.default_backend() == "cpu":
         bogus = {"xla_no_such_option_of_duskill_mjx": True}
-        monkeypatch.setattr(envs.xla_options, "MJX_CPU_COMPILER_OPTIONS", bogus)
+        monkeypatch.setattr(xla, "MJX_CPU_COMPILER_OPTIONS", bogus)
         # an option this jaxlib does not take is dropped, with a warning naming it ...
         with pytest.warns(UserWarning, match="xla_no_such_option_of_duskill_mjx"):
             assert envs.mjx_compiler_options() is None
         np.testing.assert_array_equal(envs.jit(lambda v: v - 1)(x), x - 1)
         # ... and one it takes reaches XLA's compiler: told that the bogus one is taken,
         # envs.jit hands it on and the compile fails on it
-        monkeypatch.setattr(envs.xla_options, "_cpu_takes", lambda options: True)
+        monkeypatch.setattr(xla, "_cpu_takes", lambda options: True)
         with pytest.raises(Exception, match="xla_no_such_option_of_duskill_mjx"):
             envs.jit(lambda v: v - 2)(x)
 
