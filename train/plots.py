@@ -1,5 +1,6 @@
 """Figures drawn with PIL: the embedding figure of a pretrained DuSkill
-(:func:`draw_embedding_figure`), and PNG encoding (:func:`png_bytes`)."""
+(:func:`draw_embedding_figure`), learning curves (:func:`draw_curves`: Table 2 and the
+few-shot curve), and PNG encoding (:func:`png_bytes`)."""
 
 from __future__ import annotations
 
@@ -102,5 +103,68 @@ def draw_embedding_figure(xy_rho: np.ndarray, subtask: np.ndarray, xy_sigma: np.
     return np.asarray(img)
 
 
+# ---- learning curves (Table 2, the few-shot curve) ----------------------------------------
 
-__all__ = ["OMEGA_COLORS", "SUBTASK_COLORS", "draw_embedding_figure", "png_bytes"]
+_COLORS = {"BC+SAC": (214, 39, 40), "SPiRL-c": (31, 119, 180), "DuSkill": (44, 160, 44),
+           "SPiRL-c*": (255, 127, 14), "FIST*": (148, 103, 189)}
+
+
+def draw_curves(series, titles, levels, max_steps: int, width: int = 900,
+                height: int = 380, x_label: str = "env steps", x_ticks=None) -> bytes:
+    """PNG (bytes) of learning curves: one panel per level, stages completed (0..4)
+    against ``x_label`` (env steps; few-shot trajectories for the few-shot curve), a line
+    per method with a band of +- std over seeds. Every band is drawn before every line,
+    so that no method's band hides another's line, and the legend sits above the plot.
+
+    ``series``: [(method column, level, [(env_steps, mean, std), ...]), ...].
+    ``x_ticks``: the x values to mark (None: 7 evenly spaced from 0 to ``max_steps``).
+    """
+    img = Image.new("RGB", (width, height), "white")
+    d = ImageDraw.Draw(img)
+    n = len(levels)
+    pw = width // n
+    for p, (lv, title) in enumerate(zip(levels, titles)):
+        x0, x1 = p * pw + 55, (p + 1) * pw - 15
+        y0, y1 = 46, height - 50
+
+        def xy(s, v):
+            return (x0 + (x1 - x0) * s / max(max_steps, 1), y1 - (y1 - y0) * v / 4.0)
+
+        d.rectangle([x0, y0, x1, y1], outline=(0, 0, 0))
+        for v in range(5):
+            y = xy(0, v)[1]
+            d.line([x0, y, x1, y], fill=(225, 225, 225))
+            d.text((x0 - 18, y - 6), str(v), fill=(0, 0, 0))
+        ticks = [max_steps * k / 6 for k in range(7)] if x_ticks is None else x_ticks
+        for s in ticks:
+            x = xy(s, 0)[0]
+            d.line([x, y1, x, y1 + 4], fill=(0, 0, 0))
+            d.text((x - 12, y1 + 8), f"{s / 1000:.0f}k" if max_steps >= 6000 else f"{s:.3g}",
+                   fill=(0, 0, 0))
+        d.text(((x0 + x1) // 2 - 30, 10), f"{title} ({lv})", fill=(0, 0, 0))
+        d.text(((x0 + x1) // 2 - 25, height - 22), x_label, fill=(0, 0, 0))
+        d.text((p * pw + 2, (y0 + y1) // 2), "stages", fill=(0, 0, 0))
+        shown = [(col, pts, _COLORS.get(col, (90, 90, 90))) for col, slv, pts in series
+                 if slv == lv and pts]
+        for col, pts, color in shown:
+            light = tuple(int(c + (255 - c) * 0.75) for c in color)
+            band = [xy(s, min(4, m + sd)) for s, m, sd in pts] + \
+                   [xy(s, max(0, m - sd)) for s, m, sd in reversed(pts)]
+            if len(pts) > 1:
+                d.polygon(band, fill=light)
+        legend_x = x0
+        for col, pts, color in shown:
+            line = [xy(s, m) for s, m, _ in pts]
+            if len(line) > 1:
+                d.line(line, fill=color, width=2)
+            for q in line:
+                d.ellipse([q[0] - 2, q[1] - 2, q[0] + 2, q[1] + 2], fill=color)
+            d.line([legend_x, 32, legend_x + 20, 32], fill=color, width=2)  # one row above
+            d.text((legend_x + 25, 26), col, fill=(0, 0, 0))
+            legend_x += 40 + 7 * len(col)
+    buf = io.BytesIO()
+    img.save(buf, format="PNG")
+    return buf.getvalue()
+
+
+__all__ = ["OMEGA_COLORS", "SUBTASK_COLORS", "draw_curves", "draw_embedding_figure", "png_bytes"]
