@@ -19,8 +19,8 @@ and ``x = omega / 8`` in [0, 1].
   i.i.d. action noise from dominating E (it divides its charge by about 120 at tau = 8,
   against the squared raw command changes) and halves a smooth expert profile's cost, so
   the capacities are half of those the raw changes would need. A time budget with the
-  nominal speed u(omega) = u_lo * (u_hi / u_lo) ** x. Low omega: little energy and a long budget; high
-  omega: much energy, a short budget.
+  nominal speed u(omega) = u_lo * (u_hi / u_lo) ** x. Low omega: little energy and a long
+  budget; high omega: much energy, a short budget.
 * wind: a force f(omega, t) = F * (omega - 4) / 4 * g(t) newtons along +x on the hand,
   where g(t) = GUSTS[(t // K) mod len(GUSTS)] changes every K env steps (t counts from
   the episode's start). The arm's Cartesian admittance yields to it: the mocap target

@@ -12,7 +12,8 @@ episode after episode::
     from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper
 
     env = envs.make()
-    tasks = [("puck-door-button-drawer", "wind", 8.0), ("door-drawer-button-puck", "energy", "0-2-4-6")]
+    tasks = [("puck-door-button-drawer", "wind", 8.0),
+             ("door-drawer-button-puck", "energy", "0-2-4-6")]
     train_env = envs.wrap_lanes(env, tasks, episode_length=1000)
     # the same as
     # AutoResetWrapper(EpisodeWrapper(LaneTaskWrapper(env, tasks, outer_time_limit=True), 1000, 1))
@@ -58,7 +59,8 @@ def lane_params(tasks: Union[EnvParams, Sequence[TaskLike]]) -> EnvParams:
     else:
         if isinstance(tasks, (str, bytes, dict)) or not hasattr(tasks, "__len__"):
             raise TypeError(f"tasks must be batched EnvParams or a list of lane tasks "
-                            f"((sequence, domain, omega) tuples, dicts or EnvParams), got {tasks!r}")
+                            f"((sequence, domain, omega) tuples, dicts or EnvParams), "
+                            f"got {tasks!r}")
         if len(tasks) == 0:
             raise ValueError("tasks is empty: give one task per lane")
         lanes = []
@@ -100,6 +102,11 @@ class LaneTaskWrapper(Wrapper):
 
     def __init__(self, env: Env, tasks: Union[EnvParams, Sequence[TaskLike]],
                  outer_time_limit: bool = False):
+        from brax.envs.wrappers.training import DomainRandomizationVmapWrapper, VmapWrapper
+
+        if isinstance(env, (VmapWrapper, DomainRandomizationVmapWrapper)):
+            raise TypeError(f"LaneTaskWrapper vmaps the lanes itself: give it the single-lane "
+                            f"env, not {type(env).__name__}(env)")
         if not hasattr(env, "reset_with_params"):
             raise TypeError(f"LaneTaskWrapper wraps an env with reset_with_params (a "
                             f"MultiStageEnv), got {type(env).__name__}")

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper
+from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper, VmapWrapper
 
 import envs
 
@@ -29,6 +29,10 @@ def chain(env):
 def _set_task(state, **fields):
     task = state.pipeline_state.task.replace(**fields)
     return state.replace(pipeline_state=state.pipeline_state.replace(task=task))
+
+
+def _done_truncation(state):
+    return np.asarray(state.done).tolist(), np.asarray(state.info["truncation"]).tolist()
 
 
 def test_chain_is_brax_wrappers(env, chain):
@@ -54,13 +58,12 @@ def test_lanes_keep_their_tasks_across_auto_resets(env, chain):
     s = s0
     for i in range(2):
         s = step(s, ZEROS)
-        assert np.asarray(s.done).tolist() == [0, 0] and np.asarray(s.info["truncation"]).tolist() == [0, 0]
+        assert _done_truncation(s) == ([0, 0], [0, 0])
     dx = np.asarray(s.obs[:, 0]) - x0
     assert dx[0] > 1e-3 and abs(dx[1]) < 1e-3  # only the wind lane drifts
     assert np.asarray(s.pipeline_state.task.t).tolist() == [2, 2]
     s = step(s, ZEROS)  # the third step: EpisodeWrapper's limit, a truncation
-    assert np.asarray(s.done).tolist() == [1, 1]
-    assert np.asarray(s.info["truncation"]).tolist() == [1, 1]
+    assert _done_truncation(s) == ([1, 1], [1, 1])
     # auto-reset: each lane back at its own first state, task and layout included
     assert np.asarray(s.pipeline_state.task.t).tolist() == [0, 0]
     np.testing.assert_array_equal(np.asarray(s.obs), np.asarray(s0.obs))
@@ -83,7 +86,7 @@ def test_terminations_and_the_env_limit_under_the_chain(env, chain):
     t = s0.pipeline_state.task
     s = step(_set_task(s0, stage=t.stage.at[1].set(3), stage_budget=t.stage_budget.at[1].set(1)),
              ZEROS)
-    assert np.asarray(s.done).tolist() == [0, 1] and np.asarray(s.info["truncation"]).tolist() == [0, 0]
+    assert _done_truncation(s) == ([0, 1], [0, 0])
     assert np.asarray(s.pipeline_state.task.t).tolist() == [1, 0]
     assert np.asarray(s.pipeline_state.task.stage).tolist() == [0, 0]
     # lane 0 reaches the env's own limit on the chain's third step; lane 1 ends its last
@@ -96,15 +99,14 @@ def test_terminations_and_the_env_limit_under_the_chain(env, chain):
         s = step(s, ZEROS)
         assert np.asarray(s.done).tolist() == [0, 0]
     s = step(s, ZEROS)
-    assert np.asarray(s.done).tolist() == [1, 1]
-    assert np.asarray(s.info["truncation"]).tolist() == [1, 0]
+    assert _done_truncation(s) == ([1, 1], [1, 0])
 
 
 def test_bad_wrapper_inputs_raise(env):
     with pytest.raises(ValueError, match="episode_length 3001 is over the env's own limit of 3000"):
         envs.wrap_lanes(env, TASKS, episode_length=3001)
     for bad in (0, True, 2.5):
-        with pytest.raises(ValueError, match=f"episode_length must be an integer >= 1, got {bad!r}"):
+        with pytest.raises(ValueError, match=f"episode_length must be an integer >= 1, got {bad}"):
             envs.wrap_lanes(env, TASKS, episode_length=bad)
     with pytest.raises(ValueError, match="action_repeat must be an integer >= 1, got 0"):
         envs.wrap_lanes(env, TASKS, action_repeat=0)
@@ -118,6 +120,8 @@ def test_bad_wrapper_inputs_raise(env):
         envs.LaneTaskWrapper(env, envs.make_params())
     with pytest.raises(TypeError, match="reset_with_params"):
         envs.LaneTaskWrapper(object(), TASKS)
+    with pytest.raises(TypeError, match=r"single-lane env, not VmapWrapper\(env\)"):
+        envs.LaneTaskWrapper(VmapWrapper(env), TASKS)
     lanes = envs.LaneTaskWrapper(env, [envs.make_params(), dict(sequence="door-drawer-button-puck",
                                                                domain="wind", omega=2.0)])
     assert lanes.num_lanes == 2 and not lanes.outer_time_limit

@@ -343,16 +343,16 @@ def test_privileged_state_fields_follow_the_stage_machine(env, fns):
         obs0 = np.asarray(s.obs)
         p = _privileged(env, s)
         np.testing.assert_array_equal(np.asarray(s.obs), obs0)  # the observation is unchanged
-        for i, a in enumerate(([0.5, -0.3, 0.2, 1.0], [-0.4, 0.6, 0.1, -1.0], [0.2, 0.2, -0.6, 0.0])):
+        actions = ([0.5, -0.3, 0.2, 1.0], [-0.4, 0.6, 0.1, -1.0], [0.2, 0.2, -0.6, 0.0])
+        for i, a in enumerate(actions):
             s = step(s, jnp.array(a))
             t, p = s.pipeline_state.task, _privileged(env, s)
             k = int(t.stage)
             assert k == 0
             d = envs.DOMAINS.index(domain)
-            np.testing.assert_allclose(p["stage_time_used"], int(t.stage_step) / int(t.stage_budget),
-                                       rtol=1e-6)
-            np.testing.assert_allclose(p["stage_time_left"],
-                                       (int(t.stage_budget) - int(t.stage_step)) * cfg.dt, rtol=1e-6)
+            used, budget = int(t.stage_step), int(t.stage_budget)
+            np.testing.assert_allclose(p["stage_time_used"], used / budget, rtol=1e-6)
+            np.testing.assert_allclose(p["stage_time_left"], (budget - used) * cfg.dt, rtol=1e-6)
             assert p["speed_breach"][0] == float(t.speed_breach) == 0.0
             assert p["speed_checked"][0] == float(int(t.stage_step) >= cfg.speed_grace_steps)
             np.testing.assert_allclose(p["speed_limit"], float(dom.speed_cap(dcfg, omegas[k]))
