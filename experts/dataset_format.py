@@ -1,10 +1,6 @@
-"""On-disk format of the expert datasets: one ``.npz`` per dataset plus a manifest.
-
-Layout under a dataset root (paths relative to it, see :func:`dataset_path`)::
-
-    manifest.json
-    {domain}/{level}/train.npz                    # all source configs of a level
-    {domain}/{level}/fewshot/{config.name}.npz    # one target config each
+"""The dataset file: :class:`Trajectories`, N padded expert trajectories, and their
+``.npz`` file (one per dataset). The folder of a suite and its manifest are
+:mod:`experts.manifest`.
 
 Dataset file
 ------------
@@ -32,7 +28,9 @@ array                  shape, dtype     meaning
 ``sequence``           (N, 4) i1        sub-task id of each stage
 ``config_omega``       (N, 4) f4        omega of each stage
 ``domain``             (N,) i1          0 speed, 1 energy, 2 wind
-``seeds``              (N,) u4          reset seed of each trajectory
+``seeds``              (N,) u4          episode number of each trajectory (the integer
+                                        its reset key is made from: see
+                                        :mod:`experts.manifest`, "Episode keys")
 ``stages_completed``   (N,) i1          stages finished by the episode's end (0..4)
 ``max_steps``          () i4            T of the padded arrays (>= every L_i)
 =====================  ===============  ================================================
@@ -43,45 +41,14 @@ With numpy alone, trajectory by trajectory::
     actions = np.split(z["actions"], np.cumsum(z["lengths"])[:-1])            # (L_i, 4)
     observations = np.split(z["observations"], np.cumsum(z["lengths"] + 1)[:-1])  # (L_i+1, 80)
 
-Manifest (``root/manifest.json``, format version 2)
----------------------------------------------------
-::
-
-    {
-      "format_version": 2,      # 1: padded files (before 2026-12)
-      "env_version": "multistage-v5",      # envs.ENV_VERSION the data was made with
-      "created": "2025-01-01T00:00:00+00:00",
-      "generator": {...},                  # free dict: code revision, settings, ...
-      "datasets": [
-        {
-          "file": "speed/level2/train.npz",            # relative to root, '/'-separated
-          "domain": "speed",                           # envs.DOMAINS
-          "level": "level2",                           # experts.suite.LEVELS
-          "split": "train",                            # "train" | "fewshot"
-          "configs": [{"sequence": "puck-door-button-drawer",
-                       "omega": [2.0, 0.0, 6.0, 6.0]}, ...],   # fewshot: exactly one
-          "trajectories": 240,                         # N in the file
-          "requested": 240,                            # trajectories asked for
-          "attempts": 272,                             # episodes run (spares included)
-          "failed": 20,                                # of them, failed (replaced)
-          "success_rate": 0.926,                       # (attempts - failed) / attempts
-          "seeds": [...],                              # N ints, = the file's ``seeds``
-          "sha256": "<64 hex digits of the file>",
-          "shape": {"T": 2113}
-        }, ...
-      ]
-    }
-
-Writes are atomic: a file is written to ``path + '.tmp-<pid>'`` in the same folder,
-fsynced and moved into place with ``os.replace``, so a reader never sees half a file.
+Writes are atomic (:func:`duskill_base.files.atomic_write`): a file is written to
+``path + '.tmp-<pid>'`` in the same folder, fsynced and moved into place with
+``os.replace``, so a reader never sees half a file.
 """
 
 from __future__ import annotations
 
-import datetime
-import json
 import os
-import re
 import struct as _struct
 import zipfile
 from typing import Any, Mapping, Optional, Sequence, Union
@@ -90,12 +57,12 @@ import numpy as np
 from flax import struct
 
 from duskill_base.files import atomic_write, sha256_file
-from envs.multistage import ACTION_SIZE, ENV_VERSION, OBS_SIZE
-from envs.tasks import DOMAINS, NUM_STAGES, SUBTASKS, parse_domain, parse_omega, parse_sequence
-from experts.suite import LEVELS, SPLITS, TaskConfig, parse_level, parse_split
+from envs.multistage import ACTION_SIZE, OBS_SIZE
+from envs.tasks import DOMAINS, NUM_STAGES, SUBTASKS
 
-FORMAT_VERSION = 2  # 2: each trajectory's own steps only; 1 padded them all to T
-MANIFEST_NAME = "manifest.json"
+FORMAT_VERSION = 2
+"""Version of the file layout, recorded in the manifest: 2 stores each trajectory's own
+steps; 1 padded every trajectory to T (refused, with a message to regenerate)."""
 ALL_DONE = NUM_STAGES
 """``stage`` value once every stage is over."""
 NO_SUBTASK = -1
@@ -137,7 +104,6 @@ FILE_FIELDS: dict[str, tuple[np.dtype, tuple[Union[str, int], ...]]] = {
     "max_steps": (np.dtype(np.int32), ()),
 }
 """Every array of a dataset file on disk: its dtype and shape."""
-_SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
 
 
 @struct.dataclass
@@ -156,7 +122,7 @@ class Trajectories:
       sequence: (N, 4) int8, sub-task id per stage.
       config_omega: (N, 4) float32, omega per stage.
       domain: (N,) int8, domain id.
-      seeds: (N,) uint32, reset seed.
+      seeds: (N,) uint32, episode number (its reset key: :mod:`experts.manifest`).
       stages_completed: (N,) int8, stages finished (0..4).
     """
 
@@ -396,293 +362,7 @@ def load_npz(path: Union[str, os.PathLike]) -> Trajectories:
         raise ValueError(f"dataset file {path}: {e}") from e
 
 
-# -------------------------------------------------------------------------- manifest
-
-
-def config_to_json(config: TaskConfig) -> dict[str, Any]:
-    """``TaskConfig`` -> ``{"sequence": str, "omega": [4 floats]}`` (a manifest config)."""
-    return {"sequence": config.sequence, "omega": [float(o) for o in config.omega]}
-
-
-def config_from_json(entry: Mapping[str, Any]) -> TaskConfig:
-    """Inverse of :func:`config_to_json` (validates the sequence and the omegas)."""
-    parse_sequence(entry["sequence"])
-    return TaskConfig(str(entry["sequence"]), tuple(parse_omega(entry["omega"])))
-
-
-def dataset_entry(file: str, domain: Union[str, int], level: str, split: str,
-                  configs: Sequence[TaskConfig], traj: Trajectories, sha256: str, *,
-                  requested: int, attempts: int, failed: int,
-                  success_rate: float) -> dict[str, Any]:
-    """A manifest ``datasets`` entry for a saved file (trajectories, seeds, T from ``traj``)."""
-    return {
-        "file": file,
-        "domain": DOMAINS[parse_domain(domain)],
-        "level": parse_level(level),
-        "split": parse_split(split),
-        "configs": [config_to_json(c) for c in configs],
-        "trajectories": traj.num_trajectories,
-        "requested": int(requested),
-        "attempts": int(attempts),
-        "failed": int(failed),
-        "success_rate": float(success_rate),
-        "seeds": [int(s) for s in np.asarray(traj.seeds)],
-        "sha256": sha256,
-        "shape": {"T": traj.max_steps},
-    }
-
-
-def new_manifest(generator: Mapping[str, Any], datasets: Sequence[Mapping[str, Any]]
-                 ) -> dict[str, Any]:
-    """A manifest with this format version, the current ``ENV_VERSION`` and time."""
-    return {
-        "format_version": FORMAT_VERSION,
-        "env_version": ENV_VERSION,
-        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "generator": dict(generator),
-        "datasets": [dict(d) for d in datasets],
-    }
-
-
-def _is_int(x: Any) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
-
-
-def _check_relative(file: Any, where: str) -> None:
-    if not isinstance(file, str) or not file:
-        raise ValueError(f"{where}.file must be a non-empty relative path, got {file!r}")
-    parts = file.split("/")
-    if file.startswith("/") or "\\" in file or ".." in parts or "" in parts or ":" in parts[0]:
-        raise ValueError(f"{where}.file {file!r} must be a '/'-separated path inside the root")
-
-
-def validate_manifest(manifest: Mapping[str, Any]) -> None:
-    """Checks the manifest schema (see module docstring); raises ValueError naming the key."""
-    if not isinstance(manifest, Mapping):
-        raise ValueError(f"manifest must be a JSON object, got {type(manifest).__name__}")
-    for key, kind in (("format_version", int), ("env_version", str), ("created", str),
-                      ("generator", dict), ("datasets", list)):
-        if key not in manifest:
-            raise ValueError(f"manifest lacks {key!r}")
-        if not isinstance(manifest[key], kind) or isinstance(manifest[key], bool):
-            raise ValueError(f"manifest {key!r} must be a {kind.__name__}, got "
-                             f"{type(manifest[key]).__name__}")
-    if manifest["format_version"] != FORMAT_VERSION:
-        raise ValueError(f"manifest format_version {manifest['format_version']} is not "
-                         f"supported (this code reads version {FORMAT_VERSION}); regenerate "
-                         "the datasets with `duskill-mjx datasets`")
-    seen_files: set[str] = set()
-    seen_keys: set[tuple] = set()
-    for i, d in enumerate(manifest["datasets"]):
-        where = f"manifest datasets[{i}]"
-        if not isinstance(d, dict):
-            raise ValueError(f"{where} must be an object")
-        for key in ("file", "domain", "level", "split", "configs", "trajectories", "requested",
-                    "attempts", "failed", "success_rate", "seeds", "sha256", "shape"):
-            if key not in d:
-                raise ValueError(f"{where} lacks {key!r}")
-        _check_relative(d["file"], where)
-        if d["domain"] not in DOMAINS:
-            raise ValueError(f"{where}.domain {d['domain']!r} unknown; known domains: "
-                             f"{', '.join(DOMAINS)}")
-        if d["level"] not in LEVELS:
-            raise ValueError(f"{where}.level {d['level']!r} unknown; known levels: "
-                             f"{', '.join(LEVELS)}")
-        if d["split"] not in SPLITS:
-            raise ValueError(f"{where}.split {d['split']!r} unknown; known splits: "
-                             f"{', '.join(SPLITS)}")
-        if not isinstance(d["configs"], list) or not d["configs"]:
-            raise ValueError(f"{where}.configs must be a non-empty list")
-        try:
-            configs = [config_from_json(c) for c in d["configs"]]
-        except (KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"{where}.configs: bad config ({type(e).__name__}: {e})") from e
-        if d["split"] == "fewshot" and len(configs) != 1:
-            raise ValueError(f"{where}.configs: a fewshot dataset holds exactly one config, "
-                             f"got {len(configs)}")
-        for key in ("trajectories", "requested", "attempts", "failed"):
-            if not _is_int(d[key]) or d[key] < 0:
-                raise ValueError(f"{where}.{key} must be an int >= 0, got {d[key]!r}")
-        if not isinstance(d["success_rate"], (int, float)) or isinstance(d["success_rate"], bool):
-            raise ValueError(f"{where}.success_rate must be a number, got {d['success_rate']!r}")
-        if (not isinstance(d["seeds"], list) or len(d["seeds"]) != d["trajectories"]
-                or not all(_is_int(s) and 0 <= s < 2**32 for s in d["seeds"])):
-            raise ValueError(f"{where}.seeds must be {d['trajectories']} (trajectories) uint32 ints")
-        if not isinstance(d["sha256"], str) or not _SHA256_RE.match(d["sha256"]):
-            raise ValueError(f"{where}.sha256 must be 64 lowercase hex digits, got {d['sha256']!r}")
-        if (not isinstance(d["shape"], dict) or not _is_int(d["shape"].get("T"))
-                or d["shape"]["T"] < 0):
-            raise ValueError(f"{where}.shape must be {{'T': int >= 0}}, got {d['shape']!r}")
-        if d["file"] in seen_files:
-            raise ValueError(f"{where}.file {d['file']!r} is listed twice")
-        seen_files.add(d["file"])
-        key = (d["domain"], d["level"], d["split"],
-               configs[0].name if d["split"] == "fewshot" else None)
-        if key in seen_keys:
-            raise ValueError(f"{where}: a second dataset for {'/'.join(k for k in key if k)}")
-        seen_keys.add(key)
-
-
-def manifest_path(root: Union[str, os.PathLike]) -> str:
-    return os.path.join(os.fspath(root), MANIFEST_NAME)
-
-
-def write_manifest(root: Union[str, os.PathLike], manifest: Mapping[str, Any],
-                   overwrite: bool = False) -> str:
-    """Validates and atomically writes ``root/manifest.json``; returns its path.
-
-    Raises:
-      FileExistsError: the manifest exists and ``overwrite`` is False.
-      ValueError: the manifest breaks the schema.
-    """
-    validate_manifest(manifest)
-    path = manifest_path(root)
-    data = (json.dumps(manifest, indent=2) + "\n").encode("utf-8")
-    atomic_write(path, lambda f: f.write(data), overwrite)
-    return path
-
-
-def read_manifest(root: Union[str, os.PathLike]) -> dict[str, Any]:
-    """Reads and validates ``root/manifest.json`` (any env_version).
-
-    Raises:
-      FileNotFoundError: no manifest.
-      ValueError: not JSON, or breaks the schema (message names the file).
-    """
-    path = manifest_path(root)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"dataset manifest {path} does not exist")
-    try:
-        with open(path, "rb") as f:
-            manifest = json.loads(f.read().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"dataset manifest {path} is not valid JSON: {e}") from e
-    try:
-        validate_manifest(manifest)
-    except ValueError as e:
-        raise ValueError(f"dataset manifest {path}: {e}") from e
-    return manifest
-
-
-# --------------------------------------------------------------------------- loading
-
-
-def dataset_path(domain: Union[str, int], level: str, split: str,
-                 config: Union[TaskConfig, str, None] = None) -> str:
-    """Relative file of a dataset: ``{domain}/{level}/train.npz`` or
-    ``{domain}/{level}/fewshot/{config.name}.npz`` ('/'-separated).
-
-    ``config`` (a :class:`TaskConfig` or its name) is required for 'fewshot' and
-    refused for 'train'.
-    """
-    name = DOMAINS[parse_domain(domain)]
-    level, split = parse_level(level), parse_split(split)
-    if split == "train":
-        if config is not None:
-            raise ValueError("dataset_path: a train set holds all source configs of a level; "
-                             "give no config")
-        return f"{name}/{level}/train.npz"
-    if config is None:
-        raise ValueError("dataset_path: a fewshot set needs its target config")
-    cname = config.name if isinstance(config, TaskConfig) else str(config)
-    if not cname or "/" in cname or "\\" in cname or cname.startswith("."):
-        raise ValueError(f"dataset_path: config name {cname!r} is not a file-safe name")
-    return f"{name}/{level}/fewshot/{cname}.npz"
-
-
-def find_entry(manifest: Mapping[str, Any], domain: Union[str, int], level: str, split: str,
-               config_name: Union[str, TaskConfig, None] = None) -> dict[str, Any]:
-    """The manifest entry of one dataset (see :func:`load_dataset` for the arguments)."""
-    dname = DOMAINS[parse_domain(domain)]
-    level, split = parse_level(level), parse_split(split)
-    if isinstance(config_name, TaskConfig):
-        config_name = config_name.name
-    entries = [d for d in manifest["datasets"]
-               if (d["domain"], d["level"], d["split"]) == (dname, level, split)]
-    if not entries:
-        have = sorted({f"{d['domain']}/{d['level']}/{d['split']}" for d in manifest["datasets"]})
-        raise ValueError(f"the manifest has no {dname}/{level}/{split} dataset; it has: "
-                         f"{', '.join(have) or 'none'}")
-    if split == "train":
-        if config_name is not None:
-            raise ValueError(f"config_name {config_name!r} given for a train set; a train set "
-                             "holds all source configs of a level in one file")
-        return entries[0]
-    names = {config_from_json(d["configs"][0]).name: d for d in entries}
-    if config_name is None or config_name not in names:
-        what = "needs config_name" if config_name is None else f"has no config {config_name!r}"
-        raise ValueError(f"{dname}/{level}/fewshot {what}; available: {', '.join(sorted(names))}")
-    return names[config_name]
-
-
-def load_dataset(root: Union[str, os.PathLike], domain: Union[str, int], level: str,
-                 split: str, config_name: Union[str, TaskConfig, None] = None,
-                 verify: bool = True) -> Trajectories:
-    """Loads one dataset through the manifest under ``root``.
-
-    Args:
-      root: dataset root holding ``manifest.json``.
-      domain: 'speed' | 'energy' | 'wind' (or its id).
-      level: one of ``experts.suite.LEVELS``.
-      split: 'train' or 'fewshot'.
-      config_name: for 'fewshot', the target's ``TaskConfig.name`` (or the TaskConfig).
-      verify: check the file's sha256 against the manifest.
-
-    Returns:
-      The validated :class:`Trajectories` (numpy arrays).
-
-    Raises:
-      FileNotFoundError: no manifest or no dataset file (names the path).
-      ValueError: unknown domain/level/split or config, env_version mismatch, checksum
-        mismatch, corrupt file, or a file that disagrees with its manifest entry.
-    """
-    dname = DOMAINS[parse_domain(domain)]
-    level, split = parse_level(level), parse_split(split)
-    manifest = read_manifest(root)
-    if manifest["env_version"] != ENV_VERSION:
-        raise ValueError(f"datasets under {os.fspath(root)} were made with env_version "
-                         f"{manifest['env_version']!r} but this code is env_version "
-                         f"{ENV_VERSION!r}; regenerate them")
-    entry = find_entry(manifest, dname, level, split, config_name)
-    path = os.path.join(os.fspath(root), *entry["file"].split("/"))
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"dataset file {path} (listed in {manifest_path(root)}) "
-                                "does not exist")
-    if verify:
-        digest = sha256_file(path)
-        if digest != entry["sha256"]:
-            raise ValueError(f"file {path} was modified or truncated: sha256 {digest} != "
-                             f"manifest {entry['sha256']}")
-    traj = load_npz(path)
-    _check_against_entry(traj, entry, path)
-    return traj
-
-
-def _check_against_entry(traj: Trajectories, entry: Mapping[str, Any], path: str) -> None:
-    def fail(msg: str) -> None:
-        raise ValueError(f"dataset file {path} disagrees with its manifest entry: {msg}")
-
-    if traj.num_trajectories != entry["trajectories"]:
-        fail(f"{traj.num_trajectories} trajectories, manifest says {entry['trajectories']}")
-    if traj.max_steps != entry["shape"]["T"]:
-        fail(f"T = {traj.max_steps}, manifest says {entry['shape']['T']}")
-    if [int(s) for s in traj.seeds] != entry["seeds"]:
-        fail("seeds differ")
-    if np.any(traj.domain != DOMAINS.index(entry["domain"])):
-        fail(f"domain ids {sorted(set(traj.domain.tolist()))}, manifest says {entry['domain']}")
-    allowed = {(parse_sequence(c["sequence"]), tuple(np.float32(parse_omega(c["omega"]))))
-               for c in entry["configs"]}
-    for i in range(traj.num_trajectories):
-        key = (tuple(int(s) for s in traj.sequence[i]), tuple(traj.config_omega[i]))
-        if key not in allowed:
-            fail(f"trajectory {i} has config sequence {list(key[0])} omega "
-                 f"{[float(o) for o in key[1]]}, not one of the manifest's configs")
-
-
 __all__ = [
-    "ALL_DONE", "FIELDS", "FILE_FIELDS", "FORMAT_VERSION", "MANIFEST_NAME", "NO_SUBTASK",
-    "PAD_VALUES", "Trajectories", "concat_trajectories", "config_from_json", "config_to_json",
-    "dataset_entry", "dataset_path", "find_entry", "load_dataset", "load_npz",
-    "manifest_path", "new_manifest", "pad_trajectories", "read_manifest", "save_npz",
-    "validate_manifest", "write_manifest",
+    "ALL_DONE", "FIELDS", "FILE_FIELDS", "FORMAT_VERSION", "NO_SUBTASK", "PAD_VALUES",
+    "Trajectories", "concat_trajectories", "load_npz", "pad_trajectories", "save_npz",
 ]

@@ -3,9 +3,14 @@
 :func:`generate_suite` plans every requested dataset (domain x level x split, with the
 configurations of :mod:`experts.suite`), runs all their episodes as lanes of one jitted
 call (:func:`experts.generate.make_collector`), keeps the episodes in which the matched
-expert completed all four stages, replaces the failed ones with fresh seeds in further
-rounds until every count is met, and writes one ``.npz`` per dataset plus the manifest
-(:mod:`experts.dataset_format`).
+expert completed all four stages, replaces the failed ones with fresh episodes in further
+rounds until every count is met, and writes one ``.npz`` per dataset
+(:mod:`experts.dataset_format`) plus the manifest (:mod:`experts.manifest`).
+
+Every episode has its own reset key, :func:`episode_keys`: ``fold_in`` of the request's
+seed by dataset (the crc32 of its file) and by the episode's number within the dataset
+(:mod:`experts.manifest`, "Episode keys"), so no two seeds share an episode and a
+dataset's keys do not depend on the other datasets of the request.
 """
 
 from __future__ import annotations
@@ -14,8 +19,11 @@ import concurrent.futures
 import dataclasses
 import functools
 import os
+import shutil
+import tempfile
 import time
-from typing import Callable, Optional
+import zlib
+from typing import Callable, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +33,7 @@ import envs
 from envs import domains as dom
 from envs.tasks import DOMAINS, parse_domain, parse_sequence
 from experts import dataset_format as fmt
+from experts import manifest as mf
 from experts import suite
 from experts.generate import CollectorConfig, fetch_rollout, make_collector
 
@@ -56,19 +65,19 @@ class SuiteRequest:
     # Round 1 runs spare_per_config extra episodes per configuration, so that a rare failure
     # needs no replacement round; replacement rounds all run replacement_lanes lanes (the
     # missing episodes, cycled), one compiled shape: a new lane count costs a compile (about
-    # 70 s on an H200), ten times the round itself. (Narrower where round 1 is: CPU tries.)
+    # 70 s on an H200), ten times the round itself. (No wider than round 1.)
     spare_per_config: int = 1
     replacement_lanes: int = 64
     # Round 1's schedule: "lockstep", every lane at once until the slowest is done; or
     # "queue", the lanes longest first (by their stages' time budgets) through fewer slots
     # (experts.generate.make_collector's ``slots``; see _queue_plan). Same episodes either way.
-    # "auto" (resolve_schedule): lockstep on a CPU, the queue on a GPU (H200, d6b3301: the
-    # suite in 9.6 and 9.7 s after compiling against lockstep's 10.7 and 11.2 s, and the
-    # first suite of a process, compile included, in 52.0 and 49.9 s against 57.8 s).
+    # "auto" (resolve_schedule): lockstep on a CPU, the queue on a GPU (on an H200 the full
+    # suite took 9.6 to 9.7 s once compiled against lockstep's 10.7 to 11.2 s, and 50 to
+    # 52 s with the compile against 57.8 s).
     schedule: str = "auto"
     # Queue slots = slack * (estimated total steps / estimated longest episode). 1: the
     # budget-based estimate already overstates that ratio (full suite: 1,447 estimated
-    # against 1,177 measured, H100 9419214: 2,288,584 steps, longest episode 1,944).
+    # against 1,177 measured on an H100: 2,288,584 steps, longest episode 1,944).
     queue_slack: float = 1.0
 
     def __post_init__(self):
@@ -95,6 +104,16 @@ class SuiteRequest:
             raise ValueError(f"queue_slack must be >= 1, got {self.queue_slack}")
         if not 0 <= self.seed < 2**31:
             raise ValueError(f"seed must be in [0, 2**31), got {self.seed}")
+        # Episode numbers (attempt * configs + config) must fit the uint32 ``seeds``.
+        per_config = max(self.train_per_config if "train" in self.splits else 0,
+                         self.fewshot_per_config if "fewshot" in self.splits else 0)
+        attempts = (per_config + self.spare_per_config
+                    + (self.max_rounds - 1) * self.replacement_lanes)
+        configs = max(len(suite.configs(lv, "train")) if "train" in self.splits else 1
+                      for lv in self.levels)
+        if attempts * configs >= 2**32:
+            raise ValueError(f"counts too large: up to {attempts} episodes per configuration "
+                             f"of {configs} would number episodes beyond 2**32")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,7 +129,7 @@ class Job:
     @property
     def file(self) -> str:
         config = self.configs[0] if self.split == "fewshot" else None
-        return fmt.dataset_path(self.domain, self.level, self.split, config)
+        return mf.dataset_path(self.domain, self.level, self.split, config)
 
 
 def plan(request: SuiteRequest) -> list[Job]:
@@ -128,17 +147,53 @@ def plan(request: SuiteRequest) -> list[Job]:
     return jobs
 
 
+EPISODE_KEYS = "fold_in(fold_in(PRNGKey(seed), crc32(file)), seeds[i])"
+"""How :func:`episode_keys` makes a reset key, as the manifest's generator records it."""
+
+
+def dataset_code(file: str) -> int:
+    """The 32-bit number a dataset's keys are folded with: crc32 of its file's path."""
+    return zlib.crc32(file.encode("utf-8"))
+
+
+def episode_keys(seed: int, files: Sequence[str], episodes: Sequence[int]) -> jax.Array:
+    """(n, 2) uint32 reset keys of episodes ``episodes[k]`` of the datasets ``files[k]``:
+    ``fold_in(fold_in(PRNGKey(seed), crc32(file)), episode)``.
+
+    An episode of a suite is reproduced with its manifest's ``generator.request.seed``,
+    an entry's ``file`` and one of its ``seeds``.
+    """
+    eps = np.asarray(episodes, np.int64)
+    if len(files) != len(eps) or np.any(eps < 0) or np.any(eps >= 2**32):
+        raise ValueError("episode_keys needs one episode number in [0, 2**32) per file")
+    codes = jnp.asarray(np.array([dataset_code(f) for f in files], np.uint32))
+    base = jax.random.PRNGKey(seed)
+    fold = lambda d, e: jax.random.fold_in(jax.random.fold_in(base, d), e)  # noqa: E731
+    return jax.vmap(fold)(codes, jnp.asarray(eps.astype(np.uint32)))
+
+
 @dataclasses.dataclass
 class _Slot:
     """Progress of one (job, config): kept trajectories, episodes run and failed so far
-    (attempts - failed - len(kept) succeeded beyond the count and were not kept)."""
+    (attempts - failed - len(kept) succeeded beyond the count and were not kept).
+
+    The config is the job's ``index``-th of ``stride``: its ``a``-th episode (from 0) is
+    the dataset's episode number ``a * stride + index``.
+    """
 
     job: int
     config: suite.TaskConfig
     needed: int
+    index: int
+    stride: int
     kept: list = dataclasses.field(default_factory=list)
     attempts: int = 0
     failed: int = 0
+
+    def next_episode(self) -> int:
+        """Counts an episode started; returns its number within the dataset."""
+        self.attempts += 1
+        return (self.attempts - 1) * self.stride + self.index
 
 
 def _trajectories(rows: list[dict], domain_id: int) -> fmt.Trajectories:
@@ -171,10 +226,11 @@ def _trajectories(rows: list[dict], domain_id: int) -> fmt.Trajectories:
     )
 
 
-def write_datasets(root: str, jobs: list[Job], slots: list[_Slot], overwrite: bool,
+def write_datasets(folder: str, jobs: list[Job], slots: list[_Slot],
                    threads: Optional[int] = None) -> tuple[list[dict], list[str]]:
-    """Writes the dataset of every job whose slots are all full; returns (manifest entries
-    in plan order, descriptions of the configurations short of their count).
+    """Writes the dataset of every job whose slots are all full under ``folder`` (at its
+    file's relative path); returns (manifest entries in plan order, descriptions of the
+    configurations short of their count).
 
     Writing is host work (stacking, npz, fsync, sha256), 0.8 GB for the full suite;
     ``threads`` (default: up to 16, one per core) overlap it, since numpy copies, file I/O
@@ -192,9 +248,9 @@ def write_datasets(root: str, jobs: list[Job], slots: list[_Slot], overwrite: bo
     def write(item) -> dict:
         job, js = item
         traj = _trajectories([r for s in js for r in s.kept], parse_domain(job.domain))
-        sha = fmt.save_npz(os.path.join(root, job.file), traj, overwrite=overwrite)
+        sha = fmt.save_npz(os.path.join(folder, *job.file.split("/")), traj)
         attempts, failed = sum(s.attempts for s in js), sum(s.failed for s in js)
-        return fmt.dataset_entry(
+        return mf.dataset_entry(
             job.file, job.domain, job.level, job.split, job.configs, traj, sha,
             requested=job.per_config * len(job.configs), attempts=attempts, failed=failed,
             success_rate=(attempts - failed) / max(attempts, 1))
@@ -204,13 +260,24 @@ def write_datasets(root: str, jobs: list[Job], slots: list[_Slot], overwrite: bo
         return list(pool.map(write, complete)), missing
 
 
-def check_output_root(root: str, overwrite: bool) -> None:
-    """Refuses a non-empty output folder unless ``overwrite`` (before any work)."""
+def check_output_root(root: str, overwrite: bool,
+                      request: Optional[SuiteRequest] = None) -> Optional[dict]:
+    """Checks the output folder before any work: refuses a non-empty one unless
+    ``overwrite``, and then one whose datasets the write could not keep beside its own
+    (:func:`experts.manifest.keepable_manifest`; without ``request``, as if it replaced
+    none). Returns the manifest whose datasets the write keeps, or None.
+
+    Raises:
+      FileExistsError: naming the folder or its manifest.
+    """
     if os.path.isfile(root):
         raise FileExistsError(f"output {root} is a file, not a folder")
-    if os.path.isdir(root) and os.listdir(root) and not overwrite:
+    if not (os.path.isdir(root) and os.listdir(root)):
+        return None
+    if not overwrite:
         raise FileExistsError(f"output folder {root} is not empty; pass overwrite=True "
                               "(CLI: --overwrite) to write into it")
+    return mf.keepable_manifest(root, [job.file for job in plan(request)] if request else [])
 
 
 ESTIMATE_PATH_M = 0.25
@@ -295,19 +362,29 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
                    log: Callable[[str], None] = print) -> dict:
     """Generates, writes and returns the manifest of the requested datasets.
 
+    With ``overwrite``, ``root`` may hold datasets already: each dataset this call writes
+    replaces the one of the same file, and the manifest goes on listing, unchanged, every
+    dataset it does not write (its generator's ``previous`` says which, and what made
+    them). Nothing else in ``root`` is touched. The new files are written into a
+    temporary folder inside ``root`` first and then moved into place by
+    :func:`experts.manifest.commit_staged`, so that every dataset the manifest lists
+    loads at every moment, a killed run included (which may leave its ``.staging-*``
+    folder behind, to be deleted).
+
     Raises:
-      FileExistsError: ``root`` is not empty and ``overwrite`` is False.
+      FileExistsError: ``root`` is not empty and ``overwrite`` is False, or it holds
+        datasets that cannot be kept (:func:`check_output_root`); before any work.
       RuntimeError: some configuration did not reach its count within ``max_rounds``
         (the datasets that did are written first, and the manifest lists them).
     """
-    check_output_root(root, overwrite)
+    check_output_root(root, overwrite, request)
     env = env or envs.MultiStageEnv()
     cfg = dataclasses.replace(collector_config, max_steps=request.max_steps
                               or collector_config.max_steps)
     collect = cached_collector(env, cfg)
     jobs = plan(request)
-    slots = [_Slot(j, c, job.per_config) for j, job in enumerate(jobs) for c in job.configs]
-    next_seed = request.seed * 10_000_000
+    slots = [_Slot(j, c, job.per_config, index=i, stride=len(job.configs))
+             for j, job in enumerate(jobs) for i, c in enumerate(job.configs)]
     timings = {"rounds": []}
     schedule = resolve_schedule(request.schedule)
     first = [i for i, s in enumerate(slots) for _ in range(s.needed + request.spare_per_config)]
@@ -321,15 +398,15 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
         # hard ones).
         lane_slots = first if rnd == 0 else [missing[k % len(missing)] for k in range(width)]
         n = len(lane_slots)
-        seeds = np.arange(next_seed, next_seed + n, dtype=np.int64) % 2**32
-        next_seed += n
+        episodes = np.array([slots[i].next_episode() for i in lane_slots], np.int64)
         params = envs.EnvParams(
             sequence=jnp.asarray([parse_sequence(slots[i].config.sequence) for i in lane_slots],
                                  jnp.int32),
             domain=jnp.asarray([parse_domain(jobs[slots[i].job].domain) for i in lane_slots],
                                jnp.int32),
             omega=jnp.asarray([slots[i].config.omega for i in lane_slots], jnp.float32))
-        keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, jnp.uint32))
+        keys = episode_keys(request.seed, [jobs[slots[i].job].file for i in lane_slots],
+                            episodes)
         queue = request.queue_slack if rnd == 0 and schedule == "queue" else None
         host, at, n_slots, wall, host_s = _collect_round(collect, env, keys, params, queue)
         t_max = int(host.lengths.max())
@@ -337,14 +414,13 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
         used = 0
         for k in range(n):
             slot, j = slots[lane_slots[k]], int(at[k])
-            slot.attempts += 1
             slot.failed += int(not ok[j])
             if ok[j] and len(slot.kept) < slot.needed:
                 used += 1
                 slot.kept.append(dict(
                     **host.lane(j), lengths=host.lengths[j],
                     sequence=parse_sequence(slot.config.sequence), config_omega=slot.config.omega,
-                    seed=int(seeds[k]), stages_completed=host.stages_completed[j]))
+                    seed=int(episodes[k]), stages_completed=host.stages_completed[j]))
         steps = int(np.sum(host.lengths))
         failed = int(n - ok.sum())
         timings["rounds"].append(dict(lanes=n, slots=n_slots, wall_s=wall,
@@ -358,12 +434,18 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
     timings["generation_s"] = time.perf_counter() - t_start
 
     t_write = time.perf_counter()
-    entries, missing = write_datasets(root, jobs, slots, overwrite)
-    timings["write_s"] = time.perf_counter() - t_write
-    generator = dict(request=dataclasses.asdict(request), schedule=schedule,
-                     device=jax.devices()[0].device_kind, timings=timings, incomplete=missing)
-    manifest = fmt.new_manifest(generator, entries)
-    fmt.write_manifest(root, manifest, overwrite=True)
+    os.makedirs(root, exist_ok=True)
+    staging = tempfile.mkdtemp(prefix=".staging-", dir=root)
+    try:
+        entries, missing = write_datasets(staging, jobs, slots)
+        timings["write_s"] = time.perf_counter() - t_write
+        generator = dict(request=dataclasses.asdict(request), episode_keys=EPISODE_KEYS,
+                         schedule=schedule, device=jax.devices()[0].device_kind,
+                         timings=timings, incomplete=missing)
+        previous = mf.keepable_manifest(root, [job.file for job in jobs])
+        manifest = mf.commit_staged(root, staging, entries, previous, generator)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)  # this call's own folder
     if missing:
         raise RuntimeError("these configurations did not reach their counts (their datasets "
                            "were not written): " + "; ".join(missing))

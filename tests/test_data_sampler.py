@@ -8,6 +8,7 @@ import pytest
 import envs
 from duskill_mjx import data
 from experts import dataset_format as df
+from experts import manifest as mf
 
 LENGTHS = (3, 10, 1, 7, 0)
 H = 5
@@ -50,14 +51,14 @@ def write_train_root(root: str, sets: dict) -> None:
 
     entries = []
     for (domain, level), traj in sets.items():
-        rel = df.dataset_path(domain, level, "train")
+        rel = mf.dataset_path(domain, level, "train")
         digest = df.save_npz(os.path.join(root, rel), traj)
         config = TaskConfig("-".join(envs.SUBTASKS[i] for i in traj.sequence[0]),
                             tuple(map(float, traj.config_omega[0])))
         n = traj.num_trajectories
-        entries.append(df.dataset_entry(rel, domain, level, "train", [config], traj, digest,
+        entries.append(mf.dataset_entry(rel, domain, level, "train", [config], traj, digest,
                                         requested=n, attempts=n, failed=0, success_rate=1.0))
-    df.write_manifest(root, df.new_manifest({"tool": "test"}, entries))
+    mf.write_manifest(root, mf.new_manifest({"tool": "test"}, entries))
 
 
 @pytest.fixture(scope="module")

@@ -7,6 +7,7 @@ on the other lanes), and the queue schedule's 8-step episodes are checked agains
 first 8 steps of the same lanes' 150-step episodes (the cap only ends an episode).
 """
 
+import dataclasses
 import json
 import os
 
@@ -18,14 +19,19 @@ from shared_programs import COLLECTOR, LANES
 import envs
 from duskill_base.lanes import pad_lanes
 from experts import dataset_format as fmt
+from experts import datasets
+from experts import manifest as mf
 from experts import suite
 from experts.datasets import (
+    EPISODE_KEYS,
     SuiteRequest,
     _collect_round,
     _queue_plan,
     _trajectories,
     cached_collector,
     check_output_root,
+    dataset_code,
+    episode_keys,
     generate_suite,
     plan,
     resolve_schedule,
@@ -141,8 +147,134 @@ def test_failed_configs_are_retried_then_reported(tmp_path, env, collect):
     assert manifest["generator"]["schedule"] == "lockstep"  # "auto", the default, on a CPU
     assert [r["failed"] for r in rounds] == [6, 6]
     assert all("0/1 after 4 episodes" in m for m in manifest["generator"]["incomplete"])
-    assert not os.path.exists(tmp_path / fmt.dataset_path("speed", "source", "fewshot",
-                                                          suite.configs("source", "fewshot")[0]))
+    assert not os.path.exists(tmp_path / mf.dataset_path("speed", "source", "fewshot",
+                                                         suite.configs("source", "fewshot")[0]))
+    assert os.listdir(tmp_path) == ["manifest.json"]  # the staging folder is gone
+
+
+# ---- episode keys and overwrites, on the shared collector ------------------------------
+#
+# Episodes capped at 150 steps never complete four stages, so these tests count every
+# episode as a success (``_all_succeed``): the suites below are of real episodes, 6 lanes
+# a round, run by the shared program.
+
+FEWSHOT_SUITE = SuiteRequest(domains=("speed",), levels=("source",), splits=("fewshot",),
+                             fewshot_per_config=1, spare_per_config=1, max_rounds=1,
+                             max_steps=HORIZON)
+"""3 few-shot sets of 1 trajectory: one round of 3 x (1 + 1 spare) = 6 lanes."""
+TRAIN_SUITE = SuiteRequest(domains=("speed",), levels=("source",), splits=("train",),
+                           train_per_config=1, spare_per_config=0, max_rounds=1,
+                           max_steps=HORIZON)
+"""1 train set of 6 configurations x 1 trajectory: one round of 6 lanes."""
+
+
+@pytest.fixture
+def all_succeed(monkeypatch, collect):
+    """generate_suite's collector made the shared one with every episode completed;
+    returns the list of the keys of each round."""
+    rounds = []
+
+    def run(keys, params, expert_omega, slots=None):
+        rounds.append(np.asarray(keys))
+        out = collect(keys, params, expert_omega, slots=slots)
+        return out.replace(stages_completed=jax.numpy.full_like(out.stages_completed, 4))
+
+    monkeypatch.setattr(datasets, "cached_collector", lambda env, cfg: run)
+    return rounds
+
+
+def _suite(root, env, request, overwrite=False):
+    return generate_suite(str(root), request, env=env, collector_config=COLLECTOR,
+                          overwrite=overwrite, log=lambda m: None)
+
+
+def test_dataset_codes_are_unique_and_keys_reproducible():
+    files = [job.file for job in plan(SuiteRequest())]
+    assert len({dataset_code(f) for f in files}) == len(files) == 84
+    k = np.asarray(episode_keys(3, files[:2] * 2, [0, 0, 1, 1]))
+    assert len({tuple(r) for r in k}) == 4
+    np.testing.assert_array_equal(k[2], episode_keys(3, [files[0]], [1])[0])
+    # The seeds 2**25 apart that shared every episode under per-episode seeds
+    # seed * 10**7 + i (mod 2**32) now share none.
+    assert (3 * 10**7) % 2**32 == ((3 + 2**25) * 10**7) % 2**32
+    other = np.asarray(episode_keys(3 + 2**25, files[:2] * 2, [0, 0, 1, 1]))
+    assert not {tuple(r) for r in k} & {tuple(r) for r in other}
+    with pytest.raises(ValueError, match="one episode number"):
+        episode_keys(3, files[:1], [2**32])
+
+
+def test_seeds_never_alias_and_a_seed_repeats(tmp_path, env, all_succeed):
+    """Seeds 3 and 3 + 2**25 give other first episodes; seed 3 twice gives the same
+    files, seeds and keys; each trajectory's key is episode_keys of its file and number."""
+    runs = {}
+    for name, seed in (("a", 3), ("b", 3), ("c", 3 + 2**25)):
+        manifest = _suite(tmp_path / name, env, dataclasses.replace(FEWSHOT_SUITE, seed=seed))
+        runs[name] = manifest
+    a, b, c = (runs[n]["datasets"] for n in "abc")
+    assert [d["file"] for d in a] == [job.file for job in plan(FEWSHOT_SUITE)]
+    assert runs["a"]["generator"]["episode_keys"] == EPISODE_KEYS
+    assert [d["sha256"] for d in a] == [d["sha256"] for d in b]
+    assert [d["seeds"] for d in a] == [d["seeds"] for d in b] == [[0]] * 3
+    for da, dc in zip(a, c):
+        ta = mf.load_dataset(tmp_path / "a", "speed", "source", "fewshot",
+                             mf.config_from_json(da["configs"][0]))
+        tc = mf.load_dataset(tmp_path / "c", "speed", "source", "fewshot",
+                             mf.config_from_json(dc["configs"][0]))
+        assert not np.array_equal(ta.actions, tc.actions)
+        assert not np.array_equal(ta.observations[:, 1:], tc.observations[:, 1:])
+    # Round 1 runs each config's episode 0 and its spare (episode 1), config by config.
+    keys_a, keys_b, keys_c = all_succeed
+    np.testing.assert_array_equal(keys_a, keys_b)
+    files = [d["file"] for d in a for _ in range(2)]
+    np.testing.assert_array_equal(keys_a, episode_keys(3, files, [0, 1] * 3))
+    np.testing.assert_array_equal(keys_c, episode_keys(3 + 2**25, files, [0, 1] * 3))
+
+
+def test_overwrite_keeps_every_dataset_loadable(tmp_path, env, all_succeed):
+    """A folder of 2 datasets (and a file of the user's), overwritten with 1 other: the
+    manifest lists all 3, each loads, the 2 unchanged; the new one is what was asked."""
+    from dataset_helpers import make_traj, write_set
+
+    cfg_w, cfg_f = suite.configs("source", "train")[0], suite.configs("level1", "fewshot")[0]
+    old = [write_set(tmp_path, "wind", "source", "train", [cfg_w],
+                     make_traj([7, 5], cfg_w, domain=2)),
+           write_set(tmp_path, "energy", "level1", "fewshot", [cfg_f],
+                     make_traj([4], cfg_f, domain=1))]
+    mf.write_manifest(tmp_path, mf.new_manifest({"tool": "test"}, old))
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="not empty"):
+        _suite(tmp_path, env, TRAIN_SUITE)
+    manifest = _suite(tmp_path, env, TRAIN_SUITE, overwrite=True)
+    assert manifest["datasets"] == mf.read_manifest(tmp_path)["datasets"]
+    files = [d["file"] for d in manifest["datasets"]]
+    assert files == [old[0]["file"], old[1]["file"], "speed/source/train.npz"]
+    assert manifest["datasets"][:2] == old
+    assert manifest["generator"]["previous"]["files"] == files[:2]
+    assert manifest["generator"]["previous"]["generator"] == {"tool": "test"}
+    new = mf.load_dataset(tmp_path, "speed", "source", "train")
+    assert new.num_trajectories == 6 and list(new.seeds) == list(range(6))
+    assert mf.load_dataset(tmp_path, "wind", "source", "train").num_trajectories == 2
+    assert mf.load_dataset(tmp_path, "energy", "level1", "fewshot",
+                           cfg_f.name).num_trajectories == 1
+    assert (tmp_path / "notes.txt").read_text() == "mine"
+    assert sorted(os.listdir(tmp_path)) == ["energy", "manifest.json", "notes.txt", "speed",
+                                            "wind"]
+
+
+def test_overwrite_refuses_datasets_it_cannot_keep(tmp_path):
+    """Datasets of another env version stay out of a new manifest: refused before any
+    work unless the request replaces them all."""
+    from dataset_helpers import make_traj, write_set
+
+    cfg = suite.configs("source", "train")[0]
+    entry = write_set(tmp_path, "wind", "source", "train", [cfg], make_traj([3], cfg, domain=2))
+    manifest = mf.new_manifest({"tool": "test"}, [entry])
+    manifest["env_version"] = "multistage-v0"
+    mf.write_manifest(tmp_path, manifest)
+    with pytest.raises(FileExistsError, match="env_version 'multistage-v0'"):
+        check_output_root(str(tmp_path), True, TRAIN_SUITE)
+    wind = dataclasses.replace(TRAIN_SUITE, domains=("wind",))
+    assert check_output_root(str(tmp_path), True, wind) is None
 
 
 def test_episode_runner_agrees_with_collector(env, expert_rollout):

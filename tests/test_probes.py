@@ -223,6 +223,7 @@ def test_cli_restores_a_pretrain_checkpoint(tmp_path):
     """pretrain (2 seeds) -> on-disk dataset -> `embeddings` on seed index 1."""
     import envs
     from experts import dataset_format as df
+    from experts import manifest as mf
     from experts.suite import TaskConfig
     from train.embeddings import add_embeddings_parser, load_pretrained
     from train.pretrain import PretrainConfig, pretrain
@@ -239,11 +240,11 @@ def test_cli_restores_a_pretrain_checkpoint(tmp_path):
         config_omega=np.asarray(dev.omega)[:, ::10][:, :4], domain=np.zeros(6, np.int8),
         seeds=np.arange(6, dtype=np.uint32), stages_completed=np.full(6, 4, np.int8))
     root = str(tmp_path / "data")
-    rel = df.dataset_path("speed", "source", "train")
+    rel = mf.dataset_path("speed", "source", "train")
     digest = df.save_npz(os.path.join(root, rel), traj)
     src = sorted({TaskConfig("-".join(envs.SUBTASKS[i] for i in seq), tuple(map(float, om)))
                   for seq, om in zip(traj.sequence, traj.config_omega)}, key=str)
-    df.write_manifest(root, df.new_manifest({"tool": "test"}, [df.dataset_entry(
+    mf.write_manifest(root, mf.new_manifest({"tool": "test"}, [mf.dataset_entry(
         rel, "speed", "source", "train", src, traj, digest, requested=6, attempts=6, failed=0,
         success_rate=1.0)]))
 

@@ -1,4 +1,4 @@
-"""Lanes over several devices (experts/sharding.py, experts.generate.map_lanes) on a CPU.
+"""Lanes over several devices (duskill_base/lanes.py, as experts.generate uses them) on a CPU.
 
 The 4-device side runs in a subprocess with XLA_FLAGS=--xla_force_host_platform_device_count=4
 (tests/sharding_worker.py), started by tests/conftest.py as soon as the tests are collected, so
@@ -37,7 +37,7 @@ import sharding_worker as worker  # noqa: E402
 # Discrete outputs must match exactly. Floats: XLA compiles the 4-partition program with
 # other fusions than the 1-device one, which moves float32 results by ~1e-7 at reset;
 # contacts amplify that to ~2e-3 in an observation over 150 steps (measured). On one
-# device the lanes are bit-identical to the former lax.map (test_one_device_...).
+# device the lanes are bit-identical to a lax.map over them (test_one_device_...).
 ATOL = {"observations": 1e-2, "actions": 1e-3, "rewards": 1e-3}
 
 
@@ -97,8 +97,8 @@ def test_shard_leading_spreads_seeds_or_refuses(four_device_results):
     assert checks["fresh_keeps_sharded"]  # as_fresh leaves arrays over several devices alone
 
 
-def test_one_device_map_lanes_is_the_former_lax_map():
-    """With one device, map_lanes is bit-identical to the former lax.map over all lanes."""
+def test_one_device_map_lanes_is_a_lax_map():
+    """With one device, map_lanes is bit-identical to a lax.map over all lanes."""
     def one(x, y):
         return {"a": jnp.sin(x) * jnp.exp(y[0]) + y[1:].sum(), "b": jnp.cumsum(y) * x}
 

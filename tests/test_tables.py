@@ -6,7 +6,7 @@ import os
 
 import pytest
 
-from experts import dataset_format as df
+from experts import manifest as df
 from train import tables
 from train.tables import CELL_FORMAT, TableConfig, cell_path, load_cell, run_table
 

@@ -27,7 +27,7 @@ from duskill_mjx.data import stack_datasets, to_device
 from duskill_mjx.evaluate import EvalConfig, evaluate_runs
 from duskill_mjx.fewshot import FewShotConfig, init_policies, make_fewshot_trainer
 from experts import suite
-from experts.dataset_format import load_dataset
+from experts.manifest import load_dataset
 from train.pretrain import load_pretrained
 
 

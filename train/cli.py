@@ -191,7 +191,7 @@ def cmd_datasets(args) -> int:
                                fewshot_per_config=args.fewshot_per_config, seed=args.seed,
                                spare_per_config=args.spare_per_config,
                                max_steps=args.max_steps or None, schedule=args.schedule)
-        check_output_root(args.out, args.overwrite)
+        check_output_root(args.out, args.overwrite, request)
     except (ValueError, FileExistsError) as e:
         raise SystemExit(f"error: {e}") from None
     enable_compilation_cache()
@@ -213,12 +213,14 @@ def cmd_datasets(args) -> int:
     wall = time.time() - t0
     print(f"\n{'dataset':58s} {'traj':>5s} {'tries':>6s} {'failed':>6s} {'success':>7s} "
           f"{'T':>5s} {'MB':>7s}")
-    for e in manifest["datasets"]:
+    kept = manifest["generator"].get("previous", {}).get("files", [])
+    for e in (e for e in manifest["datasets"] if e["file"] not in kept):
         size = os.path.getsize(os.path.join(args.out, e["file"])) / 2**20
         print(f"{e['file']:58s} {e['trajectories']:5d} {e['attempts']:6d} {e['failed']:6d} "
               f"{e['success_rate']:7.1%} {e['shape']['T']:5d} {size:7.1f}")
-    print(f"\nwrote {len(manifest['datasets'])} datasets and manifest.json to {args.out} "
-          f"in {wall:.1f} s")
+    print(f"\nwrote {len(manifest['datasets']) - len(kept)} datasets and manifest.json to "
+          f"{args.out} in {wall:.1f} s" + (f"; the manifest also lists the {len(kept)} other "
+                                           "datasets already there" if kept else ""))
     return 0
 
 
@@ -241,7 +243,7 @@ def cmd_pretrain(args) -> int:
                          "folder (an existing run's folder is resumed)")
     enable_compilation_cache()
     from duskill_mjx.data import to_device
-    from experts.dataset_format import load_dataset
+    from experts.manifest import load_dataset
     from train.pretrain import pretrain
 
     try:
@@ -446,7 +448,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "lockstep on a CPU, queue on a GPU")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--out", default="out/datasets", help="output folder (default %(default)s)")
-    d.add_argument("--overwrite", action="store_true", help="write into a non-empty folder")
+    d.add_argument("--overwrite", action="store_true",
+                   help="write into a non-empty folder: datasets of the same file are "
+                   "replaced, the manifest keeps listing the others")
     d.set_defaults(func=cmd_datasets)
 
     t = sub.add_parser("pretrain", help="pretrain DuSkill on a level's training set",

@@ -413,7 +413,8 @@ def cmd_embeddings(args) -> int:
 
     enable_compilation_cache()
     from duskill_mjx.data import to_device
-    from experts.dataset_format import concat_trajectories, load_dataset
+    from experts.dataset_format import concat_trajectories
+    from experts.manifest import load_dataset
 
     try:
         parts = [load_dataset(args.data, d, args.level, "train") for d in args.domain]

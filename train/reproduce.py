@@ -145,7 +145,7 @@ def check_shots_data(shots_data: str, shots) -> None:
     fine-tunes on), so that a short or wrong folder fails before the tables run, not after.
     """
     from experts import suite
-    from experts.dataset_format import find_entry, manifest_path, read_manifest
+    from experts.manifest import find_entry, manifest_path, read_manifest
 
     if not shots or min(shots) < 1:
         raise ValueError(f"shots {list(shots)}: every count must be at least 1")
@@ -244,7 +244,7 @@ def add_reproduce_parser(sub) -> None:
 
 def cmd_reproduce(args) -> int:
     from duskill_base.xla import enable_compilation_cache
-    from experts.dataset_format import read_manifest
+    from experts.manifest import read_manifest
 
     try:
         if "curve" in args.parts:  # a bad method name, before reading any data

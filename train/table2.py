@@ -175,7 +175,7 @@ def level_targets(cfg: Table2Config) -> dict:
 def _pretrained(cfg: Table2Config, name: str, method: Method, log) -> Any:
     """The method's pretrained params (L x seeds, ...) for cfg.levels, level-major."""
     from duskill_mjx.data import stack_datasets, to_device
-    from experts.dataset_format import load_dataset
+    from experts.manifest import load_dataset
     from train.pretrain import PretrainConfig, pretrain
 
     if cfg.models:
@@ -203,7 +203,7 @@ def _pretrained(cfg: Table2Config, name: str, method: Method, log) -> Any:
 def _demo_stack(cfg: Table2Config, targets: dict, horizon: int):
     """(DatasetStack of one trajectory per (level, target, seed), run descriptions)."""
     from duskill_mjx.data import stack_datasets, to_device
-    from experts.dataset_format import load_dataset
+    from experts.manifest import load_dataset
 
     demos, runs = [], []
     for li, lv in enumerate(cfg.levels):

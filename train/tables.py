@@ -46,7 +46,7 @@ from duskill_mjx.fewshot import FewShotConfig, init_policies, make_fewshot_train
 from duskill_mjx.methods import TABLE1_METHODS, make_method, method_names
 from envs.tasks import DOMAINS, parse_domain
 from experts import suite
-from experts.dataset_format import load_dataset, read_manifest
+from experts.manifest import load_dataset, read_manifest
 from train import paper_results
 from train.pretrain import PretrainConfig, pretrain
 
@@ -137,7 +137,7 @@ def _protocol_parts(cfg: TableConfig, name: str, method, domain: str, level: str
                     manifest: dict) -> dict:
     """:func:`cell_protocol`'s fields, each as a function that computes it (a check asks
     only for the fields a cached cell records)."""
-    from experts.dataset_format import find_entry
+    from experts.manifest import find_entry
 
     return dict(
         pretrain_identity=lambda: pretrain_identity(cfg, name, method, domain, level, manifest),
@@ -272,7 +272,7 @@ def pretrain_identity(cfg: TableConfig, name: str, method, domain: str, level: s
     pretraining does not read them: a cell evaluated with a DDIM sampler loads the models
     of the full sampler's cell."""
     from duskill_mjx.config import pretraining_view
-    from experts.dataset_format import find_entry
+    from experts.manifest import find_entry
 
     config = jsonable(dataclasses.asdict(pretraining_view(method.config)))
     return dict(pretrain=method.pretrain_name or name.lower(), config=config,
