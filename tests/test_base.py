@@ -1,5 +1,5 @@
 """duskill_base: atomic files and JSON, provenance (the commit and source digest of
-records)."""
+records), and XLA's options for MJX programs."""
 
 import hashlib
 import json
@@ -7,11 +7,15 @@ import os
 import re
 import shutil
 import subprocess
+import threading
 import types
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
-from duskill_base import files, provenance
+from duskill_base import files, provenance, xla
 
 
 def test_atomic_write_replaces_whole_files_and_refuses_unasked(tmp_path):
@@ -92,3 +96,65 @@ def test_source_digest_follows_the_code_files_and_nothing_else(tmp_path):
     os.rename(tmp_path / "a" / "train" / "m.py", tmp_path / "a" / "train" / "n.py")
     assert provenance.source_digest(a) != base
     assert re.fullmatch("[0-9a-f]{12}", provenance.source_digest())
+
+
+def test_mjx_jit_hands_its_options_to_xla(monkeypatch):
+    """xla.jit is jax.jit plus MJX_CPU_COMPILER_OPTIONS on a CPU: the three call forms
+    compute what jax.jit does, the options reach XLA's compiler (an option XLA does not
+    know fails the compile, which it could not if they were dropped), and where this
+    jaxlib does not take one, xla.jit warns and compiles with XLA's defaults."""
+    taken = jax.default_backend() == "cpu" and xla._cpu_takes(
+        tuple(sorted(xla.MJX_CPU_COMPILER_OPTIONS.items())))  # False where a jaxlib lacks one
+    assert xla.mjx_compiler_options() == (xla.MJX_CPU_COMPILER_OPTIONS if taken else None)
+
+    def f(x, n):
+        return x * n
+
+    x = jnp.arange(3.0)
+    for jitted in (xla.jit(f, static_argnames="n"), xla.jit(static_argnames="n")(f)):
+        np.testing.assert_array_equal(jitted(x, n=2), x * 2)
+    np.testing.assert_array_equal(xla.jit(lambda v: v + 1)(x), x + 1)
+    # traced into another program (as run_online's eval_shape of init does): plain jax.jit
+    g = xla.jit(lambda v: v * 3.0)
+    assert jax.eval_shape(g, x).shape == (3,) and g.eval_shape(x).shape == (3,)
+    np.testing.assert_array_equal(jax.jit(lambda v: g(v) + 1)(x), x * 3 + 1)
+    assert "mul" in str(jax.make_jaxpr(g)(x))
+    if jax.default_backend() == "cpu":
+        bogus = {"xla_no_such_option_of_duskill_mjx": True}
+        monkeypatch.setattr(xla, "MJX_CPU_COMPILER_OPTIONS", bogus)
+        # an option this jaxlib does not take is dropped, with a warning naming it ...
+        with pytest.warns(UserWarning, match="xla_no_such_option_of_duskill_mjx"):
+            assert xla.mjx_compiler_options() is None
+        np.testing.assert_array_equal(xla.jit(lambda v: v - 1)(x), x - 1)
+        # ... and one it takes reaches XLA's compiler: told that the bogus one is taken,
+        # xla.jit hands it on and the compile fails on it
+        monkeypatch.setattr(xla, "_cpu_takes", lambda options: True)
+        with pytest.raises(Exception, match="xla_no_such_option_of_duskill_mjx"):
+            xla.jit(lambda v: v - 2)(x)
+
+
+def test_in_background_returns_the_result_or_raises_its_error():
+    """xla.in_background runs its function on another thread at once (the caller goes on
+    before the result is asked for) and gives back its result, or raises its error."""
+    started, release, names = threading.Event(), threading.Event(), []
+
+    def work(a, b):
+        names.append(threading.current_thread().name)
+        started.set()
+        assert release.wait(10), "the caller never released the worker"
+        return a + b
+
+    result = xla.in_background(work, 2, 3, name="test-compile")
+    assert started.wait(10), "the worker did not start before its result was asked for"
+    release.set()
+    assert result() == 5 and names[0].startswith("test-compile")
+    assert names[0] != threading.current_thread().name
+    x = jnp.arange(3.0)
+    compiled = xla.in_background(lambda: jax.jit(lambda v: v * 2).lower(x).compile())()
+    np.testing.assert_array_equal(compiled(x), x * 2)
+
+    def fail():
+        raise ValueError("bad shape 7")
+
+    with pytest.raises(ValueError, match="bad shape 7"):
+        xla.in_background(fail)()

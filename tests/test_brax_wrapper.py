@@ -9,6 +9,7 @@ import pytest
 from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper, VmapWrapper
 
 import envs
+from duskill_base import xla
 
 TASKS = [("puck-door-button-drawer", "wind", 8.0), ("door-drawer-button-puck", "energy", "0-2-4-6")]
 ZEROS = jnp.zeros((2, 4))
@@ -23,7 +24,7 @@ def env():
 @pytest.fixture(scope="module")
 def chain(env):
     wrapped = envs.wrap_lanes(env, TASKS, episode_length=3)
-    return wrapped, envs.jit(wrapped.reset), envs.jit(wrapped.step)
+    return wrapped, xla.jit(wrapped.reset), xla.jit(wrapped.step)
 
 
 def _set_task(state, **fields):

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import envs
+from duskill_base import xla
 from envs import domains as dom
 
 ZERO = jnp.zeros(4)
@@ -23,7 +24,7 @@ def env():
 
 @pytest.fixture(scope="module")
 def fns(env):
-    return envs.jit(env.reset_with_params), envs.jit(env.step)
+    return xla.jit(env.reset_with_params), xla.jit(env.step)
 
 
 def _reset(fns, sequence="drawer-puck-button-door", domain="speed", omega=4.0, seed=0):
@@ -470,69 +471,3 @@ def test_config_validation():
         envs.EnvConfig(n_substeps=0)
     with pytest.raises(ValueError, match="speed_lo"):
         envs.DomainConfig(speed_lo=0.0)
-
-
-def test_mjx_jit_hands_its_options_to_xla(monkeypatch):
-    """envs.jit is jax.jit plus MJX_CPU_COMPILER_OPTIONS on a CPU: the three call forms
-    compute what jax.jit does, the options reach XLA's compiler (an option XLA does not
-    know fails the compile, which it could not if they were dropped), and where this
-    jaxlib does not take one, envs.jit warns and compiles with XLA's defaults."""
-    from duskill_base import xla
-
-    taken = jax.default_backend() == "cpu" and xla._cpu_takes(
-        tuple(sorted(envs.MJX_CPU_COMPILER_OPTIONS.items())))  # False where a jaxlib lacks one
-    assert envs.mjx_compiler_options() == (envs.MJX_CPU_COMPILER_OPTIONS if taken else None)
-
-    def f(x, n):
-        return x * n
-
-    x = jnp.arange(3.0)
-    for jitted in (envs.jit(f, static_argnames="n"), envs.jit(static_argnames="n")(f)):
-        np.testing.assert_array_equal(jitted(x, n=2), x * 2)
-    np.testing.assert_array_equal(envs.jit(lambda v: v + 1)(x), x + 1)
-    # traced into another program (as run_online's eval_shape of init does): plain jax.jit
-    g = envs.jit(lambda v: v * 3.0)
-    assert jax.eval_shape(g, x).shape == (3,) and g.eval_shape(x).shape == (3,)
-    np.testing.assert_array_equal(jax.jit(lambda v: g(v) + 1)(x), x * 3 + 1)
-    assert "mul" in str(jax.make_jaxpr(g)(x))
-    if jax.default_backend() == "cpu":
-        bogus = {"xla_no_such_option_of_duskill_mjx": True}
-        monkeypatch.setattr(xla, "MJX_CPU_COMPILER_OPTIONS", bogus)
-        # an option this jaxlib does not take is dropped, with a warning naming it ...
-        with pytest.warns(UserWarning, match="xla_no_such_option_of_duskill_mjx"):
-            assert envs.mjx_compiler_options() is None
-        np.testing.assert_array_equal(envs.jit(lambda v: v - 1)(x), x - 1)
-        # ... and one it takes reaches XLA's compiler: told that the bogus one is taken,
-        # envs.jit hands it on and the compile fails on it
-        monkeypatch.setattr(xla, "_cpu_takes", lambda options: True)
-        with pytest.raises(Exception, match="xla_no_such_option_of_duskill_mjx"):
-            envs.jit(lambda v: v - 2)(x)
-
-
-def test_in_background_returns_the_result_or_raises_its_error():
-    """envs.in_background runs its function on another thread at once (the caller goes on
-    before the result is asked for) and gives back its result, or raises its error."""
-    import threading
-
-    started, release, names = threading.Event(), threading.Event(), []
-
-    def work(a, b):
-        names.append(threading.current_thread().name)
-        started.set()
-        assert release.wait(10), "the caller never released the worker"
-        return a + b
-
-    result = envs.in_background(work, 2, 3, name="test-compile")
-    assert started.wait(10), "the worker did not start before its result was asked for"
-    release.set()
-    assert result() == 5 and names[0].startswith("test-compile")
-    assert names[0] != threading.current_thread().name
-    x = jnp.arange(3.0)
-    compiled = envs.in_background(lambda: jax.jit(lambda v: v * 2).lower(x).compile())()
-    np.testing.assert_array_equal(compiled(x), x * 2)
-
-    def fail():
-        raise ValueError("bad shape 7")
-
-    with pytest.raises(ValueError, match="bad shape 7"):
-        envs.in_background(fail)()
