@@ -2,7 +2,7 @@
 
 One run measures every device count d in --devices that the machine has (default 1 2 4 8),
 each in its own subprocess that sees exactly d devices, so that every measurement uses the
-code users run (experts.generate.map_lanes splitting lanes over *all* local devices):
+code users run (duskill_base.lanes.map_lanes splitting lanes over *all* local devices):
 
 * GPU: the child gets ``CUDA_VISIBLE_DEVICES=0,..,d-1``;
 * CPU: the child gets ``XLA_FLAGS=--xla_force_host_platform_device_count=d`` (the host's

@@ -8,9 +8,9 @@ its episode is over. The result is the final ``TaskState`` of each lane;
 Lanes are grouped by *run* (one pretrained + fine-tuned policy): the runs' parameters
 have a leading R axis and each run plays E episodes with its own parameters shared by
 those E lanes, so a step reads each run's weights once, not once per lane. Runs go
-through :func:`experts.generate.map_lanes` (all in one vmap on a GPU, one at a time on
+through :func:`duskill_base.lanes.map_lanes` (all in one vmap on a GPU, one at a time on
 a CPU; sharded over the local devices) and a run's episodes through a plain lax.map on
-the run's device (:func:`experts.sharding.map_local`).
+the run's device (:func:`duskill_base.lanes.map_local`).
 """
 
 from __future__ import annotations
