@@ -1,19 +1,27 @@
 """CLI behaviour that needs no compile: help, bad input, refusing to overwrite."""
 
+import json
+import os
 import subprocess
 import sys
 
 import pytest
+from table_helpers import write_cell
 
+from duskill_base.files import write_json
 from train import cli
 
 
+COMMANDS = ("quickstart", "render", "datasets", "pretrain", "fewshot", "evaluate", "table1",
+            "tables", "embeddings", "online", "table2", "reproduce")
+
+
 def test_help_for_each_command(capsys):
-    for argv in (["--help"], ["quickstart", "--help"], ["render", "--help"]):
+    for argv in [["--help"]] + [[c, "--help"] for c in COMMANDS]:
         with pytest.raises(SystemExit) as e:
             cli.main(argv)
         assert e.value.code == 0
-    assert "render" in capsys.readouterr().out
+        assert f"usage: duskill-mjx {argv[0] if len(argv) > 1 else ''}" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("argv, match", [
@@ -66,3 +74,26 @@ def test_existing_output_is_not_overwritten(tmp_path):
 def test_console_script_entry():
     r = subprocess.run([sys.executable, "-m", "train.cli", "--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "quickstart" in r.stdout
+
+
+def test_tables_command_refuses_to_overwrite_a_table(tmp_path):
+    src, out = str(tmp_path / "src"), str(tmp_path / "out")
+    write_cell(src, "BC", "wind", "source", 3.9)
+    src2 = str(tmp_path / "src2")  # a run that wrote its own table, with its time
+    write_cell(src2, "BC", "wind", "level1", 3.7)
+    write_json(os.path.join(src2, "table1.json"), {"wall_s": 412.5})
+    assert cli.main(["tables", src, src2, "--out", out, "--domains", "wind"]) == 0
+    md = open(os.path.join(out, "table1.md")).read()
+    assert "| wind | source | 3.90 ± 0.10 | 3.32 ± 0.41 |" in md
+    assert f"gathered from (each run's wall time): {src} (—); {src2} (412.5 s)" in md
+    record = json.load(open(os.path.join(out, "table1.json")))
+    assert record["wall_s"] is None and record["gathered_from"] == {src: None, src2: 412.5}
+    with pytest.raises(SystemExit, match="table1.md exists; pass --overwrite"):
+        cli.main(["tables", src, "--out", out])
+    with pytest.raises(SystemExit, match="unknown level 'level9'"):
+        cli.main(["tables", src, "--out", str(tmp_path / "o2"), "--levels", "level9"])
+    assert not (tmp_path / "o2").exists()
+    assert cli.main(["tables", src, "--out", out, "--overwrite", "--domains", "wind"]) == 0
+    (tmp_path / "src2" / "table1.json").write_text("{")
+    with pytest.raises(SystemExit, match="table1.json is not valid JSON"):
+        cli.main(["tables", src2, "--out", out, "--overwrite", "--domains", "wind"])

@@ -133,9 +133,9 @@ def test_probe_fit_matmuls_ask_for_full_float32():
 
 @pytest.mark.gpu
 def test_tsne_on_the_gpu_keeps_every_point_near_the_layout():
-    """Session 48's H200 figures had points 10^3 units out or NaN (TF32 matmuls, unclamped
-    map distances); on a CPU the same kind of data spreads to a radius of about 40 to 70
-    with no stragglers."""
+    """On a GPU, TF32 matmuls and unclamped map distances put points 10^3 units out or
+    NaN; on a CPU the same kind of data spreads to a radius of about 40 to 70 with no
+    stragglers, and so must it on a GPU."""
     y = np.asarray(probes.tsne_2d(_walks(), perplexity=30.0))
     assert np.all(np.isfinite(y))
     r = np.linalg.norm(y - np.median(y, axis=0), axis=1)
@@ -225,7 +225,8 @@ def test_cli_restores_a_pretrain_checkpoint(tmp_path):
     from experts import dataset_format as df
     from experts import manifest as mf
     from experts.suite import TaskConfig
-    from train.embeddings import add_embeddings_parser, load_pretrained
+    from train.cli_tables import add_embeddings_parser
+    from train.embeddings import load_pretrained
     from train.pretrain import PretrainConfig, pretrain
 
     cfg = DuSkillConfig(**{**TINY.__dict__, "obs_size": envs.OBS_SIZE,

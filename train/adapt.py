@@ -1,7 +1,7 @@
 """One few-shot adaptation and its evaluation, from a pretraining run on disk.
 
 ``duskill-mjx fewshot`` and ``duskill-mjx evaluate`` call these; the table runner
-(:mod:`train.tables`) does the same steps for many cells in one program.
+(:mod:`train.table1`) does the same steps for many cells in one program.
 
 Folder written by :func:`fewshot_run` (``out``):
   policy/        orbax checkpoint of the fine-tuned policies, leading axis = seed
@@ -20,6 +20,7 @@ from typing import Callable, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
+import orbax.checkpoint as ocp
 
 import envs
 from duskill_base.files import write_json
@@ -67,8 +68,6 @@ def fewshot_run(checkpoint_dir: str, data: str, domain: str, level: str, target:
     policy, metrics = jax.block_until_ready(
         train(params, policy, jnp.zeros(runs, jnp.int32), keys))
     wall = time.perf_counter() - t0
-    import orbax.checkpoint as ocp
-
     os.makedirs(out, exist_ok=True)
     with ocp.StandardCheckpointer() as ckpt:
         ckpt.save(os.path.abspath(os.path.join(out, "policy")), jax.device_get(policy))
@@ -98,8 +97,6 @@ def evaluate_run(fewshot_dir: str, episodes: int = 10, max_steps: Optional[int] 
         rec = json.load(f)
     method, params, _ = load_pretrained(rec["checkpoint"])
     runs = rec["runs"]
-    import orbax.checkpoint as ocp
-
     # The policy's structure: init_policy's shapes on the pretrained params. They do not
     # depend on the data (FIST's bank always has bank_size rows), so the small few-shot set
     # stands in for the source set too.

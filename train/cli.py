@@ -18,13 +18,59 @@ Subcommands:
 
 from __future__ import annotations
 
-import argparse
+import ctypes.util
 import os
+
+
+def _headless_gl() -> None:
+    """MuJoCo reads its GL backend at import: choose a headless one before that.
+
+    Only a backend whose library is present: ``import mujoco`` itself fails when
+    MUJOCO_GL names a missing one. With none, pictures fall back to a schematic.
+    """
+    if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+        if ctypes.util.find_library("OSMesa"):
+            os.environ["MUJOCO_GL"] = "osmesa"
+        elif ctypes.util.find_library("EGL"):
+            os.environ["MUJOCO_GL"] = "egl"
+    if os.environ.get("MUJOCO_GL") == "osmesa":
+        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+
+_headless_gl()  # before the imports below, which import mujoco
+
+import argparse
+import json
 import sys
 import time
 
+import jax
+import numpy as np
+
+import envs
 from duskill_base import xla
+from duskill_base.files import write_json
 from duskill_base.xla import enable_compilation_cache
+from duskill_mjx.config import DuSkillConfig
+from duskill_mjx.data import to_device
+from duskill_mjx.fewshot import FewShotConfig
+from envs.render import (
+    render_frames,
+    render_trajectory,
+    save_gif,
+    save_png,
+    schematic_frame,
+    tile,
+)
+from envs.tasks import DOMAINS
+from experts.datasets import SuiteRequest, check_output_root, generate_suite, plan
+from experts.manifest import load_dataset
+from experts.scripted import make_expert
+from experts.suite import LEVELS, SPLITS
+from train.adapt import evaluate_run, fewshot_run
+from train.cli_tables import add_reproduce_parser, add_table_parsers
+from train.pretrain import PretrainConfig, pretrain
+from train.cli_online import add_online_parsers
 
 
 def _check_output(path: str, overwrite: bool) -> None:
@@ -32,9 +78,7 @@ def _check_output(path: str, overwrite: bool) -> None:
         raise SystemExit(f"error: {path} exists; pass --overwrite to replace it")
 
 
-def _parse_task(args) -> "object":
-    import envs
-
+def _parse_task(args) -> list:
     try:
         return [envs.make_params(args.sequence, d, args.omega) for d in args.domains]
     except ValueError as e:
@@ -43,8 +87,6 @@ def _parse_task(args) -> "object":
 
 def _pictures(env, states, camera, args):
     """Rendered frames, or top-down schematics where no GL backend can render."""
-    from envs.render import render_frames, schematic_frame
-
     try:
         return render_frames(env, states, camera=camera, height=args.height,
                              width=args.width), "rendered"
@@ -58,13 +100,6 @@ def cmd_quickstart(args) -> int:
     png = os.path.join(args.out, "scene.png")
     _check_output(png, args.overwrite)
     enable_compilation_cache()
-    import jax
-    import numpy as np
-
-    import envs
-    from envs.render import save_png, tile
-    from experts.scripted import make_expert
-
     env = envs.make(args.sequence, args.domains[0], args.omega)
     expert = make_expert(env.config)
     max_steps = args.max_steps or env.episode_length
@@ -122,14 +157,10 @@ def cmd_render(args) -> int:
     _check_output(args.out, args.overwrite)
     if args.video:
         if not args.video.endswith(".gif"):
-            raise SystemExit(f"error: --video writes a GIF; give a path ending in .gif, got {args.video}")
+            raise SystemExit("error: --video writes a GIF; give a path ending in .gif, got "
+                             f"{args.video}")
         _check_output(args.video, args.overwrite)
     enable_compilation_cache()
-    import jax
-
-    import envs
-    from envs.render import save_png, tile
-
     env = envs.MultiStageEnv(params_list[0])
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.layouts)
     reset = xla.jit(env.reset)
@@ -144,13 +175,6 @@ def cmd_render(args) -> int:
 
 def _expert_video(env, params, key, args) -> None:
     """An expert episode of the first layout as a GIF (one frame every --frame-every steps)."""
-    import jax
-    import numpy as np
-
-    import envs
-    from envs.render import render_trajectory, save_gif
-    from experts.scripted import make_expert
-
     expert = make_expert(env.config)
     every = args.frame_every
     n_frames = env.episode_length // every
@@ -182,8 +206,6 @@ def _expert_video(env, params, key, args) -> None:
 
 
 def cmd_datasets(args) -> int:
-    from experts.datasets import SuiteRequest, check_output_root
-
     try:
         request = SuiteRequest(domains=tuple(args.domains), levels=tuple(args.levels),
                                splits=tuple(args.splits),
@@ -195,10 +217,6 @@ def cmd_datasets(args) -> int:
     except (ValueError, FileExistsError) as e:
         raise SystemExit(f"error: {e}") from None
     enable_compilation_cache()
-    import jax
-
-    from experts.datasets import generate_suite, plan
-
     jobs = plan(request)
     n_eps = sum(j.per_config * len(j.configs) for j in jobs)
     print(f"{len(jobs)} datasets, {n_eps} expert episodes on {jax.devices()[0].device_kind}; "
@@ -225,15 +243,9 @@ def cmd_datasets(args) -> int:
 
 
 def cmd_pretrain(args) -> int:
-    import json
-
-    from duskill_mjx.config import DuSkillConfig
-
     try:
         overrides = {k: v for k, v in (("batch_size", args.batch_size), ("lr", args.lr)) if v}
         model_cfg = DuSkillConfig(**overrides)
-        from train.pretrain import PretrainConfig
-
         cfg = PretrainConfig(steps=args.steps or None, chunk=args.chunk, seeds=args.seeds,
                              seed=args.seed, checkpoint_dir=os.path.join(args.out, "checkpoints"))
     except ValueError as e:
@@ -242,10 +254,6 @@ def cmd_pretrain(args) -> int:
         raise SystemExit(f"error: {args.out} is not empty and holds no checkpoints; choose a new "
                          "folder (an existing run's folder is resumed)")
     enable_compilation_cache()
-    from duskill_mjx.data import to_device
-    from experts.manifest import load_dataset
-    from train.pretrain import pretrain
-
     try:
         traj = load_dataset(args.data, args.domain, args.level, "train")
     except (ValueError, FileNotFoundError) as e:
@@ -262,90 +270,18 @@ def cmd_pretrain(args) -> int:
         with open(log_path) as f:
             earlier = json.load(f)
         logs = [r for r in earlier if r["step"] < (logs[0]["step"] if logs else 1 << 62)] + logs
-    from duskill_base.files import write_json
-
     write_json(log_path, logs)
     print(f"checkpoints in {cfg.checkpoint_dir}; log in {log_path}")
     return 0
 
 
-def cmd_table1(args) -> int:
-    """Few-shot tables (Table 1, and Table 3 with --methods du hdu duskill)."""
-    from duskill_mjx.fewshot import FewShotConfig
-
-    try:
-        from train.tables import TableConfig, parse_config_overrides, sampler_items
-
-        items = list(args.config or []) + sampler_items(args.methods, args.sample_steps)
-        overrides = {m: dict(kw) for m, kw in parse_config_overrides(items, args.methods)}
-        cfg = TableConfig(data=args.data, out=args.out, methods=tuple(args.methods),
-                          domains=tuple(args.domains), levels=tuple(args.levels),
-                          seeds=args.seeds, episodes=args.episodes,
-                          pretrain_steps=args.pretrain_steps or None, chunk=args.chunk,
-                          fewshot=FewShotConfig(steps=args.fewshot_steps),
-                          max_steps=args.max_steps or None, seed=args.seed,
-                          method_overrides=tuple(overrides.items()))
-        from train.tables import missing_cells, run_table
-        missing_cells(cfg)  # the dataset root and every cached cell, checked before any work
-    except (ValueError, FileNotFoundError) as e:
-        raise SystemExit(f"error: {e}") from None
-    enable_compilation_cache()
-
-    t0 = time.time()
-    run_table(cfg, log=lambda m: print(m, flush=True))
-    with open(os.path.join(cfg.out, "table1.md")) as f:
-        print(f.read())
-    print(f"wrote {cfg.out}/table1.md, table1.csv, table1.json in {time.time() - t0:.1f} s")
-    return 0
-
-
-def cmd_tables(args) -> int:
-    """Gathers the cells of several table runs into --out and writes one table of them."""
-    from duskill_mjx.methods import method_names
-    from train.tables import TableConfig, gather_cells, source_wall, write_tables
-
-    try:
-        paths = [os.path.join(args.out, f"{args.name}.{ext}") for ext in ("md", "csv", "json")]
-        there = [p for p in paths if os.path.exists(p)]
-        if there and not args.overwrite:
-            raise ValueError(f"{there[0]} exists; pass --overwrite to write the table again")
-        # --methods, --domains, --levels and the sources' own tables are checked before
-        # any cell is copied
-        walls = {src: source_wall(src, args.name) for src in args.sources}
-        TableConfig(data="-", out=args.out, methods=tuple(args.methods or ["duskill"]),
-                    domains=tuple(args.domains), levels=tuple(args.levels))
-        keys = gather_cells(args.sources, args.out, overwrite=args.overwrite,
-                            methods=tuple(m.lower() for m in args.methods or ()) or None,
-                            domains=tuple(args.domains),
-                            levels=tuple(args.levels))
-        if not keys:
-            raise ValueError(f"no cells of the selected methods, domains and levels in "
-                             f"{', '.join(args.sources)}")
-        found = {m for m, _, _ in keys}
-        methods = args.methods or [m for m in method_names() if m in found]
-        cfg = TableConfig(data="-", out=args.out, methods=tuple(methods),
-                          domains=tuple(args.domains), levels=tuple(args.levels))
-    except (ValueError, FileNotFoundError) as e:
-        raise SystemExit(f"error: {e}") from None
-    write_tables(cfg, wall_s=None, name=args.name, gathered_from=walls)
-    with open(paths[0]) as f:
-        print(f.read())
-    print(f"gathered {len(keys)} cells into {args.out}/cells; wrote {args.out}/{args.name}.md, "
-          f".csv, .json")
-    return 0
-
-
 def cmd_fewshot(args) -> int:
     """Few-shot fine-tuning of a pretraining run's seeds on one target."""
-    from duskill_mjx.fewshot import FewShotConfig
-
     try:
         cfg = FewShotConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr or None)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
     enable_compilation_cache()
-    from train.adapt import fewshot_run
-
     try:
         fewshot_run(args.checkpoint, args.data, args.domain, args.level, args.target, args.out,
                     cfg, seed=args.seed, log=lambda m: print(m, flush=True))
@@ -358,16 +294,12 @@ def cmd_fewshot(args) -> int:
 def cmd_evaluate(args) -> int:
     """Evaluates a `duskill-mjx fewshot` folder on its target in the MJX env."""
     enable_compilation_cache()
-    from train.adapt import evaluate_run
-
     try:
         out = evaluate_run(args.fewshot, args.episodes, args.max_steps or None, args.seed,
                            log=lambda m: print(m, flush=True))
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from None
     if args.out:
-        from duskill_base.files import write_json
-
         _check_output(args.out, args.overwrite)
         write_json(args.out, out)
         print(f"wrote {args.out}")
@@ -395,9 +327,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     q = sub.add_parser("quickstart", help="expert episodes in each domain, results and a picture",
-                       description=cmd_quickstart.__doc__ or "The README's main job: the scripted "
-                       "expert runs one episode per domain; prints per-stage results and writes "
-                       "OUT/scene.png.")
+                       description="The README's main job: the scripted expert runs one "
+                       "episode per domain; prints per-stage results and writes OUT/scene.png.")
     _add_task_args(q, ["speed", "energy", "wind"])
     q.add_argument("--out", default="out/quickstart", help="output folder (default %(default)s)")
     q.add_argument("--max-steps", type=int, default=0,
@@ -416,9 +347,6 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--frame-every", type=int, default=10, help="env steps per video frame")
     r.add_argument("--fps", type=float, default=20.0, help="video frames per second")
     r.set_defaults(func=cmd_render)
-
-    from envs.tasks import DOMAINS
-    from experts.suite import LEVELS, SPLITS
 
     d = sub.add_parser("datasets", help="generate the paper's expert datasets",
                        description="Generates the expert datasets of the paper's appendix "
@@ -500,86 +428,13 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--overwrite", action="store_true")
     e.set_defaults(func=cmd_evaluate)
 
-    from duskill_mjx.methods import method_names
-
-    tb = sub.add_parser("table1", help="few-shot imitation table (the paper's Table 1 / 3)",
-                        description="For every method, domain and level: pretrain on the "
-                        "level's source datasets (all cells' seeds vmapped in one program), "
-                        "fine-tune on each target's few-shot set, evaluate in MJX; writes "
-                        "OUT/table1.{md,csv,json} beside the paper's numbers. Finished cells "
-                        "are cached in OUT/cells and skipped on a rerun.")
-    tb.add_argument("--data", required=True, help="dataset folder (from `duskill-mjx datasets`)")
-    tb.add_argument("--out", default="out/table1", help="output folder (default %(default)s)")
-    tb.add_argument("--methods", nargs="+", default=["duskill"],
-                    help=f"of {', '.join(method_names())} (default duskill)")
-    tb.add_argument("--domains", nargs="+", default=list(DOMAINS), help="default: all")
-    tb.add_argument("--levels", nargs="+", default=list(LEVELS), help="default: all")
-    tb.add_argument("--seeds", type=int, default=3, help="seeds per cell (default 3)")
-    tb.add_argument("--episodes", type=int, default=10,
-                    help="evaluation episodes per target and seed (default 10)")
-    tb.add_argument("--pretrain-steps", type=int, default=0, help="default: 1e5")
-    tb.add_argument("--chunk", type=int, default=5000, help="pretraining steps per chunk")
-    tb.add_argument("--fewshot-steps", type=int, default=2000, help="default 2000")
-    tb.add_argument("--max-steps", type=int, default=0, help="evaluation episode cap")
-    tb.add_argument("--sample-steps", type=int, default=None,
-                    help="the diffusion decoders' sampler steps at evaluation (DuSkill, "
-                         "DuSkill*, DU, HDU; default: the full K-step DDPM, fewer: DDIM): "
-                         "METHOD.sample_steps=N of --config for each of them, so the cells "
-                         "record it, and they load the full sampler's pretrained models")
-    tb.add_argument("--seed", type=int, default=0)
-    tb.add_argument("--config", action="append", metavar="METHOD.FIELD=VALUE",
-                    help="a config field of one of --methods, e.g. fist*.negatives=batch "
-                         "(repeatable; a cached cell of another config is refused, so use a "
-                         "fresh --out)")
-    tb.set_defaults(func=cmd_table1)
-
-    ts = sub.add_parser("tables", help="one table from the cells of several table runs",
-                        description="Copies the cells of table runs made elsewhere (each "
-                        "SOURCE a `table1 --out` folder, or any folder with a cells/ inside) "
-                        "into OUT/cells and writes OUT/NAME.{md,csv,json} from them, as "
-                        "`table1` would; nothing is computed. A cell found twice with "
-                        "different content is refused.")
-    ts.add_argument("sources", nargs="+", metavar="SOURCE", help="folders holding cells/")
-    ts.add_argument("--out", required=True, help="output folder (cells/ and the table files)")
-    ts.add_argument("--methods", nargs="+", default=None,
-                    help="the table's columns, in order (default: every method found)")
-    ts.add_argument("--domains", nargs="+", default=list(DOMAINS), help="default: all")
-    ts.add_argument("--levels", nargs="+", default=list(LEVELS), help="default: all")
-    ts.add_argument("--name", default="table1", help="file name (default %(default)s; e.g. "
-                    "table3 with --methods du hdu duskill --levels level3)")
-    ts.add_argument("--overwrite", action="store_true",
-                    help="replace the table files and cells of OUT that differ")
-    ts.set_defaults(func=cmd_tables)
-
-    from train.embeddings import add_embeddings_parser
-    from train.reproduce import add_reproduce_parser
-    from train.table2 import add_online_parsers
-
-    add_embeddings_parser(sub)
-    add_online_parsers(sub)
+    add_table_parsers(sub)  # table1, tables, embeddings
+    add_online_parsers(sub)  # online, table2
     add_reproduce_parser(sub)
     return parser
 
 
-def _headless_gl() -> None:
-    """MuJoCo reads its GL backend at import: choose a headless one before that.
-
-    Only a backend whose library is present: ``import mujoco`` itself fails when
-    MUJOCO_GL names a missing one. With none, pictures fall back to a schematic.
-    """
-    import ctypes.util
-
-    if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
-        if ctypes.util.find_library("OSMesa"):
-            os.environ["MUJOCO_GL"] = "osmesa"
-        elif ctypes.util.find_library("EGL"):
-            os.environ["MUJOCO_GL"] = "egl"
-    if os.environ.get("MUJOCO_GL") == "osmesa":
-        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
-
-
 def main(argv=None) -> int:
-    _headless_gl()
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "layouts", 1) < 1:

@@ -23,10 +23,11 @@ from typing import Any, Callable, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
+import orbax.checkpoint as ocp
 from flax import struct
 
 from duskill_base.files import jsonable
-from duskill_base.lanes import as_fresh
+from duskill_base.lanes import as_fresh, lane_mesh, shard_leading
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DatasetStack, stack_datasets
 from duskill_mjx.method import Method, make_adam_update
@@ -42,15 +43,14 @@ class PretrainConfig:
     seeds: int = 1  # seeds per dataset, trained side by side under vmap
     seed: int = 0  # first seed; runs train seed, seed + 1, ... (the same seeds per dataset)
     checkpoint_dir: Optional[str] = None  # None: no checkpoints
-    checkpoint_every: int = 1  # chunks between checkpoints
-    max_to_keep: int = 2
+    checkpoint_every: int = 1  # chunks between checkpoints (the latest 2 are kept)
     # Update steps per iteration of the chunk's scan. Unrolling shares the loop's per-
-    # iteration overhead, but on an H200 4 gave 57.5 s per 1e5 steps against 57.95 s for 1,
-    # at twice the compile time (benchmarks/results/pretrain_unroll_log.txt); so 1.
+    # iteration overhead, but on an H200 4 takes 57.5 s per 1e5 steps against 57.95 s for 1,
+    # at twice the compile time (``benchmarks/pretrain.py --unroll 1 4``); so 1.
     unroll: int = 1
 
     def __post_init__(self):
-        for name in ("chunk", "seeds", "checkpoint_every", "max_to_keep", "unroll"):
+        for name in ("chunk", "seeds", "checkpoint_every", "unroll"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PretrainConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.steps is not None and self.steps < 1:
@@ -59,7 +59,7 @@ class PretrainConfig:
 
 # PretrainConfig fields that a run's parameters do not depend on: left out of the identity
 # that a resumed checkpoint must match.
-_NOT_IDENTITY = ("steps", "checkpoint_dir", "checkpoint_every", "max_to_keep")
+_NOT_IDENTITY = ("steps", "checkpoint_dir", "checkpoint_every")
 
 
 def _schedule_identity(fields: dict) -> dict:
@@ -163,8 +163,6 @@ def run_keys(config: PretrainConfig, num_datasets: int = 1) -> tuple[jax.Array, 
 def _spread_runs(state: TrainingState, log: Callable[[str], None]) -> TrainingState:
     """Places the runs over the local devices (each run then trains where it lives) when
     their number divides by the device count; else keeps them on the default device."""
-    from duskill_base.lanes import lane_mesh, shard_leading
-
     devices = jax.local_devices()
     runs = int(state.step.shape[0])
     if len(devices) == 1:
@@ -175,12 +173,10 @@ def _spread_runs(state: TrainingState, log: Callable[[str], None]) -> TrainingSt
     return shard_leading(state, lane_mesh(devices))
 
 
-def _manager(directory: str, config: PretrainConfig):
-    import orbax.checkpoint as ocp
-
+def _manager(directory: str):
     return ocp.CheckpointManager(
         os.path.abspath(directory),
-        options=ocp.CheckpointManagerOptions(max_to_keep=config.max_to_keep, create=True))
+        options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True))
 
 
 def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
@@ -193,11 +189,9 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
 
     With ``checkpoint_dir`` set, the state, the step and both configs are saved every
     ``checkpoint_every`` chunks, and an existing checkpoint there is resumed (its
-    configs must match this run's, but for ``steps``: a finished run can be extended). ``stop_after_chunks`` ends the call early, as a kill
-    would (for tests of resuming).
+    configs must match this run's, but for ``steps``: a finished run can be extended).
+    ``stop_after_chunks`` ends the call early, as a kill would (for tests of resuming).
     """
-    import orbax.checkpoint as ocp
-
     method = as_method(method)
     stack = as_stack(data, method.horizon)
     steps = config.steps or method.config.num_steps
@@ -211,14 +205,12 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
     schedule = _schedule_identity(dataclasses.asdict(config))
     meta = {"model": {"method": method.name, **dataclasses.asdict(method.config)},
             "pretrain": schedule, "datasets": stack.num_datasets, "steps": steps}
-    manager = _manager(config.checkpoint_dir, config) if config.checkpoint_dir else None
+    manager = _manager(config.checkpoint_dir) if config.checkpoint_dir else None
     if manager is not None and manager.latest_step() is not None:
         latest = manager.latest_step()
         restored = manager.restore(latest, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(state), meta=ocp.args.JsonRestore()))
         saved = restored.meta
-        if isinstance(saved.get("pretrain"), dict):  # older checkpoints saved every field
-            saved["pretrain"] = _schedule_identity(saved["pretrain"])
         for part in ("model", "pretrain", "datasets"):
             if json.dumps(saved.get(part), sort_keys=True, default=str) != json.dumps(
                     jsonable(meta[part]), sort_keys=True):
@@ -272,8 +264,6 @@ def load_pretrained(checkpoint_dir: str, step: Optional[int] = None):
     Raises:
       FileNotFoundError: no checkpoint folder, none in it, or no such step.
     """
-    import orbax.checkpoint as ocp
-
     folder = os.path.abspath(checkpoint_dir)
     if os.path.isdir(os.path.join(folder, "checkpoints")):
         folder = os.path.join(folder, "checkpoints")

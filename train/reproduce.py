@@ -4,7 +4,8 @@ sample-efficiency figure (``duskill-mjx reproduce``).
 All parts share one output folder, so cells are computed once: Table 3's DuSkill column
 is Table 1's Level-3 cells, Table 2 reuses Table 1's pretrained speed models, and the
 sample-efficiency curve fine-tunes Table 1's Level-3 models. Every finished cell is
-cached (``cells/``), so a rerun computes only what is missing.
+cached (``cells/``), so a rerun computes only what is missing. The presets ("paper",
+"cpu") are :mod:`train.presets`'.
 
 Layout of ``out``::
 
@@ -20,7 +21,6 @@ Layout of ``out``::
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import time
@@ -28,43 +28,29 @@ from typing import Callable, Optional
 
 import jax
 
-from duskill_base.files import jsonable, read_json, write_bytes, write_json, write_text
-from duskill_mjx.fewshot import FewShotConfig
-from duskill_mjx.methods import TABLE1_METHODS, TABLE3_METHODS, make_method
-from train.online import SAC_PRESETS, OnlineConfig
-from train.online import sac_preset as apply_sac_preset  # the name sac_preset is reproduce's
-from train.tables import TableConfig, fewshot_curve, load_cell, missing_cells, run_method, run_table
+from duskill_base.files import jsonable, read_json, sha256_file, write_bytes, write_json, write_text
+from duskill_mjx.methods import TABLE1_METHODS, TABLE3_METHODS
+from experts import suite
+from experts.manifest import find_entry, manifest_path, read_manifest
+from train.cells import load_cell
+from duskill_mjx.online_config import OnlineConfig
+from train.plots import draw_curves
+from train.presets import CPU_TABLE2, check_table_preset, curve_shots, table_preset, tiny_preset
+from train.presets import sac_preset as apply_sac_preset  # the name sac_preset is reproduce's
+from train.table1 import fewshot_curve, missing_cells, run_method, run_table
+from train.table2 import run_table2
+from train.table2_config import Table2Config
+from train.table_config import TableConfig
 
 # The paper's sample-efficiency figure compares these (FIST: our FIST*).
 CURVE_METHODS = ("duskill", "spirl-c", "spirl-c*", "fist*")
-PRESETS = ("paper", "cpu")
-
-
-def _small(name: str):
-    """A method's config shrunk for a CPU try (sizes of the scene kept)."""
-    cfg = make_method(name).config
-    fields = {f.name for f in dataclasses.fields(cfg)}
-    small = dict(hidden=32, depth=2, latent_rho=8, latent_sigma=8, latent=8,
-                 diffusion_steps=10, batch_size=32, distance_dim=8, bank_size=2000)
-    return dataclasses.replace(cfg, **{k: v for k, v in small.items() if k in fields})
-
-
-def table_config(data: str, out: str, preset: str, methods, levels) -> TableConfig:
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
-    if preset == "paper":
-        return TableConfig(data=data, out=out, methods=tuple(methods), levels=tuple(levels))
-    return TableConfig(data=data, out=out, methods=tuple(methods), domains=("speed",),
-                       levels=tuple(lv for lv in levels if lv in ("source", "level3")),
-                       seeds=2, episodes=1, pretrain_steps=200, chunk=100,
-                       fewshot=FewShotConfig(steps=50, batch_size=32), max_steps=200,
-                       method_overrides=tuple((m, {"config": _small(m)}) for m in methods),
-                       embeddings=False)
+# Its few-shot trajectory counts.
+CURVE_SHOTS = (1, 3, 5, 10, 20)
+PARTS = ("table1", "table3", "table2", "curve")
 
 
 def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optional[str] = None,
-              shots=(1, 3, 5, 10, 20), parts=("table1", "table3", "table2", "curve"),
-              curve_methods=CURVE_METHODS, sac_preset: str = "paper",
+              parts=PARTS, curve_methods=CURVE_METHODS, sac_preset: str = "paper",
               log: Callable[[str], None] = print) -> dict:
     """Runs the requested ``parts`` into ``out`` (see the module doc); returns the record.
 
@@ -72,43 +58,39 @@ def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optiona
     (``duskill-mjx datasets --splits fewshot --fewshot-per-config 20``); the curve is
     skipped without it. ``curve_methods``: the curve's methods (default the paper's figure's,
     :data:`CURVE_METHODS`), e.g. a subset that fits one GPU call. ``sac_preset``: Table 2's
-    SAC settings (:data:`train.online.SAC_PRESETS`).
+    SAC settings (:data:`train.presets.SAC_PRESETS`).
     """
-    unknown = set(parts) - {"table1", "table3", "table2", "curve"}
+    unknown = set(parts) - set(PARTS)
     if unknown:
         raise ValueError(f"unknown parts {sorted(unknown)}; known: table1 table3 table2 curve")
-    if preset not in PRESETS:  # Table 2 alone would otherwise run the paper's preset
-        raise ValueError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+    check_table_preset(preset)  # Table 2 alone would otherwise run the paper's preset
     curve_methods = tuple(curve_methods)
+    shots = curve_shots(preset, CURVE_SHOTS)
     apply_sac_preset(sac_preset, OnlineConfig().sac)  # an unknown name fails before any work
     if "curve" in parts:  # a bad method name or short shots data fails before any table runs
-        table_config(data, out, "paper", curve_methods, ("level3",))
+        table_preset("paper", data, out, curve_methods, ("level3",))
         if shots_data is not None:
-            check_shots_data(shots_data, curve_shots(preset, shots))
+            check_shots_data(shots_data, shots)
     # both tables' cached cells are checked before either computes (missing_cells refuses
     # one of other settings), so Table 3's cannot stop the run after Table 1's work
     cells = {"table1": (TABLE1_METHODS, ("source", "level1", "level2", "level3")),
              "table3": (TABLE3_METHODS, ("level3",))}  # (methods, levels)
     for part in ("table1", "table3"):
         if part in parts:
-            missing_cells(table_config(data, out, preset, *cells[part]))
+            missing_cells(table_preset(preset, data, out, *cells[part]))
     record = dict(preset=preset, sac_preset=sac_preset, device=jax.devices()[0].device_kind,
                   wall_s={})
     if "table1" in parts:
         t0 = time.perf_counter()
-        run_table(table_config(data, out, preset, *cells["table1"]), log)
+        run_table(table_preset(preset, data, out, *cells["table1"]), log)
         record["wall_s"]["table1"] = time.perf_counter() - t0
     if "table3" in parts:
         t0 = time.perf_counter()
-        run_table(table_config(data, out, preset, *cells["table3"]), log, name="table3")
+        run_table(table_preset(preset, data, out, *cells["table3"]), log, name="table3")
         record["wall_s"]["table3"] = time.perf_counter() - t0
     if "table2" in parts:
-        from train.table2 import Table2Config, run_table2, tiny_preset
-
         t0 = time.perf_counter()
-        extra = tiny_preset() if preset == "cpu" else {}
-        if preset == "cpu":
-            extra = {**extra, "targets_per_level": 1, "seeds": 2}
+        extra = {**tiny_preset(), **CPU_TABLE2} if preset == "cpu" else {}
         online = extra.get("online", OnlineConfig())
         extra["online"] = dataclasses.replace(online,
                                               sac=apply_sac_preset(sac_preset, online.sac))
@@ -122,8 +104,7 @@ def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optiona
             log("sample-efficiency curve skipped: no --shots-data")
         else:
             t0 = time.perf_counter()
-            cfg = table_config(data, out, preset, curve_methods, ("level3",))
-            shots = curve_shots(preset, shots)
+            cfg = table_preset(preset, data, out, curve_methods, ("level3",))
             curves = [cached_curve(cfg, m, shots_data, shots, log) for m in curve_methods]
             write_curve(out, curves, shots)
             record["wall_s"]["curve"] = time.perf_counter() - t0
@@ -131,22 +112,11 @@ def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optiona
     return record
 
 
-def curve_shots(preset: str, shots) -> tuple[int, ...]:
-    """The curve's trajectory counts under ``preset`` (the CPU preset keeps those <= 2)."""
-    shots = tuple(int(k) for k in shots)
-    if preset == "cpu":
-        shots = tuple(k for k in shots if k <= 2) or (1,)
-    return shots
-
-
 def check_shots_data(shots_data: str, shots) -> None:
     """Raises ValueError, naming the file, unless ``shots_data``'s manifest lists a few-shot
     set of at least max(shots) trajectories for every speed Level-3 target (what the curve
     fine-tunes on), so that a short or wrong folder fails before the tables run, not after.
     """
-    from experts import suite
-    from experts.manifest import find_entry, manifest_path, read_manifest
-
     if not shots or min(shots) < 1:
         raise ValueError(f"shots {list(shots)}: every count must be at least 1")
     manifest = read_manifest(shots_data)
@@ -164,7 +134,7 @@ def check_shots_data(shots_data: str, shots) -> None:
 
 def cached_curve(cfg: TableConfig, name: str, shots_data: str, shots,
                  log: Callable[[str], None] = print) -> dict:
-    """Method ``name``'s sample-efficiency record (:func:`train.tables.fewshot_curve`, speed
+    """Method ``name``'s sample-efficiency record (:func:`train.table1.fewshot_curve`, speed
     Level 3), cached in ``cfg.out/curves/`` so that a rerun, or a later call that adds
     another method, computes only the missing curves.
 
@@ -179,8 +149,7 @@ def cached_curve(cfg: TableConfig, name: str, shots_data: str, shots,
     if cell is None:
         run_method(cfg, name, [("speed", "level3")], log)
         cell = load_cell(cfg.out, name, "speed", "level3")
-    with open(os.path.join(shots_data, "manifest.json"), "rb") as f:
-        shots_sha = hashlib.sha256(f.read()).hexdigest()
+    shots_sha = sha256_file(manifest_path(shots_data))
     settings = json.loads(json.dumps(jsonable(dict(
         shots=list(shots), episodes=cfg.episodes, max_steps=cfg.max_steps, seed=cfg.seed,
         fewshot=dataclasses.asdict(cfg.fewshot), shots_data=shots_sha,
@@ -202,9 +171,7 @@ def cached_curve(cfg: TableConfig, name: str, shots_data: str, shots,
 
 
 def write_curve(out: str, curves: list[dict], shots) -> None:
-    """fewshot_curve.csv / .json / .png from :func:`train.tables.fewshot_curve` records."""
-    from train.table2 import draw_curves
-
+    """fewshot_curve.csv / .json / .png from :func:`train.table1.fewshot_curve` records."""
     rows = ["method,domain,level,trajectories,mean,std,seeds,device"]
     for c in curves:
         for k, (m, s) in c["curve"].items():
@@ -219,52 +186,6 @@ def write_curve(out: str, curves: list[dict], shots) -> None:
     write_bytes(os.path.join(out, "fewshot_curve.png"), png)
 
 
-def add_reproduce_parser(sub) -> None:
-    p = sub.add_parser("reproduce", help="Tables 1-3 and the sample-efficiency figure",
-                       description=__doc__.split("\n\n")[0] + " Finished cells are cached; "
-                       "a rerun computes only what is missing.")
-    p.add_argument("--data", required=True, help="dataset folder (`duskill-mjx datasets`)")
-    p.add_argument("--shots-data", default="",
-                   help="dataset folder with 20 few-shot trajectories per target, for the "
-                   "sample-efficiency curve (`duskill-mjx datasets --splits fewshot "
-                   "--fewshot-per-config 20`)")
-    p.add_argument("--out", default="out/reproduce", help="output folder (default %(default)s)")
-    p.add_argument("--preset", default="paper", choices=PRESETS,
-                   help="paper: the paper's protocol (GPU); cpu: tiny networks and budgets "
-                   "on speed Source / Level 3 (a smoke test, not a result)")
-    p.add_argument("--parts", nargs="+", default=["table1", "table3", "table2", "curve"])
-    p.add_argument("--sac-preset", default="paper", choices=list(SAC_PRESETS),
-                   help="Table 2's SAC settings: paper (the default) or awac (see `duskill-mjx "
-                   "table2 --help`)")
-    p.add_argument("--curve-methods", nargs="+", default=list(CURVE_METHODS),
-                   help="the sample-efficiency curve's methods (default: the paper's figure's, "
-                   "%(default)s)")
-    p.set_defaults(func=cmd_reproduce)
 
-
-def cmd_reproduce(args) -> int:
-    from duskill_base.xla import enable_compilation_cache
-    from experts.manifest import read_manifest
-
-    try:
-        if "curve" in args.parts:  # a bad method name, before reading any data
-            table_config(args.data, args.out, "paper", args.curve_methods, ("level3",))
-        read_manifest(args.data)
-        if args.shots_data:
-            read_manifest(args.shots_data)
-    except (ValueError, FileNotFoundError) as e:
-        raise SystemExit(f"error: {e}") from None
-    enable_compilation_cache()
-    try:
-        rec = reproduce(args.data, args.out, preset=args.preset,
-                        shots_data=args.shots_data or None, parts=tuple(args.parts),
-                        curve_methods=tuple(args.curve_methods),
-                        sac_preset=args.sac_preset, log=lambda m: print(m, flush=True))
-    except (ValueError, FileNotFoundError) as e:
-        raise SystemExit(f"error: {e}") from None
-    print(json.dumps(rec, indent=1))
-    return 0
-
-
-__all__ = ["CURVE_METHODS", "add_reproduce_parser", "cached_curve", "reproduce", "table_config",
-           "write_curve"]
+__all__ = ["CURVE_METHODS", "CURVE_SHOTS", "PARTS", "cached_curve", "check_shots_data",
+           "reproduce", "write_curve"]

@@ -50,7 +50,7 @@ from train.online import (
     sac_preset,
     upgraded_online,
 )
-from train.tables import cell_config, load_models
+from train.cells import cell_config, load_models
 
 RESULT_FORMAT = "duskill-mjx-online-v1"
 
