@@ -225,8 +225,7 @@ def stack_datasets(parts, horizon: int) -> DatasetStack:
     sub-task -1). The stack is built on the host, each field allocated once at its final
     (P, N, T(+1), ...) shape in its device dtype and copied to the device once: a Table-1
     pass's 12 training sets (1.86 GiB) stack in 0.93 s on an H100 this way, against 3.39 s
-    when each set went to the device and back first (``benchmarks/pretrain_setup.py``,
-    session 53).
+    when each set went to the device and back first.
 
     Raises:
       ValueError: no parts, or a part with no window of ``horizon`` steps.

@@ -37,8 +37,8 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 # They are CPU options, measured with a CPU-only jaxlib 0.10, so they are set only there:
 # XLA ends the process with status 1 on an XLA_FLAGS flag it does not take, and under
 # pytest's output capture that leaves no message at all (seen here with
-# `XLA_FLAGS=--xla_bogus_flag=1`). That is how `pytest -m gpu` ended on session 49's H200
-# (jax 0.11.2 with its CUDA plugin): status 1, nothing printed. Elsewhere the tests run
+# `XLA_FLAGS=--xla_bogus_flag=1`). A GPU jaxlib (0.11.2 with its CUDA plugin) given
+# them ends so: status 1, nothing printed. Elsewhere the tests run
 # with XLA's defaults, only slower to compile.
 
 
