@@ -1,6 +1,11 @@
-"""Evaluation rollouts of a (tiny, untrained) method's policy in the MJX env."""
+"""Evaluation rollouts of a method's policy in the MJX env: a tiny untrained one, and the
+scripted expert, whose score the evaluator must count."""
+
+import time
+from types import SimpleNamespace
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -8,7 +13,10 @@ import envs
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.evaluate import (EvalConfig, evaluate_runs, evaluation_program_ahead,
                                   make_method_evaluator)
+from duskill_mjx.method import Method
 from duskill_mjx.methods import make_method
+from envs.observation import OBS_SLICES
+from experts.scripted import expert_action
 
 CFG = DuSkillConfig(hidden=8, depth=1, horizon=4, latent_rho=2, latent_sigma=2,
                     diffusion_steps=3)
@@ -37,16 +45,58 @@ def test_evaluator_runs_and_is_deterministic():
     assert not np.any(a.nonfinite)
 
     # The program compiled ahead from shapes alone (as a table does before it pretrains)
-    # plays the same episodes as the one compiled for the arrays themselves.
+    # plays the same episodes as the one compiled for the arrays themselves; the wait for
+    # it is counted as compile time, the episodes as run time, both within the call.
     spec = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype)
     run_tasks = jax.tree.map(lambda x: np.broadcast_to(x, (2,) + x.shape), task)
     program = evaluation_program_ahead(env, method, jax.tree.map(spec, params),
                                        jax.tree.map(spec, policy), run_tasks, spec(keys), config)
+    program()  # compiled before the call, so that the wait below is the sleep alone
+    waited = lambda: (time.sleep(0.3), program())[1]
     times = {}
+    t0 = time.perf_counter()
     c = jax.device_get(evaluate_runs(env, method, params, policy, run_tasks, keys, config,
-                                     times=times, program=program))
+                                     times=times, program=waited))
+    wall = time.perf_counter() - t0
     np.testing.assert_array_equal(a.prev_frame, c.prev_frame)
-    assert sorted(times) == ["compile_s", "run_s"] and min(times.values()) >= 0.0
+    assert sorted(times) == ["compile_s", "run_s"]
+    assert 0.3 <= times["compile_s"] < 1.3, times
+    assert 0.0 < times["run_s"] and times["compile_s"] + times["run_s"] <= wall, (times, wall)
+
+
+def _scripted_method() -> Method:
+    """The matched scripted expert as a Method: its policy is the run's task (the expert
+    knows the lane's domain and omega) and a flag, 0 for a policy that does nothing (zero
+    actions). The active stage comes from the observation's sub-task one-hot; the stage
+    step and the previous action, which the expert reads only in the energy domain, are
+    left at values that change nothing elsewhere."""
+    env_config = envs.MultiStageEnv().config
+
+    def act(params, policy, obs, t, carry, key):
+        active = jnp.argmax(obs[OBS_SLICES["active_subtask"]])
+        stage = jnp.argmax(policy["task"].sequence == active)
+        task = SimpleNamespace(params=policy["task"], stage=stage, stage_step=jnp.int32(1),
+                               t=t, prev_action=jnp.zeros(4))
+        return policy["acts"] * expert_action(obs, task, env_config), carry
+
+    return Method(name="scripted expert", config=None, horizon=1, init=None,
+                  pretrain_loss=None, init_policy=None, fewshot_loss=None,
+                  init_carry=lambda: jnp.zeros(()), act=act)
+
+
+def test_evaluator_scores_the_expert_four_stages_and_doing_nothing_none():
+    """Run 0 is the expert (speed, omega 8: about 370 steps for its four stages), run 1
+    does nothing until the 500-step cap; the evaluator counts 4 and 0 completed stages."""
+    env = envs.MultiStageEnv()
+    method = _scripted_method()
+    tasks = envs.stack_params([envs.make_params("puck-drawer-button-door", "speed", 8.0)] * 2)
+    policy = dict(task=tasks, acts=jnp.array([1.0, 0.0]))
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)[:, None]
+    final = jax.device_get(evaluate_runs(env, method, jnp.zeros(2), policy, tasks, keys,
+                                         EvalConfig(max_steps=500, chunk=50)))
+    assert np.asarray(final.completed).sum(-1).tolist() == [[4], [0]]
+    assert final.t[0, 0] < 500 and final.t[1, 0] == 500  # the expert's episode ended early
+    assert np.asarray(final.success).sum(-1).tolist() == [[4], [0]]
 
 
 def test_size_mismatch_raises():
