@@ -20,7 +20,7 @@ Per device count:
   the compiled programs from a persistent cache that is fresh in each child; tracing and
   loading stay in its time).
 
-Speed-ups are relative to 1 device of the same run. Targets (issue 7): >= 1.8x on 2 GPUs
+Speed-ups are relative to 1 device of the same run. Targets: >= 1.8x on 2 GPUs
 and >= 3.5x on 4.
 
   python benchmarks/scaling.py --out benchmarks/results
