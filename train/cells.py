@@ -15,7 +15,6 @@ a run may reuse them.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import shutil
 from typing import Optional
@@ -53,8 +52,7 @@ def load_cell(out: str, method: str, domain: str, level: str) -> Optional[dict]:
 def cell_config(method) -> dict:
     """What a cell records of its method: the table name and every config field, as JSON
     reads them back."""
-    return json.loads(json.dumps({"method": method.name,
-                                  **jsonable(dataclasses.asdict(method.config))}))
+    return jsonable({"method": method.name, **dataclasses.asdict(method.config)})
 
 
 def check_cached_config(cell: dict, method, path: str) -> None:
