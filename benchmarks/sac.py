@@ -1,7 +1,8 @@
 """Online SAC throughput: env steps per second with the diffusion decoder in the loop,
 and the wall time of whole 3e5-step runs, for 1 run and N runs vmapped in one program.
 
-The programs are exactly those of ``duskill-mjx online`` / ``table2`` (train.online):
+The programs are exactly those of ``duskill-mjx online`` / ``table2`` (duskill_mjx.online,
+driven as train.online.run_online drives it):
 ``num_envs`` MJX envs per run, decisions every h = 10 steps decoded by the full K = 50 step
 guided diffusion (DuSkill) or every step by the policy (BC+SAC), SAC updates, and a last
 call that evaluates every chunk edge's policy and the start policy at once. The models are freshly
@@ -9,19 +10,15 @@ initialized at the paper's sizes (the speed does not depend on the weights; an u
 policy completes no stage, so evaluation episodes run their full stage budgets, the
 slowest case), and the warm-up uses a synthetic trajectory.
 
-  python benchmarks/sac.py --out benchmarks/results                 # GPU: the issue's target
+  python benchmarks/sac.py --out /tmp/sac_bench                     # GPU
   python benchmarks/sac.py --out /tmp/sac_bench --tiny              # CPU: a smoke test
 
 Reported per (method, runs): compile + warm-up (init), compile + the first training chunk,
 each chunk, the last call's evaluation of all eight policies, env steps/s per run and in
 all (over the chunks after the first), and the wall time of the whole run (everything from
-init to the end of the evaluation, compiles included).
-
-By default (``--ahead 1``) the chunk program compiles on a thread beside init, as
-``run_online`` does since session 38: the init column then overlaps that compile, and the
-first chunk's column includes waiting for whatever of it is left. ``--ahead 0`` compiles it
-in the first chunk call instead, after init, the earlier way; the two in fresh processes
-are the A/B of that overlap.
+init to the end of the evaluation, compiles included). The chunk program compiles on a
+thread beside init, as ``run_online`` does: the init column overlaps that compile, and the
+first chunk's column includes waiting for whatever of it is left.
 """
 
 from __future__ import annotations
@@ -41,16 +38,11 @@ from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DatasetStack, DeviceDataset, stack_datasets
 from duskill_mjx.methods import make_method
 from duskill_mjx.methods.bc import BCConfig
+from duskill_mjx.online import RunInputs, make_train
+from duskill_mjx.online_config import OnlineConfig
 from duskill_mjx.sac import SACConfig
 from experts import suite
-from train.online import (
-    OnlineConfig,
-    RunInputs,
-    chunk_program_ahead,
-    compiled_programs,
-    make_train,
-    online_agent,
-)
+from train.online import chunk_program_ahead, compiled_programs
 
 
 def synthetic_demo(horizon: int, t: int = 1000) -> DatasetStack:
@@ -68,7 +60,7 @@ def setup(name: str, runs: int, online: OnlineConfig, model_config):
     """(method, agent, trainer, keys (runs, 2), RunInputs): ``runs`` freshly initialized
     runs of ``name`` on the first Level-3 few-shot target of the speed domain."""
     method = make_method(name, model_config)
-    agent = online_agent(name, method, online)
+    agent = method.online_agent(sample_steps=online.sample_steps)
     trainer = make_train(online, envs.MultiStageEnv(), method, agent,
                          synthetic_demo(method.horizon))
     target = suite.configs("level3", "fewshot")[0]
@@ -79,15 +71,12 @@ def setup(name: str, runs: int, online: OnlineConfig, model_config):
     return method, agent, trainer, jax.random.split(jax.random.PRNGKey(1), runs), inputs
 
 
-def bench(name: str, runs: int, online: OnlineConfig, model_config, log=print,
-          ahead: bool = True) -> dict:
+def bench(name: str, runs: int, online: OnlineConfig, model_config, log=print) -> dict:
     method, agent, trainer, keys, inputs = setup(name, runs, online, model_config)
     sch = trainer.schedule
-    init, jitted = compiled_programs(trainer)
+    init, _ = compiled_programs(trainer)
     t_start = time.perf_counter()
-    # ``ahead``: the chunk program compiles beside init, as run_online does; else in the
-    # first chunk call, after init (run_online before session 38)
-    chunk = chunk_program_ahead(trainer, keys, inputs) if ahead else lambda: jitted
+    chunk = chunk_program_ahead(trainer, keys, inputs)  # compiles beside init, as run_online
     state, _ = jax.block_until_ready(init(keys, inputs))
     t_init = time.perf_counter() - t_start
     walls = []
@@ -142,9 +131,6 @@ def main():
     p.add_argument("--fuse-heads", type=int, choices=[0, 1], default=None,
                    help="DuSkillConfig.fuse_heads: 1 the eps heads as one batched MLP, 0 two "
                    "calls (default: the config's, fused when the latent sizes are equal)")
-    p.add_argument("--ahead", type=int, choices=[0, 1], default=1,
-                   help="1 (run_online's way): the chunk program compiles on a thread beside "
-                   "init and the warm-up; 0: in the first chunk call, after them")
     p.add_argument("--cache", default=None,
                    help="JAX's persistent compilation cache in this folder, as the CLI keeps "
                    "one: a second process with the same folder times a run whose programs "
@@ -176,7 +162,7 @@ def main():
     for name in args.methods:
         for runs in args.runs:
             rows.append(bench(name, runs, online, configs[name],
-                              log=lambda m: print(m, flush=True), ahead=bool(args.ahead)))
+                              log=lambda m: print(m, flush=True)))
             r = rows[-1]
             print(f"{r['method']} x{runs}: {r['env_steps_per_s_per_run']:,.0f} env steps/s per "
                   f"run ({r['env_steps_per_s_all_runs']:,.0f} in all), run wall "
@@ -185,14 +171,12 @@ def main():
                   f"{r['chunk_median_s']:.1f} s, evaluation {r['final_eval_s']:.1f} s)",
                   flush=True)
     record = dict(device=device, jax=jax.__version__, tiny=args.tiny, cache=args.cache,
-                  chunk_compiled_ahead=bool(args.ahead),
                   online=jsonable(dataclasses.asdict(online)),
                   rows=rows)
     md = [f"Online SAC on {device} (jax {jax.__version__}); {online.total_env_steps:,} env "
           f"steps per run, {online.num_envs} envs per run, evaluation of "
           f"{online.eval_envs} episodes per {online.chunk_env_steps:,} env steps, all in the "
-          "last call; the chunk program compiled "
-          + ("beside init" if args.ahead else "in the first chunk call")
+          "last call; the chunk program compiled beside init"
           + (f"; persistent compilation cache {args.cache}." if args.cache else "."),
           "", "| method | runs | env steps/s per run | all runs | compile+warm-up (s) | "
           "compile+first chunk (s) | chunk (s, median) | evaluation (s) | run wall (s) |",

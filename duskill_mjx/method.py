@@ -3,8 +3,10 @@
 A :class:`Method` is a bundle of pure, jittable functions. The shared drivers use nothing
 else: :mod:`train.pretrain` (offline pretraining on a level's source datasets),
 :mod:`duskill_mjx.fewshot` (``make_fewshot_trainer``: fine-tuning on a target's few-shot
-set) and :mod:`duskill_mjx.evaluate` (``make_method_evaluator``: MJX rollouts). So a
-method differs from another only in its own file, where the paper says it differs.
+set), :mod:`duskill_mjx.evaluate` (``make_method_evaluator``: MJX rollouts) and
+:mod:`duskill_mjx.online` (``make_train``: online SAC from the few-shot policy, through
+``online_agent``). So a method differs from another only in its own file, where the paper
+says it differs.
 
 Three parameter sets flow through a method:
 
@@ -29,6 +31,8 @@ import jax.numpy as jnp
 import optax
 from jax.flatten_util import ravel_pytree
 
+from duskill_mjx.agent import Agent
+
 Params = Any
 Metrics = dict
 
@@ -47,7 +51,7 @@ class Method(NamedTuple):
         scalars). Window arrays are (B, h, ...), plus ``next_obs`` (B, S) = s_{t+h}.
       init_policy(params, demos, source) -> policy. ``demos`` is the few-shot set and
         ``source`` the pretraining set (data.DeviceDataset or None each): FIST* keeps a
-        retrieval bank from one of them; most methods ignore both. Keep what a policy
+        retrieval bank from ``source``; most methods ignore both. Keep what a policy
         stores small (<= ~20k states): evaluation copies params and policy per lane.
         Gradients of the few-shot loss are taken with respect to the whole policy, so
         non-trainable arrays in it (a bank) get zero updates.
@@ -62,6 +66,12 @@ class Method(NamedTuple):
         the same program, differing only after it (SPiRL-c and SPiRL-c*, whose "*" only
         fine-tunes the decoder too): a table run pretrains a cell once for all of them.
         None: the method's own registry name.
+      online_agent(sample_steps=None) -> duskill_mjx.agent.Agent: the SAC agent that
+        trains this method's few-shot policy online (Table 2); its actor params have
+        ``init_policy``'s layout and its frozen model is ``params``. ``sample_steps``: the
+        steps of a diffusion decoder's sampler in the online loop (None: the config's;
+        methods without one ignore it). The agent's ``name`` is the level it acts at
+        ("action" or "skill"). None: the method has no online variant.
     """
 
     name: str
@@ -75,6 +85,7 @@ class Method(NamedTuple):
     act: Callable[..., Tuple[jax.Array, Any]]
     fewshot_lr: Optional[float] = None
     pretrain_name: Optional[str] = None
+    online_agent: Optional[Callable[..., Agent]] = None
 
 
 def make_adam_update(loss_fn: Callable[..., Tuple[jax.Array, Metrics]], lr: float, *,

@@ -1,5 +1,5 @@
 """Baselines and ablations (SPiRL, SPiRL*, SPiRL-c, SPiRL-c*, FIST*, DU, HDU) as Methods, and
-DuSkill / DuSkill*'s few-shot: tiny models on a synthetic dataset, CPU only."""
+DuSkill's few-shot: tiny models on a synthetic dataset, CPU only."""
 
 import dataclasses
 import functools
@@ -13,7 +13,7 @@ import pytest
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DeviceDataset, make_window_sampler
 from duskill_mjx.methods import make_method
-from duskill_mjx.methods.fist import FISTConfig, make_fist, make_fist_method
+from duskill_mjx.methods.fist import FISTConfig, make_fist
 from duskill_mjx.methods.spirl import SPiRLConfig, make_spirl, merge_policy
 
 S, A, H = 6, 2, 4
@@ -30,8 +30,8 @@ TABLE_NAMES = {"spirl": "SPiRL", "spirl*": "SPiRL*", "spirl-c": "SPiRL-c",
 
 
 def config_of(name):
-    return {"fist*": FIST_CFG, "du": DU_CFG, "hdu": DU_CFG, "duskill": DU_CFG,
-            "duskill*": DU_CFG}.get(name, SPIRL_CFG)
+    return {"fist*": FIST_CFG, "du": DU_CFG, "hdu": DU_CFG, "duskill": DU_CFG}.get(
+        name, SPIRL_CFG)
 
 
 def synthetic_dataset(seed, n=6, t_max=24, shift=0.0):
@@ -165,8 +165,6 @@ def test_config_rejects_bad_values(cls, field, value):
 
 
 def test_bad_factory_arguments():
-    with pytest.raises(ValueError, match="retrieval"):
-        make_fist_method(FIST_CFG, retrieval="train")
     with pytest.raises(ValueError, match="closed_loop"):
         make_method("spirl", SPIRL_CFG, closed_loop=1)
     with pytest.raises(ValueError, match="SPiRLConfig"):
@@ -280,7 +278,7 @@ def _brute_force_future(fist, params, dataset, queries):
 def test_fist_retrieval_returns_the_future_of_the_nearest_stored_state():
     method, _, params, _ = pretrained("fist*")
     fist = make_fist(FIST_CFG)
-    bank = jax.jit(method.init_policy)(params, DEMOS, SOURCE)["bank"]  # retrieval="source"
+    bank = jax.jit(method.init_policy)(params, DEMOS, SOURCE)["bank"]  # from the source
     stored, _ = _stored_pairs(SOURCE, H)
     assert int(bank["valid"].sum()) == len(stored)  # all fit under the cap: none thinned
     assert np.all(np.abs(np.asarray(bank["futures"])).sum(-1) > 0)  # none from padding
@@ -295,22 +293,14 @@ def test_fist_retrieval_returns_the_future_of_the_nearest_stored_state():
     assert np.all(np.asarray(bank["valid"])[np.asarray(index)] == 1.0)
     np.testing.assert_allclose(got[8:], _stored_pairs(SOURCE, H)[1][::5], atol=1e-6)
 
-    # retrieval="demos" builds the bank from the few-shot set instead.
-    demos_method = make_fist_method(FIST_CFG, retrieval="demos")
-    demo_bank = jax.jit(demos_method.init_policy)(params, DEMOS, SOURCE)["bank"]
+    # a bank of another dataset (the few-shot set) holds that set's states
+    demo_bank = jax.jit(fist.build_bank)(params, DEMOS)
     assert int(demo_bank["valid"].sum()) == len(_stored_pairs(DEMOS, H)[0])
     np.testing.assert_allclose(retrieve(params, demo_bank, queries)[0],
                                _brute_force_future(fist, params, DEMOS, queries), atol=1e-6)
-    with pytest.raises(ValueError, match="demos"):
-        demos_method.init_policy(params, None, SOURCE)
     with pytest.raises(ValueError, match="source"):
         method.init_policy(params, DEMOS, None)
-    # The registry's "fist" is this retrieval, and shares FIST*'s pretraining.
-    registered = make_method("fist", FIST_CFG)
-    assert (registered.name, registered.pretrain_name, method.pretrain_name) == (
-        "FIST", "fist*", "fist*")
-    np.testing.assert_allclose(jax.jit(registered.init_policy)(params, DEMOS, SOURCE)["bank"]
-                               ["futures"], demo_bank["futures"])
+    assert (method.name, method.pretrain_name) == ("FIST*", "fist*")
 
 
 def test_fist_infonce_takes_same_episode_states_as_negatives():
@@ -419,26 +409,14 @@ def test_fewshot_moves_the_decoder_only_in_star_variants(name):
             np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("name", ("duskill", "duskill*"))
-def test_fewshot_moves_duskills_decoder_only_in_duskill_star(name):
-    method, _, params, _ = pretrained(name)
-    star = name == "duskill*"
-    assert (method.name, method.pretrain_name) == (("DuSkill*", "duskill") if star
-                                                   else ("DuSkill", None))
-    if star:  # the same pretraining program as DuSkill's: the same models
-        for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(pretrained("duskill")[2])):
-            np.testing.assert_array_equal(a, b)
-    policy0, policy, losses = finetuned(name)
+def test_duskill_fewshot_moves_the_policy_and_leaves_the_decoder():
+    method, _, params, _ = pretrained("duskill")
+    assert (method.name, method.pretrain_name) == ("DuSkill", None)
+    policy0, policy, losses = finetuned("duskill")
     assert np.all(np.isfinite(losses))
-    assert losses[-20:].mean() < losses[:20].mean(), name
+    assert losses[-20:].mean() < losses[:20].mean()
     assert _differ(policy["pi_rho"], policy0["pi_rho"])  # the policy learned
-    decoder = {"eps_rho", "eps_sigma"}
-    assert set(policy) == {"pi_rho", "pi_sigma"} | (decoder if star else set())
-    if star:  # started from the pretrained decoder, then moved
-        for n in decoder:
-            for a, b in zip(jax.tree.leaves(policy0[n]), jax.tree.leaves(params[n])):
-                np.testing.assert_array_equal(a, b)
-        assert _differ(policy["eps_rho"], policy0["eps_rho"])
+    assert set(policy) == {"pi_rho", "pi_sigma"}
     # The decoder that act uses: off a skill boundary (t % h != 0) act decodes the carried
     # latents, so only the decoder can tell the fine-tuned policy from the initial one.
     act = jax.jit(jax.vmap(method.act, in_axes=(None, None, 0, None, 0, 0)))
@@ -453,22 +431,10 @@ def test_fewshot_moves_duskills_decoder_only_in_duskill_star(name):
     for a, b, c in zip(carry0, carry1, carry):  # the carried latents, kept
         np.testing.assert_array_equal(a, c)
         np.testing.assert_array_equal(b, c)
-    if star:
-        assert float(jnp.max(jnp.abs(after - before))) > 1e-4
-    else:
-        np.testing.assert_array_equal(after, before)
+    np.testing.assert_array_equal(after, before)
     # The pretrained params are read, never changed: the few-shot loss has no gradient
     # with respect to them.
     window = make_window_sampler(DEMOS, H, 16)(jax.random.PRNGKey(14))
     grads = jax.grad(lambda p: method.fewshot_loss(policy, p, window,
                                                    jax.random.PRNGKey(15))[0])(params)
     assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads))
-
-
-def test_duskill_finetune_decoder_must_be_a_bool():
-    from duskill_mjx.fewshot import make_fewshot
-
-    with pytest.raises(ValueError, match="finetune_decoder must be a bool"):
-        make_method("duskill", DU_CFG, finetune_decoder=1)
-    with pytest.raises(ValueError, match="finetune_decoder must be a bool"):
-        make_fewshot(DU_CFG, finetune_decoder="yes")

@@ -6,10 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from duskill_mjx.data import DeviceDataset
+from duskill_mjx.data import DeviceDataset, make_window_sampler
 from duskill_mjx.methods import make_method
-from duskill_mjx.methods.bc import BCConfig, bc_actor, make_bc_method
-from duskill_mjx.sac import make_action_agent
+from duskill_mjx.methods.bc import BCConfig, make_bc_method
 from train.pretrain import PretrainConfig, pretrain
 
 TINY = BCConfig(obs_size=6, action_size=2, hidden=32, depth=2, batch_size=64, lr=3e-3,
@@ -41,8 +40,9 @@ def test_bc_pretrains_and_acts_like_the_expert():
                                    method.init_carry(), jax.random.PRNGKey(0))
     assert a.shape == (2,) and bool(jnp.all(jnp.abs(a) <= 1.0))
     assert float(jnp.sum((a - actions[0, 3]) ** 2)) < 0.3
-    # the same parameters are the BC+SAC actor: its mode is BC's action
-    agent = make_action_agent(bc_actor(TINY), TINY.action_size)
+    # the same parameters are the BC+SAC actor (its online agent's): its mode is BC's action
+    agent = method.online_agent()
+    assert agent.name == "action"
     np.testing.assert_allclose(agent.mode(policy, None, jnp.asarray(obs[0, 3:4]))[0], a,
                                rtol=1e-5, atol=1e-6)
 
@@ -51,8 +51,6 @@ def test_fewshot_loss_moves_only_the_policy():
     method = make_bc_method(TINY)
     params = method.init(jax.random.PRNGKey(0))
     data, _, _ = _dataset()
-    from duskill_mjx.data import make_window_sampler
-
     window = make_window_sampler(data, 1, 16)(jax.random.PRNGKey(1))
     g = jax.jit(jax.grad(lambda p: method.fewshot_loss(p, params, window, jax.random.PRNGKey(2))[0]))(
         method.init_policy(params))

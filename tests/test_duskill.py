@@ -222,6 +222,65 @@ def test_q_sample_moments():
 # --------------------------------------------------------------------------- DuSkill
 
 
+def _constant_head(head, value):
+    """An eps head's params whose output is ``value`` (A,) for every input: its output
+    layer's kernel zeroed, its bias the value."""
+    mlp = dict(head["MLP_0"])
+    last = f"Dense_{len(mlp) - 1}"
+    mlp[last] = {"kernel": jnp.zeros_like(mlp[last]["kernel"]),
+                 "bias": jnp.asarray(value, jnp.float32)}
+    return {**head, "MLP_0": mlp}
+
+
+@pytest.mark.parametrize("fuse", (False, True))
+def test_guidance_combines_the_two_heads_as_the_paper_says(fuse):
+    """The guided decoder is eps = (1 - delta) eps_rho(x^k, k, s_t, z_rho) + delta
+    eps_sigma(x^k, k, s_t, z_sigma) (the paper's text; its Eq. swaps the z subscripts):
+    each head reads its own latent only, and their combination weighs them by delta.
+    Decoding with stub heads of known constant outputs c_rho, c_sigma is the reverse
+    diffusion of the constant noise prediction (1 - delta) c_rho + delta c_sigma, so delta
+    moves the actions from c_rho's (delta 0) to c_sigma's (delta 1)."""
+    cfg = DuSkillConfig(**TINY, diffusion_steps=5, fuse_heads=fuse)
+    model = make_duskill(cfg)
+    params = jax.jit(model.init)(jax.random.key(0))
+    k1, k2, k3, k4, k5 = jax.random.split(jax.random.key(1), 5)
+    n, A = 6, cfg.action_size
+    x = jax.random.normal(k1, (n, A))
+    k = jax.random.randint(k2, (n,), 1, cfg.diffusion_steps + 1)
+    s = jax.random.normal(k3, (n, cfg.obs_size))
+    z_rho = jax.random.normal(k4, (n, cfg.latent_rho))
+    z_sigma = jax.random.normal(k5, (n, cfg.latent_sigma))
+    eps = jax.jit(model.eps)
+    for delta in (0.0, 0.3, 1.0):
+        combined, e_rho, e_sigma = eps(params, x, k, s, z_rho, z_sigma, delta)
+        np.testing.assert_allclose(combined, (1 - delta) * e_rho + delta * e_sigma,
+                                   rtol=1e-5, atol=1e-6)
+    # eps_rho reads z_rho, not z_sigma; eps_sigma the other way round
+    _, r0, s0 = eps(params, x, k, s, z_rho, z_sigma, 0.5)
+    _, r1, s1 = eps(params, x, k, s, z_rho, -z_sigma, 0.5)
+    _, r2, s2 = eps(params, x, k, s, -z_rho, z_sigma, 0.5)
+    np.testing.assert_array_equal(r0, r1)
+    np.testing.assert_array_equal(s0, s2)
+    assert float(jnp.max(jnp.abs(s1 - s0))) > 1e-4 and float(jnp.max(jnp.abs(r2 - r0))) > 1e-4
+
+    c_rho, c_sigma = jnp.array([0.8, -0.4, 0.3, 0.0]), jnp.array([-0.6, 0.5, 0.0, 0.2])
+    stub = {**params, "eps_rho": _constant_head(params["eps_rho"], c_rho),
+            "eps_sigma": _constant_head(params["eps_sigma"], c_sigma)}
+    key = jax.random.key(2)
+    decode = jax.jit(model.decode)
+    actions = {}
+    for delta in (0.0, 0.25, 0.5, 1.0):
+        actions[delta] = np.asarray(decode(stub, s, z_rho, z_sigma, key, delta=delta))
+        c = (1 - delta) * c_rho + delta * c_sigma
+        want = diffusion.sample(lambda x_k, k_: jnp.broadcast_to(c, x_k.shape), model.schedule,
+                                key, (n, A), zeta=cfg.zeta, clip_x0=cfg.clip_x0, clip=1.0)
+        np.testing.assert_allclose(actions[delta], want, rtol=1e-5, atol=1e-6)
+    assert np.max(np.abs(actions[1.0] - actions[0.0])) > 0.1  # delta moves the actions
+    # the config's delta (the paper's 0.5) by default
+    np.testing.assert_array_equal(np.asarray(decode(stub, s, z_rho, z_sigma, key)),
+                                  actions[cfg.delta])
+
+
 def test_decoder_shape_and_range():
     cfg = DuSkillConfig()
     model = make_duskill(cfg)

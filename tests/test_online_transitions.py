@@ -13,8 +13,9 @@ from brax.envs.base import State
 
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.methods import make_method
+from duskill_mjx.online import RunInputs, make_train
+from duskill_mjx.online_config import OnlineConfig
 from duskill_mjx.sac import SACConfig
-from train.online import OnlineConfig, RunInputs, make_train, online_agent
 
 H = 3
 CAP = 7
@@ -53,7 +54,7 @@ def test_transitions_sum_their_steps_keep_their_lane_and_bootstrap_time_limits()
                           chunk_env_steps=envs_ * H * iters, updates_per_iteration=1,
                           eval_envs=2, warmup_steps=0,
                           sac=SACConfig(hidden=16, depth=1, batch_size=8))
-    trainer = make_train(online, LaneTaggedEnv(), method, online_agent("duskill", method, online))
+    trainer = make_train(online, LaneTaggedEnv(), method, method.online_agent())
     run = RunInputs(params=jax.jit(method.init)(jax.random.PRNGKey(0)),
                     env_params=jnp.zeros(()), demo_index=jnp.int32(0))
     state, _ = jax.jit(lambda k: trainer.init(k, run, None))(jax.random.PRNGKey(1))

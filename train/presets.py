@@ -66,3 +66,50 @@ def curve_shots(preset: str, shots) -> tuple[int, ...]:
 
 
 # ---- online RL: Table 2 and SAC ----------------------------------------------------------
+
+# Imported here, in this section's own block, so that the table presets above do not
+# depend on the online modules.
+from duskill_mjx.config import DuSkillConfig  # noqa: E402
+from duskill_mjx.methods.bc import BCConfig  # noqa: E402
+from duskill_mjx.methods.spirl import SPiRLConfig  # noqa: E402
+from duskill_mjx.online_config import OnlineConfig  # noqa: E402
+from duskill_mjx.sac import SACConfig  # noqa: E402
+
+# Named bundles of SACConfig settings (``--sac-preset``; ``--sac`` items then override
+# them). "paper": SACConfig's defaults, the paper's and SPiRL's SAC. "awac": the setting
+# of the published Table 2 (docs/results/table2.md), which holds the warmed-up policies
+# where the paper's lets every method's fall: AWAC's actor update at a near-zero, fixed
+# temperature (so the regularizer does not enter the critics' target), critics alone for
+# the first 5,000 updates, a 10x smaller actor step, and the completions alone as the
+# replayed reward.
+SAC_PRESETS = {
+    "paper": {},
+    "awac": dict(awac_beta=0.1, init_alpha=1e-8, alpha_lr=0.0, actor_start=5000,
+                 actor_lr=3e-5, dense_reward=0.0),
+}
+
+
+def sac_preset(name: str, base: SACConfig) -> SACConfig:
+    """``base`` with the settings of :data:`SAC_PRESETS` ``name``; ValueError naming it
+    if it is unknown."""
+    if name not in SAC_PRESETS:
+        raise ValueError(f"unknown SAC preset {name!r}; known: {', '.join(SAC_PRESETS)}")
+    return dataclasses.replace(base, **SAC_PRESETS[name])
+
+
+def tiny_preset() -> dict:
+    """The online "tiny" preset (``online`` / ``table2 --tiny``, ``reproduce --preset cpu``):
+    settings small enough for a CPU in a few minutes, a smoke test of the whole path, not
+    a result: small networks, 20-step pretraining, 2 envs, 40-step episodes, one target
+    per level. Returns Table2Config fields: online, model_configs, pretrain_steps,
+    pretrain_chunk and targets_per_level."""
+    return dict(
+        online=OnlineConfig(total_env_steps=80, num_envs=2, chunk_env_steps=40,
+                            updates_per_iteration=2, learning_starts=4, eval_envs=1,
+                            max_steps=40, warmup_steps=5,
+                            sac=SACConfig(hidden=32, depth=2, batch_size=16)),
+        model_configs=(("duskill", DuSkillConfig(hidden=32, depth=2, diffusion_steps=5,
+                                                 batch_size=32, latent_rho=8, latent_sigma=8)),
+                       ("bc", BCConfig(hidden=32, depth=2, batch_size=32)),
+                       ("spirl-c", SPiRLConfig(hidden=32, depth=2, batch_size=32, latent=8))),
+        pretrain_steps=20, pretrain_chunk=10, targets_per_level=1)

@@ -1,8 +1,9 @@
 """Registry of the few-shot methods: name -> factory returning a :class:`Method`.
 
 Keys are the lower-case names of the paper's tables. Each factory lives in its own file
-of this package; modules are imported on first use, so a method's file costs nothing
-until it is asked for.
+of this package and names everything of its method (pretraining, few-shot policy, acting,
+online agent); modules are imported on first use, so a method's file costs nothing until
+it is asked for.
 """
 
 from __future__ import annotations
@@ -14,17 +15,12 @@ from duskill_mjx.method import Method
 # name -> (module in this package, factory name, keyword arguments)
 _REGISTRY = {
     "duskill": ("duskill", "make_duskill_method", {}),
-    # DuSkill whose few-shot also fine-tunes the guided decoder (a diagnostic, ours, not a
-    # paper column); it loads DuSkill's pretrained models
-    "duskill*": ("duskill", "make_duskill_method", {"finetune_decoder": True}),
     "bc": ("bc", "make_bc_method", {}),
     "spirl": ("spirl", "make_spirl_method", {"closed_loop": False, "finetune_decoder": False}),
     "spirl*": ("spirl", "make_spirl_method", {"closed_loop": False, "finetune_decoder": True}),
     "spirl-c": ("spirl", "make_spirl_method", {"closed_loop": True, "finetune_decoder": False}),
     "spirl-c*": ("spirl", "make_spirl_method", {"closed_loop": True, "finetune_decoder": True}),
     "fist*": ("fist", "make_fist_method", {}),
-    # the original FIST's retrieval, from the few-shot demonstrations (not a paper column)
-    "fist": ("fist", "make_fist_method", {"retrieval": "demos"}),
     "du": ("ablations", "make_du_method", {}),
     "hdu": ("ablations", "make_hdu_method", {}),
 }

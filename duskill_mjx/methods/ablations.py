@@ -38,7 +38,8 @@ Params = Dict[str, Any]
 
 
 class PlainDiffusionSkill(NamedTuple):
-    """Pure functions of DU (``hierarchical`` False) or HDU (True); see :func:`make_plain_diffusion`.
+    """Pure functions of DU (``hierarchical`` False) or HDU (True); see
+    :func:`make_plain_diffusion`.
 
     Attributes:
       config, hierarchical, schedule: as built.

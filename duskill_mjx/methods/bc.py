@@ -5,9 +5,9 @@ datasets and fine-tuned as a whole on the few-shot set (paper, appendix "BC": "W
 BC model with the expert datasets from source domains, and fine-tune it with few-shot
 datasets"). The policy is a tanh-squashed Gaussian, pi(a | s) = tanh(N(mu(s), sigma(s))),
 trained by maximum likelihood; acting takes its mode tanh(mu(s)). So the same network and
-parameters are the actor of BC+SAC (:func:`duskill_mjx.sac.tanh_gaussian_actor`,
+parameters are the actor of BC+SAC (:func:`duskill_mjx.agent.tanh_gaussian_actor`,
 :func:`bc_actor`): the SAC actor is initialized with the pretrained BC model, as the
-paper's BC+SAC.
+paper's BC+SAC (``online_agent``: the action level).
 """
 
 from __future__ import annotations
@@ -16,10 +16,10 @@ import dataclasses
 
 import jax.numpy as jnp
 
+from duskill_mjx.agent import make_action_agent, tanh_gaussian_actor, tanh_gaussian_log_prob
 from duskill_mjx.config import is_number, is_positive_int
 from duskill_mjx.method import Method
 from duskill_mjx.nets import GaussianMLP
-from duskill_mjx.sac import tanh_gaussian_actor, tanh_gaussian_log_prob
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,9 +107,12 @@ def make_bc_method(config: BCConfig = BCConfig(), *, name: str = "BC") -> Method
     def act(params, policy, obs, t, carry, key):
         return jnp.tanh(actor.apply({"params": policy}, obs[None]).mean[0]), carry
 
+    def online_agent(sample_steps=None):  # BC+SAC: the action level, BC's policy the actor
+        return make_action_agent(actor, config.action_size)
+
     return Method(name=name, config=config, horizon=1, init=init, pretrain_loss=pretrain_loss,
                   init_policy=init_policy, fewshot_loss=fewshot_loss, init_carry=init_carry,
-                  act=act)
+                  act=act, online_agent=online_agent)
 
 
 __all__ = ["BCConfig", "bc_actor", "make_bc_method"]

@@ -1,14 +1,20 @@
 """DuSkill as a :class:`duskill_mjx.method.Method` (the model is :mod:`duskill_mjx.duskill`).
 
-Pretraining: Algorithm 1's loss (L_DHVAE + L_prior). Few-shot: the high-level policy
-pi_rho(z_rho | s) pi_sigma(z_sigma | z_rho), started from the priors, fine-tuned with
-L_rec through the frozen guided decoder (:mod:`duskill_mjx.fewshot`). Acting: every h
-steps the policy picks (z_rho, z_sigma) from s_t; every step the decoder samples a_t.
+Pretraining: Algorithm 1's loss (L_DHVAE + L_prior). Few-shot (paper, "Downstream Policy
+Learning"): the high-level policy pi(z_rho, z_sigma | s_t) = pi_rho(z_rho | s_t)
+pi_sigma(z_sigma | z_rho) has the priors' architecture and starts from their parameters;
+its loss is L_rec, the guided decoder's noise-prediction error on the target's actions,
+with (z_rho, z_sigma) drawn from the policy at the window's first state (reparameterized,
+so the gradient reaches the policy). The skill model is an argument that is never updated
+and sits behind ``stop_gradient``. Acting: every h steps the policy picks (z_rho, z_sigma)
+from s_t; every step the decoder samples a_t.
 
-DuSkill* (``finetune_decoder=True``; ours, a diagnostic, not a paper column): the same
-pretraining (it loads DuSkill's models), but its few-shot also fine-tunes a copy of the
-decoder's noise networks eps_rho / eps_sigma, as SPiRL-c* does its decoder, and it acts
-with that decoder.
+Online (Table 2): skill-level SAC over :func:`make_duskill_skill_model`, the same policy
+against the hierarchical prior p_rho(z_rho | s) p_sigma(z_sigma | z_rho):
+
+    KL(pi || p)(s) = KL(pi_rho || p_rho)(s) + E_{z_rho ~ pi_rho}[KL(pi_sigma || p_sigma)(z_rho)]
+
+closed form per level, the outer expectation with the single z_rho the action uses.
 """
 
 from __future__ import annotations
@@ -18,57 +24,126 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 
+from duskill_mjx import diffusion
+from duskill_mjx.agent import SkillModel, make_skill_agent
 from duskill_mjx.config import DuSkillConfig
-from duskill_mjx.duskill import make_duskill
-from duskill_mjx.fewshot import make_fewshot
+from duskill_mjx.duskill import DuSkill, make_duskill
 from duskill_mjx.method import Method
+from duskill_mjx.nets import gaussian_log_prob, kl_diag_gaussian
 
 
-def make_duskill_method(config: DuSkillConfig = DuSkillConfig(), *,
-                        name: Optional[str] = None, fewshot_lr=None,
-                        finetune_decoder: bool = False) -> Method:
+def init_duskill_policy(skill_params):
+    """The high-level policy {"pi_rho", "pi_sigma"}: a copy of the priors."""
+    return {"pi_rho": skill_params["prior_rho"], "pi_sigma": skill_params["prior_sigma"]}
+
+
+def merge_policy(skill_params, policy):
+    """The skill params a policy acts with: ``skill_params`` behind stop_gradient, its
+    priors replaced by the policy's (decode and sample latents with these)."""
+    frozen = jax.lax.stop_gradient(skill_params)
+    return {**frozen, "prior_rho": policy["pi_rho"], "prior_sigma": policy["pi_sigma"]}
+
+
+def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = None, *,
+                             sample_steps: Optional[int] = None) -> SkillModel:
+    """DuSkill's :class:`duskill_mjx.agent.SkillModel`: z = [z_rho, z_sigma] (Z = latent_rho
+    + latent_sigma).
+
+    The policy is the few-shot policy (:func:`init_duskill_policy`'s layout, so its warm-up
+    applies as is); ``decode`` is the guided diffusion decoder (``sample_steps``: static
+    override of the sampler's steps; None: ``config.sample_steps``, the full K-step DDPM).
+    """
+    model = make_duskill(config) if model is None else model
+    lr = config.latent_rho
+    rho_mod, sigma_mod = model.modules["prior_rho"], model.modules["prior_sigma"]
+
+    def sample_policy(policy, skill_params, obs, key):
+        k_rho, k_sigma = jax.random.split(key)
+        pi_rho = rho_mod.apply({"params": policy["pi_rho"]}, obs)
+        z_rho = pi_rho.mean + jnp.exp(pi_rho.log_std) * jax.random.normal(k_rho, pi_rho.mean.shape)
+        pi_sigma = sigma_mod.apply({"params": policy["pi_sigma"]}, z_rho)
+        z_sigma = pi_sigma.mean + jnp.exp(pi_sigma.log_std) * jax.random.normal(
+            k_sigma, pi_sigma.mean.shape)
+        p_rho = rho_mod.apply({"params": skill_params["prior_rho"]}, obs)
+        p_sigma = sigma_mod.apply({"params": skill_params["prior_sigma"]}, z_rho)
+        kl = (kl_diag_gaussian(pi_rho.mean, pi_rho.log_std, p_rho.mean, p_rho.log_std)
+              + kl_diag_gaussian(pi_sigma.mean, pi_sigma.log_std, p_sigma.mean, p_sigma.log_std))
+        return jnp.concatenate([z_rho, z_sigma], axis=-1), kl
+
+    def mode_policy(policy, skill_params, obs):
+        z_rho = rho_mod.apply({"params": policy["pi_rho"]}, obs).mean
+        z_sigma = sigma_mod.apply({"params": policy["pi_sigma"]}, z_rho).mean
+        return jnp.concatenate([z_rho, z_sigma], axis=-1)
+
+    def decode(skill_params, obs, z, k, key):
+        return model.decode(skill_params, obs, z[..., :lr], z[..., lr:], key, steps=sample_steps)
+
+    def log_prob_policy(policy, skill_params, obs, z):
+        z_rho = z[..., :lr]
+        pi_rho = rho_mod.apply({"params": policy["pi_rho"]}, obs)
+        pi_sigma = sigma_mod.apply({"params": policy["pi_sigma"]}, z_rho)
+        return gaussian_log_prob(pi_rho, z_rho) + gaussian_log_prob(pi_sigma, z[..., lr:])
+
+    return SkillModel(config.horizon, config.latent_rho + config.latent_sigma,
+                      init_duskill_policy, sample_policy, mode_policy, decode, log_prob_policy)
+
+
+def make_duskill_method(config: DuSkillConfig = DuSkillConfig(), *, name: str = "DuSkill",
+                        fewshot_lr: Optional[float] = None) -> Method:
     """DuSkill's Method. Its decoder samples as ``config`` says (``sample_steps``: the full
     K-step DDPM by default, a DDIM of fewer steps otherwise), so that a table cell's
-    recorded config names its sampler. ``finetune_decoder`` makes DuSkill*: the policy
-    also holds {"eps_rho", "eps_sigma"}, fine-tuned with it; it pretrains as DuSkill
-    (``pretrain_name`` "duskill"). ``name``: the table name (None: "DuSkill" or
-    "DuSkill*").
+    recorded config names its sampler.
 
-    Raises:
-      ValueError: ``finetune_decoder`` not a bool.
+    Policy: {"pi_rho", "pi_sigma"} (:func:`init_duskill_policy`). Carry: (z_rho (Lr,),
+    z_sigma (Ls,)). Few-shot metrics: ``rec`` (L_rec) and ``pi_rho_std``.
     """
-    if not isinstance(finetune_decoder, bool):
-        raise ValueError(f"make_duskill_method: finetune_decoder must be a bool, got "
-                         f"{finetune_decoder!r}")
-    if name is None:
-        name = "DuSkill*" if finetune_decoder else "DuSkill"
     model = make_duskill(config)
-    fs = make_fewshot(config, model, lr=fewshot_lr, finetune_decoder=finetune_decoder)
     h = config.horizon
 
     def pretrain_loss(params, window, key):
         return model.loss(params, window, key)
 
     def init_policy(params, demos=None, source=None):
-        return fs.init_policy(params)
+        return init_duskill_policy(params)
+
+    def fewshot_loss(policy, params, window, key):
+        k_pi, k_rec = jax.random.split(key)
+        merged = merge_policy(params, policy)
+        obs, actions = window.obs, window.actions  # (B, h, S), (B, h, A)
+        z = model.prior(merged, obs[..., 0, :], k_pi)
+        steps = obs.shape[:-1]
+        z_rho = jnp.broadcast_to(z.z_rho[..., None, :], steps + z.z_rho.shape[-1:])
+        z_sigma = jnp.broadcast_to(z.z_sigma[..., None, :], steps + z.z_sigma.shape[-1:])
+
+        def eps_fn(x_k, k):
+            return model.eps(merged, x_k, k, obs, z_rho, z_sigma)[0]
+
+        err = diffusion.noise_prediction_loss(eps_fn, model.schedule, actions, k_rec)  # (B, h)
+        rec = jnp.mean(jnp.sum(err, axis=-1))
+        return rec, {"rec": rec, "pi_rho_std": jnp.mean(jnp.exp(z.p_rho.log_std))}
 
     def init_carry():
         return (jnp.zeros(config.latent_rho), jnp.zeros(config.latent_sigma))
 
     def act(params, policy, obs, t, carry, key):
         k_pi, k_dec = jax.random.split(key)
-        new_rho, new_sigma = fs.act_latents(policy, params, obs[None], k_pi)
+        merged = merge_policy(params, policy)
+        z = model.prior(merged, obs[None], k_pi)
         pick = (t % h) == 0
-        z_rho = jnp.where(pick, new_rho[0], carry[0])
-        z_sigma = jnp.where(pick, new_sigma[0], carry[1])
-        # DuSkill decodes with the pretrained params; DuSkill* with its fine-tuned decoder.
-        decoder = fs.merge(policy, params) if finetune_decoder else params
-        a = model.decode(decoder, obs[None], z_rho[None], z_sigma[None], k_dec)[0]
+        z_rho = jnp.where(pick, z.z_rho[0], carry[0])
+        z_sigma = jnp.where(pick, z.z_sigma[0], carry[1])
+        a = model.decode(params, obs[None], z_rho[None], z_sigma[None], k_dec)[0]
         return a, (z_rho, z_sigma)
+
+    def online_agent(sample_steps: Optional[int] = None):
+        return make_skill_agent(make_duskill_skill_model(config, model,
+                                                         sample_steps=sample_steps))
 
     return Method(name=name, config=config, horizon=h, init=model.init,
                   pretrain_loss=pretrain_loss, init_policy=init_policy,
-                  fewshot_loss=fs.loss, init_carry=init_carry, act=act,
-                  fewshot_lr=fewshot_lr,
-                  # DuSkill* pretrains exactly as DuSkill (registry name)
-                  pretrain_name="duskill" if finetune_decoder else None)
+                  fewshot_loss=fewshot_loss, init_carry=init_carry, act=act,
+                  fewshot_lr=fewshot_lr, online_agent=online_agent)
+
+
+__all__ = ["init_duskill_policy", "make_duskill_method", "make_duskill_skill_model",
+           "merge_policy"]

@@ -28,18 +28,16 @@ project's CPU; for each state of the three Source demos, every h steps, the retr
 future against the demo's own s_{t+h}): with "batch", InfoNCE accuracy 0.98 but the
 retrieved future's hand 8 to 11 cm from the demo's (nearest by raw L2 in observation
 space: 2 to 5 cm), and its sub-task the demo's 47 to 57 % of the time; "both" 7 to 8 cm;
-"episode" 3.6 to 3.9 cm, sub-task 60 to 85 %. The Source cell's score barely moved
-(see benchmarks/results/README.md, "FIST*'s distance model").
+"episode" 3.6 to 3.9 cm, sub-task 60 to 85 %. The Source cell's score barely moved.
 
-Retrieval bank (``init_policy``): stored states s_j with their futures s_{j+h} from one
-dataset: ``retrieval="source"`` the pretraining set (what the DuSkill paper's FIST* does,
-and what Table 1 uses), ``"demos"`` the few-shot demonstrations (the original FIST). The
-stored states are every ``bank_stride``-th step (default h) of every trajectory with a
-valid future (j + h <= length), thinned evenly to at most ``bank_size`` entries (the bank
-always has ``bank_size`` rows, the unused ones masked, so banks stack), because
-evaluation holds the policy per lane. The bank keeps phi(s_j) (M, distance_dim), the
-futures (M, S) and a 0/1 validity mask (M,) (float, so the few-shot gradient, taken with
-respect to the whole policy, is defined and zero for it).
+Retrieval bank (``init_policy``): stored states s_j with their futures s_{j+h} from the
+pretraining set (what the DuSkill paper's FIST* does; the original FIST retrieves from the
+few-shot demonstrations). The stored states are every ``bank_stride``-th step (default
+h) of every trajectory with a valid future (j + h <= length), thinned evenly to at most
+``bank_size`` entries (the bank always has ``bank_size`` rows, the unused ones masked, so
+banks stack), because evaluation holds the policy per lane. The bank keeps phi(s_j)
+(M, distance_dim), the futures (M, S) and a 0/1 validity mask (M,) (float, so the
+few-shot gradient, taken with respect to the whole policy, is defined and zero for it).
 
 Few-shot (FIST*): the prior and a copy of the decoder are fine-tuned with L_rec on the
 demo windows, z ~ p(. | s_t, s_{t+h}) with the demos' own s_{t+h}. Acting: every h steps
@@ -63,7 +61,6 @@ from duskill_mjx.methods.spirl import SPiRL, SPiRLConfig, make_spirl, merge_poli
 from duskill_mjx.nets import MLP, Gaussian, GaussianMLP, gaussian_sample, kl_diag_gaussian
 
 Params = Dict[str, Any]
-RETRIEVAL_SOURCES = ("source", "demos")
 NEGATIVES = ("batch", "episode", "both")
 
 
@@ -247,37 +244,25 @@ def make_fist(config: FISTConfig) -> FIST:
     return FIST(cfg, skill, init, prior, embed, contrastive_loss, loss, build_bank, retrieve)
 
 
-def make_fist_method(config: FISTConfig = FISTConfig(), *, retrieval: str = "source",
-                     name: Optional[str] = None, fewshot_lr: Optional[float] = None) -> Method:
-    """FIST* as a Method. ``retrieval``: where the bank's states come from, "source" (the
-    pretraining set, as in the DuSkill paper; Table 1's "FIST*") or "demos" (the few-shot
-    set, as in the original FIST; the registry's "fist"). Both pretrain the same program
-    (``pretrain_name`` "fist*"): a table run that asks for both pretrains once. ``name``:
-    the table name (None: "FIST*" or "FIST").
+def make_fist_method(config: FISTConfig = FISTConfig(), *, name: str = "FIST*",
+                     fewshot_lr: Optional[float] = None) -> Method:
+    """FIST* as a Method; its retrieval bank holds states of the pretraining set.
 
     Policy: {"pi": prior params, "dec": decoder params, "bank": build_bank's dict}.
     Carry: (z (L,),).
 
     Raises:
-      ValueError: an unknown ``retrieval``; init_policy without the dataset it names.
+      ValueError: init_policy without the pretraining set.
     """
-    if retrieval not in RETRIEVAL_SOURCES:
-        raise ValueError(f"make_fist_method: retrieval must be one of {RETRIEVAL_SOURCES}, "
-                         f"got {retrieval!r}")
     model = make_fist(config)
     skill = model.skill
     h, L = config.horizon, config.latent
-    if name is None:
-        name = "FIST*" if retrieval == "source" else "FIST"
 
     def init_policy(params, demos=None, source=None):
-        data = source if retrieval == "source" else demos
-        if data is None:
-            raise ValueError(f"FIST* with retrieval={retrieval!r} needs the "
-                             f"{'source' if retrieval == 'source' else 'demos'} dataset for "
-                             f"its retrieval bank, got None")
+        if source is None:
+            raise ValueError("FIST* needs the source dataset for its retrieval bank, got None")
         return {"pi": params["prior"], "dec": params["dec"],
-                "bank": model.build_bank(params, data)}
+                "bank": model.build_bank(params, source)}
 
     def fewshot_loss(policy, params, window, key):
         merged = merge_policy(params, policy)
@@ -301,4 +286,4 @@ def make_fist_method(config: FISTConfig = FISTConfig(), *, retrieval: str = "sou
                   fewshot_lr=fewshot_lr, pretrain_name="fist*")
 
 
-__all__ = ["FIST", "FISTConfig", "NEGATIVES", "RETRIEVAL_SOURCES", "make_fist", "make_fist_method"]
+__all__ = ["FIST", "FISTConfig", "NEGATIVES", "make_fist", "make_fist_method"]

@@ -39,6 +39,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from duskill_mjx.agent import SkillModel, make_skill_agent
 from duskill_mjx.config import is_number, is_positive_int
 from duskill_mjx.method import Method
 from duskill_mjx.nets import (MLP, Gaussian, GaussianMLP, gaussian_log_prob, gaussian_sample,
@@ -216,6 +217,37 @@ def method_name(closed_loop: bool, finetune_decoder: bool) -> str:
     return "SPiRL" + ("-c" if closed_loop else "") + ("*" if finetune_decoder else "")
 
 
+def make_spirl_skill_model(config: SPiRLConfig = SPiRLConfig()) -> SkillModel:
+    """SPiRL-c's :class:`duskill_mjx.agent.SkillModel` for prior-regularized SAC (Table 2).
+
+    The high-level policy {"pi"} has the prior's architecture and starts as its copy (the
+    layout of this file's few-shot policy, so the warm-up applies as is); KL(pi || prior)
+    is closed form; the frozen closed-loop decoder's mean action is clipped to [-1, 1].
+    """
+    model = make_spirl(config, closed_loop=True)
+
+    def init_policy(skill_params):
+        return {"pi": skill_params["prior"]}
+
+    def sample_policy(policy, skill_params, obs, key):
+        pi = model.prior(merge_policy(skill_params, policy), obs)
+        prior = model.prior(jax.lax.stop_gradient(skill_params), obs)
+        z = gaussian_sample(key, pi)
+        return z, kl_diag_gaussian(pi.mean, pi.log_std, prior.mean, prior.log_std)
+
+    def mode_policy(policy, skill_params, obs):
+        return model.prior(merge_policy(skill_params, policy), obs).mean
+
+    def decode(skill_params, obs, z, k, key):
+        return jnp.clip(model.decode(skill_params, obs, z), -1.0, 1.0)
+
+    def log_prob_policy(policy, skill_params, obs, z):
+        return gaussian_log_prob(model.prior(merge_policy(skill_params, policy), obs), z)
+
+    return SkillModel(config.horizon, config.latent, init_policy, sample_policy, mode_policy,
+                      decode, log_prob_policy)
+
+
 def make_spirl_method(config: SPiRLConfig = SPiRLConfig(), *, closed_loop: bool,
                       finetune_decoder: bool, name: Optional[str] = None,
                       fewshot_lr: Optional[float] = None) -> Method:
@@ -262,49 +294,19 @@ def make_spirl_method(config: SPiRLConfig = SPiRLConfig(), *, closed_loop: bool,
         plan = jnp.where(pick, model.decode(merged, obs, z), carry[1])  # (h, A)
         return jnp.clip(plan[t % h], -1.0, 1.0), (z, plan)
 
+    def online_agent(sample_steps=None):  # SPiRL-c: skill level over its prior and decoder
+        return make_skill_agent(make_spirl_skill_model(config))
+
     return Method(name=name or method_name(closed_loop, finetune_decoder), config=config,
                   horizon=h, init=model.init, pretrain_loss=model.loss,
                   init_policy=init_policy, fewshot_loss=fewshot_loss,
                   init_carry=init_carry, act=act, fewshot_lr=fewshot_lr,
                   # the "*" variants pretrain exactly as the plain ones (registry names)
-                  pretrain_name="spirl-c" if closed_loop else "spirl")
+                  pretrain_name="spirl-c" if closed_loop else "spirl",
+                  # SPiRL-c alone: the skill agent's actor is the policy {"pi"}
+                  online_agent=online_agent if closed_loop and not finetune_decoder else None)
 
 
 __all__ = ["ENCODER_INPUTS", "SPiRL", "SPiRLConfig", "make_spirl", "make_spirl_method",
-           "merge_policy", "method_name"]
+           "make_spirl_skill_model", "merge_policy", "method_name"]
 
-
-def make_spirl_skill_model(config: SPiRLConfig = SPiRLConfig()):
-    """SPiRL-c's :class:`duskill_mjx.sac.SkillModel` for prior-regularized SAC (Table 2).
-
-    The high-level policy {"pi"} has the prior's architecture and starts as its copy (the
-    layout of this file's few-shot policy, so the warm-up applies as is); KL(pi || prior)
-    is closed form; the frozen closed-loop decoder's mean action is clipped to [-1, 1].
-    """
-    from duskill_mjx.sac import SkillModel
-
-    model = make_spirl(config, closed_loop=True)
-
-    def init_policy(skill_params):
-        return {"pi": skill_params["prior"]}
-
-    def sample_policy(policy, skill_params, obs, key):
-        pi = model.prior(merge_policy(skill_params, policy), obs)
-        prior = model.prior(jax.lax.stop_gradient(skill_params), obs)
-        z = gaussian_sample(key, pi)
-        return z, kl_diag_gaussian(pi.mean, pi.log_std, prior.mean, prior.log_std)
-
-    def mode_policy(policy, skill_params, obs):
-        return model.prior(merge_policy(skill_params, policy), obs).mean
-
-    def decode(skill_params, obs, z, k, key):
-        return jnp.clip(model.decode(skill_params, obs, z), -1.0, 1.0)
-
-    def anchor(skill_params, policy):
-        return {**skill_params, "prior": policy["pi"]}
-
-    def log_prob_policy(policy, skill_params, obs, z):
-        return gaussian_log_prob(model.prior(merge_policy(skill_params, policy), obs), z)
-
-    return SkillModel(config.horizon, config.latent, init_policy, sample_policy, mode_policy,
-                      decode, anchor, log_prob_policy)

@@ -1,0 +1,162 @@
+"""What online SAC acts with: an :class:`Agent`, at the action level or at the skill level.
+
+The SAC core (:mod:`duskill_mjx.sac`) and the online trainer (:mod:`duskill_mjx.online`)
+read nothing of a method but its Agent, which each method's file builds
+(``Method.online_agent``). Two kinds exist, differing only in what the actor outputs and
+what the temperature weighs:
+
+* **action level** (BC+SAC, :func:`make_action_agent`): the actor is a tanh-squashed
+  Gaussian over env actions, started from a BC policy; the regularizer is log pi(a | s)
+  (maximum entropy).
+* **skill level** (DuSkill, SPiRL-c; :func:`make_skill_agent`): the actor outputs a skill
+  latent z every h env steps, which a frozen skill decoder turns into actions; as in SPiRL
+  the regularizer is KL(pi(z | s) || p(z | s)) with the learned prior. The policy starts
+  from the prior. A pretrained skill model offers this through a :class:`SkillModel`.
+
+Shapes: B = batch, S = observation size, U = SAC action size (env action size A at the
+action level; latent size Z at the skill level), A = env action size.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from duskill_mjx.nets import Gaussian, GaussianMLP, gaussian_log_prob
+
+Params = Any
+
+
+class Agent(NamedTuple):
+    """What the SAC core and the online trainer need of a variant.
+
+    Attributes:
+      name: "action" or "skill".
+      horizon: env steps per decision (1, or the skill length h).
+      action_size: U, the SAC action's size.
+      sample(actor, frozen, obs (B, S), key) -> (u (B, U), c (B,)): a reparameterized
+        action and the regularizer c(s) (log pi(u | s), or KL(pi || prior)(s)).
+      mode(actor, frozen, obs (B, S)) -> u (B, U): the deterministic action (evaluation).
+      low_level(frozen, obs (B, S), u (B, U), k () int32 step within the decision, key)
+        -> a (B, A) in [-1, 1]: the env action at each of the ``horizon`` env steps.
+      log_prob(actor, frozen, obs (B, S), u (B, U)) -> (B,): log pi(u | s) of given actions
+        (the replayed ones, for the advantage-weighted actor update).
+    ``frozen`` is the pretrained model the agent reads and never trains (None at the
+    action level).
+    """
+
+    name: str
+    horizon: int
+    action_size: int
+    sample: Callable[..., Any]
+    mode: Callable[..., jax.Array]
+    low_level: Callable[..., jax.Array]
+    log_prob: Callable[..., jax.Array]
+
+
+# ---- action level ----------------------------------------------------------------------
+
+def tanh_gaussian_actor(action_size: int, hidden: int = 128, depth: int = 5,
+                        log_std_min: float = -5.0, log_std_max: float = 2.0) -> GaussianMLP:
+    """The action-level actor (and BC's policy): an MLP to a Gaussian over pre-tanh
+    actions, (..., S) -> Gaussian((..., A), (..., A)); a = tanh(x), x ~ N(mean, std)."""
+    return GaussianMLP(hidden, depth, action_size, log_std_min, log_std_max)
+
+
+def _log1m_tanh_sq(x: jax.Array) -> jax.Array:
+    """log(1 - tanh(x)^2), stable for large |x|: 2 (log 2 - x - softplus(-2x))."""
+    return 2.0 * (math.log(2.0) - x - jax.nn.softplus(-2.0 * x))
+
+
+def tanh_gaussian_sample(dist: Gaussian, key: jax.Array):
+    """(a (..., A) = tanh(x), log pi(a) (...)) for x ~ dist, reparameterized."""
+    x = dist.mean + jnp.exp(dist.log_std) * jax.random.normal(key, dist.mean.shape)
+    logp = gaussian_log_prob(dist, x) - jnp.sum(_log1m_tanh_sq(x), axis=-1)
+    return jnp.tanh(x), logp
+
+
+def tanh_gaussian_log_prob(dist: Gaussian, a: jax.Array, clip: float = 0.999) -> jax.Array:
+    """log pi(a) (...) of actions a (..., A) in [-1, 1] under tanh(N(mean, std)); a is
+    clipped to [-clip, clip] first, since saturated actions (+-1) have x = +-inf."""
+    a = jnp.clip(a, -clip, clip)
+    x = jnp.arctanh(a)
+    return gaussian_log_prob(dist, x) - jnp.sum(_log1m_tanh_sq(x), axis=-1)
+
+
+def make_action_agent(actor: GaussianMLP, action_size: int) -> Agent:
+    """The action-level (maximum-entropy) agent with the tanh-Gaussian ``actor`` module;
+    its params are the actor params (e.g. a BC policy's). Its SAC settings (the target
+    entropy among them) are :func:`duskill_mjx.sac.sac_hyper`'s."""
+
+    def sample(actor_params, frozen, obs, key):
+        return tanh_gaussian_sample(actor.apply({"params": actor_params}, obs), key)
+
+    def mode(actor_params, frozen, obs):
+        return jnp.tanh(actor.apply({"params": actor_params}, obs).mean)
+
+    def low_level(frozen, obs, u, k, key):
+        return u
+
+    def log_prob(actor_params, frozen, obs, u):
+        return tanh_gaussian_log_prob(actor.apply({"params": actor_params}, obs), u)
+
+    return Agent("action", 1, action_size, sample, mode, low_level, log_prob)
+
+
+# ---- skill level -----------------------------------------------------------------------
+
+class SkillModel(NamedTuple):
+    """The interface a pretrained skill model offers skill-level SAC (DuSkill's and SPiRL-c's
+    method files implement it): Z = latent size of the high-level action, h = ``horizon``.
+
+    Attributes:
+      horizon: h, env steps per skill.
+      latent_size: Z.
+      init_policy(skill_params) -> policy: the high-level policy, started from the prior.
+      sample_policy(policy, skill_params, obs (B, S), key) -> (z (B, Z), kl (B,)): a
+        reparameterized latent of pi(z | s) and KL(pi(. | s) || prior(. | s)) (closed form
+        where it exists, else an unbiased single-sample estimate using that z).
+      mode_policy(policy, skill_params, obs (B, S)) -> z (B, Z): pi's deterministic choice.
+      decode(skill_params, obs (B, S), z (B, Z), k () int32 in [0, h), key) -> a (B, A) in
+        [-1, 1]: the frozen decoder's action at step k of the skill, from the current state
+        (closed-loop decoders ignore k; an open-loop one would index its action sequence).
+      log_prob_policy(policy, skill_params, obs (B, S), z (B, Z)) -> (B,): log pi(z | s).
+    ``skill_params`` are never trained here (they sit behind ``stop_gradient``).
+    """
+
+    horizon: int
+    latent_size: int
+    init_policy: Callable[[Params], Params]
+    sample_policy: Callable[..., Any]
+    mode_policy: Callable[..., jax.Array]
+    decode: Callable[..., jax.Array]
+    log_prob_policy: Callable[..., jax.Array]
+
+
+def make_skill_agent(skill_model: SkillModel) -> Agent:
+    """The skill-level (prior-regularized, SPiRL) agent over ``skill_model``; its actor params
+    are the skill model's policy (from ``init_policy`` / few-shot warm-up). Its SAC settings
+    (the target KL among them) are :func:`duskill_mjx.sac.sac_hyper`'s."""
+    sg = jax.lax.stop_gradient
+
+    def sample(policy, skill_params, obs, key):
+        return skill_model.sample_policy(policy, sg(skill_params), obs, key)
+
+    def mode(policy, skill_params, obs):
+        return skill_model.mode_policy(policy, sg(skill_params), obs)
+
+    def low_level(skill_params, obs, z, k, key):
+        return skill_model.decode(sg(skill_params), obs, z, k, key)
+
+    def log_prob(policy, skill_params, obs, z):
+        return skill_model.log_prob_policy(policy, sg(skill_params), obs, z)
+
+    return Agent("skill", skill_model.horizon, skill_model.latent_size, sample, mode,
+                 low_level, log_prob)
+
+
+__all__ = ["Agent", "SkillModel", "make_action_agent", "make_skill_agent",
+           "tanh_gaussian_actor", "tanh_gaussian_log_prob", "tanh_gaussian_sample"]

@@ -1,0 +1,31 @@
+"""The on-device circular replay buffer (duskill_mjx/replay.py)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from duskill_mjx import replay
+
+
+def test_replay_inserts_wrap_and_sampling_sees_only_written_rows():
+    buf = replay.init(5, {"x": jnp.zeros(()), "v": jnp.zeros((2,))})
+    rows = lambda a: {"x": jnp.asarray(a, jnp.float32),
+                      "v": jnp.stack([jnp.asarray(a, jnp.float32)] * 2, -1)}
+    buf = replay.insert(buf, rows([1, 2, 3]))
+    assert int(buf.size) == 3 and int(buf.insert) == 3
+    got = replay.sample(buf, jax.random.PRNGKey(0), 500)
+    assert set(np.asarray(got["x"]).tolist()) == {1.0, 2.0, 3.0}
+    np.testing.assert_array_equal(got["v"][:, 0], got["x"])  # rows stay together
+    buf = replay.insert(buf, rows([4, 5, 6, 7]))  # wraps: 6 and 7 overwrite 1 and 2
+    np.testing.assert_array_equal(buf.data["x"], [6, 7, 3, 4, 5])
+    assert int(buf.size) == 5 and int(buf.insert) == 2
+    got = set(np.asarray(replay.sample(buf, jax.random.PRNGKey(1), 500)["x"]).tolist())
+    assert got == {3.0, 4.0, 5.0, 6.0, 7.0}
+    with pytest.raises(ValueError, match="capacity 5"):
+        replay.insert(buf, rows(np.arange(6)))
+    with pytest.raises(ValueError, match="capacity"):
+        replay.init(0, {"x": jnp.zeros(())})
+
+
+# ---- distributions -------------------------------------------------------------------------

@@ -1,0 +1,227 @@
+"""The ``online`` and ``table2`` commands: their flags (:func:`add_online_parsers`, which
+``train.cli`` calls with its subparsers), the parsing of their values into typed configs
+(:func:`parse_assignments`, :func:`online_config`, :func:`table2_config`) and their
+``cmd_`` functions."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+
+from duskill_base.files import write_text
+from duskill_base.xla import enable_compilation_cache
+from duskill_mjx.online_config import OnlineConfig
+from duskill_mjx.sac import SWEEPABLE, SACConfig
+from experts.suite import LEVELS
+from train.presets import SAC_PRESETS, sac_preset, tiny_preset
+from train.table2 import run_method, run_table2
+from train.table2_config import TABLE2_LEVELS, TABLE2_METHODS, Table2Config, level_targets
+from train.table2_report import fmt_mean_std, load_records, sweep_table
+
+# SACConfig's int fields (annotations are strings here: ``from __future__ import
+# annotations``); every other --sac / --sweep value is a float
+_INT_SAC = frozenset(f.name for f in dataclasses.fields(SACConfig) if f.type == "int")
+
+
+def _sac_value(name: str, text: str):
+    """A --sac / --sweep value of SACConfig field ``name`` (an int for its int fields, else
+    a float); ValueError naming both if ``name`` is no per-run SAC setting or ``text`` no
+    number."""
+    if name not in SWEEPABLE:
+        raise ValueError(f"unknown SAC setting {name!r}; known: {', '.join(SWEEPABLE)}")
+    integer = name in _INT_SAC
+    try:
+        return int(text) if integer else float(text)
+    except ValueError:
+        kind = "an int" if integer else "a number"
+        raise ValueError(f"{name}={text!r}: the value must be {kind}") from None
+
+
+def parse_assignments(items, many: bool) -> tuple:
+    """((name, value), ...) from ``--sac NAME=VALUE`` items, or ((name, (value, ...)), ...)
+    from ``--sweep NAME=V1,V2`` items (``many``).
+
+    Raises:
+      ValueError: an item without '=', an unknown name, a value that is no number, or a
+        name given twice.
+    """
+    out, seen = [], set()
+    for item in items or ():
+        name, eq, text = item.partition("=")
+        name = name.strip().replace("-", "_")
+        if not eq or not text.strip():
+            raise ValueError(f"{item!r}: expected NAME=VALUE" + (",VALUE..." if many else ""))
+        if name in seen:
+            raise ValueError(f"{name} is given twice")
+        seen.add(name)
+        if many:
+            out.append((name, tuple(_sac_value(name, t.strip()) for t in text.split(","))))
+        else:
+            out.append((name, _sac_value(name, text.strip())))
+    return tuple(out)
+
+
+def online_config(args: argparse.Namespace, base: OnlineConfig) -> OnlineConfig:
+    """``base`` with the command's OnlineConfig flags, ``--sac-preset`` and ``--sac``
+    settings applied."""
+    over = {}
+    for arg, field in (("env_steps", "total_env_steps"), ("num_envs", "num_envs"),
+                       ("chunk_env_steps", "chunk_env_steps"), ("eval_envs", "eval_envs"),
+                       ("max_steps", "max_steps"), ("sample_steps", "sample_steps"),
+                       ("warmup_steps", "warmup_steps"), ("updates", "updates_per_iteration")):
+        v = getattr(args, arg, None)
+        if v is not None:
+            over[field] = v
+    # the preset first, so that a --sac item overrides one of its settings
+    sac = sac_preset(getattr(args, "sac_preset", "paper"), base.sac)
+    over["sac"] = dataclasses.replace(sac, **dict(parse_assignments(getattr(args, "sac", None),
+                                                                    many=False)))
+    return dataclasses.replace(base, **over)
+
+
+def table2_config(args: argparse.Namespace, methods, levels, targets=None) -> Table2Config:
+    """The Table2Config of a command's flags (``--tiny``: :func:`train.presets.tiny_preset`
+    under them) for ``methods`` at ``levels`` (``targets``: target names, None: all)."""
+    preset = tiny_preset() if args.tiny else {}
+    online = online_config(args, preset.get("online", OnlineConfig()))
+    return Table2Config(
+        data=args.data, out=args.out, methods=tuple(methods), levels=tuple(levels),
+        targets=targets,
+        targets_per_level=(preset.get("targets_per_level") if getattr(args, "targets_per_level",
+                                                                        None) is None
+                           else args.targets_per_level),
+        seeds=args.seeds, seed=args.seed,
+        pretrain_steps=args.pretrain_steps or preset.get("pretrain_steps"),
+        pretrain_chunk=args.pretrain_chunk or preset.get("pretrain_chunk", 5000),
+        models=args.models or None, model_configs=preset.get("model_configs", ()),
+        online=online, checkpoint_every=args.checkpoint_every,
+        sweep=parse_assignments(getattr(args, "sweep", None), many=True))
+
+
+def cmd_online(args) -> int:
+    """``duskill-mjx online``: one method on one target, N seeds vmapped."""
+    try:
+        cfg = table2_config(args, [args.method], [args.level],
+                             targets=(args.target,) if args.target else None)
+        if not args.target:
+            cfg = dataclasses.replace(cfg, targets_per_level=1)
+        args.target = level_targets(cfg)[args.level][0].name
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    enable_compilation_cache()
+    try:
+        rec = run_method(cfg, args.method.lower(), log=lambda m: print(m, flush=True))
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"error: {e}") from None
+    folder = os.path.join(cfg.out, "online", args.method.lower())
+    if cfg.sweep:
+        table = sweep_table(rec, args.level)
+        write_text(os.path.join(folder, "sweep.md"), table)
+        print(table, end="")
+    c = rec["levels"][args.level]
+    print(f"{rec['column']} on {args.target} ({args.level}): {fmt_mean_std(c['mean'], c['std'])} "
+          f"stages after {rec['env_steps'][-1]} env steps"
+          + (" (the sweep's first variant)" if cfg.sweep else "")
+          + f"; {os.path.join(folder, 'result.json')}")
+    return 0
+
+
+def cmd_table2(args) -> int:
+    """``duskill-mjx table2``: Table 2 (speed; Source and Target) for each method."""
+    try:
+        cfg = table2_config(args, args.methods, TABLE2_LEVELS)
+        level_targets(cfg)
+        load_records(cfg, args.records)  # refused before any work
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    enable_compilation_cache()
+    try:
+        run_table2(cfg, log=lambda m: print(m, flush=True), records=args.records)
+    except (ValueError, FileNotFoundError) as e:
+        raise SystemExit(f"error: {e}") from None
+    with open(os.path.join(cfg.out, "table2.md")) as f:
+        print(f.read())
+    print(f"wrote table2.md, table2.csv, curves.csv, curves.png, table2.json to {cfg.out}")
+    return 0
+
+
+def common_args(p: argparse.ArgumentParser) -> None:
+    """The flags ``online`` and ``table2`` share."""
+    p.add_argument("--data", required=True, help="dataset folder (from `duskill-mjx datasets`)")
+    p.add_argument("--seeds", type=int, default=3, help="seeds per target (default 3)")
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--models", default="", help="a Table-1 output folder: reuse its "
+                   "models/<method>/speed_<level> pretrained parameters instead of pretraining")
+    p.add_argument("--pretrain-steps", type=int, default=0, help="default: the method's (1e5)")
+    p.add_argument("--pretrain-chunk", type=int, default=0, help="default 5000")
+    p.add_argument("--env-steps", type=int, default=None, help="env steps per run (3e5)")
+    p.add_argument("--num-envs", type=int, default=None, help="training envs per run (50)")
+    p.add_argument("--chunk-env-steps", type=int, default=None,
+                   help="env steps between evaluations/checkpoints (50000)")
+    p.add_argument("--eval-envs", type=int, default=None, help="evaluation episodes (10)")
+    p.add_argument("--max-steps", type=int, default=None, help="episode cap (env's 3000)")
+    p.add_argument("--sample-steps", type=int, default=None,
+                   help="DuSkill decoder sampler steps (default: the full K = 50)")
+    p.add_argument("--warmup-steps", type=int, default=None, help="warm-up updates (1000)")
+    p.add_argument("--updates", type=int, default=None, help="SAC updates per iteration")
+    p.add_argument("--checkpoint-every", type=int, default=1, help="chunks between checkpoints")
+    p.add_argument("--sac-preset", default="paper", choices=list(SAC_PRESETS),
+                   help="a bundle of SAC settings, applied before --sac: paper (the default, "
+                   "the paper's SAC) or awac (" + ", ".join(
+                       f"{k}={v:g}" for k, v in SAC_PRESETS["awac"].items())
+                   + ": the setting of the published Table 2)")
+    p.add_argument("--sac", action="append", metavar="NAME=VALUE",
+                   help="a SAC setting for every run (repeatable): "
+                   + ", ".join(SWEEPABLE))
+    p.add_argument("--sweep", action="append", metavar="NAME=V1,V2",
+                   help="run every combination of these SAC settings side by side in one "
+                        "program, the same seeds in each (repeatable; names as --sac); "
+                        "writes sweep.md (online) or sweep_<method>.md (table2), and the "
+                        "tables and curves show the first combination")
+    p.add_argument("--tiny", action="store_true", help="CPU smoke-test preset: tiny networks, "
+                   "80 env steps, 40-step episodes, 1 target per level (not a result)")
+
+
+def add_online_parsers(subparsers) -> None:
+    """Registers ``online`` and ``table2`` on the CLI's subparsers (the object
+    ``ArgumentParser.add_subparsers`` returns)."""
+    o = subparsers.add_parser(
+        "online", help="online SAC from a pretrained model on one target",
+        description="Pretrains the method on DATA/speed/<level>/train.npz (or reuses "
+        "--models), warms its policy up on one trajectory of the target's few-shot set, then "
+        "trains it online with SAC in MJX (skill level with the KL to the priors for DuSkill, "
+        "action level for BC), N seeds vmapped in one program; evaluations every "
+        "--chunk-env-steps. Running it again on the same --out resumes.")
+    common_args(o)
+    o.add_argument("--method", default="duskill", choices=list(TABLE2_METHODS))
+    o.add_argument("--level", default="level3", choices=list(LEVELS))
+    o.add_argument("--target", default="",
+                   help="few-shot config name of the level, e.g. puck-button-drawer-door_0-6-2-2 "
+                        "(default: the level's first)")
+    o.add_argument("--out", default="out/online", help="run folder (default %(default)s)")
+    o.set_defaults(func=cmd_online)
+
+    t = subparsers.add_parser(
+        "table2", help="the paper's Table 2 (online RL, speed) and learning curves",
+        description="For each method (default BC+SAC and DuSkill): pretraining on the source "
+        "and Level-3 training sets (or --models), then every online run (both levels x their "
+        "few-shot targets x seeds) in one program; writes table2.md/.csv with the paper's "
+        "numbers, curves.csv/.png (evaluation vs env steps) and table2.json. Resumes from "
+        "--out.")
+    common_args(t)
+    t.add_argument("--methods", nargs="+", default=list(TABLE2_METHODS),
+                   choices=list(TABLE2_METHODS))
+    t.add_argument("--targets-per-level", type=int, default=None,
+                   help="run only each level's first N few-shot targets (default: all, "
+                        "Source 3 and Level 3 9)")
+    t.add_argument("--records", nargs="+", default=[], metavar="RESULT_JSON",
+                   help="finished methods' records made elsewhere (another call's or "
+                        "machine's online/<method>/result.json), used instead of computing "
+                        "those methods; each must match this run's settings")
+    t.add_argument("--out", default="out/table2", help="output folder (default %(default)s)")
+    t.set_defaults(func=cmd_table2)
+
+
+__all__ = ["add_online_parsers", "cmd_online", "cmd_table2", "common_args", "online_config",
+           "parse_assignments", "table2_config"]
