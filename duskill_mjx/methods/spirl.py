@@ -23,8 +23,8 @@ same scale as DuSkill's noise-prediction L_rec, so beta means the same in both. 
 stop-gradient keeps the prior's KL off the encoder (SPiRL's sg).
 
 Few-shot: the policy pi(z | s_t) starts from the prior and is trained with L_rec of the
-demo windows, z ~ pi(. | s_t) reparameterized, through the frozen decoder (as
-:mod:`duskill_mjx.fewshot` does for DuSkill); the "*" variants put a copy of the decoder in
+demo windows, z ~ pi(. | s_t) reparameterized, through the frozen decoder (as DuSkill's
+few-shot does); the "*" variants put a copy of the decoder in
 the policy and train it too. Acting: every h steps (t % h == 0) z ~ pi(. | s_t); the open
 loop plays action t % h of the window decoded from z, the closed loop decodes a_t =
 dec(s_t, z) at every step (the decoder's mean, clipped to [-1, 1]).
