@@ -2,7 +2,9 @@
 
 For each domain type and i, j in {0, 2, 4, 6, 8} (all four stages at that omega),
 ``--episodes`` randomized episodes over the paper's source sequences; reports the mean
-stages completed (0..4). The diagonal is the matched expert's success.
+stages completed (0..4). The diagonal is the matched expert's success. Writes
+domain_matrix.json and .md, and the heat map domain_matrix.png with a PDF beside it
+(:func:`train.plots.domain_matrix_figure`, from the JSON record).
 
   python benchmarks/domain_matrix.py --episodes 32 --out benchmarks/results
 """
@@ -21,6 +23,7 @@ from report import add_out_arguments, publish, refuse_overwrite  # benchmarks/re
 
 import envs
 from experts.generate import make_episode_runner
+from train.plots import domain_matrix_figure, save_figure
 
 SOURCE_SEQUENCES = (
     "puck-door-button-drawer", "puck-drawer-door-button", "drawer-puck-door-button",
@@ -29,39 +32,14 @@ SOURCE_SEQUENCES = (
 OMEGAS = (0.0, 2.0, 4.0, 6.0, 8.0)
 
 
-def heatmap(matrices: dict, path: str, device: str, cell: int = 56) -> None:
-    """One heat map per domain (rows: expert omega, columns: domain omega), 0..4 stages."""
-    from PIL import Image, ImageDraw
-
-    n = len(OMEGAS)
-    pad, top = 40, 40
-    width = len(matrices) * (n * cell + 2 * pad)
-    img = Image.new("RGB", (width, n * cell + top + pad + 20), "white")
-    draw = ImageDraw.Draw(img)
-    for m_i, (name, mat) in enumerate(matrices.items()):
-        x0 = m_i * (n * cell + 2 * pad) + pad
-        draw.text((x0, 8), f"{name}: stages completed", fill="black")
-        for i, j in itertools.product(range(n), range(n)):
-            v = float(mat[i, j]) / 4.0
-            color = (int(255 * (1 - v)), int(90 + 140 * v), int(255 * (1 - v) * 0.6 + 60 * v))
-            box = [x0 + j * cell, top + i * cell, x0 + (j + 1) * cell - 2, top + (i + 1) * cell - 2]
-            draw.rectangle(box, fill=color)
-            draw.text((box[0] + 12, box[1] + cell // 2 - 6), f"{mat[i, j]:.2f}", fill="black")
-        for k, o in enumerate(OMEGAS):
-            draw.text((x0 + k * cell + cell // 2 - 4, top + n * cell + 2), f"{o:g}", fill="black")
-            draw.text((x0 - 14, top + k * cell + cell // 2 - 6), f"{o:g}", fill="black")
-        draw.text((x0, top + n * cell + 16), "domain omega ->  (rows: expert omega)", fill="black")
-    draw.text((4, img.height - 12), device, fill="gray")
-    img.save(path)
-
-
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", type=int, default=32, help="episodes per (domain, i, j) cell")
     p.add_argument("--domains", nargs="+", default=list(envs.DOMAINS), choices=envs.DOMAINS)
     add_out_arguments(p, default="benchmarks/results")
     args = p.parse_args()
-    refuse_overwrite(p, args, "domain_matrix.json", "domain_matrix.md", "domain_matrix.png")
+    refuse_overwrite(p, args, "domain_matrix.json", "domain_matrix.md", "domain_matrix.png",
+                     "domain_matrix.pdf")
     env = envs.MultiStageEnv()
     cfg = env.config
     ids = [envs.parse_domain(d) for d in args.domains]
@@ -102,8 +80,7 @@ def main():
         for i in range(5):
             lines.append(f"| {OMEGAS[i]:g} | " + " | ".join(f"{mat[i, j]:.2f}" for j in range(5)) + " |")
     os.makedirs(args.out, exist_ok=True)
-    heatmap({n: np.asarray(m["stages_completed"]) for n, m in out["matrices"].items()},
-            os.path.join(args.out, "domain_matrix.png"), out["device"])
+    save_figure(domain_matrix_figure(out), os.path.join(args.out, "domain_matrix.png"))
     publish(args.out, "domain_matrix", out, lines)
 
 

@@ -34,6 +34,19 @@ def test_probe_separates_linear_clusters():
     assert r["n_train"] + r["n_test"] == 900 and r["n_test"] == 270
 
 
+def test_probe_recovers_labels_that_are_a_linear_function_of_z():
+    """Labels argmax(z W + b) of a random W: a linear probe holds them exactly, bar the
+    points next to a class boundary; the same labels shuffled across z are at chance."""
+    rng = np.random.default_rng(6)
+    z = rng.normal(size=(1500, 6)).astype(np.float32)
+    y = np.argmax(z @ rng.normal(size=(6, 4)) + rng.normal(size=4) * 0.3, axis=1)
+    r = probes.probe_accuracy(z, y, jax.random.PRNGKey(2), config=probes.ProbeConfig(l2=1e-5))
+    assert r["test_accuracy"] > 0.95 and r["train_accuracy"] > 0.95, r
+    assert r["iterations"] is not None and r["iterations"] < 1000  # L-BFGS converged
+    shuffled = probes.probe_accuracy(z, rng.permutation(y), jax.random.PRNGKey(2))
+    assert shuffled["test_accuracy"] < shuffled["chance"] + 0.06, shuffled
+
+
 def test_probe_on_random_labels_is_near_chance():
     rng = np.random.default_rng(1)
     x = rng.normal(size=(1200, 16)).astype(np.float32)
@@ -51,6 +64,8 @@ def test_single_class_label_reports_none_and_bad_input_raises():
         probes.probe_accuracy(x, np.full(20, 5), jax.random.PRNGKey(0), num_classes=5)
     with pytest.raises(ValueError, match="test_fraction"):
         probes.ProbeConfig(test_fraction=1.0)
+    with pytest.raises(ValueError, match="max_iter"):
+        probes.ProbeConfig(max_iter=0)
     with pytest.raises(ValueError, match="not one of"):
         probes.omega_class([4.0, 3.0])
 
@@ -60,6 +75,12 @@ def test_grouped_split_keeps_groups_whole():
     train, test = probes.split_indices(jax.random.PRNGKey(3), 70, 0.3, groups)
     assert np.intersect1d(groups[train], groups[test]).size == 0
     assert np.unique(groups[test]).size == 3 and train.size + test.size == 70
+    again = probes.split_indices(jax.random.PRNGKey(3), 70, 0.3, groups)
+    other = probes.split_indices(jax.random.PRNGKey(4), 70, 0.3, groups)
+    np.testing.assert_array_equal(again[1], test)  # one key, one split
+    assert not np.array_equal(other[1], test)
+    train, test = probes.split_indices(jax.random.PRNGKey(3), 10, 0.3)
+    assert test.size == 3 and np.union1d(train, test).tolist() == list(range(10))
 
 
 def test_window_labels_drop_rule():
@@ -87,7 +108,7 @@ def test_probe_embeddings_tells_which_latent_holds_which_label():
 
 def test_tsne_and_pca_keep_clusters_apart():
     x, y = _clusters(120, 3, 10, seed=5, spread=4.0)
-    for xy in (np.asarray(probes.tsne_2d(x, perplexity=15.0, steps=400)),
+    for xy in (np.asarray(probes.tsne_2d(x, perplexity=15.0, max_iter=400)),
                np.asarray(probes.pca_2d(x))):
         assert xy.shape == (120, 2) and np.all(np.isfinite(xy))
         d = np.sum((xy[:, None] - xy[None]) ** 2, -1)
@@ -96,50 +117,8 @@ def test_tsne_and_pca_keep_clusters_apart():
         assert np.mean(y[nearest] == y[:, None]) > 0.95
     with pytest.raises(ValueError, match="perplexity"):
         probes.tsne_2d(x, perplexity=50.0)
-
-
-def _walks(trajectories=100, steps=20, dim=32, offset=5.0, seed=0):
-    """Encoder-mean-like points: overlapping windows' means drift slowly along each
-    trajectory, away from the origin (where float32 distances cancel)."""
-    rng = np.random.default_rng(seed)
-    start = rng.normal(size=(trajectories, 1, dim)) * 3 + offset
-    drift = np.cumsum(0.05 * rng.normal(size=(trajectories, steps, dim)), axis=1)
-    return (start + drift).reshape(-1, dim).astype(np.float32)
-
-
-def test_tsne_matmuls_ask_for_full_float32():
-    """A GPU runs a default-precision float32 matmul in TF32, which moves the layout away
-    from a CPU's (and, with the map's distances unclamped, flung points out or made them
-    NaN on the H100/H200). So every matmul of the program asks for HIGHEST (no TF32 on a
-    CPU to show the difference; the gpu test below checks the layout there)."""
-    text = str(jax.make_jaxpr(
-        lambda x, y0: probes._tsne(x, y0, 2.0, 3, 12.0, 1, 50.0))(jnp.ones((8, 3)),
-                                                                 jnp.ones((8, 2))))
-    dots = text.count("dot_general[")
-    assert dots >= 3
-    assert text.count("precision=(Precision.HIGHEST, Precision.HIGHEST)") == dots
-
-
-def test_probe_fit_matmuls_ask_for_full_float32():
-    """The probe's fit (forward and gradient) asks for HIGHEST too, so that its accuracy on
-    a GPU is not a TF32 one."""
-    text = str(jax.make_jaxpr(
-        lambda x: probes.fit_logistic(x, jnp.zeros(8, jnp.int32), jnp.ones(8), num_classes=3,
-                                      l2=1e-3, lr=0.1, steps=2))(jnp.ones((8, 3))))
-    dots = text.count("dot_general[")
-    assert dots >= 2  # the logits and their gradient
-    assert text.count("precision=(Precision.HIGHEST, Precision.HIGHEST)") == dots
-
-
-@pytest.mark.gpu
-def test_tsne_on_the_gpu_keeps_every_point_near_the_layout():
-    """On a GPU, TF32 matmuls and unclamped map distances put points 10^3 units out or
-    NaN; on a CPU the same kind of data spreads to a radius of about 40 to 70 with no
-    stragglers, and so must it on a GPU."""
-    y = np.asarray(probes.tsne_2d(_walks(), perplexity=30.0))
-    assert np.all(np.isfinite(y))
-    r = np.linalg.norm(y - np.median(y, axis=0), axis=1)
-    assert r.max() < 3.0 * np.percentile(r, 50), (np.percentile(r, [50, 99, 100]))
+    with pytest.raises(ValueError, match="max_iter"):
+        probes.tsne_2d(x, max_iter=100)
 
 
 def _staged_dataset(n=8, stage_len=10, tail=4, seed=0, cfg=TINY):
@@ -172,7 +151,7 @@ def test_sample_windows_are_distinct_and_inside_episodes():
         traj[5], start[5]:start[5] + 4])
 
 
-def test_report_writes_three_files_and_refuses_to_overwrite(tmp_path):
+def test_report_writes_its_files_and_refuses_to_overwrite(tmp_path):
     data = _staged_dataset()
     params = jax.jit(make_duskill(TINY).init)(jax.random.PRNGKey(0))
     out = str(tmp_path / "emb")
@@ -198,6 +177,16 @@ def test_report_writes_three_files_and_refuses_to_overwrite(tmp_path):
     assert img.size[0] > 800 and img.size[1] > 400
     arr = np.asarray(img.convert("RGB")).reshape(-1, 3)
     assert len(np.unique(arr, axis=0)) > 8  # points of several colours were drawn
+    assert open(os.path.join(out, "embeddings.pdf"), "rb").read(5) == b"%PDF-"
+    # The record keeps the points, so the figure can be drawn again from the JSON alone.
+    pts = saved["points"]
+    assert len(pts["xy_rho"]) == len(pts["subtask"]) == saved["windows"]
+    assert set(pts["omega"]) <= set(probes.OMEGA_CLASSES)
+    assert [sum(s == i for s in pts["subtask"]) for i in range(4)] == list(
+        saved["subtask_counts"].values())
+    from train.plots import embedding_figure, figure_bytes
+
+    assert figure_bytes(embedding_figure(saved)) == figure_bytes(embedding_figure(rep))
 
     before = os.path.getmtime(os.path.join(out, "embeddings.json"))
     with pytest.raises(FileExistsError, match="exists"):

@@ -94,15 +94,19 @@ def test_curves_draw_every_band_under_every_line():
     2.0 lies inside SPiRL-c's band (2.5 +- 1) and keeps its own colour."""
     import io
 
+    import numpy as np
+    from matplotlib.colors import to_rgb
     from PIL import Image
 
-    from train.plots import _COLORS, draw_curves
+    from train.plots import METHOD_COLORS, figure_bytes, learning_curves_figure
 
-    pts = lambda m, s: [(x, m, s) for x in (0, 10, 20)]  # noqa: E731
-    series = [("DuSkill", "level3", pts(2.0, 0.0)), ("SPiRL-c", "level3", pts(2.5, 1.0))]
-    png = draw_curves(series, ["t"], ["level3"], 20, x_ticks=[0, 10, 20])
-    img = Image.open(io.BytesIO(png)).convert("RGB")
-    w, h = img.size
-    # the panel's plot box: x from 55 to w - 15, y from 46 (stage 4) to h - 50 (stage 0)
-    x, y = (55 + w - 15) // 2 + 7, round(h - 50 - (h - 50 - 46) * 2.0 / 4.0)
-    assert img.getpixel((x, y)) == _COLORS["DuSkill"]
+    pts = lambda m, s: [{"mean": m, "std": s} for _ in range(3)]  # noqa: E731
+    records = [{"column": col, "env_steps": [0, 10, 20],
+                "levels": {"level3": {"row": "t", "curve": pts(m, s)}}}
+               for col, m, s in (("DuSkill", 2.0, 0.0), ("SPiRL-c", 2.5, 1.0))]
+    fig = learning_curves_figure(records)
+    img = Image.open(io.BytesIO(figure_bytes(fig))).convert("RGB")
+    # the pixel of DuSkill's line at x = 15, in the PNG's pixels (top-left origin)
+    x, y = fig.get_axes()[0].transData.transform((15, 2.0)) * img.size[0] / fig.bbox.width
+    got = np.asarray(img.getpixel((int(x), int(img.size[1] - y))))
+    np.testing.assert_allclose(got, np.asarray(to_rgb(METHOD_COLORS["DuSkill"])) * 255, atol=3)

@@ -1,12 +1,13 @@
 """Embedding report of a pretrained DuSkill: the paper's embedding figure and probe numbers.
 
 :func:`embedding_report` draws windows of a dataset without replacement, encodes them
-with the posterior means of q_rho and q_sigma, projects each embedding to 2-D (exact
-t-SNE by default, or PCA), draws ``embeddings.png`` (z_rho coloured by sub-task, z_sigma
-by omega; :func:`train.plots.draw_embedding_figure`) and scores linear probes
+with the posterior means of q_rho and q_sigma, projects each embedding to 2-D
+(scikit-learn's t-SNE by default, or PCA), draws ``embeddings.png`` and ``.pdf`` (z_rho
+coloured by sub-task, z_sigma by omega; :func:`train.plots.embedding_figure`, from the
+points kept in the record) and scores linear probes
 (:mod:`duskill_mjx.probes`) that predict sub-task and omega from each embedding, with
-whole trajectories held out. It writes ``embeddings.png``, ``embeddings.json`` and
-``embeddings.md`` atomically into ``out_dir`` and refuses to replace them unless asked.
+whole trajectories held out. It writes ``embeddings.png``, ``.pdf``, ``.json`` and
+``.md`` atomically into ``out_dir`` and refuses to replace them unless asked.
 
 :func:`load_pretrained` restores one seed's parameters from a ``duskill-mjx pretrain``
 checkpoint.
@@ -24,16 +25,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from duskill_base.files import write_bytes, write_text
+from duskill_base.files import write_text
 from duskill_mjx import probes
 from duskill_mjx.config import DuSkillConfig, is_positive_int
 from duskill_mjx.data import DeviceDataset, window_counts
 from duskill_mjx.duskill import make_duskill
 from envs.tasks import SUBTASKS
-from train.plots import draw_embedding_figure, png_bytes
+from train.plots import embedding_figure, embedding_points, save_figure
 from train.pretrain import load_pretrained as load_checkpoint
 
-OUTPUT_FILES = ("embeddings.png", "embeddings.json", "embeddings.md")
+OUTPUT_FILES = ("embeddings.png", "embeddings.pdf", "embeddings.json", "embeddings.md")
 PROJECTIONS = ("tsne", "pca")
 DOMAIN_NAMES = ("speed", "energy", "wind")  # envs.tasks.DOMAINS, ids 0..2
 
@@ -100,8 +101,8 @@ def _markdown(report: dict) -> str:
         f"({report['windows_drawn']} drawn without replacement, {report['dropped']} dropped "
         "for having no active sub-task or crossing a stage boundary), encoded with the "
         "posterior means of q_rho and q_sigma. Linear probe: multinomial logistic "
-        f"regression (L2 {report['probe_config']['l2']:g}, standardized inputs, "
-        f"{report['probe_config']['steps']} full-batch Adam steps) on "
+        f"regression (scikit-learn, L-BFGS; L2 {report['probe_config']['l2']:g} on the mean "
+        "cross-entropy, standardized inputs) on "
         f"{p['details']['subtask_from_z_rho']['n_train']} training windows, scored on "
         f"{p['details']['subtask_from_z_rho']['n_test']} windows of held-out trajectories "
         f"({report['probe_config']['test_fraction']:.0%} of the trajectories). Chance is "
@@ -124,7 +125,7 @@ def _markdown(report: dict) -> str:
         "expected to be high; sub-task from z_rho high and omega from z_rho near chance "
         "is what disentanglement predicts.",
         "",
-        f"Figure `embeddings.png`: {report['projection_name']} of each embedding; left "
+        f"Figure `embeddings.png` (`.pdf`): {report['projection_name']} of each embedding; left "
         "z_rho coloured by sub-task, right z_sigma coloured by omega.",
         "",
     ]
@@ -147,7 +148,7 @@ def embedding_report(model_config: DuSkillConfig, params: Any, dataset: DeviceDa
       key: PRNG key (window draw, encoder noise is not used: posterior means).
       windows: windows to draw (without replacement; fewer if the data hold fewer).
       title: figure title and report heading.
-      projection: 'tsne' (exact, <= probes.TSNE_MAX_POINTS windows) or 'pca'.
+      projection: 'tsne' (<= probes.TSNE_MAX_POINTS windows) or 'pca'.
       overwrite: replace existing output files.
       traj_domain: optional (N,) domain id per trajectory; with >= 2 domains the report
         adds probes of the domain type.
@@ -219,16 +220,10 @@ def embedding_report(model_config: DuSkillConfig, params: Any, dataset: DeviceDa
     zr, zs = z_rho[keep], z_sigma[keep]
     xy_rho, xy_sigma = _project(zr, projection), _project(zs, projection)
     if projection == "tsne" and zr.shape[0] >= 4:
-        projection_name = (f"exact t-SNE (perplexity {max(min(30.0, (zr.shape[0] - 1) / 3), 1.0):g}"
-                           ", PCA init)")
+        projection_name = (f"t-SNE (perplexity {max(min(30.0, (zr.shape[0] - 1) / 3), 1.0):g}"
+                           ", PCA init, scikit-learn)")
     else:
         projection_name = "PCA (first two components)"
-    captions = (f"probe: sub-task {fmt_score(result['subtask_from_z_rho'])}, omega "
-                f"{fmt_score(result['omega_from_z_rho'])}",
-                f"probe: sub-task {fmt_score(result['subtask_from_z_sigma'])}, omega "
-                f"{fmt_score(result['omega_from_z_sigma'])}")
-    image = draw_embedding_figure(xy_rho, sub_label[keep], xy_sigma, om_label[keep],
-                                  title or "DuSkill embeddings", captions)
 
     report = {
         "title": title,
@@ -248,9 +243,12 @@ def embedding_report(model_config: DuSkillConfig, params: Any, dataset: DeviceDa
         "probe_config": dataclasses.asdict(probe_config),
         "model": dataclasses.asdict(model_config),
         "source": dict(extra or {}),
+        "points": embedding_points(xy_rho, xy_sigma, sub_label[keep], om_label[keep],
+                                   None if traj_domain is None
+                                   else np.asarray(traj_domain)[traj][keep]),
     }
     os.makedirs(out_dir, exist_ok=True)
-    write_bytes(paths["embeddings.png"], png_bytes(image))
+    save_figure(embedding_figure(report), paths["embeddings.png"])
     write_text(paths["embeddings.json"], json.dumps(report, indent=1, default=str) + "\n")
     write_text(paths["embeddings.md"], _markdown(report))
     return report

@@ -14,7 +14,7 @@ Layout of ``out``::
     table3.{md,csv,json}           Table 3 (DU, HDU, DuSkill at Level 3)
     table2/                        Table 2 and its learning curves (train.table2)
     curves/                        each method's curve points, cached like the cells
-    fewshot_curve.{csv,json,png}   stages completed against few-shot trajectories
+    fewshot_curve.{csv,json,png,pdf}  stages completed against few-shot trajectories
     reproduce.json                 what ran, on which card, how long each part took
 """
 
@@ -28,13 +28,13 @@ from typing import Callable, Optional
 
 import jax
 
-from duskill_base.files import jsonable, read_json, sha256_file, write_bytes, write_json, write_text
+from duskill_base.files import jsonable, read_json, sha256_file, write_json, write_text
 from duskill_mjx.methods import TABLE1_METHODS, TABLE3_METHODS
 from experts import suite
 from experts.manifest import find_entry, manifest_path, read_manifest
 from train.cells import load_cell
 from duskill_mjx.online_config import OnlineConfig
-from train.plots import draw_curves
+from train.plots import fewshot_curve_figure, save_figure
 from train.presets import CPU_TABLE2, check_table_preset, curve_shots, table_preset, tiny_preset
 from train.presets import sac_preset as apply_sac_preset  # the name sac_preset is reproduce's
 from train.table1 import fewshot_curve, missing_cells, run_method, run_table
@@ -171,7 +171,7 @@ def cached_curve(cfg: TableConfig, name: str, shots_data: str, shots,
 
 
 def write_curve(out: str, curves: list[dict], shots) -> None:
-    """fewshot_curve.csv / .json / .png from :func:`train.table1.fewshot_curve` records."""
+    """fewshot_curve.csv / .json / .png / .pdf from :func:`train.table1.fewshot_curve` records."""
     rows = ["method,domain,level,trajectories,mean,std,seeds,device"]
     for c in curves:
         for k, (m, s) in c["curve"].items():
@@ -179,11 +179,7 @@ def write_curve(out: str, curves: list[dict], shots) -> None:
                         f"{c['seeds']},{c['device']}")
     write_text(os.path.join(out, "fewshot_curve.csv"), "\n".join(rows) + "\n")
     write_json(os.path.join(out, "fewshot_curve.json"), curves)
-    series = [(c["method"], c["level"], [(k, m, s) for k, (m, s) in c["curve"].items()])
-              for c in curves]
-    png = draw_curves(series, ["few-shot imitation, speed"], [curves[0]["level"]],
-                      max(shots), x_label="few-shot trajectories", x_ticks=sorted(shots))
-    write_bytes(os.path.join(out, "fewshot_curve.png"), png)
+    save_figure(fewshot_curve_figure(curves), os.path.join(out, "fewshot_curve.png"))
 
 
 
