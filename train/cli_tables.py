@@ -216,9 +216,9 @@ def add_embeddings_parser(subparsers) -> argparse.ArgumentParser:
         "embeddings", help="embedding figure and linear probes of a pretrained DuSkill",
         description="Encodes windows of DATA/{domain}/{level}/train.npz with a pretrained "
         "DuSkill (posterior means), draws OUT/embeddings.png (z_rho by sub-task, z_sigma by "
-        "omega; scikit-learn's t-SNE or PCA) and writes linear-probe accuracies of sub-task and omega "
-        "from each embedding to OUT/embeddings.json and OUT/embeddings.md. Several --domain "
-        "values are concatenated and add a domain-type probe.")
+        "omega; scikit-learn's t-SNE or PCA) and writes linear-probe accuracies of sub-task "
+        "and omega from each embedding to OUT/embeddings.json and OUT/embeddings.md. Several "
+        "--domain values are concatenated and add a domain-type probe.")
     e.add_argument("--checkpoint", required=True,
                    help="a `duskill-mjx pretrain` run folder (or its checkpoints folder)")
     e.add_argument("--data", required=True, help="dataset folder (from `duskill-mjx datasets`)")
