@@ -55,7 +55,10 @@ def test_resume_equals_uninterrupted(tmp_path, uninterrupted):
     msgs = []
     resumed, logs = pretrain(TINY, data, PretrainConfig(chunk=4, seeds=2, **ckpt), log=msgs.append)
     assert any("resumed from step 8" in m for m in msgs)
-    assert [r["step"] for r in logs] == [12]
+    # the whole run's rows: the checkpoint's, then this call's, as the uninterrupted run's
+    assert [r["step"] for r in logs] == [4, 8, 12]
+    assert ([{k: v for k, v in r.items() if k != "wall_s"} for r in logs]
+            == [{k: v for k, v in r.items() if k != "wall_s"} for r in uninterrupted[1]])
     for a, b in zip(_leaves(full), _leaves(resumed)):
         np.testing.assert_array_equal(a, b)
     # placed as the fresh run's state (orbax restores committed arrays), so the resumed
@@ -89,7 +92,7 @@ def test_moved_checkpoint_resumes(tmp_path):
     _, logs = pretrain(TINY, data, PretrainConfig(chunk=4, seeds=2, checkpoint_dir=moved,
                                                   checkpoint_every=2), log=msgs.append)
     assert any("resumed from step 4" in m for m in msgs)
-    assert [r["step"] for r in logs] == [8, 12]
+    assert [r["step"] for r in logs] == [4, 8, 12]
 
 
 def test_bad_schedule_raises():

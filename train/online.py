@@ -2,41 +2,73 @@
 :mod:`duskill_mjx.online` to the end, chunk call by chunk call, with its compiled
 programs (:func:`compiled_programs`, :func:`chunk_program_ahead`) and checkpoints.
 
-Checkpoints (orbax) hold the whole vmapped state, replay buffers and snapshots included,
-and the chunks' metrics; a run resumed from one continues exactly (same device and
-program). Table 2 and the ``online`` command, which drive this, are
-:mod:`train.table2`.
+Checkpoints (orbax, sealed and verified by :mod:`train.checkpoints`) hold the whole
+vmapped state, replay buffers and snapshots included, the chunks' metrics and the run's
+identity (the caller's, the schedule, the digest of the runs' inputs); a run resumed from
+one, even after a kill, continues exactly (same device and program), and a run of another
+identity is refused. The run folder gets ``log.jsonl`` and TensorBoard events as the run
+goes (:mod:`duskill_base.runlog`). Table 2 and the ``online`` command, which drive this,
+are :mod:`train.table2`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
-import os
 import time
 from typing import Callable, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import orbax.checkpoint as ocp
 
 from duskill_base import xla
 from duskill_base.files import jsonable
 from duskill_base.lanes import as_fresh, map_local, shard_leading
-from duskill_mjx.online import EVAL_OUTPUTS, OnlineTrainer, RunInputs, chunk_rows
+from duskill_base.runlog import RunLog, mean_scalars
+from duskill_mjx.online import (
+    EVAL_KEYS,
+    EVAL_OUTPUTS,
+    START_KEYS,
+    OnlineTrainer,
+    RunInputs,
+    chunk_rows,
+)
+from train.checkpoints import Checkpoints, differences, shown, tree_digest
+from train.pretrain import run_folder
 
 
 # The layout version of a checkpoint's state leaves and log rows; raised whenever
 # OnlineState, SACState, SACHyper or the chunk metrics change shape.
-CHUNK_PROGRAM = 13
+CHUNK_PROGRAM = 14
 
 
-def _manager(directory: str, max_to_keep: int = 2):
-    return ocp.CheckpointManager(os.path.abspath(directory), options=ocp.CheckpointManagerOptions(
-        max_to_keep=max_to_keep, create=True))
+def _log_step(row: dict) -> int:
+    return int(np.max(row.get("env_steps", 0)))
+
+
+def _log_scalars(row: dict) -> dict:
+    """A log row's TensorBoard scalars (means over runs): ``warmup/<metric>``,
+    ``train/<metric>`` (returns, scores, alpha, the KL cost, critic and Q statistics, ...)
+    and ``eval/<score>`` (``eval/score``, ``eval/start_score``, ...)."""
+    phase = row.get("phase")
+    if phase == "evaluation":
+        means = mean_scalars("eval", row, [k for k in EVAL_KEYS + START_KEYS if k in row])
+        return {tag.replace("eval/eval_", "eval/"): v for tag, v in means.items()}
+    out = mean_scalars(phase, row)
+    out.pop(f"{phase}/env_steps", None)
+    return out
+
+
+def _log_rows(warmup, warm_s, trains, logs) -> list[dict]:
+    """The run log's rows: the warm-up, each training chunk, then (at the end) each chunk
+    edge's evaluation."""
+    rows = [] if warmup is None else [{"phase": "warmup", "chunk": 0, "env_steps": 0,
+                                       "wall_s": warm_s, **warmup}]
+    rows += [{"phase": "train", "chunk": i + 1, **t} for i, t in enumerate(trains)]
+    return rows + [{"phase": "evaluation", **{k: v for k, v in r.items() if k != "warmup"}}
+                   for r in logs]
 
 
 def _saveable(state) -> dict:
@@ -110,7 +142,8 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
                checkpoint_dir: Optional[str] = None, checkpoint_every: int = 1,
                identity: Optional[dict] = None, log: Callable[[str], None] = print,
                stop_after_chunks: Optional[int] = None,
-               groups: Sequence[tuple[str, Sequence[int]]] = ()):
+               groups: Sequence[tuple[str, Sequence[int]]] = (),
+               log_dir: Optional[str] = None):
     """Runs R runs (``keys`` (R, 2), ``runs`` with leading R) side by side to the end.
 
     Log row i is the evaluation of the policy after i training chunks (row 0: after the
@@ -119,8 +152,12 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     it starts from), so the rows exist at the end. With ``checkpoint_dir``, the state and
     the calls' metrics are saved every ``checkpoint_every`` chunk calls and at the end, and
     an existing checkpoint there is resumed (its ``identity``, e.g. configs and run names,
-    must equal this one's). ``stop_after_chunks`` (training chunks done in this call) ends
-    early, as a kill would. ``groups`` ((label, run indices), ...): the warm-up's and every
+    must equal this one's, and the runs' inputs too, by digest). ``log_dir`` (default: the
+    run folder holding a ``checkpoint_dir`` named ``checkpoints``) receives ``log.jsonl``
+    (a row for the warm-up, one per training chunk as it ends, and at the end one per
+    chunk edge's evaluation) and TensorBoard events (:func:`_log_scalars`, at the env
+    steps), appended and flushed as the run goes. ``stop_after_chunks`` (training chunks
+    done in this call) ends early, as a kill would. ``groups`` ((label, run indices), ...): the warm-up's and every
     chunk's log line is repeated for each group's runs alone, so that a call cut off before
     the final evaluation still leaves each group's (a sweep variant's, a level's) training
     metrics in the log.
@@ -134,23 +171,38 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     all its calls. ``[]`` if stopped early.
 
     Raises:
-      ValueError: a checkpoint of another identity, or keys/runs of different lengths.
+      ValueError: a checkpoint of another identity or one that fails its checks
+        (:mod:`train.checkpoints`), or keys/runs of different lengths.
     """
     R = keys.shape[0]
     if jax.tree.leaves(runs)[0].shape[0] != R:
         raise ValueError(f"run_online: {R} keys but {jax.tree.leaves(runs)[0].shape[0]} runs")
-    sched = trainer.schedule
-    init, _ = compiled_programs(trainer)
+    # the checkpoint's identity: the caller's, the schedule, the run count, the digest of the
+    # runs' inputs (keys, pretrained parameters, tasks, settings, warm-up trajectories) and
+    # the layout version of the saved state and logs (CHUNK_PROGRAM), so that a checkpoint
+    # of another run or layout is refused instead of misread
+    identity = jsonable(identity or {})
+    identity = {**identity, "online": jsonable(dataclasses.asdict(trainer.config)), "runs": R,
+                "inputs_sha256": tree_digest((keys, runs, trainer.demos()))
+                if checkpoint_dir else None, "chunk_program": CHUNK_PROGRAM}
     n_dev = jax.local_device_count()
     if n_dev > 1 and R % n_dev == 0:  # several GPUs: each holds R / n_dev whole runs
         keys, runs = shard_leading((keys, runs))
-    identity = jsonable(identity or {})
-    # the checkpoint's identity: the caller's, the schedule, the run count and the layout
-    # version of the saved state and logs (CHUNK_PROGRAM), so that a checkpoint of another
-    # layout is refused instead of misread
-    identity = {**identity, "online": jsonable(dataclasses.asdict(trainer.config)), "runs": R,
-                "chunk_program": CHUNK_PROGRAM}
-    manager = _manager(checkpoint_dir) if checkpoint_dir else None
+    log_dir = log_dir or run_folder(checkpoint_dir)
+    ckpts = Checkpoints(checkpoint_dir) if checkpoint_dir else None
+    try:
+        return _run(trainer, keys, runs, ckpts, checkpoint_every, identity, log, log_dir,
+                    stop_after_chunks, groups)
+    finally:
+        if ckpts is not None:
+            ckpts.close()
+
+
+def _run(trainer, keys, runs, ckpts, checkpoint_every, identity, log, log_dir,
+         stop_after_chunks, groups):
+    """:func:`run_online`'s body, with its checkpoints open."""
+    sched = trainer.schedule
+    init, _ = compiled_programs(trainer)
     t0 = time.perf_counter()
 
     def spread(v):  # median [min, max] over runs: runs (sweep variants) can differ a lot
@@ -171,83 +223,91 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
             log(f"chunk {c:>3d} {label}: {learner(m, np.asarray(idx))}")
 
     def save(i, state, trains, logs):
-        manager.save(i, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(_saveable(state)),
-            meta=ocp.args.JsonSave({"identity": identity, "trains": jsonable(trains),
-                                    "logs": jsonable(logs), "warmup": jsonable(warmup),
-                                    "warm_s": warm_s})))
+        ckpts.save(i, _saveable(state), {"identity": identity, "trains": jsonable(trains),
+                                         "logs": jsonable(logs), "warmup": jsonable(warmup),
+                                         "warm_s": warm_s})
 
     # Calls 0 .. num_chunks - 1 train chunks 1 .. num_chunks (``trains``: their metrics and
     # wall times); call num_chunks evaluates every chunk edge's policy. A checkpoint's step
     # is the number of calls done.
     trains: list[dict] = []
     logs: list[dict] = []
-    resume = manager is not None and manager.latest_step() is not None
+    warmup, warm_s = None, 0.0
+    latest = ckpts.resume_step(log) if ckpts is not None else None
+    resume = latest is not None
     if resume:
-        latest = manager.latest_step()
+        saved = ckpts.meta(latest)
+        diffs = differences(saved.get("identity"), identity)
+        if diffs:  # before anything is restored or compiled: one line
+            raise ValueError(f"checkpoint in {ckpts.directory} was made by another run "
+                             f"({shown(diffs)}); use a new folder")
         target = jax.eval_shape(init, keys, runs)[0]
-        restored = manager.restore(latest, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(_saveable(target)), meta=ocp.args.JsonRestore()))
-        saved = restored.meta["identity"]
-        if json.dumps(saved, sort_keys=True) != json.dumps(identity, sort_keys=True):
-            raise ValueError(f"checkpoint in {checkpoint_dir} was made by another run "
-                             "(configs, methods or targets differ); use a new folder")
-        state = as_fresh(_from_saveable(target, restored.state))
-        trains, logs = restored.meta["trains"], restored.meta["logs"]
-        warmup, warm_s = restored.meta["warmup"], restored.meta["warm_s"]
+        state = as_fresh(_from_saveable(target, ckpts.restore(latest, _saveable(target))))
+        trains, logs = saved["trains"], saved["logs"]
+        warmup, warm_s = saved["warmup"], saved["warm_s"]
         # wall times go on from the checkpoint's (work lost after it is not counted)
         t0 = time.perf_counter() - (trains[-1]["wall_s"] if trains else warm_s)
-        log(f"resumed after chunk {latest} from {checkpoint_dir}")
-    # The chunk program compiles on a thread beside init, but only where a training call
-    # may follow: a finished checkpoint needs no call, and its process would wait for the
-    # compile at exit. (With stop_after_chunks=0, a last call still due compiles in it.)
-    if not logs and stop_after_chunks != 0:
-        chunk_ready = chunk_program_ahead(trainer, keys, runs)
-    else:
-        chunk_ready = lambda: compiled_programs(trainer)[1]  # noqa: E731
-    if not resume:
-        state, warm = init(keys, runs)
-        warmup = {k: np.asarray(v).tolist() for k, v in warm.items()}
-        log("warm-up: " + ", ".join(f"{k} {np.mean(v):.4f}" for k, v in warmup.items()))
-        for label, idx in groups:
-            log(f"warm-up {label}: " + ", ".join(
-                f"{k} {spread(np.asarray(v)[np.asarray(idx)])}" for k, v in warmup.items()))
-        warm_s = time.perf_counter() - t0
-    iters = jnp.int32(sched.iterations_per_chunk)
-    done_here, stopped = 0, False
-    while len(trains) < sched.num_chunks and not logs:
-        if stop_after_chunks is not None and done_here >= stop_after_chunks:
-            stopped = True
-            break
-        state, metrics = chunk_ready()(state, iters)
-        m = {k: np.asarray(v).tolist() for k, v in metrics.items() if k not in EVAL_OUTPUTS}
-        wall = time.perf_counter() - t0
-        trains.append({**m, "wall_s": wall})
-        show(len(trains), m, wall)
-        done_here += 1
-        if manager is not None and len(trains) % checkpoint_every == 0:
-            save(len(trains), state, trains, [])
-    if not logs and not stopped:
-        state, metrics = chunk_ready()(state, jnp.int32(0))
-        walls = [warm_s] + [t["wall_s"] for t in trains]
-        stacked = {k: np.asarray([t[k] for t in trains]) for k in trains[0] if k != "wall_s"}
-        rows = chunk_rows(stacked, {k: np.asarray(v) for k, v in metrics.items()})
-        logs = [{"chunk": j, "wall_s": walls[j],
-                 **{k: np.asarray(v[j]).tolist() for k, v in rows.items()}}
-                for j in range(sched.num_chunks + 1)]
-        logs[0]["warmup"] = warmup
-        logs[0]["run_wall_s"] = time.perf_counter() - t0
-        log("evaluation after each chunk (mean stages over runs, and reached in or out of "
-            "the constraint): " + "  ".join(
-            f"{int(np.max(r['env_steps']))}: {np.mean(r['eval_score']):.2f} "
-            f"({np.mean(r['eval_reached']):.2f})" for r in logs)
-            + f"; before the warm-up {np.mean(logs[0]['start_score']):.2f}"
-            + f"  [{time.perf_counter() - t0:.1f} s]")
-        if manager is not None:
-            save(sched.num_chunks + 1, state, trains, logs)
-    if manager is not None:
-        manager.wait_until_finished()
-        manager.close()
+        log(f"resumed after chunk {latest} from {ckpts.directory}")
+    runlog = RunLog(log_dir, _log_rows(warmup, warm_s, trains, logs), scalars=_log_scalars,
+                    step=_log_step) if log_dir and not logs else None
+    try:
+        # The chunk program compiles on a thread beside init, but only where a training call
+        # may follow: a finished checkpoint needs no call, and its process would wait for the
+        # compile at exit. (With stop_after_chunks=0, a last call still due compiles in it.)
+        if not logs and stop_after_chunks != 0:
+            chunk_ready = chunk_program_ahead(trainer, keys, runs)
+        else:
+            chunk_ready = lambda: compiled_programs(trainer)[1]  # noqa: E731
+        if not resume:
+            state, warm = init(keys, runs)
+            warmup = {k: np.asarray(v).tolist() for k, v in warm.items()}
+            log("warm-up: " + ", ".join(f"{k} {np.mean(v):.4f}" for k, v in warmup.items()))
+            for label, idx in groups:
+                log(f"warm-up {label}: " + ", ".join(
+                    f"{k} {spread(np.asarray(v)[np.asarray(idx)])}" for k, v in warmup.items()))
+            warm_s = time.perf_counter() - t0
+            if runlog is not None:
+                runlog.append(_log_rows(warmup, warm_s, [], [])[0])
+        iters = jnp.int32(sched.iterations_per_chunk)
+        done_here, stopped = 0, False
+        while len(trains) < sched.num_chunks and not logs:
+            if stop_after_chunks is not None and done_here >= stop_after_chunks:
+                stopped = True
+                break
+            state, metrics = chunk_ready()(state, iters)
+            m = {k: np.asarray(v).tolist() for k, v in metrics.items() if k not in EVAL_OUTPUTS}
+            wall = time.perf_counter() - t0
+            trains.append({**m, "wall_s": wall})
+            if runlog is not None:
+                runlog.append(_log_rows(None, 0.0, trains, [])[-1])
+            show(len(trains), m, wall)
+            done_here += 1
+            if ckpts is not None and len(trains) % checkpoint_every == 0:
+                save(len(trains), state, trains, [])
+        if not logs and not stopped:
+            state, metrics = chunk_ready()(state, jnp.int32(0))
+            walls = [warm_s] + [t["wall_s"] for t in trains]
+            stacked = {k: np.asarray([t[k] for t in trains]) for k in trains[0] if k != "wall_s"}
+            rows = chunk_rows(stacked, {k: np.asarray(v) for k, v in metrics.items()})
+            logs = [{"chunk": j, "wall_s": walls[j],
+                     **{k: np.asarray(v[j]).tolist() for k, v in rows.items()}}
+                    for j in range(sched.num_chunks + 1)]
+            logs[0]["warmup"] = warmup
+            logs[0]["run_wall_s"] = time.perf_counter() - t0
+            log("evaluation after each chunk (mean stages over runs, and reached in or out of "
+                "the constraint): " + "  ".join(
+                f"{int(np.max(r['env_steps']))}: {np.mean(r['eval_score']):.2f} "
+                f"({np.mean(r['eval_reached']):.2f})" for r in logs)
+                + f"; before the warm-up {np.mean(logs[0]['start_score']):.2f}"
+                + f"  [{time.perf_counter() - t0:.1f} s]")
+            if runlog is not None:
+                for r in _log_rows(None, 0.0, [], logs):
+                    runlog.append(r)
+            if ckpts is not None:
+                save(sched.num_chunks + 1, state, trains, logs)
+    finally:
+        if runlog is not None:
+            runlog.close()
     return state, logs
 
 

@@ -6,16 +6,18 @@ A *run* is one (dataset, seed) pair. ``make_pretrain(method, data, config)`` ret
 Adam steps on ``method.pretrain_loss`` without leaving the device. ``data`` is one
 DeviceDataset or a :class:`~duskill_mjx.data.DatasetStack` of several (Table 1 trains
 every (domain, level) cell's runs in one program).
-:func:`pretrain` drives the chunks from the host, logging and checkpointing (orbax) at
-chunk edges only; a run stopped part way resumes from its latest checkpoint and ends
-with the same parameters as one never stopped (same device and program).
+:func:`pretrain` drives the chunks from the host, logging (``log.jsonl`` and TensorBoard
+events in the run folder, :mod:`duskill_base.runlog`) and checkpointing (orbax, sealed
+and verified by :mod:`train.checkpoints`) at chunk edges only; a run stopped part way,
+even by a kill, resumes from its latest checkpoint and ends with the same parameters and
+logs as one never stopped (same device and program). A checkpoint records the run's
+configs, seeds and data, and a run of others is refused.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import os
 import time
 from typing import Any, Callable, Optional
@@ -23,15 +25,17 @@ from typing import Any, Callable, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-import orbax.checkpoint as ocp
 from flax import struct
 
 from duskill_base.files import jsonable
+from duskill_base.runlog import RunLog, mean_scalars
 from duskill_base.lanes import as_fresh, lane_mesh, shard_leading
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DatasetStack, stack_datasets
 from duskill_mjx.method import Method, make_adam_update
 from duskill_mjx.methods import make_method
+from experts.manifest import find_entry, read_manifest
+from train.checkpoints import Checkpoints, differences, nonfinite_leaves, shown, tree_digest
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,73 +177,138 @@ def _spread_runs(state: TrainingState, log: Callable[[str], None]) -> TrainingSt
     return shard_leading(state, lane_mesh(devices))
 
 
-def _manager(directory: str):
-    return ocp.CheckpointManager(
-        os.path.abspath(directory),
-        options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True))
+def run_folder(checkpoint_dir: Optional[str]) -> Optional[str]:
+    """The run folder of a checkpoint folder named ``checkpoints`` (its parent, where the
+    run's logs go), or None."""
+    if checkpoint_dir and os.path.basename(os.path.normpath(checkpoint_dir)) == "checkpoints":
+        return os.path.dirname(os.path.abspath(checkpoint_dir))
+    return None
+
+
+def data_identity(root: str, domain: str, levels, split: str = "train") -> dict:
+    """``{file: sha256}`` of the datasets of ``domain`` at ``levels`` under the dataset root
+    ``root``, from its manifest: the data a run's checkpoint records."""
+    manifest = read_manifest(root)
+    entries = [find_entry(manifest, domain, lv, split) for lv in
+               ([levels] if isinstance(levels, str) else levels)]
+    return {e["file"]: e["sha256"] for e in entries}
+
+
+def _log_scalars(row: dict) -> dict:
+    return mean_scalars("pretrain", row)
 
 
 def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
              log: Callable[[str], None] = print,
-             stop_after_chunks: Optional[int] = None) -> tuple[TrainingState, list[dict]]:
+             stop_after_chunks: Optional[int] = None,
+             data_id: Optional[dict] = None,
+             log_dir: Optional[str] = None) -> tuple[TrainingState, list[dict]]:
     """Trains every run (datasets x ``config.seeds``) for ``steps`` update steps.
 
     ``method``: a Method or a DuSkillConfig; ``data``: a DeviceDataset or DatasetStack.
-    Returns the final TrainingState (leading axis = run) and the chunk logs.
+    Returns the final TrainingState (leading axis = run) and the run's chunk logs, every
+    chunk's from the first (a resumed run's: its checkpoint's, then this call's).
 
-    With ``checkpoint_dir`` set, the state, the step and both configs are saved every
-    ``checkpoint_every`` chunks, and an existing checkpoint there is resumed (its
-    configs must match this run's, but for ``steps``: a finished run can be extended).
+    With ``checkpoint_dir`` set, the state, the step, both configs, the data's identity
+    (``data_id``, e.g. :func:`data_identity`; by default the sha256 of the data's arrays)
+    and the logs are saved every ``checkpoint_every`` chunks in sealed checkpoints
+    (:mod:`train.checkpoints`), and an existing checkpoint there is resumed: its configs
+    and data must match this run's, but for ``steps``, so that a finished run can be
+    extended.
+
+    ``log_dir`` (default: the run folder holding a ``checkpoint_dir`` named
+    ``checkpoints``) receives ``log.jsonl`` and TensorBoard events, ``pretrain/<metric>``
+    (means over runs), appended and flushed at every chunk (:mod:`duskill_base.runlog`).
     ``stop_after_chunks`` ends the call early, as a kill would (for tests of resuming).
+
+    Raises:
+      ValueError: steps not a multiple of the chunk; a checkpoint of another config or
+        data, one holding more steps than ``steps``, or one that fails its checks.
     """
     method = as_method(method)
     stack = as_stack(data, method.horizon)
     steps = config.steps or method.config.num_steps
     if steps % config.chunk:
         raise ValueError(f"steps {steps} is not a multiple of PretrainConfig.chunk {config.chunk}")
-    init, run_chunk = make_pretrain(method, stack, config)
-    state = _spread_runs(init(*run_keys(config, stack.num_datasets)), log)
+    folder = config.checkpoint_dir
+    log_dir = log_dir or run_folder(folder)
     # The run's identity: what the parameters depend on. Not the number of steps, so a
     # finished run can be extended (no schedule depends on the total), and not the
     # checkpoints' bookkeeping, so a run folder that was moved or copied still resumes.
     schedule = _schedule_identity(dataclasses.asdict(config))
-    meta = {"model": {"method": method.name, **dataclasses.asdict(method.config)},
-            "pretrain": schedule, "datasets": stack.num_datasets, "steps": steps}
-    manager = _manager(config.checkpoint_dir) if config.checkpoint_dir else None
-    if manager is not None and manager.latest_step() is not None:
-        latest = manager.latest_step()
-        restored = manager.restore(latest, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(state), meta=ocp.args.JsonRestore()))
-        saved = restored.meta
-        for part in ("model", "pretrain", "datasets"):
-            if json.dumps(saved.get(part), sort_keys=True, default=str) != json.dumps(
-                    jsonable(meta[part]), sort_keys=True):
-                raise ValueError(f"checkpoint in {config.checkpoint_dir} was made with another "
-                                 f"{part} config; use a new checkpoint_dir")
-        state = as_fresh(restored.state)  # placed as a fresh state is: the same programs
-        log(f"resumed from step {latest} in {config.checkpoint_dir}")
-    logs: list[dict] = []
+    meta = jsonable({"model": {"method": method.name, **dataclasses.asdict(method.config)},
+                     "pretrain": schedule, "datasets": stack.num_datasets, "steps": steps})
+    ckpts = Checkpoints(folder) if folder else None
+    rows: list[dict] = []
+    latest = None
+    try:
+        if ckpts is not None:
+            meta["data"] = jsonable(data_id) if data_id is not None else {
+                "arrays_sha256": tree_digest(stack)}
+            latest = ckpts.resume_step(log)
+        if latest is not None:  # checked before any work: one line, nothing written
+            saved = ckpts.meta(latest)
+            for part in ("model", "pretrain", "datasets"):
+                diffs = differences(saved.get(part), meta[part], part)
+                if diffs:
+                    raise ValueError(f"checkpoint in {folder} was made with another {part} "
+                                     f"config ({shown(diffs)}); use a new checkpoint_dir")
+            diffs = differences(saved.get("data"), meta["data"], "data")
+            if diffs:
+                raise ValueError(f"checkpoint in {folder} was pretrained on other data "
+                                 f"({shown(diffs)}); use a new checkpoint_dir")
+            if latest > steps:
+                raise ValueError(f"checkpoint in {folder} holds {latest} steps, more than the "
+                                 f"{steps} asked for; ask for {latest} or more to resume it, "
+                                 "or use a new checkpoint_dir")
+            rows = list(saved.get("logs", []))
+        init, run_chunk = make_pretrain(method, stack, config)
+        state = _spread_runs(init(*run_keys(config, stack.num_datasets)), log)
+        if latest is not None:
+            # placed as a fresh state is: the same programs
+            state = as_fresh(ckpts.restore(latest, state))
+            log(f"resumed from step {latest} in {folder}")
+        state, rows = _train_chunks(state, run_chunk, rows, steps, config, ckpts, meta,
+                                    log_dir, log, stop_after_chunks)
+    finally:
+        if ckpts is not None:
+            ckpts.close()
+    return state, rows
+
+
+def _train_chunks(state, run_chunk, rows, steps, config, ckpts, meta, log_dir, log,
+                  stop_after_chunks):
+    """:func:`pretrain`'s loop: chunks to ``steps``, each logged (``rows``, the run log) and
+    checkpointed as the config says."""
+    if int(np.asarray(state.step)[0]) >= steps:
+        return state, rows
+    runlog = RunLog(log_dir, rows, scalars=_log_scalars, step=lambda r: r["step"]) \
+        if log_dir else None
     chunks_done = 0
-    t0 = time.perf_counter()
-    while int(np.asarray(state.step)[0]) < steps:
-        state, metrics = run_chunk(state)
-        step = int(np.asarray(state.step)[0])
-        row = {"step": step, "wall_s": time.perf_counter() - t0,
-               **{k: np.asarray(v).tolist() for k, v in metrics.items()}}
-        logs.append(row)
-        log(" ".join([f"step {step:>7d}"] + [f"{k} {np.mean(v):.4f}" for k, v in metrics.items()]
-                     + [f"({row['wall_s']:.1f} s)"]))  # the first chunk's holds the compile
-        chunks_done += 1
-        if manager is not None and (chunks_done % config.checkpoint_every == 0 or step >= steps):
-            manager.save(step, args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state),
-                meta=ocp.args.JsonSave(jsonable(meta))))
-        if stop_after_chunks is not None and chunks_done >= stop_after_chunks:
-            break
-    if manager is not None:
-        manager.wait_until_finished()
-        manager.close()
-    return state, logs
+    # wall times go on from the checkpoint's (work lost after it is not counted)
+    t0 = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
+    try:
+        while int(np.asarray(state.step)[0]) < steps:
+            state, metrics = run_chunk(state)
+            step = int(np.asarray(state.step)[0])
+            row = {"step": step, "wall_s": time.perf_counter() - t0,
+                   **{k: np.asarray(v).tolist() for k, v in metrics.items()}}
+            rows.append(row)
+            if runlog is not None:
+                runlog.append(row)
+            log(" ".join([f"step {step:>7d}"] + [f"{k} {np.mean(v):.4f}"
+                                                 for k, v in metrics.items()]
+                         + [f"({row['wall_s']:.1f} s)"]))  # the first chunk's holds the compile
+            chunks_done += 1
+            if ckpts is not None and (chunks_done % config.checkpoint_every == 0
+                                      or step >= steps):
+                ckpts.save(step, state, {**meta, "logs": rows})
+            if stop_after_chunks is not None and chunks_done >= stop_after_chunks:
+                break
+    finally:
+        if runlog is not None:
+            runlog.close()
+    return state, rows
 
 
 def method_from_meta(model_meta: dict) -> Method:
@@ -263,27 +332,33 @@ def load_pretrained(checkpoint_dir: str, step: Optional[int] = None):
       dict with the saved configs, plus ``checkpoint`` (folder) and ``checkpoint_step``).
     Raises:
       FileNotFoundError: no checkpoint folder, none in it, or no such step.
+      ValueError: a checkpoint that fails its checks (:mod:`train.checkpoints`: a file
+        missing or altered, no seal), or parameters that are not finite.
     """
     folder = os.path.abspath(checkpoint_dir)
     if os.path.isdir(os.path.join(folder, "checkpoints")):
         folder = os.path.join(folder, "checkpoints")
     if not os.path.isdir(folder):
         raise FileNotFoundError(f"no checkpoint folder {folder}")
-    manager = ocp.CheckpointManager(folder, options=ocp.CheckpointManagerOptions(create=False))
-    try:
-        steps = sorted(manager.all_steps())
+    with Checkpoints(folder, create=False) as ckpts:
+        steps = ckpts.all_steps()
         if not steps:
             raise FileNotFoundError(f"no checkpoint in {folder}")
         step = steps[-1] if step is None else int(step)
         if step not in steps:
             raise FileNotFoundError(f"no checkpoint of step {step} in {folder}; it has {steps}")
-        meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
-        method = method_from_meta(meta["model"])
-        runs = int(meta.get("datasets", 1)) * int(meta["pretrain"]["seeds"])
+        meta = ckpts.meta(step)
+        try:
+            method = method_from_meta(meta["model"])
+            runs = int(meta.get("datasets", 1)) * int(meta["pretrain"]["seeds"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"checkpoint {ckpts.step_dir(step)} holds no pretraining run's "
+                             f"record ({type(e).__name__}: {e})") from None
         abstract = jax.eval_shape(jax.vmap(lambda k: _init_state(method, k, 0)),
                                   jax.random.split(jax.random.PRNGKey(0), runs))
-        state = manager.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract))).state
-    finally:
-        manager.close()
+        state = ckpts.restore(step, abstract)
+    bad = nonfinite_leaves(state.params)
+    if bad:
+        raise ValueError(f"the parameters in checkpoint {ckpts.step_dir(step)} hold NaN or inf "
+                         f"({bad[0]}): the pretraining diverged")
     return method, state.params, {**meta, "checkpoint": folder, "checkpoint_step": step}

@@ -1,0 +1,290 @@
+"""Checked checkpoints: orbax checkpoints sealed with the digests of their files, and verified
+before anything in them is read.
+
+A sealed folder (a checkpoint step of :class:`Checkpoints`, or a tree saved by
+:func:`save_tree`) holds ``digests.json``, written once orbax has finished writing it::
+
+    {"format": "duskill-mjx-digests-v1",
+     "files": {"state/manifest.ocdbt": {"sha256": "<64 hex>", "bytes": 113}, ...},
+     "nonfinite": ["['params']['...']", ...],   # float arrays that held NaN or inf when saved
+     "self_sha256": "<sha256 of the canonical JSON of files and nonfinite>"}
+
+Loading verifies every listed file (present, same size, same sha256) and the record's own
+digest, then restores, then checks that every float array which was finite when saved
+still is. Each failure is a ValueError of one line naming the file: flipped bytes, a
+truncated file, a deleted ``state/``, a checkpoint without ``digests.json`` (its save was
+cut off by a kill, or it was written without digests). A step whose seal is missing is
+the one a kill interrupted: :meth:`Checkpoints.resume_step` resumes from the newest sealed
+step and removes the newer unsealed ones.
+
+Sealing waits for orbax's write to finish and reads the files back once (about a second
+per GB); loading reads them once more.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from typing import Any, Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+from duskill_base.files import read_json, sha256_file, write_json
+
+SEAL = "digests.json"
+SEAL_FORMAT = "duskill-mjx-digests-v1"
+
+
+def _listed(folder: str) -> list[str]:
+    """Every file under ``folder`` ('/'-separated, relative), but the seal itself."""
+    out = []
+    for dirpath, dirnames, filenames in os.walk(folder):
+        dirnames.sort()
+        for f in sorted(filenames):
+            rel = os.path.relpath(os.path.join(dirpath, f), folder).replace(os.sep, "/")
+            if rel != SEAL:
+                out.append(rel)
+    return out
+
+
+def _self_digest(files: dict, nonfinite: list) -> str:
+    body = json.dumps({"files": files, "nonfinite": nonfinite}, sort_keys=True)
+    return hashlib.sha256(body.encode()).hexdigest()
+
+
+def _flat(tree) -> list[tuple[str, Any]]:
+    return [(jax.tree_util.keystr(p), x) for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]]
+
+
+@jax.jit
+def _all_finite(xs):
+    return [jnp.all(jnp.isfinite(x)) for x in xs]
+
+
+def _dtype(x):
+    return x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype
+
+
+def nonfinite_leaves(tree) -> list[str]:
+    """The paths (``jax.tree_util.keystr``) of the float leaves holding a NaN or an inf."""
+    floats = [(p, x) for p, x in _flat(tree) if jnp.issubdtype(_dtype(x), jnp.inexact)]
+    if not floats:
+        return []
+    flags = jax.device_get(_all_finite([x for _, x in floats]))
+    return [p for (p, _), ok in zip(floats, flags) if not bool(ok)]
+
+
+def seal(folder: str, nonfinite: list[str]) -> None:
+    """Writes ``folder/digests.json`` for the files now in ``folder`` (see the module doc)."""
+    files = {rel: {"sha256": sha256_file(os.path.join(folder, rel)),
+                   "bytes": os.path.getsize(os.path.join(folder, rel))}
+             for rel in _listed(folder)}
+    write_json(os.path.join(folder, SEAL), {
+        "format": SEAL_FORMAT, "files": files, "nonfinite": list(nonfinite),
+        "self_sha256": _self_digest(files, list(nonfinite))})
+
+
+def verify(folder: str, what: str = "checkpoint") -> dict:
+    """Checks the files of a sealed ``folder`` against its ``digests.json``; returns the
+    record. Raises ValueError, one line naming the file, for a missing seal or file, or one
+    whose size or sha256 differs from the recorded."""
+    path = os.path.join(folder, SEAL)
+    if not os.path.isdir(folder):
+        raise ValueError(f"{what} {folder} does not exist")
+    if not os.path.exists(path):
+        raise ValueError(f"{what} {folder} has no {SEAL} (its save was cut off, or it was "
+                         "written without digests): it cannot be verified")
+    rec = read_json(path, f"the {what} cannot be verified")
+    files = rec.get("files") if isinstance(rec, dict) else None
+    nonfinite = rec.get("nonfinite") if isinstance(rec, dict) else None
+    if (not isinstance(rec, dict) or rec.get("format") != SEAL_FORMAT
+            or not isinstance(files, dict)
+            or not isinstance(nonfinite, list)
+            or rec.get("self_sha256") != _self_digest(files, nonfinite)):
+        raise ValueError(f"{path} is corrupt (its own digest or fields differ): the {what} "
+                         "cannot be verified")
+    missing = [rel for rel in files if not os.path.isfile(os.path.join(folder, rel))]
+    if missing:
+        more = f" and {len(missing) - 1} more of its files" if len(missing) > 1 else ""
+        raise ValueError(f"{what} file {os.path.join(folder, missing[0])}{more} is missing "
+                         f"(listed in {path})")
+    for rel, d in files.items():
+        p = os.path.join(folder, rel)
+        size = os.path.getsize(p)
+        if size != d.get("bytes"):
+            raise ValueError(f"{what} file {p} is truncated or altered: {size} bytes, "
+                             f"{d.get('bytes')} when saved")
+        if sha256_file(p) != d.get("sha256"):
+            raise ValueError(f"{what} file {p} was modified: its sha256 differs from the "
+                             f"one saved in {path}")
+    return rec
+
+
+def check_finite(tree, rec: dict, where: str) -> None:
+    """Raises ValueError naming ``where`` if a float leaf of ``tree`` holds NaN or inf that
+    was finite when saved (``rec``: the seal's record)."""
+    bad = [p for p in nonfinite_leaves(tree) if p not in set(rec.get("nonfinite", ()))]
+    if bad:
+        more = f" and {len(bad) - 1} more arrays" if len(bad) > 1 else ""
+        raise ValueError(f"{where} holds NaN or inf in {bad[0]}{more}, finite when saved")
+
+
+def _one_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0][:200] if text else ''}"
+
+
+def tree_digest(tree) -> str:
+    """sha256 of a pytree's leaves: each one's path, dtype, shape and bytes (host copies)."""
+    h = hashlib.sha256()
+    for p, x in _flat(tree):
+        a = np.asarray(jax.device_get(x))
+        h.update(f"{p}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def differences(saved: Any, now: Any, prefix: str = "") -> list[str]:
+    """``"name: X there, Y here"`` for each value that differs between two JSON values."""
+    if isinstance(saved, dict) and isinstance(now, dict):
+        out = []
+        for k in sorted(set(saved) | set(now), key=str):
+            out += differences(saved.get(k), now.get(k), f"{prefix}.{k}" if prefix else str(k))
+        return out
+    if json.dumps(saved, sort_keys=True, default=str) == json.dumps(now, sort_keys=True,
+                                                                      default=str):
+        return []
+
+    def short(v):
+        s = json.dumps(v, default=str)
+        return s if len(s) <= 60 else s[:57] + "..."
+
+    return [f"{prefix or 'value'}: {short(saved)} there, {short(now)} here"]
+
+
+def shown(diffs: list[str], most: int = 3) -> str:
+    """The first ``most`` of :func:`differences`, joined, with a count of the rest."""
+    return "; ".join(diffs[:most]) + (f"; and {len(diffs) - most} more" if len(diffs) > most
+                                      else "")
+
+
+class Checkpoints:
+    """Sealed orbax checkpoints in ``directory`` (one step folder each, the latest
+    ``max_to_keep`` kept): each holds ``state`` (arrays) and ``meta`` (JSON)."""
+
+    def __init__(self, directory: str, max_to_keep: int = 2, create: bool = True):
+        self.directory = os.path.abspath(directory)
+        if not create and not os.path.isdir(self.directory):
+            raise FileNotFoundError(f"no checkpoint folder {self.directory}")
+        self._manager = ocp.CheckpointManager(self.directory, options=ocp.CheckpointManagerOptions(
+            max_to_keep=max_to_keep, create=create))
+        self._verified: dict[int, dict] = {}
+
+    def step_dir(self, step: int) -> str:
+        return os.path.join(self.directory, str(int(step)))
+
+    def all_steps(self) -> list[int]:
+        return sorted(int(s) for s in self._manager.all_steps())
+
+    def sealed_steps(self) -> list[int]:
+        return [s for s in self.all_steps() if os.path.exists(os.path.join(self.step_dir(s), SEAL))]
+
+    def resume_step(self, log: Callable[[str], None] = print) -> Optional[int]:
+        """The newest sealed step (None: no checkpoint). Newer steps without a seal (saves
+        a kill cut off) are removed, so the run goes on from the sealed one.
+
+        Raises:
+          ValueError: there are checkpoints, but none sealed.
+        """
+        steps, sealed = self.all_steps(), self.sealed_steps()
+        if steps and not sealed:
+            verify(self.step_dir(steps[-1]))  # raises, naming the missing seal
+        if not sealed:
+            return None
+        for s in steps:
+            if s > sealed[-1]:
+                log(f"checkpoint {self.step_dir(s)} has no {SEAL} (its save was cut off): "
+                    f"removed, resuming from step {sealed[-1]}")
+                self._manager.delete(s)
+        return sealed[-1]
+
+    def _verify(self, step: int) -> dict:
+        if step not in self._verified:
+            self._verified[step] = verify(self.step_dir(step))
+        return self._verified[step]
+
+    def save(self, step: int, state, meta: dict) -> None:
+        """Saves and seals step ``step`` (waits for the write to finish)."""
+        nonfinite = nonfinite_leaves(state)
+        self._manager.save(int(step), args=ocp.args.Composite(
+            state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)))
+        self._manager.wait_until_finished()
+        seal(self.step_dir(step), nonfinite)
+
+    def meta(self, step: int) -> dict:
+        """The verified ``meta`` of step ``step``."""
+        self._verify(step)
+        try:
+            return self._manager.restore(int(step), args=ocp.args.Composite(
+                meta=ocp.args.JsonRestore())).meta
+        except Exception as e:  # verified files that orbax cannot read: one line
+            raise ValueError(f"checkpoint {self.step_dir(step)} could not be read "
+                             f"({_one_line(e)})") from None
+
+    def restore(self, step: int, target):
+        """The verified ``state`` of step ``step``, restored into ``target``'s structure
+        (arrays or ShapeDtypeStructs) and checked for arrays no longer finite."""
+        rec = self._verify(step)
+        try:
+            state = self._manager.restore(int(step), args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(target))).state
+        except Exception as e:
+            raise ValueError(f"checkpoint {self.step_dir(step)} could not be restored "
+                             f"({_one_line(e)})") from None
+        check_finite(state, rec, f"checkpoint {self.step_dir(step)}")
+        return state
+
+    def close(self) -> None:
+        self._manager.wait_until_finished()
+        self._manager.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def save_tree(path: str, tree) -> None:
+    """Saves a pytree of arrays to the folder ``path`` (orbax) and seals it; a folder there
+    is replaced."""
+    path = os.path.abspath(path)
+    nonfinite = nonfinite_leaves(tree)
+    if os.path.exists(path):
+        shutil.rmtree(path)
+    with ocp.StandardCheckpointer() as ckpt:
+        ckpt.save(path, tree)
+        ckpt.wait_until_finished()
+    seal(path, nonfinite)
+
+
+def restore_tree(path: str, target, what: str = "checkpoint"):
+    """The verified pytree of a :func:`save_tree` folder, in ``target``'s structure."""
+    path = os.path.abspath(path)
+    rec = verify(path, what)
+    try:
+        with ocp.StandardCheckpointer() as ckpt:
+            tree = ckpt.restore(path, target)
+    except Exception as e:
+        raise ValueError(f"{what} {path} could not be restored ({_one_line(e)})") from None
+    check_finite(tree, rec, f"{what} {path}")
+    return tree
+
+
+__all__ = ["Checkpoints", "SEAL", "check_finite", "differences", "nonfinite_leaves",
+           "restore_tree", "save_tree", "seal", "shown", "tree_digest", "verify"]
