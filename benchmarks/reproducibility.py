@@ -55,8 +55,10 @@ def child(args) -> None:
     import time
 
     import envs
+    from duskill_base.xla import enable_compilation_cache
     from experts.datasets import generate_suite
 
+    enable_compilation_cache()  # the second process of a mode compiles nothing again
     env = envs.MultiStageEnv()
     walls = []
     for i in range(args.runs):
