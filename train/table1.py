@@ -16,7 +16,8 @@ episodes; the table shows the mean and the (population) std over seeds, as Table
 Finished cells are cached as ``cells/<method>/<domain>_<level>.json`` under the output
 folder and skipped on a rerun (delete one to recompute it); pretrained parameters are
 kept under ``models/`` for the embedding figure and online RL (:mod:`train.cells`). The
-table files are :mod:`train.table_report`'s.
+table files are :mod:`train.table_report`'s. Each method's logs, written as the pass goes,
+are under ``logs/<method>/`` (:func:`log_folder`; ``tensorboard --logdir OUT/logs``).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import numpy as np
 
 import envs
 from duskill_base.files import write_json
+from duskill_base.runlog import LOG_NAME, RunLog, read_jsonl
 from duskill_base.provenance import loaded_code
 from duskill_mjx.data import device_dataset_spec, stack_datasets, to_device
 from duskill_mjx.evaluate import (
@@ -110,7 +112,8 @@ def pretrain_cells(cfg: TableConfig, name: str, method, cells: list[tuple[str, s
                                                        method.horizon),
                                 PretrainConfig(steps=steps, chunk=chunk, seeds=seeds,
                                                seed=cfg.seed),
-                                log=lambda m: log(f"[{method.name}] {m}"))
+                                log=lambda m: log(f"[{method.name}] {m}"),
+                                log_dir=os.path.join(log_folder(cfg.out, name), "pretrain"))
         params = jax.block_until_ready(state.params)  # leading axis: cell-major, then seed
         wall = time.perf_counter() - t0
         loss = np.asarray(plogs[-1]["loss"]) if plogs else None
@@ -281,7 +284,36 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
         by_omega = rec["stages"]["by_omega"]
         log(f"[{method.name}] {d}/{lv}: stages completed by omega: " + ", ".join(
             f"{w} {g['completed'] / g['stages']:.2f}" for w, g in by_omega.items()))
+    _log_cells(cfg, name, records)
     return records
+
+
+def log_folder(out: str, method: str) -> str:
+    """A method's log folder of a table run: ``pretrain/`` (the pretraining's log.jsonl and
+    TensorBoard events, per chunk) and ``cells/`` (each cell's few-shot losses and scores)."""
+    return os.path.join(out, "logs", method.lower())
+
+
+def _cell_scalars(row: dict) -> dict:
+    cell = row["cell"]
+    out = {f"eval/{cell}/{k}": row[k] for k in ("mean", "std", "all_four")}
+    out.update({f"fewshot/{cell}/{k}": v for k, v in row["fewshot_loss"].items()})
+    return out
+
+
+def _log_cells(cfg: TableConfig, name: str, records: list[dict]) -> None:
+    """Adds the cells of ``records`` to the method's cell log (``log.jsonl`` and TensorBoard
+    scalars ``eval/<domain>_<level>/mean``, ``fewshot/<domain>_<level>/last_loss``, ... at
+    the few-shot step count), replacing earlier rows of the same cells."""
+    folder = os.path.join(log_folder(cfg.out, name), "cells")
+    rows = [dict(cell=f"{r['domain']}_{r['level']}", step=cfg.fewshot.steps, mean=r["mean"],
+                 std=r["std"], all_four=r["all_four"], per_seed=r["per_seed"],
+                 fewshot_loss=r["fewshot_loss"]) for r in records]
+    new = {r["cell"] for r in rows}
+    kept = [r for r in read_jsonl(os.path.join(folder, LOG_NAME)) if r.get("cell") not in new]
+    with RunLog(folder, kept, scalars=_cell_scalars, step=lambda r: r["step"]) as runlog:
+        for r in rows:
+            runlog.append(r)
 
 
 def _embeddings(cfg: TableConfig, method, cells, train_sets, params, log) -> None:
