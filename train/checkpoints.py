@@ -110,8 +110,8 @@ def verify(folder: str, what: str = "checkpoint") -> dict:
                          "cannot be verified")
     missing = [rel for rel in files if not os.path.isfile(os.path.join(folder, rel))]
     if missing:
-        more = f" and {len(missing) - 1} more of its files" if len(missing) > 1 else ""
-        raise ValueError(f"{what} file {os.path.join(folder, missing[0])}{more} is missing "
+        more = f" and {len(missing) - 1} more of its files are" if len(missing) > 1 else " is"
+        raise ValueError(f"{what} file {os.path.join(folder, missing[0])}{more} missing "
                          f"(listed in {path})")
     for rel, d in files.items():
         p = os.path.join(folder, rel)
