@@ -106,5 +106,41 @@ def enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
-__all__ = ["MJX_CPU_COMPILER_OPTIONS", "enable_compilation_cache", "in_background", "jit",
-           "mjx_compiler_options"]
+DETERMINISTIC_GPU_OPS = "--xla_gpu_deterministic_ops=true"
+"""XLA's flag that runs a GPU's scatters and reductions in a fixed order. Without it, the
+same dataset suite generated twice on one GPU differs in every dataset, by up to 2.6e-2
+in observations and in episode lengths (an H200, jax 0.11.2); with it, every array is bit-identical in one process and across fresh
+processes, and the full suite takes 18.0 s instead of 10.7 s after compilation
+(``benchmarks/reproducibility.py``; docs/results/reproducibility.md). CPU programs are
+deterministic either way; the flag is accepted and ignored there."""
+
+NONDETERMINISTIC_ENV = "DUSKILL_MJX_NONDETERMINISTIC"
+"""Set to 1 to run GPU programs with XLA's faster, nondeterministic defaults."""
+
+
+def use_deterministic_gpu_ops() -> bool:
+    """Adds :data:`DETERMINISTIC_GPU_OPS` to ``XLA_FLAGS`` for this process, unless
+    ``$DUSKILL_MJX_NONDETERMINISTIC`` is 1 or the flags already name the option; every CLI
+    command calls it first. XLA reads its flags when JAX starts a backend, so after that a
+    call changes nothing: on a CPU (deterministic anyway) it says so by returning True, on
+    a GPU it warns. Returns whether the process's programs are deterministic."""
+    from jax._src import xla_bridge  # JAX's own record of whether a backend has started
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if os.environ.get(NONDETERMINISTIC_ENV) == "1":
+        return False
+    if "xla_gpu_deterministic_ops" in flags:
+        return "xla_gpu_deterministic_ops=false" not in flags
+    if xla_bridge.backends_are_initialized():
+        if jax.default_backend() == "cpu":
+            return True
+        warnings.warn("use_deterministic_gpu_ops() came after JAX's first computation, when "
+                      "XLA had read XLA_FLAGS: this process's GPU programs are not deterministic")
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {DETERMINISTIC_GPU_OPS}".strip()
+    return True
+
+
+__all__ = ["DETERMINISTIC_GPU_OPS", "MJX_CPU_COMPILER_OPTIONS", "NONDETERMINISTIC_ENV",
+           "enable_compilation_cache", "in_background", "jit", "mjx_compiler_options",
+           "use_deterministic_gpu_ops"]

@@ -158,3 +158,26 @@ def test_in_background_returns_the_result_or_raises_its_error():
 
     with pytest.raises(ValueError, match="bad shape 7"):
         xla.in_background(fail)()
+
+
+def test_deterministic_gpu_ops_are_asked_for_unless_the_user_opts_out(monkeypatch):
+    """The CLI's first step adds XLA's deterministic-ops flag to XLA_FLAGS; a user's own
+    setting of it, or $DUSKILL_MJX_NONDETERMINISTIC=1, is left as it is; after JAX has
+    started (as here) a CPU process is deterministic anyway."""
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_deterministic_ops=false")
+    assert xla.use_deterministic_gpu_ops() is False
+    assert os.environ["XLA_FLAGS"] == "--xla_gpu_deterministic_ops=false"
+    monkeypatch.setenv("XLA_FLAGS", "--a=1 " + xla.DETERMINISTIC_GPU_OPS)
+    assert xla.use_deterministic_gpu_ops() is True
+    monkeypatch.setenv(xla.NONDETERMINISTIC_ENV, "1")
+    monkeypatch.setenv("XLA_FLAGS", "--a=1")
+    assert xla.use_deterministic_gpu_ops() is False and os.environ["XLA_FLAGS"] == "--a=1"
+    monkeypatch.delenv(xla.NONDETERMINISTIC_ENV)
+    jnp.ones(1).block_until_ready()  # JAX's backend has started
+    assert xla.use_deterministic_gpu_ops() is (jax.default_backend() == "cpu")
+    assert os.environ["XLA_FLAGS"] == "--a=1"
+    from jax._src import xla_bridge
+
+    monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: False)
+    assert xla.use_deterministic_gpu_ops() is True
+    assert os.environ["XLA_FLAGS"] == "--a=1 " + xla.DETERMINISTIC_GPU_OPS

@@ -3,9 +3,9 @@
 Subcommands:
   quickstart  the README's main job: the scripted expert runs one episode in each
               domain, prints per-stage results and writes a picture of the scene.
-  render      a PNG of the scene of a task after reset.
+  render      a PNG of the scene of a task after reset (and a GIF of an expert episode).
   datasets    the paper's expert datasets (all domains and levels by default).
-  pretrain    DuSkill pretraining on a level's training set (resumes a checkpoint).
+  pretrain    pretraining of a method on a level's training set (resumes a checkpoint).
   fewshot     fine-tune a pretraining run's policies on one target's few-shot set.
   evaluate    evaluate a few-shot folder's policies in the MJX env.
   table1      the few-shot imitation table (Table 1; Table 3 with the ablations).
@@ -14,11 +14,19 @@ Subcommands:
   online      one online-RL run (SAC with skill priors, or BC+SAC) on a target.
   table2      the online-RL table (Table 2, speed domain) and its learning curves.
   reproduce   Tables 1-3 and the few-shot sample-efficiency figure in one command.
+
+The flags' conventions are :mod:`train.cli_args`'s: every value is checked before any
+work and a bad one is a one-line error naming the flag; ``--out`` is a folder; nothing
+in it is replaced without ``--overwrite``; long jobs show tqdm progress bars where
+stderr is a terminal.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes.util
+import importlib
+import io
 import os
 
 
@@ -39,315 +47,225 @@ def _headless_gl() -> None:
 
 _headless_gl()  # before the imports below, which import mujoco
 
-import argparse
-import json
-import sys
-import time
+# mujoco.mjx prints a line for each optional backend (warp) it cannot import: not this
+# project's concern, and noise before every command's output
+with contextlib.redirect_stdout(io.StringIO()) as _mjx_notes:
+    importlib.import_module("mujoco.mjx")
+for _line in _mjx_notes.getvalue().splitlines():
+    if not _line.startswith("Failed to import"):
+        print(_line)
 
-import jax
-import numpy as np
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import shutil  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
 
-import envs
-from duskill_base import xla
-from duskill_base.files import write_json
-from duskill_base.xla import enable_compilation_cache
-from duskill_mjx.config import DuSkillConfig
-from duskill_mjx.data import to_device
-from duskill_mjx.fewshot import FewShotConfig
-from envs.render import (
-    render_frames,
-    render_trajectory,
-    save_gif,
-    save_png,
-    schematic_frame,
-    tile,
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from duskill_base import xla  # noqa: E402
+from duskill_base.files import write_json  # noqa: E402
+from duskill_base.xla import enable_compilation_cache  # noqa: E402
+from duskill_mjx.data import to_device  # noqa: E402
+from duskill_mjx.fewshot import FewShotConfig  # noqa: E402
+from duskill_mjx.methods import make_method, method_names  # noqa: E402
+from envs.tasks import DOMAINS  # noqa: E402
+from experts import suite  # noqa: E402
+from experts.datasets import (  # noqa: E402
+    SCHEDULES,
+    SuiteRequest,
+    check_output_root,
+    generate_suite,
+    plan,
 )
-from envs.tasks import DOMAINS
-from experts.datasets import SuiteRequest, check_output_root, generate_suite, plan
-from experts.manifest import load_dataset
-from experts.scripted import make_expert
-from experts.suite import LEVELS, SPLITS
-from train.adapt import evaluate_run, fewshot_run
-from train.cli_tables import add_reproduce_parser, add_table_parsers
-from train.pretrain import PretrainConfig, pretrain
-from train.cli_online import add_online_parsers
-
-
-def _check_output(path: str, overwrite: bool) -> None:
-    if os.path.exists(path) and not overwrite:
-        raise SystemExit(f"error: {path} exists; pass --overwrite to replace it")
-
-
-def _parse_task(args) -> list:
-    try:
-        return [envs.make_params(args.sequence, d, args.omega) for d in args.domains]
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
-
-
-def _pictures(env, states, camera, args):
-    """Rendered frames, or top-down schematics where no GL backend can render."""
-    try:
-        return render_frames(env, states, camera=camera, height=args.height,
-                             width=args.width), "rendered"
-    except RuntimeError as e:
-        print(f"note: {e}\nnote: drawing a top-down schematic instead")
-        return [schematic_frame(env, s, args.height, args.width) for s in states], "schematic"
-
-
-def cmd_quickstart(args) -> int:
-    params_list = _parse_task(args)
-    png = os.path.join(args.out, "scene.png")
-    _check_output(png, args.overwrite)
-    enable_compilation_cache()
-    env = envs.make(args.sequence, args.domains[0], args.omega)
-    expert = make_expert(env.config)
-    max_steps = args.max_steps or env.episode_length
-
-    def episode(key, params):
-        """Runs the expert until the lane is done; one lane (batch 1 is fastest on a CPU)."""
-        s0 = env.reset_with_params(key, params)
-
-        def cond(s):
-            return (s.done == 0) & (s.pipeline_state.task.t < max_steps)
-
-        def body(s):
-            return env.step(s, expert(s))
-
-        return s0, jax.lax.while_loop(cond, body, s0)
-
-    run = xla.jit(episode)
-    print(f"scene: {envs.ENV_VERSION}, control period {env.dt * 1000:.1f} ms "
-          f"({env.config.n_substeps} x {env.config.timestep * 1000:.2f} ms physics steps), "
-          f"sequence {args.sequence}, omega {envs.parse_omega(args.omega)}")
-    print("compiling the episode (the first run on a CPU takes about a minute) ...", flush=True)
-    firsts, lasts = [], []
-    header = f"{'domain':8s} {'stage':5s} {'sub-task':8s} {'success':7s} {'counted':7s} " \
-             f"{'steps':>6s} {'budget':>6s} {'energy':>7s}"
-    rows = []
-    key = jax.random.PRNGKey(args.seed)
-    for name, params in zip(args.domains, params_list):
-        t0 = time.time()
-        first, last = jax.block_until_ready(run(key, params))
-        wall = time.time() - t0
-        task = last.pipeline_state.task
-        seq = np.asarray(params.sequence)
-        for k in range(4):
-            rows.append(f"{name:8s} {k:5d} {envs.SUBTASKS[seq[k]]:8s} "
-                        f"{str(bool(task.success[k])):7s} {str(bool(task.completed[k])):7s} "
-                        f"{int(task.steps[k]):6d} {int(task.budgets[k]):6d} "
-                        f"{float(task.energy[k]):7.3f}")
-        rows.append(f"{name:8s} stages completed {int(last.metrics['stages_completed'])}/4 in "
-                    f"{int(task.t)} steps ({wall:.1f} s wall)")
-        print(rows[-1], flush=True)
-        firsts.append(first)
-        lasts.append(last)
-    print()
-    print(header)
-    print("\n".join(rows))
-    frames, kind = _pictures(env, firsts[:1] + lasts, "front", args)
-    save_png(tile(frames, columns=len(frames)), png, overwrite=args.overwrite)
-    print(f"\nwrote {png} ({kind}): the scene at reset, then at the end of each domain's "
-          f"episode ({', '.join(args.domains)})")
-    return 0
-
-
-def cmd_render(args) -> int:
-    params_list = _parse_task(args)
-    _check_output(args.out, args.overwrite)
-    if args.video:
-        if not args.video.endswith(".gif"):
-            raise SystemExit("error: --video writes a GIF; give a path ending in .gif, got "
-                             f"{args.video}")
-        _check_output(args.video, args.overwrite)
-    enable_compilation_cache()
-    env = envs.MultiStageEnv(params_list[0])
-    keys = jax.random.split(jax.random.PRNGKey(args.seed), args.layouts)
-    reset = xla.jit(env.reset)
-    states = [reset(k) for k in keys]
-    frames, kind = _pictures(env, states, args.camera, args)
-    save_png(tile(frames, columns=min(len(frames), 3)), args.out, overwrite=args.overwrite)
-    print(f"wrote {args.out} ({kind}; {args.layouts} layout(s), camera {args.camera})")
-    if args.video:
-        _expert_video(env, params_list[0], keys[0], args)
-    return 0
-
-
-def _expert_video(env, params, key, args) -> None:
-    """An expert episode of the first layout as a GIF (one frame every --frame-every steps)."""
-    expert = make_expert(env.config)
-    every = args.frame_every
-    n_frames = env.episode_length // every
-
-    @xla.jit
-    def record(key, params):
-        def frame(s, _):
-            def step(s, _):
-                return jax.lax.cond(s.done > 0, lambda s: s, lambda s: env.step(s, expert(s)),
-                                    s), None
-            s, _ = jax.lax.scan(step, s, None, length=every)
-            d = s.pipeline_state.data
-            return s, (d.qpos, d.mocap_pos, s.done, s.metrics["stages_completed"])
-
-        s0 = env.reset_with_params(key, params)
-        _, rec = jax.lax.scan(frame, s0, None, length=n_frames)
-        return s0.pipeline_state.data, envs.base_positions(s0.pipeline_state.task.layout), rec
-
-    print("running the expert episode for the video ...", flush=True)
-    d0, bases, (qpos, mocap, done, completed) = jax.device_get(record(key, params))
-    end = int(np.argmax(done > 0)) + 1 if np.any(done > 0) else len(done)
-    qpos = np.concatenate([d0.qpos[None], qpos[:end]])
-    mocap = np.concatenate([d0.mocap_pos[None], mocap[:end]])
-    frames = render_trajectory(env, qpos, mocap, bases, camera=args.camera,
-                               height=args.height, width=args.width)
-    save_gif(frames, args.video, fps=args.fps, overwrite=args.overwrite)
-    print(f"wrote {args.video}: {len(frames)} frames, every {every} env steps; the expert "
-          f"completed {int(completed[end - 1])}/4 stages")
-
+from experts.manifest import load_dataset  # noqa: E402
+from experts.suite import LEVELS, SPLITS  # noqa: E402
+from train.adapt import evaluate_run, fewshot_run  # noqa: E402
+from train.cli_args import (  # noqa: E402
+    Parser,
+    check_folder,
+    check_outputs,
+    count,
+    fail,
+    flag_errors,
+    is_empty,
+    log,
+    lower,
+    positive,
+    remove_run,
+    seed,
+    working,
+)
+from train.cli_online import add_online_parsers  # noqa: E402
+from train.cli_scene import add_scene_parsers  # noqa: E402
+from train.cli_tables import add_reproduce_parser, add_table_parsers  # noqa: E402
+from train.pretrain import (  # noqa: E402
+    PretrainConfig,
+    data_identity,
+    load_pretrained,
+    pretrain,
+)
 
 def cmd_datasets(args) -> int:
-    try:
+    check_folder("--out", args.out)
+    if not is_empty(args.out) and not args.overwrite:
+        fail(f"--out {args.out!r} is not empty; pass --overwrite to write into it (datasets "
+             "of the same file are replaced, the manifest keeps listing the others)")
+    with flag_errors():
         request = SuiteRequest(domains=tuple(args.domains), levels=tuple(args.levels),
                                splits=tuple(args.splits),
                                train_per_config=args.train_per_config,
                                fewshot_per_config=args.fewshot_per_config, seed=args.seed,
                                spare_per_config=args.spare_per_config,
-                               max_steps=args.max_steps or None, schedule=args.schedule)
+                               max_steps=args.max_steps, schedule=args.schedule)
+    with flag_errors(f"--out {args.out!r}"):
         check_output_root(args.out, args.overwrite, request)
-    except (ValueError, FileExistsError) as e:
-        raise SystemExit(f"error: {e}") from None
     enable_compilation_cache()
     jobs = plan(request)
     n_eps = sum(j.per_config * len(j.configs) for j in jobs)
-    print(f"{len(jobs)} datasets, {n_eps} expert episodes on {jax.devices()[0].device_kind}; "
-          "compiling first (a minute or more) ...", flush=True)
+    log(f"{len(jobs)} datasets, {n_eps} expert episodes on {jax.devices()[0].device_kind}; "
+        "the first round compiles first (a minute or more)")
     t0 = time.time()
     try:
-        manifest = generate_suite(args.out, request, overwrite=args.overwrite,
-                                  log=lambda m: print(m, flush=True))
+        manifest = generate_suite(args.out, request, overwrite=args.overwrite, log=log)
     except RuntimeError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     wall = time.time() - t0
-    print(f"\n{'dataset':58s} {'traj':>5s} {'tries':>6s} {'failed':>6s} {'success':>7s} "
-          f"{'T':>5s} {'MB':>7s}")
+    log(f"\n{'dataset':58s} {'traj':>5s} {'tries':>6s} {'failed':>6s} {'success':>7s} "
+        f"{'T':>5s} {'MB':>7s}")
     kept = manifest["generator"].get("previous", {}).get("files", [])
     for e in (e for e in manifest["datasets"] if e["file"] not in kept):
         size = os.path.getsize(os.path.join(args.out, e["file"])) / 2**20
-        print(f"{e['file']:58s} {e['trajectories']:5d} {e['attempts']:6d} {e['failed']:6d} "
-              f"{e['success_rate']:7.1%} {e['shape']['T']:5d} {size:7.1f}")
-    print(f"\nwrote {len(manifest['datasets']) - len(kept)} datasets and manifest.json to "
-          f"{args.out} in {wall:.1f} s" + (f"; the manifest also lists the {len(kept)} other "
-                                           "datasets already there" if kept else ""))
+        log(f"{e['file']:58s} {e['trajectories']:5d} {e['attempts']:6d} {e['failed']:6d} "
+            f"{e['success_rate']:7.1%} {e['shape']['T']:5d} {size:7.1f}")
+    log(f"\nwrote {len(manifest['datasets']) - len(kept)} datasets and manifest.json to "
+        f"{args.out} in {wall:.1f} s" + (f"; the manifest also lists the {len(kept)} other "
+                                         "datasets already there" if kept else ""))
     return 0
 
 
+def _method(name: str, **fields):
+    """Method ``name`` with the config fields that are not None replaced (each flag was
+    checked by its type)."""
+    method = make_method(name)
+    changes = {k: v for k, v in fields.items() if v is not None}
+    if not changes:
+        return method
+    with flag_errors(f"--method {name}"):
+        return make_method(name, dataclasses.replace(method.config, **changes))
+
+
+def _check_steps(steps: int, chunk: int, steps_flag: str, chunk_flag: str) -> None:
+    if steps % chunk:
+        fail(f"{steps_flag} {steps} is not a multiple of {chunk_flag} {chunk}; give a "
+             f"{chunk_flag} that divides it (e.g. {chunk_flag} {np.gcd(steps, chunk)})")
+
+
 def cmd_pretrain(args) -> int:
-    try:
-        overrides = {k: v for k, v in (("batch_size", args.batch_size), ("lr", args.lr)) if v}
-        model_cfg = DuSkillConfig(**overrides)
-        cfg = PretrainConfig(steps=args.steps or None, chunk=args.chunk, seeds=args.seeds,
-                             seed=args.seed, checkpoint_dir=os.path.join(args.out, "checkpoints"))
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
-    if os.path.isdir(args.out) and os.listdir(args.out) and not os.path.isdir(cfg.checkpoint_dir):
-        raise SystemExit(f"error: {args.out} is not empty and holds no checkpoints; choose a new "
-                         "folder (an existing run's folder is resumed)")
-    enable_compilation_cache()
-    try:
+    method = _method(args.method, batch_size=args.batch_size, lr=args.lr)
+    steps = method.config.num_steps if args.steps is None else args.steps
+    _check_steps(steps, args.chunk, "--steps", "--chunk")
+    if args.seed + args.seeds > 2**31:
+        fail(f"--seed {args.seed} with --seeds {args.seeds}: the seeds run past 2**31 - 1")
+    check_folder("--out", args.out)
+    ckdir = os.path.join(args.out, "checkpoints")
+    is_run = os.path.isdir(ckdir)
+    if not is_empty(args.out) and not is_run:
+        fail(f"--out {args.out!r} is not empty and holds no pretraining run (no checkpoints/ "
+             "folder); choose a new folder")
+    cfg = PretrainConfig(steps=steps, chunk=args.chunk, seeds=args.seeds, seed=args.seed,
+                         checkpoint_dir=ckdir)
+    with flag_errors(f"--data {args.data!r}"):
         traj = load_dataset(args.data, args.domain, args.level, "train")
-    except (ValueError, FileNotFoundError) as e:
-        raise SystemExit(f"error: {e}") from None
-    print(f"{traj.num_trajectories} trajectories ({int(traj.lengths.sum())} steps) of "
-          f"{args.domain}/{args.level}; {cfg.seeds} seed(s), "
-          f"{cfg.steps or model_cfg.num_steps} steps in chunks of {cfg.chunk}", flush=True)
-    try:
-        state, logs = pretrain(model_cfg, to_device(traj), cfg, log=lambda m: print(m, flush=True))
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
+    if is_run and args.overwrite:
+        remove_run(args.out)
+        log(f"--overwrite: deleted the run in {args.out}; pretraining afresh")
+    elif is_run:
+        log(f"resuming the run in {args.out} (--overwrite starts it afresh)")
+    enable_compilation_cache()
+    log(f"{method.name}: {traj.num_trajectories} trajectories ({int(traj.lengths.sum())} "
+        f"steps) of {args.domain}/{args.level}; {cfg.seeds} seed(s), {steps} steps in chunks "
+        f"of {cfg.chunk}")
+    names = {"PretrainConfig.chunk": "--chunk", "PretrainConfig.steps": "--steps",
+             "checkpoint_dir": "--out", "PretrainConfig.seeds": "--seeds"}
+    with flag_errors(f"--out {args.out!r}", names):
+        state, logs = pretrain(method, to_device(traj), cfg, log=log,
+                               data_id=data_identity(args.data, args.domain, args.level))
     log_path = os.path.join(args.out, "log.json")
     if os.path.exists(log_path):  # a resumed run extends the earlier log
         with open(log_path) as f:
             earlier = json.load(f)
         logs = [r for r in earlier if r["step"] < (logs[0]["step"] if logs else 1 << 62)] + logs
     write_json(log_path, logs)
-    print(f"checkpoints in {cfg.checkpoint_dir}; log in {log_path}")
+    log(f"checkpoints in {cfg.checkpoint_dir}; log in {log_path}")
     return 0
+
+
+def _fewshot_target(level: str, name: str) -> suite.TaskConfig:
+    targets = suite.configs(level, "fewshot")
+    for t in targets:
+        if t.name == name:
+            return t
+    fail(f"--target {name!r} is no few-shot target of --level {level}; known: "
+         f"{', '.join(t.name for t in targets)}")
 
 
 def cmd_fewshot(args) -> int:
     """Few-shot fine-tuning of a pretraining run's seeds on one target."""
-    try:
-        cfg = FewShotConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr or None)
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
+    target = _fewshot_target(args.level, args.target)
+    check_folder("--out", args.out)
+    replace = not is_empty(args.out)
+    if replace and not args.overwrite:
+        fail(f"--out {args.out!r} is not empty; pass --overwrite to replace the few-shot run "
+             "there")
+    if replace and not os.path.exists(os.path.join(args.out, "fewshot.json")):
+        fail(f"--out {args.out!r} holds no few-shot run (no fewshot.json); choose a new folder")
+    cfg = FewShotConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr)
+    with flag_errors(f"--checkpoint {args.checkpoint!r}"):
+        method, _, _ = load_pretrained(args.checkpoint)
+    if args.method is not None and make_method(args.method).name != method.name:
+        fail(f"--method {args.method}: the checkpoint {args.checkpoint} was pretrained with "
+             f"{method.name} (leave --method out, or give {method.name.lower()})")
+    with flag_errors(f"--data {args.data!r}"):
+        load_dataset(args.data, args.domain, args.level, "fewshot", target)
     enable_compilation_cache()
+    # an existing run is replaced only once the new one is whole
+    dest = f"{os.path.normpath(args.out)}.new-{os.getpid()}" if replace else args.out
     try:
-        fewshot_run(args.checkpoint, args.data, args.domain, args.level, args.target, args.out,
-                    cfg, seed=args.seed, log=lambda m: print(m, flush=True))
-    except (ValueError, FileNotFoundError, FileExistsError) as e:
-        raise SystemExit(f"error: {e}") from None
-    print(f"policies in {args.out}/policy; record in {args.out}/fewshot.json")
+        with working(f"few-shot fine-tuning, {cfg.steps} steps (compiling, then training)"):
+            with flag_errors():
+                fewshot_run(args.checkpoint, args.data, args.domain, args.level, target.name,
+                            dest, cfg, seed=args.seed, log=log)
+        if replace:
+            shutil.rmtree(args.out)
+            os.replace(dest, args.out)
+    finally:
+        if replace and os.path.isdir(dest):
+            shutil.rmtree(dest)
+    log(f"policies in {args.out}/policy; record in {args.out}/fewshot.json")
     return 0
 
 
 def cmd_evaluate(args) -> int:
     """Evaluates a `duskill-mjx fewshot` folder on its target in the MJX env."""
+    paths = (check_outputs("--out", args.out, ["evaluation.json"], args.overwrite)
+             if args.out is not None else None)
+    if not os.path.isfile(os.path.join(args.fewshot, "fewshot.json")):
+        fail(f"--fewshot {args.fewshot!r} is not a `duskill-mjx fewshot` folder (no "
+             "fewshot.json)")
     enable_compilation_cache()
-    try:
-        out = evaluate_run(args.fewshot, args.episodes, args.max_steps or None, args.seed,
-                           log=lambda m: print(m, flush=True))
-    except (ValueError, FileNotFoundError) as e:
-        raise SystemExit(f"error: {e}") from None
-    if args.out:
-        _check_output(args.out, args.overwrite)
-        write_json(args.out, out)
-        print(f"wrote {args.out}")
+    with working(f"evaluating {args.episodes} episode(s) per seed (compiling, then running)"):
+        with flag_errors(f"--fewshot {args.fewshot!r}"):
+            out = evaluate_run(args.fewshot, args.episodes, args.max_steps, args.seed, log=log)
+    if paths:
+        write_json(paths[0], out)
+        log(f"wrote {paths[0]}")
     return 0
 
 
-def _add_task_args(p: argparse.ArgumentParser, domains_default: list[str]) -> None:
-    p.add_argument("--sequence", default="puck-drawer-button-door",
-                   help="order of the sub-tasks puck, drawer, button, door (default %(default)s)")
-    p.add_argument("--domains", nargs="+", default=domains_default,
-                   help="domain types among speed, energy, wind (default %(default)s)")
-    p.add_argument("--omega", default="4",
-                   help="omega in [0, 8] for all stages, or one per stage as 'a-b-c-d' "
-                        "(default %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the layout")
-    p.add_argument("--height", type=int, default=360)
-    p.add_argument("--width", type=int, default=480)
-    p.add_argument("--overwrite", action="store_true", help="replace existing output files")
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="duskill-mjx",
-        description="DuSkill (offline skill diffusion) on multi-stage Meta-World in MJX.")
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    q = sub.add_parser("quickstart", help="expert episodes in each domain, results and a picture",
-                       description="The README's main job: the scripted expert runs one "
-                       "episode per domain; prints per-stage results and writes OUT/scene.png.")
-    _add_task_args(q, ["speed", "energy", "wind"])
-    q.add_argument("--out", default="out/quickstart", help="output folder (default %(default)s)")
-    q.add_argument("--max-steps", type=int, default=0,
-                   help="cap on env steps per episode (default: the episode length)")
-    q.set_defaults(func=cmd_quickstart)
-
-    r = sub.add_parser("render", help="PNG of the scene after reset",
-                       description="Writes a PNG of the scene of a task after reset (one tile "
-                       "per random layout). Offscreen: MUJOCO_GL=osmesa on a CPU machine "
-                       "(Debian package libosmesa6), egl on a GPU machine.")
-    _add_task_args(r, ["speed"])
-    r.add_argument("--out", default="out/scene.png", help="PNG path (default %(default)s)")
-    r.add_argument("--layouts", type=int, default=1, help="number of random layouts to tile")
-    r.add_argument("--camera", default="front", choices=["front", "top"])
-    r.add_argument("--video", default="", help="also write an expert episode as a GIF here")
-    r.add_argument("--frame-every", type=int, default=10, help="env steps per video frame")
-    r.add_argument("--fps", type=float, default=20.0, help="video frames per second")
-    r.set_defaults(func=cmd_render)
-
+def _add_datasets_parser(sub) -> None:
     d = sub.add_parser("datasets", help="generate the paper's expert datasets",
                        description="Generates the expert datasets of the paper's appendix "
                        "(training sets: 20 trajectories per source configuration; few-shot "
@@ -356,78 +274,126 @@ def build_parser() -> argparse.ArgumentParser:
                        "dataset plus manifest.json. Use a GPU for the full suite; on a CPU "
                        "shrink it, e.g. --domains speed --levels source --train-per-config 1 "
                        "--fewshot-per-config 1 --spare-per-config 0.")
-    d.add_argument("--domains", nargs="+", default=list(DOMAINS), help="default: all")
-    d.add_argument("--levels", nargs="+", default=list(LEVELS), help="default: all")
-    d.add_argument("--splits", nargs="+", default=list(SPLITS), help="default: both")
-    d.add_argument("--train-per-config", type=int, default=20,
+    d.add_argument("--domains", nargs="+", default=list(DOMAINS), choices=list(DOMAINS),
+                   metavar="DOMAIN", help="of speed, energy, wind (default: all)")
+    d.add_argument("--levels", nargs="+", default=list(LEVELS), choices=list(LEVELS),
+                   metavar="LEVEL", help=f"of {', '.join(LEVELS)} (default: all)")
+    d.add_argument("--splits", nargs="+", default=list(SPLITS), choices=list(SPLITS),
+                   metavar="SPLIT", help="of train, fewshot (default: both)")
+    d.add_argument("--train-per-config", type=count(1, 100_000), default=20,
                    help="trajectories per source configuration (default %(default)s)")
-    d.add_argument("--fewshot-per-config", type=int, default=3,
+    d.add_argument("--fewshot-per-config", type=count(1, 100_000), default=3,
                    help="trajectories per target configuration (default %(default)s)")
-    d.add_argument("--spare-per-config", type=int, default=1,
+    d.add_argument("--spare-per-config", type=count(0, 100_000), default=1,
                    help="extra episodes per configuration in the first round, so that a rare "
                    "failure needs no replacement round (default %(default)s; 0 on a CPU "
                    "halves a run of one trajectory per configuration)")
-    d.add_argument("--max-steps", type=int, default=0, help="episode cap (default: env's)")
-    d.add_argument("--schedule", default="auto",
+    d.add_argument("--max-steps", type=count(), default=None,
+                   help="episode cap (default: the env's episode length, 3000)")
+    d.add_argument("--schedule", default="auto", choices=("auto",) + SCHEDULES,
                    help="first round's schedule on the device: lockstep (every episode at "
                    "once) or queue (longest first through fewer slots; same episodes; faster "
                    "on a GPU, but on a CPU, where lockstep runs one lane at a time, the "
                    "queue's vmapped slots are several times slower); default %(default)s: "
                    "lockstep on a CPU, queue on a GPU")
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--seed", type=seed, default=0,
+                   help="seed of the episodes' keys, in [0, 2**31) (default %(default)s)")
     d.add_argument("--out", default="out/datasets", help="output folder (default %(default)s)")
     d.add_argument("--overwrite", action="store_true",
                    help="write into a non-empty folder: datasets of the same file are "
-                   "replaced, the manifest keeps listing the others")
+                   "replaced, the manifest keeps listing the others (default: refuse)")
     d.set_defaults(func=cmd_datasets)
 
-    t = sub.add_parser("pretrain", help="pretrain DuSkill on a level's training set",
-                       description="Pretrains DuSkill (the paper's defaults: 1e5 steps, batch "
-                       "128, lr 1e-3) on DATA/{domain}/{level}/train.npz, N seeds vmapped in "
-                       "one program, logging and checkpointing every --chunk steps. Running it "
-                       "again on the same --out resumes the latest checkpoint.")
+
+def _add_run_parsers(sub) -> None:
+    """pretrain, fewshot and evaluate."""
+    t = sub.add_parser("pretrain", help="pretrain a method on a level's training set",
+                       description="Pretrains a method (default DuSkill; the paper's "
+                       "defaults: 1e5 steps, batch 128, lr 1e-3) on "
+                       "DATA/{domain}/{level}/train.npz, N seeds vmapped in one program, "
+                       "logging and checkpointing every --chunk steps into OUT. Running it "
+                       "again on the same --out resumes the latest checkpoint; --overwrite "
+                       "deletes that run and starts afresh.")
     t.add_argument("--data", required=True, help="dataset folder (from `duskill-mjx datasets`)")
-    t.add_argument("--domain", default="speed", choices=list(DOMAINS))
-    t.add_argument("--level", default="source", choices=list(LEVELS))
-    t.add_argument("--steps", type=int, default=0, help="update steps (default: 1e5)")
-    t.add_argument("--chunk", type=int, default=1000, help="steps per jitted chunk")
-    t.add_argument("--seeds", type=int, default=1, help="seeds trained side by side")
-    t.add_argument("--seed", type=int, default=0, help="first seed")
-    t.add_argument("--batch-size", type=int, default=0, help="default: 128")
-    t.add_argument("--lr", type=float, default=0.0, help="default: 1e-3")
+    t.add_argument("--method", default="duskill", type=lower, choices=list(method_names()),
+                   metavar="METHOD", help=f"of {', '.join(method_names())} "
+                   "(default %(default)s)")
+    t.add_argument("--domain", default="speed", choices=list(DOMAINS),
+                   help="default %(default)s")
+    t.add_argument("--level", default="source", choices=list(LEVELS), help="default %(default)s")
+    t.add_argument("--steps", type=count(), default=None,
+                   help="update steps, a multiple of --chunk (default: the method's, 1e5)")
+    t.add_argument("--chunk", type=count(), default=1000,
+                   help="steps per jitted chunk, logged and checkpointed at its end "
+                   "(default %(default)s)")
+    t.add_argument("--seeds", type=count(1, 4096), default=1,
+                   help="seeds trained side by side (default %(default)s)")
+    t.add_argument("--seed", type=seed, default=0, help="first seed (default %(default)s)")
+    t.add_argument("--batch-size", type=count(), default=None,
+                   help="windows per update (default: the method's, 128)")
+    t.add_argument("--lr", type=positive(), default=None,
+                   help="Adam learning rate (default: the method's, 1e-3; bc 1e-4)")
     t.add_argument("--out", default="out/pretrain", help="run folder (default %(default)s)")
+    t.add_argument("--overwrite", action="store_true",
+                   help="delete the run in OUT and start afresh (default: resume it)")
     t.set_defaults(func=cmd_pretrain)
 
     f = sub.add_parser("fewshot", help="fine-tune a pretraining run on a target's few-shot set",
                        description="Initializes each seed's high-level policy from the priors "
                        "of a `duskill-mjx pretrain` run and fine-tunes it (decoder frozen) on "
-                       "DATA/{domain}/{level}/fewshot/{target}.npz.")
+                       "DATA/{domain}/{level}/fewshot/{target}.npz; writes OUT/policy and "
+                       "OUT/fewshot.json.")
     f.add_argument("--checkpoint", required=True,
-                   help="the pretraining run's checkpoint folder (PRETRAIN_OUT/checkpoints)")
+                   help="the pretraining run's folder or its checkpoints folder")
     f.add_argument("--data", required=True, help="dataset folder")
-    f.add_argument("--domain", default="speed", choices=list(DOMAINS))
-    f.add_argument("--level", default="source", choices=list(LEVELS))
+    f.add_argument("--method", default=None, type=lower, choices=list(method_names()),
+                   metavar="METHOD",
+                   help="the checkpoint's method, checked (default: the checkpoint's)")
+    f.add_argument("--domain", default="speed", choices=list(DOMAINS),
+                   help="default %(default)s")
+    f.add_argument("--level", default="source", choices=list(LEVELS), help="default %(default)s")
     f.add_argument("--target", required=True,
-                   help="target configuration, e.g. puck-button-drawer-door_4-4-4-4")
-    f.add_argument("--steps", type=int, default=2000, help="Adam steps (default 2000)")
-    f.add_argument("--batch-size", type=int, default=128)
-    f.add_argument("--lr", type=float, default=0.0, help="default: the method's lr")
-    f.add_argument("--seed", type=int, default=0)
+                   help="target configuration of the level, e.g. "
+                   "puck-button-drawer-door_4-4-4-4")
+    f.add_argument("--steps", type=count(), default=2000,
+                   help="Adam steps (default %(default)s)")
+    f.add_argument("--batch-size", type=count(), default=128,
+                   help="windows per step (default %(default)s)")
+    f.add_argument("--lr", type=positive(), default=None,
+                   help="learning rate (default: the method's few-shot lr)")
+    f.add_argument("--seed", type=seed, default=0, help="default %(default)s")
     f.add_argument("--out", default="out/fewshot", help="output folder (default %(default)s)")
+    f.add_argument("--overwrite", action="store_true",
+                   help="replace the few-shot run in OUT once the new one is done (default: "
+                   "refuse a non-empty OUT)")
     f.set_defaults(func=cmd_fewshot)
 
     e = sub.add_parser("evaluate", help="evaluate few-shot policies in the MJX env",
                        description="Runs --episodes randomized episodes per seed of a "
                        "`duskill-mjx fewshot` folder's policies on its target; prints the mean "
-                       "stages completed (0-4) and its std over seeds, as Table 1.")
+                       "stages completed (0-4) and its std over seeds, as Table 1, and with "
+                       "--out writes OUT/evaluation.json.")
     e.add_argument("--fewshot", required=True, help="a `duskill-mjx fewshot` output folder")
-    e.add_argument("--episodes", type=int, default=10, help="episodes per seed")
-    e.add_argument("--max-steps", type=int, default=0, help="episode cap (default: env's)")
-    e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--out", default="", help="also write the result as JSON here")
-    e.add_argument("--overwrite", action="store_true")
+    e.add_argument("--episodes", type=count(1, 100_000), default=10,
+                   help="episodes per seed (default %(default)s)")
+    e.add_argument("--max-steps", type=count(), default=None,
+                   help="episode cap (default: the env's episode length, 3000)")
+    e.add_argument("--seed", type=seed, default=0, help="default %(default)s")
+    e.add_argument("--out", default=None,
+                   help="folder to write evaluation.json into (default: print only)")
+    e.add_argument("--overwrite", action="store_true",
+                   help="replace OUT/evaluation.json (default: refuse)")
     e.set_defaults(func=cmd_evaluate)
 
+
+def build_parser() -> Parser:
+    parser = Parser(
+        prog="duskill-mjx",
+        description="DuSkill (offline skill diffusion) on multi-stage Meta-World in MJX.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    add_scene_parsers(sub)  # quickstart, render
+    _add_datasets_parser(sub)
+    _add_run_parsers(sub)  # pretrain, fewshot, evaluate
     add_table_parsers(sub)  # table1, tables, embeddings
     add_online_parsers(sub)  # online, table2
     add_reproduce_parser(sub)
@@ -435,14 +401,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if getattr(args, "layouts", 1) < 1:
-        parser.error(f"--layouts must be >= 1, got {args.layouts}")
-    if getattr(args, "frame_every", 1) < 1 or getattr(args, "fps", 1.0) <= 0:
-        parser.error("--frame-every must be >= 1 and --fps > 0")
-    if (getattr(args, "max_steps", None) or 0) < 0:  # online/table2 default to None
-        parser.error(f"--max-steps must be >= 0, got {args.max_steps}")
+    args = build_parser().parse_args(argv)
+    xla.use_deterministic_gpu_ops()  # bit-reproducible GPU runs (duskill_base.xla)
     return args.func(args)
 
 
