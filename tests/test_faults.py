@@ -144,7 +144,7 @@ def test_killed_online_run_resumes_to_the_uninterrupted_end(tmp_path):
     rows = read_jsonl(os.path.join(out, "log.jsonl"))
     assert [r["phase"] for r in rows] == ["warmup"] + ["train"] * 3 + ["evaluation"] * 4
     tags = read_scalars(out)
-    assert {"train/alpha", "train/critic_loss", "train/train_return", "eval/score",
+    assert {"train/alpha", "train/critic_loss", "train/q", "train/return", "eval/score",
             "eval/return", "eval/start_score"} <= set(tags)
     assert [s for s, _ in tags["eval/score"]] == [0, 16, 32, 48]
     assert [s for s, _ in tags["train/alpha"]] == [16, 32, 48]

@@ -178,13 +178,14 @@ def fewshot_run(checkpoint_dir: str, data: str, domain: str, level: str, target:
                                                                                config.steps),
         seed=seed))
     with Checkpoints(ckpt_dir) as ckpts:
-        latest = ckpts.resume_step(log)
+        latest = ckpts.resume_step()
         saved = ckpts.meta(latest) if latest is not None else None
         if saved is not None:
             diffs = differences(saved.get("identity"), identity)
             if diffs:
                 raise ValueError(f"the few-shot checkpoints in {ckpt_dir} were made by another "
                                  f"run ({shown(diffs)}); choose a new folder")
+        ckpts.drop_unsealed(log)
         record_path = os.path.join(out, "fewshot.json")
         if saved is not None and latest >= config.steps and os.path.exists(record_path):
             with open(record_path) as f:
@@ -273,7 +274,11 @@ def evaluate_run(fewshot_dir: str, episodes: int = 10, max_steps: Optional[int] 
         checkpoint, runs = rec["checkpoint"], int(rec["runs"])
     except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{path} is not a few-shot record ({type(e).__name__}: {e})") from None
-    method, params, meta = load_pretrained(checkpoint, rec.get("checkpoint_step"))
+    try:
+        method, params, meta = load_pretrained(checkpoint, rec.get("checkpoint_step"))
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"the policies of {fewshot_dir} were fine-tuned from "
+                                f"{checkpoint} (step {rec.get('checkpoint_step')}): {e}") from None
     if "params_sha256" in rec and tree_digest(params) != rec["params_sha256"]:
         raise ValueError(f"the pretrained parameters in {meta['checkpoint']} (step "
                          f"{meta['checkpoint_step']}) differ from those the policies of "

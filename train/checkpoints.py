@@ -13,9 +13,10 @@ Loading verifies every listed file (present, same size, same sha256) and the rec
 digest, then restores, then checks that every float array which was finite when saved
 still is. Each failure is a ValueError of one line naming the file: flipped bytes, a
 truncated file, a deleted ``state/``, a checkpoint without ``digests.json`` (its save was
-cut off by a kill, or it was written without digests). A step whose seal is missing is
-the one a kill interrupted: :meth:`Checkpoints.resume_step` resumes from the newest sealed
-step and removes the newer unsealed ones.
+cut off by a kill, or it was written without digests). A step newer than the newest sealed
+one is a save a kill interrupted: a run resumes from the sealed step
+(:meth:`Checkpoints.resume_step`) and removes the newer ones once it has checked that the
+checkpoint is its own (:meth:`Checkpoints.drop_unsealed`).
 
 Sealing waits for orbax's write to finish and reads the files back once (about a second
 per GB); loading reads them once more.
@@ -194,9 +195,9 @@ class Checkpoints:
     def sealed_steps(self) -> list[int]:
         return [s for s in self.all_steps() if os.path.exists(os.path.join(self.step_dir(s), SEAL))]
 
-    def resume_step(self, log: Callable[[str], None] = print) -> Optional[int]:
-        """The newest sealed step (None: no checkpoint). Newer steps without a seal (saves
-        a kill cut off) are removed, so the run goes on from the sealed one.
+    def resume_step(self) -> Optional[int]:
+        """The newest sealed step (None: no checkpoint); newer steps without a seal are
+        saves a kill cut off (:meth:`drop_unsealed` removes them once the run is checked).
 
         Raises:
           ValueError: there are checkpoints, but none sealed.
@@ -204,14 +205,17 @@ class Checkpoints:
         steps, sealed = self.all_steps(), self.sealed_steps()
         if steps and not sealed:
             verify(self.step_dir(steps[-1]))  # raises, naming the missing seal
-        if not sealed:
-            return None
-        for s in steps:
-            if s > sealed[-1]:
+        return sealed[-1] if sealed else None
+
+    def drop_unsealed(self, log: Callable[[str], None] = print) -> None:
+        """Removes the steps newer than the newest sealed one, so that the run goes on from
+        that and saves those steps again."""
+        sealed = self.sealed_steps()
+        for s in self.all_steps():
+            if not sealed or s > sealed[-1]:
                 log(f"checkpoint {self.step_dir(s)} has no {SEAL} (its save was cut off): "
-                    f"removed, resuming from step {sealed[-1]}")
+                    f"removed" + (f", resuming from step {sealed[-1]}" if sealed else ""))
                 self._manager.delete(s)
-        return sealed[-1]
 
     def _verify(self, step: int) -> dict:
         if step not in self._verified:

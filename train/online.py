@@ -41,7 +41,7 @@ from train.pretrain import run_folder
 
 # The layout version of a checkpoint's state leaves and log rows; raised whenever
 # OnlineState, SACState, SACHyper or the chunk metrics change shape.
-CHUNK_PROGRAM = 14
+CHUNK_PROGRAM = 15
 
 
 def _log_step(row: dict) -> int:
@@ -50,15 +50,18 @@ def _log_step(row: dict) -> int:
 
 def _log_scalars(row: dict) -> dict:
     """A log row's TensorBoard scalars (means over runs): ``warmup/<metric>``,
-    ``train/<metric>`` (returns, scores, alpha, the KL cost, critic and Q statistics, ...)
-    and ``eval/<score>`` (``eval/score``, ``eval/start_score``, ...)."""
+    ``train/<metric>`` (``train/return``, ``train/score``, ``train/alpha``, ``train/cost``
+    (the KL to the prior where the agent has one), ``train/critic_loss``, ``train/q``,
+    ``train/target_q``, ...) and ``eval/<score>`` (``eval/score``, ``eval/return``,
+    ``eval/start_score``, ...)."""
     phase = row.get("phase")
     if phase == "evaluation":
         means = mean_scalars("eval", row, [k for k in EVAL_KEYS + START_KEYS if k in row])
         return {tag.replace("eval/eval_", "eval/"): v for tag, v in means.items()}
     out = mean_scalars(phase, row)
     out.pop(f"{phase}/env_steps", None)
-    return out
+    # "train/train_return" -> "train/return", "warmup/warmup_cost" -> "warmup/cost"
+    return {tag.replace(f"{phase}/{phase}_", f"{phase}/"): v for tag, v in out.items()}
 
 
 def _log_rows(warmup, warm_s, trains, logs) -> list[dict]:
@@ -233,7 +236,7 @@ def _run(trainer, keys, runs, ckpts, checkpoint_every, identity, log, log_dir,
     trains: list[dict] = []
     logs: list[dict] = []
     warmup, warm_s = None, 0.0
-    latest = ckpts.resume_step(log) if ckpts is not None else None
+    latest = ckpts.resume_step() if ckpts is not None else None
     resume = latest is not None
     if resume:
         saved = ckpts.meta(latest)
@@ -241,6 +244,7 @@ def _run(trainer, keys, runs, ckpts, checkpoint_every, identity, log, log_dir,
         if diffs:  # before anything is restored or compiled: one line
             raise ValueError(f"checkpoint in {ckpts.directory} was made by another run "
                              f"({shown(diffs)}); use a new folder")
+        ckpts.drop_unsealed(log)
         target = jax.eval_shape(init, keys, runs)[0]
         state = as_fresh(_from_saveable(target, ckpts.restore(latest, _saveable(target))))
         trains, logs = saved["trains"], saved["logs"]
@@ -248,6 +252,8 @@ def _run(trainer, keys, runs, ckpts, checkpoint_every, identity, log, log_dir,
         # wall times go on from the checkpoint's (work lost after it is not counted)
         t0 = time.perf_counter() - (trains[-1]["wall_s"] if trains else warm_s)
         log(f"resumed after chunk {latest} from {ckpts.directory}")
+    elif ckpts is not None:
+        ckpts.drop_unsealed(log)
     runlog = RunLog(log_dir, _log_rows(warmup, warm_s, trains, logs), scalars=_log_scalars,
                     step=_log_step) if log_dir and not logs else None
     try:

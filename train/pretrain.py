@@ -245,7 +245,7 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
         if ckpts is not None:
             meta["data"] = jsonable(data_id) if data_id is not None else {
                 "arrays_sha256": tree_digest(stack)}
-            latest = ckpts.resume_step(log)
+            latest = ckpts.resume_step()
         if latest is not None:  # checked before any work: one line, nothing written
             saved = ckpts.meta(latest)
             for part in ("model", "pretrain", "datasets"):
@@ -262,6 +262,8 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
                                  f"{steps} asked for; ask for {latest} or more to resume it, "
                                  "or use a new checkpoint_dir")
             rows = list(saved.get("logs", []))
+        if ckpts is not None:
+            ckpts.drop_unsealed(log)
         init, run_chunk = make_pretrain(method, stack, config)
         state = _spread_runs(init(*run_keys(config, stack.num_datasets)), log)
         if latest is not None:
