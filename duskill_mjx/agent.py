@@ -10,8 +10,27 @@ what the temperature weighs:
   (maximum entropy).
 * **skill level** (DuSkill, SPiRL-c; :func:`make_skill_agent`): the actor outputs a skill
   latent z every h env steps, which a frozen skill decoder turns into actions; as in SPiRL
-  the regularizer is KL(pi(z | s) || p(z | s)) with the learned prior. The policy starts
-  from the prior. A pretrained skill model offers this through a :class:`SkillModel`.
+  the regularizer is KL(pi(x | s) || p(x | s)) with the learned prior, on the unsquashed
+  latent x, and the latent the decoder gets is x bounded by a tanh (below). The policy
+  starts from the prior. A pretrained skill model offers this through a
+  :class:`SkillModel`.
+
+**The latent bound** (skill level; SPiRL bounds its latents with ``2 tanh(x)`` for a
+unit-Gaussian prior). Per latent dimension i, with ``lo_i`` / ``hi_i`` the least /
+greatest of mu_i(s) -/+ 2 sigma_i(s) of the prior over a set of the run's states
+(:func:`latent_bound`; the online trainer takes the states of the run's warm-up
+trajectory, or the training envs' first states without one): centre c = (lo + hi) / 2,
+half-width w = (hi - lo) / 2, and
+
+    z = c + w tanh((x - c) / w)   in (lo, hi).
+
+The prior is trained to fit the pretraining posteriors, so mu +- 2 sigma spans the
+posteriors the decoder was trained on at those states; for a unit-Gaussian prior the rule
+gives SPiRL's bound (+-2). Unlike SPiRL's 2 tanh(x), which doubles small latents, this
+map is the identity to first order at c, so the prior and the warmed-up policy act as
+they did without the bound wherever their latents lie well inside it. The KL is taken on
+x, as SPiRL compares its prior on the unsquashed variable. The run's bound (centre and
+half-width) is among the trainer's warm-up metrics, so it is in the run's record.
 
 Shapes: B = batch, S = observation size, U = SAC action size (env action size A at the
 action level; latent size Z at the skill level), A = env action size.
@@ -24,10 +43,15 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from duskill_mjx.nets import Gaussian, GaussianMLP, gaussian_log_prob
 
 Params = Any
+
+# The prior's standard deviations on each side of its mean that the latent bound spans
+# (SPiRL's 2 for its unit-Gaussian prior).
+BOUND_STDS = 2.0
 
 
 class Agent(NamedTuple):
@@ -37,6 +61,11 @@ class Agent(NamedTuple):
       name: "action" or "skill".
       horizon: env steps per decision (1, or the skill length h).
       action_size: U, the SAC action's size.
+      bind(params, obs (N, S), valid (N,) bool) -> (frozen, metrics dict): what the
+        functions below read as ``frozen``, from the method's pretrained ``params`` and
+        states of the run (the skill level's latent bound is taken at the valid ones);
+        metrics: arrays to record (the skill level's ``latent_center`` and
+        ``latent_halfwidth``, (Z,) each; none at the action level).
       sample(actor, frozen, obs (B, S), key) -> (u (B, U), c (B,)): a reparameterized
         action and the regularizer c(s) (log pi(u | s), or KL(pi || prior)(s)).
       mode(actor, frozen, obs (B, S)) -> u (B, U): the deterministic action (evaluation).
@@ -44,13 +73,13 @@ class Agent(NamedTuple):
         -> a (B, A) in [-1, 1]: the env action at each of the ``horizon`` env steps.
       log_prob(actor, frozen, obs (B, S), u (B, U)) -> (B,): log pi(u | s) of given actions
         (the replayed ones, for the advantage-weighted actor update).
-    ``frozen`` is the pretrained model the agent reads and never trains (None at the
-    action level).
+    ``frozen`` holds the pretrained model the agent reads and never trains.
     """
 
     name: str
     horizon: int
     action_size: int
+    bind: Callable[..., Any]
     sample: Callable[..., Any]
     mode: Callable[..., jax.Array]
     low_level: Callable[..., jax.Array]
@@ -88,8 +117,12 @@ def tanh_gaussian_log_prob(dist: Gaussian, a: jax.Array, clip: float = 0.999) ->
 
 def make_action_agent(actor: GaussianMLP, action_size: int) -> Agent:
     """The action-level (maximum-entropy) agent with the tanh-Gaussian ``actor`` module;
-    its params are the actor params (e.g. a BC policy's). Its SAC settings (the target
-    entropy among them) are :func:`duskill_mjx.sac.sac_hyper`'s."""
+    its params are the actor params (e.g. a BC policy's); actions are bounded to [-1, 1]
+    by the tanh. Its SAC settings (the target entropy among them) are
+    :func:`duskill_mjx.sac.sac_hyper`'s."""
+
+    def bind(params, obs, valid):
+        return params, {}
 
     def sample(actor_params, frozen, obs, key):
         return tanh_gaussian_sample(actor.apply({"params": actor_params}, obs), key)
@@ -103,7 +136,7 @@ def make_action_agent(actor: GaussianMLP, action_size: int) -> Agent:
     def log_prob(actor_params, frozen, obs, u):
         return tanh_gaussian_log_prob(actor.apply({"params": actor_params}, obs), u)
 
-    return Agent("action", 1, action_size, sample, mode, low_level, log_prob)
+    return Agent("action", 1, action_size, bind, sample, mode, low_level, log_prob)
 
 
 # ---- skill level -----------------------------------------------------------------------
@@ -111,6 +144,7 @@ def make_action_agent(actor: GaussianMLP, action_size: int) -> Agent:
 class SkillModel(NamedTuple):
     """The interface a pretrained skill model offers skill-level SAC (DuSkill's and SPiRL-c's
     method files implement it): Z = latent size of the high-level action, h = ``horizon``.
+    Every latent here is unsquashed (the bound is :func:`make_skill_agent`'s).
 
     Attributes:
       horizon: h, env steps per skill.
@@ -124,6 +158,9 @@ class SkillModel(NamedTuple):
         [-1, 1]: the frozen decoder's action at step k of the skill, from the current state
         (closed-loop decoders ignore k; an open-loop one would index its action sequence).
       log_prob_policy(policy, skill_params, obs (B, S), z (B, Z)) -> (B,): log pi(z | s).
+      prior_moments(skill_params, obs (B, S)) -> (mean (B, Z), std (B, Z)): the prior's
+        per-dimension mean and standard deviation at each state (a hierarchical prior's
+        lower level at its upper level's mean), for the latent bound.
     ``skill_params`` are never trained here (they sit behind ``stop_gradient``).
     """
 
@@ -134,29 +171,93 @@ class SkillModel(NamedTuple):
     mode_policy: Callable[..., jax.Array]
     decode: Callable[..., jax.Array]
     log_prob_policy: Callable[..., jax.Array]
+    prior_moments: Callable[..., Any]
+
+
+@struct.dataclass
+class LatentBound:
+    """The skill level's latent bound (module docstring): z = center + halfwidth *
+    tanh((x - center) / halfwidth), every leaf (Z,)."""
+
+    center: jax.Array
+    halfwidth: jax.Array
+
+    @property
+    def low(self) -> jax.Array:
+        return self.center - self.halfwidth
+
+    @property
+    def high(self) -> jax.Array:
+        return self.center + self.halfwidth
+
+
+@struct.dataclass
+class SkillFrozen:
+    """What the skill agent reads as ``frozen``: the pretrained skill model's params and
+    the run's latent bound."""
+
+    params: Any
+    bound: LatentBound
+
+
+# the least half-width of a bound (a prior that is a point in some dimension)
+_MIN_HALFWIDTH = 1e-6
+
+
+def latent_bound(mean: jax.Array, std: jax.Array, valid: jax.Array) -> LatentBound:
+    """The bound of the module docstring from the prior's moments (N, Z) at N states, of
+    which the ``valid`` (N,) ones count (at least one must be)."""
+    v = valid[:, None]
+    lo = jnp.min(jnp.where(v, mean - BOUND_STDS * std, jnp.inf), axis=0)
+    hi = jnp.max(jnp.where(v, mean + BOUND_STDS * std, -jnp.inf), axis=0)
+    return LatentBound(center=0.5 * (lo + hi),
+                       halfwidth=jnp.maximum(0.5 * (hi - lo), _MIN_HALFWIDTH))
+
+
+def squash(x: jax.Array, bound: LatentBound) -> jax.Array:
+    """z (..., Z) inside the bound from the unsquashed latent x (..., Z)."""
+    return bound.center + bound.halfwidth * jnp.tanh((x - bound.center) / bound.halfwidth)
+
+
+def unsquash(z: jax.Array, bound: LatentBound, clip: float = 1 - 1e-6):
+    """(x (..., Z), log |dz/dx| (...)): the unsquashed latent of z, whose scaled offset from
+    the centre is clipped to +-``clip`` first (the bound's edge has x = +-inf)."""
+    t = jnp.clip((z - bound.center) / bound.halfwidth, -clip, clip)
+    y = jnp.arctanh(t)
+    return bound.center + bound.halfwidth * y, jnp.sum(_log1m_tanh_sq(y), axis=-1)
 
 
 def make_skill_agent(skill_model: SkillModel) -> Agent:
-    """The skill-level (prior-regularized, SPiRL) agent over ``skill_model``; its actor params
-    are the skill model's policy (from ``init_policy`` / few-shot warm-up). Its SAC settings
-    (the target KL among them) are :func:`duskill_mjx.sac.sac_hyper`'s."""
+    """The skill-level (prior-regularized, SPiRL) agent over ``skill_model``, its latents
+    bounded (module docstring); its actor params are the skill model's policy (from
+    ``init_policy`` / few-shot warm-up), its ``frozen`` a :class:`SkillFrozen`. Its SAC
+    settings (the target KL among them) are :func:`duskill_mjx.sac.sac_hyper`'s."""
     sg = jax.lax.stop_gradient
 
-    def sample(policy, skill_params, obs, key):
-        return skill_model.sample_policy(policy, sg(skill_params), obs, key)
+    def bind(params, obs, valid):
+        mean, std = skill_model.prior_moments(sg(params), obs)
+        bound = latent_bound(mean, std, valid)
+        return SkillFrozen(params, bound), {"latent_center": bound.center,
+                                            "latent_halfwidth": bound.halfwidth}
 
-    def mode(policy, skill_params, obs):
-        return skill_model.mode_policy(policy, sg(skill_params), obs)
+    def sample(policy, frozen, obs, key):
+        x, kl = skill_model.sample_policy(policy, sg(frozen.params), obs, key)
+        return squash(x, frozen.bound), kl
 
-    def low_level(skill_params, obs, z, k, key):
-        return skill_model.decode(sg(skill_params), obs, z, k, key)
+    def mode(policy, frozen, obs):
+        return squash(skill_model.mode_policy(policy, sg(frozen.params), obs), frozen.bound)
 
-    def log_prob(policy, skill_params, obs, z):
-        return skill_model.log_prob_policy(policy, sg(skill_params), obs, z)
+    def low_level(frozen, obs, z, k, key):
+        return skill_model.decode(sg(frozen.params), obs, z, k, key)
 
-    return Agent("skill", skill_model.horizon, skill_model.latent_size, sample, mode,
+    def log_prob(policy, frozen, obs, z):
+        x, log_det = unsquash(z, frozen.bound)
+        return skill_model.log_prob_policy(policy, sg(frozen.params), obs, x) - log_det
+
+    return Agent("skill", skill_model.horizon, skill_model.latent_size, bind, sample, mode,
                  low_level, log_prob)
 
 
-__all__ = ["Agent", "SkillModel", "make_action_agent", "make_skill_agent",
-           "tanh_gaussian_actor", "tanh_gaussian_log_prob", "tanh_gaussian_sample"]
+__all__ = ["Agent", "BOUND_STDS", "LatentBound", "SkillFrozen", "SkillModel", "latent_bound",
+           "make_action_agent", "make_skill_agent", "squash", "tanh_gaussian_actor",
+           "tanh_gaussian_log_prob", "tanh_gaussian_sample", "unsquash"]

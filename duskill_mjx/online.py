@@ -17,12 +17,20 @@ GPUs when there are several; one at a time on a CPU).
 One *iteration*: every one of the ``num_envs`` training envs makes one decision of the
 agent (a skill latent every h = 10 env steps for DuSkill; an action every env step for
 BC+SAC), the h env steps run with the decoder making every action from the current state,
-each env's transition (s, u, sum of the h rewards, terminal, s') goes into the replay
-buffer, finished episodes are recorded and reset, and ``updates_per_iteration`` SAC
-updates follow. Episodes end when the env says so (all four stages over, or 3000 steps)
-or at ``max_steps``; only the end of the four stages (or a non-finite physics state) is
-terminal, a time limit is bootstrapped through. The schedule's counts are
-:mod:`duskill_mjx.online_config`'s.
+each env's transition (s, s+, u, sum of the h rewards, terminal, s', s'+) goes into the
+replay buffer, finished episodes are recorded and reset, and ``updates_per_iteration`` SAC
+updates follow. s+ is the env's privileged state (``env.privileged_state``), which the
+critics read beside the observation and the actor does not (asymmetric actor-critic:
+observation and privileged state together are Markov for the reward). Episodes end when
+the env says so (all four stages over, or its 3000-step limit) or at ``max_steps``; a
+transition is terminal only where the env's ``done`` came without its
+``info['truncation']`` (a true end: the four stages over, or a non-finite physics
+state), so the env's time limit and the trainer's ``max_steps`` are bootstrapped
+through. The schedule's counts are :mod:`duskill_mjx.online_config`'s.
+
+The skill level's latent bound is fixed per run at init from the pretrained prior at the
+states of the run's warm-up trajectory (the training envs' first states without one;
+:mod:`duskill_mjx.agent`), and recorded among the warm-up metrics.
 
 Evaluation: the learning curve is the deterministic policy's evaluation at every chunk
 edge against env steps (the paper's sample-efficiency figure), and Table 2 is the last
@@ -52,7 +60,7 @@ from duskill_mjx.data import DatasetStack
 from duskill_mjx.fewshot import make_fewshot_fit
 from duskill_mjx.method import Method
 from duskill_mjx.online_config import OnlineConfig, Schedule, schedule, warmup_config
-from duskill_mjx.sac import SACState, Transition, make_sac, sac_hyper
+from duskill_mjx.sac import SAC, SACState, Transition, clamp_divergence, make_sac, sac_hyper
 
 
 @struct.dataclass
@@ -102,7 +110,8 @@ class OnlineState:
       iteration: () int32 iterations done.
       env_steps: () int32 env steps taken by the training envs (iterations x E x h; a
         lane's frozen steps after its episode ended within a decision are included).
-      params: the frozen pretrained model (RunInputs.params).
+      frozen: what the agent reads as ``frozen`` (``agent.bind`` of RunInputs.params: the
+        pretrained model, and at the skill level the run's latent bound).
       env_params: the target configuration.
       snapshots: the policies the last call evaluates, every leaf (G, ...): slot j < P =
         num_chunks + 1, the actor at the start of chunk call j, i.e. the policy after j
@@ -121,7 +130,7 @@ class OnlineState:
     key: jax.Array
     iteration: jax.Array
     env_steps: jax.Array
-    params: Any
+    frozen: Any
     env_params: Any
     snapshots: Any
     snapshot_steps: jax.Array
@@ -135,11 +144,13 @@ class OnlineTrainer(NamedTuple):
     config: OnlineConfig
     schedule: Schedule
     agent: Agent
+    sac: SAC
     init: Callable[..., Any]
     run_chunk: Callable[..., Any]
     run_chunks: Callable[..., Any]
     train: Callable[..., Any]
     evaluate: Callable[..., Any]
+    branch_returns: Callable[..., Any]
     # () -> the warm-up DatasetStack given to make_train (or None); a function, not the
     # stack, so that the trainer stays hashable (compiled_programs caches per trainer).
     demos: Callable[[], Optional[DatasetStack]]
@@ -186,13 +197,16 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     Args:
       config: the schedule and SAC settings.
       env: a brax-style env with ``reset_with_params(key, env_params)``, ``step(state,
-        action)``, ``observation_size``, ``episode_length``,
+        action)``, ``observation_size``, ``episode_length``, ``privileged_size`` and
+        ``privileged_state(state)`` (one lane's State -> (privileged_size,), for the
+        critics), ``info["truncation"]`` (1 where ``done`` came from a time limit alone),
         ``metrics["stages_completed"]``, the score read at each episode's end,
         ``metrics["reward_dense"]``, the shaping part of each step's reward, which the
         runs' ``dense_reward`` weighs, and ``metrics["stages_reached"]``, the stages
         whose goal was reached in or out of their constraint (envs.MultiStageEnv, or a
-        toy env in tests); an env whose metrics lack one of them fails the init's trace
-        with a ValueError naming it.
+        toy env in tests); an env without the privileged state is refused here, and one
+        whose metrics or info lack one of them fails the init's trace with a ValueError
+        naming it.
       method: the Method whose ``init_policy`` / ``fewshot_loss`` give the policy and its
         warm-up; its policy layout must be the agent's actor.
       agent: the method's ``online_agent()`` (or a ``duskill_mjx.agent.make_*_agent``).
@@ -200,10 +214,12 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         when ``config.warmup_steps`` > 0.
 
     Returns an OnlineTrainer of pure functions (S = obs size, U = agent action size):
-      init(key, run: RunInputs, demos) -> (OnlineState, warm-up metrics dict of scalars:
-        warmup_loss_first / _last, the warm-up's few-shot loss, and warmup_cost, the mean
-        regularizer c(s) of the warmed-up policy at the first states); ``demos``: the trainer's
-        ``demos()`` (or a stack of the same shapes).
+      init(key, run: RunInputs, demos) -> (OnlineState, warm-up metrics dict:
+        warmup_loss_first / _last, the warm-up's few-shot loss, warmup_cost, the mean
+        regularizer c(s) of the warmed-up policy at the first states (before the clamp),
+        and ``agent.bind``'s metrics: at the skill level the run's latent bound,
+        latent_center and latent_halfwidth (U,)); ``demos``: the trainer's ``demos()`` (or
+        a stack of the same shapes).
       run_chunk(state, iters () int32) -> (state, metrics dict): keeps the policy the state
         holds as the next snapshot, then ``iters`` iterations; with ``iters`` 0 (the last
         call) it instead evaluates every snapshot taken and the start policy (before the
@@ -224,9 +240,21 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         :func:`train.online.compiled_programs` jits.
       train(key, run, demos) -> (state, curve): init, ``num_chunks`` chunks and the final
         evaluation; curve leaves are (num_chunks + 1,), row i the policy after i chunks.
-      evaluate(actor, params, env_params, key) -> (score (Ev,), return (Ev,), length (Ev,)):
-        one actor's evaluation alone (the last call resets every group as this does with
-        key ``state.eval_key``: the same initial states for every policy).
+      evaluate(actor, frozen, env_params, key) -> (score (Ev,), return (Ev,), length (Ev,)):
+        one actor's evaluation alone (``frozen``: a run's ``OnlineState.frozen``; the last
+        call resets every group as this does with key ``state.eval_key``: the same initial
+        states for every policy).
+      branch_returns(state, lane (N,) int32, u0 (N, U), key, decisions: static int) -> dict
+        of (N,) arrays, for one run's state (no run axis): branch n copies training env
+        ``lane[n]``'s current state, makes the decision u0[n] there, then follows the run's
+        actor (its samples) for at most ``decisions`` decisions in all or to its episode's
+        end. ``q``: min_i Q_i(s, s+, u0) of the critics; ``g``: the realized discounted
+        return sum_j gamma^j r_j of the transition rewards as the run replays them;
+        ``g_soft``: g - sum_{j >= 1} gamma^j alpha cc(s_j), the soft return the critics are
+        trained towards; ``terminated`` (bool): the episode truly ended within the branch;
+        ``decisions`` (float): the decisions it made. The critics' diagnostic
+        (benchmarks/critic_check.py) ranks Q against these across latents at one state.
+      sac: the SAC core (``q_values`` for diagnostics).
 
     Raises:
       ValueError: warm-up without demos, a demo stack of another horizon, or an agent whose
@@ -238,46 +266,58 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     if demos is not None and demos.horizon != method.horizon:
         raise ValueError(f"make_train: demo stack horizon {demos.horizon} != method horizon "
                          f"{method.horizon}")
-    sac = make_sac(agent, env.observation_size, config.sac)
+    if not (hasattr(env, "privileged_state") and hasattr(env, "privileged_size")):
+        raise ValueError(f"make_train: the env {type(env).__name__} has no privileged_state / "
+                         "privileged_size (the critics read them beside the observation)")
+    Pv = int(env.privileged_size)
+    sac = make_sac(agent, env.observation_size, config.sac, privileged_size=Pv)
     default_hyper = sac_hyper(agent, config.sac)  # the runs' settings without RunInputs.hyper
     E, Ev, h = config.num_envs, config.eval_envs, agent.horizon
     S, U = env.observation_size, agent.action_size
-    max_steps, time_limit = sched.max_steps, env.episode_length
+    max_steps = sched.max_steps
     warm_config = warmup_config(config, method)
     B = config.sac.batch_size
     metric = "stages_completed"  # the score read at each episode's end
 
     def reset_lanes(keys, env_params) -> Lanes:
         states = map_local(lambda k: env.reset_with_params(k, env_params), (keys,))
-        # the env contract's metrics, named at trace time (the init traces this first)
+        # the env contract's metrics and info, named at trace time (the init traces this
+        # first)
         missing = [k for k in (metric, "reward_dense", "stages_reached")
                    if k not in states.metrics]
         if missing:
             raise ValueError(f"make_train: the env's metrics lack {', '.join(missing)}; it "
                              f"has {', '.join(sorted(states.metrics)) or 'none'} (online "
                              f"training reads {metric}, reward_dense and stages_reached)")
+        if "truncation" not in states.info:
+            raise ValueError("make_train: the env's State.info lacks 'truncation' (online "
+                             "training bootstraps through an end with truncation 1)")
         n = keys.shape[0]
         return Lanes(states, jnp.zeros((n,), jnp.int32), jnp.zeros((n,), jnp.float32))
 
     def step_lanes(states, actions):
         return map_local(env.step, (states, actions))
 
+    def privileged(states):
+        """(n, Pv) the lanes' privileged states."""
+        return jax.vmap(env.privileged_state)(states)
+
     def finished(lanes: Lanes) -> jax.Array:
         """(n,) bool: the lane's episode is over (done, or at the step cap)."""
         return (lanes.state.done > 0) | (lanes.t >= max_steps)
 
-    def run_decision(u, params, lanes: Lanes, key, frozen=None):
-        """The h env steps of one decision ``u`` (n, U) per lane; lanes already over (or
-        ``frozen`` (n,) bool) stay as they are.
+    def run_decision(u, frozen, lanes: Lanes, key, held=None):
+        """The h env steps of one decision ``u`` (n, U) per lane, decoded with the agent's
+        ``frozen``; lanes already over (or ``held`` (n,) bool) stay as they are.
         Returns (lanes, reward (n,) summed, over (n,), terminal (n,), dense (n,): the
         shaping part of that reward, the env's metric ``reward_dense``, summed)."""
-        over0 = finished(lanes) if frozen is None else finished(lanes) | frozen
+        over0 = finished(lanes) if held is None else finished(lanes) | held
         u = jax.lax.stop_gradient(u)
 
         def one(carry, xs):
             state, t, total, dense, over = carry
             k, kk = xs
-            a = agent.low_level(params, state.obs, u, k, kk)
+            a = agent.low_level(frozen, state.obs, u, k, kk)
             nxt = step_lanes(state, a)
             state = select_lanes(over, state, nxt)
             total = total + jnp.where(over, 0.0, nxt.reward)
@@ -290,7 +330,9 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         carry = (lanes.state, lanes.t, zero, zero, over0)
         (state, t, total, dense, over), _ = jax.lax.scan(
             one, carry, (jnp.arange(h, dtype=jnp.int32), jax.random.split(key, h)))
-        terminal = (state.done > 0) & (t < time_limit)
+        # a true end: done without the env's truncation (a time limit); a cut at max_steps
+        # has no done
+        terminal = (state.done > 0) & ~(state.info["truncation"] > 0)
         return Lanes(state, t, lanes.ret + total), total, over, terminal, dense
 
     def warmup(policy, params, demo_index, key, demos):
@@ -331,25 +373,38 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         evals = jax.random.split(jax.random.split(eval_key)[0], Ev)
         return jnp.concatenate([jax.random.split(k_reset, E), jnp.tile(evals, (G, 1))])
 
+    def bound_states(run: RunInputs, demos: Optional[DatasetStack], lanes: Lanes):
+        """(states (N, S), valid (N,)) the agent binds its latent bound at: the run's warm-up
+        trajectory's states, or without demos the training envs' first states."""
+        if demos is None:
+            return lanes.state.obs[:E], jnp.ones((E,), bool)
+        obs = demos.data.observations[run.demo_index]  # (N, T + 1, S)
+        valid = demos.data.valid[run.demo_index]  # (N, T): the steps' states
+        return obs[:, :-1].reshape(-1, S), valid.reshape(-1)
+
     def init(key, run: RunInputs, demos: Optional[DatasetStack]):
         k_warm, k_sac, k_reset, k_run, k_eval, k_cost = jax.random.split(key, 6)
         start = method.init_policy(run.params, None, None)
         hyper = default_hyper if run.hyper is None else run.hyper
         policy, warm_metrics = warmup(start, run.params, run.demo_index, k_warm, demos)
-        example = Transition(obs=jnp.zeros((S,)), action=jnp.zeros((U,)), reward=jnp.float32(0),
-                             terminal=jnp.float32(0), next_obs=jnp.zeros((S,)))
+        example = Transition(obs=jnp.zeros((S,)), privileged=jnp.zeros((Pv,)),
+                             action=jnp.zeros((U,)), reward=jnp.float32(0),
+                             terminal=jnp.float32(0), next_obs=jnp.zeros((S,)),
+                             next_privileged=jnp.zeros((Pv,)))
         lanes = reset_lanes(lane_reset_keys(k_reset, k_eval), run.env_params)
         # the evaluation lanes start finished: only the last call resets and runs them
         lanes = lanes.replace(t=jnp.where(jnp.arange(L) < E, lanes.t, max_steps))
+        frozen, bind_metrics = agent.bind(run.params, *bound_states(run, demos, lanes))
+        warm_metrics.update(bind_metrics)
         # the warmed-up policy's regularizer at the training envs' first states (the KL to
         # the prior at the skill level: the distance the warm-up went)
         warm_metrics["warmup_cost"] = jnp.mean(
-            agent.sample(policy, run.params, lanes.state.obs[:E], k_cost)[1])
+            agent.sample(policy, frozen, lanes.state.obs[:E], k_cost)[1])
         state = OnlineState(
             sac=sac.init(k_sac, policy, hyper),
             replay=replay_lib.init(sched.replay_capacity, example),
             lanes=lanes, key=k_run, iteration=jnp.int32(0), env_steps=jnp.int32(0),
-            params=run.params, env_params=run.env_params,
+            frozen=frozen, env_params=run.env_params,
             snapshots=jax.tree.map(
                 lambda a, b: jnp.concatenate([jnp.broadcast_to(a, (P,) + a.shape), b[None]]),
                 policy, start),
@@ -383,30 +438,33 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         begin = start & final & jnp.concatenate([jnp.zeros((E,), bool), taken])
         lanes = select_lanes(begin, fresh, lanes)
         obs = lanes.state.obs
-        u_eval = jax.vmap(lambda pol, ob: agent.mode(pol, state.params, ob))(
+        u_eval = jax.vmap(lambda pol, ob: agent.mode(pol, state.frozen, ob))(
             state.snapshots, obs[E:].reshape(G, Ev, S)).reshape(G * Ev, U)
-        u_train = agent.sample(state.sac.actor, state.params, obs[:E], k_pi)[0]
+        u_train = agent.sample(state.sac.actor, state.frozen, obs[:E], k_pi)[0]
         u = jnp.concatenate([u_train, u_eval])
-        frozen = jnp.arange(L) < jnp.where(training, 0, E)
+        held = jnp.arange(L) < jnp.where(training, 0, E)
         moved, reward, over, terminal, dense = run_decision(
-            window(u), state.params, jax.tree.map(window, lanes), k_dec, window(frozen))
+            window(u), state.frozen, jax.tree.map(window, lanes), k_dec, window(held))
         nxt = put(lanes, moved)
         # the run's transition reward: the shaping reward weighted by its dense_reward
         # (+ 0 at the default 1: the env's reward, bit for bit); returns stay the env's
         reward = reward + (state.sac.hyper.dense_reward - 1.0) * dense
         # the training lanes' transition (window [0, W) in training; unused in the last
         # call, whose window starts elsewhere)
-        step = (u[:E], obs[:E], reward[:E], over[:E], terminal[:E], moved.state.obs[:E],
+        first = lambda tree: jax.tree.map(lambda x: x[:E], tree)  # noqa: E731
+        step = (u[:E], obs[:E], privileged(first(lanes.state)), reward[:E], over[:E],
+                terminal[:E], moved.state.obs[:E], privileged(first(moved.state)),
                 moved.state.metrics[metric][:E].astype(jnp.float32), moved.ret[:E])
         return state.replace(key=key), nxt, fresh, (k_upd, step)
 
     def learn(state: OnlineState, lanes: Lanes, fresh: Lanes, k_upd, step):
         """One run's training after its decision: replay insert, resets of the training
         lanes that finished, SAC updates. Returns (state, lanes, metrics, ready, episodes)."""
-        u, obs, reward, over, terminal, next_obs, score, ret = step
+        u, obs, priv, reward, over, terminal, next_obs, next_priv, score, ret = step
         replay = replay_lib.insert(state.replay, Transition(
-            obs=obs, action=u, reward=reward, terminal=terminal.astype(jnp.float32),
-            next_obs=next_obs))
+            obs=obs, privileged=priv, action=u, reward=reward,
+            terminal=terminal.astype(jnp.float32), next_obs=next_obs,
+            next_privileged=next_priv))
         episodes = {"episodes": jnp.sum(over.astype(jnp.float32)),  # EPISODE_KEYS
                     "score": jnp.sum(jnp.where(over, score, 0.0)),
                     "return": jnp.sum(jnp.where(over, ret, 0.0)), "reward": jnp.sum(reward)}
@@ -414,7 +472,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
 
         def update(s, k):
             k_batch, k_sac = jax.random.split(k)
-            return sac.update(s, state.params, replay_lib.sample(replay, k_batch, B), k_sac)
+            return sac.update(s, state.frozen, replay_lib.sample(replay, k_batch, B), k_sac)
 
         learner, metrics = jax.lax.scan(update, state.sac,
                                         jax.random.split(k_upd, sched.updates_per_iteration))
@@ -448,7 +506,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
 
         def one_update(s):  # a SAC update's metrics, for their shapes
             k = jax.random.PRNGKey(0)
-            return sac.update(s.sac, s.params, replay_lib.sample(s.replay, k, B), k)[1]
+            return sac.update(s.sac, s.frozen, replay_lib.sample(s.replay, k, B), k)[1]
 
         # the shapes of one update's metrics (traced without the env or the decoder: an
         # eval_shape of a whole decision would trace the MJX step a second time)
@@ -515,7 +573,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
             **{k: v / ready for k, v in acc["updates"].items()},
         }
 
-    def evaluate(actor, params, env_params, key):
+    def evaluate(actor, frozen, env_params, key):
         """Standalone evaluation of one actor; the last chunk call resets every snapshot's
         lanes as this does with key ``state.eval_key``."""
         k_reset, k_run = jax.random.split(key)
@@ -528,11 +586,43 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         def body(carry):
             lanes, k = carry
             k, k_step = jax.random.split(k)
-            u = agent.mode(actor, params, lanes.state.obs)
-            return run_decision(u, params, lanes, k_step)[0], k
+            u = agent.mode(actor, frozen, lanes.state.obs)
+            return run_decision(u, frozen, lanes, k_step)[0], k
 
         lanes, _ = jax.lax.while_loop(cond, body, (lanes, k_run))
         return lanes.state.metrics[metric].astype(jnp.float32), lanes.ret, lanes.t
+
+    def branch_returns(state: OnlineState, lane, u0, key, decisions: int):
+        """Branches from training envs' current states (make_train's docstring)."""
+        lanes = jax.tree.map(lambda x: x[lane], state.lanes)
+        learner, hp = state.sac, state.sac.hyper
+        alpha = jnp.exp(learner.log_alpha)
+        q = jnp.min(sac.q_values(learner.critic, lanes.state.obs, privileged(lanes.state), u0),
+                    axis=0)
+        zero = jnp.zeros_like(lanes.ret)
+
+        def one(carry, xs):
+            lanes, g, g_soft, ended, made = carry
+            j, k = xs
+            k_pi, k_dec = jax.random.split(k)
+            u, c = agent.sample(learner.actor, state.frozen, lanes.state.obs, k_pi)
+            u = jnp.where(j == 0, u0, u)
+            alive = ~finished(lanes)
+            lanes, reward, over, terminal, dense = run_decision(u, state.frozen, lanes, k_dec)
+            reward = reward + (hp.dense_reward - 1.0) * dense
+            disc = config.sac.discount ** j.astype(jnp.float32)
+            g = g + jnp.where(alive, disc * reward, 0.0)
+            penalty = jnp.where(alive & (j > 0),
+                                disc * alpha * clamp_divergence(c, hp.max_divergence), 0.0)
+            g_soft = g_soft + jnp.where(alive, disc * reward, 0.0) - penalty
+            ended = ended | (alive & over & terminal)
+            return (lanes, g, g_soft, ended, made + alive.astype(jnp.float32)), None
+
+        carry = (lanes, zero, zero, jnp.zeros(lane.shape, bool), zero)
+        (_, g, g_soft, ended, made), _ = jax.lax.scan(
+            one, carry, (jnp.arange(decisions, dtype=jnp.int32),
+                         jax.random.split(key, decisions)))
+        return {"q": q, "g": g, "g_soft": g_soft, "terminated": ended, "decisions": made}
 
     def run_chunk(state: OnlineState, iters):
         state, metrics = run_chunks(jax.tree.map(lambda x: x[None], state), iters)
@@ -546,9 +636,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         state, last = run_chunk(state, jnp.int32(0))  # every snapshot's evaluation
         return state, chunk_rows(trains, last)
 
-    return OnlineTrainer(config, sched, agent, init, run_chunk, run_chunks, train, evaluate,
-                         lambda: demos)
-
+    return OnlineTrainer(config, sched, agent, sac, init, run_chunk, run_chunks, train,
+                         evaluate, branch_returns, lambda: demos)
 
 
 __all__ = ["EVAL_KEYS", "EVAL_OUTPUTS", "Lanes", "OnlineState", "OnlineTrainer", "RunInputs",

@@ -3,40 +3,48 @@
 One SAC core (twin critics with Polyak-averaged targets, an actor, a temperature tuned
 towards a target) serves both agent levels of :mod:`duskill_mjx.agent`: at the action
 level (BC+SAC) the regularizer is log pi(a | s) and alpha is tuned towards
--target_entropy; at the skill level (DuSkill, SPiRL-c) it is KL(pi(z | s) || p(z | s))
+-target_entropy; at the skill level (DuSkill, SPiRL-c) it is KL(pi(x | s) || p(x | s))
 with the learned prior, as in SPiRL, and alpha is tuned towards a target divergence.
 
-With ``c(s)`` the agent's regularizer and alpha = exp(log_alpha):
+**Asymmetric actor-critic.** The critics read the policy's observation s and the env's
+privileged state s+ (``envs.MultiStageEnv.privileged_state``: the stage's time used, the
+speed-breach latch, the energy spent, the omega, the wind, ...), which together are
+Markov for the reward; the actor reads s alone, as the datasets and the warm-up do.
 
-    critic: y = r + gamma (1 - terminal) [min_i Q'_i(s', u') - alpha c(s')],  u' ~ pi(. | s')
-            L_Q = sum_i mean (Q_i(s, u) - y)^2
-    actor:  L_pi = mean [alpha c(s) - min_i Q_i(s, u)],  u ~ pi(. | s) (reparameterized)
-            or, with awac_beta > 0 (ours, AWAC's advantage-weighted regression), on the
-            replayed actions u_D:
-            L_pi = mean [alpha c(s) - w log pi(u_D | s)],
-            w = B softmax_batch(A / awac_beta),  A = min_i Q_i(s, u_D) - min_i Q_i(s, u)
-    alpha:  L_alpha = mean [log_alpha * sg(c_target - c(s))]
-            (alpha grows while c exceeds c_target: the entropy is below its target, or the
+**Prior-regularized SAC as SPiRL does it** (clvrai/spirl, ``prior_policies.py``,
+``ac_agent.py``, ``prior_sac_agent.py``), the same settings for every method: the
+regularizer is clamped, cc(s) = clip(c(s), -max_divergence, max_divergence), with zero
+gradient beyond the clamp, wherever it enters (critic target, actor, temperature); log
+alpha starts at 0 (alpha 1); the skill level's target divergence is
+``target_kl_per_dim`` x Z (SPiRL: 5 nats for its 10-dimensional latent), the action
+level's target entropy -A (SAC's -1 per action dimension). The latents are bounded by the
+skill agent's tanh (:mod:`duskill_mjx.agent`).
+
+With alpha = exp(log_alpha) and (s, s+, u, r, terminal, s', s'+) a replayed transition:
+
+    critic: y = r + gamma (1 - terminal) [min_i Q'_i(s', s'+, u') - alpha cc(s')],
+            u' ~ pi(. | s');   L_Q = sum_i mean (Q_i(s, s+, u) - y)^2
+    actor:  L_pi = mean [alpha cc(s) - min_i Q_i(s, s+, u)],  u ~ pi(. | s) (reparameterized)
+            or, with awac_beta > 0 (AWAC's advantage-weighted regression; the setting of
+            the published Table 2's ``awac`` preset), on the replayed actions u_D:
+            L_pi = mean [alpha cc(s) - w log pi(u_D | s)],
+            w = B softmax_batch(A / awac_beta),  A = min_i Q_i(s, s+, u_D) - min_i Q_i(s, s+, u)
+    alpha:  L_alpha = mean [log_alpha * sg(c_target - cc(s))]
+            (alpha grows while cc exceeds c_target: the entropy is below its target, or the
             KL is above the target divergence)
     target: Q' <- tau Q + (1 - tau) Q'
 
+``terminal`` is 1 only where the episode truly ended (the env's ``done`` without its
+``truncation``); a time limit is bootstrapped through (the online trainer sets it).
+
 Adam for all three, each with its own step size. For the first ``actor_start`` updates
 only the critics learn (the actor, the temperature and their Adam states stay as they
-are), so that a pretrained actor is not moved along the gradient of untrained critics.
-The settings an update reads (:class:`SACHyper`: step sizes, reward scale, c_target,
+are). The settings an update reads (:class:`SACHyper`: step sizes, c_target, the clamp,
 actor_start, awac_beta, dense_reward) live in the learner state, one value per run, so
 that vmapped runs can differ in them without recompiling (``duskill-mjx online --sweep``).
 
-**Which actor update** (``SACConfig.awac_beta``, per run): 0, SAC's reparameterized one,
-which follows the critics' gradient in u wherever it leads, also to latents no replayed
-transition has; > 0 (ours), AWAC's (Nair et al. 2020) weighted log-likelihood of the
-replayed actions, weighted by their advantage over the policy's own sample: the actor
-only moves towards actions that were tried, so a skill decoder never sees a latent far
-from the ones it already decoded. The weights are normalized over the batch (mean 1), as
-CRR's and AWAC's implementations do, so that a large advantage cannot overflow exp.
-
-Shapes: B = batch, S = observation size, U = SAC action size (env action size A at the
-action level; latent size Z at the skill level).
+Shapes: B = batch, S = observation size, P = privileged-state size, U = SAC action size
+(env action size A at the action level; latent size Z at the skill level).
 """
 
 from __future__ import annotations
@@ -57,10 +65,12 @@ from duskill_mjx.nets import MLP
 
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
-    """SAC hyperparameters (paper: the appendix's BC+SAC table, shared by SPiRL and DuSkill).
+    """SAC hyperparameters (paper: the appendix's BC+SAC table, shared by SPiRL and DuSkill;
+    SPiRL: its reference implementation's prior-regularized SAC).
 
     Raises (from ``__post_init__``): ValueError naming the field for a non-positive size or
-    rate, discount outside (0, 1], tau outside (0, 1], or a negative target divergence.
+    rate, discount outside (0, 1], tau outside (0, 1], a negative target divergence or a
+    non-positive clamp.
     """
 
     lr: float = 3e-4  # paper: learning rate 3e-4 (Adam for actor, critics and alpha: ours)
@@ -75,12 +85,13 @@ class SACConfig:
     discount: float = 0.99  # ours (SAC's and SPiRL's default), per decision: per env step at
     #   the action level, per h-step skill at the skill level (as SPiRL)
     tau: float = 0.005  # ours: Polyak rate of the target critics (the SAC paper's)
-    init_alpha: float = 0.1  # ours: initial temperature (small, so that the pretrained
-    #   actor is not washed out before the critics have learned anything)
-    target_entropy: Optional[float] = None  # action level; None: -A (the SAC paper's)
-    target_kl: float = 5.0  # skill level: target KL(pi || prior) in nats (ours; SPiRL tunes
-    #   alpha towards a target divergence of this order)
-    reward_scale: float = 1.0  # ours: rewards as the env gives them
+    init_alpha: float = 1.0  # SPiRL: log alpha starts at 0
+    target_entropy: Optional[float] = None  # action level; None: -A (the SAC paper's, -1 per
+    #   action dimension)
+    target_kl_per_dim: float = 0.5  # skill level: target KL(pi || prior) per latent dimension
+    #   in nats, times Z (SPiRL: 5 nats for 10 dimensions)
+    max_divergence: float = 100.0  # SPiRL's max_divergence_range: the regularizer c(s) is
+    #   clamped to +-this, with zero gradient beyond (both levels)
     dense_reward: float = 1.0  # ours: weight of the env's shaping reward (its metric
     #   reward_dense) in a transition's reward, beside the +1 per completed stage
     #   (reward_stage); 1, the env's reward; 0, the completions alone (sparse, as SPiRL's
@@ -99,7 +110,7 @@ class SACConfig:
                 fail(name, "must be an int >= 1")
         if not (is_int(self.actor_start) and self.actor_start >= 0):  # 0.0 too is refused
             fail("actor_start", "must be an int >= 0")
-        for name in ("lr", "init_alpha", "reward_scale"):
+        for name in ("lr", "init_alpha", "max_divergence"):
             if not is_number(getattr(self, name)) or getattr(self, name) <= 0:
                 fail(name, "must be a finite number > 0")
         if self.actor_lr is not None and (not is_number(self.actor_lr) or self.actor_lr <= 0):
@@ -110,7 +121,7 @@ class SACConfig:
             v = getattr(self, name)
             if not is_number(v) or not 0.0 < v <= 1.0:
                 fail(name, "must be in (0, 1]")
-        for name in ("target_kl", "awac_beta", "dense_reward"):
+        for name in ("target_kl_per_dim", "awac_beta", "dense_reward"):
             if not is_number(getattr(self, name)) or getattr(self, name) < 0:
                 fail(name, "must be a finite number >= 0")
         if self.target_entropy is not None and not is_number(self.target_entropy):
@@ -122,25 +133,29 @@ class Transition:
     """Rows of the replay buffer (leading batch dims ... on every leaf).
 
     Attributes:
-      obs: (..., S) the state the decision was made in.
-      action: (..., U) the SAC action (env action, or skill latent).
+      obs: (..., S) the policy's observation the decision was made in.
+      privileged: (..., P) the env's privileged state there (critics only).
+      action: (..., U) the SAC action (env action, or bounded skill latent).
       reward: (...) summed env reward over the decision's env steps.
-      terminal: (...) 1.0 where the episode ended for good (no bootstrap), else 0.0; an
+      terminal: (...) 1.0 where the episode truly ended (no bootstrap), else 0.0; an
         episode cut by a time limit is not terminal.
-      next_obs: (..., S) the state after the decision's env steps.
+      next_obs: (..., S) the observation after the decision's env steps.
+      next_privileged: (..., P) the privileged state there.
     """
 
     obs: jax.Array
+    privileged: jax.Array
     action: jax.Array
     reward: jax.Array
     terminal: jax.Array
     next_obs: jax.Array
+    next_privileged: jax.Array
 
 
 # SACConfig fields that SACHyper carries, so vmapped runs may differ in them (the others
 # set shapes or the program: sizes, batch, discount, tau).
-SWEEPABLE = ("lr", "actor_lr", "alpha_lr", "init_alpha", "target_kl", "target_entropy",
-             "reward_scale", "actor_start", "awac_beta", "dense_reward")
+SWEEPABLE = ("lr", "actor_lr", "alpha_lr", "init_alpha", "target_kl_per_dim",
+             "target_entropy", "max_divergence", "actor_start", "awac_beta", "dense_reward")
 
 
 @struct.dataclass
@@ -150,9 +165,9 @@ class SACHyper:
     Attributes:
       init_alpha: float32 the temperature at init.
       critic_lr, actor_lr, alpha_lr: float32 Adam step sizes (alpha_lr 0: fixed temperature).
-      reward_scale: float32 factor on the rewards in the critic target.
       cost_target: float32 c_target: -target_entropy at the action level, the target
-        KL(pi || prior) at the skill level.
+        KL(pi || prior), target_kl_per_dim x Z, at the skill level.
+      max_divergence: float32 the regularizer's clamp.
       actor_start: int32 updates before the actor and the temperature move.
       awac_beta: float32 0: the reparameterized actor update; > 0: the advantage-weighted
         one with this temperature.
@@ -164,8 +179,8 @@ class SACHyper:
     critic_lr: jax.Array
     actor_lr: jax.Array
     alpha_lr: jax.Array
-    reward_scale: jax.Array
     cost_target: jax.Array
+    max_divergence: jax.Array
     actor_start: jax.Array
     awac_beta: jax.Array
     dense_reward: jax.Array
@@ -173,20 +188,27 @@ class SACHyper:
 
 def sac_hyper(agent: Agent, config: SACConfig) -> SACHyper:
     """The :class:`SACHyper` of ``config`` for ``agent`` (c_target: -target_entropy, by
-    default the action size, at the action level; target_kl at the skill level)."""
+    default the action size, at the action level; target_kl_per_dim x the latent size at
+    the skill level)."""
     if agent.name == "action":
         cost = (float(agent.action_size) if config.target_entropy is None
                 else -float(config.target_entropy))
     else:
-        cost = float(config.target_kl)
+        cost = float(config.target_kl_per_dim) * agent.action_size
     f32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
     return SACHyper(
         init_alpha=f32(config.init_alpha), critic_lr=f32(config.lr),
         actor_lr=f32(config.lr if config.actor_lr is None else config.actor_lr),
         alpha_lr=f32(config.lr if config.alpha_lr is None else config.alpha_lr),
-        reward_scale=f32(config.reward_scale), cost_target=f32(cost),
+        cost_target=f32(cost), max_divergence=f32(config.max_divergence),
         actor_start=jnp.asarray(config.actor_start, jnp.int32),
         awac_beta=f32(config.awac_beta), dense_reward=f32(config.dense_reward))
+
+
+def clamp_divergence(c: jax.Array, max_divergence) -> jax.Array:
+    """c clipped to [-max_divergence, max_divergence]: its gradient is 1 inside, 0 beyond
+    (SPiRL's ``clamp_divergence``)."""
+    return jnp.clip(c, -max_divergence, max_divergence)
 
 
 @struct.dataclass
@@ -224,23 +246,26 @@ class SAC(NamedTuple):
     q_values: Callable[..., jax.Array]
 
 
-def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SAC:
-    """SAC for ``agent`` on observations of ``obs_size``.
+def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig(), *,
+             privileged_size: int = 0) -> SAC:
+    """SAC for ``agent`` on observations of ``obs_size`` and, for the critics, privileged
+    states of ``privileged_size``.
 
     Returns a SAC of pure, jittable (and vmappable) functions:
       init(key, actor_params, hyper=None) -> SACState: fresh twin critics (MLP ``depth`` x
-        ``hidden`` on [s, u] -> 1), targets equal to them, log_alpha =
+        ``hidden`` on [s, s+, u] -> 1), targets equal to them, log_alpha =
         log(hyper.init_alpha); ``hyper`` (a SACHyper, may be traced: a run's own settings)
         defaults to ``config``'s (:func:`sac_hyper`).
       update(state, frozen, batch: Transition with (B, ...) leaves, key) -> (state, metrics
         dict of scalars): one gradient step of the critics and, from update
         ``state.hyper.actor_start`` on, of the actor and temperature (all computed from the
         state before the step), then the Polyak update; settings from ``state.hyper``.
-        Metrics: critic_loss, actor_loss, alpha, cost (mean c(s)), q, target_q, alpha_loss,
-        actor_on, awac_weight_max (0 without AWAC), policy_spread (mean |u - mode(s)| of
-        the policy's samples) and replay_gap (mean |u_D - mode(s)| of the replayed
-        actions), per action dim, the policy's before the step.
-      q_values(critic, obs (B, S), u (B, U)) -> (2, B).
+        Metrics: critic_loss, actor_loss, alpha, cost (mean c(s), before the clamp),
+        clamped (the share of rows with |c(s)| beyond the clamp: no gradient there), q,
+        target_q, alpha_loss, actor_on, awac_weight_max (0 without AWAC), policy_spread
+        (mean |u - mode(s)| of the policy's samples) and replay_gap (mean |u_D - mode(s)|
+        of the replayed actions), per action dim, the policy's before the step.
+      q_values(critic, obs (B, S), privileged (B, P), u (B, U)) -> (2, B).
     """
     critic_mod = MLP(config.hidden, config.depth, 1, nn.relu)
     # Adam's moments; each learner scales them by its own (traced, per-run) step size, as
@@ -252,13 +277,13 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SA
         upd, opt_state = tx.update(grads, opt_state, params)
         return jax.tree.map(lambda p, u: p + (-lr) * u, params, upd), opt_state
 
-    def q_values(critic, obs, u):
-        x = jnp.concatenate([obs, u], axis=-1)
+    def q_values(critic, obs, privileged, u):
+        x = jnp.concatenate([obs, privileged, u], axis=-1)
         return jax.vmap(lambda p: critic_mod.apply({"params": p}, x)[..., 0])(critic)
 
     def init(key, actor_params, hyper: Optional[SACHyper] = None) -> SACState:
         hyper = sac_hyper(agent, config) if hyper is None else hyper
-        dummy = jnp.zeros((1, obs_size + agent.action_size))
+        dummy = jnp.zeros((1, obs_size + privileged_size + agent.action_size))
         critic = jax.vmap(lambda k: critic_mod.init(k, dummy)["params"])(jax.random.split(key))
         log_alpha = jnp.log(hyper.init_alpha)
         return SACState(actor=actor_params, critic=critic, target_critic=critic,
@@ -270,14 +295,16 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SA
         hp = state.hyper
         k_next, k_pi = jax.random.split(key)
         alpha = jnp.exp(state.log_alpha)
+        clamp = lambda c: clamp_divergence(c, hp.max_divergence)  # noqa: E731
 
         u_next, c_next = agent.sample(state.actor, frozen, batch.next_obs, k_next)
-        q_next = jnp.min(q_values(state.target_critic, batch.next_obs, u_next), axis=0)
-        y = sg(hp.reward_scale * batch.reward
-               + config.discount * (1.0 - batch.terminal) * (q_next - alpha * c_next))
+        q_next = jnp.min(q_values(state.target_critic, batch.next_obs, batch.next_privileged,
+                                  u_next), axis=0)
+        y = sg(batch.reward
+               + config.discount * (1.0 - batch.terminal) * (q_next - alpha * clamp(c_next)))
 
         def critic_loss(critic):
-            q = q_values(critic, batch.obs, batch.action)  # (2, B)
+            q = q_values(critic, batch.obs, batch.privileged, batch.action)  # (2, B)
             return jnp.sum(jnp.mean((q - y) ** 2, axis=-1)), q
 
         (l_q, q), g_q = jax.value_and_grad(critic_loss, has_aux=True)(state.critic)
@@ -287,26 +314,27 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SA
 
         def actor_loss(actor):
             u, c = agent.sample(actor, frozen, batch.obs, k_pi)
-            q_pi = jnp.min(q_values(sg(state.critic), batch.obs, u), axis=0)
-            reparam = jnp.mean(sg(alpha) * c - q_pi)
+            cc = clamp(c)
+            q_pi = jnp.min(q_values(sg(state.critic), batch.obs, batch.privileged, u), axis=0)
+            reparam = jnp.mean(sg(alpha) * cc - q_pi)
             # AWAC: advantage of the replayed action over the policy's own sample u
             adv = sg(jnp.min(q, axis=0) - q_pi)
             w = sg(adv.shape[0] * jax.nn.softmax(adv / beta))  # (B,), mean 1
             logp = agent.log_prob(actor, frozen, batch.obs, batch.action)
-            weighted = jnp.mean(sg(alpha) * c - w * logp)
+            weighted = jnp.mean(sg(alpha) * cc - w * logp)
             return jnp.where(awac, weighted, reparam), (c, jnp.max(w), u)
 
         (l_pi, (c, w_max, u_pi)), g_pi = jax.value_and_grad(actor_loss, has_aux=True)(
             state.actor)
+        c = sg(c)
         # The policy's reach, per action dim: its samples' spread about its mode, and the
-        # replayed actions' distance from that mode (AWAC moves the mode only towards
-        # replayed actions, so a narrow policy explores and moves little)
+        # replayed actions' distance from that mode
         mode = sg(agent.mode(state.actor, frozen, batch.obs))
         spread = jnp.mean(jnp.abs(sg(u_pi) - mode))
         gap = jnp.mean(jnp.abs(batch.action - mode))
 
         def alpha_loss(log_alpha):
-            return jnp.mean(log_alpha * sg(hp.cost_target - c))
+            return jnp.mean(log_alpha * sg(hp.cost_target - clamp(c)))
 
         l_alpha, g_alpha = jax.value_and_grad(alpha_loss)(state.log_alpha)
 
@@ -323,6 +351,7 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SA
                        actor_opt=actor_opt, critic_opt=critic_opt, alpha_opt=alpha_opt,
                        steps=state.steps + 1, hyper=hp)
         metrics = {"critic_loss": l_q, "actor_loss": l_pi, "alpha": alpha, "cost": jnp.mean(c),
+                   "clamped": jnp.mean((jnp.abs(c) > hp.max_divergence).astype(jnp.float32)),
                    "q": jnp.mean(q), "target_q": jnp.mean(y), "alpha_loss": l_alpha,
                    "actor_on": on.astype(jnp.float32),
                    "awac_weight_max": jnp.where(awac, w_max, 0.0),
@@ -332,5 +361,5 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig()) -> SA
     return SAC(agent, config, init, update, q_values)
 
 
-__all__ = ["SAC", "SACConfig", "SACHyper", "SACState", "SWEEPABLE", "Transition", "make_sac",
-           "sac_hyper"]
+__all__ = ["SAC", "SACConfig", "SACHyper", "SACState", "SWEEPABLE", "Transition",
+           "clamp_divergence", "make_sac", "sac_hyper"]

@@ -1,15 +1,20 @@
 """The online agents (duskill_mjx/agent.py) and the skill models DuSkill and SPiRL-c offer
-them: the tanh-Gaussian action level, the skill level's KL to the prior and log-probs."""
+them: the tanh-Gaussian action level, the skill level's KL to the prior and log-probs, and
+its latent bound."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from duskill_mjx.agent import (
+    LatentBound,
+    latent_bound,
     make_action_agent,
     make_skill_agent,
+    squash,
     tanh_gaussian_log_prob,
     tanh_gaussian_sample,
+    unsquash,
 )
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.duskill import make_duskill
@@ -150,8 +155,80 @@ def test_skill_agent_decodes_the_latents_of_a_policy_at_its_prior():
     assert (agent.name, agent.horizon, agent.action_size) == ("skill", 2, 5)
     policy = {"pi_rho": params["prior_rho"], "pi_sigma": params["prior_sigma"]}
     obs = jnp.zeros((3, 4))
-    u, c = agent.sample(policy, params, obs, jax.random.PRNGKey(0))
+    frozen, info = agent.bind(params, obs, jnp.ones((3,), bool))
+    assert info["latent_center"].shape == (5,) and info["latent_halfwidth"].shape == (5,)
+    u, c = agent.sample(policy, frozen, obs, jax.random.PRNGKey(0))
     assert u.shape == (3, 5) and c.shape == (3,)
     np.testing.assert_allclose(c, 0.0, atol=1e-5)  # the policy is the prior: no KL
-    a = agent.low_level(params, obs, u, jnp.int32(0), jax.random.PRNGKey(1))
+    a = agent.low_level(frozen, obs, u, jnp.int32(0), jax.random.PRNGKey(1))
     assert a.shape == (3, 2) and bool(jnp.all(jnp.abs(a) <= 1.0))
+
+
+# ---- the latent bound -----------------------------------------------------------------------
+
+
+def test_the_bound_spans_the_prior_and_keeps_latents_inside():
+    """latent_bound: per dimension the least and greatest mu -+ 2 sigma over the valid
+    states (a unit-Gaussian prior gives SPiRL's +-2); squash keeps any latent strictly
+    inside, is the identity to first order at the centre and is undone by unsquash."""
+    mean = jnp.array([[0.0, 1.0], [0.0, 3.0], [50.0, 50.0]])
+    std = jnp.array([[1.0, 0.5], [1.0, 0.5], [1.0, 1.0]])
+    b = latent_bound(mean, std, jnp.array([True, True, False]))  # the third state left out
+    np.testing.assert_allclose(b.low, [-2.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(b.high, [2.0, 4.0], atol=1e-6)
+    x = jnp.array([[1e4, -1e4], [-1e4, 1e4], [0.0, 2.0], [0.01, 2.01]])
+    z = squash(x, b)
+    assert bool(jnp.all((z >= b.low) & (z <= b.high)))
+    np.testing.assert_allclose(z[:2], [[2.0, 0.0], [-2.0, 4.0]], atol=1e-5)  # saturated
+    np.testing.assert_allclose(z[3], x[3], atol=1e-5)  # the identity at the centre
+    back, _ = unsquash(z[2:], b)
+    np.testing.assert_allclose(back, x[2:], atol=1e-4)
+    # a point prior in some dimension still gives a positive half-width
+    tight = latent_bound(jnp.zeros((2, 1)), jnp.zeros((2, 1)), jnp.ones((2,), bool))
+    assert float(tight.halfwidth[0]) > 0 and bool(jnp.isfinite(squash(jnp.ones((1, 1)), tight)).all())
+
+
+def test_skill_agents_latents_lie_inside_the_bound_and_their_density_is_the_squashed_one():
+    """DuSkill's and SPiRL-c's skill agents: bind takes the prior's moments (SkillModel
+    .prior_moments) at the states; a policy moved far from the prior still samples and
+    chooses latents inside the bound; log_prob of a sampled latent is the density of the
+    squashed sample (the unsquashed policy density minus log |dz/dx|), and the KL is that
+    of the unsquashed latents (0 for the policy that is the prior)."""
+    spirl_cfg = SPiRLConfig(hidden=16, depth=2, latent=4, horizon=3, obs_size=4, action_size=2)
+    # (skill model, init, the latent dims whose moments are the prior's marginal ones:
+    # DuSkill's z_rho; its z_sigma's are p_sigma's at p_rho's mean)
+    cases = [(make_duskill_skill_model(KL_CFG), make_duskill(KL_CFG).init, KL_CFG.latent_rho),
+             (make_spirl_skill_model(spirl_cfg), make_spirl(spirl_cfg, closed_loop=True).init,
+              spirl_cfg.latent)]
+    obs = jax.random.normal(jax.random.PRNGKey(1), (6, 4))
+    for sm, init, lat in cases:
+        params = jax.jit(init)(jax.random.PRNGKey(0))
+        agent = make_skill_agent(sm)
+        frozen, info = agent.bind(params, obs, jnp.ones((6,), bool))
+        mean, std = sm.prior_moments(params, obs)
+        np.testing.assert_allclose(frozen.bound.low, jnp.min(mean - 2 * std, 0), rtol=1e-5)
+        np.testing.assert_allclose(frozen.bound.high, jnp.max(mean + 2 * std, 0), rtol=1e-5)
+        np.testing.assert_allclose(info["latent_halfwidth"], frozen.bound.halfwidth)
+        prior = sm.init_policy(params)
+        # the prior's own moments: its samples' mean and std (the upper level at its mean)
+        z = jax.vmap(lambda k: sm.sample_policy(prior, params, obs, k)[0])(
+            jax.random.split(jax.random.PRNGKey(2), 4000))
+        np.testing.assert_allclose(z.mean(0)[..., :lat], mean[..., :lat], atol=0.15)
+        np.testing.assert_allclose(z.std(0)[..., :lat], std[..., :lat], rtol=0.1, atol=0.02)
+        assert float(jnp.max(jnp.abs(agent.sample(prior, frozen, obs, jax.random.PRNGKey(3))[1]))) < 1e-4
+        moved = jax.tree.map(lambda x: x + 3.0, prior)
+        for k in range(4):
+            u, kl = agent.sample(moved, frozen, obs, jax.random.PRNGKey(10 + k))
+            assert bool(jnp.all((u >= frozen.bound.low) & (u <= frozen.bound.high)))
+            assert float(kl.min()) > 0
+        m = agent.mode(moved, frozen, obs)
+        assert bool(jnp.all((m >= frozen.bound.low) & (m <= frozen.bound.high)))
+        # the density of a squashed sample, by the change of variables
+        x, _ = sm.sample_policy(prior, params, obs, jax.random.PRNGKey(5))
+        u, _ = agent.sample(prior, frozen, obs, jax.random.PRNGKey(5))
+        y = (x - frozen.bound.center) / frozen.bound.halfwidth
+        want = sm.log_prob_policy(prior, params, obs, x) - jnp.sum(
+            jnp.log1p(-jnp.tanh(y) ** 2), axis=-1)
+        np.testing.assert_allclose(agent.log_prob(prior, frozen, obs, u), want, rtol=1e-3,
+                                   atol=1e-3)
+    assert isinstance(frozen.bound, LatentBound)

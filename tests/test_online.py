@@ -1,9 +1,10 @@
 """The online trainer (duskill_mjx/online.py) and its host driver (train/online.py):
 collection, replay, SAC updates, the warm-up, evaluations, checkpoints and resume.
 
-The trainer runs on a pure-JAX point-mass task (not MJX) so that learning fits a CPU
-test: obs = [position, goal] in 2-D, the action moves the point by 0.2 * a, reward =
--|position - goal| per step, 20-step episodes (time limit only).
+The trainer runs on pure-JAX toy tasks (not MJX) so that learning fits a CPU test: a
+point mass (obs = [position, goal] in 2-D, the action moves the point by 0.2 * a, reward =
+-|position - goal| per step, 20-step episodes, time limit only) and a goal bandit whose
+best latent is known (:class:`GoalBandit`).
 """
 
 import dataclasses
@@ -16,14 +17,17 @@ from brax.envs.base import State
 from program_consts import largest_inner_constant
 
 import train.online
+from duskill_mjx.agent import make_skill_agent
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DeviceDataset, stack_datasets
 from duskill_mjx.fewshot import FewShotConfig, make_fewshot_fit
+from duskill_mjx.method import Method
 from duskill_mjx.methods import make_method, method_names
 from duskill_mjx.methods.bc import BCConfig, make_bc_method
 from duskill_mjx.online import RunInputs, make_train
 from duskill_mjx.online_config import OnlineConfig, schedule
 from duskill_mjx.sac import SACConfig, sac_hyper
+from test_sac import toy_skill_model  # tests/test_sac.py
 from train.online import chunk_program_ahead, compiled_programs, run_online
 
 
@@ -33,6 +37,10 @@ class PointEnv:
     observation_size = 4
     action_size = 2
     episode_length = 20
+    privileged_size = 1
+
+    def privileged_state(self, state):  # the time step, which the observation lacks
+        return state.pipeline_state[2].astype(jnp.float32)[None] / self.episode_length
 
     def reset_with_params(self, key, params):
         pos, goal = jnp.split(jax.random.uniform(key, (4,), minval=-1.0, maxval=1.0), 2)
@@ -40,15 +48,17 @@ class PointEnv:
         return State(pipeline_state=(pos, goal, jnp.int32(0), jnp.zeros((0, 3))), obs=jnp.concatenate([pos, goal]),
                      reward=jnp.float32(0), done=jnp.float32(0),
                      metrics={"stages_completed": jnp.float32(0), "stages_reached": jnp.float32(0),
-                              "reward_dense": jnp.float32(0)}, info={})
+                              "reward_dense": jnp.float32(0)},
+                     info={"truncation": jnp.float32(0)})
 
     def step(self, state, action):
         pos, goal, t, empty = state.pipeline_state
         pos = jnp.clip(pos + 0.2 * jnp.clip(action, -1.0, 1.0), -1.5, 1.5)
         dist = jnp.linalg.norm(pos - goal)
         t = t + 1
+        done = (t >= self.episode_length).astype(jnp.float32)  # the time limit alone
         return state.replace(pipeline_state=(pos, goal, t, empty), obs=jnp.concatenate([pos, goal]),
-                             reward=-dist, done=(t >= self.episode_length).astype(jnp.float32),
+                             reward=-dist, done=done, info={"truncation": done},
                              # all of its reward is shaping (reward_dense, MultiStageEnv's
                              # name for that part of a reward)
                              metrics={"stages_completed": (dist < 0.1).astype(jnp.float32),
@@ -198,8 +208,14 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path, monkeypa
     # the two runs differ (their own keys), and the skill model was never trained
     assert not np.allclose(np.asarray(full.sac.critic["Dense_0"]["kernel"])[0],
                            np.asarray(full.sac.critic["Dense_0"]["kernel"])[1])
-    for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(runs.params)):
+    for a, b in zip(jax.tree.leaves(full.frozen.params), jax.tree.leaves(runs.params)):
         np.testing.assert_array_equal(a, b)
+    # the run's latent bound is in the record (the warm-up metrics), per run and dimension
+    halfwidth = np.asarray(logs[0]["warmup"]["latent_halfwidth"])
+    assert halfwidth.shape == (2, 4) and np.all(halfwidth > 0)
+    np.testing.assert_allclose(halfwidth, np.asarray(full.frozen.bound.halfwidth), rtol=1e-6)
+    # every time-limit end bootstraps (the point env has no true end): no terminal row
+    assert not np.any(np.asarray(full.replay.data.terminal))
 
     ckpt = str(tmp_path / "ckpt")
     part, _ = run_online(trainer, keys, runs, checkpoint_dir=ckpt, log=lambda m: None,
@@ -371,6 +387,24 @@ def test_last_call_evaluates_every_chunk_edge_policy(num_envs, eval_envs):
 
 
 def test_bad_configs_raise():
+    class NoPrivileged:
+        observation_size, action_size, episode_length = 4, 2, 20
+
+    method = make_bc_method(BC_TOY)
+    with pytest.raises(ValueError, match="no privileged_state"):
+        make_train(OnlineConfig(warmup_steps=0), NoPrivileged(), method, method.online_agent())
+
+    class NoTruncation(PointEnv):
+        def reset_with_params(self, key, params):
+            return super().reset_with_params(key, params).replace(info={})
+
+    cfg = OnlineConfig(total_env_steps=16, num_envs=2, chunk_env_steps=8,
+                       updates_per_iteration=1, eval_envs=1, warmup_steps=0,
+                       sac=SACConfig(hidden=8, depth=1, batch_size=4))
+    trainer = make_train(cfg, NoTruncation(), method, method.online_agent())
+    run = jax.tree.map(lambda x: x[0], _runs(method.init(jax.random.PRNGKey(0))))
+    with pytest.raises(ValueError, match="lacks 'truncation'"):
+        jax.eval_shape(trainer.init, jax.random.PRNGKey(1), run, None)
     with pytest.raises(ValueError, match="num_envs"):
         OnlineConfig(num_envs=0)
     with pytest.raises(ValueError, match="divide"):
@@ -384,3 +418,93 @@ def test_bad_configs_raise():
     levels = {n: make_method(n).online_agent for n in method_names()}
     assert {n: a().name for n, a in levels.items() if a is not None} == {
         "bc": "action", "spirl-c": "skill", "duskill": "skill"}
+
+
+# ---- a toy whose best latent is known ---------------------------------------------------------
+
+
+class GoalBandit:
+    """One skill decision per episode: obs = 2 g for a goal g drawn at reset, (0.5, -0.5) or
+    (-0.5, 0.5); each of the H = 2 steps pays 1 - |a - g|^2 for the action a, and the
+    episode then truly ends. With the toy skill model's decoder a = tanh(z), the best
+    latent is z* = atanh(g) (return 2). Its privileged state is [g, t]."""
+
+    observation_size = 2
+    action_size = 2
+    episode_length = 2
+    privileged_size = 3
+
+    def privileged_state(self, state):
+        g, t = state.pipeline_state
+        return jnp.concatenate([g, t.astype(jnp.float32)[None]])
+
+    def reset_with_params(self, key, params):
+        g = jnp.where(jax.random.bernoulli(key), 1.0, -1.0) * jnp.array([0.5, -0.5])
+        zero = jnp.float32(0)
+        return State(pipeline_state=(g, jnp.int32(0)), obs=2.0 * g, reward=zero, done=zero,
+                     metrics={"stages_completed": zero, "stages_reached": zero,
+                              "reward_dense": zero},
+                     info={"truncation": zero})
+
+    def step(self, state, action):
+        g, t = state.pipeline_state
+        t = t + 1
+        r = 1.0 - jnp.sum((action - g) ** 2)
+        return state.replace(pipeline_state=(g, t), reward=r,
+                             done=(t >= self.episode_length).astype(jnp.float32),
+                             metrics={**state.metrics, "reward_dense": r})
+
+
+def test_skill_level_sac_finds_the_best_latent_and_the_critics_rank_latents():
+    """Prior-regularized SAC at the paper's settings (log alpha from 0, the clamp, 0.5 nats
+    of target KL per dimension, the bounded latent) from the prior on the goal bandit:
+    the deterministic policy's latent decodes to within 0.1 of each goal (it starts about
+    0.5 away) and its evaluation return rises to near the best, 2. Then the trainer's
+    branches from the final state (the critics' diagnostic): each latent's realized return
+    is the bandit's closed form, q is the critics' value, and the critics rank latents at
+    one state as their returns do."""
+    env = GoalBandit()
+    model, init = toy_skill_model(obs_size=2, latent=2, horizon=2)
+    method = Method(name="toy", config=None, horizon=2, init=init, pretrain_loss=None,
+                    init_policy=lambda params, demos=None, source=None: model.init_policy(params),
+                    fewshot_loss=None, init_carry=None, act=None)
+    agent = make_skill_agent(model)
+    cfg = OnlineConfig(total_env_steps=2400, num_envs=8, chunk_env_steps=800,
+                       updates_per_iteration=8, eval_envs=8, warmup_steps=0,
+                       sac=SACConfig(hidden=32, depth=2, batch_size=64, lr=1e-3))
+    trainer = make_train(cfg, env, method, agent)
+    params = init(jax.random.PRNGKey(0))
+    state, logs = run_online(trainer, jax.random.split(jax.random.PRNGKey(1), 1),
+                             _runs(params), log=lambda m: None)
+    one = jax.tree.map(lambda x: x[0], state)
+    # the critics read [obs, privileged, latent]; the actor is the prior's net on obs
+    assert one.sac.critic["Dense_0"]["kernel"].shape[-2] == 2 + 3 + 2
+    goals = jnp.array([[0.5, -0.5], [-0.5, 0.5]])
+    start = jnp.tanh(agent.mode(model.init_policy(params), one.frozen, 2.0 * goals))
+    final = jnp.tanh(agent.mode(one.sac.actor, one.frozen, 2.0 * goals))
+    assert float(jnp.max(jnp.abs(start - goals))) > 0.3, start
+    assert float(jnp.max(jnp.abs(final - goals))) < 0.1, final
+    first, last = logs[0]["eval_return"][0], logs[-1]["eval_return"][0]
+    assert last > 1.8 and last > first + 0.3, (first, last)
+    assert logs[-1]["clamped"][0] == 0.0 and np.isfinite(logs[-1]["critic_loss"][0])
+
+    # branches: every training env's state, 16 latents spread over the bound
+    E, K = cfg.num_envs, 16
+    lane = jnp.repeat(jnp.arange(E, dtype=jnp.int32), K)
+    u0 = jax.random.uniform(jax.random.PRNGKey(3), (E * K, 2), minval=one.frozen.bound.low,
+                            maxval=one.frozen.bound.high)
+    out = jax.jit(trainer.branch_returns, static_argnums=4)(one, lane, u0,
+                                                           jax.random.PRNGKey(4), 3)
+    g = one.lanes.state.pipeline_state[0][:E][lane]
+    want = 2.0 * (1.0 - jnp.sum((jnp.tanh(u0) - g) ** 2, axis=-1))
+    np.testing.assert_allclose(out["g"], want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(out["g_soft"], out["g"])  # no decision after the first
+    assert bool(jnp.all(out["terminated"])) and np.all(np.asarray(out["decisions"]) == 1)
+    priv = jax.vmap(env.privileged_state)(jax.tree.map(lambda x: x[lane], one.lanes.state))
+    q = jnp.min(trainer.sac.q_values(one.sac.critic, one.lanes.state.obs[lane], priv, u0), 0)
+    np.testing.assert_allclose(out["q"], q, rtol=1e-5, atol=1e-5)
+    import critic_check  # benchmarks/critic_check.py (on the path: test_sac.py puts it there)
+
+    within = critic_check.within_state_spearman(np.asarray(out["q"]).reshape(E, K),
+                                                np.asarray(out["g"]).reshape(E, K))
+    assert within["states"] == E and within["mean"] > 0.8, within

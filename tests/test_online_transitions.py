@@ -2,8 +2,11 @@
 say which lane and which step they come from (so every replay row can be checked).
 
 The toy env: obs = [lane id, t, T_end, 0], reward t after step t (1, 2, ...), a true end at
-t == T_end and a time limit at t == episode_length (7). A skill decision spans h = 3 env
-steps, so episodes end inside decisions, at the time limit and at true ends.
+t == T_end and a time limit at t == episode_length (7), which sets done with
+info['truncation'] 1 unless the true end falls on the same step (as envs.MultiStageEnv).
+Its privileged state is [t, T_end - t, 7 - t] of the pipeline state. A skill decision
+spans h = 3 env steps, so episodes end inside decisions, at the time limit and at true
+ends.
 """
 
 import jax
@@ -25,6 +28,11 @@ class LaneTaggedEnv:
     observation_size = 4
     action_size = 2
     episode_length = CAP
+    privileged_size = 3
+
+    def privileged_state(self, state):
+        _, t, end = state.pipeline_state
+        return jnp.stack([t, end - t, CAP - t])
 
     def reset_with_params(self, key, params):
         k1, k2 = jax.random.split(key)
@@ -35,17 +43,23 @@ class LaneTaggedEnv:
                      done=jnp.float32(0),
                      metrics={"stages_completed": jnp.float32(0), "stages_reached": jnp.float32(0),
                               "reward_dense": jnp.float32(0)},
-                     info={})
+                     info={"truncation": jnp.float32(0)})
 
     def step(self, state, action):
         uid, t, end = state.pipeline_state
         t = t + 1
-        done = (t >= end) | (t >= self.episode_length)
+        ended, timed_out = t >= end, t >= self.episode_length
         return state.replace(pipeline_state=(uid, t, end), obs=jnp.stack([uid, t, end, 0.0]),
-                             reward=t, done=done.astype(jnp.float32), metrics=state.metrics)
+                             reward=t, done=(ended | timed_out).astype(jnp.float32),
+                             metrics=state.metrics,
+                             info={"truncation": (timed_out & ~ended).astype(jnp.float32)})
 
 
 def test_transitions_sum_their_steps_keep_their_lane_and_bootstrap_time_limits():
+    """Every replay row: one decision of one lane (s and s' of the same episode), its
+    reward the sum of its env steps', terminal only at a true end (done without
+    truncation), and the privileged state of s and of s' (the pipeline state's, for the
+    critics) beside their observations."""
     cfg = DuSkillConfig(hidden=16, depth=1, horizon=H, latent_rho=2, latent_sigma=2,
                         diffusion_steps=3, obs_size=4, action_size=2, batch_size=8)
     method = make_method("duskill", cfg)
@@ -72,10 +86,14 @@ def test_transitions_sum_their_steps_keep_their_lane_and_bootstrap_time_limits()
     np.testing.assert_array_equal(t1, stop)
     # the reward is the sum of its env steps' rewards (t0 + 1 ... t1), none after the end
     np.testing.assert_allclose(np.asarray(d.reward[:n]), (t1 * (t1 + 1) - t0 * (t0 + 1)) / 2)
-    # terminal only at a true end; the time limit is bootstrapped through. A true end on
-    # the cap's own step counts as the time limit: the trainer tells them apart by t alone
-    np.testing.assert_array_equal(np.asarray(d.terminal[:n]),
-                                  ((t1 >= end) & (t1 < CAP)).astype(np.float32))
+    # terminal only at a true end (done without truncation), also one on the cap's own
+    # step; the time limit is bootstrapped through
+    np.testing.assert_array_equal(np.asarray(d.terminal[:n]), (t1 >= end).astype(np.float32))
+    assert ((t1 == CAP) & (end == CAP)).any()  # a true end on the cap's step is among them
+    # the privileged state of s and of s', the env's function of its pipeline state
+    priv, next_priv = np.asarray(d.privileged[:n]), np.asarray(d.next_privileged[:n])
+    np.testing.assert_array_equal(priv, np.stack([t0, end - t0, CAP - t0], axis=1))
+    np.testing.assert_array_equal(next_priv, np.stack([t1, end - t1, CAP - t1], axis=1))
     # the set holds all three kinds of decision end
     assert (t1 - t0 == H).any() and ((t1 >= end) & (t1 - t0 < H)).any()
     assert ((t1 == CAP) & (end > CAP)).any()

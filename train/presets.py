@@ -76,12 +76,13 @@ from duskill_mjx.online_config import OnlineConfig  # noqa: E402
 from duskill_mjx.sac import SACConfig  # noqa: E402
 
 # Named bundles of SACConfig settings (``--sac-preset``; ``--sac`` items then override
-# them). "paper": SACConfig's defaults, the paper's and SPiRL's SAC. "awac": the setting
-# of the published Table 2 (docs/results/table2.md), which holds the warmed-up policies
-# where the paper's lets every method's fall: AWAC's actor update at a near-zero, fixed
-# temperature (so the regularizer does not enter the critics' target), critics alone for
-# the first 5,000 updates, a 10x smaller actor step, and the completions alone as the
-# replayed reward.
+# them). "paper": SACConfig's defaults, the paper's SAC hyperparameters with SPiRL's
+# prior regularization (the clamped divergence, log alpha from 0, 0.5 nats of target KL
+# per latent dimension; the bounded latents and the critics on the privileged state are
+# not settings), the same for every method. "awac": the setting of the published Table 2
+# (docs/results/table2.md, whose records name it): AWAC's actor update at a near-zero,
+# fixed temperature, critics alone for the first 5,000 updates, a 10x smaller actor step,
+# and the completions alone as the replayed reward.
 SAC_PRESETS = {
     "paper": {},
     "awac": dict(awac_beta=0.1, init_alpha=1e-8, alpha_lr=0.0, actor_start=5000,

@@ -14,7 +14,9 @@ against the hierarchical prior p_rho(z_rho | s) p_sigma(z_sigma | z_rho):
 
     KL(pi || p)(s) = KL(pi_rho || p_rho)(s) + E_{z_rho ~ pi_rho}[KL(pi_sigma || p_sigma)(z_rho)]
 
-closed form per level, the outer expectation with the single z_rho the action uses.
+closed form per level, the outer expectation with the single z_rho the action uses. The
+KL is of the unsquashed latents; the decoder gets them through the skill agent's tanh
+bound (:mod:`duskill_mjx.agent`).
 """
 
 from __future__ import annotations
@@ -51,7 +53,9 @@ def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = N
 
     The policy is the few-shot policy (:func:`init_duskill_policy`'s layout, so its warm-up
     applies as is); ``decode`` is the guided diffusion decoder (``sample_steps``: static
-    override of the sampler's steps; None: ``config.sample_steps``, the full K-step DDPM).
+    override of the sampler's steps; None: ``config.sample_steps``, the full K-step DDPM);
+    ``prior_moments`` are p_rho's at s and p_sigma's at p_rho's mean (for the agent's
+    latent bound).
     """
     model = make_duskill(config) if model is None else model
     lr = config.latent_rho
@@ -84,8 +88,16 @@ def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = N
         pi_sigma = sigma_mod.apply({"params": policy["pi_sigma"]}, z_rho)
         return gaussian_log_prob(pi_rho, z_rho) + gaussian_log_prob(pi_sigma, z[..., lr:])
 
+    def prior_moments(skill_params, obs):
+        # p_rho(. | s), and p_sigma(. | z_rho) at p_rho's mean
+        p_rho = rho_mod.apply({"params": skill_params["prior_rho"]}, obs)
+        p_sigma = sigma_mod.apply({"params": skill_params["prior_sigma"]}, p_rho.mean)
+        return (jnp.concatenate([p_rho.mean, p_sigma.mean], axis=-1),
+                jnp.exp(jnp.concatenate([p_rho.log_std, p_sigma.log_std], axis=-1)))
+
     return SkillModel(config.horizon, config.latent_rho + config.latent_sigma,
-                      init_duskill_policy, sample_policy, mode_policy, decode, log_prob_policy)
+                      init_duskill_policy, sample_policy, mode_policy, decode, log_prob_policy,
+                      prior_moments)
 
 
 def make_duskill_method(config: DuSkillConfig = DuSkillConfig(), *, name: str = "DuSkill",

@@ -244,8 +244,12 @@ def make_spirl_skill_model(config: SPiRLConfig = SPiRLConfig()) -> SkillModel:
     def log_prob_policy(policy, skill_params, obs, z):
         return gaussian_log_prob(model.prior(merge_policy(skill_params, policy), obs), z)
 
+    def prior_moments(skill_params, obs):
+        prior = model.prior(jax.lax.stop_gradient(skill_params), obs)
+        return prior.mean, jnp.exp(prior.log_std)
+
     return SkillModel(config.horizon, config.latent, init_policy, sample_policy, mode_policy,
-                      decode, log_prob_policy)
+                      decode, log_prob_policy, prior_moments)
 
 
 def make_spirl_method(config: SPiRLConfig = SPiRLConfig(), *, closed_loop: bool,
