@@ -1,4 +1,5 @@
-"""Lanes and seeds over every local device with ``jax.sharding`` (one code path, 1..N devices).
+"""Lanes and seeds over every device of the run with ``jax.sharding`` (one code path, 1..N
+devices, one or several processes).
 
 A *lane* is one independent episode (dataset generation, evaluation, SAC collection); a
 *seed* is one independent training run of a vmapped pretraining. Both are a leading axis
@@ -17,13 +18,24 @@ with copies of the last lane and trims the result, so callers never see the padd
 copy finishes when the lane it copies does, so on a GPU it costs no extra loop
 iterations); :func:`shard_leading` raises a ``ValueError`` instead, since a padded seed
 would be a training run nobody asked for: pick a seed count that divides, or a mesh over
-fewer devices (``lane_mesh(jax.local_devices()[:k])``).
+fewer devices (``lane_mesh(jax.devices()[:k])``).
 
-Multi-host (``jax.distributed.initialize()`` before anything else): the default mesh spans
-only this process's devices (``jax.local_devices()``), so every process runs its own
-programs with no cross-host collective; :func:`process_lanes` gives each process its
-contiguous block of a global lane list, and the host code combines the processes'
-results (each writes its own files, or ``jax.experimental.multihost_utils``).
+Several processes (:mod:`duskill_base.distributed`, ``jax.distributed``): the default
+mesh spans every process's devices (``jax.devices()``, process by process), and every
+process runs the same programs on the same inputs. Host values and arrays of one device
+passed to a jitted program over that mesh are taken as the same on every process
+(JAX's rule for inputs that are not global arrays), so each device uses its block of
+the lanes and no input is sent anywhere; :func:`shard_leading` and :func:`replicate`
+place whole host copies the same way. A result spread over the processes is read on
+the host with :func:`to_host`, which gathers it first (every process gets every lane).
+
+Determinism: on one device a lane's result depends on its inputs alone, not on the
+other lanes or their number (bit for bit on a CPU). The number of devices changes the
+program XLA compiles (a partitioned one, whose per-device code is fused and folded
+differently), which moves float results by about 1e-7 at first (tests/test_sharding.py
+measures how far that grows); the number of processes over a given device count does
+not (tests/test_multiprocess.py: 2 processes x 2 devices give the files and scores of 1
+process x 4, bit for bit).
 """
 
 from __future__ import annotations
@@ -40,14 +52,14 @@ LANE_AXIS = "lanes"
 
 
 def lane_mesh(devices: Optional[Sequence[jax.Device]] = None) -> Mesh:
-    """A 1-D mesh with axis :data:`LANE_AXIS` over ``devices`` (default: every device of this
-    process, ``jax.local_devices()``; multi-host runs split lanes per process, see
-    :func:`process_lanes`).
+    """A 1-D mesh with axis :data:`LANE_AXIS` over ``devices`` (default: every device of the
+    run, ``jax.devices()``: this process's alone when it is the only one, and every
+    process's, process by process, in a run of several).
 
     Raises:
       ValueError: ``devices`` is empty or names a device twice.
     """
-    devices = list(jax.local_devices() if devices is None else devices)
+    devices = list(jax.devices() if devices is None else devices)
     if not devices:
         raise ValueError("lane_mesh needs at least one device, got an empty list")
     ids = [d.id for d in devices]
@@ -127,10 +139,12 @@ def map_lanes(one_lane: Callable, xs, lanes_per_call: Optional[int] = None,
     ``lanes_per_call`` (per device; default: all m at once in one ``vmap`` on a GPU, one
     lane at a time on a CPU, where MJX under vmap is ~20x slower per lane). A lane count
     that does not divide is padded with copies of the last lane and the result trimmed to
-    n. Lanes never communicate, so a lane's result does not depend on the device count
-    (bit for bit on a CPU; on a GPU up to the float effects of the vmap width, as with
-    changing ``lanes_per_call``). Callable inside ``jit``; values ``one_lane`` closes
-    over are replicated to every device.
+    n. Lanes never communicate; a lane's result depends on the other lanes neither on a
+    CPU nor (up to the float effects of the vmap width, as with changing
+    ``lanes_per_call``) on a GPU, and on the device count as the module's "Determinism"
+    says. Callable inside ``jit``; values ``one_lane`` closes over are replicated to every
+    device. Over several processes the result is spread over them: read it with
+    :func:`to_host`.
 
     Args:
       one_lane: per-lane function of ``len(xs)`` arguments, returning a pytree.
@@ -180,13 +194,16 @@ def shard_leading(tree, mesh: Optional[Mesh] = None):
     Raises:
       ValueError: n does not divide by the mesh's device count (no padding: a padded seed
         would be an extra training run), or the leading axes differ.
+
+    Over several processes each passes the whole tree (the same values everywhere) and
+    keeps the blocks of its own devices.
     """
     mesh = lane_mesh() if mesh is None else mesh
     n, n_dev = _leading(tree), mesh.devices.size
     if n % n_dev:
         raise ValueError(f"shard_leading: leading axis {n} does not divide by {n_dev} devices; "
                          f"use a multiple of {n_dev} or a mesh over fewer devices "
-                         "(lane_mesh(jax.local_devices()[:k]))")
+                         "(lane_mesh(jax.devices()[:k]))")
     return jax.device_put(tree, NamedSharding(mesh, P(LANE_AXIS)))
 
 
@@ -195,6 +212,39 @@ def replicate(tree, mesh: Optional[Mesh] = None):
     or a frozen model next to :func:`shard_leading` ed state, so that ``jit`` sees one mesh)."""
     mesh = lane_mesh() if mesh is None else mesh
     return jax.device_put(tree, NamedSharding(mesh, P()))
+
+
+def _identity(*xs):
+    return xs
+
+
+def to_host(tree):
+    """Every array leaf of ``tree`` as a whole numpy array on this host (other leaves as they
+    are): ``jax.device_get`` in a run of one process. In a run of several, leaves spread
+    over the processes (the results of :func:`map_lanes`, :func:`shard_leading` ed state)
+    are first gathered in one program, so that every process gets every lane: call it on
+    every process, with leaves of the same shapes, as any program over the mesh.
+    """
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    leaves, treedef = jax.tree.flatten(tree)
+    spread = [i for i, x in enumerate(leaves) if isinstance(x, jax.Array)
+              and not x.is_fully_addressable and not x.is_fully_replicated]
+    if spread:
+        shardings = tuple(_replicated(leaves[i].sharding) for i in spread)
+        whole = jax.jit(_identity, out_shardings=shardings)(*(leaves[i] for i in spread))
+        for i, x in zip(spread, whole):
+            leaves[i] = x.addressable_data(0)
+    return treedef.unflatten([np.asarray(x) if isinstance(x, jax.Array) else x
+                              for x in leaves])
+
+
+def _replicated(sharding):
+    """A full copy on every device of ``sharding`` (a NamedSharding or a jit's output one)."""
+    if isinstance(sharding, NamedSharding):
+        return NamedSharding(sharding.mesh, P())
+    devices = sorted(sharding.device_set, key=lambda d: d.id)
+    return NamedSharding(Mesh(np.array(devices), ("all",)), P())
 
 
 def as_fresh(tree):

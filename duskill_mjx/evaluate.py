@@ -9,8 +9,9 @@ Lanes are grouped by *run* (one pretrained + fine-tuned policy): the runs' param
 have a leading R axis and each run plays E episodes with its own parameters shared by
 those E lanes, so a step reads each run's weights once, not once per lane. Runs go
 through :func:`duskill_base.lanes.map_lanes` (all in one vmap on a GPU, one at a time on
-a CPU; sharded over the local devices) and a run's episodes through a plain lax.map on
-the run's device (:func:`duskill_base.lanes.map_local`).
+a CPU; sharded over every device of the run, every process's in a run of several) and a
+run's episodes through a plain lax.map on the run's device
+(:func:`duskill_base.lanes.map_local`).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import numpy as np
 
 import envs
 from duskill_base import xla
-from duskill_base.lanes import map_lanes, map_local
+from duskill_base.lanes import map_lanes, map_local, to_host
 from duskill_mjx.method import Method
 from envs import MultiStageEnv
 from envs import domains as dom
@@ -124,7 +125,7 @@ def evaluation_program_ahead(env: MultiStageEnv, method: Method, params, policy,
     placement).
     """
     evaluate = make_method_evaluator(env, method, eval_config)
-    if jax.local_device_count() > 1:
+    if jax.device_count() > 1:
         return lambda: evaluate
     spec = lambda tree: jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
     episodes = keys.shape[1]
@@ -146,6 +147,10 @@ def evaluate_runs(env: MultiStageEnv, method: Method, params, policy, tasks: Env
     receives ``compile_s`` (the wait for the program: tracing, lowering and compiling it,
     or loading it from the persistent cache, less what ran ahead) and ``run_s`` (the
     episodes), so that a table can say which of the two its time is.
+
+    In a run of several processes every process makes this call with the same arguments
+    (host values, or arrays placed by :mod:`duskill_base.lanes`); the runs are spread over
+    every process's devices and each process gets every run's TaskState as numpy arrays.
     """
     args = (params, policy, keys, _episode_params(tasks, keys.shape[1]))
     t0 = time.perf_counter()
@@ -155,6 +160,8 @@ def evaluate_runs(env: MultiStageEnv, method: Method, params, policy, tasks: Env
         evaluate = program()
     t1 = time.perf_counter()
     final = jax.block_until_ready(evaluate(*args))
+    if jax.process_count() > 1:
+        final = to_host(final)
     if times is not None:
         times.update(compile_s=t1 - t0, run_s=time.perf_counter() - t1)
     return final

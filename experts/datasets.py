@@ -30,6 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from duskill_base import distributed
+from duskill_base.lanes import lane_mesh
 from envs import domains as dom
 from envs.tasks import DOMAINS, parse_domain, parse_sequence
 from experts import dataset_format as fmt
@@ -331,7 +333,7 @@ def _collect_round(collect, env: envs.MultiStageEnv, keys: jax.Array, params: en
     n = keys.shape[0]
     order, slots, run = np.arange(n), None, (keys, params)
     if queue_slack is not None:
-        n_dev = jax.local_device_count()
+        n_dev = lane_mesh().devices.size
         order, slots = _queue_plan(env, np.asarray(params.domain), np.asarray(params.omega),
                                    queue_slack, n_dev)
         if slots >= -(-n // n_dev):  # a slot per lane: lockstep, without a program of its own
@@ -371,6 +373,11 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
     loads at every moment, a killed run included (which may leave its ``.staging-*``
     folder behind, to be deleted).
 
+    In a run of several processes (:mod:`duskill_base.distributed`) every process makes
+    this call with the same arguments: the episodes run over every process's devices,
+    process 0 alone logs and writes the files and the manifest, and every process returns
+    that manifest (and raises as process 0 does).
+
     Raises:
       FileExistsError: ``root`` is not empty and ``overwrite`` is False, or it holds
         datasets that cannot be kept (:func:`check_output_root`); before any work.
@@ -378,6 +385,8 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
         (the datasets that did are written first, and the manifest lists them).
     """
     check_output_root(root, overwrite, request)
+    if not distributed.is_main():
+        log = lambda _: None  # noqa: E731
     env = env or envs.MultiStageEnv()
     cfg = dataclasses.replace(collector_config, max_steps=request.max_steps
                               or collector_config.max_steps)
@@ -433,19 +442,24 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
             f"{len(missing) - used} still missing; longest episode {t_max} steps")
     timings["generation_s"] = time.perf_counter() - t_start
 
-    t_write = time.perf_counter()
-    os.makedirs(root, exist_ok=True)
-    staging = tempfile.mkdtemp(prefix=".staging-", dir=root)
-    try:
-        entries, missing = write_datasets(staging, jobs, slots)
-        timings["write_s"] = time.perf_counter() - t_write
-        generator = dict(request=dataclasses.asdict(request), episode_keys=EPISODE_KEYS,
-                         schedule=schedule, device=jax.devices()[0].device_kind,
-                         timings=timings, incomplete=missing)
-        previous = mf.keepable_manifest(root, [job.file for job in jobs])
-        manifest = mf.commit_staged(root, staging, entries, previous, generator)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)  # this call's own folder
+    def write() -> dict:
+        t_write = time.perf_counter()
+        os.makedirs(root, exist_ok=True)
+        staging = tempfile.mkdtemp(prefix=".staging-", dir=root)
+        try:
+            entries, missing = write_datasets(staging, jobs, slots)
+            timings["write_s"] = time.perf_counter() - t_write
+            generator = dict(request=dataclasses.asdict(request), episode_keys=EPISODE_KEYS,
+                             schedule=schedule, device=jax.devices()[0].device_kind,
+                             devices=jax.device_count(), processes=jax.process_count(),
+                             timings=timings, incomplete=missing)
+            previous = mf.keepable_manifest(root, [job.file for job in jobs])
+            return mf.commit_staged(root, staging, entries, previous, generator)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)  # this call's own folder
+
+    manifest = distributed.on_main("generate_suite", write)
+    missing = manifest["generator"]["incomplete"]
     if missing:
         raise RuntimeError("these configurations did not reach their counts (their datasets "
                            "were not written): " + "; ".join(missing))

@@ -6,8 +6,8 @@ lane resets with its own params, the scripted expert acts, and the per-step reco
 The episode loop is a ``lax.while_loop`` over chunks of ``lax.scan`` that stops once every
 lane is done, so a batch whose slowest lane needs 1,500 steps does not run 3,000.
 
-Lanes are split over every local device (:mod:`duskill_base.lanes`, ``jax.shard_map``) and
-each device maps its share with ``jax.lax.map(..., batch_size=lanes_per_call)``: all its
+Lanes are split over every device of the run (:mod:`duskill_base.lanes`, ``jax.shard_map``;
+every process's, in a run of several) and each device maps its share with ``jax.lax.map(..., batch_size=lanes_per_call)``: all its
 lanes in one ``vmap`` on a GPU; one lane at a time on a CPU, where MJX under ``vmap`` is
 about 20 times slower per lane than a single lane.
 
@@ -30,7 +30,7 @@ import numpy as np
 from flax import struct
 
 from duskill_base import xla
-from duskill_base.lanes import map_lanes, select_lanes, shard_map_local
+from duskill_base.lanes import map_lanes, select_lanes, shard_map_local, to_host
 from envs import MultiStageEnv
 from envs.tasks import EnvParams
 from experts.scripted import ExpertConfig, expert_action
@@ -141,16 +141,16 @@ def _pack(out: Rollout):
 def fetch_rollout(out: Rollout) -> HostRollout:
     """Copies a device :class:`Rollout` to the host without its padding (see
     :class:`HostRollout`): the per-lane scalars first, then only the pieces of the packed
-    buffers that hold steps."""
-    lengths, stages, nonfinite = jax.device_get((out.lengths, out.stages_completed,
-                                                 out.nonfinite))
+    buffers that hold steps. In a run of several processes every process gets every lane
+    (:func:`duskill_base.lanes.to_host`), so call it on all of them."""
+    lengths, stages, nonfinite = to_host((out.lengths, out.stages_completed, out.nonfinite))
     lengths = np.asarray(lengths, np.int32)
     obs, floats, ints = _pack(out)
 
     def get(pieces, total):
         per = pieces[0].shape[0]
         need = pieces[:max(1, -(-total // per))]
-        return np.concatenate(jax.device_get(list(need)), axis=0)[:total]
+        return np.concatenate(to_host(list(need)), axis=0)[:total]
 
     steps = int(lengths.sum())
     obs = get(obs, steps + len(lengths))
