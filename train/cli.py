@@ -107,6 +107,7 @@ from train.pretrain import (  # noqa: E402
     pretrain,
 )
 
+
 def cmd_datasets(args) -> int:
     check_folder("--out", args.out)
     if not is_empty(args.out) and not args.overwrite:
@@ -216,12 +217,11 @@ def cmd_fewshot(args) -> int:
     """Few-shot fine-tuning of a pretraining run's seeds on one target."""
     target = _fewshot_target(args.level, args.target)
     check_folder("--out", args.out)
-    replace = not is_empty(args.out)
-    if replace and not args.overwrite:
-        fail(f"--out {args.out!r} is not empty; pass --overwrite to replace the few-shot run "
-             "there")
-    if replace and not os.path.exists(os.path.join(args.out, "fewshot.json")):
-        fail(f"--out {args.out!r} holds no few-shot run (no fewshot.json); choose a new folder")
+    is_run = any(os.path.exists(os.path.join(args.out, n)) for n in ("checkpoints",
+                                                                      "fewshot.json"))
+    if not is_empty(args.out) and not is_run:
+        fail(f"--out {args.out!r} is not empty and holds no few-shot run (no checkpoints/ or "
+             "fewshot.json); choose a new folder")
     cfg = FewShotConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr)
     with flag_errors(f"--checkpoint {args.checkpoint!r}"):
         method, _, _ = load_pretrained(args.checkpoint)
@@ -231,13 +231,16 @@ def cmd_fewshot(args) -> int:
     with flag_errors(f"--data {args.data!r}"):
         load_dataset(args.data, args.domain, args.level, "fewshot", target)
     enable_compilation_cache()
-    # an existing run is replaced only once the new one is whole
+    replace = is_run and args.overwrite
+    if replace:  # the run there is replaced only once the new one is whole
+        log(f"--overwrite: fine-tuning afresh; the run in {args.out} is replaced at the end")
+    elif is_run:
+        log(f"resuming the few-shot run in {args.out} (--overwrite starts it afresh)")
     dest = f"{os.path.normpath(args.out)}.new-{os.getpid()}" if replace else args.out
     try:
-        with working(f"few-shot fine-tuning, {cfg.steps} steps (compiling, then training)"):
-            with flag_errors():
-                fewshot_run(args.checkpoint, args.data, args.domain, args.level, target.name,
-                            dest, cfg, seed=args.seed, log=log)
+        with flag_errors(f"--out {args.out!r}"):
+            fewshot_run(args.checkpoint, args.data, args.domain, args.level, target.name, dest,
+                        cfg, seed=args.seed, log=log)
         if replace:
             shutil.rmtree(args.out)
             os.replace(dest, args.out)
@@ -341,8 +344,9 @@ def _add_run_parsers(sub) -> None:
     f = sub.add_parser("fewshot", help="fine-tune a pretraining run on a target's few-shot set",
                        description="Initializes each seed's high-level policy from the priors "
                        "of a `duskill-mjx pretrain` run and fine-tunes it (decoder frozen) on "
-                       "DATA/{domain}/{level}/fewshot/{target}.npz; writes OUT/policy and "
-                       "OUT/fewshot.json.")
+                       "DATA/{domain}/{level}/fewshot/{target}.npz, checkpointing as it goes; "
+                       "writes OUT/policy and OUT/fewshot.json. Running it again on the same "
+                       "--out resumes the run; --overwrite starts it afresh.")
     f.add_argument("--checkpoint", required=True,
                    help="the pretraining run's folder or its checkpoints folder")
     f.add_argument("--data", required=True, help="dataset folder")
@@ -364,8 +368,8 @@ def _add_run_parsers(sub) -> None:
     f.add_argument("--seed", type=seed, default=0, help="default %(default)s")
     f.add_argument("--out", default="out/fewshot", help="output folder (default %(default)s)")
     f.add_argument("--overwrite", action="store_true",
-                   help="replace the few-shot run in OUT once the new one is done (default: "
-                   "refuse a non-empty OUT)")
+                   help="fine-tune afresh and replace the few-shot run in OUT once the new one "
+                   "is done (default: resume it)")
     f.set_defaults(func=cmd_fewshot)
 
     e = sub.add_parser("evaluate", help="evaluate few-shot policies in the MJX env",
