@@ -25,7 +25,7 @@ from duskill_mjx.data import to_device
 from duskill_mjx.fewshot import FewShotConfig
 from experts.manifest import load_dataset
 from train.adapt import evaluate_run, fewshot_run
-from train.checkpoints import SEAL, check_finite, restore_tree, save_tree
+from train.checkpoints import SEAL, Checkpoints, check_finite, restore_tree, save_tree
 from train.pretrain import PretrainConfig, load_pretrained, pretrain
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -223,6 +223,33 @@ def test_a_save_cut_off_before_its_seal_resumes_from_the_step_before(run, root, 
     for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(run[1].params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     load_pretrained(folder)  # sealed again
+
+
+def test_a_run_killed_before_its_first_seal_starts_afresh(run, root, tmp_path):
+    folder = _copy(run[0], tmp_path / "run")
+    for step in ("8", "12"):
+        os.remove(os.path.join(folder, "checkpoints", step, SEAL))
+    msgs = []
+    state, rows = fault_worker.pretrain_run(root, folder, log=msgs.append)
+    assert sum("starting afresh" in m for m in msgs) == 2
+    assert [r["step"] for r in rows] == [4, 8, 12]
+    for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(run[1].params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_a_checkpoint_written_without_digests_is_refused(tmp_path):
+    import orbax.checkpoint as ocp
+
+    folder = str(tmp_path / "checkpoints")
+    with ocp.CheckpointManager(folder) as manager:  # orbax's own, no seal, no format
+        manager.save(4, args=ocp.args.Composite(state=ocp.args.StandardSave(
+            {"w": np.ones(3, np.float32)}), meta=ocp.args.JsonSave({"steps": 4})))
+    with pytest.raises(ValueError) as e:
+        load_pretrained(folder)
+    _one_line_error(e, f"{os.path.join(folder, '4')} has no {SEAL}")
+    with pytest.raises(ValueError) as e:
+        Checkpoints(folder).resume_step()
+    _one_line_error(e, "written without digests")
 
 
 def test_values_that_turn_non_finite_are_refused(tmp_path):

@@ -43,8 +43,10 @@ def pretrained(root, tmp_path_factory):
     return out, state, rows
 
 
-def _kill_after_rows(args, log_path: str, rows: int, timeout: float = 240.0) -> None:
-    """Starts the worker and SIGKILLs it once ``log_path`` holds ``rows`` rows."""
+def _kill_after_rows(args, log_path: str, rows: int, sealed: int,
+                     timeout: float = 240.0) -> None:
+    """Starts the worker and SIGKILLs it once ``log_path`` holds ``rows`` rows and the
+    checkpoint of step ``sealed`` is sealed (on the saver's thread, while the run goes on)."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
         [ROOT, HERE] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
     proc = subprocess.Popen([sys.executable, os.path.join(HERE, "fault_worker.py"), *args],
@@ -52,7 +54,9 @@ def _kill_after_rows(args, log_path: str, rows: int, timeout: float = 240.0) -> 
                             stderr=subprocess.STDOUT, text=True)
     t0 = time.monotonic()
     try:
-        while len(read_jsonl(log_path)) < rows:
+        folder = os.path.dirname(log_path)
+        while len(read_jsonl(log_path)) < rows or not os.path.exists(
+                os.path.join(folder, "checkpoints", str(sealed), SEAL)):
             if proc.poll() is not None:
                 raise AssertionError(f"the worker ended (status {proc.returncode}) before "
                                      f"{rows} log rows:\n{proc.stdout.read()}")
@@ -94,7 +98,7 @@ def _same_logs(killed: str, full: str) -> None:
 def test_killed_pretraining_resumes_to_the_uninterrupted_end(root, pretrained, tmp_path):
     full, full_state, full_rows = pretrained
     out = str(tmp_path / "killed")
-    _kill_after_rows(["pretrain", root, out], os.path.join(out, "log.jsonl"), 2)
+    _kill_after_rows(["pretrain", root, out], os.path.join(out, "log.jsonl"), 2, sealed=4)
     # killed after chunk 2's row, before its checkpoint: the log runs ahead of it
     assert _sealed(out) == [4]
     assert [r["step"] for r in read_jsonl(os.path.join(out, "log.jsonl"))] == [4, 8]
@@ -116,7 +120,7 @@ def test_killed_fewshot_resumes_to_the_uninterrupted_end(root, pretrained, tmp_p
     run = pretrained[0]
     full, out = str(tmp_path / "full"), str(tmp_path / "killed")
     rec = fault_worker.fewshot(run, root, full)
-    _kill_after_rows(["fewshot", run, root, out], os.path.join(out, "log.jsonl"), 2)
+    _kill_after_rows(["fewshot", run, root, out], os.path.join(out, "log.jsonl"), 2, sealed=4)
     assert _sealed(out) == [4] and not os.path.exists(os.path.join(out, "fewshot.json"))
     msgs = []
     resumed = fault_worker.fewshot(run, root, out, log=msgs.append)
@@ -133,7 +137,7 @@ def test_killed_online_run_resumes_to_the_uninterrupted_end(tmp_path):
     full, out = str(tmp_path / "full"), str(tmp_path / "killed")
     full_state, full_logs = fault_worker.online(full)
     # rows: the warm-up, then chunks 1 and 2 (the kill comes before chunk 2's checkpoint)
-    _kill_after_rows(["online", out], os.path.join(out, "log.jsonl"), 3)
+    _kill_after_rows(["online", out], os.path.join(out, "log.jsonl"), 3, sealed=1)
     assert _sealed(out) == [1]
     msgs = []
     state, logs = fault_worker.online(out, log=msgs.append)

@@ -18,8 +18,10 @@ one is a save a kill interrupted: a run resumes from the sealed step
 (:meth:`Checkpoints.resume_step`) and removes the newer ones once it has checked that the
 checkpoint is its own (:meth:`Checkpoints.drop_unsealed`).
 
-Sealing waits for orbax's write to finish and reads the files back once (about a second
-per GB); loading reads them once more.
+A step is sealed on a thread once orbax has written it, while the run goes on: the files
+are read back once (about a second per GB), and loading reads them once more. A step's meta
+names the format (``checkpoint_format``), so that a step a kill left unsealed is told
+from one written without digests: the first is dropped on resume, the second refused.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import hashlib
 import json
 import os
 import shutil
+import threading
 from typing import Any, Callable, Optional
 
 import jax
@@ -39,6 +42,7 @@ from duskill_base.files import read_json, sha256_file, write_json
 
 SEAL = "digests.json"
 SEAL_FORMAT = "duskill-mjx-digests-v1"
+FORMAT_KEY = "checkpoint_format"  # in a Checkpoints step's meta: SEAL_FORMAT
 
 
 def _listed(folder: str) -> list[str]:
@@ -185,6 +189,8 @@ class Checkpoints:
         self._manager = ocp.CheckpointManager(self.directory, options=ocp.CheckpointManagerOptions(
             max_to_keep=max_to_keep, create=create))
         self._verified: dict[int, dict] = {}
+        self._sealer: Optional[threading.Thread] = None
+        self._seal_error: Optional[tuple[int, BaseException]] = None
 
     def step_dir(self, step: int) -> str:
         return os.path.join(self.directory, str(int(step)))
@@ -195,27 +201,43 @@ class Checkpoints:
     def sealed_steps(self) -> list[int]:
         return [s for s in self.all_steps() if os.path.exists(os.path.join(self.step_dir(s), SEAL))]
 
+    def _cut_off(self, step: int) -> bool:
+        """Whether unsealed step ``step`` is a save of this class that a kill cut off before
+        its seal (its meta names the format), not a checkpoint written without digests."""
+        try:
+            meta = self._manager.restore(int(step), args=ocp.args.Composite(
+                meta=ocp.args.JsonRestore())).meta
+        except Exception:  # a finalized step whose meta does not read: nothing to keep
+            return True
+        return isinstance(meta, dict) and meta.get(FORMAT_KEY) == SEAL_FORMAT
+
+    def _unsealed(self) -> list[int]:
+        """The steps newer than the newest sealed one (all of them where none is sealed)."""
+        sealed = self.sealed_steps()
+        return [s for s in self.all_steps() if not sealed or s > sealed[-1]]
+
     def resume_step(self) -> Optional[int]:
-        """The newest sealed step (None: no checkpoint); newer steps without a seal are
-        saves a kill cut off (:meth:`drop_unsealed` removes them once the run is checked).
+        """The newest sealed step (None: no checkpoint). Newer steps without a seal, saves a
+        kill cut off, are left for :meth:`drop_unsealed` to remove once the run is checked.
 
         Raises:
-          ValueError: there are checkpoints, but none sealed.
+          ValueError: a step without a seal that this class did not write (written
+            without digests): it cannot be verified.
         """
-        steps, sealed = self.all_steps(), self.sealed_steps()
-        if steps and not sealed:
-            verify(self.step_dir(steps[-1]))  # raises, naming the missing seal
+        for s in self._unsealed():
+            if not self._cut_off(s):
+                verify(self.step_dir(s))  # raises, naming the missing seal
+        sealed = self.sealed_steps()
         return sealed[-1] if sealed else None
 
     def drop_unsealed(self, log: Callable[[str], None] = print) -> None:
         """Removes the steps newer than the newest sealed one, so that the run goes on from
-        that and saves those steps again."""
+        that one and saves those steps again."""
         sealed = self.sealed_steps()
-        for s in self.all_steps():
-            if not sealed or s > sealed[-1]:
-                log(f"checkpoint {self.step_dir(s)} has no {SEAL} (its save was cut off): "
-                    f"removed" + (f", resuming from step {sealed[-1]}" if sealed else ""))
-                self._manager.delete(s)
+        for s in self._unsealed():
+            log(f"checkpoint {self.step_dir(s)} has no {SEAL} (its save was cut off): removed"
+                + (f", resuming from step {sealed[-1]}" if sealed else ", starting afresh"))
+            self._manager.delete(s)
 
     def _verify(self, step: int) -> dict:
         if step not in self._verified:
@@ -223,12 +245,34 @@ class Checkpoints:
         return self._verified[step]
 
     def save(self, step: int, state, meta: dict) -> None:
-        """Saves and seals step ``step`` (waits for the write to finish)."""
+        """Saves step ``step`` and seals it once written, on a thread (orbax writes in the
+        background, and the run goes on meanwhile); the next save or :meth:`close` waits
+        for the seal. A kill before the seal leaves the step to be dropped on resume."""
         nonfinite = nonfinite_leaves(state)
+        self._join()
         self._manager.save(int(step), args=ocp.args.Composite(
-            state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)))
-        self._manager.wait_until_finished()
-        seal(self.step_dir(step), nonfinite)
+            state=ocp.args.StandardSave(state),
+            meta=ocp.args.JsonSave({**meta, FORMAT_KEY: SEAL_FORMAT})))
+        self._sealer = threading.Thread(target=self._seal_when_written, args=(step, nonfinite),
+                                        name="checkpoint-seal", daemon=True)
+        self._sealer.start()
+
+    def _seal_when_written(self, step: int, nonfinite: list[str]) -> None:
+        try:
+            self._manager.wait_until_finished()
+            seal(self.step_dir(step), nonfinite)
+        except BaseException as e:  # raised in the thread that joins
+            self._seal_error = (step, e)
+
+    def _join(self) -> None:
+        if self._sealer is not None:
+            self._sealer.join()
+            self._sealer = None
+        if self._seal_error is not None:
+            step, e = self._seal_error
+            self._seal_error = None
+            raise ValueError(f"checkpoint {self.step_dir(step)} could not be written and "
+                             f"sealed ({_one_line(e)})") from e
 
     def meta(self, step: int) -> dict:
         """The verified ``meta`` of step ``step``."""
@@ -254,8 +298,12 @@ class Checkpoints:
         return state
 
     def close(self) -> None:
-        self._manager.wait_until_finished()
-        self._manager.close()
+        """Waits for the last save and its seal, and closes the manager."""
+        try:
+            self._join()
+        finally:
+            self._manager.wait_until_finished()
+            self._manager.close()
 
     def __enter__(self):
         return self
