@@ -181,13 +181,26 @@ def branch_latents(trainer, state, k: int, key):
     return lane, u0.reshape(E * k, -1)
 
 
-def branch_check(trainer, state, run: int, k: int, decisions: int, key) -> dict:
+def make_branches(trainer, k: int, decisions: int):
+    """A jitted ``branches(state, key) -> dict of (E, k) arrays``: the trainer's
+    ``branch_returns`` of one run's (unstacked) state from :func:`branch_latents`' latents
+    (compiled once for every run)."""
+
+    @jax.jit
+    def branches(one, key):
+        k_lat, k_run = jax.random.split(key)
+        lane, u0 = branch_latents(trainer, one, k, k_lat)
+        out = trainer.branch_returns(one, lane, u0, k_run, decisions)
+        return jax.tree.map(lambda v: v.reshape(-1, k), out)
+
+    return branches
+
+
+def branch_check(branches, state, run: int, key) -> dict:
     """Measure 1 of the module doc for run ``run`` of the loaded (stacked) state."""
-    one = jax.tree.map(lambda x: x[run], state)
-    k_lat, k_run = jax.random.split(key)
-    lane, u0 = jax.jit(lambda s, kk: branch_latents(trainer, s, k, kk))(one, k_lat)
-    out = jax.jit(trainer.branch_returns, static_argnums=4)(one, lane, u0, k_run, decisions)
-    out = {name: np.asarray(v, np.float64).reshape(-1, k) for name, v in out.items()}
+    out = branches(jax.tree.map(lambda x: x[run], state), key)
+    out = {name: np.asarray(v, np.float64) for name, v in out.items()}
+    k = out["q"].shape[1]
     w_g = within_state_spearman(out["q"], out["g"])
     w_soft = within_state_spearman(out["q"], out["g_soft"])
     return dict(branches=int(out["q"].size), latents_per_state=k,
@@ -263,6 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     trainer, state, record, args = load_run(argv)
     decisions = args.decisions or -(-trainer.schedule.max_steps // trainer.agent.horizon)
     values = make_values(trainer, args.value_samples)
+    branches = make_branches(trainer, args.latents, decisions)
     runs = record["runs"]
     rows = []
     for r in range(len(runs)):
@@ -270,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
         k_rep, k_branch = jax.random.split(key)
         row = dict(run=r, variant=runs[r].get("variant"), seed=runs[r]["seed"],
                    target=runs[r]["target"])
-        row.update(branch_check(trainer, state, r, args.latents, decisions, k_branch))
+        row.update(branch_check(branches, state, r, k_branch))
         row.update(replay_check(trainer, state, r, values, k_rep))
         rows.append(row)
         print(f"run {r}: within-state Spearman(Q, G) {row['within_g']:.3f} (soft "
