@@ -65,20 +65,21 @@ def make_fewshot_chunks(method, demos, config: FewShotConfig):
     """The few-shot fine-tuning of :func:`duskill_mjx.fewshot.make_fewshot_trainer` (the
     same steps, keys and metrics) in chunks, for a host loop that checkpoints between them.
 
-    Returns ``(start, chunk)``: ``start(policy, keys) -> state``, the state of R runs before
-    their first step (``policy`` leaves (R, ...), ``keys`` (R, 2)); and
-    ``chunk(length, params, state) -> (state, means)``, ``length`` more steps of every run
-    (``params``: the pretrained parameters, leading axis R, read behind stop_gradient),
-    ``means`` the runs' metrics averaged over the chunk. ``state["first"]`` and
-    ``state["last"]`` sum the metrics over the first and the last 10% of the steps
-    (:func:`fewshot_metrics`). ``chunk`` donates its state.
+    Returns ``(start, chunk)``: ``start(params, policy, keys) -> state``, the state of R
+    runs before their first step (``params``: the pretrained parameters, ``policy`` the
+    initial policies, leaves (R, ...); ``keys`` (R, 2)); and ``chunk(length, params, state)
+    -> (state, means)``, ``length`` more steps of every run (``params`` read behind
+    stop_gradient), ``means`` the runs' metrics averaged over the chunk. ``state["first"]``
+    and ``state["last"]`` sum the metrics over the first and the last 10% of the steps
+    (:func:`fewshot_metrics`). ``chunk`` donates its state; the few-shot set ``demos`` (a
+    DatasetStack of one) is an argument of its program, not a constant baked into it.
     """
     lr = config.lr or method.fewshot_lr or method.config.lr
     init_opt, update = make_adam_update(method.fewshot_loss, lr)
     tenth = max(config.steps // 10, 1)
     steps = config.steps
 
-    def one_chunk(length, params, st):
+    def one_chunk(length, demos, params, st):
         params = jax.lax.stop_gradient(params)
 
         def body(carry, _):
@@ -96,9 +97,9 @@ def make_fewshot_chunks(method, demos, config: FewShotConfig):
         names = ("policy", "opt_state", "key", "step", "first", "last")
         return dict(zip(names, carry)), jax.tree.map(lambda x: jnp.mean(x, 0), trace)
 
-    @functools.partial(jax.jit, static_argnums=0, donate_argnums=2)
-    def chunk(length, params, state):
-        return jax.vmap(functools.partial(one_chunk, length))(params, state)
+    @functools.partial(jax.jit, static_argnums=0, donate_argnums=3)
+    def chunk(length, demos, params, state):
+        return jax.vmap(functools.partial(one_chunk, length, demos))(params, state)
 
     def start(params, policy, keys):
         def one(params, policy, key):
@@ -112,7 +113,7 @@ def make_fewshot_chunks(method, demos, config: FewShotConfig):
 
         return jax.jit(jax.vmap(one))(params, policy, keys)
 
-    return start, chunk
+    return start, lambda length, params, state: chunk(length, demos, params, state)
 
 
 def fewshot_metrics(state, config: FewShotConfig) -> dict:
