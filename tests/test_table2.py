@@ -43,9 +43,9 @@ def _write(path, record) -> str:
 
 
 def test_sweep_settings_parse_validate_and_combine():
-    sweep = parse_assignments(["actor_start=0,500", "reward-scale=1,10"], many=True)
-    assert sweep == (("actor_start", (0, 500)), ("reward_scale", (1.0, 10.0)))
-    assert parse_assignments(["target_kl=2"], many=False) == (("target_kl", 2.0),)
+    sweep = parse_assignments(["actor_start=0,500", "max-divergence=10,100"], many=True)
+    assert sweep == (("actor_start", (0, 500)), ("max_divergence", (10.0, 100.0)))
+    assert parse_assignments(["target_kl_per_dim=2"], many=False) == (("target_kl_per_dim", 2.0),)
     assert parse_assignments(["awac_beta=0,0.1"], many=True) == (("awac_beta", (0.0, 0.1)),)
     for bad, match in ((["discount=0.9"], "unknown SAC setting 'discount'"),
                        (["actor_start=1.5"], "must be an int"), (["lr"], "NAME=VALUE"),
@@ -55,8 +55,8 @@ def test_sweep_settings_parse_validate_and_combine():
     cfg = Table2Config(data="unused", out="unused", methods=("duskill",), levels=("level3",),
                        seeds=2, sweep=sweep)
     labels = [label for label, _ in sweep_variants(cfg)]
-    assert labels == ["actor_start=0 reward_scale=1.0", "actor_start=0 reward_scale=10.0",
-                      "actor_start=500 reward_scale=1.0", "actor_start=500 reward_scale=10.0"]
+    assert labels == ["actor_start=0 max_divergence=10.0", "actor_start=0 max_divergence=100.0",
+                      "actor_start=500 max_divergence=10.0", "actor_start=500 max_divergence=100.0"]
     with pytest.raises(ValueError, match="SACConfig.actor_start"):
         Table2Config(data="u", out="u", sweep=(("actor_start", (0, -1)),))
     with pytest.raises(ValueError, match="not a per-run"):
@@ -68,7 +68,7 @@ def test_sweep_settings_parse_validate_and_combine():
             for label in labels for s in (0, 1)]
     logs = [_row(8, 0, [0.0] * 6 + [1.0, 1.0]), _row(8, 5, [1, 1, 2, 2, 3, 3, 4, 2])]
     # the log's groups: each (variant, level), in run order
-    assert _log_groups(runs)[3] == ("actor_start=500 reward_scale=10.0, level3", [6, 7])
+    assert _log_groups(runs)[3] == ("actor_start=500 max_divergence=100.0, level3", [6, 7])
     assert _log_groups([dict(level="source"), dict(level="level3"), dict(level="source")]) == [
         ("source", [0, 2]), ("level3", [1])]
     rec = summarize(cfg, "duskill", make_method("duskill", TINY_SKILL), runs, logs)
@@ -79,7 +79,7 @@ def test_sweep_settings_parse_validate_and_combine():
     table = sweep_table({**rec, "device": "cpu"}, "level3")
     # final - 0: per run, so (4 - 1, 2 - 1) for the last variant's two seeds; no training
     # episode ended, so the training score is "—"
-    assert ("| actor_start=500 reward_scale=10.0 | 1.00 | 3.00 | 3.00 ± 1.00 | 2.00 ± 1.00 "
+    assert ("| actor_start=500 max_divergence=100.0 | 1.00 | 3.00 | 3.00 ± 1.00 | 2.00 ± 1.00 "
             "| 0.00 | 0.00 | — | 0 |") in table
     # with the learner's metrics, their medians over the variant's runs
     # (train: over the runs where a training episode ended; none did in variant 0), and
@@ -135,8 +135,8 @@ def test_table2_outputs_with_a_sweep_and_the_start_policy(tmp_path):
     variant's curve per level goes to sweep_<method>.md, and the policy before the
     warm-up (start_score) gets its own line in both."""
     cfg = Table2Config(data="unused", out=str(tmp_path), methods=("duskill",), seeds=2,
-                       targets_per_level=1, sweep=(("reward_scale", (1.0, 10.0)),))
-    labels = ["reward_scale=1.0", "reward_scale=10.0"]
+                       targets_per_level=1, sweep=(("max_divergence", (10.0, 100.0)),))
+    labels = ["max_divergence=10.0", "max_divergence=100.0"]
     runs = [dict(level=lv, seed=s, target=f"t_{lv}", variant=label)
             for label in labels for lv in ("source", "level3") for s in (0, 1)]
     n = len(runs)  # 8: variant-major, then level, then seed
@@ -149,12 +149,12 @@ def test_table2_outputs_with_a_sweep_and_the_start_policy(tmp_path):
     write_table2(cfg, [rec], wall_s=1.0)
     table = (tmp_path / "table2.md").read_text()
     assert "| Source | not run | 4.00 ± 0.00 | 3.00 ± 0.00 |" in table  # the first variant
-    assert "sweep's first variant (reward_scale=1.0)" in table
-    assert "SAC: the paper's settings (reward_scale: the variant's).\n" in table
+    assert "sweep's first variant (max_divergence=10.0)" in table
+    assert "SAC: the paper's settings (max_divergence: the variant's).\n" in table
     assert "DuSkill Source 1.50 ± 0.50; DuSkill Target 0.50 ± 0.50" in table
     sweep = (tmp_path / "sweep_duskill.md").read_text()
-    assert "| reward_scale=10.0 | 4.00 | 4.00 | 4.00 ± 0.00 |" in sweep  # Source
-    assert "| reward_scale=10.0 | 4.00 | 2.50 | 2.50 ± 0.50 |" in sweep  # Level 3
+    assert "| max_divergence=100.0 | 4.00 | 4.00 | 4.00 ± 0.00 |" in sweep  # Source
+    assert "| max_divergence=100.0 | 4.00 | 2.50 | 2.50 ± 0.50 |" in sweep  # Level 3
     assert "DuSkill, level3, 2 seed(s)" in sweep and "DuSkill Target 0.50 ± 0.50" in sweep
     for name in ("table2.csv", "curves.csv", "curves.png", "table2.json"):
         assert (tmp_path / name).stat().st_size > 0
@@ -234,5 +234,5 @@ def test_table2_records_made_elsewhere_join_the_table(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="two records of 'duskill'"):
         load_records(cfg, [str(path), str(path)])
     with pytest.raises(ValueError, match="cannot be combined with a sweep"):
-        load_records(dataclasses.replace(cfg, sweep=(("reward_scale", (1.0, 10.0)),)),
+        load_records(dataclasses.replace(cfg, sweep=(("max_divergence", (10.0, 100.0)),)),
                      [str(path)])
