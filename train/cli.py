@@ -407,6 +407,8 @@ def build_parser() -> Parser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     xla.use_deterministic_gpu_ops()  # bit-reproducible GPU runs (duskill_base.xla)
+    from duskill_base import distributed  # a run of several processes: its docstring
+    distributed.initialize_from_env()  # after XLA_FLAGS are final, before any device work
     return args.func(args)
 
 
