@@ -28,6 +28,7 @@ from typing import Callable, Optional, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 import envs
 from duskill_base import distributed
@@ -399,6 +400,10 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
     first = [i for i, s in enumerate(slots) for _ in range(s.needed + request.spare_per_config)]
     width = min(request.replacement_lanes, len(first))
     t_start = time.perf_counter()
+    # a progress bar with its ETA on stderr, drawn where that is a terminal (disable=None):
+    # the episodes kept of those needed, after each round (one device call)
+    progress = tqdm(total=sum(s.needed for s in slots), unit="episode",
+                    desc="expert episodes kept", disable=None, dynamic_ncols=True)
     for rnd in range(request.max_rounds):
         missing = [i for i, s in enumerate(slots) for _ in range(s.needed - len(s.kept))]
         if not missing:
@@ -417,6 +422,7 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
         keys = episode_keys(request.seed, [jobs[slots[i].job].file for i in lane_slots],
                             episodes)
         queue = request.queue_slack if rnd == 0 and schedule == "queue" else None
+        progress.set_postfix_str(f"round {rnd + 1}: {n} episodes on the device")
         host, at, n_slots, wall, host_s = _collect_round(collect, env, keys, params, queue)
         t_max = int(host.lengths.max())
         ok = (host.stages_completed == 4) & ~host.nonfinite
@@ -436,10 +442,13 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
                                       longest_episode=t_max,
                                       valid_env_steps=steps, kept=used, failed=failed,
                                       host_s=host_s))
+        progress.set_postfix_str(f"after round {rnd + 1}", refresh=False)
+        progress.update(used)
         through = f" through {n_slots} slots" if n_slots else ""
         log(f"round {rnd + 1}: {n} episodes{through} in {wall:.1f} s, {used} kept, "
             f"{failed} failed, "
             f"{len(missing) - used} still missing; longest episode {t_max} steps")
+    progress.close()
     timings["generation_s"] = time.perf_counter() - t_start
 
     def write() -> dict:

@@ -28,6 +28,7 @@ from typing import Callable, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 import envs
 from duskill_base.files import jsonable, write_json
@@ -233,11 +234,15 @@ def _fit_chunks(method, params, demos_np, source_np, runs, config, seed, chunk, 
     if done >= config.steps:  # a finished run whose record was not written yet
         return jax.device_get(state["policy"]), rows, rows[-1]["wall_s"]
     runlog = RunLog(out, rows, scalars=_fewshot_scalars, step=lambda r: r["step"])
+    # a progress bar with its ETA on stderr, drawn where that is a terminal (disable=None)
+    progress = tqdm(total=config.steps, initial=done, unit="step",
+                    desc=f"few-shot {method.name}", disable=None, dynamic_ncols=True)
     chunks = 0
     try:
         while done < config.steps:
             state, means = run_chunk(min(chunk, config.steps - done), params, state)
             done = int(np.asarray(state["step"])[0])
+            progress.update(done - progress.n)
             row = {"step": done, "wall_s": time.perf_counter() - t0,
                    **{k: np.asarray(v).tolist() for k, v in means.items()}}
             if done >= config.steps:
@@ -253,6 +258,7 @@ def _fit_chunks(method, params, demos_np, source_np, runs, config, seed, chunk, 
                     and done < config.steps:
                 return None, rows, rows[-1]["wall_s"]
     finally:
+        progress.close()
         runlog.close()
     return jax.device_get(state["policy"]), rows, rows[-1]["wall_s"]
 

@@ -22,6 +22,7 @@ from typing import Callable, Optional, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from duskill_base import xla
 from duskill_base.files import jsonable
@@ -256,6 +257,7 @@ def _run(trainer, keys, runs, ckpts, checkpoint_every, identity, log, log_dir,
         ckpts.drop_unsealed(log)
     runlog = RunLog(log_dir, _log_rows(warmup, warm_s, trains, logs), scalars=_log_scalars,
                     step=_log_step) if log_dir and not logs else None
+    progress = None
     try:
         # The chunk program compiles on a thread beside init, but only where a training call
         # may follow: a finished checkpoint needs no call, and its process would wait for the
@@ -276,6 +278,11 @@ def _run(trainer, keys, runs, ckpts, checkpoint_every, identity, log, log_dir,
                 runlog.append(_log_rows(warmup, warm_s, [], [])[0])
         iters = jnp.int32(sched.iterations_per_chunk)
         done_here, stopped = 0, False
+        # a progress bar with its ETA on stderr, drawn where that is a terminal
+        # (disable=None): the training chunks, then the evaluation of every chunk's policy
+        progress = tqdm(total=sched.num_chunks + 1,
+                        initial=len(trains) + bool(logs), unit="call",
+                        desc="online chunks", disable=None, dynamic_ncols=True)
         while len(trains) < sched.num_chunks and not logs:
             if stop_after_chunks is not None and done_here >= stop_after_chunks:
                 stopped = True
@@ -287,11 +294,13 @@ def _run(trainer, keys, runs, ckpts, checkpoint_every, identity, log, log_dir,
             if runlog is not None:
                 runlog.append(_log_rows(None, 0.0, trains, [])[-1])
             show(len(trains), m, wall)
+            progress.update(1)
             done_here += 1
             if ckpts is not None and len(trains) % checkpoint_every == 0:
                 save(len(trains), state, trains, [])
         if not logs and not stopped:
             state, metrics = chunk_ready()(state, jnp.int32(0))
+            progress.update(1)
             walls = [warm_s] + [t["wall_s"] for t in trains]
             stacked = {k: np.asarray([t[k] for t in trains]) for k in trains[0] if k != "wall_s"}
             rows = chunk_rows(stacked, {k: np.asarray(v) for k, v in metrics.items()})
@@ -312,6 +321,8 @@ def _run(trainer, keys, runs, ckpts, checkpoint_every, identity, log, log_dir,
             if ckpts is not None:
                 save(sched.num_chunks + 1, state, trains, logs)
     finally:
+        if progress is not None:
+            progress.close()
         if runlog is not None:
             runlog.close()
     return state, logs

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from tqdm import tqdm
 
 from duskill_base.files import jsonable
 from duskill_base.runlog import RunLog, mean_scalars
@@ -289,10 +290,15 @@ def _train_chunks(state, run_chunk, rows, steps, config, ckpts, meta, log_dir, l
     chunks_done = 0
     # wall times go on from the checkpoint's (work lost after it is not counted)
     t0 = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
+    # a progress bar with its ETA on stderr, drawn where that is a terminal (disable=None)
+    progress = tqdm(total=steps, initial=int(np.asarray(state.step)[0]), unit="step",
+                    desc=f"pretraining {meta['model']['method']}", disable=None,
+                    dynamic_ncols=True)
     try:
         while int(np.asarray(state.step)[0]) < steps:
             state, metrics = run_chunk(state)
             step = int(np.asarray(state.step)[0])
+            progress.update(step - progress.n)
             row = {"step": step, "wall_s": time.perf_counter() - t0,
                    **{k: np.asarray(v).tolist() for k, v in metrics.items()}}
             rows.append(row)
@@ -308,6 +314,7 @@ def _train_chunks(state, run_chunk, rows, steps, config, ckpts, meta, log_dir, l
             if stop_after_chunks is not None and chunks_done >= stop_after_chunks:
                 break
     finally:
+        progress.close()
         if runlog is not None:
             runlog.close()
     return state, rows
