@@ -143,7 +143,6 @@ def test_pretrain_resumes_or_starts_afresh(tmp_path, monkeypatch):
     assert cli.main(argv + ["--overwrite"]) == 0
     assert not (out / "mine.txt").exists()
     assert seen == [("BC", False, 4, 2), ("BC", True, 4, 2), ("BC", False, 4, 2)]
-    assert json.load(open(out / "log.json")) == [{"step": 4}]
 
 
 def test_fewshot_resumes_or_replaces_a_run_once_the_new_one_is_done(tmp_path, monkeypatch):

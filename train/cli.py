@@ -56,7 +56,6 @@ for _line in _mjx_notes.getvalue().splitlines():
         print(_line)
 
 import dataclasses  # noqa: E402
-import json  # noqa: E402
 import shutil  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -93,6 +92,7 @@ from train.cli_args import (  # noqa: E402
     log,
     lower,
     positive,
+    redrawing,
     remove_run,
     seed,
     working,
@@ -194,13 +194,8 @@ def cmd_pretrain(args) -> int:
     with flag_errors(f"--out {args.out!r}", names):
         state, logs = pretrain(method, to_device(traj), cfg, log=log,
                                data_id=data_identity(args.data, args.domain, args.level))
-    log_path = os.path.join(args.out, "log.json")
-    if os.path.exists(log_path):  # a resumed run extends the earlier log
-        with open(log_path) as f:
-            earlier = json.load(f)
-        logs = [r for r in earlier if r["step"] < (logs[0]["step"] if logs else 1 << 62)] + logs
-    write_json(log_path, logs)
-    log(f"checkpoints in {cfg.checkpoint_dir}; log in {log_path}")
+    log(f"checkpoints in {cfg.checkpoint_dir}; log in {os.path.join(args.out, 'log.jsonl')} "
+        f"({len(logs)} chunks) and TensorBoard events in {args.out}")
     return 0
 
 
@@ -409,7 +404,8 @@ def main(argv=None) -> int:
     xla.use_deterministic_gpu_ops()  # bit-reproducible GPU runs (duskill_base.xla)
     from duskill_base import distributed  # a run of several processes: its docstring
     distributed.initialize_from_env()  # after XLA_FLAGS are final, before any device work
-    return args.func(args)
+    with redrawing():  # progress bars keep their clocks through long device calls
+        return args.func(args)
 
 
 if __name__ == "__main__":

@@ -210,38 +210,39 @@ def bar(total: Optional[int] = None, desc: str = "", unit: str = "it", initial: 
 
 
 @contextlib.contextmanager
-def ticking(progress: tqdm, every_s: float = 1.0) -> Iterator[tqdm]:
-    """Redraws ``progress`` every ``every_s`` seconds while the block runs, so that a
-    step made of one long device call (a compile, a jitted loop) still shows its elapsed
-    time."""
+def redrawing(every_s: float = 1.0) -> Iterator[None]:
+    """Redraws every progress bar on the terminal every ``every_s`` seconds while the block
+    runs, so that a bar waiting on one long device call (a compile, a jitted round of
+    episodes) still shows its elapsed time. Nothing runs where stderr is no terminal."""
+    if not sys.stderr.isatty():
+        yield
+        return
     stop = threading.Event()
 
     def tick():
         while not stop.wait(every_s):
-            progress.refresh()
+            for b in list(getattr(tqdm, "_instances", ())):
+                if not b.disable:
+                    b.refresh()
 
-    thread = None if progress.disable else threading.Thread(target=tick, daemon=True)
-    if thread is not None:
-        thread.start()
+    thread = threading.Thread(target=tick, daemon=True, name="progress-redraw")
+    thread.start()
     try:
-        yield progress
+        yield
     finally:
         stop.set()
-        if thread is not None:
-            thread.join()
+        thread.join()
 
 
 @contextlib.contextmanager
 def working(desc: str) -> Iterator[tqdm]:
     """A progress line for one long call whose progress the host cannot see (a jitted
-    program): ``desc`` and the time elapsed, redrawn every second."""
+    program): ``desc`` and the time elapsed (redrawn under :func:`redrawing`)."""
     with bar(desc=desc, bar_format="{desc} [{elapsed}]") as b:
-        with ticking(b):
-            yield b
+        yield b
 
 
 __all__ = ["COUNT_LIMIT", "PIXEL_LIMIT", "Parser", "SEED_LIMIT", "bar", "check_data",
-           "check_folder",
-           "check_outputs", "count", "fail", "flag_errors", "integer", "is_empty", "log", "lower",
-           "pixels", "positive", "remove_run", "seed", "ticking",
+           "check_folder", "check_outputs", "count", "fail", "flag_errors", "integer",
+           "is_empty", "log", "lower", "pixels", "positive", "redrawing", "remove_run", "seed",
            "working"]
