@@ -275,7 +275,7 @@ def add_embeddings_parser(subparsers) -> argparse.ArgumentParser:
     e.add_argument("--checkpoint", required=True,
                    help="a `duskill-mjx pretrain` run folder (or its checkpoints folder)")
     e.add_argument("--data", required=True, help="dataset folder (from `duskill-mjx datasets`)")
-    # --domain: the spelling of the published command in docs/results/embeddings.md
+    # the singular --domain is accepted too
     e.add_argument("--domains", "--domain", nargs="+", default=["speed"], dest="domains",
                    choices=list(DOMAINS), metavar="DOMAIN",
                    help="domain(s) of the windows (default: %(default)s)")
