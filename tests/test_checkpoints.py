@@ -252,6 +252,17 @@ def test_a_checkpoint_written_without_digests_is_refused(tmp_path):
     _one_line_error(e, "written without digests")
 
 
+def test_a_checkpoint_holds_its_meta_as_it_was_when_saved(tmp_path):
+    """orbax writes on its own thread: the meta saved is the one given, not the caller's
+    list as it has grown since (a run appends the next chunk's log row meanwhile)."""
+    rows = [{"step": 4}]
+    with Checkpoints(str(tmp_path / "checkpoints")) as ckpts:
+        ckpts.save(4, {"w": np.ones(1000, np.float32)}, {"logs": rows})
+        rows.append({"step": 8})
+    with Checkpoints(str(tmp_path / "checkpoints")) as ckpts:
+        assert ckpts.meta(4)["logs"] == [{"step": 4}]
+
+
 def test_values_that_turn_non_finite_are_refused(tmp_path):
     tree = {"a": np.arange(4, dtype=np.float32), "b": np.array([1.0, np.nan], np.float32),
             "n": np.arange(3)}

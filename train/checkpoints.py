@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from duskill_base.files import read_json, sha256_file, write_json
+from duskill_base.files import jsonable, read_json, sha256_file, write_json
 
 SEAL = "digests.json"
 SEAL_FORMAT = "duskill-mjx-digests-v1"
@@ -249,10 +249,11 @@ class Checkpoints:
         background, and the run goes on meanwhile); the next save or :meth:`close` waits
         for the seal. A kill before the seal leaves the step to be dropped on resume."""
         nonfinite = nonfinite_leaves(state)
+        # a copy: orbax may write the JSON on its thread, after the caller's lists have grown
+        meta = {**jsonable(meta), FORMAT_KEY: SEAL_FORMAT}
         self._join()
         self._manager.save(int(step), args=ocp.args.Composite(
-            state=ocp.args.StandardSave(state),
-            meta=ocp.args.JsonSave({**meta, FORMAT_KEY: SEAL_FORMAT})))
+            state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)))
         self._sealer = threading.Thread(target=self._seal_when_written, args=(step, nonfinite),
                                         name="checkpoint-seal", daemon=True)
         self._sealer.start()
