@@ -6,4 +6,5 @@
 * :mod:`duskill_base.xla`: ``jit`` with MJX's CPU compiler options, the background
   compile, the persistent compilation cache.
 * :mod:`duskill_base.provenance`: the commit and the source digest recorded with results.
+* :mod:`duskill_base.runlog`: a run's log as it goes, JSON lines and TensorBoard events.
 """
