@@ -38,8 +38,9 @@ from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DatasetStack, DeviceDataset, stack_datasets
 from duskill_mjx.methods import make_method
 from duskill_mjx.methods.bc import BCConfig
-from duskill_mjx.online import RunInputs, make_train
+from duskill_mjx.online import make_train
 from duskill_mjx.online_config import OnlineConfig
+from duskill_mjx.online_state import RunInputs
 from duskill_mjx.sac import SACConfig
 from experts import suite
 from train.online import chunk_program_ahead, compiled_programs

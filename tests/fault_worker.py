@@ -20,8 +20,9 @@ from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DeviceDataset, stack_datasets, to_device
 from duskill_mjx.fewshot import FewShotConfig
 from duskill_mjx.methods.bc import BCConfig, make_bc_method
-from duskill_mjx.online import RunInputs, make_train
+from duskill_mjx.online import make_train
 from duskill_mjx.online_config import OnlineConfig
+from duskill_mjx.online_state import RunInputs
 from duskill_mjx.sac import SACConfig
 from experts.manifest import load_dataset
 from train.adapt import fewshot_run

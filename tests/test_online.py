@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from brax.envs.base import State
 from program_consts import largest_inner_constant
+from test_sac import toy_skill_model  # tests/test_sac.py
 
 import train.online
 from duskill_mjx.agent import make_skill_agent
@@ -24,10 +25,10 @@ from duskill_mjx.fewshot import FewShotConfig, make_fewshot_fit
 from duskill_mjx.method import Method
 from duskill_mjx.methods import make_method, method_names
 from duskill_mjx.methods.bc import BCConfig, make_bc_method
-from duskill_mjx.online import RunInputs, make_train
+from duskill_mjx.online import make_train
 from duskill_mjx.online_config import OnlineConfig, schedule
+from duskill_mjx.online_state import RunInputs
 from duskill_mjx.sac import SACConfig, sac_hyper
-from test_sac import toy_skill_model  # tests/test_sac.py
 from train.online import chunk_program_ahead, compiled_programs, run_online
 
 

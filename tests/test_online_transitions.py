@@ -16,8 +16,9 @@ from brax.envs.base import State
 
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.methods import make_method
-from duskill_mjx.online import RunInputs, make_train
+from duskill_mjx.online import make_train
 from duskill_mjx.online_config import OnlineConfig
+from duskill_mjx.online_state import RunInputs
 from duskill_mjx.sac import SACConfig
 
 H = 3

@@ -28,7 +28,7 @@ from duskill_base import xla
 from duskill_base.files import jsonable
 from duskill_base.lanes import as_fresh, map_local, shard_leading
 from duskill_base.runlog import RunLog, mean_scalars
-from duskill_mjx.online import (
+from duskill_mjx.online_state import (
     EVAL_KEYS,
     EVAL_OUTPUTS,
     START_KEYS,
@@ -38,7 +38,6 @@ from duskill_mjx.online import (
 )
 from train.checkpoints import Checkpoints, differences, shown, tree_digest
 from train.pretrain import run_folder
-
 
 # The layout version of a checkpoint's state leaves and log rows; raised whenever
 # OnlineState, SACState, SACHyper or the chunk metrics change shape.

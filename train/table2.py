@@ -30,7 +30,8 @@ from duskill_base.files import jsonable, write_text
 from duskill_base.provenance import loaded_code
 from duskill_mjx.data import stack_datasets, to_device
 from duskill_mjx.method import Method
-from duskill_mjx.online import RunInputs, make_train
+from duskill_mjx.online import make_train
+from duskill_mjx.online_state import RunInputs
 from duskill_mjx.sac import sac_hyper
 from experts.manifest import load_dataset
 from train.cells import load_models
