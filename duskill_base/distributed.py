@@ -165,6 +165,11 @@ def initialize_from_env(environ: Optional[Mapping[str, str]] = None) -> bool:
         return False
     if jax.distributed.is_initialized():
         return True
+    from jax._src import xla_bridge  # JAX's own record of whether a backend has started
+
+    if xla_bridge.backends_are_initialized():
+        raise RuntimeError("initialize_from_env() came after JAX's first computation: call it "
+                           "before anything runs on a device (the CLI does, in main)")
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     kwargs = dict(initialization_timeout=settings.timeout_s,
                   heartbeat_timeout_seconds=settings.heartbeat_s,

@@ -157,6 +157,7 @@ def test_bad_inputs_raise():
 def test_single_device_helpers():
     mesh = lane_mesh()
     assert mesh.axis_names == (LANE_AXIS,) and mesh.devices.size == jax.local_device_count()
+    assert list(mesh.devices.flat) == jax.devices()  # every process's, in a run of several
     placed = shard_leading({"w": jnp.ones((3, 2))}, mesh)
     assert placed["w"].sharding.spec[0] == LANE_AXIS
     assert replicate(jnp.ones(2), mesh).sharding.is_fully_replicated

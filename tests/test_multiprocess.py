@@ -1,0 +1,205 @@
+"""Several processes on one CPU machine (duskill_base/distributed.py): the variables, the
+launcher, a run of 2 processes x 2 forced devices against 1 process x 4, and a process
+that dies or never comes.
+
+The comparison (``slow``: about 2 minutes with the persistent cache of tests/conftest.py
+filled, 4 cold) runs tests/multiprocess_worker.py both ways at once: the same 4-device
+program, so the dataset files and the evaluation's final states must agree bit for bit.
+(Against 1 process x 1 device they agree in every discrete field and in floats up to
+what tests/test_sharding.py allows: a partitioned program is compiled differently from
+an unpartitioned one.) Process 1 compiles its programs itself each time: the persistent
+cache's keys of a CPU run of several processes differ by process, and JAX writes only
+process 0's.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from duskill_base import distributed
+from duskill_base.distributed import Settings, process_env, settings_from_env
+from duskill_base.lanes import to_host
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+_ROOT = os.path.dirname(_HERE)
+WORKER = os.path.join(_HERE, "multiprocess_worker.py")
+
+
+def _env(**extra) -> dict:
+    env = {k: v for k, v in os.environ.items()
+           if k not in (distributed.ADDRESS_VAR, distributed.COUNT_VAR, distributed.ID_VAR)}
+    env["PYTHONPATH"] = os.pathsep.join([_ROOT] + [p for p in [env.get("PYTHONPATH")] if p])
+    env.update(extra)
+    return env
+
+
+def _launch(n: int, devices: int, command: list, timeout: float, **flags) -> tuple:
+    """(status, output, seconds) of ``python -m duskill_base.distributed``."""
+    argv = [sys.executable, "-m", "duskill_base.distributed", "--processes", str(n),
+            "--cpu-devices", str(devices)]
+    for name, value in flags.items():
+        argv += [f"--{name.replace('_', '-')}", str(value)]
+    t0 = time.perf_counter()
+    proc = subprocess.run(argv + ["--"] + command, cwd=_ROOT, env=_env(), capture_output=True,
+                          text=True, timeout=timeout)
+    return proc.returncode, proc.stdout + proc.stderr, time.perf_counter() - t0
+
+
+# ---- the variables and the launcher's environments (no process started) ---------------
+
+
+def test_settings_from_the_variables():
+    assert settings_from_env({}) is None
+    assert settings_from_env({"JAX_NUM_PROCESSES": "1"}) is None
+    s = settings_from_env({"JAX_COORDINATOR_ADDRESS": "10.0.0.1:8476", "JAX_NUM_PROCESSES": "4",
+                           "JAX_PROCESS_ID": "3", "DUSKILL_MJX_TIMEOUT": "60"})
+    assert s == Settings(4, 3, "10.0.0.1:8476", timeout_s=60, heartbeat_s=100)
+    # A SLURM step or an Open MPI run of several processes: JAX's own detection.
+    slurm = {"SLURM_JOB_ID": "7", "SLURM_PROCID": "0", "SLURM_NTASKS": "2"}
+    assert settings_from_env(slurm).auto
+    assert settings_from_env(dict(slurm, SLURM_NTASKS="1")) is None
+    assert settings_from_env({"OMPI_COMM_WORLD_SIZE": "2"}).auto
+    assert settings_from_env(dict(slurm, DUSKILL_MJX_DISTRIBUTED="off")) is None
+    assert settings_from_env({"DUSKILL_MJX_DISTRIBUTED": "auto"}).auto
+
+
+@pytest.mark.parametrize("environ, message", [
+    ({"JAX_NUM_PROCESSES": "2"}, "needs JAX_PROCESS_ID and JAX_COORDINATOR_ADDRESS"),
+    ({"JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "2", "JAX_COORDINATOR_ADDRESS": "h:1"},
+     r"JAX_PROCESS_ID=2 is not in 0\.\.1"),
+    ({"JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "0", "JAX_COORDINATOR_ADDRESS": "h"},
+     "needs a port"),
+    ({"JAX_NUM_PROCESSES": "two"}, "'two' is not an integer"),
+    ({"JAX_PROCESS_ID": "1"}, "without JAX_NUM_PROCESSES"),
+    ({"DUSKILL_MJX_TIMEOUT": "0", "JAX_NUM_PROCESSES": "2"}, "must be >= 1"),
+    ({"DUSKILL_MJX_DISTRIBUTED": "maybe"}, "use off or auto"),
+])
+def test_bad_variables_raise(environ, message):
+    with pytest.raises(ValueError, match=message):
+        settings_from_env(environ)
+
+
+def test_process_environments():
+    base = {"XLA_FLAGS": "--xla_backend_optimization_level=0 "
+                         "--xla_force_host_platform_device_count=8",
+            "CUDA_VISIBLE_DEVICES": "4,5,6,7"}
+    env = process_env(base, 1, 2, 1234, cpu_devices=2, timeout=30)
+    assert (env["JAX_COORDINATOR_ADDRESS"], env["JAX_NUM_PROCESSES"], env["JAX_PROCESS_ID"]) == (
+        "127.0.0.1:1234", "2", "1")
+    assert env["XLA_FLAGS"] == ("--xla_backend_optimization_level=0 "
+                                "--xla_force_host_platform_device_count=2")
+    assert env["JAX_PLATFORMS"] == "cpu" and env["DUSKILL_MJX_TIMEOUT"] == "30"
+    assert process_env(base, 1, 2, 1, gpus_per_process=2)["CUDA_VISIBLE_DEVICES"] == "6,7"
+    assert process_env({}, 2, 4, 1, gpus_per_process=1)["CUDA_VISIBLE_DEVICES"] == "2"
+    with pytest.raises(ValueError, match="need 6 GPUs, 4 visible"):
+        process_env(base, 2, 3, 1, gpus_per_process=2)
+
+
+def test_one_process_helpers():
+    """In a run of one process the helpers do what the code did without them."""
+    assert not distributed.initialize_from_env({}) and distributed.is_main()
+    distributed.barrier("nothing to wait for")
+    assert distributed.on_main("work", lambda: {"a": [1]}) == {"a": [1]}
+    with pytest.raises(ZeroDivisionError):
+        distributed.on_main("failing work", lambda: 1 / 0)
+    import jax.numpy as jnp
+
+    host = to_host({"x": jnp.arange(3), "n": 2})
+    assert isinstance(host["x"], np.ndarray) and host["n"] == 2
+    # Joining needs the backend unstarted; this process has computed already.
+    several = {"JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "0",
+               "JAX_COORDINATOR_ADDRESS": "127.0.0.1:1"}
+    with pytest.raises(RuntimeError, match="came after JAX's first computation"):
+        distributed.initialize_from_env(several)
+
+
+# ---- processes -------------------------------------------------------------------------
+
+_DIES = """
+import os, sys, time
+from duskill_base import distributed
+distributed.initialize_from_env()
+import jax, jax.numpy as jnp
+from duskill_base.lanes import map_lanes, to_host
+if jax.process_index() == 1:
+    os._exit(7)
+f = jax.jit(lambda x: map_lanes(lambda v: v + 1, (x,)))
+for i in range(10 ** 6):  # process 1 is gone: the first gather fails
+    to_host(f(jnp.arange(4.0)))
+    time.sleep(0.1)
+"""
+
+
+def test_a_process_that_dies_stops_the_others():
+    status, out, wall = _launch(2, 2, [sys.executable, "-c", _DIES], timeout=120,
+                                heartbeat_timeout=5, grace=20)
+    assert status == 7, out[-3000:]
+    assert "process 1 of 2 failed first (status 7)" in out
+    # Process 0 stopped by itself (not by the launcher's grace), with an error that says
+    # why: its collective lost its peer, or the coordinator the heartbeats of process 1.
+    assert ("heartbeat" in out or "Connection" in out or "Gloo" in out), out[-3000:]
+    assert wall < 60, (wall, out[-3000:])
+
+
+def test_a_process_that_never_comes_times_out():
+    env = dict(JAX_COORDINATOR_ADDRESS="127.0.0.1:1", JAX_NUM_PROCESSES="2",
+               JAX_PROCESS_ID="1", DUSKILL_MJX_TIMEOUT="2", JAX_PLATFORMS="cpu")
+    code = "from duskill_base import distributed; distributed.initialize_from_env()"
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", code], cwd=_ROOT, env=_env(**env),
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0
+    assert "process 1 of 2: no coordinator at 127.0.0.1:1 within 2 s" in proc.stderr
+    # Process 0 alone waits for the missing one as long as the timeout says, then ends.
+    env.update(JAX_PROCESS_ID="0", JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{distributed.free_port()}")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=_ROOT, env=_env(**env),
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0
+    assert "process 0 of 2 joins the run" in proc.stderr
+    assert "RegisterTask" in proc.stderr or "DEADLINE_EXCEEDED" in proc.stderr, proc.stderr
+    assert time.perf_counter() - t0 < 45
+
+
+@pytest.mark.slow
+def test_two_processes_of_two_devices_give_one_process_of_four(tmp_path):
+    one, two = tmp_path / "one", tmp_path / "two"
+    env = _env()
+    env["XLA_FLAGS"] = " ".join(
+        [f for f in env.get("XLA_FLAGS", "").split()
+         if not f.startswith("--xla_force_host_platform_device_count")]
+        + ["--xla_force_host_platform_device_count=4"])
+    with open(tmp_path / "one.log", "w") as log:
+        ref = subprocess.Popen([sys.executable, WORKER, str(one)], cwd=_ROOT, env=env,
+                               stdout=log, stderr=subprocess.STDOUT)
+        status, out, _ = _launch(2, 2, [sys.executable, WORKER, str(two)], timeout=900)
+        ref.wait(timeout=900)
+    assert status == 0, out[-6000:]
+    assert ref.returncode == 0, (tmp_path / "one.log").read_text()[-6000:]
+    solo = json.loads((one / "process0.json").read_text())
+    runs = [json.loads((two / f"process{i}.json").read_text()) for i in range(2)]
+    assert (solo["processes"], solo["devices"], solo["joined"]) == (1, 4, False)
+    assert [(r["processes"], r["devices"], r["local_devices"], r["joined"]) for r in runs] == [
+        (2, 4, 2, True)] * 2
+    # The host side once: process 0 wrote the 3 files, process 1 none.
+    assert solo["files_written"] == runs[0]["files_written"] == 3
+    assert runs[1]["files_written"] == 0
+    # Bit for bit: every dataset file (its sha256 and the rest of its entry), on both
+    # processes, and the evaluation's final states and scores.
+    assert len(solo["datasets"]) == 3
+    assert runs[0]["datasets"] == runs[1]["datasets"] == solo["datasets"]
+    for entry in solo["datasets"]:
+        a = (one / "data" / entry["file"]).read_bytes()
+        assert a == (two / "data" / entry["file"]).read_bytes(), entry["file"]
+    assert runs[0]["scores"] == runs[1]["scores"] == solo["scores"]
+    assert np.asarray(solo["scores"]).max() >= 1  # the expert closed drawers in 150 steps
+    a, b = np.load(one / "evaluation.npz"), np.load(two / "evaluation.npz")
+    assert sorted(a.files) == sorted(b.files) and len(a.files) > 10
+    for k in a.files:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert not (two / "process1").exists() and sorted(os.listdir(two / "data")) == [
+        "manifest.json", "speed"]
