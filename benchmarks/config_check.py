@@ -4,7 +4,7 @@ and few-shot), per domain: the mixed-omega hand-overs that the same-omega accept
 in one program.
 
   python benchmarks/config_check.py --domains energy --episodes 1 --out /tmp/check  # CPU
-  python benchmarks/config_check.py --episodes 100 --out benchmarks/results         # GPU
+  python benchmarks/config_check.py --episodes 100 --out out/benchmarks         # GPU
 """
 
 from __future__ import annotations

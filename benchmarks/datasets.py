@@ -8,7 +8,7 @@ actually simulated) and the split of the wall time: the jitted collection on the
 the copy of the episodes to the host and the writing of the files (stacking, npz, fsync,
 sha256).
 
-  python benchmarks/datasets.py --out benchmarks/results
+  python benchmarks/datasets.py --out out/benchmarks
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from experts.datasets import SCHEDULES, SuiteRequest, generate_suite
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_out_arguments(p, default="benchmarks/results")
+    add_out_arguments(p, default="out/benchmarks")
     p.add_argument("--keep", default="", help="folder to keep the first schedule's second "
                    "run's datasets in")
     p.add_argument("--schedule", nargs="+", choices=SCHEDULES, default=list(SCHEDULES),

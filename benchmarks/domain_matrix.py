@@ -6,7 +6,7 @@ stages completed (0..4). The diagonal is the matched expert's success. Writes
 domain_matrix.json and .md, and the heat map domain_matrix.png with a PDF beside it
 (:func:`train.plots.domain_matrix_figure`, from the JSON record).
 
-  python benchmarks/domain_matrix.py --episodes 32 --out benchmarks/results
+  python benchmarks/domain_matrix.py --episodes 32 --out out/benchmarks
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", type=int, default=32, help="episodes per (domain, i, j) cell")
     p.add_argument("--domains", nargs="+", default=list(envs.DOMAINS), choices=envs.DOMAINS)
-    add_out_arguments(p, default="benchmarks/results")
+    add_out_arguments(p, default="out/benchmarks")
     args = p.parse_args()
     refuse_overwrite(p, args, "domain_matrix.json", "domain_matrix.md", "domain_matrix.png",
                      "domain_matrix.pdf")

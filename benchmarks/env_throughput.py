@@ -114,7 +114,7 @@ def main():
     p.add_argument("--iterations", type=int, default=None, help="override solver iterations")
     p.add_argument("--substeps", type=int, default=None,
                    help="override physics steps per env step (timestep scales to keep 12.5 ms)")
-    add_out_arguments(p, default="benchmarks/results")
+    add_out_arguments(p, default="out/benchmarks")
     args = p.parse_args()
     if any(b < 1 for b in args.batch) or args.steps < 1 or args.repeats < 1:
         p.error("--batch, --steps and --repeats must be >= 1")

@@ -5,7 +5,7 @@ sequence the paper's appendix names. Reports, per cell, the fraction of episodes
 which the expert completed all four stages under the constraint (target >= 0.95) and
 the mean stages completed; all cells run as lanes of one program.
 
-  python benchmarks/expert_acceptance.py --episodes 100 --out benchmarks/results
+  python benchmarks/expert_acceptance.py --episodes 100 --out out/benchmarks
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ def main():
     p.add_argument("--episodes", type=int, default=100, help="episodes per cell")
     p.add_argument("--target", type=float, default=0.95)
     p.add_argument("--domains", nargs="+", default=list(envs.DOMAINS), choices=envs.DOMAINS)
-    add_out_arguments(p, default="benchmarks/results")
+    add_out_arguments(p, default="out/benchmarks")
     args = p.parse_args()
     refuse_overwrite(p, args, "expert_acceptance.json", "expert_acceptance.md")
     if args.episodes < 1:

@@ -55,7 +55,7 @@ def main():
                    "default 1, what the default config resolves to)")
     p.add_argument("--methods", nargs="+", default=["duskill"], help="methods to time "
                    "(default duskill; --fuse-heads applies to DuSkill's rows only)")
-    add_out_arguments(p, default="benchmarks/results")
+    add_out_arguments(p, default="out/benchmarks")
     args = p.parse_args()
     refuse_overwrite(p, args, "pretrain.json")
     unknown = [m for m in args.methods if m.lower() not in method_names()]

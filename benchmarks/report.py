@@ -35,8 +35,8 @@ def refuse_overwrite(parser: argparse.ArgumentParser, args: argparse.Namespace,
     """A usage error (``parser.error``) naming the first of ``names`` (file names in
     ``folder``, default ``args.out``) that exists, unless ``--overwrite`` was given;
     ``option`` is the flag that chose ``folder``, which the error suggests changing. Scripts call it before
-    any work: several default to ``benchmarks/results``, which holds published records, so
-    a rerun there must not replace them unasked nor find out only after the run."""
+    any work, so that a rerun into a folder of earlier records (``out/benchmarks`` by
+    default) neither replaces them unasked nor finds out only after the run."""
     if args.overwrite:
         return
     for name in names:

@@ -33,7 +33,7 @@ Per row:
   them from the cache: on a CPU its keys differ by process). The digest is the sha256 of
   the files' sha256s.
 
-  python benchmarks/scaling.py --out benchmarks/results
+  python benchmarks/scaling.py --out out/benchmarks
   # tiny, on a CPU:
   python benchmarks/scaling.py --out /tmp/scaling --devices 1 2 --lanes-per-device 2 \\
       --steps 20 --repeats 1 --suite-domains speed --suite-levels source \\
@@ -334,7 +334,7 @@ def _result(status: int, text: str, what: str, wall: float) -> dict:
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_out_arguments(p, default="benchmarks/results")
+    add_out_arguments(p, default="out/benchmarks")
     p.add_argument("--devices", type=int, nargs="+", default=[1, 2, 4, 8],
                    help="device counts to measure (those above the machine's are skipped)")
     p.add_argument("--processes", type=int, nargs="+", default=None,
