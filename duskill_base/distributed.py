@@ -197,7 +197,6 @@ def initialize_from_env(environ: Optional[Mapping[str, str]] = None) -> bool:
             f"same {ADDRESS_VAR} and {COUNT_VAR} and its own {ID_VAR}, before anything "
             "runs on a device") from None
     _settings = settings
-    _place_mjx_on_local_devices()
     _first_collective()
     _stop_the_run_on_errors()
     return True
@@ -243,28 +242,6 @@ def _wait_for_coordinator(address: str, timeout: float, who: str) -> None:
 def timeout_s() -> int:
     """The run's timeout for host-side waits (:data:`TIMEOUT_VAR`)."""
     return (_settings or settings_from_env() or Settings(None, None, None)).timeout_s
-
-
-def _place_mjx_on_local_devices() -> None:
-    """MJX puts a model or data whose device is not named on ``jax.devices()[0]``, a device
-    of process 0, so that every other process would fail there: unnamed, MJX's
-    implementation "jax" takes this process's first device instead."""
-    try:
-        from mujoco.mjx._src import io, types
-    except ImportError:
-        return
-    resolve = getattr(io, "_resolve_impl_and_device", None)
-    if resolve is None or getattr(resolve, "local_device", False):
-        return
-    import jax
-
-    def local(impl=None, device=None):
-        if device is None and (impl is None or types.Impl(impl) == types.Impl.JAX):
-            device = jax.local_devices()[0]
-        return resolve(impl, device)
-
-    local.local_device = True
-    io._resolve_impl_and_device = local
 
 
 def _first_collective() -> None:

@@ -118,12 +118,15 @@ class MultiStageEnv(Env):
             raise ValueError("MultiStageEnv takes single-lane params; vmap reset_with_params for a batch")
         cfg = self.config
         self.mj_model = load_mj_model(cfg)
-        self.mjx_model = mjx.put_model(self.mj_model)
+        # this process's own first device: unnamed, MJX takes jax.devices()[0], which in a
+        # run of several processes (duskill_base.distributed) belongs to process 0
+        device = jax.local_devices()[0]
+        self.mjx_model = mjx.put_model(self.mj_model, device=device)
         m = self.mj_model
         self._ids = ModelIds(m)
         self._qpos0 = jnp.asarray(settled_qpos(m, self._ids, np.asarray(cfg.hand_init)),
                                   jnp.float32)
-        self._data0 = mjx.make_data(self.mjx_model)
+        self._data0 = mjx.make_data(self.mjx_model, device=device)
         self._hand_low = jnp.asarray(cfg.hand_low, jnp.float32)
         self._hand_high = jnp.asarray(cfg.hand_high, jnp.float32)
 
