@@ -40,7 +40,12 @@ def atomic_write(path: str, write: Callable[[Any], None], overwrite: bool) -> No
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
-    try:  # make the rename itself durable
+    fsync_folder(folder)  # make the rename itself durable
+
+
+def fsync_folder(folder: str) -> None:
+    """Flushes a folder's entries (a rename into it, say) to disk, where the OS allows."""
+    try:
         fd = os.open(folder, os.O_RDONLY)
     except OSError:
         return
@@ -85,4 +90,4 @@ def read_json(path: Union[str, os.PathLike], remedy: str) -> Optional[dict]:
         raise ValueError(f"{path} is not valid JSON ({e}); {remedy}")
 
 
-__all__ = ["atomic_write", "jsonable", "read_json", "sha256_file", "write_bytes", "write_json", "write_text"]
+__all__ = ["atomic_write", "fsync_folder", "jsonable", "read_json", "sha256_file", "write_bytes", "write_json", "write_text"]

@@ -72,7 +72,7 @@ from typing import Any, Collection, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
-from duskill_base.files import atomic_write, sha256_file
+from duskill_base.files import atomic_write, fsync_folder, sha256_file
 from envs.multistage import ENV_VERSION
 from envs.tasks import DOMAINS, parse_domain, parse_omega, parse_sequence
 from experts.dataset_format import FORMAT_VERSION, Trajectories, load_npz
@@ -411,19 +411,6 @@ def keepable_manifest(root: Union[str, os.PathLike], replaced: Collection[str]
                           "output folder")
 
 
-def _fsync_folder(folder: str) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def commit_staged(root: Union[str, os.PathLike], staging: str,
                   entries: Sequence[Mapping[str, Any]], previous: Optional[Mapping[str, Any]],
                   generator: Mapping[str, Any]) -> dict[str, Any]:
@@ -453,7 +440,7 @@ def commit_staged(root: Union[str, os.PathLike], staging: str,
         os.replace(os.path.join(staging, *e["file"].split("/")), dst)
         folders.add(os.path.dirname(dst))
     for folder in sorted(folders):
-        _fsync_folder(folder)
+        fsync_folder(folder)
     new = {e["file"]: dict(e) for e in entries}
     datasets = [new.pop(d["file"]) if d["file"] in new else dict(d) for d in old]
     datasets += list(new.values())
