@@ -58,6 +58,12 @@ import threading
 import time
 from typing import Any, Callable, Mapping, Optional
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
 ADDRESS_VAR = "JAX_COORDINATOR_ADDRESS"
 COUNT_VAR = "JAX_NUM_PROCESSES"
 ID_VAR = "JAX_PROCESS_ID"
@@ -158,8 +164,6 @@ def initialize_from_env(environ: Optional[Mapping[str, str]] = None) -> bool:
         something on a device.
     """
     global _settings
-    import jax
-
     settings = settings_from_env(os.environ if environ is None else environ)
     if settings is None:
         return False
@@ -206,8 +210,6 @@ def _stop_the_run_on_errors() -> None:
     """An uncaught error ends this process at once, past JAX's shutdown barrier: the others
     then fail within a collective or a wait on this one (connection closed), instead of
     waiting in it while this process waits for them at the barrier."""
-    import jax
-
     previous = sys.excepthook
     who = f"process {jax.process_index()} of {jax.process_count()}"
 
@@ -252,12 +254,6 @@ def _first_collective() -> None:
     to arrive, and later ones as long as they need, so a process that compiles a program
     longer than another (as one loading it from the persistent cache) would otherwise fail
     there."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-    from jax.sharding import Mesh, NamedSharding
-    from jax.sharding import PartitionSpec as P
-
     mesh = Mesh(np.array(jax.devices()), ("all",))
     ones = jax.device_put(np.ones(mesh.devices.size, np.int32), NamedSharding(mesh, P("all")))
     total = jax.jit(jnp.sum, out_shardings=NamedSharding(mesh, P()))(ones)
@@ -279,15 +275,11 @@ def _key(name: str) -> str:
 
 def is_main() -> bool:
     """Whether this is process 0 (always, in a run of one process)."""
-    import jax
-
     return jax.process_index() == 0
 
 
 def barrier(name: str, timeout: Optional[float] = None) -> None:
     """Waits until every process got here (nothing in a run of one process)."""
-    import jax
-
     if jax.process_count() == 1:
         return
     wait = timeout or timeout_s()
@@ -304,8 +296,6 @@ def on_main(name: str, work: Callable[[], Any], timeout: Optional[float] = None)
     returned on every process. An error of ``work`` is raised on process 0 and, as a
     RuntimeError naming it, on every other one; these wait for at most ``timeout``
     (default :func:`timeout_s`) seconds."""
-    import jax
-
     if jax.process_count() == 1:
         return work()
     key = _key(name)

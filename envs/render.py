@@ -16,7 +16,8 @@ import os
 from typing import Optional, Sequence
 
 import numpy as np
-from tqdm import tqdm
+
+from duskill_base import progress
 
 CAMERAS = ("objects", "front", "top")
 """The views :func:`render_frames` takes: ``objects`` (a free camera looking at the objects
@@ -164,8 +165,8 @@ def render_trajectory(env, qpos: np.ndarray, mocap_pos: np.ndarray, bases: np.nd
         raise RuntimeError(f"cannot create an offscreen GL context ({e}); see envs.render") from e
     frames = []
     with renderer:
-        for q, m in tqdm(zip(qpos, mocap_pos), total=len(qpos), desc="rendering frames",
-                         unit="frame", disable=None, dynamic_ncols=True):
+        for q, m in progress.bar(iterable=zip(qpos, mocap_pos), total=len(qpos),
+                                  desc="rendering frames", unit="frame"):
             data.qpos[:] = q
             data.mocap_pos[:] = m
             mujoco.mj_forward(model, data)

@@ -28,18 +28,17 @@ from typing import Callable, Optional, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm import tqdm
 
 import envs
 from duskill_base import distributed
 from duskill_base.lanes import lane_mesh
+from duskill_base.progress import bar
 from envs import domains as dom
 from envs.tasks import DOMAINS, parse_domain, parse_sequence
 from experts import dataset_format as fmt
 from experts import manifest as mf
 from experts import suite
 from experts.generate import CollectorConfig, fetch_rollout, make_collector
-
 
 SCHEDULES = ("lockstep", "queue")
 """Round 1's schedules (:attr:`SuiteRequest.schedule`, which also takes "auto")."""
@@ -402,8 +401,8 @@ def generate_suite(root: str, request: SuiteRequest = SuiteRequest(), *,
     t_start = time.perf_counter()
     # a progress bar with its ETA on stderr, drawn where that is a terminal (disable=None):
     # the episodes kept of those needed, after each round (one device call)
-    progress = tqdm(total=sum(s.needed for s in slots), unit="episode",
-                    desc="expert episodes kept", disable=None, dynamic_ncols=True)
+    progress = bar(total=sum(s.needed for s in slots), unit="episode",
+                   desc="expert episodes kept")
     for rnd in range(request.max_rounds):
         missing = [i for i, s in enumerate(slots) for _ in range(s.needed - len(s.kept))]
         if not missing:

@@ -15,6 +15,7 @@ import pytest
 from dataset_helpers import build_root
 from table_helpers import write_cell
 
+from duskill_base import progress
 from duskill_base.files import write_json
 from train import cli, cli_args, cli_scene
 
@@ -188,13 +189,13 @@ def test_evaluate_writes_into_its_out_folder(tmp_path, monkeypatch):
 
 
 def test_progress_bars_are_quiet_off_a_terminal(capsys):
-    with cli_args.bar(total=3, desc="x") as b:
+    with progress.bar(total=3, desc="x") as b:
         assert b.disable  # pytest's captured stderr is no terminal
         b.update(3)
-    with cli_args.working("y"):
+    with progress.working("y"):
         pass
     assert capsys.readouterr().err == ""
-    cli_args.log("a line")
+    progress.log("a line")
     assert capsys.readouterr().out == "a line\n"
 
 

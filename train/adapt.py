@@ -28,11 +28,11 @@ from typing import Callable, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm import tqdm
 
 import envs
 from duskill_base.files import jsonable, write_json
 from duskill_base.lanes import as_fresh
+from duskill_base.progress import bar
 from duskill_base.runlog import RunLog, mean_scalars
 from duskill_mjx.data import stack_datasets, to_device
 from duskill_mjx.evaluate import EvalConfig, evaluate_runs
@@ -235,8 +235,8 @@ def _fit_chunks(method, params, demos_np, source_np, runs, config, seed, chunk, 
         return jax.device_get(state["policy"]), rows, rows[-1]["wall_s"]
     runlog = RunLog(out, rows, scalars=_fewshot_scalars, step=lambda r: r["step"])
     # a progress bar with its ETA on stderr, drawn where that is a terminal (disable=None)
-    progress = tqdm(total=config.steps, initial=done, unit="step",
-                    desc=f"few-shot {method.name}", disable=None, dynamic_ncols=True)
+    progress = bar(total=config.steps, initial=done, unit="step",
+                   desc=f"few-shot {method.name}")
     chunks = 0
     try:
         while done < config.steps:

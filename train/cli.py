@@ -63,8 +63,9 @@ import time  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from duskill_base import xla  # noqa: E402
+from duskill_base import distributed, xla  # noqa: E402
 from duskill_base.files import write_json  # noqa: E402
+from duskill_base.progress import log, redrawing, working  # noqa: E402
 from duskill_base.xla import enable_compilation_cache  # noqa: E402
 from duskill_mjx.data import to_device  # noqa: E402
 from duskill_mjx.fewshot import FewShotConfig  # noqa: E402
@@ -89,13 +90,10 @@ from train.cli_args import (  # noqa: E402
     fail,
     flag_errors,
     is_empty,
-    log,
     lower,
     positive,
-    redrawing,
     remove_run,
     seed,
-    working,
 )
 from train.cli_online import add_online_parsers  # noqa: E402
 from train.cli_scene import add_scene_parsers  # noqa: E402
@@ -402,7 +400,6 @@ def build_parser() -> Parser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     xla.use_deterministic_gpu_ops()  # bit-reproducible GPU runs (duskill_base.xla)
-    from duskill_base import distributed  # a run of several processes: its docstring
     distributed.initialize_from_env()  # after XLA_FLAGS are final, before any device work
     with redrawing():  # progress bars keep their clocks through long device calls
         return args.func(args)

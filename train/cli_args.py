@@ -1,6 +1,6 @@
 """What every ``duskill-mjx`` command shares: the parser whose errors are one line, the
 value types of its flags, the checks of output folders made before any work, one-line
-errors that name the flag, and progress bars.
+errors that name the flag (progress bars are :mod:`duskill_base.progress`'s).
 
 Conventions of the flags:
 
@@ -25,11 +25,7 @@ import math
 import os
 import re
 import shutil
-import sys
-import threading
-from typing import Iterator, Mapping, Optional
-
-from tqdm import tqdm
+from typing import Mapping, Optional
 
 SEED_LIMIT = 2**31  # --seed is in [0, 2**31): the datasets' and PRNGKey's range
 COUNT_LIMIT = 2**31 - 1  # counts feed int32 step counters
@@ -193,56 +189,6 @@ def check_data(data: str, needs, asked: str) -> dict:
     return manifest
 
 
-# ---- progress -----------------------------------------------------------------------------
-
-def log(message: str) -> None:
-    """Prints a line of a command's log above any progress bar."""
-    tqdm.write(str(message), file=sys.stdout)
-    sys.stdout.flush()
-
-
-def bar(total: Optional[int] = None, desc: str = "", unit: str = "it", initial: int = 0,
-        **kw) -> tqdm:
-    """A tqdm progress bar on stderr with its ETA, drawn only where stderr is a terminal
-    (``disable=None``)."""
-    return tqdm(total=total, desc=desc, unit=unit, initial=initial, disable=None,
-                dynamic_ncols=True, **kw)
-
-
-@contextlib.contextmanager
-def redrawing(every_s: float = 1.0) -> Iterator[None]:
-    """Redraws every progress bar on the terminal every ``every_s`` seconds while the block
-    runs, so that a bar waiting on one long device call (a compile, a jitted round of
-    episodes) still shows its elapsed time. Nothing runs where stderr is no terminal."""
-    if not sys.stderr.isatty():
-        yield
-        return
-    stop = threading.Event()
-
-    def tick():
-        while not stop.wait(every_s):
-            for b in list(getattr(tqdm, "_instances", ())):
-                if not b.disable:
-                    b.refresh()
-
-    thread = threading.Thread(target=tick, daemon=True, name="progress-redraw")
-    thread.start()
-    try:
-        yield
-    finally:
-        stop.set()
-        thread.join()
-
-
-@contextlib.contextmanager
-def working(desc: str) -> Iterator[tqdm]:
-    """A progress line for one long call whose progress the host cannot see (a jitted
-    program): ``desc`` and the time elapsed (redrawn under :func:`redrawing`)."""
-    with bar(desc=desc, bar_format="{desc} [{elapsed}]") as b:
-        yield b
-
-
-__all__ = ["COUNT_LIMIT", "PIXEL_LIMIT", "Parser", "SEED_LIMIT", "bar", "check_data",
+__all__ = ["COUNT_LIMIT", "PIXEL_LIMIT", "Parser", "SEED_LIMIT", "check_data",
            "check_folder", "check_outputs", "count", "fail", "flag_errors", "integer",
-           "is_empty", "log", "lower", "pixels", "positive", "redrawing", "remove_run", "seed",
-           "working"]
+           "is_empty", "lower", "pixels", "positive", "remove_run", "seed"]

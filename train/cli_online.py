@@ -10,6 +10,7 @@ import dataclasses
 import os
 
 from duskill_base.files import write_text
+from duskill_base.progress import log
 from duskill_base.xla import enable_compilation_cache
 from duskill_mjx.online_config import OnlineConfig, schedule
 from duskill_mjx.sac import SWEEPABLE, SACConfig
@@ -21,7 +22,6 @@ from train.cli_args import (
     count,
     fail,
     flag_errors,
-    log,
     lower,
     remove_run,
     seed,

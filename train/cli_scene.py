@@ -12,6 +12,7 @@ import numpy as np
 
 import envs
 from duskill_base import xla
+from duskill_base.progress import bar, log, working
 from duskill_base.xla import enable_compilation_cache
 from envs.render import (
     CAMERAS,
@@ -26,15 +27,12 @@ from envs.render import (
 from envs.tasks import DOMAINS
 from experts.scripted import make_expert
 from train.cli_args import (
-    bar,
     check_outputs,
     count,
     flag_errors,
-    log,
     pixels,
     positive,
     seed,
-    working,
 )
 
 QUICKSTART_OUT = "out/quickstart"  # quickstart's own folder: a rerun replaces its picture

@@ -13,27 +13,18 @@ import time
 import jax
 import numpy as np
 
+from duskill_base.progress import log, working
 from duskill_base.xla import enable_compilation_cache
 from duskill_mjx.data import to_device
 from duskill_mjx.fewshot import FewShotConfig
 from duskill_mjx.methods import method_names
 from envs.tasks import DOMAINS
+from experts import suite
 from experts.dataset_format import concat_trajectories
 from experts.manifest import load_dataset, read_manifest
-from experts import suite
 from experts.suite import LEVELS
 from train import reproduce
 from train.cells import gather_cells
-from train.embeddings import (
-    OUTPUT_FILES,
-    PROJECTIONS,
-    embedding_report,
-    fmt_score,
-    load_pretrained,
-)
-from train.presets import SAC_PRESETS
-from train.presets import TABLE_PRESETS, table_preset
-from train.table1 import missing_cells, run_table
 from train.cli_args import (
     check_data,
     check_folder,
@@ -42,11 +33,18 @@ from train.cli_args import (
     fail,
     flag_errors,
     integer,
-    log,
     lower,
     seed,
-    working,
 )
+from train.embeddings import (
+    OUTPUT_FILES,
+    PROJECTIONS,
+    embedding_report,
+    fmt_score,
+    load_pretrained,
+)
+from train.presets import SAC_PRESETS, TABLE_PRESETS, table_preset
+from train.table1 import missing_cells, run_table
 from train.table_config import TableConfig, parse_config_overrides, sampler_items, table_method
 from train.table_report import source_wall, write_tables
 

@@ -22,11 +22,11 @@ from typing import Callable, Optional, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm import tqdm
 
 from duskill_base import xla
 from duskill_base.files import jsonable
 from duskill_base.lanes import as_fresh, map_local, shard_leading
+from duskill_base.progress import bar
 from duskill_base.runlog import RunLog, mean_scalars
 from duskill_mjx.online_state import (
     EVAL_KEYS,
@@ -277,11 +277,9 @@ def _run(trainer, keys, runs, ckpts, checkpoint_every, identity, log, log_dir,
                 runlog.append(_log_rows(warmup, warm_s, [], [])[0])
         iters = jnp.int32(sched.iterations_per_chunk)
         done_here, stopped = 0, False
-        # a progress bar with its ETA on stderr, drawn where that is a terminal
-        # (disable=None): the training chunks, then the evaluation of every chunk's policy
-        progress = tqdm(total=sched.num_chunks + 1,
-                        initial=len(trains) + bool(logs), unit="call",
-                        desc="online chunks", disable=None, dynamic_ncols=True)
+        # the training chunks, then the evaluation of every chunk's policy
+        progress = bar(total=sched.num_chunks + 1, initial=len(trains) + bool(logs),
+                       unit="call", desc="online chunks")
         while len(trains) < sched.num_chunks and not logs:
             if stop_after_chunks is not None and done_here >= stop_after_chunks:
                 stopped = True

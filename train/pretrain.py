@@ -26,11 +26,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from tqdm import tqdm
 
 from duskill_base.files import jsonable
-from duskill_base.runlog import RunLog, mean_scalars
 from duskill_base.lanes import as_fresh, lane_mesh, shard_leading
+from duskill_base.progress import bar
+from duskill_base.runlog import RunLog, mean_scalars
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DatasetStack, stack_datasets
 from duskill_mjx.method import Method, make_adam_update
@@ -291,9 +291,8 @@ def _train_chunks(state, run_chunk, rows, steps, config, ckpts, meta, log_dir, l
     # wall times go on from the checkpoint's (work lost after it is not counted)
     t0 = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
     # a progress bar with its ETA on stderr, drawn where that is a terminal (disable=None)
-    progress = tqdm(total=steps, initial=int(np.asarray(state.step)[0]), unit="step",
-                    desc=f"pretraining {meta['model']['method']}", disable=None,
-                    dynamic_ncols=True)
+    progress = bar(total=steps, initial=int(np.asarray(state.step)[0]), unit="step",
+                   desc=f"pretraining {meta['model']['method']}")
     try:
         while int(np.asarray(state.step)[0]) < steps:
             state, metrics = run_chunk(state)
