@@ -9,12 +9,11 @@ what the temperature weighs:
   Gaussian over env actions, started from a BC policy; the regularizer is log pi(a | s)
   (maximum entropy).
 * **skill level** (DuSkill, SPiRL-c; :func:`make_skill_agent`): the actor outputs a skill
-  latent z every h env steps, which a frozen skill decoder turns into actions; the
-  regularizer is KL(pi(x | s) || r(x | s)) to a frozen *reference* policy r, on the
-  unsquashed latent x, and the latent the decoder gets is x bounded by a tanh (below). In
-  SPiRL r is the learned prior; the online trainer passes the policy after its warm-up
-  instead by default (:mod:`duskill_mjx.online` says why). A pretrained skill model offers
-  this through a :class:`SkillModel`.
+  latent z every h env steps, which a frozen skill decoder turns into actions; as in SPiRL
+  the regularizer is KL(pi(x | s) || p(x | s)) with the learned prior, on the unsquashed
+  latent x, and the latent the decoder gets is x bounded by a tanh (below). The policy
+  starts from the prior. A pretrained skill model offers this through a
+  :class:`SkillModel`.
 
 **The latent bound** (skill level; SPiRL bounds its latents with ``2 tanh(x)`` for a
 unit-Gaussian prior). Per latent dimension i, with ``lo_i`` / ``hi_i`` the least /
@@ -62,15 +61,13 @@ class Agent(NamedTuple):
       name: "action" or "skill".
       horizon: env steps per decision (1, or the skill length h).
       action_size: U, the SAC action's size.
-      bind(params, reference, obs (N, S), valid (N,) bool) -> (frozen, metrics dict): what
-        the functions below read as ``frozen``, from the method's pretrained ``params``,
-        the ``reference`` policy the skill level's KL is taken to (actor params; unused at
-        the action level) and states of the run (the skill level's latent bound is taken
-        at the valid ones);
+      bind(params, obs (N, S), valid (N,) bool) -> (frozen, metrics dict): what the
+        functions below read as ``frozen``, from the method's pretrained ``params`` and
+        states of the run (the skill level's latent bound is taken at the valid ones);
         metrics: arrays to record (the skill level's ``latent_center`` and
         ``latent_halfwidth``, (Z,) each; none at the action level).
       sample(actor, frozen, obs (B, S), key) -> (u (B, U), c (B,)): a reparameterized
-        action and the regularizer c(s) (log pi(u | s), or KL(pi || reference)(s)).
+        action and the regularizer c(s) (log pi(u | s), or KL(pi || prior)(s)).
       mode(actor, frozen, obs (B, S)) -> u (B, U): the deterministic action (evaluation).
       low_level(frozen, obs (B, S), u (B, U), k () int32 step within the decision, key)
         -> a (B, A) in [-1, 1]: the env action at each of the ``horizon`` env steps.
@@ -124,7 +121,7 @@ def make_action_agent(actor: GaussianMLP, action_size: int) -> Agent:
     by the tanh. Its SAC settings (the target entropy among them) are
     :func:`duskill_mjx.sac.sac_hyper`'s."""
 
-    def bind(params, reference, obs, valid):
+    def bind(params, obs, valid):
         return params, {}
 
     def sample(actor_params, frozen, obs, key):
@@ -153,11 +150,9 @@ class SkillModel(NamedTuple):
       horizon: h, env steps per skill.
       latent_size: Z.
       init_policy(skill_params) -> policy: the high-level policy, started from the prior.
-      sample_policy(policy, reference, skill_params, obs (B, S), key) -> (z (B, Z), kl (B,)):
-        a reparameterized latent of pi(z | s) and KL(pi(. | s) || r(. | s)) to the
-        ``reference`` policy r (the policy's layout; ``init_policy(skill_params)`` is the
-        prior; closed form where it exists, else an unbiased single-sample estimate using
-        that z).
+      sample_policy(policy, skill_params, obs (B, S), key) -> (z (B, Z), kl (B,)): a
+        reparameterized latent of pi(z | s) and KL(pi(. | s) || prior(. | s)) (closed form
+        where it exists, else an unbiased single-sample estimate using that z).
       mode_policy(policy, skill_params, obs (B, S)) -> z (B, Z): pi's deterministic choice.
       decode(skill_params, obs (B, S), z (B, Z), k () int32 in [0, h), key) -> a (B, A) in
         [-1, 1]: the frozen decoder's action at step k of the skill, from the current state
@@ -198,11 +193,10 @@ class LatentBound:
 
 @struct.dataclass
 class SkillFrozen:
-    """What the skill agent reads as ``frozen``: the pretrained skill model's params, the
-    reference policy of the KL (the policy's layout) and the run's latent bound."""
+    """What the skill agent reads as ``frozen``: the pretrained skill model's params and
+    the run's latent bound."""
 
     params: Any
-    reference: Any
     bound: LatentBound
 
 
@@ -234,21 +228,20 @@ def unsquash(z: jax.Array, bound: LatentBound, clip: float = 1 - 1e-6):
 
 
 def make_skill_agent(skill_model: SkillModel) -> Agent:
-    """The skill-level (KL-regularized, as SPiRL) agent over ``skill_model``, its latents
+    """The skill-level (prior-regularized, SPiRL) agent over ``skill_model``, its latents
     bounded (module docstring); its actor params are the skill model's policy (from
     ``init_policy`` / few-shot warm-up), its ``frozen`` a :class:`SkillFrozen`. Its SAC
     settings (the target KL among them) are :func:`duskill_mjx.sac.sac_hyper`'s."""
     sg = jax.lax.stop_gradient
 
-    def bind(params, reference, obs, valid):
+    def bind(params, obs, valid):
         mean, std = skill_model.prior_moments(sg(params), obs)
         bound = latent_bound(mean, std, valid)
-        return SkillFrozen(params, reference, bound), {"latent_center": bound.center,
-                                                       "latent_halfwidth": bound.halfwidth}
+        return SkillFrozen(params, bound), {"latent_center": bound.center,
+                                            "latent_halfwidth": bound.halfwidth}
 
     def sample(policy, frozen, obs, key):
-        x, kl = skill_model.sample_policy(policy, sg(frozen.reference), sg(frozen.params),
-                                          obs, key)
+        x, kl = skill_model.sample_policy(policy, sg(frozen.params), obs, key)
         return squash(x, frozen.bound), kl
 
     def mode(policy, frozen, obs):

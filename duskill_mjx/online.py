@@ -28,18 +28,6 @@ transition is terminal only where the env's ``done`` came without its
 state), so the env's time limit and the trainer's ``max_steps`` are bootstrapped
 through. The schedule's counts are :mod:`duskill_mjx.online_config`'s.
 
-**The KL's reference** (skill level; ``SACConfig.reference``). SPiRL regularizes towards
-the pretrained prior. The paper's online runs start from a policy warmed up on one target
-trajectory, and at a target domain the prior is what that warm-up corrects: DuSkill's
-domain-variant prior p_sigma(z_sigma | z_rho) sees no state, so it cannot know the
-target's domain. Measured on an H100 (speed Level 3, puck-button-drawer-door_0-6-2-2, 3
-seeds, 1e5 env steps, the prior as reference): the warm-up scores 1.40 stages, the prior
-0.00; the warm-up sits 256 nats from the prior, the first 25k env steps bring the KL to
-6.5 nats and the score to 0.07, and it ends at 0.00. So by default the reference is the
-policy after the warm-up, frozen (``reference="warmup"``): the temperature then bounds
-how far online training moves from what the target's trajectory taught, and the prior
-still sets the latent bound.
-
 The skill level's latent bound is fixed per run at init from the pretrained prior at the
 states of the run's warm-up trajectory (the training envs' first states without one;
 :mod:`duskill_mjx.agent`), and recorded among the warm-up metrics.
@@ -49,7 +37,7 @@ edge against env steps (the paper's sample-efficiency figure), and Table 2 is th
 one. Each training call keeps the policy it starts from (``OnlineState.snapshots``), and
 a last call evaluates all seven at once in 7 x ``eval_envs`` lanes beside the (then
 frozen) training envs, with the policy before the warm-up (the priors, or BC's
-pretrained policy) in ``eval_envs`` more, every
+pretrained policy: what the regularizer pulls towards) in ``eval_envs`` more, every
 policy from the same ``eval_envs`` initial states (reset keys of the run's ``eval_key``:
 a paired curve): a run is 6 x 1,000 + one evaluation length (at most 3,000) sequential
 env steps. An evaluation beside each chunk's training would make each chunk as long as
@@ -82,7 +70,7 @@ from duskill_mjx.online_state import (
     RunInputs,
     chunk_rows,
 )
-from duskill_mjx.sac import REFERENCES, Transition, clamp_divergence, make_sac, sac_hyper
+from duskill_mjx.sac import Transition, clamp_divergence, make_sac, sac_hyper
 
 
 def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
@@ -111,8 +99,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     Returns an OnlineTrainer of pure functions (S = obs size, U = agent action size):
       init(key, run: RunInputs, demos) -> (OnlineState, warm-up metrics dict:
         warmup_loss_first / _last, the warm-up's few-shot loss, warmup_cost, the mean
-        regularizer c(s) of the warmed-up policy against the policy before the warm-up at
-        the first states (the KL to the prior at the skill level; before the clamp),
+        regularizer c(s) of the warmed-up policy at the first states (before the clamp),
         and ``agent.bind``'s metrics: at the skill level the run's latent bound,
         latent_center and latent_halfwidth (U,)); ``demos``: the trainer's ``demos()`` (or
         a stack of the same shapes).
@@ -290,18 +277,12 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         lanes = reset_lanes(lane_reset_keys(k_reset, k_eval), run.env_params)
         # the evaluation lanes start finished: only the last call resets and runs them
         lanes = lanes.replace(t=jnp.where(jnp.arange(L) < E, lanes.t, max_steps))
-        # the skill level's KL reference: the warmed-up policy, or the prior (``start``)
-        warm = hyper.reference == REFERENCES.index("warmup")
-        reference = jax.tree.map(lambda w, p: jnp.where(warm, w, p), policy, start)
-        at = bound_states(run, demos, lanes)
-        frozen, bind_metrics = agent.bind(run.params, reference, *at)
+        frozen, bind_metrics = agent.bind(run.params, *bound_states(run, demos, lanes))
         warm_metrics.update(bind_metrics)
-        # the warmed-up policy's regularizer at the training envs' first states, against
-        # the policy before the warm-up (the KL to the prior at the skill level: the
-        # distance the warm-up went, whichever the reference)
-        from_start = agent.bind(run.params, start, *at)[0]
+        # the warmed-up policy's regularizer at the training envs' first states (the KL to
+        # the prior at the skill level: the distance the warm-up went)
         warm_metrics["warmup_cost"] = jnp.mean(
-            agent.sample(policy, from_start, lanes.state.obs[:E], k_cost)[1])
+            agent.sample(policy, frozen, lanes.state.obs[:E], k_cost)[1])
         state = OnlineState(
             sac=sac.init(k_sac, policy, hyper),
             replay=replay_lib.init(sched.replay_capacity, example),

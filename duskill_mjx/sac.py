@@ -3,18 +3,15 @@
 One SAC core (twin critics with Polyak-averaged targets, an actor, a temperature tuned
 towards a target) serves both agent levels of :mod:`duskill_mjx.agent`: at the action
 level (BC+SAC) the regularizer is log pi(a | s) and alpha is tuned towards
--target_entropy; at the skill level (DuSkill, SPiRL-c) it is KL(pi(x | s) || r(x | s)) to
-a frozen reference policy r, and alpha is tuned towards a target divergence. SPiRL's r is
-the learned prior; ours (``reference="warmup"``, the default) is the policy after the
-online warm-up, since at a target domain the prior is what the warm-up corrects
-(:mod:`duskill_mjx.online` gives the measurement).
+-target_entropy; at the skill level (DuSkill, SPiRL-c) it is KL(pi(x | s) || p(x | s))
+with the learned prior, as in SPiRL, and alpha is tuned towards a target divergence.
 
 **Asymmetric actor-critic.** The critics read the policy's observation s and the env's
 privileged state s+ (``envs.MultiStageEnv.privileged_state``: the stage's time used, the
 speed-breach latch, the energy spent, the omega, the wind, ...), which together are
 Markov for the reward; the actor reads s alone, as the datasets and the warm-up do.
 
-**KL-regularized SAC as SPiRL does it** (clvrai/spirl, ``prior_policies.py``,
+**Prior-regularized SAC as SPiRL does it** (clvrai/spirl, ``prior_policies.py``,
 ``ac_agent.py``, ``prior_sac_agent.py``), the same settings for every method: the
 regularizer is clamped, cc(s) = clip(c(s), -max_divergence, max_divergence), with zero
 gradient beyond the clamp, wherever it enters (critic target, actor, temperature); log
@@ -43,7 +40,7 @@ With alpha = exp(log_alpha) and (s, s+, u, r, terminal, s', s'+) a replayed tran
 Adam for all three, each with its own step size. For the first ``actor_start`` updates
 only the critics learn (the actor, the temperature and their Adam states stay as they
 are). The settings an update reads (:class:`SACHyper`: step sizes, c_target, the clamp,
-actor_start, awac_beta, dense_reward, reference) live in the learner state, one value per run, so
+actor_start, awac_beta, dense_reward) live in the learner state, one value per run, so
 that vmapped runs can differ in them without recompiling (``duskill-mjx online --sweep``).
 
 Shapes: B = batch, S = observation size, P = privileged-state size, U = SAC action size
@@ -91,12 +88,10 @@ class SACConfig:
     init_alpha: float = 1.0  # SPiRL: log alpha starts at 0
     target_entropy: Optional[float] = None  # action level; None: -A (the SAC paper's, -1 per
     #   action dimension)
-    target_kl_per_dim: float = 0.5  # skill level: target KL(pi || r) per latent dimension
+    target_kl_per_dim: float = 0.5  # skill level: target KL(pi || prior) per latent dimension
     #   in nats, times Z (SPiRL: 5 nats for 10 dimensions)
     max_divergence: float = 100.0  # SPiRL's max_divergence_range: the regularizer c(s) is
     #   clamped to +-this, with zero gradient beyond (both levels)
-    reference: str = "warmup"  # ours: the skill level's KL reference r; "warmup": the policy
-    #   after the online warm-up (frozen); "prior": the pretrained prior (SPiRL's)
     dense_reward: float = 1.0  # ours: weight of the env's shaping reward (its metric
     #   reward_dense) in a transition's reward, beside the +1 per completed stage
     #   (reward_stage); 1, the env's reward; 0, the completions alone (sparse, as SPiRL's
@@ -131,8 +126,6 @@ class SACConfig:
                 fail(name, "must be a finite number >= 0")
         if self.target_entropy is not None and not is_number(self.target_entropy):
             fail("target_entropy", "must be None or a finite number")
-        if self.reference not in REFERENCES:
-            fail("reference", f"must be one of {', '.join(REFERENCES)}")
 
 
 @struct.dataclass
@@ -159,14 +152,10 @@ class Transition:
     next_privileged: jax.Array
 
 
-# the skill level's KL references (SACConfig.reference), in the order of their SACHyper code
-REFERENCES = ("prior", "warmup")
-
 # SACConfig fields that SACHyper carries, so vmapped runs may differ in them (the others
 # set shapes or the program: sizes, batch, discount, tau).
 SWEEPABLE = ("lr", "actor_lr", "alpha_lr", "init_alpha", "target_kl_per_dim",
-             "target_entropy", "max_divergence", "actor_start", "awac_beta", "dense_reward",
-             "reference")
+             "target_entropy", "max_divergence", "actor_start", "awac_beta", "dense_reward")
 
 
 @struct.dataclass
@@ -177,15 +166,13 @@ class SACHyper:
       init_alpha: float32 the temperature at init.
       critic_lr, actor_lr, alpha_lr: float32 Adam step sizes (alpha_lr 0: fixed temperature).
       cost_target: float32 c_target: -target_entropy at the action level, the target
-        KL(pi || r), target_kl_per_dim x Z, at the skill level.
+        KL(pi || prior), target_kl_per_dim x Z, at the skill level.
       max_divergence: float32 the regularizer's clamp.
       actor_start: int32 updates before the actor and the temperature move.
       awac_beta: float32 0: the reparameterized actor update; > 0: the advantage-weighted
         one with this temperature.
       dense_reward: float32 weight of the env's shaping reward in the transitions' rewards
         (read by the online trainer's collection, not by the update).
-      reference: int32 the skill level's KL reference, its index in REFERENCES (read by
-        the online trainer's init, which binds the reference policy into ``frozen``).
     """
 
     init_alpha: jax.Array
@@ -197,7 +184,6 @@ class SACHyper:
     actor_start: jax.Array
     awac_beta: jax.Array
     dense_reward: jax.Array
-    reference: jax.Array
 
 
 def sac_hyper(agent: Agent, config: SACConfig) -> SACHyper:
@@ -216,8 +202,7 @@ def sac_hyper(agent: Agent, config: SACConfig) -> SACHyper:
         alpha_lr=f32(config.lr if config.alpha_lr is None else config.alpha_lr),
         cost_target=f32(cost), max_divergence=f32(config.max_divergence),
         actor_start=jnp.asarray(config.actor_start, jnp.int32),
-        awac_beta=f32(config.awac_beta), dense_reward=f32(config.dense_reward),
-        reference=jnp.asarray(REFERENCES.index(config.reference), jnp.int32))
+        awac_beta=f32(config.awac_beta), dense_reward=f32(config.dense_reward))
 
 
 def clamp_divergence(c: jax.Array, max_divergence) -> jax.Array:
@@ -376,5 +361,5 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig(), *,
     return SAC(agent, config, init, update, q_values)
 
 
-__all__ = ["REFERENCES", "SAC", "SACConfig", "SACHyper", "SACState", "SWEEPABLE", "Transition",
+__all__ = ["SAC", "SACConfig", "SACHyper", "SACState", "SWEEPABLE", "Transition",
            "clamp_divergence", "make_sac", "sac_hyper"]

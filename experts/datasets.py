@@ -34,7 +34,7 @@ from duskill_base import distributed
 from duskill_base.lanes import lane_mesh
 from duskill_base.progress import bar
 from envs import domains as dom
-from envs.tasks import DOMAINS, parse_domain, parse_sequence
+from envs.tasks import DOMAINS, parse_domain, parse_omega, parse_sequence
 from experts import dataset_format as fmt
 from experts import manifest as mf
 from experts import suite
@@ -81,12 +81,30 @@ class SuiteRequest:
     # budget-based estimate already overstates that ratio (full suite: 1,447 estimated
     # against 1,177 measured on an H100: 2,288,584 steps, longest episode 1,944).
     queue_slack: float = 1.0
+    # The few-shot sets' targets per level, ((level, (TaskConfig, ...)), ...), instead of
+    # the suite's: held-out targets (experts.heldout) made as the suite's few-shot sets are.
+    # Empty: the suite's; given: exactly these (a level not listed gets no few-shot set).
+    fewshot_targets: tuple = ()
 
     def __post_init__(self):
         for d in self.domains:
             parse_domain(d)
         for lv in self.levels:
             suite.parse_level(lv)
+        for item in self.fewshot_targets:
+            if not (isinstance(item, tuple) and len(item) == 2 and item[0] in self.levels
+                    and isinstance(item[1], tuple) and item[1]):
+                raise ValueError(f"fewshot_targets item {item!r} is not (level of levels, "
+                                 "(TaskConfig, ...))")
+            for c in item[1]:
+                if not isinstance(c, suite.TaskConfig):
+                    raise TypeError(f"fewshot_targets: {c!r} is not a TaskConfig")
+                parse_sequence(c.sequence)
+                parse_omega(list(c.omega))
+            if len({c.name for c in item[1]}) != len(item[1]):
+                raise ValueError(f"fewshot_targets: level {item[0]} lists a target twice")
+        if len({lv for lv, _ in self.fewshot_targets}) != len(self.fewshot_targets):
+            raise ValueError("fewshot_targets lists a level twice")
         for sp in self.splits:
             suite.parse_split(sp)
         if not (self.domains and self.levels and self.splits):
@@ -135,12 +153,16 @@ class Job:
 
 
 def plan(request: SuiteRequest) -> list[Job]:
-    """The datasets of a request: one train set per level, one few-shot set per target."""
+    """The datasets of a request: one train set per level, one few-shot set per target (the
+    suite's, or the request's ``fewshot_targets``)."""
     jobs = []
+    targets = dict(request.fewshot_targets)
     for domain in request.domains:
         for level in request.levels:
             for split in request.splits:
                 configs = suite.configs(level, split)
+                if split == "fewshot" and request.fewshot_targets:
+                    configs = targets.get(level, ())
                 if split == "train":
                     jobs.append(Job(domain, level, split, configs, request.train_per_config))
                 else:

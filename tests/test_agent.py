@@ -49,8 +49,7 @@ def test_hierarchical_kl_to_prior_matches_monte_carlo():
     sm = make_duskill_skill_model(KL_CFG, model)
     obs = jax.random.normal(jax.random.PRNGKey(1), (3, 4))
     # The policy starts as the prior: the KL is exactly 0.
-    prior = sm.init_policy(skill)
-    _, kl0 = sm.sample_policy(prior, prior, skill, obs, jax.random.PRNGKey(2))
+    _, kl0 = sm.sample_policy(sm.init_policy(skill), skill, obs, jax.random.PRNGKey(2))
     np.testing.assert_allclose(kl0, 0.0, atol=1e-5)
     # A moved policy: the single-z_rho closed form, averaged, equals a Monte-Carlo
     # estimate of E_pi[log pi(z_rho, z_sigma | s) - log p(z_rho, z_sigma | s)].
@@ -61,8 +60,7 @@ def test_hierarchical_kl_to_prior_matches_monte_carlo():
     rho, sig = model.modules["prior_rho"], model.modules["prior_sigma"]
     n = 20000
     keys = jax.random.split(jax.random.PRNGKey(3), n)
-    kl = jax.jit(jax.vmap(lambda k: sm.sample_policy(policy, prior, skill, obs, k)[1]))(
-        keys)  # (n, 3)
+    kl = jax.jit(jax.vmap(lambda k: sm.sample_policy(policy, skill, obs, k)[1]))(keys)  # (n, 3)
 
     def log_ratio(k):
         k1, k2 = jax.random.split(k)
@@ -104,7 +102,7 @@ def test_policy_log_probs_match_the_closed_form_kl():
                                            for x, k in zip(leaves, keys)])
 
         def one(k):
-            z, kl = sm.sample_policy(policy, prior, skill, obs, k)
+            z, kl = sm.sample_policy(policy, skill, obs, k)
             return kl, (sm.log_prob_policy(policy, skill, obs, z)
                         - sm.log_prob_policy(prior, skill, obs, z))
 
@@ -134,16 +132,11 @@ def test_spirl_c_skill_model_starts_at_its_prior():
     skill = make_spirl_skill_model(cfg)
     policy = skill.init_policy(params)
     obs = jax.random.normal(jax.random.PRNGKey(1), (5, 6))
-    z, kl = skill.sample_policy(policy, policy, params, obs, jax.random.PRNGKey(2))
+    z, kl = skill.sample_policy(policy, params, obs, jax.random.PRNGKey(2))
     assert z.shape == (5, 4) and kl.shape == (5,)
     np.testing.assert_allclose(np.asarray(kl), 0.0, atol=1e-6)  # pi == prior at the start
     moved = jax.tree.map(lambda x: x + 0.1, policy)
-    kl_moved = skill.sample_policy(moved, policy, params, obs, jax.random.PRNGKey(2))[1]
-    assert float(kl_moved.min()) > 0
-    # the KL is to the reference: 0 for a policy against itself
-    np.testing.assert_allclose(
-        skill.sample_policy(moved, moved, params, obs, jax.random.PRNGKey(2))[1], 0.0,
-        atol=1e-6)
+    assert float(skill.sample_policy(moved, params, obs, jax.random.PRNGKey(2))[1].min()) > 0
     a = skill.decode(params, obs, z * 100.0, jnp.int32(0), jax.random.PRNGKey(3))
     assert a.shape == (5, 2) and float(jnp.abs(a).max()) <= 1.0
     assert skill.mode_policy(policy, params, obs).shape == (5, 4)
@@ -162,7 +155,7 @@ def test_skill_agent_decodes_the_latents_of_a_policy_at_its_prior():
     assert (agent.name, agent.horizon, agent.action_size) == ("skill", 2, 5)
     policy = {"pi_rho": params["prior_rho"], "pi_sigma": params["prior_sigma"]}
     obs = jnp.zeros((3, 4))
-    frozen, info = agent.bind(params, policy, obs, jnp.ones((3,), bool))
+    frozen, info = agent.bind(params, obs, jnp.ones((3,), bool))
     assert info["latent_center"].shape == (5,) and info["latent_halfwidth"].shape == (5,)
     u, c = agent.sample(policy, frozen, obs, jax.random.PRNGKey(0))
     assert u.shape == (3, 5) and c.shape == (3,)
@@ -211,14 +204,14 @@ def test_skill_agents_latents_lie_inside_the_bound_and_their_density_is_the_squa
     for sm, init, lat in cases:
         params = jax.jit(init)(jax.random.PRNGKey(0))
         agent = make_skill_agent(sm)
-        frozen, info = agent.bind(params, sm.init_policy(params), obs, jnp.ones((6,), bool))
+        frozen, info = agent.bind(params, obs, jnp.ones((6,), bool))
         mean, std = sm.prior_moments(params, obs)
         np.testing.assert_allclose(frozen.bound.low, jnp.min(mean - 2 * std, 0), rtol=1e-5)
         np.testing.assert_allclose(frozen.bound.high, jnp.max(mean + 2 * std, 0), rtol=1e-5)
         np.testing.assert_allclose(info["latent_halfwidth"], frozen.bound.halfwidth)
         prior = sm.init_policy(params)
         # the prior's own moments: its samples' mean and std (the upper level at its mean)
-        z = jax.vmap(lambda k: sm.sample_policy(prior, prior, params, obs, k)[0])(
+        z = jax.vmap(lambda k: sm.sample_policy(prior, params, obs, k)[0])(
             jax.random.split(jax.random.PRNGKey(2), 4000))
         np.testing.assert_allclose(z.mean(0)[..., :lat], mean[..., :lat], atol=0.15)
         np.testing.assert_allclose(z.std(0)[..., :lat], std[..., :lat], rtol=0.1, atol=0.02)
@@ -231,7 +224,7 @@ def test_skill_agents_latents_lie_inside_the_bound_and_their_density_is_the_squa
         m = agent.mode(moved, frozen, obs)
         assert bool(jnp.all((m >= frozen.bound.low) & (m <= frozen.bound.high)))
         # the density of a squashed sample, by the change of variables
-        x, _ = sm.sample_policy(prior, prior, params, obs, jax.random.PRNGKey(5))
+        x, _ = sm.sample_policy(prior, params, obs, jax.random.PRNGKey(5))
         u, _ = agent.sample(prior, frozen, obs, jax.random.PRNGKey(5))
         y = (x - frozen.bound.center) / frozen.bound.halfwidth
         want = sm.log_prob_policy(prior, params, obs, x) - jnp.sum(

@@ -288,30 +288,6 @@ def test_the_warm_up_is_the_few_shot_fit_on_the_run_s_trajectory(skill_setup):
     assert float(trace["loss"][-1]) != float(trace["loss"][0])
 
 
-def test_the_kl_reference_is_the_warmed_up_policy_or_the_prior(skill_setup):
-    """The skill level's KL reference that init binds: the policy after the warm-up
-    (snapshot 0) with SACConfig.reference "warmup" (the default), the policy before it (the
-    prior) with "prior"; warmup_cost is the KL to the prior either way."""
-    trainer, params = skill_setup
-    hypers = [sac_hyper(trainer.agent, dataclasses.replace(SKILL_ONLINE.sac, reference=r))
-              for r in ("warmup", "prior")]
-    runs = _runs(params, 2).replace(hyper=jax.tree.map(lambda *x: jnp.stack(x), *hypers))
-    init, _ = compiled_programs(trainer)
-    state, warm = init(jnp.stack([jax.random.PRNGKey(5)] * 2), runs)
-    start = make_method("duskill", TINY_SKILL).init_policy(params, None, None)
-    moved = False
-    for ref, snap, st in zip(jax.tree.leaves(state.frozen.reference),
-                             jax.tree.leaves(state.snapshots), jax.tree.leaves(start)):
-        np.testing.assert_array_equal(np.asarray(ref)[0], np.asarray(snap)[0, 0])
-        np.testing.assert_array_equal(np.asarray(ref)[1], st)
-        moved |= not np.array_equal(np.asarray(snap)[0, 0], st)
-    assert moved  # the warm-up changed the policy: the two references differ
-    cost = np.asarray(warm["warmup_cost"])
-    assert cost[0] > 0 and cost[0] == cost[1]
-    with pytest.raises(ValueError, match="SACConfig.reference"):
-        SACConfig(reference="expert")
-
-
 def _two_frozen_runs(skill_setup, name, values):
     """One training chunk of two runs from the same key and warm-up, their SAC setting
     ``name`` at each of ``values`` and the actor frozen (actor_start past the chunk), so

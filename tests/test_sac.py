@@ -44,10 +44,9 @@ def toy_skill_model(obs_size: int, latent: int, horizon: int, hidden: int = 16):
     def dist(p, obs):
         return mod.apply({"params": p}, obs)
 
-    def sample_policy(policy, reference, params, obs, key):
-        pi, ref = dist(policy["pi"], obs), dist(reference["pi"], obs)
-        return gaussian_sample(key, pi), kl_diag_gaussian(pi.mean, pi.log_std, ref.mean,
-                                                          ref.log_std)
+    def sample_policy(policy, params, obs, key):
+        pi = dist(policy["pi"], obs)
+        return gaussian_sample(key, pi), kl_diag_gaussian(pi.mean, pi.log_std, 0.0, 0.0)
 
     def prior_moments(params, obs):
         shape = obs.shape[:-1] + (latent,)
@@ -149,7 +148,7 @@ def test_clamp_has_no_gradient_beyond_it():
     agent = make_skill_agent(model)
     params = init(jax.random.PRNGKey(0))
     obs = jax.random.normal(jax.random.PRNGKey(1), (16, 4))
-    frozen, _ = agent.bind(params, model.init_policy(params), obs, jnp.ones((16,), bool))
+    frozen, _ = agent.bind(params, obs, jnp.ones((16,), bool))
     sac = make_sac(agent, 4, SACConfig(hidden=16, depth=1, batch_size=16),
                    privileged_size=PRIV)
     b = _batch().replace(obs=obs, action=jnp.zeros((16, 2)))
@@ -158,7 +157,7 @@ def test_clamp_has_no_gradient_beyond_it():
     out = {}
     for name, by in (("far", 100.0), ("near", 2.0)):
         policy = shift_mean(prior_policy, by)
-        kl = model.sample_policy(policy, prior_policy, params, obs, jax.random.PRNGKey(4))[1]
+        kl = model.sample_policy(policy, params, obs, jax.random.PRNGKey(4))[1]
         assert (name == "far") == bool(jnp.all(kl > 100.0)) and bool(jnp.all(kl > 0.1)), kl
         s0 = sac.init(jax.random.PRNGKey(2), policy)
         s0 = s0.replace(critic=jax.tree.map(jnp.zeros_like, s0.critic))  # Q = 0 everywhere

@@ -46,20 +46,17 @@ FLAGS = {"OnlineConfig.total_env_steps": "--env-steps", "total_env_steps": "--en
          "targets_per_level": "--targets-per-level", "seeds=": "--seeds ",
          "SACConfig.": "--sac / --sweep setting "}
 
-# SACConfig's int and str fields (annotations are strings here: ``from __future__ import
+# SACConfig's int fields (annotations are strings here: ``from __future__ import
 # annotations``); every other --sac / --sweep value is a float
 _INT_SAC = frozenset(f.name for f in dataclasses.fields(SACConfig) if f.type == "int")
-_STR_SAC = frozenset(f.name for f in dataclasses.fields(SACConfig) if f.type == "str")
 
 
 def _sac_value(name: str, text: str):
-    """A --sac / --sweep value of SACConfig field ``name`` (an int for its int fields, the
-    text for its str fields, else a float); ValueError naming both if ``name`` is no per-run
-    SAC setting or ``text`` no number (SACConfig checks a str field's value)."""
+    """A --sac / --sweep value of SACConfig field ``name`` (an int for its int fields, else
+    a float); ValueError naming both if ``name`` is no per-run SAC setting or ``text`` no
+    number."""
     if name not in SWEEPABLE:
         raise ValueError(f"unknown SAC setting {name!r}; known: {', '.join(SWEEPABLE)}")
-    if name in _STR_SAC:
-        return text
     integer = name in _INT_SAC
     try:
         return int(text) if integer else float(text)

@@ -10,10 +10,9 @@ and sits behind ``stop_gradient``. Acting: every h steps the policy picks (z_rho
 from s_t; every step the decoder samples a_t.
 
 Online (Table 2): skill-level SAC over :func:`make_duskill_skill_model`, the same policy
-against a reference r of the same hierarchical layout (the priors p_rho(z_rho | s)
-p_sigma(z_sigma | z_rho), or the warmed-up policy):
+against the hierarchical prior p_rho(z_rho | s) p_sigma(z_sigma | z_rho):
 
-    KL(pi || r)(s) = KL(pi_rho || r_rho)(s) + E_{z_rho ~ pi_rho}[KL(pi_sigma || r_sigma)(z_rho)]
+    KL(pi || p)(s) = KL(pi_rho || p_rho)(s) + E_{z_rho ~ pi_rho}[KL(pi_sigma || p_sigma)(z_rho)]
 
 closed form per level, the outer expectation with the single z_rho the action uses. The
 KL is of the unsquashed latents; the decoder gets them through the skill agent's tanh
@@ -62,17 +61,17 @@ def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = N
     lr = config.latent_rho
     rho_mod, sigma_mod = model.modules["prior_rho"], model.modules["prior_sigma"]
 
-    def sample_policy(policy, reference, skill_params, obs, key):
+    def sample_policy(policy, skill_params, obs, key):
         k_rho, k_sigma = jax.random.split(key)
         pi_rho = rho_mod.apply({"params": policy["pi_rho"]}, obs)
         z_rho = pi_rho.mean + jnp.exp(pi_rho.log_std) * jax.random.normal(k_rho, pi_rho.mean.shape)
         pi_sigma = sigma_mod.apply({"params": policy["pi_sigma"]}, z_rho)
         z_sigma = pi_sigma.mean + jnp.exp(pi_sigma.log_std) * jax.random.normal(
             k_sigma, pi_sigma.mean.shape)
-        r_rho = rho_mod.apply({"params": reference["pi_rho"]}, obs)
-        r_sigma = sigma_mod.apply({"params": reference["pi_sigma"]}, z_rho)
-        kl = (kl_diag_gaussian(pi_rho.mean, pi_rho.log_std, r_rho.mean, r_rho.log_std)
-              + kl_diag_gaussian(pi_sigma.mean, pi_sigma.log_std, r_sigma.mean, r_sigma.log_std))
+        p_rho = rho_mod.apply({"params": skill_params["prior_rho"]}, obs)
+        p_sigma = sigma_mod.apply({"params": skill_params["prior_sigma"]}, z_rho)
+        kl = (kl_diag_gaussian(pi_rho.mean, pi_rho.log_std, p_rho.mean, p_rho.log_std)
+              + kl_diag_gaussian(pi_sigma.mean, pi_sigma.log_std, p_sigma.mean, p_sigma.log_std))
         return jnp.concatenate([z_rho, z_sigma], axis=-1), kl
 
     def mode_policy(policy, skill_params, obs):

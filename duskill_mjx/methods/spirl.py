@@ -218,23 +218,22 @@ def method_name(closed_loop: bool, finetune_decoder: bool) -> str:
 
 
 def make_spirl_skill_model(config: SPiRLConfig = SPiRLConfig()) -> SkillModel:
-    """SPiRL-c's :class:`duskill_mjx.agent.SkillModel` for KL-regularized SAC (Table 2).
+    """SPiRL-c's :class:`duskill_mjx.agent.SkillModel` for prior-regularized SAC (Table 2).
 
     The high-level policy {"pi"} has the prior's architecture and starts as its copy (the
-    layout of this file's few-shot policy, so the warm-up applies as is); KL(pi || r) to a
-    reference policy r of that layout (the prior: ``init_policy``) is closed form; the
-    frozen closed-loop decoder's mean action is clipped to [-1, 1].
+    layout of this file's few-shot policy, so the warm-up applies as is); KL(pi || prior)
+    is closed form; the frozen closed-loop decoder's mean action is clipped to [-1, 1].
     """
     model = make_spirl(config, closed_loop=True)
 
     def init_policy(skill_params):
         return {"pi": skill_params["prior"]}
 
-    def sample_policy(policy, reference, skill_params, obs, key):
+    def sample_policy(policy, skill_params, obs, key):
         pi = model.prior(merge_policy(skill_params, policy), obs)
-        ref = model.prior(merge_policy(skill_params, reference), obs)
+        prior = model.prior(jax.lax.stop_gradient(skill_params), obs)
         z = gaussian_sample(key, pi)
-        return z, kl_diag_gaussian(pi.mean, pi.log_std, ref.mean, ref.log_std)
+        return z, kl_diag_gaussian(pi.mean, pi.log_std, prior.mean, prior.log_std)
 
     def mode_policy(policy, skill_params, obs):
         return model.prior(merge_policy(skill_params, policy), obs).mean
