@@ -152,13 +152,26 @@ def fit_fewshot_runs(method, fewshot: FewShotConfig, params, runs: list[dict], d
     return run_params, policy, metrics
 
 
-def _run_id(domain: str, level: str, target: int, seed: int) -> int:
-    """A few-shot run's identity as one int (for its PRNG keys)."""
+def run_id(domain: str, level: str, target: int, seed: int) -> int:
+    """A few-shot run's identity as one int (for its PRNG keys): its cell, the index of
+    its target among the level's and its seed."""
     return ((parse_domain(domain) * len(suite.LEVELS) + suite.LEVELS.index(level)) * 64
             + target) * 1024 + seed
 
 
-def _run_shapes(method, runs: list[dict], demo_sets, train_sets):
+def run_keys(cfg: TableConfig, ids) -> tuple[jax.Array, jax.Array]:
+    """The PRNG keys of the few-shot runs of identities ``ids`` (:func:`run_id`, R of
+    them): their fine-tuning's, (R, 2), and their evaluation episodes', (R, E, 2) with
+    E = ``cfg.episodes``. Keys come from each run's identity, not its position in a pass,
+    so a cell's result does not depend on which other cells were computed with it."""
+    ids = jnp.asarray(ids)
+    fkeys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), i))(ids)
+    ekeys = jax.vmap(lambda i: jax.random.split(
+        jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 2), i), cfg.episodes))(ids)
+    return fkeys, ekeys
+
+
+def run_shapes(method, runs: list[dict], demo_sets, train_sets):
     """The shapes and dtypes (``jax.ShapeDtypeStruct`` leaves, leading axis R = runs) of
     the parameters and fine-tuned policies that the evaluation of ``runs`` will take: the
     method's fresh parameters (pretraining keeps their structure) and its initial policy
@@ -192,19 +205,15 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
                 runs.append(dict(cell=c, target=j, seed=s, demo=len(demo_sets) - 1,
                                  pretrain_run=c * seeds + s))
                 tasks.append(envs.make_params(target.sequence, d, list(target.omega)))
-    # Keys from each run's identity, not its position in this pass, so a cell's result does
-    # not depend on which other cells were computed with it.
-    ids = jnp.asarray([_run_id(*cells[r["cell"]], r["target"], r["seed"]) for r in runs])
-    fkeys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), i))(ids)
+    fkeys, ekeys = run_keys(cfg, [run_id(*cells[r["cell"]], r["target"], r["seed"])
+                                  for r in runs])
     E = cfg.episodes
-    ekeys = jax.vmap(lambda i: jax.random.split(
-        jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 2), i), E))(ids)
     tasks = envs.stack_params(tasks)
     # The evaluation program depends on shapes alone, known now: it compiles on a thread
     # beside the pretraining and few-shot (about a minute per method on an H100).
     eval_config = EvalConfig(max_steps=cfg.max_steps)
     program = evaluation_program_ahead(
-        env, method, *_run_shapes(method, runs, demo_sets, train_sets), tasks, ekeys,
+        env, method, *run_shapes(method, runs, demo_sets, train_sets), tasks, ekeys,
         eval_config)
 
     # --- 1. pretraining: one run per (cell, seed), unless its models are kept -----------
@@ -431,4 +440,4 @@ def run_table(cfg: TableConfig, log: Callable[[str], None] = print,
 
 
 __all__ = ["fewshot_curve", "first_trajectories", "fit_fewshot_runs", "missing_cells",
-           "pretrain_cells", "run_method", "run_table"]
+           "pretrain_cells", "run_id", "run_keys", "run_method", "run_shapes", "run_table"]
