@@ -17,6 +17,8 @@ or the same dicts before they are written) and returns a matplotlib ``Figure``;
   coloured by sub-task and of z_sigma by omega (and by domain type where the windows
   come from several). :func:`embedding_points` packs the points into the record.
 - :func:`domain_matrix_figure`: the scripted expert's domain-shift heat map.
+- :func:`generalization_figure`: the generalization run's shift curve (stages completed
+  against the swept stage's omega, a line per method, the target's omega marked).
 
 Figures are made through matplotlib's object API on an explicit Agg canvas, never
 through pyplot, so no display is needed and no global backend is changed.
@@ -458,7 +460,53 @@ def domain_matrix_figure(record: dict, *, domains: Optional[Sequence[str]] = Non
     return fig
 
 
+# ---- generalization: the shift curve -------------------------------------------------------
+
+def generalization_figure(record: dict, domain: str, *, title: str | None = None) -> Figure:
+    """The shift curve of one domain: stages completed (0..4) against the swept stage's
+    omega, a line per method (the mean over seeds of the mean over the swept stages, the
+    targets and the episodes) with the seeds' std shaded, and the few-shot target's own
+    omega (or omegas) of the swept stages marked.
+
+    Args:
+      record: ``generalization.json`` (``{"records": [...]}``) or a list of its
+        (method, domain) records, each with ``method``, ``domain`` and ``shift``.
+      domain: the domain to draw.
+      title: default "<domain>: <level> targets, stage(s) <stages> swept".
+
+    Raises:
+      ValueError: no record of ``domain``.
+    """
+    records = record["records"] if isinstance(record, dict) else list(record)
+    mine = [r for r in records if r.get("domain") == domain and r.get("shift")]
+    if not mine:
+        raise ValueError(f"generalization_figure: no record of domain {domain!r}")
+    names = [r["method"] for r in mine]
+    fig = new_figure(5.6, 3.8)
+    ax = fig.subplots()
+    for r in mine:
+        sh = r["shift"]
+        _band(ax, sh["omegas"], sh["curve"]["mean"], sh["curve"]["std"],
+              _method_color(r["method"], names), r["method"])
+    targets = sorted({w for r in mine for w in r["shift"]["target_omegas"]})
+    for i, w in enumerate(targets):
+        ax.axvline(w, color="0.25", linestyle="--", linewidth=1.1, zorder=1.5,
+                   label="few-shot target's omega" if i == 0 else None)
+    omegas = mine[0]["shift"]["omegas"]
+    ax.set_xlim(min(omegas) - 0.2, max(omegas) + 0.2)
+    ax.set_xlabel("omega of the swept stage")
+    _stage_axis(ax)
+    handles = ax.get_legend_handles_labels()[0] + [_spread_handle()]
+    ax.legend(handles=handles, loc="best", fontsize="small")
+    sh = mine[0]["shift"]
+    stages = ", ".join(str(s) for s in sh["stages"])
+    ax.set_title(title or (f"{domain}: {sh['level']} targets, stage {stages} swept"
+                           if len(sh["stages"]) == 1 else
+                           f"{domain}: {sh['level']} targets, stages {stages} each swept (mean)"))
+    return fig
+
+
 __all__ = ["METHOD_COLORS", "STAGES_LABEL", "curve_cells", "domain_matrices",
            "domain_matrix_figure", "embedding_figure", "embedding_points",
-           "fewshot_curve_figure", "fewshot_points", "figure_bytes", "learning_curves_figure",
-           "new_figure", "save_figure"]
+           "fewshot_curve_figure", "fewshot_points", "figure_bytes", "generalization_figure",
+           "learning_curves_figure", "new_figure", "save_figure"]
