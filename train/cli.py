@@ -10,6 +10,7 @@ Subcommands:
   evaluate    evaluate a few-shot folder's policies in the MJX env.
   table1      the few-shot imitation table (Table 1; Table 3 with the ablations).
   tables      one table from the cells of table runs made elsewhere (no computing).
+  generalization  held-out targets and domain shift on a Table-1 run's cached models.
   embeddings  figure and linear probes of a pretrained DuSkill's z_rho / z_sigma.
   online      one online-RL run (SAC with skill priors, or BC+SAC) on a target.
   table2      the online-RL table (Table 2, speed domain) and its learning curves.

@@ -1,7 +1,9 @@
 """The ``duskill-mjx`` commands of the few-shot tables: ``table1`` (Table 1; Table 3 with
 the ablations), ``tables`` (one table from the cells of several runs), ``embeddings``
-(the embedding figure and probes of a pretrained DuSkill) and ``reproduce`` (Tables 1-3
-and the few-shot curve in one command). :mod:`train.cli` adds them to its parser."""
+(the embedding figure and probes of a pretrained DuSkill), ``generalization`` (held-out
+targets and domain shift on a Table-1 run's models, :mod:`train.cli_generalization`) and
+``reproduce`` (Tables 1-3 and the few-shot curve in one command). :mod:`train.cli` adds
+them to its parser."""
 
 from __future__ import annotations
 
@@ -36,6 +38,7 @@ from train.cli_args import (
     lower,
     seed,
 )
+from train.cli_generalization import add_generalization_parser
 from train.embeddings import (
     OUTPUT_FILES,
     PROJECTIONS,
@@ -195,7 +198,8 @@ def cmd_reproduce(args) -> int:
 
 
 def add_table_parsers(sub) -> None:
-    """Adds ``table1``, ``tables`` and ``embeddings`` to an argparse ``subparsers`` object."""
+    """Adds ``table1``, ``tables``, ``embeddings`` and ``generalization`` to an argparse
+    ``subparsers`` object."""
     methods = list(method_names())
     tb = sub.add_parser("table1", help="few-shot imitation table (the paper's Table 1 / 3)",
                         description="For every method, domain and level: pretrain on the "
@@ -259,6 +263,7 @@ def add_table_parsers(sub) -> None:
     ts.set_defaults(func=cmd_tables)
 
     add_embeddings_parser(sub)
+    add_generalization_parser(sub)
 
 
 def add_embeddings_parser(subparsers) -> argparse.ArgumentParser:
