@@ -9,11 +9,32 @@ what the temperature weighs:
   Gaussian over env actions, started from a BC policy; the regularizer is log pi(a | s)
   (maximum entropy).
 * **skill level** (DuSkill, SPiRL-c; :func:`make_skill_agent`): the actor outputs a skill
-  latent z every h env steps, which a frozen skill decoder turns into actions; as in SPiRL
-  the regularizer is KL(pi(x | s) || p(x | s)) with the learned prior, on the unsquashed
-  latent x, and the latent the decoder gets is x bounded by a tanh (below). The policy
-  starts from the prior. A pretrained skill model offers this through a
-  :class:`SkillModel`.
+  latent z every h env steps, which a frozen skill decoder turns into actions. The actor
+  is a *residual* on the warmed-up policy (below): a Gaussian over offsets in the prior's
+  standard deviations, regularized by their KL to the unit Gaussian, and the latent the
+  decoder gets is bounded by a tanh (the latent bound, below). A pretrained skill model
+  offers this through a :class:`SkillModel`.
+
+**The residual actor** (skill level). With b(s) the warmed-up policy's latent choice
+(its mode; frozen), sigma_p(s) the prior's per-dimension standard deviation and
+u ~ N(m(s), exp(l(s))^2) the output of a new MLP (5 x 128, the paper's actor) whose last
+layer starts at zero (m = 0, l = 0),
+
+    x = b(s) + sigma_p(s) * u,   c(s) = KL(N(m, exp(l)^2) || N(0, I)),
+
+and the latent is the bounded x. c(s) equals the KL of the latent's Gaussian to
+N(b(s), sigma_p(s)^2), the prior's spread re-centred on the warm-up's choice (the KL is
+invariant under that affine map), so it is SPiRL's divergence to a unit-Gaussian prior in
+whitened coordinates. The actor starts as the warm-up, acting with the prior's spread,
+at c = 0. Why not the warmed-up policy's own Gaussian as the KL's reference: the warm-up
+(few-shot training on one trajectory) drives some latent dimensions' log-std to their
+floor (-10), so any move of their mean costs ~1e10 nats, beyond SPiRL's clamp, where the
+regularizer has no gradient; measured on an H200 (DuSkill, speed, 6 targets x 2 seeds,
+3e5 env steps), the KL to that reference reached 1e10-1e11 nats in the first 5e4 env
+steps, alpha rose past 1e3 and every run lost its warm-up's stages (2.60 -> 0.47). The
+same run with SPiRL's reference, the prior, pulled the policy back to the prior, which
+scores 0 at Level 3 (Level 3: 2.60 at the warm-up, 0.11 and 0.03 at the end for target
+KLs of 0.5 and 0.1 nats per dimension).
 
 **The latent bound** (skill level; SPiRL bounds its latents with ``2 tanh(x)`` for a
 unit-Gaussian prior). Per latent dimension i, with ``lo_i`` / ``hi_i`` the least /
@@ -29,8 +50,9 @@ posteriors the decoder was trained on at those states; for a unit-Gaussian prior
 gives SPiRL's bound (+-2). Unlike SPiRL's 2 tanh(x), which doubles small latents, this
 map is the identity to first order at c, so the prior and the warmed-up policy act as
 they did without the bound wherever their latents lie well inside it. The KL is taken on
-x, as SPiRL compares its prior on the unsquashed variable. The run's bound (centre and
-half-width) is among the trainer's warm-up metrics, so it is in the run's record.
+the unsquashed latent, as SPiRL compares its prior on the unsquashed variable. The run's
+bound (centre and half-width) is among the trainer's warm-up metrics, so it is in the
+run's record.
 
 Shapes: B = batch, S = observation size, U = SAC action size (env action size A at the
 action level; latent size Z at the skill level), A = env action size.
@@ -45,7 +67,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from duskill_mjx.nets import Gaussian, GaussianMLP, gaussian_log_prob
+from duskill_mjx.nets import Gaussian, GaussianMLP, gaussian_log_prob, kl_diag_gaussian
 
 Params = Any
 
@@ -66,8 +88,15 @@ class Agent(NamedTuple):
         states of the run (the skill level's latent bound is taken at the valid ones);
         metrics: arrays to record (the skill level's ``latent_center`` and
         ``latent_halfwidth``, (Z,) each; none at the action level).
+      actor(policy, frozen, obs (N, S), key) -> (actor params, metrics dict of scalars):
+        SAC's actor started from a method ``policy`` (BC's policy itself at the action
+        level; at the skill level the residual actor on ``policy``, its offset net drawn
+        with ``key``); metrics at the states ``obs`` (the skill level's
+        ``warmup_shift``: the mean |b(s) - mu_p(s)| / sigma_p(s) of the policy's latent
+        choice from the prior's mean, in prior standard deviations per dimension; none at
+        the action level).
       sample(actor, frozen, obs (B, S), key) -> (u (B, U), c (B,)): a reparameterized
-        action and the regularizer c(s) (log pi(u | s), or KL(pi || prior)(s)).
+        action and the regularizer c(s) (log pi(u | s), or the residual's KL).
       mode(actor, frozen, obs (B, S)) -> u (B, U): the deterministic action (evaluation).
       low_level(frozen, obs (B, S), u (B, U), k () int32 step within the decision, key)
         -> a (B, A) in [-1, 1]: the env action at each of the ``horizon`` env steps.
@@ -80,6 +109,7 @@ class Agent(NamedTuple):
     horizon: int
     action_size: int
     bind: Callable[..., Any]
+    actor: Callable[..., Any]
     sample: Callable[..., Any]
     mode: Callable[..., jax.Array]
     low_level: Callable[..., jax.Array]
@@ -124,6 +154,9 @@ def make_action_agent(actor: GaussianMLP, action_size: int) -> Agent:
     def bind(params, obs, valid):
         return params, {}
 
+    def init_actor(policy, frozen, obs, key):
+        return policy, {}
+
     def sample(actor_params, frozen, obs, key):
         return tanh_gaussian_sample(actor.apply({"params": actor_params}, obs), key)
 
@@ -136,7 +169,7 @@ def make_action_agent(actor: GaussianMLP, action_size: int) -> Agent:
     def log_prob(actor_params, frozen, obs, u):
         return tanh_gaussian_log_prob(actor.apply({"params": actor_params}, obs), u)
 
-    return Agent("action", 1, action_size, bind, sample, mode, low_level, log_prob)
+    return Agent("action", 1, action_size, bind, init_actor, sample, mode, low_level, log_prob)
 
 
 # ---- skill level -----------------------------------------------------------------------
@@ -150,27 +183,21 @@ class SkillModel(NamedTuple):
       horizon: h, env steps per skill.
       latent_size: Z.
       init_policy(skill_params) -> policy: the high-level policy, started from the prior.
-      sample_policy(policy, skill_params, obs (B, S), key) -> (z (B, Z), kl (B,)): a
-        reparameterized latent of pi(z | s) and KL(pi(. | s) || prior(. | s)) (closed form
-        where it exists, else an unbiased single-sample estimate using that z).
       mode_policy(policy, skill_params, obs (B, S)) -> z (B, Z): pi's deterministic choice.
       decode(skill_params, obs (B, S), z (B, Z), k () int32 in [0, h), key) -> a (B, A) in
         [-1, 1]: the frozen decoder's action at step k of the skill, from the current state
         (closed-loop decoders ignore k; an open-loop one would index its action sequence).
-      log_prob_policy(policy, skill_params, obs (B, S), z (B, Z)) -> (B,): log pi(z | s).
       prior_moments(skill_params, obs (B, S)) -> (mean (B, Z), std (B, Z)): the prior's
         per-dimension mean and standard deviation at each state (a hierarchical prior's
-        lower level at its upper level's mean), for the latent bound.
+        lower level at its upper level's mean), for the residual's scale and the bound.
     ``skill_params`` are never trained here (they sit behind ``stop_gradient``).
     """
 
     horizon: int
     latent_size: int
     init_policy: Callable[[Params], Params]
-    sample_policy: Callable[..., Any]
     mode_policy: Callable[..., jax.Array]
     decode: Callable[..., jax.Array]
-    log_prob_policy: Callable[..., jax.Array]
     prior_moments: Callable[..., Any]
 
 
@@ -203,6 +230,9 @@ class SkillFrozen:
 # the least half-width of a bound (a prior that is a point in some dimension)
 _MIN_HALFWIDTH = 1e-6
 
+# the residual actor's log-std range, in prior standard deviations (SAC's usual [-5, 2])
+OFFSET_LOG_STD_MIN, OFFSET_LOG_STD_MAX = -5.0, 2.0
+
 
 def latent_bound(mean: jax.Array, std: jax.Array, valid: jax.Array) -> LatentBound:
     """The bound of the module docstring from the prior's moments (N, Z) at N states, of
@@ -227,12 +257,23 @@ def unsquash(z: jax.Array, bound: LatentBound, clip: float = 1 - 1e-6):
     return bound.center + bound.halfwidth * y, jnp.sum(_log1m_tanh_sq(y), axis=-1)
 
 
-def make_skill_agent(skill_model: SkillModel) -> Agent:
-    """The skill-level (prior-regularized, SPiRL) agent over ``skill_model``, its latents
-    bounded (module docstring); its actor params are the skill model's policy (from
-    ``init_policy`` / few-shot warm-up), its ``frozen`` a :class:`SkillFrozen`. Its SAC
+def zero_last_layer(params):
+    """MLP params (flax ``Dense_<i>`` layers under one module) with the last Dense layer's
+    kernel and bias zero: a GaussianMLP that outputs mean 0 and log-std 0 everywhere."""
+    (mlp, layers), = params.items()
+    last = max(layers, key=lambda name: int(name.rsplit("_", 1)[1]))
+    return {mlp: {**layers, last: jax.tree.map(jnp.zeros_like, layers[last])}}
+
+
+def make_skill_agent(skill_model: SkillModel, hidden: int = 128, depth: int = 5) -> Agent:
+    """The skill-level agent over ``skill_model``: the residual actor of the module
+    docstring (its offset net an MLP of ``depth`` x ``hidden``, the paper's actor), its
+    latents bounded. Actor params: {"base": the method's policy (behind stop_gradient:
+    never trained), "offset": the offset net}; ``frozen`` a :class:`SkillFrozen`. Its SAC
     settings (the target KL among them) are :func:`duskill_mjx.sac.sac_hyper`'s."""
     sg = jax.lax.stop_gradient
+    Z = skill_model.latent_size
+    net = GaussianMLP(hidden, depth, Z, OFFSET_LOG_STD_MIN, OFFSET_LOG_STD_MAX)
 
     def bind(params, obs, valid):
         mean, std = skill_model.prior_moments(sg(params), obs)
@@ -240,24 +281,41 @@ def make_skill_agent(skill_model: SkillModel) -> Agent:
         return SkillFrozen(params, bound), {"latent_center": bound.center,
                                             "latent_halfwidth": bound.halfwidth}
 
-    def sample(policy, frozen, obs, key):
-        x, kl = skill_model.sample_policy(policy, sg(frozen.params), obs, key)
-        return squash(x, frozen.bound), kl
+    def init_actor(policy, frozen, obs, key):
+        offset = zero_last_layer(net.init(key, obs[:1])["params"])
+        mean, std = skill_model.prior_moments(sg(frozen.params), obs)
+        b = skill_model.mode_policy(sg(policy), sg(frozen.params), obs)
+        shift = jnp.mean(jnp.abs(b - mean) / jnp.maximum(std, _MIN_HALFWIDTH))
+        return {"base": policy, "offset": offset}, {"warmup_shift": shift}
 
-    def mode(policy, frozen, obs):
-        return squash(skill_model.mode_policy(policy, sg(frozen.params), obs), frozen.bound)
+    def parts(actor, frozen, obs):
+        """(b (B, Z), sigma_p (B, Z), offset Gaussian over u)."""
+        b = sg(skill_model.mode_policy(sg(actor["base"]), sg(frozen.params), obs))
+        std = sg(skill_model.prior_moments(sg(frozen.params), obs)[1])
+        return b, std, net.apply({"params": actor["offset"]}, obs)
+
+    def sample(actor, frozen, obs, key):
+        b, std, d = parts(actor, frozen, obs)
+        u = d.mean + jnp.exp(d.log_std) * jax.random.normal(key, d.mean.shape)
+        return squash(b + std * u, frozen.bound), kl_diag_gaussian(d.mean, d.log_std, 0.0, 0.0)
+
+    def mode(actor, frozen, obs):
+        b, std, d = parts(actor, frozen, obs)
+        return squash(b + std * d.mean, frozen.bound)
 
     def low_level(frozen, obs, z, k, key):
         return skill_model.decode(sg(frozen.params), obs, z, k, key)
 
-    def log_prob(policy, frozen, obs, z):
+    def log_prob(actor, frozen, obs, z):
+        b, std, d = parts(actor, frozen, obs)
         x, log_det = unsquash(z, frozen.bound)
-        return skill_model.log_prob_policy(policy, sg(frozen.params), obs, x) - log_det
+        u = (x - b) / std
+        return gaussian_log_prob(d, u) - jnp.sum(jnp.log(std), axis=-1) - log_det
 
-    return Agent("skill", skill_model.horizon, skill_model.latent_size, bind, sample, mode,
-                 low_level, log_prob)
+    return Agent("skill", skill_model.horizon, Z, bind, init_actor, sample, mode, low_level,
+                 log_prob)
 
 
 __all__ = ["Agent", "BOUND_STDS", "LatentBound", "SkillFrozen", "SkillModel", "latent_bound",
            "make_action_agent", "make_skill_agent", "squash", "tanh_gaussian_actor",
-           "tanh_gaussian_log_prob", "tanh_gaussian_sample", "unsquash"]
+           "tanh_gaussian_log_prob", "tanh_gaussian_sample", "unsquash", "zero_last_layer"]

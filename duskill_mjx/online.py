@@ -37,7 +37,7 @@ edge against env steps (the paper's sample-efficiency figure), and Table 2 is th
 one. Each training call keeps the policy it starts from (``OnlineState.snapshots``), and
 a last call evaluates all seven at once in 7 x ``eval_envs`` lanes beside the (then
 frozen) training envs, with the policy before the warm-up (the priors, or BC's
-pretrained policy: what the regularizer pulls towards) in ``eval_envs`` more, every
+pretrained policy) in ``eval_envs`` more, every
 policy from the same ``eval_envs`` initial states (reset keys of the run's ``eval_key``:
 a paired curve): a run is 6 x 1,000 + one evaluation length (at most 3,000) sequential
 env steps. An evaluation beside each chunk's training would make each chunk as long as
@@ -91,18 +91,17 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         whose metrics or info lack one of them fails the init's trace with a ValueError
         naming it.
       method: the Method whose ``init_policy`` / ``fewshot_loss`` give the policy and its
-        warm-up; its policy layout must be the agent's actor.
+        warm-up; ``agent.actor`` makes SAC's actor of that policy.
       agent: the method's ``online_agent()`` (or a ``duskill_mjx.agent.make_*_agent``).
       demos: DatasetStack (horizon ``method.horizon``) of the warm-up trajectories; needed
         when ``config.warmup_steps`` > 0.
 
     Returns an OnlineTrainer of pure functions (S = obs size, U = agent action size):
       init(key, run: RunInputs, demos) -> (OnlineState, warm-up metrics dict:
-        warmup_loss_first / _last, the warm-up's few-shot loss, warmup_cost, the mean
-        regularizer c(s) of the warmed-up policy at the first states (before the clamp),
-        and ``agent.bind``'s metrics: at the skill level the run's latent bound,
-        latent_center and latent_halfwidth (U,)); ``demos``: the trainer's ``demos()`` (or
-        a stack of the same shapes).
+        warmup_loss_first / _last, the warm-up's few-shot loss, and ``agent.bind``'s and
+        ``agent.actor``'s metrics: at the skill level the run's latent bound,
+        latent_center and latent_halfwidth (U,), and warmup_shift); ``demos``: the
+        trainer's ``demos()`` (or a stack of the same shapes).
       run_chunk(state, iters () int32) -> (state, metrics dict): keeps the policy the state
         holds as the next snapshot, then ``iters`` iterations; with ``iters`` 0 (the last
         call) it instead evaluates every snapshot taken and the start policy (before the
@@ -266,7 +265,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         return obs[:, :-1].reshape(-1, S), valid.reshape(-1)
 
     def init(key, run: RunInputs, demos: Optional[DatasetStack]):
-        k_warm, k_sac, k_reset, k_run, k_eval, k_cost = jax.random.split(key, 6)
+        k_warm, k_sac, k_reset, k_run, k_eval, k_actor = jax.random.split(key, 6)
         start = method.init_policy(run.params, None, None)
         hyper = default_hyper if run.hyper is None else run.hyper
         policy, warm_metrics = warmup(start, run.params, run.demo_index, k_warm, demos)
@@ -279,18 +278,22 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         lanes = lanes.replace(t=jnp.where(jnp.arange(L) < E, lanes.t, max_steps))
         frozen, bind_metrics = agent.bind(run.params, *bound_states(run, demos, lanes))
         warm_metrics.update(bind_metrics)
-        # the warmed-up policy's regularizer at the training envs' first states (the KL to
-        # the prior at the skill level: the distance the warm-up went)
-        warm_metrics["warmup_cost"] = jnp.mean(
-            agent.sample(policy, frozen, lanes.state.obs[:E], k_cost)[1])
+        # SAC's actor from the warmed-up policy, and from the one before the warm-up (its
+        # evaluation group), the parts new to both from the same key; the metrics at the
+        # training envs' first states (the skill level's warmup_shift: how far the warm-up
+        # moved the latent choice off the prior's mean)
+        first = lanes.state.obs[:E]
+        actor, actor_metrics = agent.actor(policy, frozen, first, k_actor)
+        warm_metrics.update(actor_metrics)
+        start = agent.actor(start, frozen, first, k_actor)[0]
         state = OnlineState(
-            sac=sac.init(k_sac, policy, hyper),
+            sac=sac.init(k_sac, actor, hyper),
             replay=replay_lib.init(sched.replay_capacity, example),
             lanes=lanes, key=k_run, iteration=jnp.int32(0), env_steps=jnp.int32(0),
             frozen=frozen, env_params=run.env_params,
             snapshots=jax.tree.map(
                 lambda a, b: jnp.concatenate([jnp.broadcast_to(a, (P,) + a.shape), b[None]]),
-                policy, start),
+                actor, start),
             snapshot_steps=jnp.zeros((G,), jnp.int32), calls=jnp.int32(0), eval_key=k_eval)
         return state, warm_metrics
 

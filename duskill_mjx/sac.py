@@ -3,15 +3,16 @@
 One SAC core (twin critics with Polyak-averaged targets, an actor, a temperature tuned
 towards a target) serves both agent levels of :mod:`duskill_mjx.agent`: at the action
 level (BC+SAC) the regularizer is log pi(a | s) and alpha is tuned towards
--target_entropy; at the skill level (DuSkill, SPiRL-c) it is KL(pi(x | s) || p(x | s))
-with the learned prior, as in SPiRL, and alpha is tuned towards a target divergence.
+-target_entropy; at the skill level (DuSkill, SPiRL-c) it is the residual actor's KL (to
+the prior's spread re-centred on the warmed-up policy's choice; :mod:`duskill_mjx.agent`),
+as SPiRL's KL to its prior, and alpha is tuned towards a target divergence.
 
 **Asymmetric actor-critic.** The critics read the policy's observation s and the env's
 privileged state s+ (``envs.MultiStageEnv.privileged_state``: the stage's time used, the
 speed-breach latch, the energy spent, the omega, the wind, ...), which together are
 Markov for the reward; the actor reads s alone, as the datasets and the warm-up do.
 
-**Prior-regularized SAC as SPiRL does it** (clvrai/spirl, ``prior_policies.py``,
+**KL-regularized SAC as SPiRL does it** (clvrai/spirl, ``prior_policies.py``,
 ``ac_agent.py``, ``prior_sac_agent.py``), the same settings for every method: the
 regularizer is clamped, cc(s) = clip(c(s), -max_divergence, max_divergence), with zero
 gradient beyond the clamp, wherever it enters (critic target, actor, temperature); log
@@ -88,7 +89,7 @@ class SACConfig:
     init_alpha: float = 1.0  # SPiRL: log alpha starts at 0
     target_entropy: Optional[float] = None  # action level; None: -A (the SAC paper's, -1 per
     #   action dimension)
-    target_kl_per_dim: float = 0.5  # skill level: target KL(pi || prior) per latent dimension
+    target_kl_per_dim: float = 0.5  # skill level: target KL of the residual per latent dimension
     #   in nats, times Z (SPiRL: 5 nats for 10 dimensions)
     max_divergence: float = 100.0  # SPiRL's max_divergence_range: the regularizer c(s) is
     #   clamped to +-this, with zero gradient beyond (both levels)
@@ -166,7 +167,7 @@ class SACHyper:
       init_alpha: float32 the temperature at init.
       critic_lr, actor_lr, alpha_lr: float32 Adam step sizes (alpha_lr 0: fixed temperature).
       cost_target: float32 c_target: -target_entropy at the action level, the target
-        KL(pi || prior), target_kl_per_dim x Z, at the skill level.
+        KL, target_kl_per_dim x Z, at the skill level.
       max_divergence: float32 the regularizer's clamp.
       actor_start: int32 updates before the actor and the temperature move.
       awac_beta: float32 0: the reparameterized actor update; > 0: the advantage-weighted

@@ -1,10 +1,11 @@
 """The online agents (duskill_mjx/agent.py) and the skill models DuSkill and SPiRL-c offer
-them: the tanh-Gaussian action level, the skill level's KL to the prior and log-probs, and
-its latent bound."""
+them: the tanh-Gaussian action level, the skill level's residual actor (its start, KL and
+density) and its latent bound."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from test_sac import shift_mean, shift_offset, toy_skill_model  # tests/test_sac.py
 
 from duskill_mjx.agent import (
     LatentBound,
@@ -21,9 +22,10 @@ from duskill_mjx.duskill import make_duskill
 from duskill_mjx.methods.bc import BCConfig, bc_actor, make_bc_method
 from duskill_mjx.methods.duskill import make_duskill_skill_model
 from duskill_mjx.methods.spirl import SPiRLConfig, make_spirl, make_spirl_skill_model
-from duskill_mjx.nets import Gaussian, gaussian_log_prob, kl_diag_gaussian
+from duskill_mjx.nets import Gaussian, GaussianMLP, gaussian_log_prob, kl_diag_gaussian
 
 BC_TOY = BCConfig(obs_size=4, action_size=2, hidden=64, depth=2)
+
 
 
 def test_tanh_gaussian_log_prob_matches_sampler():
@@ -41,125 +43,118 @@ def test_tanh_gaussian_log_prob_matches_sampler():
 
 KL_CFG = DuSkillConfig(hidden=16, depth=2, horizon=2, latent_rho=3, latent_sigma=2,
                        diffusion_steps=3, obs_size=4, action_size=2)
+SPIRL_CFG = SPiRLConfig(hidden=16, depth=2, latent=4, horizon=3, obs_size=4, action_size=2)
 
 
-def test_hierarchical_kl_to_prior_matches_monte_carlo():
-    model = make_duskill(KL_CFG)
-    skill = jax.jit(model.init)(jax.random.PRNGKey(0))
-    sm = make_duskill_skill_model(KL_CFG, model)
+def test_action_level_log_prob_is_its_sampler_s_density():
     obs = jax.random.normal(jax.random.PRNGKey(1), (3, 4))
-    # The policy starts as the prior: the KL is exactly 0.
-    _, kl0 = sm.sample_policy(sm.init_policy(skill), skill, obs, jax.random.PRNGKey(2))
-    np.testing.assert_allclose(kl0, 0.0, atol=1e-5)
-    # A moved policy: the single-z_rho closed form, averaged, equals a Monte-Carlo
-    # estimate of E_pi[log pi(z_rho, z_sigma | s) - log p(z_rho, z_sigma | s)].
-    leaves, tree = jax.tree.flatten(sm.init_policy(skill))
-    keys = jax.random.split(jax.random.PRNGKey(7), len(leaves))
-    policy = jax.tree.unflatten(tree, [x + 0.3 * jax.random.normal(k, x.shape)
-                                       for x, k in zip(leaves, keys)])
-    rho, sig = model.modules["prior_rho"], model.modules["prior_sigma"]
-    n = 20000
-    keys = jax.random.split(jax.random.PRNGKey(3), n)
-    kl = jax.jit(jax.vmap(lambda k: sm.sample_policy(policy, skill, obs, k)[1]))(keys)  # (n, 3)
-
-    def log_ratio(k):
-        k1, k2 = jax.random.split(k)
-        pr = rho.apply({"params": policy["pi_rho"]}, obs)
-        zr = pr.mean + jnp.exp(pr.log_std) * jax.random.normal(k1, pr.mean.shape)
-        ps = sig.apply({"params": policy["pi_sigma"]}, zr)
-        zs = ps.mean + jnp.exp(ps.log_std) * jax.random.normal(k2, ps.mean.shape)
-        qr = rho.apply({"params": skill["prior_rho"]}, obs)
-        qs = sig.apply({"params": skill["prior_sigma"]}, zr)
-        return (gaussian_log_prob(pr, zr) + gaussian_log_prob(ps, zs)
-                - gaussian_log_prob(qr, zr) - gaussian_log_prob(qs, zs))
-
-    mc = jax.jit(jax.vmap(log_ratio))(jax.random.split(jax.random.PRNGKey(4), n))
-    closed, monte = np.asarray(kl.mean(0)), np.asarray(mc.mean(0))
-    se = np.asarray(mc.std(0)) / np.sqrt(n)
-    assert np.all(closed > 0.05)  # the test is not vacuous
-    np.testing.assert_allclose(closed, monte, atol=float(4 * se.max() + 1e-3))
-    # the second level matters: dropping it breaks the agreement
-    kl_rho_only = _kl_rho(policy, skill, obs, rho)
-    assert np.max(np.abs(np.asarray(kl_rho_only) - monte)) > 4 * se.max()
-
-
-def test_policy_log_probs_match_the_closed_form_kl():
-    """log_prob_policy (the advantage-weighted update's likelihood) is the density that
-    sample_policy samples: E_pi[log pi(z | s) - log p(z | s)], both terms from
-    log_prob_policy (p: the prior as a policy), equals the closed-form KL, for DuSkill's
-    hierarchical policy and SPiRL-c's; the action level's log_prob is its sampler's."""
-    spirl_cfg = SPiRLConfig(hidden=16, depth=2, latent=4, horizon=3, obs_size=4, action_size=2)
-    cases = [(make_duskill_skill_model(KL_CFG), make_duskill(KL_CFG).init),
-             (make_spirl_skill_model(spirl_cfg), make_spirl(spirl_cfg, closed_loop=True).init)]
-    obs = jax.random.normal(jax.random.PRNGKey(1), (3, 4))
-    n = 20000
-    for sm, init in cases:
-        skill = jax.jit(init)(jax.random.PRNGKey(0))
-        prior = sm.init_policy(skill)
-        leaves, tree = jax.tree.flatten(prior)
-        keys = jax.random.split(jax.random.PRNGKey(7), len(leaves))
-        policy = jax.tree.unflatten(tree, [x + 0.3 * jax.random.normal(k, x.shape)
-                                           for x, k in zip(leaves, keys)])
-
-        def one(k):
-            z, kl = sm.sample_policy(policy, skill, obs, k)
-            return kl, (sm.log_prob_policy(policy, skill, obs, z)
-                        - sm.log_prob_policy(prior, skill, obs, z))
-
-        kl, ratio = jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(3), n))
-        closed, monte = np.asarray(kl.mean(0)), np.asarray(ratio.mean(0))
-        se = np.asarray(ratio.std(0)) / np.sqrt(n)
-        assert np.all(closed > 0.05)  # not vacuous
-        np.testing.assert_allclose(closed, monte, atol=float(4 * se.max() + 1e-3))
     agent = make_action_agent(bc_actor(BC_TOY), BC_TOY.action_size)
     actor = make_bc_method(BC_TOY).init(jax.random.PRNGKey(0))["policy"]
     a, logp = agent.sample(actor, None, obs, jax.random.PRNGKey(5))
     np.testing.assert_allclose(agent.log_prob(actor, None, obs, a), logp, rtol=1e-4, atol=1e-4)
+    assert agent.actor(actor, None, obs, jax.random.PRNGKey(0)) == (actor, {})
 
 
-def _kl_rho(policy, skill, obs, rho):
-    a = rho.apply({"params": policy["pi_rho"]}, obs)
-    b = rho.apply({"params": skill["prior_rho"]}, obs)
-    return kl_diag_gaussian(a.mean, a.log_std, b.mean, b.log_std)
+def _moved(policy, key, by=0.3):
+    leaves, tree = jax.tree.flatten(policy)
+    keys = jax.random.split(key, len(leaves))
+    return jax.tree.unflatten(tree, [x + by * jax.random.normal(k, x.shape)
+                                     for x, k in zip(leaves, keys)])
 
 
-# ---- online loop ---------------------------------------------------------------------------
+def test_residual_actor_starts_as_the_warm_up_with_the_prior_s_spread():
+    """DuSkill's and SPiRL-c's skill agents: the actor made from a (warmed-up) policy
+    chooses what the policy chooses (bounded), its samples spread by the prior's standard
+    deviations about that choice, at KL 0; warmup_shift is 0 for the prior itself and
+    positive for a moved policy; the base is the policy, kept as is."""
+    cases = [(make_duskill_skill_model(KL_CFG), make_duskill(KL_CFG).init),
+             (make_spirl_skill_model(SPIRL_CFG), make_spirl(SPIRL_CFG, closed_loop=True).init)]
+    obs = jax.random.normal(jax.random.PRNGKey(1), (6, 4))
+    for sm, init in cases:
+        params = jax.jit(init)(jax.random.PRNGKey(0))
+        agent = make_skill_agent(sm, hidden=16, depth=2)
+        frozen, _ = agent.bind(params, obs, jnp.ones((6,), bool))
+        prior = sm.init_policy(params)
+        at_prior = agent.actor(prior, frozen, obs, jax.random.PRNGKey(2))[1]
+        assert float(at_prior["warmup_shift"]) < 1e-6
+        warm = _moved(prior, jax.random.PRNGKey(7))
+        actor, metrics = agent.actor(warm, frozen, obs, jax.random.PRNGKey(2))
+        assert float(metrics["warmup_shift"]) > 0.05
+        assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(actor["base"]),
+                                                        jax.tree.leaves(warm)))
+        b = sm.mode_policy(warm, params, obs)
+        np.testing.assert_allclose(agent.mode(actor, frozen, obs), squash(b, frozen.bound),
+                                   atol=1e-6)
+        z, c = jax.vmap(lambda k: agent.sample(actor, frozen, obs, k))(
+            jax.random.split(jax.random.PRNGKey(3), 4000))
+        np.testing.assert_allclose(c, 0.0, atol=1e-6)
+        x, _ = jax.vmap(lambda zz: unsquash(zz, frozen.bound))(z)
+        std = sm.prior_moments(params, obs)[1]
+        np.testing.assert_allclose(((x - b) / std).std(0), 1.0, rtol=0.1)
+        assert bool(jnp.all((z >= frozen.bound.low) & (z <= frozen.bound.high)))
 
 
-def test_spirl_c_skill_model_starts_at_its_prior():
+def test_residual_kl_is_the_kl_to_the_prior_spread_about_the_base_and_log_prob_a_density():
+    """The residual's regularizer c = KL(N(m, e^l) || N(0, I)) equals the KL of the latent's
+    Gaussian N(b + sigma_p m, (sigma_p e^l)^2) to N(b, sigma_p^2); log_prob is a density
+    over the bounded latents (integrates to 1 on a grid of the toy's +-2 box) and is the
+    density of the sampler's latents (by the change of variables)."""
+    model, init = toy_skill_model(obs_size=4, latent=2, horizon=2)
+    params = init(jax.random.PRNGKey(0))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (1, 4))
+    agent = make_skill_agent(model, hidden=16, depth=1)
+    frozen, _ = agent.bind(params, obs, jnp.ones((1,), bool))
+    warm = shift_mean(model.init_policy(params), 0.4)
+    actor = shift_offset(agent.actor(warm, frozen, obs, jax.random.PRNGKey(2))[0], 0.3)
+    actor = {**actor, "offset": _moved(actor["offset"], jax.random.PRNGKey(4), 0.2)}
+    _, c = agent.sample(actor, frozen, obs, jax.random.PRNGKey(3))
+    net = GaussianMLP(16, 1, 2, -5.0, 2.0)
+    d = net.apply({"params": actor["offset"]}, obs)
+    b = model.mode_policy(warm, params, obs)
+    want = kl_diag_gaussian(b + d.mean, d.log_std, b, 0.0)  # sigma_p = 1 here
+    np.testing.assert_allclose(c, want, rtol=1e-5)
+    assert float(c[0]) > 0.05
+    g = jnp.linspace(-1.999, 1.999, 601)
+    zz = jnp.stack(jnp.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    logp = agent.log_prob(actor, frozen, jnp.broadcast_to(obs, (zz.shape[0], 4)), zz)
+    mass = jnp.sum(jnp.exp(logp)) * (g[1] - g[0]) ** 2
+    assert abs(float(mass) - 1.0) < 0.02
+    z, _ = agent.sample(actor, frozen, obs, jax.random.PRNGKey(5))
+    x, log_det = unsquash(z, frozen.bound)
+    u = x - b
+    np.testing.assert_allclose(agent.log_prob(actor, frozen, obs, z),
+                               gaussian_log_prob(d, u) - log_det, rtol=1e-4, atol=1e-4)
+
+
+def test_spirl_c_skill_model_decodes_bounded_actions():
     cfg = SPiRLConfig(hidden=16, depth=2, latent=4, horizon=3, obs_size=6, action_size=2)
     params = make_spirl(cfg, closed_loop=True).init(jax.random.PRNGKey(0))
     skill = make_spirl_skill_model(cfg)
     policy = skill.init_policy(params)
     obs = jax.random.normal(jax.random.PRNGKey(1), (5, 6))
-    z, kl = skill.sample_policy(policy, params, obs, jax.random.PRNGKey(2))
-    assert z.shape == (5, 4) and kl.shape == (5,)
-    np.testing.assert_allclose(np.asarray(kl), 0.0, atol=1e-6)  # pi == prior at the start
-    moved = jax.tree.map(lambda x: x + 0.1, policy)
-    assert float(skill.sample_policy(moved, params, obs, jax.random.PRNGKey(2))[1].min()) > 0
+    z = skill.mode_policy(policy, params, obs)
+    assert z.shape == (5, 4)
+    np.testing.assert_allclose(z, skill.prior_moments(params, obs)[0], atol=1e-6)
     a = skill.decode(params, obs, z * 100.0, jnp.int32(0), jax.random.PRNGKey(3))
     assert a.shape == (5, 2) and float(jnp.abs(a).max()) <= 1.0
-    assert skill.mode_policy(policy, params, obs).shape == (5, 4)
-
-
-# ---- per-run SAC settings (SACHyper) and sweeps ---------------------------------------------
 
 
 def test_skill_agent_decodes_the_latents_of_a_policy_at_its_prior():
     """DuSkill's skill agent (its Method's online_agent): latents of size
-    latent_rho + latent_sigma, KL 0 for the policy that is the prior, and env actions in
+    latent_rho + latent_sigma, KL 0 for the actor made from the prior, and env actions in
     [-1, 1] from the guided decoder."""
     model = make_duskill(KL_CFG)
     params = jax.jit(model.init)(jax.random.PRNGKey(0))
-    agent = make_skill_agent(make_duskill_skill_model(KL_CFG, model))
+    agent = make_skill_agent(make_duskill_skill_model(KL_CFG, model), hidden=16, depth=2)
     assert (agent.name, agent.horizon, agent.action_size) == ("skill", 2, 5)
     policy = {"pi_rho": params["prior_rho"], "pi_sigma": params["prior_sigma"]}
     obs = jnp.zeros((3, 4))
     frozen, info = agent.bind(params, obs, jnp.ones((3,), bool))
     assert info["latent_center"].shape == (5,) and info["latent_halfwidth"].shape == (5,)
-    u, c = agent.sample(policy, frozen, obs, jax.random.PRNGKey(0))
+    actor, _ = agent.actor(policy, frozen, obs, jax.random.PRNGKey(2))
+    u, c = agent.sample(actor, frozen, obs, jax.random.PRNGKey(0))
     assert u.shape == (3, 5) and c.shape == (3,)
-    np.testing.assert_allclose(c, 0.0, atol=1e-5)  # the policy is the prior: no KL
+    np.testing.assert_allclose(c, 0.0, atol=1e-5)
     a = agent.low_level(frozen, obs, u, jnp.int32(0), jax.random.PRNGKey(1))
     assert a.shape == (3, 2) and bool(jnp.all(jnp.abs(a) <= 1.0))
 
@@ -188,47 +183,18 @@ def test_the_bound_spans_the_prior_and_keeps_latents_inside():
     assert float(tight.halfwidth[0]) > 0 and bool(jnp.isfinite(squash(jnp.ones((1, 1)), tight)).all())
 
 
-def test_skill_agents_latents_lie_inside_the_bound_and_their_density_is_the_squashed_one():
-    """DuSkill's and SPiRL-c's skill agents: bind takes the prior's moments (SkillModel
-    .prior_moments) at the states; a policy moved far from the prior still samples and
-    chooses latents inside the bound; log_prob of a sampled latent is the density of the
-    squashed sample (the unsquashed policy density minus log |dz/dx|), and the KL is that
-    of the unsquashed latents (0 for the policy that is the prior)."""
-    spirl_cfg = SPiRLConfig(hidden=16, depth=2, latent=4, horizon=3, obs_size=4, action_size=2)
-    # (skill model, init, the latent dims whose moments are the prior's marginal ones:
-    # DuSkill's z_rho; its z_sigma's are p_sigma's at p_rho's mean)
-    cases = [(make_duskill_skill_model(KL_CFG), make_duskill(KL_CFG).init, KL_CFG.latent_rho),
-             (make_spirl_skill_model(spirl_cfg), make_spirl(spirl_cfg, closed_loop=True).init,
-              spirl_cfg.latent)]
+def test_bind_takes_the_bound_from_the_prior_s_moments():
+    """bind's bound, for DuSkill and SPiRL-c: per dimension the least / greatest of the
+    prior's mean -/+ 2 std (SkillModel.prior_moments) over the states."""
+    cases = [(make_duskill_skill_model(KL_CFG), make_duskill(KL_CFG).init),
+             (make_spirl_skill_model(SPIRL_CFG), make_spirl(SPIRL_CFG, closed_loop=True).init)]
     obs = jax.random.normal(jax.random.PRNGKey(1), (6, 4))
-    for sm, init, lat in cases:
+    for sm, init in cases:
         params = jax.jit(init)(jax.random.PRNGKey(0))
-        agent = make_skill_agent(sm)
-        frozen, info = agent.bind(params, obs, jnp.ones((6,), bool))
+        frozen, info = make_skill_agent(sm, hidden=16, depth=2).bind(
+            params, obs, jnp.ones((6,), bool))
         mean, std = sm.prior_moments(params, obs)
         np.testing.assert_allclose(frozen.bound.low, jnp.min(mean - 2 * std, 0), rtol=1e-5)
         np.testing.assert_allclose(frozen.bound.high, jnp.max(mean + 2 * std, 0), rtol=1e-5)
         np.testing.assert_allclose(info["latent_halfwidth"], frozen.bound.halfwidth)
-        prior = sm.init_policy(params)
-        # the prior's own moments: its samples' mean and std (the upper level at its mean)
-        z = jax.vmap(lambda k: sm.sample_policy(prior, params, obs, k)[0])(
-            jax.random.split(jax.random.PRNGKey(2), 4000))
-        np.testing.assert_allclose(z.mean(0)[..., :lat], mean[..., :lat], atol=0.15)
-        np.testing.assert_allclose(z.std(0)[..., :lat], std[..., :lat], rtol=0.1, atol=0.02)
-        assert float(jnp.max(jnp.abs(agent.sample(prior, frozen, obs, jax.random.PRNGKey(3))[1]))) < 1e-4
-        moved = jax.tree.map(lambda x: x + 3.0, prior)
-        for k in range(4):
-            u, kl = agent.sample(moved, frozen, obs, jax.random.PRNGKey(10 + k))
-            assert bool(jnp.all((u >= frozen.bound.low) & (u <= frozen.bound.high)))
-            assert float(kl.min()) > 0
-        m = agent.mode(moved, frozen, obs)
-        assert bool(jnp.all((m >= frozen.bound.low) & (m <= frozen.bound.high)))
-        # the density of a squashed sample, by the change of variables
-        x, _ = sm.sample_policy(prior, params, obs, jax.random.PRNGKey(5))
-        u, _ = agent.sample(prior, frozen, obs, jax.random.PRNGKey(5))
-        y = (x - frozen.bound.center) / frozen.bound.halfwidth
-        want = sm.log_prob_policy(prior, params, obs, x) - jnp.sum(
-            jnp.log1p(-jnp.tanh(y) ** 2), axis=-1)
-        np.testing.assert_allclose(agent.log_prob(prior, frozen, obs, u), want, rtol=1e-3,
-                                   atol=1e-3)
-    assert isinstance(frozen.bound, LatentBound)
+        assert isinstance(frozen.bound, LatentBound)

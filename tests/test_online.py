@@ -195,7 +195,7 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path, monkeypa
     c0, c1 = logs[1]["cost"]
     assert f"{c0:.3g}" != f"{c1:.3g}"  # (so the line tells the runs apart)
     assert f"cost {c1:.3g} [{c1:.3g}, {c1:.3g}]" in lines[0], lines[0]
-    assert any(m.startswith("warm-up run 1: ") and "warmup_cost" in m for m in full_msgs)
+    assert any(m.startswith("warm-up run 1: ") and "warmup_shift" in m for m in full_msgs)
     assert np.asarray(full.replay.size).tolist() == [24, 24]  # 3 chunks x 4 iters x 2 envs
     # train_reward: each chunk's mean reward over its 8 transitions (the replay's rows, in
     # insertion order: nothing has wrapped)
@@ -248,12 +248,18 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path, monkeypa
     assert [r["eval_score"] for r in again] == [r["eval_score"] for r in logs]
     assert again[0]["run_wall_s"] == rlogs[0]["run_wall_s"]  # the saved run's, not this call's
     monkeypatch.undo()
-    # the warm-up moved the policy off the prior (KL > 0), and the record survives a resume
-    assert all(c > 0 and np.isfinite(c) for c in logs[0]["warmup"]["warmup_cost"])
-    # snapshot 0 is the warmed-up policy, slot P the one before the warm-up: the prior
+    # the warm-up moved the policy's choice off the prior's mean, and the record survives a
+    # resume
+    assert all(c > 0 and np.isfinite(c) for c in logs[0]["warmup"]["warmup_shift"])
+    # snapshot 0's base is the warmed-up policy, slot P's the one before the warm-up: the
+    # prior; the residual starts at zero offset in both (its last layer zero)
     start = make_method("duskill", TINY_SKILL).init_policy(params, None, None)
+    (_, layers), = full.snapshots["offset"].items()
+    last = max(layers, key=lambda name: int(name.rsplit("_", 1)[1]))
+    for off in jax.tree.leaves(layers[last]):
+        assert not np.any(np.asarray(off)[:, [0, -1]])
     moved = []
-    for snap, s0 in zip(jax.tree.leaves(full.snapshots), jax.tree.leaves(start)):
+    for snap, s0 in zip(jax.tree.leaves(full.snapshots["base"]), jax.tree.leaves(start)):
         s0 = np.broadcast_to(np.asarray(s0), (2,) + s0.shape)  # both runs
         np.testing.assert_array_equal(np.asarray(snap)[:, -1], s0)
         moved.append(not np.allclose(np.asarray(snap)[:, 0], s0))
@@ -281,7 +287,7 @@ def test_the_warm_up_is_the_few_shot_fit_on_the_run_s_trajectory(skill_setup):
         steps=SKILL_ONLINE.warmup_steps, batch_size=TINY_SKILL.batch_size))
     start = method.init_policy(params, None, None)
     policy, trace = jax.jit(fit)(params, start, jnp.int32(0), jax.random.split(key, 6)[0])
-    for a, b in zip(jax.tree.leaves(policy), jax.tree.leaves(state.snapshots)):
+    for a, b in zip(jax.tree.leaves(policy), jax.tree.leaves(state.snapshots["base"])):
         np.testing.assert_allclose(np.asarray(b)[0, 0], a, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(warm["warmup_loss_first"], [trace["loss"][0]], rtol=1e-5)
     np.testing.assert_allclose(warm["warmup_loss_last"], [trace["loss"][-1]], rtol=1e-5)
@@ -457,8 +463,9 @@ class GoalBandit:
 
 
 def test_skill_level_sac_finds_the_best_latent_and_the_critics_rank_latents():
-    """Prior-regularized SAC at the paper's settings (log alpha from 0, the clamp, 0.5 nats
-    of target KL per dimension, the bounded latent) from the prior on the goal bandit:
+    """Skill-level SAC at the paper's settings (log alpha from 0, the clamp, 0.5 nats of
+    target KL per dimension, the bounded latent), the residual actor on the prior, on the
+    goal bandit:
     the deterministic policy's latent decodes to within 0.1 of each goal (it starts about
     0.5 away) and its evaluation return rises to near the best, 2. Then the trainer's
     branches from the final state (the critics' diagnostic): each latent's realized return
@@ -469,7 +476,7 @@ def test_skill_level_sac_finds_the_best_latent_and_the_critics_rank_latents():
     method = Method(name="toy", config=None, horizon=2, init=init, pretrain_loss=None,
                     init_policy=lambda params, demos=None, source=None: model.init_policy(params),
                     fewshot_loss=None, init_carry=None, act=None)
-    agent = make_skill_agent(model)
+    agent = make_skill_agent(model, hidden=32, depth=2)
     cfg = OnlineConfig(total_env_steps=2400, num_envs=8, chunk_env_steps=800,
                        updates_per_iteration=8, eval_envs=8, warmup_steps=0,
                        sac=SACConfig(hidden=32, depth=2, batch_size=64, lr=1e-3))
@@ -478,10 +485,11 @@ def test_skill_level_sac_finds_the_best_latent_and_the_critics_rank_latents():
     state, logs = run_online(trainer, jax.random.split(jax.random.PRNGKey(1), 1),
                              _runs(params), log=lambda m: None)
     one = jax.tree.map(lambda x: x[0], state)
-    # the critics read [obs, privileged, latent]; the actor is the prior's net on obs
+    # the critics read [obs, privileged, latent]; the actor's offset net reads obs
     assert one.sac.critic["Dense_0"]["kernel"].shape[-2] == 2 + 3 + 2
     goals = jnp.array([[0.5, -0.5], [-0.5, 0.5]])
-    start = jnp.tanh(agent.mode(model.init_policy(params), one.frozen, 2.0 * goals))
+    start_actor = jax.tree.map(lambda x: x[-1], one.snapshots)  # before any training
+    start = jnp.tanh(agent.mode(start_actor, one.frozen, 2.0 * goals))
     final = jnp.tanh(agent.mode(one.sac.actor, one.frozen, 2.0 * goals))
     assert float(jnp.max(jnp.abs(start - goals))) > 0.3, start
     assert float(jnp.max(jnp.abs(final - goals))) < 0.1, final

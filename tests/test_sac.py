@@ -15,7 +15,7 @@ import pytest
 
 from duskill_mjx.agent import SkillModel, make_action_agent, make_skill_agent
 from duskill_mjx.methods.bc import BCConfig, bc_actor, make_bc_method
-from duskill_mjx.nets import GaussianMLP, gaussian_log_prob, gaussian_sample, kl_diag_gaussian
+from duskill_mjx.nets import GaussianMLP
 from duskill_mjx.sac import (SACConfig, Transition, clamp_divergence, make_sac,
                              sac_hyper)
 
@@ -30,9 +30,9 @@ PRIV = 3  # the toy batches' privileged-state size
 def toy_skill_model(obs_size: int, latent: int, horizon: int, hidden: int = 16):
     """(SkillModel, init(key) -> skill params): a unit-Gaussian prior N(0, I) over a
     ``latent``-dimensional skill whose decoder plays tanh(z) (the env action is the latent,
-    squashed), a Gaussian-MLP policy started at the prior (its output layer zero: mean 0,
-    log-std 0 at every state) and the closed-form KL; no diffusion, so that SAC tests at
-    the skill level are fast. The agent's bound over this prior is SPiRL's +-2."""
+    squashed) and a Gaussian-MLP policy started at the prior (its output layer zero: mean
+    0, log-std 0 at every state); no diffusion, so that SAC tests at the skill level are
+    fast. The agent's bound over this prior is SPiRL's +-2."""
     mod = GaussianMLP(hidden, 1, latent, -5.0, 2.0)
 
     def init(key):
@@ -44,21 +44,14 @@ def toy_skill_model(obs_size: int, latent: int, horizon: int, hidden: int = 16):
     def dist(p, obs):
         return mod.apply({"params": p}, obs)
 
-    def sample_policy(policy, params, obs, key):
-        pi = dist(policy["pi"], obs)
-        return gaussian_sample(key, pi), kl_diag_gaussian(pi.mean, pi.log_std, 0.0, 0.0)
-
     def prior_moments(params, obs):
         shape = obs.shape[:-1] + (latent,)
         return jnp.zeros(shape), jnp.ones(shape)
 
     model = SkillModel(
         horizon=horizon, latent_size=latent, init_policy=lambda p: {"pi": p["start"]},
-        sample_policy=sample_policy,
         mode_policy=lambda policy, params, obs: dist(policy["pi"], obs).mean,
         decode=lambda params, obs, z, k, key: jnp.tanh(z),
-        log_prob_policy=lambda policy, params, obs, z: gaussian_log_prob(
-            dist(policy["pi"], obs), z),
         prior_moments=prior_moments)
     return model, init
 
@@ -69,6 +62,17 @@ def shift_mean(policy, by: float):
     head = out["pi"]["MLP_0"]["Dense_1"]
     latent = head["bias"].shape[0] // 2
     head["bias"] = head["bias"].at[:latent].add(by)
+    return out
+
+
+def shift_offset(actor, by: float):
+    """A residual skill actor with its offset net's mean bias moved by ``by`` in every
+    latent dimension (a KL of Z by^2 / 2 to the unit Gaussian)."""
+    out = jax.tree.map(lambda x: x, actor)
+    (mlp, layers), = out["offset"].items()
+    last = max(layers, key=lambda name: int(name.rsplit("_", 1)[1]))
+    latent = layers[last]["bias"].shape[0] // 2
+    layers[last]["bias"] = layers[last]["bias"].at[:latent].add(by)
     return out
 
 
@@ -145,7 +149,7 @@ def test_clamp_has_no_gradient_beyond_it():
                                   [-100.0, 100.0])
 
     model, init = toy_skill_model(obs_size=4, latent=2, horizon=2)
-    agent = make_skill_agent(model)
+    agent = make_skill_agent(model, hidden=16, depth=1)
     params = init(jax.random.PRNGKey(0))
     obs = jax.random.normal(jax.random.PRNGKey(1), (16, 4))
     frozen, _ = agent.bind(params, obs, jnp.ones((16,), bool))
@@ -153,13 +157,13 @@ def test_clamp_has_no_gradient_beyond_it():
                    privileged_size=PRIV)
     b = _batch().replace(obs=obs, action=jnp.zeros((16, 2)))
     update = jax.jit(sac.update)
-    prior_policy = model.init_policy(params)
+    actor0 = agent.actor(model.init_policy(params), frozen, obs, jax.random.PRNGKey(5))[0]
     out = {}
     for name, by in (("far", 100.0), ("near", 2.0)):
-        policy = shift_mean(prior_policy, by)
-        kl = model.sample_policy(policy, params, obs, jax.random.PRNGKey(4))[1]
-        assert (name == "far") == bool(jnp.all(kl > 100.0)) and bool(jnp.all(kl > 0.1)), kl
-        s0 = sac.init(jax.random.PRNGKey(2), policy)
+        actor = shift_offset(actor0, by)
+        kl = agent.sample(actor, frozen, obs, jax.random.PRNGKey(4))[1]
+        np.testing.assert_allclose(kl, 2 * by ** 2 / 2, rtol=1e-5)  # Z by^2 / 2
+        s0 = sac.init(jax.random.PRNGKey(2), actor)
         s0 = s0.replace(critic=jax.tree.map(jnp.zeros_like, s0.critic))  # Q = 0 everywhere
         s1, m = update(s0, frozen, b, jax.random.PRNGKey(3))
         out[name] = (s0, s1, m)
@@ -169,9 +173,10 @@ def test_clamp_has_no_gradient_beyond_it():
     assert float(s1.log_alpha) > float(s0.log_alpha)
     s0, s1, m = out["near"]
     assert not _same(s1.actor, s0.actor) and float(m["clamped"]) == 0.0
-    mean = lambda p: model.mode_policy(p, params, obs)  # noqa: E731
-    # pulled towards the prior's mean, 0
+    # pulled towards the base's choice (the prior's mean, 0); the base is never trained
+    mean = lambda a: agent.mode(a, frozen, obs)  # noqa: E731
     assert float(jnp.mean(jnp.abs(mean(s1.actor)))) < float(jnp.mean(jnp.abs(mean(s0.actor))))
+    assert _same(s1.actor["base"], s0.actor["base"])
     np.testing.assert_allclose(frozen.bound.halfwidth, [2.0, 2.0])  # SPiRL's bound
 
 

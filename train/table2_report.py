@@ -219,7 +219,7 @@ def settings_note(online: dict, swept=()) -> str:
 
 def _start_note(records: list[dict], levels) -> str:
     """A line with each method's policy before the warm-up (the priors, or BC's pretrained
-    policy; what the regularizer pulls towards), per level."""
+    policy), per level."""
     parts = [f"{r['column']} {ROW_NAMES.get(lv, lv)} "
              f"{fmt_mean_std(r['levels'][lv]['start']['mean'], r['levels'][lv]['start']['std'])}"
              for r in records for lv in levels]

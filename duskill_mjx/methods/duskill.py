@@ -9,14 +9,10 @@ so the gradient reaches the policy). The skill model is an argument that is neve
 and sits behind ``stop_gradient``. Acting: every h steps the policy picks (z_rho, z_sigma)
 from s_t; every step the decoder samples a_t.
 
-Online (Table 2): skill-level SAC over :func:`make_duskill_skill_model`, the same policy
-against the hierarchical prior p_rho(z_rho | s) p_sigma(z_sigma | z_rho):
-
-    KL(pi || p)(s) = KL(pi_rho || p_rho)(s) + E_{z_rho ~ pi_rho}[KL(pi_sigma || p_sigma)(z_rho)]
-
-closed form per level, the outer expectation with the single z_rho the action uses. The
-KL is of the unsquashed latents; the decoder gets them through the skill agent's tanh
-bound (:mod:`duskill_mjx.agent`).
+Online (Table 2): skill-level SAC over :func:`make_duskill_skill_model`, the residual
+actor of :mod:`duskill_mjx.agent` on the warmed-up policy's choice [z_rho, z_sigma], in the
+standard deviations of the hierarchical prior p_rho(z_rho | s) p_sigma(z_sigma | z_rho)
+(p_sigma at p_rho's mean), bounded by the skill agent's tanh.
 """
 
 from __future__ import annotations
@@ -31,7 +27,6 @@ from duskill_mjx.agent import SkillModel, make_skill_agent
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.duskill import DuSkill, make_duskill
 from duskill_mjx.method import Method
-from duskill_mjx.nets import gaussian_log_prob, kl_diag_gaussian
 
 
 def init_duskill_policy(skill_params):
@@ -54,25 +49,12 @@ def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = N
     The policy is the few-shot policy (:func:`init_duskill_policy`'s layout, so its warm-up
     applies as is); ``decode`` is the guided diffusion decoder (``sample_steps``: static
     override of the sampler's steps; None: ``config.sample_steps``, the full K-step DDPM);
-    ``prior_moments`` are p_rho's at s and p_sigma's at p_rho's mean (for the agent's
-    latent bound).
+    ``prior_moments`` are p_rho's at s and p_sigma's at p_rho's mean (the agent's residual
+    scale and latent bound).
     """
     model = make_duskill(config) if model is None else model
     lr = config.latent_rho
     rho_mod, sigma_mod = model.modules["prior_rho"], model.modules["prior_sigma"]
-
-    def sample_policy(policy, skill_params, obs, key):
-        k_rho, k_sigma = jax.random.split(key)
-        pi_rho = rho_mod.apply({"params": policy["pi_rho"]}, obs)
-        z_rho = pi_rho.mean + jnp.exp(pi_rho.log_std) * jax.random.normal(k_rho, pi_rho.mean.shape)
-        pi_sigma = sigma_mod.apply({"params": policy["pi_sigma"]}, z_rho)
-        z_sigma = pi_sigma.mean + jnp.exp(pi_sigma.log_std) * jax.random.normal(
-            k_sigma, pi_sigma.mean.shape)
-        p_rho = rho_mod.apply({"params": skill_params["prior_rho"]}, obs)
-        p_sigma = sigma_mod.apply({"params": skill_params["prior_sigma"]}, z_rho)
-        kl = (kl_diag_gaussian(pi_rho.mean, pi_rho.log_std, p_rho.mean, p_rho.log_std)
-              + kl_diag_gaussian(pi_sigma.mean, pi_sigma.log_std, p_sigma.mean, p_sigma.log_std))
-        return jnp.concatenate([z_rho, z_sigma], axis=-1), kl
 
     def mode_policy(policy, skill_params, obs):
         z_rho = rho_mod.apply({"params": policy["pi_rho"]}, obs).mean
@@ -82,12 +64,6 @@ def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = N
     def decode(skill_params, obs, z, k, key):
         return model.decode(skill_params, obs, z[..., :lr], z[..., lr:], key, steps=sample_steps)
 
-    def log_prob_policy(policy, skill_params, obs, z):
-        z_rho = z[..., :lr]
-        pi_rho = rho_mod.apply({"params": policy["pi_rho"]}, obs)
-        pi_sigma = sigma_mod.apply({"params": policy["pi_sigma"]}, z_rho)
-        return gaussian_log_prob(pi_rho, z_rho) + gaussian_log_prob(pi_sigma, z[..., lr:])
-
     def prior_moments(skill_params, obs):
         # p_rho(. | s), and p_sigma(. | z_rho) at p_rho's mean
         p_rho = rho_mod.apply({"params": skill_params["prior_rho"]}, obs)
@@ -96,8 +72,7 @@ def make_duskill_skill_model(config: DuSkillConfig, model: Optional[DuSkill] = N
                 jnp.exp(jnp.concatenate([p_rho.log_std, p_sigma.log_std], axis=-1)))
 
     return SkillModel(config.horizon, config.latent_rho + config.latent_sigma,
-                      init_duskill_policy, sample_policy, mode_policy, decode, log_prob_policy,
-                      prior_moments)
+                      init_duskill_policy, mode_policy, decode, prior_moments)
 
 
 def make_duskill_method(config: DuSkillConfig = DuSkillConfig(), *, name: str = "DuSkill",

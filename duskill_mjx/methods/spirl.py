@@ -42,7 +42,7 @@ import jax.numpy as jnp
 from duskill_mjx.agent import SkillModel, make_skill_agent
 from duskill_mjx.config import is_number, is_positive_int
 from duskill_mjx.method import Method
-from duskill_mjx.nets import (MLP, Gaussian, GaussianMLP, gaussian_log_prob, gaussian_sample,
+from duskill_mjx.nets import (MLP, Gaussian, GaussianMLP, gaussian_sample,
                              kl_diag_gaussian)
 
 Params = Dict[str, Any]
@@ -218,22 +218,17 @@ def method_name(closed_loop: bool, finetune_decoder: bool) -> str:
 
 
 def make_spirl_skill_model(config: SPiRLConfig = SPiRLConfig()) -> SkillModel:
-    """SPiRL-c's :class:`duskill_mjx.agent.SkillModel` for prior-regularized SAC (Table 2).
+    """SPiRL-c's :class:`duskill_mjx.agent.SkillModel` for skill-level SAC (Table 2).
 
     The high-level policy {"pi"} has the prior's architecture and starts as its copy (the
-    layout of this file's few-shot policy, so the warm-up applies as is); KL(pi || prior)
-    is closed form; the frozen closed-loop decoder's mean action is clipped to [-1, 1].
+    layout of this file's few-shot policy, so the warm-up applies as is); the residual
+    actor's base is its mean, its scale the prior's std; the frozen closed-loop decoder's
+    mean action is clipped to [-1, 1].
     """
     model = make_spirl(config, closed_loop=True)
 
     def init_policy(skill_params):
         return {"pi": skill_params["prior"]}
-
-    def sample_policy(policy, skill_params, obs, key):
-        pi = model.prior(merge_policy(skill_params, policy), obs)
-        prior = model.prior(jax.lax.stop_gradient(skill_params), obs)
-        z = gaussian_sample(key, pi)
-        return z, kl_diag_gaussian(pi.mean, pi.log_std, prior.mean, prior.log_std)
 
     def mode_policy(policy, skill_params, obs):
         return model.prior(merge_policy(skill_params, policy), obs).mean
@@ -241,15 +236,12 @@ def make_spirl_skill_model(config: SPiRLConfig = SPiRLConfig()) -> SkillModel:
     def decode(skill_params, obs, z, k, key):
         return jnp.clip(model.decode(skill_params, obs, z), -1.0, 1.0)
 
-    def log_prob_policy(policy, skill_params, obs, z):
-        return gaussian_log_prob(model.prior(merge_policy(skill_params, policy), obs), z)
-
     def prior_moments(skill_params, obs):
         prior = model.prior(jax.lax.stop_gradient(skill_params), obs)
         return prior.mean, jnp.exp(prior.log_std)
 
-    return SkillModel(config.horizon, config.latent, init_policy, sample_policy, mode_policy,
-                      decode, log_prob_policy, prior_moments)
+    return SkillModel(config.horizon, config.latent, init_policy, mode_policy, decode,
+                      prior_moments)
 
 
 def make_spirl_method(config: SPiRLConfig = SPiRLConfig(), *, closed_loop: bool,
