@@ -209,13 +209,18 @@ def test_tiny_run_on_a_table1_folder(table1_run, tmp_path, monkeypatch, expert_c
         return got.replace(stages_completed=jax.numpy.full_like(got.stages_completed, 4))
 
     monkeypatch.setattr(datasets, "cached_collector", lambda env, config: all_succeed)
+    tasks = []
+    real_evaluate = gen.evaluate_runs
+    monkeypatch.setattr(gen, "evaluate_runs", lambda env, method, params, policy, task, *a, **k:
+                        tasks.append(jax.device_get(task)) or real_evaluate(
+                            env, method, params, policy, task, *a, **k))
     models = models_path(t1, "bc", "speed", "source")
     files = [os.path.join(r, f) for r, _, fs in os.walk(models) for f in fs]
     digest = {f: sha256_file(f) for f in files}
     cfg = GeneralizationConfig(
         table1=t1, data=data, out=out, methods=("bc",), domains=("speed",), levels=("source",),
         orders=ORDERS, demos_per_target=1, demo_spares=0, demo_max_steps=COLLECTOR.max_steps,
-        shift_targets=1, shift_stages=(2,), shift_omegas=(0.0, 4.0))
+        shift_targets=1, shift_stages=(2,), shift_omegas=(0.5, 4.0))
     record = gen.run_generalization(cfg, log=lambda m: None, env=mjx_env,
                                     collector_config=COLLECTOR)
 
@@ -226,6 +231,15 @@ def test_tiny_run_on_a_table1_folder(table1_run, tmp_path, monkeypatch, expert_c
         for e in mf.read_manifest(gen.heldout_root(cfg))["datasets"])
     assert names == sorted([f"{t.sequence}_5-5-5-5" for t in suite.configs("source", "fewshot")]
                            + [f"{o}_4-4-4-4" for o in ORDERS])
+    # every evaluation's task: each held-out target of each seed, then the shifted target
+    (task,) = tasks
+    played = sorted((envs.sequence_name(q), tuple(map(float, w)))
+                    for q, w in zip(task.sequence, task.omega))
+    first = suite.configs("source", "fewshot")[0]
+    held = [t for ts in heldout.heldout_targets("source", ORDERS).values() for t in ts]
+    assert played == sorted([(t.sequence, t.omega) for t in held] * 2 + [
+        (first.sequence, (4.0, w, 4.0, 4.0)) for w in (0.5, 4.0)] * 2)
+    assert not np.any(task.domain)  # speed
     # Table 1's models, loaded and not pretrained again (nor touched)
     assert loads == [(t1, "bc", "speed", "source")]
     assert files and digest == {f: sha256_file(f) for f in files}
@@ -241,7 +255,7 @@ def test_tiny_run_on_a_table1_folder(table1_run, tmp_path, monkeypatch, expert_c
         counts = h["stages"]["by_position"]  # per-stage outcomes: every stage has one fate
         assert sum(g["stages"] for g in counts.values()) == 4 * len(targets) * 2
     sh = rec["shift"]
-    assert (sh["level"], sh["stages"], sh["omegas"]) == ("source", [2], [0.0, 4.0])
+    assert (sh["level"], sh["stages"], sh["omegas"]) == ("source", [2], [0.5, 4.0])
     assert sh["targets"] == [suite.configs("source", "fewshot")[0].name]
     assert sh["target_omegas"] == [4.0]
     assert np.asarray(sh["per_stage"]["2"]["per_seed"]).shape == (2, 2)
@@ -270,7 +284,7 @@ def test_tiny_run_on_a_table1_folder(table1_run, tmp_path, monkeypatch, expert_c
     monkeypatch.setattr(gen, "make_demos", lambda *a, **k: None)
     args = ["--table1", t1, "--data", data, "--out", out, "--methods", "bc", "--domains",
             "speed", "--levels", "source", "--orders", *ORDERS, "--demos-per-target", "1",
-            "--shift-targets", "1", "--shift-stages", "2", "--shift-omegas", "0", "4"]
+            "--shift-targets", "1", "--shift-stages", "2", "--shift-omegas", "0.5", "4"]
     _, err = _run_cli(args, capsys)
     assert "generalization.md exists; pass --overwrite" in err
     os.remove(os.path.join(out, "generalization.json"))
@@ -278,7 +292,7 @@ def test_tiny_run_on_a_table1_folder(table1_run, tmp_path, monkeypatch, expert_c
     again = _json(os.path.join(out, "generalization.json"))
     assert again["records"] == json.loads(json.dumps(record["records"]))
     # other settings than the cached record's, or than its demonstrations': refused first
-    _, err = _run_cli(args[:-2] + ["0", "2", "4", "--overwrite"], capsys)
+    _, err = _run_cli(args[:-2] + ["0.5", "2", "4", "--overwrite"], capsys)
     assert "was computed under other settings (shift differ)" in err
     _, err = _run_cli(args + ["--demos-seed", "1", "--overwrite"], capsys)
     assert "--demos-seed 0" in err and len(err.splitlines()) == 1
