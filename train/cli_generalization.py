@@ -101,7 +101,7 @@ def add_generalization_parser(sub) -> argparse.ArgumentParser:
         "evaluated while one stage's omega sweeps 0 to 8 (each swept stage on its own). "
         "Table 1's settings are read from its cells. Writes OUT/"
         f"{REPORT_NAME}.{{md,json}} and a shift plot per domain; each (method, domain) "
-        "record is cached in OUT/cells and reused by a rerun.")
+        "record is cached in OUT/records and reused by a rerun.")
     g.add_argument("--table1", required=True,
                    help="a `duskill-mjx table1` output folder (its cells/ and models/)")
     g.add_argument("--data", required=True, help="the dataset folder that Table 1 ran on")

@@ -24,7 +24,7 @@ Table 1's settings (seeds, first seed, pretraining steps, the method's config, f
 schedule, episodes and cap) are read from its cells, and every cell and its models are
 checked as ``table1`` checks what it reuses (:func:`train.cells.check_cached_cell`, the
 models' :func:`train.cells.pretrain_identity`). Each (method, domain) record is cached as
-``OUT/cells/<method>/<domain>.json`` with what it was computed from
+``OUT/records/<method>/<domain>.json`` with what it was computed from
 (:func:`record_protocol`): a rerun reuses the records of the same protocol and refuses the
 others before any work. The settings are :mod:`train.generalization_config`'s, the report
 files :mod:`train.generalization_report`'s.
@@ -242,7 +242,7 @@ def record_protocol(cfg: GeneralizationConfig, tcfg: TableConfig, name: str, met
 
 
 def missing_records(cfg: GeneralizationConfig, tcfgs: dict) -> dict[str, list[str]]:
-    """Each method's domains that ``OUT/cells`` holds no record of yet, after checking every
+    """Each method's domains that ``OUT/records`` holds no record of yet, after checking every
     cached one against this run's :func:`record_protocol`.
 
     Raises:
@@ -288,7 +288,8 @@ def check_inputs(cfg: GeneralizationConfig) -> tuple[dict, dict]:
 # ---- one method's pass -------------------------------------------------------------------------
 
 def _heldout_keys(tcfg: TableConfig, runs: list[dict]) -> tuple[jax.Array, jax.Array]:
-    """The held-out runs' keys, from each run's identity (domain, level, target, seed)."""
+    """The held-out runs' keys, from each run's identity (domain, level, target, seed):
+    their fine-tuning's, (R, 2), and their episodes', (R, E, 2)."""
     ids = jnp.asarray(np.asarray([zlib.crc32(
         f"{r['domain']}/{r['level']}/{r['target'].name}/{r['seed']}".encode()) for r in runs],
         np.uint32))

@@ -1,7 +1,7 @@
 """What a generalization run computes (:class:`GeneralizationConfig`, the
 ``duskill-mjx generalization`` flags) and where it keeps it: the held-out targets'
 demonstrations in ``OUT/heldout/`` (a dataset root), one record per (method, domain) in
-``OUT/cells/<method>/<domain>.json``, the report files in ``OUT``
+``OUT/records/<method>/<domain>.json``, the report files in ``OUT``
 (:mod:`train.generalization`, :mod:`train.generalization_report`)."""
 
 from __future__ import annotations
@@ -96,7 +96,7 @@ def heldout_root(cfg: GeneralizationConfig) -> str:
 
 
 def record_path(out: str, method: str, domain: str) -> str:
-    return os.path.join(out, "cells", method.lower(), f"{domain}.json")
+    return os.path.join(out, "records", method.lower(), f"{domain}.json")
 
 
 def demo_targets(cfg: GeneralizationConfig) -> dict[str, tuple[suite.TaskConfig, ...]]:
