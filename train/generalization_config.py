@@ -25,7 +25,7 @@ class GeneralizationConfig:
 
     table1: str  # a Table-1 run's output folder (its cells/ and models/)
     data: str  # the dataset root that Table 1 ran on
-    out: str  # output folder: heldout/ (the demonstrations), cells/, the report files
+    out: str  # output folder: heldout/ (the demonstrations), records/, the report files
     methods: tuple[str, ...] = TABLE1_METHODS
     domains: tuple[str, ...] = DOMAINS
     levels: tuple[str, ...] = suite.LEVELS  # the levels of the held-out targets
