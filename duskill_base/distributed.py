@@ -26,8 +26,11 @@ Open MPI run (``mpirun``, ``OMPI_COMM_WORLD_SIZE`` > 1) is detected as JAX detec
 (``jax.distributed.initialize()`` with no arguments). CPU collectives go through gloo.
 
 After joining, the mesh of :mod:`duskill_base.lanes` spans every process's devices: the
-dataset suite and the evaluations run their lanes over all of them, process 0 alone
-writes files (:func:`on_main`), and every process returns the same results.
+dataset suite and the evaluations run their lanes over all of them, pretraining its seeds
+and online RL its runs; process 0 alone writes files (:func:`on_main`) and reads
+checkpoints back (the others get its arrays through :func:`from_main`), process 0 alone
+logs and draws progress bars (:mod:`duskill_base.progress`), and every process returns
+the same results.
 
 Try it on one machine, N processes with D forced CPU devices each::
 
@@ -291,11 +294,18 @@ def barrier(name: str, timeout: Optional[float] = None) -> None:
                            f"{str(e).strip()[:300]}") from None
 
 
+# Errors of process 0's work that the others raise as they are (same type, same message):
+# bad input or a missing or existing file, which a command turns into its one-line error on
+# every process alike.
+_SHARED_ERRORS = (ValueError, FileNotFoundError, FileExistsError)
+
+
 def on_main(name: str, work: Callable[[], Any], timeout: Optional[float] = None) -> Any:
     """``work()`` on process 0 alone (the host side: files, manifests), its JSON-able result
-    returned on every process. An error of ``work`` is raised on process 0 and, as a
-    RuntimeError naming it, on every other one; these wait for at most ``timeout``
-    (default :func:`timeout_s`) seconds."""
+    returned on every process. An error of ``work`` is raised on process 0 and on every
+    other one: a ValueError, FileNotFoundError or FileExistsError (or a subclass) as that
+    type with its message, any other as a RuntimeError naming it. The others wait for at
+    most ``timeout`` (default :func:`timeout_s`) seconds."""
     if jax.process_count() == 1:
         return work()
     key = _key(name)
@@ -303,7 +313,9 @@ def on_main(name: str, work: Callable[[], Any], timeout: Optional[float] = None)
         try:
             value = work()
         except BaseException as e:
-            _client().key_value_set(key, json.dumps({"error": f"{type(e).__name__}: {e}"}))
+            shared = next((k.__name__ for k in _SHARED_ERRORS if isinstance(e, k)), None)
+            _client().key_value_set(key, json.dumps({"error": f"{type(e).__name__}: {e}",
+                                                     "type": shared, "message": str(e)}))
             raise
         _client().key_value_set(key, json.dumps({"value": value}))
         return value
@@ -315,8 +327,31 @@ def on_main(name: str, work: Callable[[], Any], timeout: Optional[float] = None)
                            f"within {wait:g} s: {type(e).__name__}: {str(e).strip()[:300]}"
                            ) from None
     if "error" in record:
+        shared = {k.__name__: k for k in _SHARED_ERRORS}.get(record.get("type"))
+        if shared is not None:
+            raise shared(record["message"])
         raise RuntimeError(f"process 0 failed in {name!r}: {record['error']}")
     return record["value"]
+
+
+def from_main(tree):
+    """Process 0's values of ``tree`` (numpy arrays of the same shapes and dtypes on every
+    process; what the others pass is ignored) on every process, bit for bit: each leaf goes
+    as its bytes, summed as integers with the others' zeros, so that -0.0 and NaN payloads
+    come through as they are (a float sum would turn -0.0 into 0.0). In a run of one
+    process: the tree as numpy arrays."""
+    leaves, treedef = jax.tree.flatten(tree)
+    arrays = [np.ascontiguousarray(x) for x in leaves]
+    if jax.process_count() == 1:
+        return treedef.unflatten(arrays)
+    from jax.experimental import multihost_utils
+
+    sent = [i for i, a in enumerate(arrays) if a.size]
+    raw = multihost_utils.broadcast_one_to_all([arrays[i].reshape(-1).view(np.uint8)
+                                                for i in sent])
+    for i, r in zip(sent, raw):
+        arrays[i] = np.asarray(r).view(arrays[i].dtype).reshape(arrays[i].shape)
+    return treedef.unflatten(arrays)
 
 
 # ---- the local launcher ---------------------------------------------------------------
@@ -468,8 +503,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                   timeout=args.timeout, heartbeat=args.heartbeat_timeout, grace=args.grace)
 
 
-__all__ = ["Settings", "barrier", "initialize_from_env", "is_main", "launch", "on_main",
-           "process_env", "settings_from_env", "timeout_s"]
+__all__ = ["Settings", "barrier", "from_main", "initialize_from_env", "is_main", "launch",
+           "on_main", "process_env", "settings_from_env", "timeout_s"]
 
 
 if __name__ == "__main__":

@@ -1,7 +1,10 @@
 """Progress for long jobs, through tqdm: bars with an ETA on stderr, drawn only where
 stderr is a terminal, and log lines printed above them. Every layer's long loop (dataset
 rounds, pretraining, few-shot and online chunks, video frames) draws its bar with
-:func:`bar`; the CLI adds :func:`redrawing` and :func:`working` for single long calls."""
+:func:`bar`; the CLI adds :func:`redrawing` and :func:`working` for single long calls.
+
+In a run of several processes (:mod:`duskill_base.distributed`) only process 0 prints and
+draws: the others run the same loops, and their lines would repeat its own."""
 
 from __future__ import annotations
 
@@ -10,11 +13,20 @@ import sys
 import threading
 from typing import Iterator, Optional
 
+import jax
 from tqdm import tqdm
 
 
+def silent() -> bool:
+    """Whether this is a process other than 0 of a run of several. Asked of jax.distributed
+    first, which starts no backend: a log line before the processes join must not."""
+    return jax.distributed.is_initialized() and jax.process_index() != 0
+
+
 def log(message: str) -> None:
-    """Prints a line of a command's log above any progress bar."""
+    """Prints a line of a command's log above any progress bar (on process 0 alone)."""
+    if silent():
+        return
     tqdm.write(str(message), file=sys.stdout)
     sys.stdout.flush()
 
@@ -22,9 +34,9 @@ def log(message: str) -> None:
 def bar(total: Optional[int] = None, desc: str = "", unit: str = "it", initial: int = 0,
         **kw) -> tqdm:
     """A tqdm progress bar on stderr with its ETA, drawn only where stderr is a terminal
-    (``disable=None``)."""
-    return tqdm(total=total, desc=desc, unit=unit, initial=initial, disable=None,
-                dynamic_ncols=True, **kw)
+    (``disable=None``), and on process 0 alone."""
+    return tqdm(total=total, desc=desc, unit=unit, initial=initial,
+                disable=True if silent() else None, dynamic_ncols=True, **kw)
 
 
 @contextlib.contextmanager
@@ -60,4 +72,4 @@ def working(desc: str) -> Iterator[tqdm]:
         yield b
 
 
-__all__ = ["bar", "log", "redrawing", "working"]
+__all__ = ["bar", "log", "redrawing", "silent", "working"]
