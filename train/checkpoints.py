@@ -22,6 +22,14 @@ A step is sealed on a thread once orbax has written it, while the run goes on: t
 are read back once (about a second per GB), and loading reads them once more. A step's meta
 names the format (``checkpoint_format``), so that a step a kill left unsealed is told
 from one written without digests: the first is dropped on resume, the second refused.
+
+In a run of several processes (:mod:`duskill_base.distributed`) every process makes the
+same calls, and process 0 alone touches the folder: a save gathers the state onto the
+hosts (:func:`duskill_base.lanes.to_host`) and process 0 writes and seals it, the others
+waiting for its seal at the next save and at :meth:`Checkpoints.close`; process 0 reads,
+verifies and restores, and the others get its steps and metas (JSON) and its arrays
+(:func:`duskill_base.distributed.from_main`), placed as their target's. An error of
+process 0 (a damaged file) is raised on every process with its message.
 """
 
 from __future__ import annotations
@@ -38,11 +46,15 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from duskill_base import distributed
 from duskill_base.files import jsonable, read_json, sha256_file, write_json
+from duskill_base.lanes import to_host
 
 SEAL = "digests.json"
 SEAL_FORMAT = "duskill-mjx-digests-v1"
 FORMAT_KEY = "checkpoint_format"  # in a Checkpoints step's meta: SEAL_FORMAT
+# orbax on process 0 alone: its barriers then wait for no other process
+_ALONE = ocp.options.MultiprocessingOptions(primary_host=0, active_processes={0})
 
 
 def _listed(folder: str) -> list[str]:
@@ -80,7 +92,7 @@ def nonfinite_leaves(tree) -> list[str]:
     floats = [(p, x) for p, x in _flat(tree) if jnp.issubdtype(_dtype(x), jnp.inexact)]
     if not floats:
         return []
-    flags = jax.device_get(_all_finite([x for _, x in floats]))
+    flags = to_host(_all_finite([x for _, x in floats]))
     return [p for (p, _), ok in zip(floats, flags) if not bool(ok)]
 
 
@@ -145,10 +157,11 @@ def _one_line(e: BaseException) -> str:
 
 
 def tree_digest(tree) -> str:
-    """sha256 of a pytree's leaves: each one's path, dtype, shape and bytes (host copies)."""
+    """sha256 of a pytree's leaves: each one's path, dtype, shape and bytes (host copies;
+    arrays spread over processes are gathered, so call it on every process)."""
     h = hashlib.sha256()
-    for p, x in _flat(tree):
-        a = np.asarray(jax.device_get(x))
+    for p, x in _flat(to_host(tree)):
+        a = np.asarray(x)
         h.update(f"{p}|{a.dtype.str}|{a.shape}|".encode())
         h.update(np.ascontiguousarray(a).tobytes())
     return h.hexdigest()
@@ -178,28 +191,83 @@ def shown(diffs: list[str], most: int = 3) -> str:
                                       else "")
 
 
+def _several() -> bool:
+    return jax.process_count() > 1
+
+
+def _on_main(name: str, work: Callable[[], Any]) -> Any:
+    """``work()`` on process 0 alone, its JSON-able result returned on every process (just
+    ``work()`` in a run of one); its ValueError (a damaged file) or FileNotFoundError is
+    raised on every process with its message (:func:`duskill_base.distributed.on_main`)."""
+    return distributed.on_main(f"checkpoint {name}", work)
+
+
+def _host_like(target):
+    """Zeros of ``target``'s shapes and dtypes (arrays or ShapeDtypeStructs): numpy arrays,
+    which orbax restores numpy arrays into."""
+    return jax.tree.map(lambda t: np.zeros(t.shape, t.dtype), target)
+
+
+def _check_like(tree, target, where: str) -> None:
+    """Raises ValueError naming ``where`` if a restored leaf's shape or dtype is not its
+    target's (the bytes that :func:`distributed.from_main` sends must match)."""
+    for (p, x), (_, t) in zip(_flat(tree), _flat(target)):
+        if np.shape(x) != tuple(t.shape) or np.asarray(x).dtype != np.dtype(t.dtype):
+            raise ValueError(f"{where} holds {p} of shape {np.shape(x)} "
+                             f"{np.asarray(x).dtype}, expected {tuple(t.shape)} {t.dtype}")
+
+
+def _placed(host, target):
+    """Process 0's restored arrays, sent to every process and placed as ``target``'s leaves
+    are (a leaf without a placement goes to this process's default device)."""
+    host = distributed.from_main(host)
+
+    def place(x, t):
+        sharding = getattr(t, "sharding", None)
+        return jax.device_put(x, sharding) if sharding is not None else jnp.asarray(x)
+
+    return jax.tree.map(place, host, target)
+
+
+
 class Checkpoints:
     """Sealed orbax checkpoints in ``directory`` (one step folder each, the latest
-    ``max_to_keep`` kept): each holds ``state`` (arrays) and ``meta`` (JSON)."""
+    ``max_to_keep`` kept): each holds ``state`` (arrays) and ``meta`` (JSON). In a run of
+    several processes, process 0 alone holds the orbax manager (see the module doc)."""
 
     def __init__(self, directory: str, max_to_keep: int = 2, create: bool = True):
         self.directory = os.path.abspath(directory)
-        if not create and not os.path.isdir(self.directory):
-            raise FileNotFoundError(f"no checkpoint folder {self.directory}")
-        self._manager = ocp.CheckpointManager(self.directory, options=ocp.CheckpointManagerOptions(
-            max_to_keep=max_to_keep, create=create))
+        self._manager = None  # process 0's alone
         self._verified: dict[int, dict] = {}
         self._sealer: Optional[threading.Thread] = None
         self._seal_error: Optional[tuple[int, BaseException]] = None
+
+        def open_manager():
+            if not create and not os.path.isdir(self.directory):
+                raise FileNotFoundError(f"no checkpoint folder {self.directory}")
+            self._manager = ocp.CheckpointManager(
+                self.directory, options=ocp.CheckpointManagerOptions(
+                    max_to_keep=max_to_keep, create=create, multiprocessing_options=_ALONE))
+
+        _on_main("open", open_manager)
 
     def step_dir(self, step: int) -> str:
         return os.path.join(self.directory, str(int(step)))
 
     def all_steps(self) -> list[int]:
-        return sorted(int(s) for s in self._manager.all_steps())
+        return _on_main("steps", self._all_steps)
 
     def sealed_steps(self) -> list[int]:
-        return [s for s in self.all_steps() if os.path.exists(os.path.join(self.step_dir(s), SEAL))]
+        return _on_main("sealed steps", self._sealed_steps)
+
+    # The underscored methods below run on process 0 alone (inside _on_main's work).
+
+    def _all_steps(self) -> list[int]:
+        return sorted(int(s) for s in self._manager.all_steps())
+
+    def _sealed_steps(self) -> list[int]:
+        return [s for s in self._all_steps()
+                if os.path.exists(os.path.join(self.step_dir(s), SEAL))]
 
     def _cut_off(self, step: int) -> bool:
         """Whether unsealed step ``step`` is a save of this class that a kill cut off before
@@ -213,8 +281,8 @@ class Checkpoints:
 
     def _unsealed(self) -> list[int]:
         """The steps newer than the newest sealed one (all of them where none is sealed)."""
-        sealed = self.sealed_steps()
-        return [s for s in self.all_steps() if not sealed or s > sealed[-1]]
+        sealed = self._sealed_steps()
+        return [s for s in self._all_steps() if not sealed or s > sealed[-1]]
 
     def resume_step(self) -> Optional[int]:
         """The newest sealed step (None: no checkpoint). Newer steps without a seal, saves a
@@ -224,20 +292,27 @@ class Checkpoints:
           ValueError: a step without a seal that this class did not write (written
             without digests): it cannot be verified.
         """
-        for s in self._unsealed():
-            if not self._cut_off(s):
-                verify(self.step_dir(s))  # raises, naming the missing seal
-        sealed = self.sealed_steps()
-        return sealed[-1] if sealed else None
+        def newest():
+            for s in self._unsealed():
+                if not self._cut_off(s):
+                    verify(self.step_dir(s))  # raises, naming the missing seal
+            sealed = self._sealed_steps()
+            return sealed[-1] if sealed else None
+
+        return _on_main("resume step", newest)
 
     def drop_unsealed(self, log: Callable[[str], None] = print) -> None:
         """Removes the steps newer than the newest sealed one, so that the run goes on from
         that one and saves those steps again."""
-        sealed = self.sealed_steps()
-        for s in self._unsealed():
-            log(f"checkpoint {self.step_dir(s)} has no {SEAL} (its save was cut off): removed"
-                + (f", resuming from step {sealed[-1]}" if sealed else ", starting afresh"))
-            self._manager.delete(s)
+        def drop():
+            sealed = self._sealed_steps()
+            for s in self._unsealed():
+                log(f"checkpoint {self.step_dir(s)} has no {SEAL} (its save was cut off): "
+                    "removed" + (f", resuming from step {sealed[-1]}" if sealed
+                                 else ", starting afresh"))
+                self._manager.delete(s)
+
+        _on_main("drop unsealed", drop)
 
     def _verify(self, step: int) -> dict:
         if step not in self._verified:
@@ -251,7 +326,11 @@ class Checkpoints:
         nonfinite = nonfinite_leaves(state)
         # a copy: orbax may write the JSON on its thread, after the caller's lists have grown
         meta = {**jsonable(meta), FORMAT_KEY: SEAL_FORMAT}
+        if _several():  # every process takes part in the gather; process 0 writes
+            state = to_host(state)
         self._join()
+        if not distributed.is_main():
+            return
         self._manager.save(int(step), args=ocp.args.Composite(
             state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)))
         self._sealer = threading.Thread(target=self._seal_when_written, args=(step, nonfinite),
@@ -266,6 +345,10 @@ class Checkpoints:
             self._seal_error = (step, e)
 
     def _join(self) -> None:
+        """Waits for the last save's seal (every process: process 0's), raising its error."""
+        _on_main("seal", self._join_sealer)
+
+    def _join_sealer(self) -> None:
         if self._sealer is not None:
             self._sealer.join()
             self._sealer = None
@@ -277,17 +360,32 @@ class Checkpoints:
 
     def meta(self, step: int) -> dict:
         """The verified ``meta`` of step ``step``."""
-        self._verify(step)
-        try:
-            return self._manager.restore(int(step), args=ocp.args.Composite(
-                meta=ocp.args.JsonRestore())).meta
-        except Exception as e:  # verified files that orbax cannot read: one line
-            raise ValueError(f"checkpoint {self.step_dir(step)} could not be read "
-                             f"({_one_line(e)})") from None
+        def read():
+            self._verify(step)
+            try:
+                return self._manager.restore(int(step), args=ocp.args.Composite(
+                    meta=ocp.args.JsonRestore())).meta
+            except Exception as e:  # verified files that orbax cannot read: one line
+                raise ValueError(f"checkpoint {self.step_dir(step)} could not be read "
+                                 f"({_one_line(e)})") from None
+
+        return _on_main("meta", read)
 
     def restore(self, step: int, target):
         """The verified ``state`` of step ``step``, restored into ``target``'s structure
         (arrays or ShapeDtypeStructs) and checked for arrays no longer finite."""
+        if not _several():
+            return self._restore(step, target)
+        host = {}
+
+        def read():
+            host["tree"] = self._restore(step, _host_like(target))
+            _check_like(host["tree"], target, f"checkpoint {self.step_dir(step)}")
+
+        _on_main("restore", read)
+        return _placed(host.get("tree", _host_like(target)), target)
+
+    def _restore(self, step: int, target):
         rec = self._verify(step)
         try:
             state = self._manager.restore(int(step), args=ocp.args.Composite(
@@ -303,8 +401,9 @@ class Checkpoints:
         try:
             self._join()
         finally:
-            self._manager.wait_until_finished()
-            self._manager.close()
+            if self._manager is not None:
+                self._manager.wait_until_finished()
+                self._manager.close()
 
     def __enter__(self):
         return self
@@ -315,28 +414,47 @@ class Checkpoints:
 
 def save_tree(path: str, tree) -> None:
     """Saves a pytree of arrays to the folder ``path`` (orbax) and seals it; a folder there
-    is replaced."""
+    is replaced. In a run of several processes every process calls it, and process 0
+    writes."""
     path = os.path.abspath(path)
     nonfinite = nonfinite_leaves(tree)
-    if os.path.exists(path):
-        shutil.rmtree(path)
-    with ocp.StandardCheckpointer() as ckpt:
-        ckpt.save(path, tree)
-        ckpt.wait_until_finished()
-    seal(path, nonfinite)
+    if _several():
+        tree = to_host(tree)
+
+    def write():
+        if os.path.exists(path):
+            shutil.rmtree(path)
+        with ocp.StandardCheckpointer(multiprocessing_options=_ALONE) as ckpt:
+            ckpt.save(path, tree)
+            ckpt.wait_until_finished()
+        seal(path, nonfinite)
+
+    _on_main("save tree", write)
 
 
 def restore_tree(path: str, target, what: str = "checkpoint"):
-    """The verified pytree of a :func:`save_tree` folder, in ``target``'s structure."""
+    """The verified pytree of a :func:`save_tree` folder, in ``target``'s structure (read by
+    process 0 in a run of several, and sent to the others)."""
     path = os.path.abspath(path)
-    rec = verify(path, what)
-    try:
-        with ocp.StandardCheckpointer() as ckpt:
-            tree = ckpt.restore(path, target)
-    except Exception as e:
-        raise ValueError(f"{what} {path} could not be restored ({_one_line(e)})") from None
-    check_finite(tree, rec, f"{what} {path}")
-    return tree
+    host = {}
+
+    def read():
+        rec = verify(path, what)
+        into = _host_like(target) if _several() else target
+        try:
+            with ocp.StandardCheckpointer(multiprocessing_options=_ALONE) as ckpt:
+                tree = ckpt.restore(path, into)
+        except Exception as e:
+            raise ValueError(f"{what} {path} could not be restored ({_one_line(e)})") from None
+        check_finite(tree, rec, f"{what} {path}")
+        if _several():
+            _check_like(tree, target, f"{what} {path}")
+        host["tree"] = tree
+
+    _on_main("restore tree", read)
+    if not _several():
+        return host["tree"]
+    return _placed(host.get("tree", _host_like(target)), target)
 
 
 __all__ = ["Checkpoints", "SEAL", "check_finite", "differences", "nonfinite_leaves",
