@@ -12,6 +12,12 @@ and verified by :mod:`train.checkpoints`) at chunk edges only; a run stopped par
 even by a kill, resumes from its latest checkpoint and ends with the same parameters and
 logs as one never stopped (same device and program). A checkpoint records the run's
 configs, seeds and data, and a run of others is refused.
+
+The runs are spread over every device of the run where their number divides by the
+device count (:func:`duskill_base.lanes.shard_leading`; in a run of several processes,
+every process's devices), the dataset stack copied to each of them once. Every process
+makes the same calls; process 0 alone logs, draws the progress bar and writes the run
+log and the checkpoints.
 """
 
 from __future__ import annotations
@@ -27,8 +33,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from duskill_base import distributed
 from duskill_base.files import jsonable
-from duskill_base.lanes import as_fresh, lane_mesh, shard_leading
+from duskill_base.lanes import as_fresh, lane_mesh, replicate, shard_leading, to_host
 from duskill_base.progress import bar
 from duskill_base.runlog import RunLog, mean_scalars
 from duskill_mjx.config import DuSkillConfig
@@ -165,17 +172,19 @@ def run_keys(config: PretrainConfig, num_datasets: int = 1) -> tuple[jax.Array, 
     return jax.vmap(jax.random.PRNGKey)(seeds), index
 
 
-def _spread_runs(state: TrainingState, log: Callable[[str], None]) -> TrainingState:
-    """Places the runs over the local devices (each run then trains where it lives) when
-    their number divides by the device count; else keeps them on the default device."""
-    devices = jax.local_devices()
-    runs = int(state.step.shape[0])
+def _runs_mesh(runs: int, log: Callable[[str], None]):
+    """The mesh to spread ``runs`` runs over: every device of the run (``jax.devices()``,
+    every process's), each then training its runs where they live; None where there is one
+    device, or where the runs do not divide by the devices (then every run trains on one
+    device: in a run of several processes, each process trains all of them on its first)."""
+    devices = jax.devices()
     if len(devices) == 1:
-        return state
+        return None
     if runs % len(devices):
-        log(f"{runs} runs do not divide by {len(devices)} devices: training on one device")
-        return state
-    return shard_leading(state, lane_mesh(devices))
+        where = "one device" if jax.process_count() == 1 else "one device per process"
+        log(f"{runs} runs do not divide by {len(devices)} devices: training on {where}")
+        return None
+    return lane_mesh(devices)
 
 
 def run_folder(checkpoint_dir: Optional[str]) -> Optional[str]:
@@ -229,6 +238,8 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
     method = as_method(method)
     stack = as_stack(data, method.horizon)
     steps = config.steps or method.config.num_steps
+    if not distributed.is_main():
+        log = _silent
     if steps % config.chunk:
         raise ValueError(f"steps {steps} is not a multiple of PretrainConfig.chunk {config.chunk}")
     folder = config.checkpoint_dir
@@ -265,8 +276,13 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
             rows = list(saved.get("logs", []))
         if ckpts is not None:
             ckpts.drop_unsealed(log)
+        mesh = _runs_mesh(stack.num_datasets * config.seeds, log)
+        if mesh is not None:  # a copy on every device once, not sent there at each chunk
+            stack = replicate(stack, mesh)
         init, run_chunk = make_pretrain(method, stack, config)
-        state = _spread_runs(init(*run_keys(config, stack.num_datasets)), log)
+        state = init(*run_keys(config, stack.num_datasets))
+        if mesh is not None:
+            state = shard_leading(state, mesh)
         if latest is not None:
             # placed as a fresh state is: the same programs
             state = as_fresh(ckpts.restore(latest, state))
@@ -279,24 +295,31 @@ def pretrain(method, data, config: PretrainConfig = PretrainConfig(), *,
     return state, rows
 
 
+def _silent(message: str) -> None:
+    """The log of processes other than 0."""
+
+
 def _train_chunks(state, run_chunk, rows, steps, config, ckpts, meta, log_dir, log,
                   stop_after_chunks):
     """:func:`pretrain`'s loop: chunks to ``steps``, each logged (``rows``, the run log) and
-    checkpointed as the config says."""
-    if int(np.asarray(state.step)[0]) >= steps:
+    checkpointed as the config says. The steps and metrics are read through ``to_host``
+    (runs spread over processes are gathered), on every process."""
+    done = int(to_host(state.step)[0])
+    if done >= steps:
         return state, rows
     runlog = RunLog(log_dir, rows, scalars=_log_scalars, step=lambda r: r["step"]) \
-        if log_dir else None
+        if log_dir and distributed.is_main() else None
     chunks_done = 0
     # wall times go on from the checkpoint's (work lost after it is not counted)
     t0 = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
     # a progress bar with its ETA on stderr, drawn where that is a terminal (disable=None)
-    progress = bar(total=steps, initial=int(np.asarray(state.step)[0]), unit="step",
+    progress = bar(total=steps, initial=done, unit="step",
                    desc=f"pretraining {meta['model']['method']}")
     try:
-        while int(np.asarray(state.step)[0]) < steps:
+        while done < steps:
             state, metrics = run_chunk(state)
-            step = int(np.asarray(state.step)[0])
+            step_now, metrics = to_host((state.step, metrics))
+            step = done = int(step_now[0])
             progress.update(step - progress.n)
             row = {"step": step, "wall_s": time.perf_counter() - t0,
                    **{k: np.asarray(v).tolist() for k, v in metrics.items()}}
