@@ -9,6 +9,11 @@ one, even after a kill, continues exactly (same device and program), and a run o
 identity is refused. The run folder gets ``log.jsonl`` and TensorBoard events as the run
 goes (:mod:`duskill_base.runlog`). Table 2 and the ``online`` command, which drive this,
 are :mod:`train.table2`.
+
+The runs are spread over every device of the run where their number divides by the
+device count (in a run of several processes, every process's devices); every process
+makes the same calls, reads the metrics of every run (:func:`duskill_base.lanes.to_host`),
+and process 0 alone logs, writes the run log and the checkpoints.
 """
 
 from __future__ import annotations
@@ -23,9 +28,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from duskill_base import xla
+from duskill_base import distributed, xla
 from duskill_base.files import jsonable
-from duskill_base.lanes import as_fresh, map_local, shard_leading
+from duskill_base.lanes import as_fresh, map_local, shard_leading, to_host
 from duskill_base.progress import bar
 from duskill_base.runlog import RunLog, mean_scalars
 from duskill_mjx.online_state import (
@@ -125,10 +130,11 @@ def chunk_program_ahead(trainer: OnlineTrainer, keys: jax.Array,
     The chunk program is most of a cold run's compile (about 70 s of a 141-s DuSkill run
     on an H100). Built beside ``init``, its tracing, lowering and XLA
     compile overlap init's compile and warm-up instead of following them. On several
-    devices, where ``run_online`` splits the runs over them, the returned function gives
-    the jitted ``chunk`` itself: a compiled program would fix one placement of its input.
+    devices (of this process or of several), where ``run_online`` splits the runs over
+    them, the returned function gives the jitted ``chunk`` itself: a compiled program
+    would fix one placement of its input.
     """
-    if jax.local_device_count() > 1:
+    if jax.device_count() > 1:
         _, chunk = compiled_programs(trainer)
         return lambda: chunk
 
@@ -160,10 +166,10 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     (a row for the warm-up, one per training chunk as it ends, and at the end one per
     chunk edge's evaluation) and TensorBoard events (:func:`_log_scalars`, at the env
     steps), appended and flushed as the run goes. ``stop_after_chunks`` (training chunks
-    done in this call) ends early, as a kill would. ``groups`` ((label, run indices), ...): the warm-up's and every
-    chunk's log line is repeated for each group's runs alone, so that a call cut off before
-    the final evaluation still leaves each group's (a sweep variant's, a level's) training
-    metrics in the log.
+    done in this call) ends early, as a kill would. ``groups`` ((label, run indices), ...):
+    the warm-up's and every chunk's log line is repeated for each group's runs alone, so
+    that a call cut off before the final evaluation still leaves each group's (a sweep
+    variant's, a level's) training metrics in the log.
 
     Returns (state, logs): logs[i] is row i's metrics (:func:`chunk_rows`), each a list over
     runs, plus ``chunk`` (i) and ``wall_s`` (seconds since the run started when chunk i's
@@ -188,22 +194,34 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     identity = {**identity, "online": jsonable(dataclasses.asdict(trainer.config)), "runs": R,
                 "inputs_sha256": tree_digest((keys, runs, trainer.demos()))
                 if checkpoint_dir else None, "chunk_program": CHUNK_PROGRAM}
-    n_dev = jax.local_device_count()
-    if n_dev > 1 and R % n_dev == 0:  # several GPUs: each holds R / n_dev whole runs
+    if not distributed.is_main():
+        log = _silent
+    # every device of the run (every process's): each holds R / n_dev whole runs
+    n_dev = jax.device_count()
+    spread = n_dev > 1 and R % n_dev == 0
+    if spread:
         keys, runs = shard_leading((keys, runs))
-    log_dir = log_dir or run_folder(checkpoint_dir)
+    elif n_dev > 1:
+        log(f"{R} runs do not divide by {n_dev} devices: running them on one device"
+            + (" per process" if jax.process_count() > 1 else ""))
+    log_dir = (log_dir or run_folder(checkpoint_dir)) if distributed.is_main() else None
     ckpts = Checkpoints(checkpoint_dir) if checkpoint_dir else None
     try:
         return _run(trainer, keys, runs, ckpts, checkpoint_every, identity, log, log_dir,
-                    stop_after_chunks, groups)
+                    stop_after_chunks, groups, spread)
     finally:
         if ckpts is not None:
             ckpts.close()
 
 
+def _silent(message: str) -> None:
+    """The log of processes other than 0."""
+
+
 def _run(trainer, keys, runs, ckpts, checkpoint_every, identity, log, log_dir,
-         stop_after_chunks, groups):
-    """:func:`run_online`'s body, with its checkpoints open."""
+         stop_after_chunks, groups, spread):
+    """:func:`run_online`'s body, with its checkpoints open; ``log_dir`` None on processes
+    other than 0."""
     sched = trainer.schedule
     init, _ = compiled_programs(trainer)
     t0 = time.perf_counter()
@@ -247,6 +265,8 @@ def _run(trainer, keys, runs, ckpts, checkpoint_every, identity, log, log_dir,
         ckpts.drop_unsealed(log)
         target = jax.eval_shape(init, keys, runs)[0]
         state = as_fresh(_from_saveable(target, ckpts.restore(latest, _saveable(target))))
+        if spread:  # placed as init places a fresh state: each device its runs
+            state = shard_leading(state)
         trains, logs = saved["trains"], saved["logs"]
         warmup, warm_s = saved["warmup"], saved["warm_s"]
         # wall times go on from the checkpoint's (work lost after it is not counted)
@@ -267,7 +287,7 @@ def _run(trainer, keys, runs, ckpts, checkpoint_every, identity, log, log_dir,
             chunk_ready = lambda: compiled_programs(trainer)[1]  # noqa: E731
         if not resume:
             state, warm = init(keys, runs)
-            warmup = {k: np.asarray(v).tolist() for k, v in warm.items()}
+            warmup = {k: np.asarray(v).tolist() for k, v in to_host(warm).items()}
             log("warm-up: " + ", ".join(f"{k} {np.mean(v):.4f}" for k, v in warmup.items()))
             for label, idx in groups:
                 log(f"warm-up {label}: " + ", ".join(
@@ -285,7 +305,8 @@ def _run(trainer, keys, runs, ckpts, checkpoint_every, identity, log, log_dir,
                 stopped = True
                 break
             state, metrics = chunk_ready()(state, iters)
-            m = {k: np.asarray(v).tolist() for k, v in metrics.items() if k not in EVAL_OUTPUTS}
+            metrics = to_host({k: v for k, v in metrics.items() if k not in EVAL_OUTPUTS})
+            m = {k: np.asarray(v).tolist() for k, v in metrics.items()}
             wall = time.perf_counter() - t0
             trains.append({**m, "wall_s": wall})
             if runlog is not None:
@@ -300,7 +321,7 @@ def _run(trainer, keys, runs, ckpts, checkpoint_every, identity, log, log_dir,
             progress.update(1)
             walls = [warm_s] + [t["wall_s"] for t in trains]
             stacked = {k: np.asarray([t[k] for t in trains]) for k in trains[0] if k != "wall_s"}
-            rows = chunk_rows(stacked, {k: np.asarray(v) for k, v in metrics.items()})
+            rows = chunk_rows(stacked, to_host(dict(metrics)))
             logs = [{"chunk": j, "wall_s": walls[j],
                      **{k: np.asarray(v[j]).tolist() for k, v in rows.items()}}
                     for j in range(sched.num_chunks + 1)]
