@@ -14,6 +14,10 @@ Folder written by :func:`fewshot_run` (``out``):
   log.jsonl      one row per chunk (each run's mean losses over the chunk), and
                  TensorBoard events (``fewshot/<metric>``, means over runs), written as the
                  run goes (:mod:`duskill_base.runlog`)
+
+In a run of several processes (:mod:`duskill_base.distributed`) every process makes the
+same calls and trains every run (the few-shot runs are small); process 0 alone logs and
+writes the folder, and the evaluation spreads its episodes over every process's devices.
 """
 
 from __future__ import annotations
@@ -30,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from duskill_base.files import jsonable, write_json
+from duskill_base import distributed
+from duskill_base.files import jsonable, read_json, write_json
 from duskill_base.lanes import as_fresh
 from duskill_base.progress import bar
 from duskill_base.runlog import RunLog, mean_scalars
@@ -160,6 +165,8 @@ def fewshot_run(checkpoint_dir: str, data: str, domain: str, level: str, target:
     """
     if not (isinstance(chunk, int) and chunk >= 1):
         raise ValueError(f"chunk must be an int >= 1, got {chunk!r}")
+    if not distributed.is_main():
+        log = _silent
     ckpt_dir = os.path.join(out, "checkpoints")
     if os.path.isdir(out) and os.listdir(out) and not os.path.isdir(ckpt_dir):
         raise FileExistsError(f"{out} is not empty and holds no few-shot checkpoints; choose "
@@ -189,9 +196,10 @@ def fewshot_run(checkpoint_dir: str, data: str, domain: str, level: str, target:
                                  f"run ({shown(diffs)}); choose a new folder")
         ckpts.drop_unsealed(log)
         record_path = os.path.join(out, "fewshot.json")
-        if saved is not None and latest >= config.steps and os.path.exists(record_path):
-            with open(record_path) as f:
-                record = json.load(f)
+        record = (distributed.on_main("fewshot record", lambda: read_json(
+            record_path, "delete it to write it again")) if saved is not None
+            and latest >= config.steps else None)
+        if record is not None:
             log(f"{out} holds this few-shot run, finished: nothing to do")
             return record
         policy, rows, wall = _fit_chunks(method, params, demos_np, source_np, runs, config,
@@ -207,9 +215,14 @@ def fewshot_run(checkpoint_dir: str, data: str, domain: str, level: str, target:
                   omega=list(t.omega), method=method.name, runs=runs,
                   fewshot=dataclasses.asdict(config), seed=seed, wall_s=wall,
                   metrics=rows[-1]["metrics"] if rows else {})
-    write_json(os.path.join(out, "fewshot.json"), record)
+    distributed.on_main("fewshot write", lambda: write_json(os.path.join(out, "fewshot.json"),
+                                                            record))
     log(f"{method.name}: {runs} run(s) fine-tuned on {domain}/{level}/{t.name} in {wall:.1f} s")
     return record
+
+
+def _silent(message: str) -> None:
+    """The log of processes other than 0."""
 
 
 def _fit_chunks(method, params, demos_np, source_np, runs, config, seed, chunk, ckpts,
@@ -233,7 +246,8 @@ def _fit_chunks(method, params, demos_np, source_np, runs, config, seed, chunk, 
     t0 = time.perf_counter() - (rows[-1]["wall_s"] if rows else 0.0)
     if done >= config.steps:  # a finished run whose record was not written yet
         return jax.device_get(state["policy"]), rows, rows[-1]["wall_s"]
-    runlog = RunLog(out, rows, scalars=_fewshot_scalars, step=lambda r: r["step"])
+    runlog = (RunLog(out, rows, scalars=_fewshot_scalars, step=lambda r: r["step"])
+              if distributed.is_main() else None)
     # a progress bar with its ETA on stderr, drawn where that is a terminal (disable=None)
     progress = bar(total=config.steps, initial=done, unit="step",
                    desc=f"few-shot {method.name}")
@@ -248,7 +262,8 @@ def _fit_chunks(method, params, demos_np, source_np, runs, config, seed, chunk, 
             if done >= config.steps:
                 row["metrics"] = fewshot_metrics(state, config)
             rows.append(row)
-            runlog.append(row)
+            if runlog is not None:
+                runlog.append(row)
             log(" ".join([f"few-shot step {done:>6d}"] + [f"{k} {np.mean(v):.4f}"
                                                           for k, v in means.items()]
                          + [f"({row['wall_s']:.1f} s)"]))
@@ -259,7 +274,8 @@ def _fit_chunks(method, params, demos_np, source_np, runs, config, seed, chunk, 
                 return None, rows, rows[-1]["wall_s"]
     finally:
         progress.close()
-        runlog.close()
+        if runlog is not None:
+            runlog.close()
     return jax.device_get(state["policy"]), rows, rows[-1]["wall_s"]
 
 
@@ -272,6 +288,8 @@ def evaluate_run(fewshot_dir: str, episodes: int = 10, max_steps: Optional[int] 
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if not distributed.is_main():
+        log = _silent
     path = os.path.join(fewshot_dir, "fewshot.json")
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path} not found: not a `duskill-mjx fewshot` folder")

@@ -20,6 +20,10 @@ The flags' conventions are :mod:`train.cli_args`'s: every value is checked befor
 work and a bad one is a one-line error naming the flag; ``--out`` is a folder; nothing
 in it is replaced without ``--overwrite``; long jobs show tqdm progress bars where
 stderr is a terminal.
+
+In a run of several processes (:mod:`duskill_base.distributed`) every process runs the
+same command; process 0 alone prints (:mod:`duskill_base.progress`), looks at ``--out``
+and writes there, and the others learn what it found (:func:`distributed.on_main`).
 """
 
 from __future__ import annotations
@@ -130,9 +134,16 @@ def cmd_datasets(args) -> int:
     try:
         manifest = generate_suite(args.out, request, overwrite=args.overwrite, log=log)
     except RuntimeError as e:
-        print(f"error: {e}", file=sys.stderr)
+        if distributed.is_main():
+            print(f"error: {e}", file=sys.stderr)
         return 1
-    wall = time.time() - t0
+    if distributed.is_main():  # the files are process 0's
+        _datasets_summary(args, manifest, time.time() - t0)
+    return 0
+
+
+def _datasets_summary(args, manifest: dict, wall: float) -> None:
+    """The table of the datasets a `datasets` command wrote."""
     log(f"\n{'dataset':58s} {'traj':>5s} {'tries':>6s} {'failed':>6s} {'success':>7s} "
         f"{'T':>5s} {'MB':>7s}")
     kept = manifest["generator"].get("previous", {}).get("files", [])
@@ -143,7 +154,6 @@ def cmd_datasets(args) -> int:
     log(f"\nwrote {len(manifest['datasets']) - len(kept)} datasets and manifest.json to "
         f"{args.out} in {wall:.1f} s" + (f"; the manifest also lists the {len(kept)} other "
                                          "datasets already there" if kept else ""))
-    return 0
 
 
 def _method(name: str, **fields):
@@ -171,8 +181,9 @@ def cmd_pretrain(args) -> int:
         fail(f"--seed {args.seed} with --seeds {args.seeds}: the seeds run past 2**31 - 1")
     check_folder("--out", args.out)
     ckdir = os.path.join(args.out, "checkpoints")
-    is_run = os.path.isdir(ckdir)
-    if not is_empty(args.out) and not is_run:
+    is_run, empty = distributed.on_main("pretrain --out", lambda: [os.path.isdir(ckdir),
+                                                                   is_empty(args.out)])
+    if not empty and not is_run:
         fail(f"--out {args.out!r} is not empty and holds no pretraining run (no checkpoints/ "
              "folder); choose a new folder")
     cfg = PretrainConfig(steps=steps, chunk=args.chunk, seeds=args.seeds, seed=args.seed,
@@ -180,7 +191,7 @@ def cmd_pretrain(args) -> int:
     with flag_errors(f"--data {args.data!r}"):
         traj = load_dataset(args.data, args.domain, args.level, "train")
     if is_run and args.overwrite:
-        remove_run(args.out)
+        distributed.on_main("pretrain --overwrite", lambda: remove_run(args.out))
         log(f"--overwrite: deleted the run in {args.out}; pretraining afresh")
     elif is_run:
         log(f"resuming the run in {args.out} (--overwrite starts it afresh)")
@@ -211,9 +222,10 @@ def cmd_fewshot(args) -> int:
     """Few-shot fine-tuning of a pretraining run's seeds on one target."""
     target = _fewshot_target(args.level, args.target)
     check_folder("--out", args.out)
-    is_run = any(os.path.exists(os.path.join(args.out, n)) for n in ("checkpoints",
-                                                                      "fewshot.json"))
-    if not is_empty(args.out) and not is_run:
+    is_run, empty = distributed.on_main("fewshot --out", lambda: [
+        any(os.path.exists(os.path.join(args.out, n)) for n in ("checkpoints", "fewshot.json")),
+        is_empty(args.out)])
+    if not empty and not is_run:
         fail(f"--out {args.out!r} is not empty and holds no few-shot run (no checkpoints/ or "
              "fewshot.json); choose a new folder")
     cfg = FewShotConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr)
@@ -230,16 +242,22 @@ def cmd_fewshot(args) -> int:
         log(f"--overwrite: fine-tuning afresh; the run in {args.out} is replaced at the end")
     elif is_run:
         log(f"resuming the few-shot run in {args.out} (--overwrite starts it afresh)")
-    dest = f"{os.path.normpath(args.out)}.new-{os.getpid()}" if replace else args.out
+    # one folder for every process: named by process 0
+    dest = distributed.on_main("fewshot folder", lambda: f"{os.path.normpath(args.out)}.new-"
+                               f"{os.getpid()}") if replace else args.out
+
+    def put_in_place():
+        shutil.rmtree(args.out)
+        os.replace(dest, args.out)
+
     try:
         with flag_errors(f"--out {args.out!r}"):
             fewshot_run(args.checkpoint, args.data, args.domain, args.level, target.name, dest,
                         cfg, seed=args.seed, log=log)
         if replace:
-            shutil.rmtree(args.out)
-            os.replace(dest, args.out)
+            distributed.on_main("fewshot replace", put_in_place)
     finally:
-        if replace and os.path.isdir(dest):
+        if replace and distributed.is_main() and os.path.isdir(dest):
             shutil.rmtree(dest)
     log(f"policies in {args.out}/policy; record in {args.out}/fewshot.json")
     return 0
@@ -257,7 +275,7 @@ def cmd_evaluate(args) -> int:
         with flag_errors(f"--fewshot {args.fewshot!r}"):
             out = evaluate_run(args.fewshot, args.episodes, args.max_steps, args.seed, log=log)
     if paths:
-        write_json(paths[0], out)
+        distributed.on_main("evaluate --out", lambda: write_json(paths[0], out))
         log(f"wrote {paths[0]}")
     return 0
 
