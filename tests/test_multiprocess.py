@@ -4,7 +4,8 @@ that dies or never comes.
 
 The comparison (``slow``: about 2 minutes with the persistent cache of tests/conftest.py
 filled, 4 cold) runs tests/multiprocess_worker.py both ways at once: the same 4-device
-program, so the dataset files and the evaluation's final states must agree bit for bit.
+programs, so the dataset files, the evaluations' final states, the pretrained, fine-tuned
+and online states and their logs must agree bit for bit, and process 0 alone writes.
 (Against 1 process x 1 device they agree in every discrete field and in floats up to
 what tests/test_sharding.py allows: a partitioned program is compiled differently from
 an unpartitioned one.) Process 1 compiles its programs itself each time: the persistent
@@ -203,3 +204,54 @@ def test_two_processes_of_two_devices_give_one_process_of_four(tmp_path):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     assert not (two / "process1").exists() and sorted(os.listdir(two / "data")) == [
         "manifest.json", "speed"]
+    _same_training(one, two, solo, runs)
+
+
+def _entries(folder) -> list:
+    """The files and folders of ``folder`` two levels deep (a run's logs, its checkpoints'
+    steps), relative, the event files' names (their time and process id) cut to their
+    prefix. Not deeper: orbax lays out the arrays of one process (the host copies that
+    process 0 writes) otherwise than those of a run of one."""
+    out = []
+    for dirpath, dirs, names in os.walk(folder):
+        rel = os.path.relpath(dirpath, folder)
+        if rel.count(os.sep) >= 1:
+            continue
+        for n in dirs + names:
+            path = os.path.normpath(os.path.join(rel, n))
+            out.append(path.split(".out.tfevents.")[0] if ".out.tfevents." in path else path)
+    return sorted(out)
+
+
+def _same_training(one, two, solo, runs):
+    """The worker's pretraining (stopped and resumed), few-shot, evaluation and online run
+    (stopped and resumed): the same on both processes as in one, process 0 alone logging
+    and writing."""
+    for stage in ("pretrain", "fewshot", "evaluation", "online"):
+        assert runs[0][stage] == runs[1][stage] == solo[stage], stage
+    pt, fs, ev, online = (solo[k] for k in ("pretrain", "fewshot", "evaluation", "online"))
+    # the parameters trained, those load_pretrained read back, those the few-shot and the
+    # evaluation started from: one digest
+    assert pt["params"] == pt["loaded"] == fs["params_sha256"] == ev["params"]
+    assert [r["step"] for r in pt["logs"]] == [2, 4] and fs["runs"] == len(ev["per_seed"]) == 4
+    assert [r["chunk"] for r in online["logs"]] == [0, 1, 2, 3]
+    # both runs resumed their first chunk's checkpoint; process 1 logged nothing
+    for record in (solo, runs[0]):
+        assert any("resumed from step 2" in m for m in record["messages"]), record["messages"]
+        assert any("resumed after chunk 1" in m for m in record["messages"])
+    assert runs[1]["messages"] == []
+    # Process 0 alone wrote: process 1 made, opened, moved or removed nothing in OUT; every
+    # file of the run folders is one that process 0 wrote or moved into place (orbax's
+    # arrays are written by tensorstore, in a folder that it renames), and the folders hold
+    # the logs and checkpoint steps of 1 process's run.
+    assert runs[1]["written"] == {"opened": [], "moved_to": [], "made_or_removed": []}
+    mine = runs[0]["written"]
+    for run in ("pt", "fs", "online"):
+        assert _entries(one / run) == _entries(two / run), run
+        for dirpath, _, names in os.walk(two / run):
+            for n in names:
+                rel = os.path.relpath(os.path.join(dirpath, n), two)
+                placed = [rel]  # the file, or a folder above it, moved into place
+                while os.path.dirname(placed[-1]):
+                    placed.append(os.path.dirname(placed[-1]))
+                assert rel in mine["opened"] or any(p in mine["moved_to"] for p in placed), rel
