@@ -26,15 +26,18 @@ and the latent is the bounded x. c(s) equals the KL of the latent's Gaussian to
 N(b(s), sigma_p(s)^2), the prior's spread re-centred on the warm-up's choice (the KL is
 invariant under that affine map), so it is SPiRL's divergence to a unit-Gaussian prior in
 whitened coordinates. The actor starts as the warm-up, acting with the prior's spread,
-at c = 0. Why not the warmed-up policy's own Gaussian as the KL's reference: the warm-up
-(few-shot training on one trajectory) drives some latent dimensions' log-std to their
-floor (-10), so any move of their mean costs ~1e10 nats, beyond SPiRL's clamp, where the
-regularizer has no gradient; measured on an H200 (DuSkill, speed, 6 targets x 2 seeds,
-3e5 env steps), the KL to that reference reached 1e10-1e11 nats in the first 5e4 env
-steps, alpha rose past 1e3 and every run lost its warm-up's stages (2.60 -> 0.47). The
-same run with SPiRL's reference, the prior, pulled the policy back to the prior, which
-scores 0 at Level 3 (Level 3: 2.60 at the warm-up, 0.11 and 0.03 at the end for target
-KLs of 0.5 and 0.1 nats per dimension).
+at c = 0.
+
+Why not a KL to a policy's own Gaussian (measured on an H200, DuSkill, speed, 6 targets x
+2 seeds, 3e5 env steps; ``docs/results/records/2026-12-25_h200_df15ae6``): to the prior
+(SPiRL's), the policy is pulled back to the prior, which scores little at Level 3 (its
+training episodes there scored 0.11 and 0.03 stages in the last 5e4 env steps, for target
+KLs of 0.5 and 0.1 nats per dimension); to the warmed-up policy, the KL reached 1e10
+to 1e11 nats within 5e4 env steps, far beyond SPiRL's clamp, where the regularizer has
+no gradient, and alpha rose past 1e3. A KL of that size for latent moves of order one
+needs reference standard deviations near the log-std floor's e^-10: few-shot training on
+one trajectory narrows some of the policy's latent dimensions that far. The evaluation over all four settings fell from 2.60 stages at the
+warm-up to 0.47 at 5e4 env steps.
 
 **The latent bound** (skill level; SPiRL bounds its latents with ``2 tanh(x)`` for a
 unit-Gaussian prior). Per latent dimension i, with ``lo_i`` / ``hi_i`` the least /
