@@ -1,4 +1,5 @@
-"""Scaling over devices and processes: expert env steps/s and the dataset-suite time.
+"""Scaling over devices and processes: expert env steps/s, the dataset-suite time and
+pretraining's update steps/s.
 
 Two modes, each measurement in fresh processes that run the code users run
 (duskill_base.lanes.map_lanes splitting lanes over every device of the run):
@@ -32,16 +33,25 @@ Per row:
   so the second reuses the programs in memory, since processes other than 0 cannot load
   them from the cache: on a CPU its keys differ by process). The digest is the sha256 of
   the files' sha256s.
+* **pretraining** (strong scaling, fixed work): :func:`train.pretrain.pretrain`, as
+  ``duskill-mjx pretrain`` runs it, of ``--pretrain-seeds`` DuSkill seeds (spread over
+  every device of the run where they divide by its device count) on a synthetic dataset
+  of the real shapes, ``--pretrain-steps`` in chunks of ``--pretrain-chunk``; update
+  steps/s (all seeds') over the chunks after the first, which compiles. The digest is the
+  sha256 of the trained parameters.
 
   python benchmarks/scaling.py --out out/benchmarks
   # tiny, on a CPU:
   python benchmarks/scaling.py --out /tmp/scaling --devices 1 2 --lanes-per-device 2 \\
       --steps 20 --repeats 1 --suite-domains speed --suite-levels source \\
-      --suite-splits fewshot --suite-fewshot-per-config 1 --suite-max-steps 20 --suite-max-rounds 1
+      --suite-splits fewshot --suite-fewshot-per-config 1 --suite-max-steps 20 \\
+      --suite-max-rounds 1 --pretrain-steps 20 --pretrain-chunk 10 --pretrain-hidden 16 \\
+      --pretrain-batch-size 8
   # 1, 2 and 4 processes of 4 CPU devices in all:
   python benchmarks/scaling.py --out /tmp/scaling_p --processes 1 2 4 --lanes-per-device 2 \\
       --steps 50 --repeats 1 --suite-domains speed --suite-levels source \\
-      --suite-splits fewshot --suite-fewshot-per-config 1 --suite-max-steps 1500
+      --suite-splits fewshot --suite-fewshot-per-config 1 --suite-max-steps 1500 \\
+      --pretrain-steps 40 --pretrain-chunk 10 --pretrain-hidden 16 --pretrain-batch-size 8
 
 Writes ``scaling.json`` and ``scaling.md`` into --out.
 """
@@ -180,6 +190,41 @@ def _suite_time(args) -> dict:
     return dict(request=kw, first=runs[0], second=runs[1])
 
 
+def _pretrain_time(args) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from duskill_mjx.config import DuSkillConfig
+    from duskill_mjx.data import DeviceDataset
+    from train.checkpoints import tree_digest
+    from train.pretrain import PretrainConfig, pretrain
+
+    # the same synthetic episodes on every process: real shapes, random values
+    rng = np.random.default_rng(0)
+    n, t = 8, 200
+    data = DeviceDataset(
+        observations=jnp.asarray(rng.normal(size=(n, t + 1, 80)), jnp.float32),
+        actions=jnp.asarray(np.tanh(rng.normal(size=(n, t, 4))), jnp.float32),
+        valid=jnp.ones((n, t), bool),
+        omega=jnp.asarray(rng.choice([0.0, 2, 4, 6, 8], (n, t)), jnp.float32),
+        subtask=jnp.zeros((n, t), jnp.int32), stage=jnp.zeros((n, t), jnp.int32),
+        lengths=jnp.full((n,), t, jnp.int32))
+    sizes = {"hidden": args.pretrain_hidden, "batch_size": args.pretrain_batch_size}
+    model = DuSkillConfig(**{k: v for k, v in sizes.items() if v})
+    seeds, steps, chunk = args.pretrain_seeds, args.pretrain_steps, args.pretrain_chunk
+    t0 = time.perf_counter()
+    state, rows = pretrain(model, data, PretrainConfig(steps=steps, chunk=chunk, seeds=seeds),
+                           log=lambda _: None)
+    wall = time.perf_counter() - t0
+    after = rows[-1]["wall_s"] - rows[0]["wall_s"]  # the chunks after the compiling one
+    return dict(seeds=seeds, steps=steps, chunk=chunk, hidden=model.hidden,
+                batch_size=model.batch_size, spread=seeds % jax.device_count() == 0,
+                first_chunk_s=rows[0]["wall_s"], after_compile_s=after,
+                steps_per_s=(steps - chunk) * seeds / after, wall_s=wall,
+                digest=tree_digest(state.params))
+
+
 def child(args) -> None:
     """Measures on every device of the run (this process's, or every process's in the
     processes mode); process 0 prints one JSON line."""
@@ -205,6 +250,8 @@ def child(args) -> None:
     rec["steps"] = _steps_rate(args.lanes_per_device * d, args.steps, args.chunk, args.repeats)
     if not args.skip_suite:
         rec["suite"] = _suite_time(args)
+    if not args.skip_pretrain:
+        rec["pretrain"] = _pretrain_time(args)
     if distributed.is_main():
         print("RESULT " + json.dumps(rec), flush=True)
 
@@ -218,7 +265,8 @@ def _markdown(record: dict) -> str:
              f"{record['args']['lanes_per_device']} lanes per device, "
              f"{record['args']['steps']} env steps; speed-ups relative to 1 device", "",
              "| devices | env steps/s | speed-up | suite after compile (s) | speed-up "
-             "| suite incl. compile (s) |", "|---:|---:|---:|---:|---:|---:|"]
+             "| suite incl. compile (s) | pretraining steps/s | speed-up |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         rate = r["steps"]["env_steps_per_s"]
         su = f"{rate / base['steps']['env_steps_per_s']:.2f}x" if base else "-"
@@ -229,8 +277,23 @@ def _markdown(record: dict) -> str:
             suite = f"{s2:.1f}{flag} | {ss} | {s1:.1f}"
         else:
             suite = "- | - | -"
-        lines.append(f"| {r['devices']} | {rate:,.0f} | {su} | {suite} |")
+        lines.append(f"| {r['devices']} | {rate:,.0f} | {su} | {suite} | "
+                     f"{_pretrain_cells(r, base, 'speed-up')} |")
     return "\n".join(lines) + "\n"
+
+
+def _pretrain_cells(row: dict, base, compare: str) -> str:
+    """Pretraining's steps/s and its speed-up over ``base`` (``compare`` "speed-up") or its
+    time against ``base`` ("time")."""
+    if "pretrain" not in row:
+        return "- | -"
+    rate = row["pretrain"]["steps_per_s"]
+    ref = base["pretrain"]["steps_per_s"] if base and "pretrain" in base else None
+    if ref is None:
+        rel = "-"
+    else:
+        rel = f"{rate / ref:.2f}x" if compare == "speed-up" else f"{ref / rate:.2f}x"
+    return f"{rate:,.1f} | {rel}"
 
 
 def _same(row: dict, base: dict, *path) -> str:
@@ -255,8 +318,9 @@ def _markdown_processes(record: dict) -> str:
               "devices\n\n")
     out.write("| processes | devices (per process) | env steps/s | time vs 1 process "
               "| suite after compile (s) | time vs 1 process | suite incl. compile (s) "
-              "| whole run (s) | same env states | same datasets |\n")
-    out.write("|---:|---:|---:|---:|---:|---:|---:|---:|:---:|:---:|\n")
+              "| pretraining steps/s | time vs 1 process "
+              "| whole run (s) | same env states | same datasets | same parameters |\n")
+    out.write("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|:---:|:---:|:---:|\n")
     for r in rows:
         like = base if base and base["devices"] == r["devices"] else None
         st = r["steps"]
@@ -272,8 +336,10 @@ def _markdown_processes(record: dict) -> str:
         else:
             suite, same_suite = "- | - | -", "-"
         out.write(f"| {r['processes']} | {r['devices']} ({r['local_devices']}) "
-                  f"| {st['env_steps_per_s']:,.0f} | {rel} | {suite} | {r['process_s']:.1f} "
-                  f"| {_same(r, like, 'steps', 'digest')} | {same_suite} |\n")
+                  f"| {st['env_steps_per_s']:,.0f} | {rel} | {suite} "
+                  f"| {_pretrain_cells(r, like, 'time')} | {r['process_s']:.1f} "
+                  f"| {_same(r, like, 'steps', 'digest')} | {same_suite} "
+                  f"| {_same(r, like, 'pretrain', 'digest')} |\n")
     return out.getvalue()
 
 
@@ -356,6 +422,17 @@ def main():
     p.add_argument("--suite-fewshot-per-config", type=int, default=None)
     p.add_argument("--suite-max-steps", type=int, default=None)
     p.add_argument("--suite-max-rounds", type=int, default=20)
+    p.add_argument("--skip-pretrain", action="store_true", help="no pretraining measurement")
+    p.add_argument("--pretrain-seeds", type=int, default=8,
+                   help="DuSkill seeds pretrained side by side (default %(default)s)")
+    p.add_argument("--pretrain-steps", type=int, default=3000,
+                   help="update steps, a multiple of --pretrain-chunk and at least two chunks "
+                        "(default %(default)s)")
+    p.add_argument("--pretrain-chunk", type=int, default=1000, help="default %(default)s")
+    p.add_argument("--pretrain-hidden", type=int, default=None,
+                   help="DuSkillConfig.hidden (default: the paper's 128)")
+    p.add_argument("--pretrain-batch-size", type=int, default=None,
+                   help="DuSkillConfig.batch_size (default: the paper's 128)")
     p.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.child is not None:
@@ -366,6 +443,13 @@ def main():
             or args.total_devices < 1 or args.gpus_per_process < 1):
         p.error("--devices / --processes, --total-devices, --gpus-per-process, "
                 "--lanes-per-device, --steps and --repeats must be >= 1")
+    for name in ("pretrain_seeds", "pretrain_chunk", "pretrain_hidden", "pretrain_batch_size"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    if args.pretrain_steps % args.pretrain_chunk or args.pretrain_steps < 2 * args.pretrain_chunk:
+        p.error(f"--pretrain-steps {args.pretrain_steps} must be a multiple of --pretrain-chunk "
+                f"{args.pretrain_chunk} and at least two chunks (the first compiles)")
 
     probe = _probe()
     mode = "processes" if args.processes else "devices"
