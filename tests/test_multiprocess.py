@@ -2,8 +2,8 @@
 launcher, a run of 2 processes x 2 forced devices against 1 process x 4, and a process
 that dies or never comes.
 
-The comparison (``slow``: about 2 minutes with the persistent cache of tests/conftest.py
-filled, 4 cold) runs tests/multiprocess_worker.py both ways at once: the same 4-device
+The comparison (``slow``: about 3 minutes on a 2-core CPU with the persistent cache of
+tests/conftest.py filled, 5 cold) runs tests/multiprocess_worker.py both ways at once: the same 4-device
 programs, so the dataset files, the evaluations' final states, the pretrained, fine-tuned
 and online states and their logs must agree bit for bit, and process 0 alone writes.
 (Against 1 process x 1 device they agree in every discrete field and in floats up to
