@@ -84,6 +84,28 @@ def pytest_collection_modifyitems(config, items):
 
 
 @pytest.fixture(scope="session")
+def tiny_data_root(tmp_path_factory):
+    """The tiny dataset folder of tests/dataset_helpers.py (every domain, level and split),
+    built once; tests read it and copy what they damage."""
+    from dataset_helpers import build_root
+
+    path = str(tmp_path_factory.mktemp("data"))
+    build_root(path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_pretraining(tiny_data_root, tmp_path_factory):
+    """A finished tiny pretraining run on ``tiny_data_root`` (tests/fault_worker.py's, its
+    checkpoints of steps 8 and 12): (run folder, final state, log rows). Read-only."""
+    import fault_worker
+
+    out = str(tmp_path_factory.mktemp("pretrain"))
+    state, rows = fault_worker.pretrain_run(tiny_data_root, out)
+    return out, state, rows
+
+
+@pytest.fixture(scope="session")
 def mjx_env():
     """One MultiStageEnv for every file that calls the shared expert collector."""
     import envs

@@ -20,7 +20,6 @@ import numpy as np
 import pytest
 
 import fault_worker
-from dataset_helpers import build_root
 from duskill_mjx.data import to_device
 from duskill_mjx.fewshot import FewShotConfig
 from experts.manifest import load_dataset
@@ -32,18 +31,14 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    path = str(tmp_path_factory.mktemp("data"))
-    build_root(path)
-    return path
+def root(tiny_data_root):
+    return tiny_data_root
 
 
 @pytest.fixture(scope="module")
-def run(root, tmp_path_factory):
+def run(tiny_pretraining):
     """A finished tiny pretraining run folder (checkpoints of steps 8 and 12) and its state."""
-    out = str(tmp_path_factory.mktemp("pretrain"))
-    state, _ = fault_worker.pretrain_run(root, out)
-    return out, state
+    return tiny_pretraining[:2]
 
 
 @pytest.fixture(scope="module")

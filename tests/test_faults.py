@@ -20,7 +20,6 @@ import numpy as np
 import pytest
 
 import fault_worker
-from dataset_helpers import build_root
 from duskill_base.runlog import read_jsonl, read_scalars
 from train.checkpoints import SEAL
 
@@ -29,18 +28,14 @@ ROOT = os.path.dirname(HERE)
 
 
 @pytest.fixture(scope="module")
-def root(tmp_path_factory):
-    path = str(tmp_path_factory.mktemp("data"))
-    build_root(path)
-    return path
+def root(tiny_data_root):
+    return tiny_data_root
 
 
 @pytest.fixture(scope="module")
-def pretrained(root, tmp_path_factory):
+def pretrained(tiny_pretraining):
     """The uninterrupted pretraining: (run folder, final state, log rows)."""
-    out = str(tmp_path_factory.mktemp("pretrain_full"))
-    state, rows = fault_worker.pretrain_run(root, out)
-    return out, state, rows
+    return tiny_pretraining
 
 
 def _kill_after_rows(args, log_path: str, rows: int, sealed: int,
