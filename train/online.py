@@ -65,7 +65,7 @@ def _log_scalars(row: dict) -> dict:
         return {tag.replace("eval/eval_", "eval/"): v for tag, v in means.items()}
     out = mean_scalars(phase, row)
     out.pop(f"{phase}/env_steps", None)
-    # "train/train_return" -> "train/return", "warmup/warmup_cost" -> "warmup/cost"
+    # "train/train_return" -> "train/return", "warmup/warmup_shift" -> "warmup/shift"
     return {tag.replace(f"{phase}/{phase}_", f"{phase}/"): v for tag, v in out.items()}
 
 
