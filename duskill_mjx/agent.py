@@ -36,8 +36,8 @@ KLs of 0.5 and 0.1 nats per dimension); to the warmed-up policy, the KL reached 
 to 1e11 nats within 5e4 env steps, far beyond SPiRL's clamp, where the regularizer has
 no gradient, and alpha rose past 1e3. A KL of that size for latent moves of order one
 needs reference standard deviations near the log-std floor's e^-10: few-shot training on
-one trajectory narrows some of the policy's latent dimensions that far. The evaluation over all four settings fell from 2.60 stages at the
-warm-up to 0.47 at 5e4 env steps.
+one trajectory narrows some of the policy's latent dimensions that far. The evaluation
+over all four settings fell from 2.60 stages at the warm-up to 0.47 at 5e4 env steps.
 
 **The latent bound** (skill level; SPiRL bounds its latents with ``2 tanh(x)`` for a
 unit-Gaussian prior). Per latent dimension i, with ``lo_i`` / ``hi_i`` the least /
@@ -103,8 +103,6 @@ class Agent(NamedTuple):
       mode(actor, frozen, obs (B, S)) -> u (B, U): the deterministic action (evaluation).
       low_level(frozen, obs (B, S), u (B, U), k () int32 step within the decision, key)
         -> a (B, A) in [-1, 1]: the env action at each of the ``horizon`` env steps.
-      log_prob(actor, frozen, obs (B, S), u (B, U)) -> (B,): log pi(u | s) of given actions
-        (the replayed ones, for the advantage-weighted actor update).
     ``frozen`` holds the pretrained model the agent reads and never trains.
     """
 
@@ -116,7 +114,6 @@ class Agent(NamedTuple):
     sample: Callable[..., Any]
     mode: Callable[..., jax.Array]
     low_level: Callable[..., jax.Array]
-    log_prob: Callable[..., jax.Array]
 
 
 # ---- action level ----------------------------------------------------------------------
@@ -169,10 +166,7 @@ def make_action_agent(actor: GaussianMLP, action_size: int) -> Agent:
     def low_level(frozen, obs, u, k, key):
         return u
 
-    def log_prob(actor_params, frozen, obs, u):
-        return tanh_gaussian_log_prob(actor.apply({"params": actor_params}, obs), u)
-
-    return Agent("action", 1, action_size, bind, init_actor, sample, mode, low_level, log_prob)
+    return Agent("action", 1, action_size, bind, init_actor, sample, mode, low_level)
 
 
 # ---- skill level -----------------------------------------------------------------------
@@ -252,14 +246,6 @@ def squash(x: jax.Array, bound: LatentBound) -> jax.Array:
     return bound.center + bound.halfwidth * jnp.tanh((x - bound.center) / bound.halfwidth)
 
 
-def unsquash(z: jax.Array, bound: LatentBound, clip: float = 1 - 1e-6):
-    """(x (..., Z), log |dz/dx| (...)): the unsquashed latent of z, whose scaled offset from
-    the centre is clipped to +-``clip`` first (the bound's edge has x = +-inf)."""
-    t = jnp.clip((z - bound.center) / bound.halfwidth, -clip, clip)
-    y = jnp.arctanh(t)
-    return bound.center + bound.halfwidth * y, jnp.sum(_log1m_tanh_sq(y), axis=-1)
-
-
 def zero_last_layer(params):
     """MLP params (flax ``Dense_<i>`` layers under one module) with the last Dense layer's
     kernel and bias zero: a GaussianMLP that outputs mean 0 and log-std 0 everywhere."""
@@ -309,16 +295,9 @@ def make_skill_agent(skill_model: SkillModel, hidden: int = 128, depth: int = 5)
     def low_level(frozen, obs, z, k, key):
         return skill_model.decode(sg(frozen.params), obs, z, k, key)
 
-    def log_prob(actor, frozen, obs, z):
-        b, std, d = parts(actor, frozen, obs)
-        x, log_det = unsquash(z, frozen.bound)
-        u = (x - b) / std
-        return gaussian_log_prob(d, u) - jnp.sum(jnp.log(std), axis=-1) - log_det
-
-    return Agent("skill", skill_model.horizon, Z, bind, init_actor, sample, mode, low_level,
-                 log_prob)
+    return Agent("skill", skill_model.horizon, Z, bind, init_actor, sample, mode, low_level)
 
 
 __all__ = ["Agent", "BOUND_STDS", "LatentBound", "SkillFrozen", "SkillModel", "latent_bound",
            "make_action_agent", "make_skill_agent", "squash", "tanh_gaussian_actor",
-           "tanh_gaussian_log_prob", "tanh_gaussian_sample", "unsquash", "zero_last_layer"]
+           "tanh_gaussian_log_prob", "tanh_gaussian_sample", "zero_last_layer"]

@@ -26,10 +26,6 @@ With alpha = exp(log_alpha) and (s, s+, u, r, terminal, s', s'+) a replayed tran
     critic: y = r + gamma (1 - terminal) [min_i Q'_i(s', s'+, u') - alpha cc(s')],
             u' ~ pi(. | s');   L_Q = sum_i mean (Q_i(s, s+, u) - y)^2
     actor:  L_pi = mean [alpha cc(s) - min_i Q_i(s, s+, u)],  u ~ pi(. | s) (reparameterized)
-            or, with awac_beta > 0 (AWAC's advantage-weighted regression; the setting of
-            the published Table 2's ``awac`` preset), on the replayed actions u_D:
-            L_pi = mean [alpha cc(s) - w log pi(u_D | s)],
-            w = B softmax_batch(A / awac_beta),  A = min_i Q_i(s, s+, u_D) - min_i Q_i(s, s+, u)
     alpha:  L_alpha = mean [log_alpha * sg(c_target - cc(s))]
             (alpha grows while cc exceeds c_target: the entropy is below its target, or the
             KL is above the target divergence)
@@ -38,11 +34,10 @@ With alpha = exp(log_alpha) and (s, s+, u, r, terminal, s', s'+) a replayed tran
 ``terminal`` is 1 only where the episode truly ended (the env's ``done`` without its
 ``truncation``); a time limit is bootstrapped through (the online trainer sets it).
 
-Adam for all three, each with its own step size. For the first ``actor_start`` updates
-only the critics learn (the actor, the temperature and their Adam states stay as they
-are). The settings an update reads (:class:`SACHyper`: step sizes, c_target, the clamp,
-actor_start, awac_beta, dense_reward) live in the learner state, one value per run, so
-that vmapped runs can differ in them without recompiling (``duskill-mjx online --sweep``).
+Adam for all three, each with its own step size. The settings an update reads
+(:class:`SACHyper`: step sizes, c_target, the clamp, dense_reward) live in the learner
+state, one value per run, so that vmapped runs can differ in them without recompiling
+(``duskill-mjx online --sweep``).
 
 Shapes: B = batch, S = observation size, P = privileged-state size, U = SAC action size
 (env action size A at the action level; latent size Z at the skill level).
@@ -60,7 +55,7 @@ import optax
 from flax import struct
 
 from duskill_mjx.agent import Agent
-from duskill_mjx.config import is_int, is_number, is_positive_int
+from duskill_mjx.config import is_number, is_positive_int
 from duskill_mjx.nets import MLP
 
 
@@ -78,8 +73,6 @@ class SACConfig:
     actor_lr: Optional[float] = None  # ours: the actor's step size; None: lr
     alpha_lr: Optional[float] = None  # ours: the temperature's step size; None: lr; 0: a
     #   fixed temperature (init_alpha)
-    actor_start: int = 0  # ours: updates during which only the critics learn (actor and
-    #   temperature frozen); 0: from the first update, as in SAC and SPiRL
     batch_size: int = 64  # paper: batch size 64
     hidden: int = 128  # paper: critic "5 layers of 128 size MLP"
     depth: int = 5  # paper: 5 layers; ours: 5 hidden Dense layers + a linear output
@@ -97,9 +90,6 @@ class SACConfig:
     #   reward_dense) in a transition's reward, beside the +1 per completed stage
     #   (reward_stage); 1, the env's reward; 0, the completions alone (sparse, as SPiRL's
     #   +1 per sub-task). The online trainer composes it while collecting
-    awac_beta: float = 0.0  # ours: 0, SAC's reparameterized actor update; > 0, AWAC's
-    #   advantage-weighted regression onto the replayed actions with this temperature
-    #   (smaller: weights more peaked on the best replayed actions)
 
     def __post_init__(self):
         def fail(name, why):
@@ -109,8 +99,6 @@ class SACConfig:
             v = getattr(self, name)
             if not is_positive_int(v):
                 fail(name, "must be an int >= 1")
-        if not (is_int(self.actor_start) and self.actor_start >= 0):  # 0.0 too is refused
-            fail("actor_start", "must be an int >= 0")
         for name in ("lr", "init_alpha", "max_divergence"):
             if not is_number(getattr(self, name)) or getattr(self, name) <= 0:
                 fail(name, "must be a finite number > 0")
@@ -122,7 +110,7 @@ class SACConfig:
             v = getattr(self, name)
             if not is_number(v) or not 0.0 < v <= 1.0:
                 fail(name, "must be in (0, 1]")
-        for name in ("target_kl_per_dim", "awac_beta", "dense_reward"):
+        for name in ("target_kl_per_dim", "dense_reward"):
             if not is_number(getattr(self, name)) or getattr(self, name) < 0:
                 fail(name, "must be a finite number >= 0")
         if self.target_entropy is not None and not is_number(self.target_entropy):
@@ -156,7 +144,7 @@ class Transition:
 # SACConfig fields that SACHyper carries, so vmapped runs may differ in them (the others
 # set shapes or the program: sizes, batch, discount, tau).
 SWEEPABLE = ("lr", "actor_lr", "alpha_lr", "init_alpha", "target_kl_per_dim",
-             "target_entropy", "max_divergence", "actor_start", "awac_beta", "dense_reward")
+             "target_entropy", "max_divergence", "dense_reward")
 
 
 @struct.dataclass
@@ -169,9 +157,6 @@ class SACHyper:
       cost_target: float32 c_target: -target_entropy at the action level, the target
         KL, target_kl_per_dim x Z, at the skill level.
       max_divergence: float32 the regularizer's clamp.
-      actor_start: int32 updates before the actor and the temperature move.
-      awac_beta: float32 0: the reparameterized actor update; > 0: the advantage-weighted
-        one with this temperature.
       dense_reward: float32 weight of the env's shaping reward in the transitions' rewards
         (read by the online trainer's collection, not by the update).
     """
@@ -182,8 +167,6 @@ class SACHyper:
     alpha_lr: jax.Array
     cost_target: jax.Array
     max_divergence: jax.Array
-    actor_start: jax.Array
-    awac_beta: jax.Array
     dense_reward: jax.Array
 
 
@@ -202,8 +185,7 @@ def sac_hyper(agent: Agent, config: SACConfig) -> SACHyper:
         actor_lr=f32(config.lr if config.actor_lr is None else config.actor_lr),
         alpha_lr=f32(config.lr if config.alpha_lr is None else config.alpha_lr),
         cost_target=f32(cost), max_divergence=f32(config.max_divergence),
-        actor_start=jnp.asarray(config.actor_start, jnp.int32),
-        awac_beta=f32(config.awac_beta), dense_reward=f32(config.dense_reward))
+        dense_reward=f32(config.dense_reward))
 
 
 def clamp_divergence(c: jax.Array, max_divergence) -> jax.Array:
@@ -258,14 +240,13 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig(), *,
         log(hyper.init_alpha); ``hyper`` (a SACHyper, may be traced: a run's own settings)
         defaults to ``config``'s (:func:`sac_hyper`).
       update(state, frozen, batch: Transition with (B, ...) leaves, key) -> (state, metrics
-        dict of scalars): one gradient step of the critics and, from update
-        ``state.hyper.actor_start`` on, of the actor and temperature (all computed from the
-        state before the step), then the Polyak update; settings from ``state.hyper``.
-        Metrics: critic_loss, actor_loss, alpha, cost (mean c(s), before the clamp),
-        clamped (the share of rows with |c(s)| beyond the clamp: no gradient there), q,
-        target_q, alpha_loss, actor_on, awac_weight_max (0 without AWAC), policy_spread
-        (mean |u - mode(s)| of the policy's samples) and replay_gap (mean |u_D - mode(s)|
-        of the replayed actions), per action dim, the policy's before the step.
+        dict of scalars): one gradient step of the critics, the actor and the temperature
+        (all computed from the state before the step), then the Polyak update; settings
+        from ``state.hyper``. Metrics: critic_loss, actor_loss, alpha, cost (mean c(s),
+        before the clamp), clamped (the share of rows with |c(s)| beyond the clamp: no
+        gradient there), q, target_q, alpha_loss, policy_spread (mean |u - mode(s)| of
+        the policy's samples) and replay_gap (mean |u_D - mode(s)| of the replayed
+        actions), per action dim, the policy's before the step.
       q_values(critic, obs (B, S), privileged (B, P), u (B, U)) -> (2, B).
     """
     critic_mod = MLP(config.hidden, config.depth, 1, nn.relu)
@@ -310,22 +291,12 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig(), *,
 
         (l_q, q), g_q = jax.value_and_grad(critic_loss, has_aux=True)(state.critic)
 
-        awac = hp.awac_beta > 0
-        beta = jnp.where(awac, hp.awac_beta, 1.0)  # no 0 divisor in the unused branch
-
         def actor_loss(actor):
             u, c = agent.sample(actor, frozen, batch.obs, k_pi)
-            cc = clamp(c)
             q_pi = jnp.min(q_values(sg(state.critic), batch.obs, batch.privileged, u), axis=0)
-            reparam = jnp.mean(sg(alpha) * cc - q_pi)
-            # AWAC: advantage of the replayed action over the policy's own sample u
-            adv = sg(jnp.min(q, axis=0) - q_pi)
-            w = sg(adv.shape[0] * jax.nn.softmax(adv / beta))  # (B,), mean 1
-            logp = agent.log_prob(actor, frozen, batch.obs, batch.action)
-            weighted = jnp.mean(sg(alpha) * cc - w * logp)
-            return jnp.where(awac, weighted, reparam), (c, jnp.max(w), u)
+            return jnp.mean(sg(alpha) * clamp(c) - q_pi), (c, u)
 
-        (l_pi, (c, w_max, u_pi)), g_pi = jax.value_and_grad(actor_loss, has_aux=True)(
+        (l_pi, (c, u_pi)), g_pi = jax.value_and_grad(actor_loss, has_aux=True)(
             state.actor)
         c = sg(c)
         # The policy's reach, per action dim: its samples' spread about its mode, and the
@@ -340,12 +311,8 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig(), *,
         l_alpha, g_alpha = jax.value_and_grad(alpha_loss)(state.log_alpha)
 
         critic, critic_opt = step(state.critic, g_q, state.critic_opt, hp.critic_lr)
-        moved = step(state.actor, g_pi, state.actor_opt, hp.actor_lr) + step(
-            state.log_alpha, g_alpha, state.alpha_opt, hp.alpha_lr)
-        kept = (state.actor, state.actor_opt, state.log_alpha, state.alpha_opt)
-        on = state.steps >= hp.actor_start  # before: the critics learn alone
-        actor, actor_opt, log_alpha, alpha_opt = jax.tree.map(
-            lambda a, b: jnp.where(on, a, b), moved, kept)
+        actor, actor_opt = step(state.actor, g_pi, state.actor_opt, hp.actor_lr)
+        log_alpha, alpha_opt = step(state.log_alpha, g_alpha, state.alpha_opt, hp.alpha_lr)
         target = jax.tree.map(lambda t, p: (1.0 - config.tau) * t + config.tau * p,
                               state.target_critic, critic)
         new = SACState(actor=actor, critic=critic, target_critic=target, log_alpha=log_alpha,
@@ -354,8 +321,6 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig(), *,
         metrics = {"critic_loss": l_q, "actor_loss": l_pi, "alpha": alpha, "cost": jnp.mean(c),
                    "clamped": jnp.mean((jnp.abs(c) > hp.max_divergence).astype(jnp.float32)),
                    "q": jnp.mean(q), "target_q": jnp.mean(y), "alpha_loss": l_alpha,
-                   "actor_on": on.astype(jnp.float32),
-                   "awac_weight_max": jnp.where(awac, w_max, 0.0),
                    "policy_spread": spread, "replay_gap": gap}
         return new, metrics
 

@@ -1,6 +1,6 @@
 """The online agents (duskill_mjx/agent.py) and the skill models DuSkill and SPiRL-c offer
-them: the tanh-Gaussian action level, the skill level's residual actor (its start, KL and
-density) and its latent bound."""
+them: the tanh-Gaussian action level, the skill level's residual actor (its start and
+KL) and its latent bound."""
 
 import jax
 import jax.numpy as jnp
@@ -15,17 +15,22 @@ from duskill_mjx.agent import (
     squash,
     tanh_gaussian_log_prob,
     tanh_gaussian_sample,
-    unsquash,
 )
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.duskill import make_duskill
 from duskill_mjx.methods.bc import BCConfig, bc_actor, make_bc_method
 from duskill_mjx.methods.duskill import make_duskill_skill_model
 from duskill_mjx.methods.spirl import SPiRLConfig, make_spirl, make_spirl_skill_model
-from duskill_mjx.nets import Gaussian, GaussianMLP, gaussian_log_prob, kl_diag_gaussian
+from duskill_mjx.nets import Gaussian, GaussianMLP, kl_diag_gaussian
 
 BC_TOY = BCConfig(obs_size=4, action_size=2, hidden=64, depth=2)
 
+
+def _unsquash(z, bound: LatentBound, clip: float = 1 - 1e-6):
+    """The unsquashed latent x of z = squash(x, bound), z's scaled offset from the centre
+    clipped to +-``clip`` first (the bound's edge has x = +-inf)."""
+    t = jnp.clip((z - bound.center) / bound.halfwidth, -clip, clip)
+    return bound.center + bound.halfwidth * jnp.arctanh(t)
 
 
 def test_tanh_gaussian_log_prob_matches_sampler():
@@ -46,12 +51,18 @@ KL_CFG = DuSkillConfig(hidden=16, depth=2, horizon=2, latent_rho=3, latent_sigma
 SPIRL_CFG = SPiRLConfig(hidden=16, depth=2, latent=4, horizon=3, obs_size=4, action_size=2)
 
 
-def test_action_level_log_prob_is_its_sampler_s_density():
+def test_action_level_agent_samples_its_actor_s_tanh_gaussian():
+    """The action agent's actor is the BC policy itself; its regularizer is the sample's
+    log-density under the actor's tanh-Gaussian, and its mode the tanh of the mean."""
     obs = jax.random.normal(jax.random.PRNGKey(1), (3, 4))
-    agent = make_action_agent(bc_actor(BC_TOY), BC_TOY.action_size)
+    module = bc_actor(BC_TOY)
+    agent = make_action_agent(module, BC_TOY.action_size)
     actor = make_bc_method(BC_TOY).init(jax.random.PRNGKey(0))["policy"]
     a, logp = agent.sample(actor, None, obs, jax.random.PRNGKey(5))
-    np.testing.assert_allclose(agent.log_prob(actor, None, obs, a), logp, rtol=1e-4, atol=1e-4)
+    dist = module.apply({"params": actor}, obs)
+    np.testing.assert_allclose(tanh_gaussian_log_prob(dist, a, clip=1 - 1e-7), logp,
+                               rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(agent.mode(actor, None, obs), jnp.tanh(dist.mean), atol=1e-6)
     assert agent.actor(actor, None, obs, jax.random.PRNGKey(0)) == (actor, {})
 
 
@@ -88,17 +99,15 @@ def test_residual_actor_starts_as_the_warm_up_with_the_prior_s_spread():
         z, c = jax.vmap(lambda k: agent.sample(actor, frozen, obs, k))(
             jax.random.split(jax.random.PRNGKey(3), 4000))
         np.testing.assert_allclose(c, 0.0, atol=1e-6)
-        x, _ = jax.vmap(lambda zz: unsquash(zz, frozen.bound))(z)
+        x = _unsquash(z, frozen.bound)
         std = sm.prior_moments(params, obs)[1]
         np.testing.assert_allclose(((x - b) / std).std(0), 1.0, rtol=0.1)
         assert bool(jnp.all((z >= frozen.bound.low) & (z <= frozen.bound.high)))
 
 
-def test_residual_kl_is_the_kl_to_the_prior_spread_about_the_base_and_log_prob_a_density():
+def test_residual_kl_is_the_kl_to_the_prior_spread_about_the_base():
     """The residual's regularizer c = KL(N(m, e^l) || N(0, I)) equals the KL of the latent's
-    Gaussian N(b + sigma_p m, (sigma_p e^l)^2) to N(b, sigma_p^2); log_prob is a density
-    over the bounded latents (integrates to 1 on a grid of the toy's +-2 box) and is the
-    density of the sampler's latents (by the change of variables)."""
+    Gaussian N(b + sigma_p m, (sigma_p e^l)^2) to N(b, sigma_p^2)."""
     model, init = toy_skill_model(obs_size=4, latent=2, horizon=2)
     params = init(jax.random.PRNGKey(0))
     obs = jax.random.normal(jax.random.PRNGKey(1), (1, 4))
@@ -114,16 +123,6 @@ def test_residual_kl_is_the_kl_to_the_prior_spread_about_the_base_and_log_prob_a
     want = kl_diag_gaussian(b + d.mean, d.log_std, b, 0.0)  # sigma_p = 1 here
     np.testing.assert_allclose(c, want, rtol=1e-5)
     assert float(c[0]) > 0.05
-    g = jnp.linspace(-1.999, 1.999, 601)
-    zz = jnp.stack(jnp.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
-    logp = agent.log_prob(actor, frozen, jnp.broadcast_to(obs, (zz.shape[0], 4)), zz)
-    mass = jnp.sum(jnp.exp(logp)) * (g[1] - g[0]) ** 2
-    assert abs(float(mass) - 1.0) < 0.02
-    z, _ = agent.sample(actor, frozen, obs, jax.random.PRNGKey(5))
-    x, log_det = unsquash(z, frozen.bound)
-    u = x - b
-    np.testing.assert_allclose(agent.log_prob(actor, frozen, obs, z),
-                               gaussian_log_prob(d, u) - log_det, rtol=1e-4, atol=1e-4)
 
 
 def test_spirl_c_skill_model_decodes_bounded_actions():
@@ -165,7 +164,7 @@ def test_skill_agent_decodes_the_latents_of_a_policy_at_its_prior():
 def test_the_bound_spans_the_prior_and_keeps_latents_inside():
     """latent_bound: per dimension the least and greatest mu -+ 2 sigma over the valid
     states (a unit-Gaussian prior gives SPiRL's +-2); squash keeps any latent strictly
-    inside, is the identity to first order at the centre and is undone by unsquash."""
+    inside, is the identity to first order at the centre and is invertible inside."""
     mean = jnp.array([[0.0, 1.0], [0.0, 3.0], [50.0, 50.0]])
     std = jnp.array([[1.0, 0.5], [1.0, 0.5], [1.0, 1.0]])
     b = latent_bound(mean, std, jnp.array([True, True, False]))  # the third state left out
@@ -176,11 +175,12 @@ def test_the_bound_spans_the_prior_and_keeps_latents_inside():
     assert bool(jnp.all((z >= b.low) & (z <= b.high)))
     np.testing.assert_allclose(z[:2], [[2.0, 0.0], [-2.0, 4.0]], atol=1e-5)  # saturated
     np.testing.assert_allclose(z[3], x[3], atol=1e-5)  # the identity at the centre
-    back, _ = unsquash(z[2:], b)
+    back = _unsquash(z[2:], b)
     np.testing.assert_allclose(back, x[2:], atol=1e-4)
     # a point prior in some dimension still gives a positive half-width
     tight = latent_bound(jnp.zeros((2, 1)), jnp.zeros((2, 1)), jnp.ones((2,), bool))
-    assert float(tight.halfwidth[0]) > 0 and bool(jnp.isfinite(squash(jnp.ones((1, 1)), tight)).all())
+    assert float(tight.halfwidth[0]) > 0
+    assert bool(jnp.isfinite(squash(jnp.ones((1, 1)), tight)).all())
 
 
 def test_bind_takes_the_bound_from_the_prior_s_moments():

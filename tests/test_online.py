@@ -46,7 +46,8 @@ class PointEnv:
     def reset_with_params(self, key, params):
         pos, goal = jnp.split(jax.random.uniform(key, (4,), minval=-1.0, maxval=1.0), 2)
         # the empty array stands for MJX Data's zero-size fields, which orbax cannot save
-        return State(pipeline_state=(pos, goal, jnp.int32(0), jnp.zeros((0, 3))), obs=jnp.concatenate([pos, goal]),
+        return State(pipeline_state=(pos, goal, jnp.int32(0), jnp.zeros((0, 3))),
+                     obs=jnp.concatenate([pos, goal]),
                      reward=jnp.float32(0), done=jnp.float32(0),
                      metrics={"stages_completed": jnp.float32(0), "stages_reached": jnp.float32(0),
                               "reward_dense": jnp.float32(0)},
@@ -296,11 +297,12 @@ def test_the_warm_up_is_the_few_shot_fit_on_the_run_s_trajectory(skill_setup):
 
 def _two_frozen_runs(skill_setup, name, values):
     """One training chunk of two runs from the same key and warm-up, their SAC setting
-    ``name`` at each of ``values`` and the actor frozen (actor_start past the chunk), so
-    they differ only where that setting acts: (state, chunk metrics), every leaf (2, ...)."""
+    ``name`` at each of ``values`` and the actor and temperature frozen (step sizes of 0 in
+    their SACHyper; SACConfig refuses an actor step size of 0), so they differ only where
+    that setting acts: (state, chunk metrics), every leaf (2, ...)."""
     trainer, params = skill_setup
-    hypers = [sac_hyper(trainer.agent, dataclasses.replace(
-        SKILL_ONLINE.sac, **{name: v}, actor_start=10 ** 6)) for v in values]
+    hypers = [sac_hyper(trainer.agent, dataclasses.replace(SKILL_ONLINE.sac, **{name: v}))
+              .replace(actor_lr=jnp.float32(0.0), alpha_lr=jnp.float32(0.0)) for v in values]
     runs = _runs(params, 2).replace(hyper=jax.tree.map(lambda *x: jnp.stack(x), *hypers))
     init, chunk = compiled_programs(trainer)
     state, _ = init(jnp.stack([jax.random.PRNGKey(5)] * 2), runs)
@@ -308,9 +310,9 @@ def _two_frozen_runs(skill_setup, name, values):
 
 
 def test_dense_reward_weighs_the_shaping_part_of_the_replayed_reward(skill_setup):
-    """Two runs from the same key and warm-up with the actor frozen (actor_start past the
-    chunk), so on the same trajectories: dense_reward 0.5 replays half of the point env's
-    reward (all of it shaping, its reward_dense metric); the returns stay the env's."""
+    """Two runs from the same key and warm-up with the actor frozen (a step size of 0), so
+    on the same trajectories: dense_reward 0.5 replays half of the point env's reward (all
+    of it shaping, its reward_dense metric); the returns stay the env's."""
     state, m = _two_frozen_runs(skill_setup, "dense_reward", (1.0, 0.5))
     n = int(np.asarray(state.replay.size)[0])
     r = np.asarray(state.replay.data.reward)[:, :n]

@@ -125,7 +125,7 @@ def test_learning_curves_redraw_from_the_saved_json():
 
 def test_curve_cells_read_the_results_page_form():
     cells = [dict(method="DuSkill", level="level3", row="Target", setting=s, env_steps=[0, 10],
-                  curve=_curve([1.0, v])) for s, v in (("awac", 2.0), ("paper", 0.1))]
+                  curve=_curve([1.0, v])) for s, v in (("sparse", 2.0), ("paper", 0.1))]
     with pytest.raises(ValueError, match="setting"):
         plots.curve_cells({"cells": cells})
     got = plots.curve_cells({"cells": cells}, setting="paper")
@@ -222,16 +222,15 @@ def test_figure_bytes_are_deterministic_and_save_checks_its_path(tmp_path):
 
 
 def test_the_published_records_draw(tmp_path):
-    """docs/results' JSON, as published: Table 2 (the awac setting), the few-shot curve and
-    the domain-shift matrix."""
+    """docs/results' JSON, as published: Table 2 (a run's table2.json), the few-shot curve
+    and the domain-shift matrix."""
     with open(os.path.join(DOCS, "table2.json")) as f:
         t2 = json.load(f)
-    fig = plots.learning_curves_figure(t2, setting="awac")
+    fig = plots.learning_curves_figure(t2)
     assert [a.get_title() for a in fig.get_axes()] == ["Source (source)", "Target (level3)"]
     duskill = {ln.get_label(): ln for ln in fig.get_axes()[1].get_lines()}["DuSkill"]
-    cell = next(c for c in t2["cells"] if c["method"] == "DuSkill" and c["level"] == "level3"
-                and c["setting"] == "awac")
-    np.testing.assert_allclose(duskill.get_ydata(), [p["mean"] for p in cell["curve"]])
+    curve = t2["methods"]["duskill"]["levels"]["level3"]["curve"]
+    np.testing.assert_allclose(duskill.get_ydata(), [p["mean"] for p in curve])
     _check_files(tmp_path, fig, "table2")
     with open(os.path.join(DOCS, "fewshot_curve.json")) as f:
         fs = json.load(f)

@@ -1,8 +1,8 @@
 """The SAC core (duskill_mjx/sac.py) on fixed batches: the critics on the privileged state,
-the clamped divergence, bootstrapping through truncations, the critics-first phase,
-per-run settings under vmap, AWAC's actor update and the config's checks; and the
-critics' diagnostic (benchmarks/critic_check.py) on synthetic data whose answer is
-known."""
+the clamped divergence, bootstrapping through truncations, every learner moving from the
+first update, per-run settings under vmap, the reparameterized actor update and the
+config's checks; and the critics' diagnostic (benchmarks/critic_check.py) on synthetic
+data whose answer is known."""
 
 import dataclasses
 import os
@@ -180,27 +180,23 @@ def test_clamp_has_no_gradient_beyond_it():
     np.testing.assert_allclose(frozen.bound.halfwidth, [2.0, 2.0])  # SPiRL's bound
 
 
-def test_actor_start_lets_the_critics_learn_alone_first():
+def test_every_update_moves_the_critics_the_actor_and_the_temperature():
+    """From the first update on, as in SAC and SPiRL: the critics, the actor, the
+    temperature and their Adam states all move; log alpha starts at 0 (SPiRL's); alpha_lr
+    0 keeps the temperature fixed while the actor moves."""
     base = SACConfig(hidden=16, depth=1, batch_size=16)
-    agent, sac = _core(dataclasses.replace(base, actor_start=2))
+    _, sac = _core(base)
     actor = make_bc_method(BC_TOY).init(jax.random.PRNGKey(0))["policy"]
     s0 = sac.init(jax.random.PRNGKey(1), actor)
-    update = jax.jit(sac.update)
-    s1, m1 = update(s0, None, _batch(), jax.random.PRNGKey(4))
-    s2, m2 = update(s1, None, _batch(), jax.random.PRNGKey(5))
-    s3, m3 = update(s2, None, _batch(), jax.random.PRNGKey(6))
-    for s in (s1, s2):  # updates 0 and 1: actor, temperature and their Adam states kept
-        assert _same(s.actor, s0.actor) and _same(s.actor_opt, s0.actor_opt)
-        assert float(s.log_alpha) == float(s0.log_alpha)
-    assert not _same(s1.critic, s0.critic) and not _same(s2.critic, s1.critic)
-    assert [float(m["actor_on"]) for m in (m1, m2, m3)] == [0.0, 0.0, 1.0]
-    assert not _same(s3.actor, s2.actor) and float(s3.log_alpha) != float(s2.log_alpha)
-    # log alpha starts at 0 (SPiRL's); the default (0) moves the actor at the first update
     assert float(s0.log_alpha) == 0.0
-    _, sac0 = _core(base)
-    t1, _ = jax.jit(sac0.update)(sac0.init(jax.random.PRNGKey(1), actor), None, _batch(),
-                                 jax.random.PRNGKey(4))
-    assert not _same(t1.actor, s0.actor)
+    update = jax.jit(sac.update)
+    s1, _ = update(s0, None, _batch(), jax.random.PRNGKey(4))
+    s2, _ = update(s1, None, _batch(), jax.random.PRNGKey(5))
+    for a, b in ((s0, s1), (s1, s2)):
+        assert not _same(b.critic, a.critic) and not _same(b.actor, a.actor)
+        assert not _same(b.actor_opt, a.actor_opt)
+        assert float(b.log_alpha) != float(a.log_alpha)
+    assert int(s2.steps) == 2
     # alpha_lr 0: a fixed temperature
     _, sacf = _core(dataclasses.replace(base, alpha_lr=0.0))
     f1, _ = jax.jit(sacf.update)(sacf.init(jax.random.PRNGKey(1), actor), None, _batch(),
@@ -238,12 +234,11 @@ def test_vmapped_runs_read_their_own_settings():
     assert not np.allclose(both.log_alpha[0], both.log_alpha[1])
 
 
-def test_awac_actor_moves_only_towards_replayed_actions():
-    """awac_beta > 0: the actor regresses onto the replayed action with the larger
-    advantage and stops there; the reparameterized update (awac_beta 0) follows the
-    critic's gradient past every replayed action. Two runs (one per setting) under one
-    vmap on a fixed one-step batch: half the rows a = -0.5 with reward 0, half a = +0.5
-    with reward 1, every row terminal (Q's target is the reward)."""
+def test_the_actor_follows_the_critic_past_the_replayed_actions():
+    """The reparameterized actor update follows the critic's gradient past every replayed
+    action, and the metrics replay_gap and policy_spread measure the policy's reach. A fixed
+    one-step batch: half the rows a = -0.5 with reward 0, half a = +0.5 with reward 1, every
+    row terminal (Q's target is the reward)."""
     n = 32
     obs = jnp.ones((n, 4))
     batch = Transition(obs=obs, privileged=jnp.zeros((n, PRIV)),
@@ -254,29 +249,20 @@ def test_awac_actor_moves_only_towards_replayed_actions():
     base = SACConfig(hidden=32, depth=2, batch_size=n, lr=1e-3, init_alpha=1e-3, alpha_lr=0.0)
     agent, sac = _core(base)
     actor = make_bc_method(BC_TOY).init(jax.random.PRNGKey(0))["policy"]
-    hyper = jax.tree.map(lambda *x: jnp.stack(x), *[
-        sac_hyper(agent, dataclasses.replace(base, awac_beta=b)) for b in (0.0, 0.1)])
 
-    def train(h):
+    def train():
         def body(s, i):
             return sac.update(s, None, batch, jax.random.fold_in(jax.random.PRNGKey(2), i))
-        s, m = jax.lax.scan(body, sac.init(jax.random.PRNGKey(3), actor, h), jnp.arange(1000))
-        return (agent.mode(s.actor, None, obs[:1])[0], m["awac_weight_max"][-1],
-                m["replay_gap"][-1], m["policy_spread"][-1])
+        s, m = jax.lax.scan(body, sac.init(jax.random.PRNGKey(3), actor), jnp.arange(1000))
+        return agent.mode(s.actor, None, obs[:1])[0], m["replay_gap"][-1], m["policy_spread"][-1]
 
-    mode, w_max, gap, spread = jax.jit(jax.vmap(train))(hyper)
+    mode, gap, spread = jax.jit(train)()
     mode = np.asarray(mode)
     # the replay's gap from the mode: half the rows at -0.5, half at +0.5, so the mean
-    # distance is the mode's own value once it is past 0.5, and 0.5 at AWAC's 0.5
-    np.testing.assert_allclose(np.asarray(gap), mode.mean(axis=1), atol=0.05)
-    assert np.all(np.asarray(spread) > 0)
-    assert np.all(mode[0] > 0.8), mode  # reparameterized: past the best replayed action
-    np.testing.assert_allclose(mode[1], 0.5, atol=0.05)  # AWAC: at it
-    # the weights' metric: 0 where the update is off; about 2 (the weight on half the rows,
-    # shared unevenly since V(s) is one sample of pi per row)
-    assert float(w_max[0]) == 0.0 and 1.5 < float(w_max[1]) < 3.0
-    with pytest.raises(ValueError, match="SACConfig.awac_beta"):
-        SACConfig(awac_beta=-0.1)
+    # distance is the mode's own value once it is past 0.5
+    np.testing.assert_allclose(float(gap), mode.mean(), atol=0.05)
+    assert float(spread) > 0
+    assert np.all(mode > 0.8), mode  # past the best replayed action
 
 
 def test_the_targets_are_set_per_dimension():
@@ -296,11 +282,10 @@ def test_the_targets_are_set_per_dimension():
 def test_bad_sac_configs_raise():
     with pytest.raises(ValueError, match="discount"):
         SACConfig(discount=1.5)
-    for bad in (0.0, -1, True):  # a float zero and a bool are not ints
-        with pytest.raises(ValueError, match="SACConfig.actor_start must be an int >= 0"):
-            SACConfig(actor_start=bad)
-    assert SACConfig(actor_start=0).actor_start == 0
-    for name in ("dense_reward", "awac_beta", "target_kl_per_dim"):
+    for bad in (0, 16.0, True):  # a float and a bool are not ints
+        with pytest.raises(ValueError, match="SACConfig.batch_size must be an int >= 1"):
+            SACConfig(batch_size=bad)
+    for name in ("dense_reward", "target_kl_per_dim"):
         with pytest.raises(ValueError, match=f"SACConfig.{name}"):
             SACConfig(**{name: -0.1})
     with pytest.raises(ValueError, match="SACConfig.max_divergence"):

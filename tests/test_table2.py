@@ -1,5 +1,5 @@
 """Table 2 (train/table2*.py) and its commands' values (train/cli_online.py): sweeps,
-SAC presets, a method's record and the table's outputs, records made elsewhere."""
+SAC settings, a method's record and the table's outputs, records made elsewhere."""
 
 import argparse
 import dataclasses
@@ -11,11 +11,9 @@ from duskill_base.files import jsonable
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.methods import make_method
 from duskill_mjx.online_config import OnlineConfig
-from duskill_mjx.sac import SACConfig
+from duskill_mjx.sac import SWEEPABLE, SACConfig
 from train import table2
 from train.cli_online import common_args, online_config, parse_assignments
-from train.presets import SAC_PRESETS, sac_preset
-from train.reproduce import reproduce
 from train.table2 import _log_groups, run_table2
 from train.table2_config import Table2Config, level_targets, sweep_variants
 from train.table2_report import load_records, settings_note, summarize, sweep_table, write_table2
@@ -43,22 +41,25 @@ def _write(path, record) -> str:
 
 
 def test_sweep_settings_parse_validate_and_combine():
-    sweep = parse_assignments(["actor_start=0,500", "max-divergence=10,100"], many=True)
-    assert sweep == (("actor_start", (0, 500)), ("max_divergence", (10.0, 100.0)))
+    sweep = parse_assignments(["lr=1e-4,3e-4", "max-divergence=10,100"], many=True)
+    assert sweep == (("lr", (1e-4, 3e-4)), ("max_divergence", (10.0, 100.0)))
     assert parse_assignments(["target_kl_per_dim=2"], many=False) == (("target_kl_per_dim", 2.0),)
-    assert parse_assignments(["awac_beta=0,0.1"], many=True) == (("awac_beta", (0.0, 0.1)),)
+    assert parse_assignments(["alpha_lr=0,1e-4"], many=True) == (("alpha_lr", (0.0, 1e-4)),)
+    # every per-run setting is a float (the values are parsed as floats)
+    assert {f.type for f in dataclasses.fields(SACConfig) if f.name in SWEEPABLE} <= {
+        "float", "Optional[float]"}
     for bad, match in ((["discount=0.9"], "unknown SAC setting 'discount'"),
-                       (["actor_start=1.5"], "must be an int"), (["lr"], "NAME=VALUE"),
+                       (["lr=fast"], "must be a number"), (["lr"], "NAME=VALUE"),
                        (["lr=1", "lr=2"], "twice")):
         with pytest.raises(ValueError, match=match):
             parse_assignments(bad, many=True)
     cfg = Table2Config(data="unused", out="unused", methods=("duskill",), levels=("level3",),
                        seeds=2, sweep=sweep)
     labels = [label for label, _ in sweep_variants(cfg)]
-    assert labels == ["actor_start=0 max_divergence=10.0", "actor_start=0 max_divergence=100.0",
-                      "actor_start=500 max_divergence=10.0", "actor_start=500 max_divergence=100.0"]
-    with pytest.raises(ValueError, match="SACConfig.actor_start"):
-        Table2Config(data="u", out="u", sweep=(("actor_start", (0, -1)),))
+    assert labels == ["lr=0.0001 max_divergence=10.0", "lr=0.0001 max_divergence=100.0",
+                      "lr=0.0003 max_divergence=10.0", "lr=0.0003 max_divergence=100.0"]
+    with pytest.raises(ValueError, match="SACConfig.max_divergence"):
+        Table2Config(data="u", out="u", sweep=(("max_divergence", (10.0, 0.0)),))
     with pytest.raises(ValueError, match="not a per-run"):
         Table2Config(data="u", out="u", sweep=(("hidden", (64,)),))
     with pytest.raises(ValueError, match="unknown online method 'fist\\*'"):
@@ -68,7 +69,7 @@ def test_sweep_settings_parse_validate_and_combine():
             for label in labels for s in (0, 1)]
     logs = [_row(8, 0, [0.0] * 6 + [1.0, 1.0]), _row(8, 5, [1, 1, 2, 2, 3, 3, 4, 2])]
     # the log's groups: each (variant, level), in run order
-    assert _log_groups(runs)[3] == ("actor_start=500 max_divergence=100.0, level3", [6, 7])
+    assert _log_groups(runs)[3] == ("lr=0.0003 max_divergence=100.0, level3", [6, 7])
     assert _log_groups([dict(level="source"), dict(level="level3"), dict(level="source")]) == [
         ("source", [0, 2]), ("level3", [1])]
     rec = summarize(cfg, "duskill", make_method("duskill", TINY_SKILL), runs, logs)
@@ -79,7 +80,7 @@ def test_sweep_settings_parse_validate_and_combine():
     table = sweep_table({**rec, "device": "cpu"}, "level3")
     # final - 0: per run, so (4 - 1, 2 - 1) for the last variant's two seeds; no training
     # episode ended, so the training score is "—"
-    assert ("| actor_start=500 max_divergence=100.0 | 1.00 | 3.00 | 3.00 ± 1.00 | 2.00 ± 1.00 "
+    assert ("| lr=0.0003 max_divergence=100.0 | 1.00 | 3.00 | 3.00 ± 1.00 | 2.00 ± 1.00 "
             "| 0.00 | 0.00 | — | 0 |") in table
     # with the learner's metrics, their medians over the variant's runs
     # (train: over the runs where a training episode ended; none did in variant 0), and
@@ -102,32 +103,17 @@ def test_sweep_settings_parse_validate_and_combine():
     assert "card: cpu" in table
 
 
-def test_sac_presets_apply_before_the_sac_items_and_reach_reproduce(tmp_path):
+def test_the_sac_items_override_the_base_settings():
+    """online_config: without --sac, the base's SAC settings (the paper's by default); each
+    --sac item sets its field, the other fields keep the base's."""
     p = argparse.ArgumentParser()
     common_args(p)
     paper = online_config(p.parse_args(["--data", "d"]), OnlineConfig())
     assert paper.sac == SACConfig()
-    awac = online_config(p.parse_args(["--data", "d", "--sac-preset", "awac"]), OnlineConfig())
-    assert {k: getattr(awac.sac, k) for k in SAC_PRESETS["awac"]} == SAC_PRESETS["awac"]
-    assert awac.sac.awac_beta == 0.1 and awac.sac.dense_reward == 0.0
-    # the preset's settings are what the explicit --sac items give, so that records made
-    # with the items join a table run with the preset (--records)
-    items = [f"{k}={v}" for k, v in SAC_PRESETS["awac"].items()]
-    explicit = online_config(p.parse_args(["--data", "d"] + sum((["--sac", i] for i in items),
-                                                                [])), OnlineConfig())
-    assert explicit == awac
-    # a --sac item overrides the preset's value; the other fields keep the base's
-    over = online_config(p.parse_args(["--data", "d", "--sac-preset", "awac", "--sac",
-                                       "actor_lr=0.001"]),
+    over = online_config(p.parse_args(["--data", "d", "--sac", "actor_lr=0.001", "--sac",
+                                       "dense_reward=0"]),
                          OnlineConfig(sac=SACConfig(hidden=32)))
-    assert over.sac.actor_lr == 0.001 and over.sac.awac_beta == 0.1 and over.sac.hidden == 32
-    with pytest.raises(SystemExit):  # argparse refuses an unknown name
-        p.parse_args(["--data", "d", "--sac-preset", "fast"])
-    with pytest.raises(ValueError, match="unknown SAC preset 'fast'; known: paper, awac"):
-        sac_preset("fast", SACConfig())
-    with pytest.raises(ValueError, match="unknown SAC preset 'fast'"):  # before any part runs
-        reproduce(str(tmp_path / "missing"), str(tmp_path / "out"), sac_preset="fast")
-    assert not (tmp_path / "out").exists()
+    assert over.sac == SACConfig(hidden=32, actor_lr=0.001, dense_reward=0.0)
 
 
 def test_table2_outputs_with_a_sweep_and_the_start_policy(tmp_path):
@@ -160,22 +146,21 @@ def test_table2_outputs_with_a_sweep_and_the_start_policy(tmp_path):
         assert (tmp_path / name).stat().st_size > 0
 
 
-def test_settings_note_names_what_differs_from_the_paper_and_the_preset():
+def test_settings_note_names_what_differs_from_the_paper():
     def note(online, swept=()):
         return settings_note(jsonable(dataclasses.asdict(online)), swept)
 
     assert note(OnlineConfig()) == "SAC: the paper's settings.\n"
-    awac = OnlineConfig(sac=sac_preset("awac", SACConfig()))
-    assert note(awac) == ("SAC settings other than the paper's: actor_lr=3e-05, alpha_lr=0, "
-                          "actor_start=5000, init_alpha=1e-08, dense_reward=0, awac_beta=0.1 "
-                          "(--sac-preset awac).\n")
-    # one setting off the preset: no longer named as it; a swept name is the variants'
-    off = dataclasses.replace(awac, updates_per_iteration=100,
-                              sac=dataclasses.replace(awac.sac, actor_start=10000))
+    sparse = OnlineConfig(sac=SACConfig(actor_lr=3e-5, alpha_lr=0.0, init_alpha=1e-8,
+                                        dense_reward=0.0))
+    assert note(sparse) == ("SAC settings other than the paper's: actor_lr=3e-05, alpha_lr=0, "
+                            "init_alpha=1e-08, dense_reward=0.\n")
+    # a swept name is the variants'; the schedule's settings have their own part
+    off = dataclasses.replace(sparse, updates_per_iteration=100)
     assert note(off, ("actor_lr",)) == (
-        "SAC settings other than the paper's: alpha_lr=0, actor_start=10000, init_alpha=1e-08, "
-        "dense_reward=0, awac_beta=0.1 (actor_lr: the variant's); schedule other than the "
-        "default: updates_per_iteration=100.\n")
+        "SAC settings other than the paper's: alpha_lr=0, init_alpha=1e-08, dense_reward=0 "
+        "(actor_lr: the variant's); schedule other than the default: "
+        "updates_per_iteration=100.\n")
 
 
 def test_table2_records_made_elsewhere_join_the_table(tmp_path, monkeypatch):
@@ -220,11 +205,11 @@ def test_table2_records_made_elsewhere_join_the_table(tmp_path, monkeypatch):
     refused(dict(record("duskill", "GPU-A"), online={}), r"other settings \(online\)")
     # a table of other SAC settings refuses the record; one of the same settings takes it
     assert list(load_records(cfg, [str(path)])) == ["duskill"]
-    awac = dataclasses.replace(cfg, online=dataclasses.replace(
-        cfg.online, sac=sac_preset("awac", cfg.online.sac)))
-    refused(record("duskill", "GPU-A"), r"other settings \(online\)", awac)
-    assert list(load_records(awac, [_write(tmp_path / "awac.json",
-                                           record("duskill", "GPU-A", awac))])) == ["duskill"]
+    sparse = dataclasses.replace(cfg, online=dataclasses.replace(
+        cfg.online, sac=dataclasses.replace(cfg.online.sac, dense_reward=0.0)))
+    refused(record("duskill", "GPU-A"), r"other settings \(online\)", sparse)
+    assert list(load_records(sparse, [_write(tmp_path / "sparse.json",
+                                             record("duskill", "GPU-A", sparse))])) == ["duskill"]
     refused(dict(record("duskill", "GPU-A"), finished=False), "unfinished")
     refused(dict(record("duskill", "GPU-A"), pretrain_steps=20_000),
             r"other settings \(pretrain_steps\)")

@@ -13,7 +13,7 @@ from duskill_base.files import write_text
 from duskill_base.progress import log
 from duskill_base.xla import enable_compilation_cache
 from duskill_mjx.online_config import OnlineConfig, schedule
-from duskill_mjx.sac import SWEEPABLE, SACConfig
+from duskill_mjx.sac import SWEEPABLE
 from experts import suite
 from experts.suite import LEVELS
 from train.cli_args import (
@@ -26,7 +26,7 @@ from train.cli_args import (
     remove_run,
     seed,
 )
-from train.presets import SAC_PRESETS, sac_preset, tiny_preset
+from train.presets import tiny_preset
 from train.table2 import run_method, run_table2
 from train.table2_config import TABLE2_LEVELS, TABLE2_METHODS, Table2Config, level_targets
 from train.table2_report import fmt_mean_std, load_records, sweep_table, table2_method
@@ -46,23 +46,16 @@ FLAGS = {"OnlineConfig.total_env_steps": "--env-steps", "total_env_steps": "--en
          "targets_per_level": "--targets-per-level", "seeds=": "--seeds ",
          "SACConfig.": "--sac / --sweep setting "}
 
-# SACConfig's int fields (annotations are strings here: ``from __future__ import
-# annotations``); every other --sac / --sweep value is a float
-_INT_SAC = frozenset(f.name for f in dataclasses.fields(SACConfig) if f.type == "int")
-
-
-def _sac_value(name: str, text: str):
-    """A --sac / --sweep value of SACConfig field ``name`` (an int for its int fields, else
-    a float); ValueError naming both if ``name`` is no per-run SAC setting or ``text`` no
+def _sac_value(name: str, text: str) -> float:
+    """A --sac / --sweep value of SACConfig field ``name`` (every per-run SAC setting is a
+    float); ValueError naming both if ``name`` is no per-run SAC setting or ``text`` no
     number."""
     if name not in SWEEPABLE:
         raise ValueError(f"unknown SAC setting {name!r}; known: {', '.join(SWEEPABLE)}")
-    integer = name in _INT_SAC
     try:
-        return int(text) if integer else float(text)
+        return float(text)
     except ValueError:
-        kind = "an int" if integer else "a number"
-        raise ValueError(f"{name}={text!r}: the value must be {kind}") from None
+        raise ValueError(f"{name}={text!r}: the value must be a number") from None
 
 
 def parse_assignments(items, many: bool) -> tuple:
@@ -95,8 +88,7 @@ def parse_assignments(items, many: bool) -> tuple:
 
 
 def online_config(args: argparse.Namespace, base: OnlineConfig) -> OnlineConfig:
-    """``base`` with the command's OnlineConfig flags, ``--sac-preset`` and ``--sac``
-    settings applied."""
+    """``base`` with the command's OnlineConfig flags and ``--sac`` settings applied."""
     over = {}
     for arg, field in (("env_steps", "total_env_steps"), ("num_envs", "num_envs"),
                        ("chunk_env_steps", "chunk_env_steps"), ("eval_envs", "eval_envs"),
@@ -105,10 +97,8 @@ def online_config(args: argparse.Namespace, base: OnlineConfig) -> OnlineConfig:
         v = getattr(args, arg, None)
         if v is not None:
             over[field] = v
-    # the preset first, so that a --sac item overrides one of its settings
-    sac = sac_preset(getattr(args, "sac_preset", "paper"), base.sac)
-    over["sac"] = dataclasses.replace(sac, **dict(parse_assignments(getattr(args, "sac", None),
-                                                                    many=False)))
+    over["sac"] = dataclasses.replace(base.sac, **dict(parse_assignments(
+        getattr(args, "sac", None), many=False)))
     return dataclasses.replace(base, **over)
 
 
@@ -244,11 +234,6 @@ def common_args(p: argparse.ArgumentParser) -> None:
                    "agent, 8 for an action agent; --tiny 2)")
     p.add_argument("--checkpoint-every", type=count(), default=1,
                    help="chunks between checkpoints (default %(default)s)")
-    p.add_argument("--sac-preset", default="paper", choices=list(SAC_PRESETS),
-                   help="a bundle of SAC settings, applied before --sac: paper (the default, "
-                   "the paper's SAC) or awac (" + ", ".join(
-                       f"{k}={v:g}" for k, v in SAC_PRESETS["awac"].items())
-                   + ": the setting of the published Table 2)")
     p.add_argument("--sac", action="append", metavar="NAME=VALUE",
                    help="a SAC setting for every run (repeatable; default: none): "
                    + ", ".join(SWEEPABLE))

@@ -46,7 +46,7 @@ from train.embeddings import (
     fmt_score,
     load_pretrained,
 )
-from train.presets import SAC_PRESETS, TABLE_PRESETS, table_preset
+from train.presets import TABLE_PRESETS, table_preset
 from train.table1 import missing_cells, run_table
 from train.table_config import TableConfig, parse_config_overrides, sampler_items, table_method
 from train.table_report import source_wall, write_tables
@@ -188,11 +188,10 @@ def cmd_reproduce(args) -> int:
         with flag_errors(f"--shots-data {args.shots_data!r}"):
             read_manifest(args.shots_data)
     enable_compilation_cache()
-    with flag_errors(names={"shots_data": "--shots-data", "sac_preset": "--sac-preset"}):
+    with flag_errors(names={"shots_data": "--shots-data"}):
         rec = reproduce.reproduce(args.data, args.out, preset=args.preset,
                                   shots_data=args.shots_data or None, parts=tuple(args.parts),
-                                  curve_methods=tuple(args.curve_methods),
-                                  sac_preset=args.sac_preset, log=log)
+                                  curve_methods=tuple(args.curve_methods), log=log)
     log(json.dumps(rec, indent=1))
     return 0
 
@@ -319,9 +318,6 @@ def add_reproduce_parser(sub) -> None:
                    help="what to compute: table1 (Table 1), table3 (Table 3, the ablations at "
                    "Level 3), table2 (Table 2, online RL), curve (the few-shot "
                    "sample-efficiency figure, with --shots-data) (default: all four)")
-    p.add_argument("--sac-preset", default="paper", choices=list(SAC_PRESETS),
-                   help="Table 2's SAC settings: paper or awac (see `duskill-mjx table2 "
-                   "--help`) (default %(default)s)")
     p.add_argument("--curve-methods", nargs="+", default=list(reproduce.CURVE_METHODS),
                    type=lower, choices=list(method_names()), metavar="METHOD",
                    help="the sample-efficiency curve's methods (default: the paper's figure's, "

@@ -1,9 +1,9 @@
 """Every named preset of the project, defined here once: the table presets ("paper",
-"cpu"), the online presets ("tiny") and the SAC presets ("paper", "awac").
+"cpu") and the online preset ("tiny").
 
 A preset is a function of nothing (or of the method names it is for) that returns typed
-configs; the CLI's ``--preset`` / ``--sac-preset`` flags and :mod:`train.reproduce` read
-them from here.
+configs; the CLI's ``--preset`` / ``--tiny`` flags and :mod:`train.reproduce` read them
+from here.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ def curve_shots(preset: str, shots) -> tuple[int, ...]:
     return shots
 
 
-# ---- online RL: Table 2 and SAC ----------------------------------------------------------
+# ---- online RL: Table 2 ------------------------------------------------------------------
 
 # Imported here, in this section's own block, so that the table presets above do not
 # depend on the online modules.
@@ -74,28 +74,6 @@ from duskill_mjx.methods.bc import BCConfig  # noqa: E402
 from duskill_mjx.methods.spirl import SPiRLConfig  # noqa: E402
 from duskill_mjx.online_config import OnlineConfig  # noqa: E402
 from duskill_mjx.sac import SACConfig  # noqa: E402
-
-# Named bundles of SACConfig settings (``--sac-preset``; ``--sac`` items then override
-# them). "paper": SACConfig's defaults, the paper's SAC hyperparameters with SPiRL's
-# prior regularization (the clamped divergence, log alpha from 0, 0.5 nats of target KL
-# per latent dimension; the bounded latents and the critics on the privileged state are
-# not settings), the same for every method. "awac": the setting of the published Table 2
-# (docs/results/table2.md, whose records name it): AWAC's actor update at a near-zero,
-# fixed temperature, critics alone for the first 5,000 updates, a 10x smaller actor step,
-# and the completions alone as the replayed reward.
-SAC_PRESETS = {
-    "paper": {},
-    "awac": dict(awac_beta=0.1, init_alpha=1e-8, alpha_lr=0.0, actor_start=5000,
-                 actor_lr=3e-5, dense_reward=0.0),
-}
-
-
-def sac_preset(name: str, base: SACConfig) -> SACConfig:
-    """``base`` with the settings of :data:`SAC_PRESETS` ``name``; ValueError naming it
-    if it is unknown."""
-    if name not in SAC_PRESETS:
-        raise ValueError(f"unknown SAC preset {name!r}; known: {', '.join(SAC_PRESETS)}")
-    return dataclasses.replace(base, **SAC_PRESETS[name])
 
 
 def tiny_preset() -> dict:

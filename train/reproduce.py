@@ -33,10 +33,8 @@ from duskill_mjx.methods import TABLE1_METHODS, TABLE3_METHODS
 from experts import suite
 from experts.manifest import find_entry, manifest_path, read_manifest
 from train.cells import load_cell
-from duskill_mjx.online_config import OnlineConfig
 from train.plots import fewshot_curve_figure, save_figure
 from train.presets import CPU_TABLE2, check_table_preset, curve_shots, table_preset, tiny_preset
-from train.presets import sac_preset as apply_sac_preset  # the name sac_preset is reproduce's
 from train.table1 import fewshot_curve, missing_cells, run_method, run_table
 from train.table2 import run_table2
 from train.table2_config import Table2Config
@@ -50,15 +48,13 @@ PARTS = ("table1", "table3", "table2", "curve")
 
 
 def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optional[str] = None,
-              parts=PARTS, curve_methods=CURVE_METHODS, sac_preset: str = "paper",
-              log: Callable[[str], None] = print) -> dict:
+              parts=PARTS, curve_methods=CURVE_METHODS, log: Callable[[str], None] = print) -> dict:
     """Runs the requested ``parts`` into ``out`` (see the module doc); returns the record.
 
     ``shots_data``: a dataset root with >= max(shots) few-shot trajectories per target
     (``duskill-mjx datasets --splits fewshot --fewshot-per-config 20``); the curve is
     skipped without it. ``curve_methods``: the curve's methods (default the paper's figure's,
-    :data:`CURVE_METHODS`), e.g. a subset that fits one GPU call. ``sac_preset``: Table 2's
-    SAC settings (:data:`train.presets.SAC_PRESETS`).
+    :data:`CURVE_METHODS`), e.g. a subset that fits one GPU call.
     """
     unknown = set(parts) - set(PARTS)
     if unknown:
@@ -66,7 +62,6 @@ def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optiona
     check_table_preset(preset)  # Table 2 alone would otherwise run the paper's preset
     curve_methods = tuple(curve_methods)
     shots = curve_shots(preset, CURVE_SHOTS)
-    apply_sac_preset(sac_preset, OnlineConfig().sac)  # an unknown name fails before any work
     if "curve" in parts:  # a bad method name or short shots data fails before any table runs
         table_preset("paper", data, out, curve_methods, ("level3",))
         if shots_data is not None:
@@ -78,8 +73,7 @@ def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optiona
     for part in ("table1", "table3"):
         if part in parts:
             missing_cells(table_preset(preset, data, out, *cells[part]))
-    record = dict(preset=preset, sac_preset=sac_preset, device=jax.devices()[0].device_kind,
-                  wall_s={})
+    record = dict(preset=preset, device=jax.devices()[0].device_kind, wall_s={})
     if "table1" in parts:
         t0 = time.perf_counter()
         run_table(table_preset(preset, data, out, *cells["table1"]), log)
@@ -91,9 +85,6 @@ def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optiona
     if "table2" in parts:
         t0 = time.perf_counter()
         extra = {**tiny_preset(), **CPU_TABLE2} if preset == "cpu" else {}
-        online = extra.get("online", OnlineConfig())
-        extra["online"] = dataclasses.replace(online,
-                                              sac=apply_sac_preset(sac_preset, online.sac))
         # The paper preset reuses Table 1's speed models; the CPU preset's tiny networks
         # differ from Table 2's tiny preset, so it pretrains its own.
         run_table2(Table2Config(data=data, out=os.path.join(out, "table2"),

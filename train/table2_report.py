@@ -22,7 +22,6 @@ from duskill_mjx.online_config import OnlineConfig
 from train import paper_results
 from train.cells import cell_config
 from train.plots import learning_curves_figure, save_figure
-from train.presets import SAC_PRESETS
 from train.table2_config import (
     RESULT_FORMAT,
     ROW_NAMES,
@@ -195,21 +194,19 @@ def fmt_mean_std(m, s) -> str:
 
 def settings_note(online: dict, swept=()) -> str:
     """One line naming the online settings of ``online`` (a record's ``online``:
-    ``jsonable(asdict(OnlineConfig))``) that differ from the defaults, the paper's, and the
-    SAC preset they are, so that a table read alone says what it ran under. ``swept``: SAC
-    names a sweep's variants set, left out (each variant's label gives them)."""
+    ``jsonable(asdict(OnlineConfig))``) that differ from the defaults, the paper's, so
+    that a table read alone says what it ran under. ``swept``: SAC names a sweep's
+    variants set, left out (each variant's label gives them)."""
     base = jsonable(dataclasses.asdict(OnlineConfig()))
     have = online["sac"]
     sac = {k: have[k] for k in base["sac"]  # SACConfig's field order
            if k not in swept and have[k] != base["sac"][k]}
     rest = {k: v for k, v in online.items()
             if k != "sac" and k in base and v != base[k]}
-    preset = next((n for n, p in SAC_PRESETS.items() if p and p == sac), None)
     fmt = lambda d: ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"  # noqa: E731
                               for k, v in d.items())
     line = ("SAC: the paper's settings" if not sac else
-            f"SAC settings other than the paper's: {fmt(sac)}"
-            + (f" (--sac-preset {preset})" if preset else ""))
+            f"SAC settings other than the paper's: {fmt(sac)}")
     if swept:
         line += f" ({', '.join(swept)}: the variant's)"
     if rest:
