@@ -9,6 +9,7 @@ import argparse
 import dataclasses
 import os
 
+from duskill_base.distributed import on_main
 from duskill_base.files import write_text
 from duskill_base.progress import log
 from duskill_base.xla import enable_compilation_cache
@@ -162,11 +163,17 @@ def cmd_online(args) -> int:
     check_run(cfg)
     args.target = level_targets(cfg)[args.level][0].name
     runs = [os.path.join(cfg.out, part, args.method) for part in ("online", "pretrain")]
-    if args.overwrite and any(os.path.isdir(r) for r in runs):
-        for r in runs:
-            remove_run(r)
+    def start() -> str:  # process 0 alone removes a run (several processes: one folder)
+        if args.overwrite and any(os.path.isdir(r) for r in runs):
+            for r in runs:
+                remove_run(r)
+            return "deleted"
+        return "resuming" if os.path.isdir(runs[0]) else "new"
+
+    how = on_main("online-out", start)
+    if how == "deleted":
         log(f"--overwrite: deleted the {args.method} run in {cfg.out}; starting afresh")
-    elif os.path.isdir(runs[0]):
+    elif how == "resuming":
         log(f"resuming the {args.method} run in {cfg.out} (--overwrite starts it afresh)")
     enable_compilation_cache()
     with flag_errors(names=FLAGS):
@@ -174,7 +181,7 @@ def cmd_online(args) -> int:
     folder = os.path.join(cfg.out, "online", args.method)
     if cfg.sweep:
         table = sweep_table(rec, args.level)
-        write_text(os.path.join(folder, "sweep.md"), table)
+        on_main("online-sweep", lambda: write_text(os.path.join(folder, "sweep.md"), table))
         log(table.rstrip("\n"))
     c = rec["levels"][args.level]
     log(f"{rec['column']} on {args.target} ({args.level}): {fmt_mean_std(c['mean'], c['std'])} "
@@ -194,8 +201,11 @@ def cmd_table2(args) -> int:
     enable_compilation_cache()
     with flag_errors(names=FLAGS):
         run_table2(cfg, log=log, records=args.records)
-    with open(os.path.join(cfg.out, "table2.md")) as f:
-        log(f.read())
+    def table() -> str:  # process 0 wrote it (another host may not see the folder)
+        with open(os.path.join(cfg.out, "table2.md")) as f:
+            return f.read()
+
+    log(on_main("table2-md", table))
     log(f"wrote table2.md, table2.csv, curves.csv, curves.png, table2.json to {cfg.out}")
     return 0
 

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from duskill_base.distributed import on_main
 from duskill_base.files import jsonable, write_text
 from duskill_base.provenance import loaded_code
 from duskill_mjx.data import stack_datasets, to_device
@@ -146,8 +147,9 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
                   online=jsonable(dataclasses.asdict(cfg.online)),
                   config={"method": method.name, **jsonable(dataclasses.asdict(method.config))},
                   commit=commit, source=source, logs=logs)
-    write_text(os.path.join(cfg.out, "online", name, "result.json"),
-               json.dumps(record, indent=1))
+    # process 0 writes (every process holds the same record); the others wait for it
+    on_main(f"table2-record-{name}", lambda: write_text(
+        os.path.join(cfg.out, "online", name, "result.json"), json.dumps(record, indent=1)))
     return record
 
 
@@ -170,7 +172,8 @@ def run_table2(cfg: Table2Config, log: Callable[[str], None] = print, records=()
         log(f"[{r['method']}] record of {r['device']} from {r['_path']}")
     done = [given[m.lower()] if m.lower() in given else run_method(cfg, m.lower(), log)
             for m in cfg.methods]
-    return write_table2(cfg, done, time.perf_counter() - t0)
+    wall_s = time.perf_counter() - t0
+    return on_main("table2-report", lambda: write_table2(cfg, done, wall_s))
 
 
 __all__ = ["run_method", "run_table2"]
