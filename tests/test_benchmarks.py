@@ -52,3 +52,54 @@ def test_script_stops_before_its_run(tmp_path):
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert "expert_acceptance.md exists" in proc.stderr
     assert (tmp_path / "expert_acceptance.md").read_text() == "published\n"
+
+
+def _cell(key, domain, level, mean, door_done, door_timed_out, episodes=10):
+    """A Table-1 cell of ``episodes`` episodes whose first three stages (puck, button,
+    drawer at omega 2) always complete and whose door (position 4, omega 6) completes
+    ``door_done`` times and times out ``door_timed_out`` times."""
+    def group(done, timed_out):
+        return {"stages": episodes, "completed": done, "over_constraint": 0,
+                "timed_out": timed_out, "cut_off": 0, "not_begun": episodes - done - timed_out}
+
+    full = group(episodes, 0)
+    door = group(door_done, door_timed_out)
+    three = {k: 3 * v for k, v in full.items()}
+    return {"key": key, "method": key.upper(), "domain": domain, "level": level, "mean": mean,
+            "stages": {"by_subtask": {"puck": full, "button": full, "drawer": full,
+                                      "door": door},
+                       "by_omega": {"2": three, "6": door},
+                       "by_position": {"1": full, "2": full, "3": full, "4": door}}}
+
+
+def test_stage_losses_finds_the_stage_a_method_loses(tmp_path):
+    """On a record whose answer is known: the studied method loses 0.4 stages per episode
+    at the door (position 4, omega 6) to the row's best other method, as time-outs; the
+    page and the JSON say so, the best other method is chosen per row, and an unknown
+    method is a one-line error naming the flag."""
+    import json
+
+    import stage_losses
+
+    cells = [_cell("a", "wind", "level2", 3.5, 5, 5), _cell("b", "wind", "level2", 3.9, 9, 1),
+             _cell("c", "wind", "level2", 3.0, 0, 10)]
+    path = tmp_path / "table1.json"
+    path.write_text(json.dumps({"card": "card", "date": "d", "commit": "c", "cells": cells}))
+    out = tmp_path / "out"
+    assert stage_losses.main(["--table1", str(path), "--method", "a", "--out", str(out)]) == 0
+    rec = json.loads((out / "stage_losses.json").read_text())
+    (row,) = rec["rows"]
+    assert row["against"] == "B"  # the best other method of the row, not c
+    assert row["per_episode"]["completed"] == pytest.approx(3.5)
+    assert row["per_episode"]["timed_out"] == pytest.approx(0.5)
+    assert row["per_episode_against"]["timed_out"] == pytest.approx(0.1)
+    top = {(g["group"], g["key"]): g["deficit"] for g in row["groups"][:3]}
+    assert top == pytest.approx({("subtask", "door"): 0.4, ("omega", "6"): 0.4,
+                                 ("position", "4"): 0.4})
+    assert all(g["deficit"] == pytest.approx(0.0) for g in row["groups"][3:])
+    page = (out / "stage_losses.md").read_text()
+    assert "| wind | level2 | B | 3.50 / 3.90 | 0.50 / 0.10 |" in page
+    proc = subprocess.run([sys.executable, os.path.join(_BENCH, "stage_losses.py"),
+                           "--table1", str(path), "--method", "a", "--against", "z", "--out",
+                           str(tmp_path / "o2")], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "--against 'z': no such method" in proc.stderr
