@@ -219,7 +219,7 @@ def load_run(argv: list[str]):
     ``train.table2.run_method`` (``duskill-mjx online``'s), whose call of
     ``run_online`` is wrapped here to keep the trainer and the final state."""
     import train.table2 as t2
-    from train.cli_online import add_online_parsers, table2_config
+    from train.cli_online import add_online_parsers, check_run, table2_config
     from train.table2_config import level_targets
 
     p = argparse.ArgumentParser(prog="critic_check.py", add_help=False)
@@ -263,6 +263,7 @@ def load_run(argv: list[str]):
         if not args.target:
             cfg = dataclasses.replace(cfg, targets_per_level=1)
         level_targets(cfg)
+        check_run(cfg)  # the datasets and schedule, refused in one line before any work
         with mock.patch.object(t2, "run_online", keep):
             record = t2.run_method(cfg, name, log=lambda m: print(m, flush=True))
     finally:
