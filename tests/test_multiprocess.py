@@ -255,3 +255,48 @@ def _same_training(one, two, solo, runs):
                 while os.path.dirname(placed[-1]):
                     placed.append(os.path.dirname(placed[-1]))
                 assert rel in mine["opened"] or any(p in mine["moved_to"] for p in placed), rel
+
+
+_TABLES = """
+import json, os, sys
+sys.path.insert(0, {tests!r})
+from multiprocess_worker import audit_writes
+seen = audit_writes({out!r})
+from train import cli
+status = cli.main(["tables", {a!r}, {b!r}, "--out", {out!r}, "--methods", "duskill"])
+import jax
+with open(os.path.join({logs!r}, f"process{{jax.process_index()}}.json"), "w") as f:
+    json.dump({{k: sorted(v) for k, v in seen.items()}}, f)
+sys.exit(status)
+"""
+
+
+def test_tables_over_two_processes_write_once(tmp_path):
+    """``duskill-mjx tables`` in 2 processes: the gathered cells and the table files are
+    written by process 0 alone (Python's audit events of each process under --out), and
+    they are those of one process."""
+    from table_helpers import write_cell
+
+    a, b, logs = (str(tmp_path / n) for n in ("a", "b", "logs"))
+    os.makedirs(logs)
+    write_cell(a, "DuSkill", "speed", "source", 3.9)
+    write_cell(b, "DuSkill", "speed", "level3", 3.4)
+    outs = {}
+    for n in (1, 2):
+        out = str(tmp_path / f"out{n}")
+        code = _TABLES.format(tests=_HERE, out=out, a=a, b=b, logs=logs)
+        if n == 1:
+            proc = subprocess.run([sys.executable, "-c", code], cwd=_ROOT, env=_env(),
+                                  capture_output=True, text=True, timeout=300)
+            status, text = proc.returncode, proc.stdout + proc.stderr
+        else:
+            status, text, _ = _launch(2, 1, [sys.executable, "-c", code], timeout=300)
+        assert status == 0, text[-3000:]
+        outs[n] = {os.path.relpath(os.path.join(d, f), out): open(os.path.join(d, f)).read()
+                   for d, _, fs in os.walk(out) for f in fs}
+        seen = [json.load(open(os.path.join(logs, f"process{i}.json"))) for i in range(n)]
+        assert "table1.md" in seen[0]["opened"] or "table1.md" in seen[0]["moved_to"]
+        if n == 2:
+            assert not any(seen[1].values()), seen[1]
+    assert set(outs[1]) == set(outs[2]) and "cells/duskill/speed_level3.json" in outs[2]
+    assert outs[1]["table1.csv"] == outs[2]["table1.csv"]

@@ -22,14 +22,15 @@ from typing import Optional
 import jax
 import orbax.checkpoint as ocp
 
+from duskill_base.distributed import on_main
 from duskill_base.files import jsonable, read_json, write_json, write_text
+from duskill_base.lanes import to_host
 from duskill_mjx.config import pretraining_view
 from duskill_mjx.methods import make_method, method_names
 from envs.tasks import parse_domain
 from experts import suite
 from experts.manifest import find_entry
 from train.table_config import TableConfig
-
 
 CELL_FORMAT = "duskill-mjx-cell-v1"
 
@@ -147,18 +148,29 @@ def models_info(out: str, name: str, domain: str, level: str) -> Optional[dict]:
 
 
 def save_models(out: str, name: str, domain: str, level: str, params, info: dict) -> None:
-    """The models first, then their record: a record always names models that exist."""
+    """The models first, then their record: a record always names models that exist. In a
+    run of several processes every process calls this (the parameters are gathered) and
+    process 0 alone writes."""
     path = models_path(out, name, domain, level)
-    if os.path.exists(path + ".json"):
-        os.remove(path + ".json")
-    _save_params(path, params)
-    write_json(path + ".json", info)
+    params = to_host(params)
+
+    def save():
+        if os.path.exists(path + ".json"):
+            os.remove(path + ".json")
+        _save_params(path, params)
+        write_json(path + ".json", info)
+
+    on_main(f"models {name} {domain}/{level}", save)
+
+
+# orbax on process 0 alone: its barriers then wait for no other process
+_ALONE = ocp.options.MultiprocessingOptions(primary_host=0, active_processes={0})
 
 
 def _save_params(path: str, params) -> None:
     if os.path.exists(path):  # a recomputed cell replaces its own models only
         shutil.rmtree(path)
-    with ocp.StandardCheckpointer() as ckpt:
+    with ocp.StandardCheckpointer(multiprocessing_options=_ALONE) as ckpt:
         ckpt.save(os.path.abspath(path), params)
 
 
@@ -246,8 +258,12 @@ def gather_cells(sources, out: str, overwrite: bool = False, methods=None, domai
                 raise ValueError(f"{dest} exists and differs from {path}; pass overwrite "
                                  f"to replace it")
         pending.append((dest, text))
-    for dest, text in pending:
-        write_text(dest, text)
+
+    def write():  # process 0 alone writes
+        for dest, text in pending:
+            write_text(dest, text)
+
+    on_main("gathered cells", write)
     return sorted(found)
 
 

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from duskill_base.distributed import on_main
 from duskill_base.files import write_text
 from duskill_mjx import probes
 from duskill_mjx.config import DuSkillConfig, is_positive_int
@@ -247,10 +248,13 @@ def embedding_report(model_config: DuSkillConfig, params: Any, dataset: DeviceDa
                                    None if traj_domain is None
                                    else np.asarray(traj_domain)[traj][keep]),
     }
-    os.makedirs(out_dir, exist_ok=True)
-    save_figure(embedding_figure(report), paths["embeddings.png"])
-    write_text(paths["embeddings.json"], json.dumps(report, indent=1, default=str) + "\n")
-    write_text(paths["embeddings.md"], _markdown(report))
+    def write():  # process 0 alone writes (every process computed the same report)
+        os.makedirs(out_dir, exist_ok=True)
+        save_figure(embedding_figure(report), paths["embeddings.png"])
+        write_text(paths["embeddings.json"], json.dumps(report, indent=1, default=str) + "\n")
+        write_text(paths["embeddings.md"], _markdown(report))
+
+    on_main(f"embeddings {out_dir}", write)
     return report
 
 

@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from duskill_base.distributed import on_main
 from duskill_base.files import jsonable, read_json, write_json
 from duskill_base.provenance import loaded_code
 from duskill_mjx.data import to_device
@@ -405,7 +406,8 @@ def run_method(cfg: GeneralizationConfig, tcfg: TableConfig, name: str, domains:
             "wall_s": {"load": load_s, "fewshot": fewshot_s, "evaluate": eval_s,
                        "evaluate_compile": times["compile_s"]},
             "commit": commit, "source": source}
-        write_json(record_path(cfg.out, name, d), rec)
+        on_main(f"generalization record {name} {d}",
+                lambda: write_json(record_path(cfg.out, name, d), rec))
         records.append(rec)
         log(f"[{method.name}] {d}: held-out " + "; ".join(
             f"{lv} " + ", ".join(f"{k} {v[k]['mean']:.2f} (Table 1 {v[k]['table1']['mean']:.2f})"

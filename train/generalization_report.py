@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 
 import envs
+from duskill_base.distributed import on_main
 from duskill_base.files import jsonable, write_json, write_text
 from duskill_base.provenance import loaded_code
 from experts.heldout import KINDS, parse_orders
@@ -238,10 +239,6 @@ def write_report(cfg: GeneralizationConfig, tcfgs: dict[str, TableConfig], recor
         + ("" if wall_s is None else f"; this call {wall_s:.0f}"),
         (f"settings: levels {', '.join(cfg.levels)}; orders {', '.join(orders)}; shift omegas "
          f"{', '.join(f'{w:g}' for w in first['omegas'])}")]
-    write_text(os.path.join(cfg.out, f"{REPORT_NAME}.md"), "\n".join(lines) + "\n")
-    for d in cfg.domains:
-        save_figure(generalization_figure(records, d),
-                    os.path.join(cfg.out, f"{REPORT_NAME}_{d}.png"))
     record = {"result": "generalization: held-out targets and shift without re-adapting "
                         "(stages completed, 0..4)",
               "card": cards[0] if len(cards) == 1 else cards, "date": date, "commit": commit,
@@ -249,7 +246,15 @@ def write_report(cfg: GeneralizationConfig, tcfgs: dict[str, TableConfig], recor
               "jax": jax.__version__, "mujoco": mujoco.__version__,
               "config": jsonable(dataclasses.asdict(cfg)), "table1_settings": t1,
               "wall_s": wall_s, "summary": rows, "records": records}
-    write_json(os.path.join(cfg.out, f"{REPORT_NAME}.json"), record)
+
+    def write():  # process 0 alone writes (every process computed the same report)
+        write_text(os.path.join(cfg.out, f"{REPORT_NAME}.md"), "\n".join(lines) + "\n")
+        for d in cfg.domains:
+            save_figure(generalization_figure(records, d),
+                        os.path.join(cfg.out, f"{REPORT_NAME}_{d}.png"))
+        write_json(os.path.join(cfg.out, f"{REPORT_NAME}.json"), record)
+
+    on_main("generalization report", write)
     return record
 
 

@@ -28,6 +28,7 @@ from typing import Callable, Optional
 
 import jax
 
+from duskill_base.distributed import on_main
 from duskill_base.files import jsonable, read_json, sha256_file, write_json, write_text
 from duskill_mjx.methods import TABLE1_METHODS, TABLE3_METHODS
 from experts import suite
@@ -97,9 +98,9 @@ def reproduce(data: str, out: str, *, preset: str = "paper", shots_data: Optiona
             t0 = time.perf_counter()
             cfg = table_preset(preset, data, out, curve_methods, ("level3",))
             curves = [cached_curve(cfg, m, shots_data, shots, log) for m in curve_methods]
-            write_curve(out, curves, shots)
+            on_main("fewshot curve", lambda: write_curve(out, curves, shots))
             record["wall_s"]["curve"] = time.perf_counter() - t0
-    write_json(os.path.join(out, "reproduce.json"), record)
+    on_main("reproduce record", lambda: write_json(os.path.join(out, "reproduce.json"), record))
     return record
 
 
@@ -156,8 +157,9 @@ def cached_curve(cfg: TableConfig, name: str, shots_data: str, shots,
         log(f"[{kept['method']}] few-shot curve cached in {path}")
         return {**kept, "curve": {int(k): tuple(v) for k, v in kept["curve"].items()}}
     rec = fewshot_curve(cfg, name, "speed", "level3", shots_data, shots, log)
-    write_json(path, {**rec, "curve": {str(k): list(v) for k, v in rec["curve"].items()},
-                      "settings": settings})
+    on_main(f"fewshot curve {name}", lambda: write_json(
+        path, {**rec, "curve": {str(k): list(v) for k, v in rec["curve"].items()},
+               "settings": settings}))
     return rec
 
 

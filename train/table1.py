@@ -31,9 +31,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
+from duskill_base.distributed import on_main
 from duskill_base.files import write_json
-from duskill_base.runlog import LOG_NAME, RunLog, read_jsonl
 from duskill_base.provenance import loaded_code
+from duskill_base.runlog import LOG_NAME, RunLog, read_jsonl
 from duskill_mjx.data import device_dataset_spec, stack_datasets, to_device
 from duskill_mjx.evaluate import (
     EvalConfig,
@@ -129,7 +130,7 @@ def pretrain_cells(cfg: TableConfig, name: str, method, cells: list[tuple[str, s
                                np.mean(loss[i * seeds:(i + 1) * seeds])), **split)
     for c, (d, lv) in enumerate(cells):
         if source.get(c) != name.lower():  # (its own kept models stay as they are)
-            save_models(cfg.out, name, d, lv, jax.tree.map(np.asarray, pieces[c]),
+            save_models(cfg.out, name, d, lv, pieces[c],  # (gathered to the hosts there)
                         dict(info[c], method=name.lower(), seeds=seeds))
     params = jax.tree.map(lambda *xs: jnp.concatenate(xs), *[pieces[c] for c in range(len(cells))])
     return params, [info[c] for c in range(len(cells))]
@@ -281,7 +282,7 @@ def run_method(cfg: TableConfig, name: str, cells: list[tuple[str, str]],
                         **{f"pretrain_{k}": pretrained[c][k] for k in ("first_chunk_s", "chunk_s")
                            if pretrained[c].get(k) is not None}),
             commit=commit, source=source)
-        write_json(cell_path(cfg.out, name, d, lv), rec)
+        on_main(f"cell {name} {d}/{lv}", lambda: write_json(cell_path(cfg.out, name, d, lv), rec))
         records.append(rec)
         o = rec["outcomes"]
         log(f"[{method.name}] {d}/{lv}: {rec['mean']:.2f} +- {rec['std']:.2f}"

@@ -12,6 +12,7 @@ import os
 from typing import Optional
 
 import envs
+from duskill_base.distributed import on_main
 from duskill_base.files import jsonable, read_json, write_json, write_text
 from train import paper_results
 from train.cells import load_cell
@@ -213,14 +214,18 @@ def write_tables(cfg: TableConfig, wall_s: Optional[float] = 0.0, name: str = "t
     if gathered_from:
         lines += ["", "gathered from (each run's wall time): " + "; ".join(
             f"{src} ({'—' if w is None else f'{w:.1f} s'})" for src, w in gathered_from.items())]
-    for ext, text in (("md", lines), ("csv", csv)):
-        write_text(os.path.join(cfg.out, f"{name}.{ext}"), "\n".join(text) + "\n")
     record = dict(config=jsonable(dataclasses.asdict(cfg)),
                   wall_s=wall_s, drops=drops,
                   cells=[c for c in done])
     if gathered_from is not None:
         record["gathered_from"] = dict(gathered_from)
-    write_json(os.path.join(cfg.out, f"{name}.json"), record)
+
+    def write():  # process 0 alone writes (every process computed the same tables)
+        for ext, text in (("md", lines), ("csv", csv)):
+            write_text(os.path.join(cfg.out, f"{name}.{ext}"), "\n".join(text) + "\n")
+        write_json(os.path.join(cfg.out, f"{name}.json"), record)
+
+    on_main(f"tables {name}", write)
     return record
 
 
