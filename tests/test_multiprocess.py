@@ -1,10 +1,10 @@
 """Several processes on one CPU machine (duskill_base/distributed.py): the variables, the
-launcher, a run of 2 processes x 2 forced devices against 1 process x 4, and a process
-that dies or never comes.
+launcher, a run of 2 processes x 2 forced devices against 1 process x 4, a process that
+dies or never comes, and the tables command's files written once.
 
 The comparison (``slow``: about 3 minutes on a 2-core CPU with the persistent cache of
-tests/conftest.py filled, 5 cold) runs tests/multiprocess_worker.py both ways at once: the same 4-device
-programs, so the dataset files, the evaluations' final states, the pretrained, fine-tuned
+tests/conftest.py filled, 5 cold) runs tests/multiprocess_worker.py both ways at once:
+the same 4-device programs, so the dataset files, the evaluations' final states, the pretrained, fine-tuned
 and online states and their logs must agree bit for bit, and process 0 alone writes.
 (Against 1 process x 1 device they agree in every discrete field and in floats up to
 what tests/test_sharding.py allows: a partitioned program is compiled differently from
