@@ -103,3 +103,25 @@ def test_stage_losses_finds_the_stage_a_method_loses(tmp_path):
                            "--table1", str(path), "--method", "a", "--against", "z", "--out",
                            str(tmp_path / "o2")], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "--against 'z': no such method" in proc.stderr
+
+
+def test_zsigma_choice_reads_the_omega_of_a_chosen_embedding():
+    """On synthetic embeddings whose answer is known (one cluster per omega class): a
+    choice drawn from the true class's cluster reads as that class, one from another
+    class's cluster does not; chance is the most frequent true class's share."""
+    import numpy as np
+    import zsigma_choice
+
+    rng = np.random.default_rng(0)
+    centres = rng.normal(size=(5, 6)) * 4.0
+    labels = np.repeat(np.arange(5), 40)
+    z = centres[labels] + rng.normal(size=(200, 6))
+    truth = np.array([0, 0, 1, 3, 3, 3, 4, 2])
+    right = centres[truth] + 0.5 * rng.normal(size=(8, 6))
+    wrong = centres[(truth + 1) % 5] + 0.5 * rng.normal(size=(8, 6))
+    out = zsigma_choice.omega_choice(z, labels, {"right": right, "wrong": wrong}, truth)
+    assert out["train_accuracy"] > 0.95
+    assert out["right"]["accuracy"] == 1.0 and out["wrong"]["accuracy"] == 0.0
+    assert out["chance"] == 3 / 8
+    with pytest.raises(ValueError, match="one omega class"):
+        zsigma_choice.omega_choice(z, np.zeros(200, int), {"x": right}, truth)
