@@ -30,6 +30,7 @@ from duskill_mjx.methods import make_method, method_names
 from envs.tasks import parse_domain
 from experts import suite
 from experts.manifest import find_entry
+from train.checkpoints import ORBAX_ON_MAIN
 from train.table_config import TableConfig
 
 CELL_FORMAT = "duskill-mjx-cell-v1"
@@ -163,14 +164,10 @@ def save_models(out: str, name: str, domain: str, level: str, params, info: dict
     on_main(f"models {name} {domain}/{level}", save)
 
 
-# orbax on process 0 alone: its barriers then wait for no other process
-_ALONE = ocp.options.MultiprocessingOptions(primary_host=0, active_processes={0})
-
-
 def _save_params(path: str, params) -> None:
     if os.path.exists(path):  # a recomputed cell replaces its own models only
         shutil.rmtree(path)
-    with ocp.StandardCheckpointer(multiprocessing_options=_ALONE) as ckpt:
+    with ocp.StandardCheckpointer(multiprocessing_options=ORBAX_ON_MAIN) as ckpt:
         ckpt.save(os.path.abspath(path), params)
 
 

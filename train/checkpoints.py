@@ -54,7 +54,7 @@ SEAL = "digests.json"
 SEAL_FORMAT = "duskill-mjx-digests-v1"
 FORMAT_KEY = "checkpoint_format"  # in a Checkpoints step's meta: SEAL_FORMAT
 # orbax on process 0 alone: its barriers then wait for no other process
-_ALONE = ocp.options.MultiprocessingOptions(primary_host=0, active_processes={0})
+ORBAX_ON_MAIN = ocp.options.MultiprocessingOptions(primary_host=0, active_processes={0})
 
 
 def _listed(folder: str) -> list[str]:
@@ -247,7 +247,8 @@ class Checkpoints:
                 raise FileNotFoundError(f"no checkpoint folder {self.directory}")
             self._manager = ocp.CheckpointManager(
                 self.directory, options=ocp.CheckpointManagerOptions(
-                    max_to_keep=max_to_keep, create=create, multiprocessing_options=_ALONE))
+                    max_to_keep=max_to_keep, create=create,
+                    multiprocessing_options=ORBAX_ON_MAIN))
 
         _on_main("open", open_manager)
 
@@ -424,7 +425,7 @@ def save_tree(path: str, tree) -> None:
     def write():
         if os.path.exists(path):
             shutil.rmtree(path)
-        with ocp.StandardCheckpointer(multiprocessing_options=_ALONE) as ckpt:
+        with ocp.StandardCheckpointer(multiprocessing_options=ORBAX_ON_MAIN) as ckpt:
             ckpt.save(path, tree)
             ckpt.wait_until_finished()
         seal(path, nonfinite)
@@ -442,7 +443,7 @@ def restore_tree(path: str, target, what: str = "checkpoint"):
         rec = verify(path, what)
         into = _host_like(target) if _several() else target
         try:
-            with ocp.StandardCheckpointer(multiprocessing_options=_ALONE) as ckpt:
+            with ocp.StandardCheckpointer(multiprocessing_options=ORBAX_ON_MAIN) as ckpt:
                 tree = ckpt.restore(path, into)
         except Exception as e:
             raise ValueError(f"{what} {path} could not be restored ({_one_line(e)})") from None
@@ -457,5 +458,6 @@ def restore_tree(path: str, target, what: str = "checkpoint"):
     return _placed(host.get("tree", _host_like(target)), target)
 
 
-__all__ = ["Checkpoints", "SEAL", "check_finite", "differences", "nonfinite_leaves",
-           "restore_tree", "save_tree", "seal", "shown", "tree_digest", "verify"]
+__all__ = ["Checkpoints", "ORBAX_ON_MAIN", "SEAL", "check_finite", "differences",
+           "nonfinite_leaves", "restore_tree", "save_tree", "seal", "shown", "tree_digest",
+           "verify"]
