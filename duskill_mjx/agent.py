@@ -246,11 +246,18 @@ def squash(x: jax.Array, bound: LatentBound) -> jax.Array:
     return bound.center + bound.halfwidth * jnp.tanh((x - bound.center) / bound.halfwidth)
 
 
-def zero_last_layer(params):
-    """MLP params (flax ``Dense_<i>`` layers under one module) with the last Dense layer's
-    kernel and bias zero: a GaussianMLP that outputs mean 0 and log-std 0 everywhere."""
+def last_layer(params) -> tuple[str, str]:
+    """(module, layer): the names of the last Dense layer of MLP params (flax ``Dense_<i>``
+    layers under one module, e.g. a GaussianMLP's)."""
     (mlp, layers), = params.items()
-    last = max(layers, key=lambda name: int(name.rsplit("_", 1)[1]))
+    return mlp, max(layers, key=lambda name: int(name.rsplit("_", 1)[1]))
+
+
+def zero_last_layer(params):
+    """MLP params with the last Dense layer's kernel and bias zero (:func:`last_layer`): a
+    GaussianMLP that outputs mean 0 and log-std 0 everywhere."""
+    mlp, last = last_layer(params)
+    layers = params[mlp]
     return {mlp: {**layers, last: jax.tree.map(jnp.zeros_like, layers[last])}}
 
 
@@ -298,6 +305,6 @@ def make_skill_agent(skill_model: SkillModel, hidden: int = 128, depth: int = 5)
     return Agent("skill", skill_model.horizon, Z, bind, init_actor, sample, mode, low_level)
 
 
-__all__ = ["Agent", "BOUND_STDS", "LatentBound", "SkillFrozen", "SkillModel", "latent_bound",
-           "make_action_agent", "make_skill_agent", "squash", "tanh_gaussian_actor",
+__all__ = ["Agent", "BOUND_STDS", "LatentBound", "SkillFrozen", "SkillModel", "last_layer",
+           "latent_bound", "make_action_agent", "make_skill_agent", "squash", "tanh_gaussian_actor",
            "tanh_gaussian_log_prob", "tanh_gaussian_sample", "zero_last_layer"]

@@ -18,7 +18,7 @@ from program_consts import largest_inner_constant
 from test_sac import toy_skill_model  # tests/test_sac.py
 
 import train.online
-from duskill_mjx.agent import make_skill_agent
+from duskill_mjx.agent import last_layer, make_skill_agent
 from duskill_mjx.config import DuSkillConfig
 from duskill_mjx.data import DeviceDataset, stack_datasets
 from duskill_mjx.fewshot import FewShotConfig, make_fewshot_fit
@@ -255,9 +255,8 @@ def test_skill_level_resume_equals_uninterrupted(skill_setup, tmp_path, monkeypa
     # snapshot 0's base is the warmed-up policy, slot P's the one before the warm-up: the
     # prior; the residual starts at zero offset in both (its last layer zero)
     start = make_method("duskill", TINY_SKILL).init_policy(params, None, None)
-    (_, layers), = full.snapshots["offset"].items()
-    last = max(layers, key=lambda name: int(name.rsplit("_", 1)[1]))
-    for off in jax.tree.leaves(layers[last]):
+    mlp, last = last_layer(full.snapshots["offset"])
+    for off in jax.tree.leaves(full.snapshots["offset"][mlp][last]):
         assert not np.any(np.asarray(off)[:, [0, -1]])
     moved = []
     for snap, s0 in zip(jax.tree.leaves(full.snapshots["base"]), jax.tree.leaves(start)):

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from duskill_mjx.agent import SkillModel, make_action_agent, make_skill_agent
+from duskill_mjx.agent import SkillModel, last_layer, make_action_agent, make_skill_agent
 from duskill_mjx.methods.bc import BCConfig, bc_actor, make_bc_method
 from duskill_mjx.nets import GaussianMLP
 from duskill_mjx.sac import (SACConfig, Transition, clamp_divergence, make_sac,
@@ -69,8 +69,8 @@ def shift_offset(actor, by: float):
     """A residual skill actor with its offset net's mean bias moved by ``by`` in every
     latent dimension (a KL of Z by^2 / 2 to the unit Gaussian)."""
     out = jax.tree.map(lambda x: x, actor)
-    (mlp, layers), = out["offset"].items()
-    last = max(layers, key=lambda name: int(name.rsplit("_", 1)[1]))
+    mlp, last = last_layer(out["offset"])
+    layers = out["offset"][mlp]
     latent = layers[last]["bias"].shape[0] // 2
     layers[last]["bias"] = layers[last]["bias"].at[:latent].add(by)
     return out
