@@ -59,19 +59,6 @@ def omega_choice(z_train, omega_train, chosen: dict, omega_true, *, seed: int = 
     return out
 
 
-def _choices(model, params, policy, obs):
-    """(policy's z_sigma (K, Ls), prior's z_sigma (K, Ls)) at states ``obs`` (K, S): each
-    pi_sigma (p_sigma) at the mean of pi_rho (p_rho)."""
-    rho, sigma = model.modules["prior_rho"], model.modules["prior_sigma"]
-
-    def pick(p_rho, p_sigma):
-        z_rho = rho.apply({"params": p_rho}, obs).mean
-        return sigma.apply({"params": p_sigma}, z_rho).mean
-
-    return (pick(policy["pi_rho"], policy["pi_sigma"]),
-            pick(params["prior_rho"], params["prior_sigma"]))
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--fewshot", required=True, help="a `duskill-mjx fewshot` folder (DuSkill)")
@@ -95,6 +82,7 @@ def main(argv=None) -> int:
 
     from duskill_mjx.data import to_device
     from duskill_mjx.duskill import make_duskill
+    from duskill_mjx.methods.duskill import init_duskill_policy, make_duskill_skill_model
     from duskill_mjx.probes import window_labels
     from experts.manifest import load_dataset
     from train.checkpoints import restore_tree
@@ -103,7 +91,10 @@ def main(argv=None) -> int:
 
     method, params, _ = load_pretrained(rec["checkpoint"], rec.get("checkpoint_step"))
     model = make_duskill(method.config)
-    h = method.config.horizon
+    # the deterministic choice [z_rho, z_sigma]: pi_sigma (p_sigma) at pi_rho's (p_rho's) mean
+    choose = make_duskill_skill_model(method.config, model).mode_policy
+    encode = jax.jit(model.encode)
+    h, lr = method.config.horizon, method.config.latent_rho
     runs = int(rec["runs"])
     demos = to_device(load_dataset(rec["data"], rec["domain"], rec["level"], "fewshot",
                                    rec["target"]))
@@ -124,9 +115,10 @@ def main(argv=None) -> int:
     rows = []
     for r in range(runs):
         pr = jax.tree.map(lambda x: x[r], params)
-        enc = jax.jit(model.encode)(pr, obs_w, act_w, om_w, k_enc)
+        enc = encode(pr, obs_w, act_w, om_w, k_enc)
         z_train = np.asarray(enc.q_sigma.mean)[keep]
-        pol, prior = _choices(model, pr, jax.tree.map(lambda x: x[r], policy), states)
+        pol = choose(jax.tree.map(lambda x: x[r], policy), pr, states)[..., lr:]
+        prior = choose(init_duskill_policy(pr), pr, states)[..., lr:]
         res = omega_choice(z_train, om_label[keep], {"policy": pol, "prior": prior},
                            t_label[t_keep], seed=args.seed)
         rows.append({"run": r, "probe_train_accuracy": res["train_accuracy"],
