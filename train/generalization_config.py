@@ -10,10 +10,11 @@ import dataclasses
 import itertools
 import os
 
-from duskill_mjx.methods import TABLE1_METHODS, method_names
-from envs.tasks import DOMAINS, NUM_STAGES, parse_domain, parse_omega
+from duskill_mjx.methods import TABLE1_METHODS
+from envs.tasks import DOMAINS, NUM_STAGES, parse_omega
 from experts import suite
 from experts.heldout import heldout_targets, parse_orders
+from train.table_config import check_selection
 
 RECORD_FORMAT = "duskill-mjx-generalization-v1"
 SHIFT_OMEGAS: tuple[float, ...] = tuple(0.5 * i for i in range(17))  # 0, 0.5, ..., 8
@@ -40,16 +41,8 @@ class GeneralizationConfig:
     shift_omegas: tuple[float, ...] = SHIFT_OMEGAS
 
     def __post_init__(self):
-        known = method_names()
-        for m in self.methods:
-            if m.lower() not in known:
-                raise ValueError(f"unknown method {m!r}; known: {', '.join(known)}")
-        for d in self.domains:
-            parse_domain(d)
-        for lv in self.levels + (self.shift_level,):
-            suite.parse_level(lv)
-        if not (self.methods and self.domains and self.levels):
-            raise ValueError("GeneralizationConfig needs at least one method, domain and level")
+        check_selection("GeneralizationConfig", self.methods, self.domains, self.levels)
+        suite.parse_level(self.shift_level)
         parse_orders(self.orders)
         for name, low in (("demos_per_target", 1), ("demo_spares", 0), ("demo_seed", 0)):
             v = getattr(self, name)

@@ -13,6 +13,25 @@ from envs.tasks import DOMAINS, parse_domain
 from experts import suite
 
 
+def check_selection(owner: str, methods, domains, levels) -> None:
+    """A table's selection of methods, domains and levels, checked.
+
+    Raises:
+      ValueError: an unknown method, domain or level (named), or an empty selection
+        (``owner``, the config's name, in the message).
+    """
+    known = method_names()
+    for m in methods:
+        if m.lower() not in known:
+            raise ValueError(f"unknown method {m!r}; known: {', '.join(known)}")
+    for d in domains:
+        parse_domain(d)
+    for lv in levels:
+        suite.parse_level(lv)
+    if not (methods and domains and levels):
+        raise ValueError(f"{owner} needs at least one method, domain and level")
+
+
 @dataclasses.dataclass(frozen=True)
 class TableConfig:
     """What a table run computes. Defaults: the paper's protocol (3 seeds, 1e5 steps)."""
@@ -33,16 +52,7 @@ class TableConfig:
     embeddings: bool = True  # DuSkill: embedding figure + probes per non-source cell
 
     def __post_init__(self):
-        known = method_names()
-        for m in self.methods:
-            if m.lower() not in known:
-                raise ValueError(f"unknown method {m!r}; known: {', '.join(known)}")
-        for d in self.domains:
-            parse_domain(d)
-        for lv in self.levels:
-            suite.parse_level(lv)
-        if not (self.methods and self.domains and self.levels):
-            raise ValueError("TableConfig needs at least one method, domain and level")
+        check_selection("TableConfig", self.methods, self.domains, self.levels)
         for name in ("seeds", "episodes", "chunk"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TableConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -136,4 +146,5 @@ def table_method(cfg: TableConfig, name: str):
     return make_method(name, **overrides)
 
 
-__all__ = ["TableConfig", "parse_config_overrides", "sampler_items", "table_method"]
+__all__ = ["TableConfig", "check_selection", "parse_config_overrides", "sampler_items",
+           "table_method"]
