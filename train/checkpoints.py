@@ -245,9 +245,11 @@ class Checkpoints:
         def open_manager():
             if not create and not os.path.isdir(self.directory):
                 raise FileNotFoundError(f"no checkpoint folder {self.directory}")
+            # made here: orbax refuses create=True with active_processes set
+            os.makedirs(self.directory, exist_ok=True)
             self._manager = ocp.CheckpointManager(
                 self.directory, options=ocp.CheckpointManagerOptions(
-                    max_to_keep=max_to_keep, create=create,
+                    max_to_keep=max_to_keep, create=False,
                     multiprocessing_options=ORBAX_ON_MAIN))
 
         _on_main("open", open_manager)
