@@ -70,11 +70,18 @@ from duskill_mjx.online_state import (
     RunInputs,
     chunk_rows,
 )
-from duskill_mjx.sac import Transition, clamp_divergence, make_sac, sac_hyper
+from duskill_mjx.sac import (
+    Transition,
+    clamp_divergence,
+    make_sac,
+    nstep_transitions,
+    sac_hyper,
+)
 
 
 def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
-               demos: Optional[DatasetStack] = None) -> OnlineTrainer:
+               demos: Optional[DatasetStack] = None, *,
+               n_window: Optional[int] = None) -> OnlineTrainer:
     """Online SAC of ``agent`` for ``method`` in ``env`` (see the module docstring).
 
     Args:
@@ -95,6 +102,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
       agent: the method's ``online_agent()`` (or a ``duskill_mjx.agent.make_*_agent``).
       demos: DatasetStack (horizon ``method.horizon``) of the warm-up trajectories; needed
         when ``config.warmup_steps`` > 0.
+      n_window: the most decisions a critic target may sum (the replay's windows: runs
+        whose ``RunInputs.hyper.n_step`` differ share it; None: ``config.sac.n_step``).
 
     Returns an OnlineTrainer of pure functions (S = obs size, U = agent action size):
       init(key, run: RunInputs, demos) -> (OnlineState, warm-up metrics dict:
@@ -159,6 +168,9 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
     max_steps = sched.max_steps
     warm_config = warmup_config(config, method)
     B = config.sac.batch_size
+    NW = config.sac.n_step if n_window is None else n_window
+    if not isinstance(NW, int) or NW < 1:
+        raise ValueError(f"make_train: n_window must be an int >= 1, got {NW!r}")
     metric = "stages_completed"  # the score read at each episode's end
 
     def reset_lanes(keys, env_params) -> Lanes:
@@ -272,7 +284,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         example = Transition(obs=jnp.zeros((S,)), privileged=jnp.zeros((Pv,)),
                              action=jnp.zeros((U,)), reward=jnp.float32(0),
                              terminal=jnp.float32(0), next_obs=jnp.zeros((S,)),
-                             next_privileged=jnp.zeros((Pv,)))
+                             next_privileged=jnp.zeros((Pv,)), last=jnp.float32(0),
+                             discount=jnp.float32(0))
         lanes = reset_lanes(lane_reset_keys(k_reset, k_eval), run.env_params)
         # the evaluation lanes start finished: only the last call resets and runs them
         lanes = lanes.replace(t=jnp.where(jnp.arange(L) < E, lanes.t, max_steps))
@@ -343,6 +356,12 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
                 moved.state.metrics[metric][:E].astype(jnp.float32), moved.ret[:E])
         return state.replace(key=key), nxt, fresh, (k_upd, step)
 
+    def batch(replay, hyper, key) -> Transition:
+        """A SAC batch of B rows, each of up to the run's n_step decisions of one env (the
+        replay holds E rows per iteration, one per training env, in lane order)."""
+        rows, valid = replay_lib.sample_windows(replay, key, B, NW, E)
+        return nstep_transitions(rows, valid, hyper.n_step)
+
     def learn(state: OnlineState, lanes: Lanes, fresh: Lanes, k_upd, step):
         """One run's training after its decision: replay insert, resets of the training
         lanes that finished, SAC updates. Returns (state, lanes, metrics, ready, episodes)."""
@@ -350,7 +369,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         replay = replay_lib.insert(state.replay, Transition(
             obs=obs, privileged=priv, action=u, reward=reward,
             terminal=terminal.astype(jnp.float32), next_obs=next_obs,
-            next_privileged=next_priv))
+            next_privileged=next_priv, last=over.astype(jnp.float32),
+            discount=jnp.full((E,), config.sac.discount, jnp.float32)))
         episodes = {"episodes": jnp.sum(over.astype(jnp.float32)),  # EPISODE_KEYS
                     "score": jnp.sum(jnp.where(over, score, 0.0)),
                     "return": jnp.sum(jnp.where(over, ret, 0.0)), "reward": jnp.sum(reward)}
@@ -358,7 +378,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
 
         def update(s, k):
             k_batch, k_sac = jax.random.split(k)
-            return sac.update(s, state.frozen, replay_lib.sample(replay, k_batch, B), k_sac)
+            return sac.update(s, state.frozen, batch(replay, s.hyper, k_batch), k_sac)
 
         learner, metrics = jax.lax.scan(update, state.sac,
                                         jax.random.split(k_upd, sched.updates_per_iteration))
@@ -392,7 +412,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
 
         def one_update(s):  # a SAC update's metrics, for their shapes
             k = jax.random.PRNGKey(0)
-            return sac.update(s.sac, s.frozen, replay_lib.sample(s.replay, k, B), k)[1]
+            return sac.update(s.sac, s.frozen, batch(s.replay, s.sac.hyper, k), k)[1]
 
         # the shapes of one update's metrics (traced without the env or the decoder: an
         # eval_shape of a whole decision would trace the MJX step a second time)
@@ -522,7 +542,7 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         state, last = run_chunk(state, jnp.int32(0))  # every snapshot's evaluation
         return state, chunk_rows(trains, last)
 
-    return OnlineTrainer(config, sched, agent, sac, init, run_chunk, run_chunks, train,
+    return OnlineTrainer(config, sched, agent, sac, NW, init, run_chunk, run_chunks, train,
                          evaluate, branch_returns, lambda: demos)
 
 

@@ -101,6 +101,7 @@ class OnlineTrainer(NamedTuple):
     schedule: Schedule
     agent: Agent
     sac: SAC
+    n_window: int  # the most decisions a critic target sums (the runs' n_step at most)
     init: Callable[..., Any]
     run_chunk: Callable[..., Any]
     run_chunks: Callable[..., Any]

@@ -6,7 +6,8 @@ capacity (the oldest rows are overwritten once it is full); sampling draws unifo
 replacement, among the rows written so far only. All functions are pure and jittable and
 vmap over a leading run axis (each run its own buffer).
 
-Shapes: C = capacity, n = rows inserted at once (n <= C), B = sample batch size.
+Shapes: C = capacity, n = rows inserted at once (n <= C), B = sample batch size, W = rows
+per window (:func:`sample_windows`).
 """
 
 from __future__ import annotations
@@ -82,4 +83,25 @@ def sample(state: ReplayState, key: jax.Array, batch_size: int) -> Any:
     return jax.tree.map(lambda buf: buf[idx], state.data)
 
 
-__all__ = ["ReplayState", "init", "insert", "sample"]
+def sample_windows(state: ReplayState, key: jax.Array, batch_size: int, window: int,
+                   stride: int):
+    """``batch_size`` windows of ``window`` rows: a row drawn as :func:`sample` draws it (the
+    same rows for the same key), then the rows ``stride``, 2 ``stride``, ... inserts after
+    it (with ``stride`` rows inserted at once, one per env, the same env's next rows).
+
+    Returns (rows: the pytree with (B, W, ...) leaves, column 0 :func:`sample`'s rows;
+    valid: (B, W) bool, row k written after column 0's and not yet overwritten; rows
+    not valid are copies of whatever the buffer holds there).
+    """
+    idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
+    cap = state.capacity
+    offsets = stride * jnp.arange(window, dtype=jnp.int32)
+    # insertion order: position 0 is the oldest row held (row 0 until the buffer wraps)
+    start = jnp.where(state.size == cap, state.insert, 0)
+    pos = (idx - start) % cap
+    valid = pos[:, None] + offsets[None, :] < state.size
+    rows = (idx[:, None] + offsets[None, :]) % cap
+    return jax.tree.map(lambda buf: buf[rows], state.data), valid
+
+
+__all__ = ["ReplayState", "init", "insert", "sample", "sample_windows"]

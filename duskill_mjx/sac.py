@@ -21,9 +21,10 @@ alpha starts at 0 (alpha 1); the skill level's target divergence is
 level's target entropy -A (SAC's -1 per action dimension). The latents are bounded by the
 skill agent's tanh (:mod:`duskill_mjx.agent`).
 
-With alpha = exp(log_alpha) and (s, s+, u, r, terminal, s', s'+) a replayed transition:
+With alpha = exp(log_alpha) and (s, s+, u, r, terminal, s', s'+, g) a replayed transition
+(g its bootstrap's discount: gamma for one decision, below for n):
 
-    critic: y = r + gamma (1 - terminal) [min_i Q'_i(s', s'+, u') - alpha cc(s')],
+    critic: y = r + g (1 - terminal) [min_i Q'_i(s', s'+, u') - alpha cc(s')],
             u' ~ pi(. | s');   L_Q = sum_i mean (Q_i(s, s+, u) - y)^2
     actor:  L_pi = mean [alpha cc(s) - min_i Q_i(s, s+, u)],  u ~ pi(. | s) (reparameterized)
     alpha:  L_alpha = mean [log_alpha * sg(c_target - cc(s))]
@@ -33,6 +34,18 @@ With alpha = exp(log_alpha) and (s, s+, u, r, terminal, s', s'+) a replayed tran
 
 ``terminal`` is 1 only where the episode truly ended (the env's ``done`` without its
 ``truncation``); a time limit is bootstrapped through (the online trainer sets it).
+
+**n-step targets** (``n_step``, ours; 1 is SPiRL's one-step target). With n > 1 a replayed
+row is the env's next m <= n decisions (:func:`nstep_transitions`: m stops early at the
+episode's end or the newest row): r = sum_{k<m} gamma^k r_k, g = gamma^m, and s', s'+ and
+terminal are the m-th decision's. The regularizer enters at the bootstrap only (the
+intermediate decisions' rewards are summed as they were collected). Why: with one-step
+targets the critics lag the returns they are trained towards, measured on an H200
+(DuSkill, speed Level 3, 12 runs, 1e5 env steps, ``benchmarks/critic_check.py``): mean Q
+-0.07 to 0.10 on replayed rows whose realized discounted return was 0.70 to 0.83, and no
+ranking of latents at one state (within-state Spearman(Q, G) 0.06). A stage's +1 is some
+70 decisions away, and each decision of it reaches the critic through the Polyak
+target (tau 0.005) of one more backup.
 
 Adam for all three, each with its own step size. The settings an update reads
 (:class:`SACHyper`: step sizes, c_target, the clamp, dense_reward) live in the learner
@@ -86,6 +99,8 @@ class SACConfig:
     #   in nats, times Z (SPiRL: 5 nats for 10 dimensions)
     max_divergence: float = 100.0  # SPiRL's max_divergence_range: the regularizer c(s) is
     #   clamped to +-this, with zero gradient beyond (both levels)
+    n_step: int = 1  # ours: decisions per critic target (1: SPiRL's one-step target; see the
+    #   module docstring)
     dense_reward: float = 1.0  # ours: weight of the env's shaping reward (its metric
     #   reward_dense) in a transition's reward, beside the +1 per completed stage
     #   (reward_stage); 1, the env's reward; 0, the completions alone (sparse, as SPiRL's
@@ -95,7 +110,7 @@ class SACConfig:
         def fail(name, why):
             raise ValueError(f"SACConfig.{name} {why}, got {getattr(self, name)!r}")
 
-        for name in ("batch_size", "hidden", "depth"):
+        for name in ("batch_size", "hidden", "depth", "n_step"):
             v = getattr(self, name)
             if not is_positive_int(v):
                 fail(name, "must be an int >= 1")
@@ -130,6 +145,10 @@ class Transition:
         episode cut by a time limit is not terminal.
       next_obs: (..., S) the observation after the decision's env steps.
       next_privileged: (..., P) the privileged state there.
+      last: (...) 1.0 where the episode ended with this decision (truly, by a time limit or
+        at the trainer's step cap), else 0.0: the env's next row starts a new episode.
+      discount: (...) the bootstrap's discount g: gamma for one decision (as collected),
+        gamma^m for a row of m decisions (:func:`nstep_transitions`).
     """
 
     obs: jax.Array
@@ -139,12 +158,50 @@ class Transition:
     terminal: jax.Array
     next_obs: jax.Array
     next_privileged: jax.Array
+    last: jax.Array
+    discount: jax.Array
+
+
+def nstep_transitions(rows: Transition, valid: jax.Array, n) -> Transition:
+    """Rows of up to ``n`` decisions from windows of one env's consecutive rows.
+
+    Args:
+      rows: Transition with (B, W, ...) leaves: row k of a window is the env's k-th row
+        after row 0 (``duskill_mjx.replay.sample_windows`` with the envs as its stride).
+      valid: (B, W) bool, the rows that exist (row 0 always counts).
+      n: () int, the most decisions a row sums (may be traced; at most W count).
+
+    Returns a Transition with (B, ...) leaves: row 0's obs, privileged and action; the m
+    rows' discounted reward sum_{k<m} gamma^k r_k (gamma^k the product of the rows'
+    discounts before k); the m-th row's terminal, next_obs, next_privileged and last; and
+    discount g = gamma^m. m counts the rows k < n that are valid and follow no row ending
+    its episode. With W = 1 the rows are row 0's as they are.
+    """
+    if rows.reward.shape[1] == 1:
+        return jax.tree.map(lambda x: x[:, 0], rows)
+    W = rows.reward.shape[1]
+    k = jnp.arange(W)
+    ended = jnp.cumsum(rows.last, axis=1) - rows.last > 0  # an earlier row ended it
+    use = (valid & (k < n) & ~ended) | (k == 0)
+    use = jnp.cumprod(use, axis=1).astype(bool)  # contiguous from row 0
+    m = jnp.sum(use, axis=1)  # (B,) >= 1
+    through = jnp.cumprod(rows.discount, axis=1)  # gamma^(k + 1)
+    before = jnp.concatenate([jnp.ones_like(through[:, :1]), through[:, :-1]], axis=1)
+    reward = jnp.sum(jnp.where(use, before * rows.reward, 0.0), axis=1)
+    end = m - 1
+    at_end = lambda x: jnp.take_along_axis(  # noqa: E731
+        x, end.reshape((-1,) + (1,) * (x.ndim - 1)), axis=1)[:, 0]
+    return Transition(obs=rows.obs[:, 0], privileged=rows.privileged[:, 0],
+                      action=rows.action[:, 0], reward=reward,
+                      terminal=at_end(rows.terminal), next_obs=at_end(rows.next_obs),
+                      next_privileged=at_end(rows.next_privileged), last=at_end(rows.last),
+                      discount=at_end(through))
 
 
 # SACConfig fields that SACHyper carries, so vmapped runs may differ in them (the others
 # set shapes or the program: sizes, batch, discount, tau).
 SWEEPABLE = ("lr", "actor_lr", "alpha_lr", "init_alpha", "target_kl_per_dim",
-             "target_entropy", "max_divergence", "dense_reward")
+             "target_entropy", "max_divergence", "n_step", "dense_reward")
 
 
 @struct.dataclass
@@ -157,6 +214,8 @@ class SACHyper:
       cost_target: float32 c_target: -target_entropy at the action level, the target
         KL, target_kl_per_dim x Z, at the skill level.
       max_divergence: float32 the regularizer's clamp.
+      n_step: int32 decisions per critic target (read by the online trainer's replay
+        sampling, :func:`nstep_transitions`, not by the update).
       dense_reward: float32 weight of the env's shaping reward in the transitions' rewards
         (read by the online trainer's collection, not by the update).
     """
@@ -167,6 +226,7 @@ class SACHyper:
     alpha_lr: jax.Array
     cost_target: jax.Array
     max_divergence: jax.Array
+    n_step: jax.Array
     dense_reward: jax.Array
 
 
@@ -185,7 +245,7 @@ def sac_hyper(agent: Agent, config: SACConfig) -> SACHyper:
         actor_lr=f32(config.lr if config.actor_lr is None else config.actor_lr),
         alpha_lr=f32(config.lr if config.alpha_lr is None else config.alpha_lr),
         cost_target=f32(cost), max_divergence=f32(config.max_divergence),
-        dense_reward=f32(config.dense_reward))
+        n_step=jnp.asarray(config.n_step, jnp.int32), dense_reward=f32(config.dense_reward))
 
 
 def clamp_divergence(c: jax.Array, max_divergence) -> jax.Array:
@@ -283,7 +343,7 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig(), *,
         q_next = jnp.min(q_values(state.target_critic, batch.next_obs, batch.next_privileged,
                                   u_next), axis=0)
         y = sg(batch.reward
-               + config.discount * (1.0 - batch.terminal) * (q_next - alpha * clamp(c_next)))
+               + batch.discount * (1.0 - batch.terminal) * (q_next - alpha * clamp(c_next)))
 
         def critic_loss(critic):
             q = q_values(critic, batch.obs, batch.privileged, batch.action)  # (2, B)
@@ -328,4 +388,4 @@ def make_sac(agent: Agent, obs_size: int, config: SACConfig = SACConfig(), *,
 
 
 __all__ = ["SAC", "SACConfig", "SACHyper", "SACState", "SWEEPABLE", "Transition",
-           "clamp_divergence", "make_sac", "sac_hyper"]
+           "clamp_divergence", "make_sac", "nstep_transitions", "sac_hyper"]

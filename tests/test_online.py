@@ -164,7 +164,9 @@ def _toy_demos(t=12):
 def skill_setup():
     method = make_method("duskill", TINY_SKILL)
     agent = method.online_agent()
-    trainer = make_train(SKILL_ONLINE, PointEnv(), method, agent, _toy_demos())
+    # windows of 3 rows: every test of it runs the n-step sampling (n_step 1 by default,
+    # the one-step target)
+    trainer = make_train(SKILL_ONLINE, PointEnv(), method, agent, _toy_demos(), n_window=3)
     params = jax.jit(method.init)(jax.random.PRNGKey(0))  # one compile, not op by op
     return trainer, params
 
@@ -323,6 +325,22 @@ def test_dense_reward_weighs_the_shaping_part_of_the_replayed_reward(skill_setup
     np.testing.assert_array_equal(ret[0], ret[1])
     with pytest.raises(ValueError, match="SACConfig.dense_reward"):
         SACConfig(dense_reward=-1.0)
+
+
+def test_n_step_changes_the_critic_targets_alone(skill_setup):
+    """Two runs on the same trajectories (the actor frozen) with n_step 1 and 3: the same
+    replay, other critic targets (three decisions' rewards before the bootstrap); a run's
+    n_step beyond the trainer's windows is refused before any work."""
+    state, m = _two_frozen_runs(skill_setup, "n_step", (1, 3))
+    for x in jax.tree.leaves(state.replay.data):
+        np.testing.assert_array_equal(np.asarray(x)[0], np.asarray(x)[1])
+    tq = np.asarray(m["target_q"])
+    assert np.isfinite(tq).all() and tq[0] != tq[1]
+    trainer, params = skill_setup
+    hyper = sac_hyper(trainer.agent, dataclasses.replace(SKILL_ONLINE.sac, n_step=4))
+    runs = _runs(params, 1).replace(hyper=jax.tree.map(lambda x: x[None], hyper))
+    with pytest.raises(ValueError, match="n_step 4 exceeds the trainer's n_window 3"):
+        run_online(trainer, jax.random.PRNGKey(0)[None], runs)
 
 
 def test_chunk_compiled_ahead_equals_the_jitted_chunk(skill_setup):

@@ -28,4 +28,30 @@ def test_replay_inserts_wrap_and_sampling_sees_only_written_rows():
         replay.init(0, {"x": jnp.zeros(())})
 
 
+def test_sample_windows_follow_one_env_and_know_their_written_rows():
+    """With 2 rows per insert (two envs), a window is one env's consecutive rows: x = 10 *
+    iteration + env. Rows not yet written, and rows overwritten after the buffer wrapped,
+    are not valid; column 0 is what sample draws with the same key."""
+    E = 2
+    buf = replay.init(7, {"x": jnp.zeros(())})
+    for it in range(3):  # iterations 0..2: rows 0, 1, 10, 11, 20, 21
+        buf = replay.insert(buf, {"x": jnp.asarray([10.0 * it, 10.0 * it + 1])})
+    key = jax.random.PRNGKey(0)
+    rows, valid = replay.sample_windows(buf, key, 200, 3, E)
+    x, valid = np.asarray(rows["x"]), np.asarray(valid)
+    np.testing.assert_array_equal(x[:, 0], replay.sample(buf, key, 200)["x"])
+    it0 = x[:, 0] // 10
+    for k in range(3):
+        np.testing.assert_array_equal(valid[:, k], it0 + k <= 2)
+        np.testing.assert_array_equal(x[valid[:, k], k], x[valid[:, k], 0] + 10 * k)
+    buf = replay.insert(buf, {"x": jnp.asarray([30.0, 31.0])})  # wraps: 31 overwrites 0
+    rows, valid = replay.sample_windows(buf, jax.random.PRNGKey(1), 300, 3, E)
+    x, valid = np.asarray(rows["x"]), np.asarray(valid)
+    assert set(x[:, 0].tolist()) == {1.0, 10.0, 11.0, 20.0, 21.0, 30.0, 31.0}
+    it0 = x[:, 0] // 10
+    for k in range(3):
+        np.testing.assert_array_equal(valid[:, k], it0 + k <= 3)
+        np.testing.assert_array_equal(x[valid[:, k], k], x[valid[:, k], 0] + 10 * k)
+
+
 # ---- distributions -------------------------------------------------------------------------

@@ -16,8 +16,14 @@ import pytest
 from duskill_mjx.agent import SkillModel, last_layer, make_action_agent, make_skill_agent
 from duskill_mjx.methods.bc import BCConfig, bc_actor, make_bc_method
 from duskill_mjx.nets import GaussianMLP
-from duskill_mjx.sac import (SACConfig, Transition, clamp_divergence, make_sac,
-                             sac_hyper)
+from duskill_mjx.sac import (
+    SACConfig,
+    Transition,
+    clamp_divergence,
+    make_sac,
+    nstep_transitions,
+    sac_hyper,
+)
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                                 "benchmarks"))
@@ -88,7 +94,8 @@ def _batch(n=16, key=jax.random.PRNGKey(3), terminal=0.0):
                       action=jnp.tanh(jax.random.normal(k2, (n, 2))),
                       reward=jax.random.normal(k3, (n,)), terminal=jnp.full((n,), terminal),
                       next_obs=jax.random.normal(k4, (n, 4)),
-                      next_privileged=jax.random.normal(k6, (n, PRIV)))
+                      next_privileged=jax.random.normal(k6, (n, PRIV)),
+                      last=jnp.full((n,), terminal), discount=jnp.full((n,), 0.99))
 
 
 def _same(a, b):
@@ -135,6 +142,78 @@ def test_truncated_transitions_bootstrap_and_terminal_ones_do_not():
     y = b.reward + 0.99 * (q_next - 1.0 * jnp.clip(c_next, -100.0, 100.0))
     np.testing.assert_allclose(float(m_cut["target_q"]), float(jnp.mean(y)), rtol=1e-5)
     assert abs(float(m_cut["target_q"]) - float(m_term["target_q"])) > 0.1
+
+
+def _windows(reward, last, terminal, discount=0.5):
+    """One window (W rows of one env) as a (1, W, ...) Transition: obs and next_obs carry
+    the row's index, so the m-th row's next state is recognisable."""
+    W = len(reward)
+    f = lambda v: jnp.asarray(v, jnp.float32)[None]  # noqa: E731
+    idx = jnp.arange(W, dtype=jnp.float32)
+    return Transition(obs=f(idx[:, None] * jnp.ones((1, 4))), privileged=jnp.zeros((1, W, PRIV)),
+                      action=jnp.zeros((1, W, 2)), reward=f(reward), terminal=f(terminal),
+                      next_obs=f((idx[:, None] + 1) * jnp.ones((1, 4))),
+                      next_privileged=jnp.zeros((1, W, PRIV)), last=f(last),
+                      discount=f([discount] * W))
+
+
+def test_nstep_rows_sum_to_the_episode_end_or_the_newest_row():
+    """r = sum_{k<m} gamma^k r_k over the first m rows, g = gamma^m, and the m-th row's next
+    state and terminal; m stops at n, at the row that ends the episode, or at the last
+    valid row; n = 1 and windows of one row give row 0 itself."""
+    rows = _windows([1.0, 2.0, 3.0, 4.0], last=[0, 0, 1, 0], terminal=[0, 0, 1, 0])
+    ok = jnp.ones((1, 4), bool)
+    for n, m, r in ((4, 3, 1 + 0.5 * 2 + 0.25 * 3), (2, 2, 1 + 0.5 * 2), (1, 1, 1.0)):
+        got = jax.jit(nstep_transitions)(rows, ok, jnp.int32(n))
+        np.testing.assert_allclose(got.reward, [r])
+        np.testing.assert_allclose(got.discount, [0.5 ** m])
+        np.testing.assert_array_equal(got.terminal, [1.0 if m == 3 else 0.0])
+        np.testing.assert_array_equal(got.next_obs, [[m] * 4])
+        np.testing.assert_array_equal(got.obs, rows.obs[:, 0])
+    newest = nstep_transitions(rows, jnp.asarray([[True, True, False, False]]), 4)
+    np.testing.assert_allclose(newest.reward, [2.0])
+    np.testing.assert_array_equal(newest.next_obs, [[2] * 4])
+    one = nstep_transitions(jax.tree.map(lambda x: x[:, :1], rows), ok[:, :1], 8)
+    for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(jax.tree.map(lambda x: x[:, 0],
+                                                                       rows))):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_nstep_targets_carry_a_distant_reward_back_faster():
+    """A chain of L = 20 decisions with its one reward at the end: after the same updates,
+    20-step targets (the realized returns) give the critic the chain's values and one-step
+    targets, each decision one more backup through the Polyak target, do not yet."""
+    L, gamma = 20, 0.99
+    obs = jnp.stack([jnp.linspace(-1, 1, L), jnp.ones(L), jnp.zeros(L), jnp.zeros(L)], 1)
+    nxt = jnp.concatenate([obs[1:], obs[-1:]])
+    end = (jnp.arange(L) == L - 1).astype(jnp.float32)
+    chain = Transition(obs=obs, privileged=jnp.zeros((L, PRIV)), action=jnp.zeros((L, 2)),
+                       reward=end, terminal=end, next_obs=nxt,
+                       next_privileged=jnp.zeros((L, PRIV)), last=end,
+                       discount=jnp.full((L,), gamma))
+    # window b holds rows b, b + 1, ...: valid while inside the chain
+    ix = jnp.minimum(jnp.arange(L)[:, None] + jnp.arange(L)[None, :], L - 1)
+    rows = jax.tree.map(lambda x: x[ix], chain)
+    valid = jnp.arange(L)[:, None] + jnp.arange(L)[None, :] < L
+    true_v = gamma ** (L - 1 - np.arange(L))
+    config = SACConfig(hidden=32, depth=2, batch_size=L, lr=1e-3, init_alpha=1e-8,
+                       alpha_lr=0.0)
+    agent, sac = _core(config)
+    actor = make_bc_method(BC_TOY).init(jax.random.PRNGKey(0))["policy"]
+
+    @jax.jit
+    def values(n):
+        batch = nstep_transitions(rows, valid, n)
+
+        def body(s, i):
+            return sac.update(s, None, batch, jax.random.fold_in(jax.random.PRNGKey(2), i))[0], None
+
+        s, _ = jax.lax.scan(body, sac.init(jax.random.PRNGKey(3), actor), jnp.arange(400))
+        return jnp.min(sac.q_values(s.critic, obs, chain.privileged, chain.action), 0)
+
+    q_n, q_1 = np.asarray(values(jnp.int32(L))), np.asarray(values(jnp.int32(1)))
+    assert np.max(np.abs(q_n - true_v)) < 0.1, q_n
+    assert q_1[0] < 0.5 * true_v[0], q_1
 
 
 def test_clamp_has_no_gradient_beyond_it():
@@ -245,7 +324,8 @@ def test_the_actor_follows_the_critic_past_the_replayed_actions():
                        action=jnp.repeat(jnp.array([[-0.5], [0.5]]), n // 2, 0)
                        * jnp.ones((1, 2)), reward=jnp.repeat(jnp.array([0.0, 1.0]), n // 2),
                        terminal=jnp.ones((n,)), next_obs=obs,
-                       next_privileged=jnp.zeros((n, PRIV)))
+                       next_privileged=jnp.zeros((n, PRIV)), last=jnp.ones((n,)),
+                       discount=jnp.full((n,), 0.99))
     base = SACConfig(hidden=32, depth=2, batch_size=n, lr=1e-3, init_alpha=1e-3, alpha_lr=0.0)
     agent, sac = _core(base)
     actor = make_bc_method(BC_TOY).init(jax.random.PRNGKey(0))["policy"]

@@ -45,11 +45,13 @@ def test_sweep_settings_parse_validate_and_combine():
     assert sweep == (("lr", (1e-4, 3e-4)), ("max_divergence", (10.0, 100.0)))
     assert parse_assignments(["target_kl_per_dim=2"], many=False) == (("target_kl_per_dim", 2.0),)
     assert parse_assignments(["alpha_lr=0,1e-4"], many=True) == (("alpha_lr", (0.0, 1e-4)),)
-    # every per-run setting is a float (the values are parsed as floats)
-    assert {f.type for f in dataclasses.fields(SACConfig) if f.name in SWEEPABLE} <= {
-        "float", "Optional[float]"}
+    # every per-run setting is a float (parsed as one) but n_step, an int
+    assert parse_assignments(["n_step=1,10"], many=True) == (("n_step", (1, 10)),)
+    assert {f.type for f in dataclasses.fields(SACConfig) if f.name in SWEEPABLE
+            and f.name != "n_step"} <= {"float", "Optional[float]"}
     for bad, match in ((["discount=0.9"], "unknown SAC setting 'discount'"),
                        (["lr=fast"], "must be a number"), (["lr"], "NAME=VALUE"),
+                       (["n_step=2.5"], "n_step='2.5': the value must be an integer"),
                        (["lr=1", "lr=2"], "twice")):
         with pytest.raises(ValueError, match=match):
             parse_assignments(bad, many=True)

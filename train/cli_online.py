@@ -47,16 +47,17 @@ FLAGS = {"OnlineConfig.total_env_steps": "--env-steps", "total_env_steps": "--en
          "targets_per_level": "--targets-per-level", "seeds=": "--seeds ",
          "SACConfig.": "--sac / --sweep setting "}
 
-def _sac_value(name: str, text: str) -> float:
-    """A --sac / --sweep value of SACConfig field ``name`` (every per-run SAC setting is a
-    float); ValueError naming both if ``name`` is no per-run SAC setting or ``text`` no
-    number."""
+def _sac_value(name: str, text: str):
+    """A --sac / --sweep value of SACConfig field ``name`` (an int for n_step, else a float);
+    ValueError naming both if ``name`` is no per-run SAC setting or ``text`` no number of
+    that kind."""
     if name not in SWEEPABLE:
         raise ValueError(f"unknown SAC setting {name!r}; known: {', '.join(SWEEPABLE)}")
+    kind, what = (int, "an integer") if name == "n_step" else (float, "a number")
     try:
-        return float(text)
+        return kind(text)
     except ValueError:
-        raise ValueError(f"{name}={text!r}: the value must be a number") from None
+        raise ValueError(f"{name}={text!r}: the value must be {what}") from None
 
 
 def parse_assignments(items, many: bool) -> tuple:
@@ -264,10 +265,11 @@ def add_online_parsers(subparsers) -> None:
         "online", help="online SAC from a pretrained model on one target",
         description="Pretrains the method on DATA/speed/<level>/train.npz (or reuses "
         "--models), warms its policy up on one trajectory of the target's few-shot set, then "
-        "trains it online with SAC in MJX (skill level with the KL to the priors for DuSkill, "
-        "action level for BC), N seeds vmapped in one program; evaluations every "
-        "--chunk-env-steps. Running it again on the same --out resumes; --overwrite deletes "
-        "the method's run there (OUT/online/METHOD, OUT/pretrain/METHOD) and starts afresh.")
+        "trains it online with SAC in MJX (skill level, a residual on the warmed-up policy, "
+        "for DuSkill and SPiRL-c; action level for BC), N seeds vmapped in one program; "
+        "evaluations every --chunk-env-steps. Running it again on the same --out resumes; "
+        "--overwrite deletes the method's run there (OUT/online/METHOD, OUT/pretrain/METHOD) "
+        "and starts afresh.")
     common_args(o)
     o.add_argument("--method", default="duskill", type=lower, choices=list(TABLE2_METHODS),
                    help="default %(default)s")

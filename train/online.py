@@ -46,7 +46,7 @@ from train.pretrain import run_folder
 
 # The layout version of a checkpoint's state leaves and log rows; raised whenever
 # OnlineState, SACState, SACHyper or the chunk metrics change shape.
-CHUNK_PROGRAM = 16
+CHUNK_PROGRAM = 17
 
 
 def _log_step(row: dict) -> int:
@@ -181,17 +181,23 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
 
     Raises:
       ValueError: a checkpoint of another identity or one that fails its checks
-        (:mod:`train.checkpoints`), or keys/runs of different lengths.
+        (:mod:`train.checkpoints`), keys/runs of different lengths, or a run's n_step
+        beyond the trainer's n_window.
     """
     R = keys.shape[0]
     if jax.tree.leaves(runs)[0].shape[0] != R:
         raise ValueError(f"run_online: {R} keys but {jax.tree.leaves(runs)[0].shape[0]} runs")
+    if runs.hyper is not None and int(np.max(np.asarray(runs.hyper.n_step))) > trainer.n_window:
+        raise ValueError(f"run_online: a run's n_step {int(np.max(np.asarray(runs.hyper.n_step)))}"
+                         f" exceeds the trainer's n_window {trainer.n_window} (make_train's "
+                         "n_window)")
     # the checkpoint's identity: the caller's, the schedule, the run count, the digest of the
     # runs' inputs (keys, pretrained parameters, tasks, settings, warm-up trajectories) and
     # the layout version of the saved state and logs (CHUNK_PROGRAM), so that a checkpoint
     # of another run or layout is refused instead of misread
     identity = jsonable(identity or {})
     identity = {**identity, "online": jsonable(dataclasses.asdict(trainer.config)), "runs": R,
+                "n_window": trainer.n_window,
                 "inputs_sha256": tree_digest((keys, runs, trainer.demos()))
                 if checkpoint_dir else None, "chunk_program": CHUNK_PROGRAM}
     if not distributed.is_main():

@@ -118,7 +118,9 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
     keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(r["seed"]), 1 + i % n)
                       for i, r in enumerate(run_info)])
     env = envs.MultiStageEnv()
-    trainer = make_train(cfg.online, env, method, agent, demos)
+    # the replay's windows fit the longest critic target of the variants
+    n_window = max(dataclasses.replace(cfg.online.sac, **values).n_step for _, values in variants)
+    trainer = make_train(cfg.online, env, method, agent, demos, n_window=n_window)
     sch = trainer.schedule
     log(f"[{method.name}] {R} online runs in one program on {jax.devices()[0].device_kind}: "
         f"{cfg.online.num_envs} envs each, {sch.num_chunks} chunks x "
