@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Optional
+from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -50,15 +50,24 @@ def _check_horizon(method: Method, demos: DatasetStack) -> None:
 
 
 def make_fewshot_fit(method: Method, demos: DatasetStack,
-                     config: FewShotConfig = FewShotConfig()):
+                     config: FewShotConfig = FewShotConfig(), *,
+                     probe: Optional[Callable] = None, every: int = 0):
     """Few-shot fine-tuning of one run, pure (vmap it for many; the online warm-up uses it).
 
     Returns ``fit(params, policy, demo_index, key) -> (policy, trace)``: ``config.steps``
     Adam steps of ``method.fewshot_loss`` on windows of few-shot set ``demo_index`` of
     ``demos``, ``params`` read behind ``stop_gradient``; ``trace`` holds the loss metrics
-    of every step ("loss" among them), leaves (steps,).
+    of every step ("loss" among them), leaves (steps,). With ``probe(policy, params) ->
+    pytree``, ``trace["probe"]`` also holds its value after every ``every`` steps (leaves
+    (steps // every, ...); ``every`` must divide the steps).
+
+    Raises:
+      ValueError: a probe whose ``every`` is not a divisor of the steps.
     """
     _check_horizon(method, demos)
+    if probe is not None and (not is_positive_int(every) or config.steps % every):
+        raise ValueError(f"make_fewshot_fit: every={every!r} must be an int >= 1 dividing "
+                         f"the {config.steps} steps")
     init_opt, update = make_adam_update(method.fewshot_loss,
                                         config.lr or method.fewshot_lr or method.config.lr)
 
@@ -72,9 +81,19 @@ def make_fewshot_fit(method: Method, demos: DatasetStack,
             policy, opt_state, metrics = update(policy, opt_state, params, window, k_loss)
             return (policy, opt_state, key), metrics
 
-        (policy, _, _), trace = jax.lax.scan(body, (policy, init_opt(policy), key), None,
-                                             length=config.steps)
-        return policy, trace
+        carry = (policy, init_opt(policy), key)
+        if probe is None:
+            (policy, _, _), trace = jax.lax.scan(body, carry, None, length=config.steps)
+            return policy, trace
+
+        def segment(carry, _):
+            carry, metrics = jax.lax.scan(body, carry, None, length=every)
+            return carry, (metrics, probe(carry[0], params))
+
+        (policy, _, _), (trace, probed) = jax.lax.scan(segment, carry, None,
+                                                       length=config.steps // every)
+        trace = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), trace)
+        return policy, {**trace, "probe": probed}
 
     return fit
 

@@ -125,3 +125,47 @@ def test_zsigma_choice_reads_the_omega_of_a_chosen_embedding():
     assert out["chance"] == 3 / 8
     with pytest.raises(ValueError, match="one omega class"):
         zsigma_choice.omega_choice(z, np.zeros(200, int), {"x": right}, truth)
+
+
+def test_fewshot_fit_separates_learning_the_target_from_learning_its_demonstrations():
+    """On toy data whose answer is known: BC fine-tuned on one trajectory. Held out on that
+    same trajectory, the held-out loss falls as the training loss does; held out on a
+    trajectory of unrelated actions, it ends far above. A probe interval that does not
+    divide the steps is refused."""
+    import fewshot_fit
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from duskill_mjx.data import DeviceDataset, stack_datasets
+    from duskill_mjx.fewshot import FewShotConfig, make_fewshot_fit
+    from duskill_mjx.methods.bc import BCConfig, make_bc_method
+
+    rng = np.random.default_rng(0)
+
+    def trajectory():
+        obs = rng.uniform(-1, 1, (1, 41, 4)).astype(np.float32)
+        act = rng.uniform(-0.9, 0.9, (1, 40, 2)).astype(np.float32)
+        return DeviceDataset(observations=jnp.asarray(obs), actions=jnp.asarray(act),
+                             valid=jnp.ones((1, 40), bool), omega=jnp.full((1, 40), 4.0),
+                             subtask=jnp.zeros((1, 40), jnp.int32),
+                             stage=jnp.zeros((1, 40), jnp.int32),
+                             lengths=jnp.full((1,), 40, jnp.int32))
+
+    train, other = trajectory(), trajectory()
+    method = make_bc_method(BCConfig(obs_size=4, action_size=2, hidden=32, depth=2))
+    params = jax.tree.map(lambda x: jnp.stack([x, x]), method.init(jax.random.PRNGKey(0)))
+    config = FewShotConfig(steps=300, batch_size=32, lr=3e-3)
+    itself, unseen = (fewshot_fit.fit_curves(method, params, [train], held, config, 50, 40,
+                                             jax.random.PRNGKey(1))[0]
+                      for held in (train, other))
+    assert itself["held_loss"].shape == (2, 6) and itself["train_loss"].shape == (2, 6)
+    np.testing.assert_allclose(itself["train_loss"], unseen["train_loss"], rtol=1e-5)
+    for c in (itself["train_loss"], itself["held_loss"]):
+        assert c[:, -1].mean() < c[:, 0].mean() - 0.5
+    assert unseen["held_loss"][:, -1].mean() > itself["held_loss"][:, -1].mean() + 1.0
+    record, lines = fewshot_fit.summarize({0: itself}, [1], 50)
+    assert record["1"]["steps"] == [50, 100, 150, 200, 250, 300] and len(lines) == 8
+    demos = stack_datasets([train], method.horizon)
+    with pytest.raises(ValueError, match="every=40 must be an int >= 1 dividing the 300"):
+        make_fewshot_fit(method, demos, config, probe=lambda p, q: {}, every=40)
