@@ -169,3 +169,21 @@ def test_fewshot_fit_separates_learning_the_target_from_learning_its_demonstrati
     demos = stack_datasets([train], method.horizon)
     with pytest.raises(ValueError, match="every=40 must be an int >= 1 dividing the 300"):
         make_fewshot_fit(method, demos, config, probe=lambda p, q: {}, every=40)
+
+
+def test_decoder_fit_reconstruction_reads_a_known_error_per_subtask():
+    """Decoded actions equal to the recorded ones for sub-task 0 and off by noise of std 0.1
+    per action dimension for sub-task 2: errors 0 and 4 x 0.01 (4 dimensions); the baseline
+    is the spread of the sub-task's actions about their mean."""
+    import decoder_fit
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (400, 10, 4))
+    sub = np.repeat([0, 2], 200)
+    decoded = actions + np.where(sub[:, None, None] == 2, rng.normal(0, 0.1, actions.shape), 0)
+    out = decoder_fit.reconstruction(decoded, actions, sub)
+    assert sorted(out) == [0, 2] and out[0]["windows"] == 200
+    assert out[0]["mse"] == 0.0 and out[0]["ratio"] == 0.0
+    np.testing.assert_allclose(out[2]["mse"], 0.04, rtol=0.05)
+    np.testing.assert_allclose(out[2]["baseline"], 4 / 3, rtol=0.05)  # uniform(-1, 1): 1/3 each
