@@ -20,7 +20,9 @@ mostly measures whether Q knows which states are good. Two measures, per run:
    V(s) off G removes the state's value from both sides, as far as V is right (a wrong V
    leaks the state's value back in: measure 1 does not depend on it). ``replay_q``,
    Spearman(Q, G) over the same rows, is printed beside it for contrast: it is high for
-   critics that only know V(s).
+   critics that only know V(s). ``mean_q`` and ``mean_g``, the rows' mean Q and mean G,
+   show whether the values have caught up with the returns (a lagging critic's mean Q
+   is far under mean G).
 
 tests/test_sac.py checks both on synthetic data whose answer is known. The rows were
 collected by every policy the run had, the branches follow the final one.
@@ -308,13 +310,14 @@ def main(argv: list[str] | None = None) -> int:
              f"{args.value_samples} policy samples",
              "", "| run | variant | seed | within-state Spearman(Q, G) (states) | soft G | "
              "G spread | branch Q | replay Spearman(A, G - V) (complete rows) | "
-             "replay Spearman(Q, G) |",
-             "|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
+             "replay Spearman(Q, G) | replay mean Q | replay mean G |",
+             "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         lines.append(f"| {r['run']} | {r['variant'] or ''} | {r['seed']} | "
                      f"{r['within_g']:.2f} ({r['within_g_states']}) | {r['within_soft']:.2f} | "
                      f"{r['g_spread']:.3f} | {r['mean_branch_q']:.3f} | "
-                     f"{r['replay_adv']:.2f} ({r['complete_rows']}) | {r['replay_q']:.2f} |")
+                     f"{r['replay_adv']:.2f} ({r['complete_rows']}) | {r['replay_q']:.2f} | "
+                     f"{r['mean_q']:.2f} | {r['mean_g']:.2f} |")
     lines += ["", f"mean within-state Spearman(Q, G): {summary['mean_within_g']:.3f} (soft "
               f"{summary['mean_within_soft']:.3f}); mean replay Spearman(A, G - V): "
               f"{summary['mean_replay_adv']:.3f}"]

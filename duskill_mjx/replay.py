@@ -79,8 +79,13 @@ def sample(state: ReplayState, key: jax.Array, batch_size: int) -> Any:
     empty buffer returns copies of row 0 (zeros): callers start updates only after
     enough rows are in (SAC's ``learning_starts``).
     """
-    idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
+    idx = _draw(state, key, batch_size)
     return jax.tree.map(lambda buf: buf[idx], state.data)
+
+
+def _draw(state: ReplayState, key: jax.Array, batch_size: int) -> jax.Array:
+    """(B,) int32 indices drawn uniformly with replacement among the written rows."""
+    return jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
 
 
 def sample_windows(state: ReplayState, key: jax.Array, batch_size: int, window: int,
@@ -93,7 +98,7 @@ def sample_windows(state: ReplayState, key: jax.Array, batch_size: int, window: 
     valid: (B, W) bool, row k written after column 0's and not yet overwritten; rows
     not valid are copies of whatever the buffer holds there).
     """
-    idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
+    idx = _draw(state, key, batch_size)
     cap = state.capacity
     offsets = stride * jnp.arange(window, dtype=jnp.int32)
     # insertion order: position 0 is the oldest row held (row 0 until the buffer wraps)
