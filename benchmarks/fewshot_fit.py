@@ -14,9 +14,10 @@ the same schedule), every k and seed in one program. Every ``--every`` steps it 
   at pi_rho's mean, every latent dimension): its mean, and the share of dimensions within
   0.5 of the floor (the config's ``log_std_min``).
 
-A held-out loss that turns up while the training loss falls is the fit learning its few
-trajectories rather than the target; the step where it is least is what early stopping
-would choose. Nothing is simulated.
+Every method whose few-shot policy starts from its pretrained parameters alone (all but
+FIST*, whose retrieval bank needs the source dataset). A held-out loss that turns up while
+the training loss falls is the fit learning its few trajectories rather than the target;
+the step where it is least is what early stopping would choose. Nothing is simulated.
 
   python benchmarks/fewshot_fit.py --checkpoint out/pretrain --data D --domain speed \\
       --level level3 --trajectories 1 3 --held-out 1 --out out/benchmarks
@@ -191,6 +192,9 @@ def main(argv=None) -> int:
         method, params, meta = load_pretrained(args.checkpoint)
     except (FileNotFoundError, ValueError) as e:
         p.error(f"--checkpoint {args.checkpoint!r}: {e}")
+    if method.name.startswith("FIST"):
+        p.error(f"--checkpoint {args.checkpoint!r}: a {method.name} run, whose policy needs "
+                "the source dataset's retrieval bank; this probe fits the others")
     arrays = full.arrays()
     take = lambda idx: Trajectories(**{f: v[idx] for f, v in arrays.items()})  # noqa: E731
     sets = [take(slice(0, k)) for k in args.trajectories]
