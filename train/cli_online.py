@@ -8,13 +8,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import typing
 
 from duskill_base.distributed import on_main
 from duskill_base.files import write_text
 from duskill_base.progress import log
 from duskill_base.xla import enable_compilation_cache
 from duskill_mjx.online_config import OnlineConfig, schedule
-from duskill_mjx.sac import SWEEPABLE
+from duskill_mjx.sac import SWEEPABLE, SACConfig
 from experts import suite
 from experts.suite import LEVELS
 from train.cli_args import (
@@ -47,13 +48,17 @@ FLAGS = {"OnlineConfig.total_env_steps": "--env-steps", "total_env_steps": "--en
          "targets_per_level": "--targets-per-level", "seeds=": "--seeds ",
          "SACConfig.": "--sac / --sweep setting "}
 
+# the per-run SAC settings that are ints (SACConfig's annotations); the others are floats
+INT_SETTINGS = frozenset(n for n in SWEEPABLE if typing.get_type_hints(SACConfig)[n] is int)
+
+
 def _sac_value(name: str, text: str):
-    """A --sac / --sweep value of SACConfig field ``name`` (an int for n_step, else a float);
-    ValueError naming both if ``name`` is no per-run SAC setting or ``text`` no number of
-    that kind."""
+    """A --sac / --sweep value of SACConfig field ``name`` (an int for an int field, else a
+    float); ValueError naming both if ``name`` is no per-run SAC setting or ``text`` no
+    number of that kind."""
     if name not in SWEEPABLE:
         raise ValueError(f"unknown SAC setting {name!r}; known: {', '.join(SWEEPABLE)}")
-    kind, what = (int, "an integer") if name == "n_step" else (float, "a number")
+    kind, what = (int, "an integer") if name in INT_SETTINGS else (float, "a number")
     try:
         return kind(text)
     except ValueError:

@@ -187,10 +187,10 @@ def run_online(trainer: OnlineTrainer, keys: jax.Array, runs: RunInputs, *,
     R = keys.shape[0]
     if jax.tree.leaves(runs)[0].shape[0] != R:
         raise ValueError(f"run_online: {R} keys but {jax.tree.leaves(runs)[0].shape[0]} runs")
-    if runs.hyper is not None and int(np.max(np.asarray(runs.hyper.n_step))) > trainer.n_window:
-        raise ValueError(f"run_online: a run's n_step {int(np.max(np.asarray(runs.hyper.n_step)))}"
-                         f" exceeds the trainer's n_window {trainer.n_window} (make_train's "
-                         "n_window)")
+    longest = 0 if runs.hyper is None else int(np.max(np.asarray(runs.hyper.n_step)))
+    if longest > trainer.n_window:
+        raise ValueError(f"run_online: a run's n_step {longest} exceeds the trainer's "
+                         f"n_window {trainer.n_window} (make_train's n_window)")
     # the checkpoint's identity: the caller's, the schedule, the run count, the digest of the
     # runs' inputs (keys, pretrained parameters, tasks, settings, warm-up trajectories) and
     # the layout version of the saved state and logs (CHUNK_PROGRAM), so that a checkpoint

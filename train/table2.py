@@ -119,7 +119,7 @@ def run_method(cfg: Table2Config, name: str, log: Callable[[str], None] = print)
                       for i, r in enumerate(run_info)])
     env = envs.MultiStageEnv()
     # the replay's windows fit the longest critic target of the variants
-    n_window = max(dataclasses.replace(cfg.online.sac, **values).n_step for _, values in variants)
+    n_window = max(int(h.n_step) for h in per_variant)
     trainer = make_train(cfg.online, env, method, agent, demos, n_window=n_window)
     sch = trainer.schedule
     log(f"[{method.name}] {R} online runs in one program on {jax.devices()[0].device_kind}: "
