@@ -26,7 +26,15 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from report import add_out_arguments, publish, refuse_overwrite, require_positive
+from report import (  # benchmarks/report.py
+    add_model_arguments,
+    add_out_arguments,
+    load_checkpoint,
+    load_dataset_of,
+    publish,
+    refuse_overwrite,
+    require_positive,
+)
 
 OUT_NAME = "decoder_fit"
 
@@ -68,14 +76,12 @@ def make_decode(model, steps: int):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", required=True,
-                   help="a `duskill-mjx pretrain` run folder (DuSkill) or its checkpoints folder")
-    p.add_argument("--data", required=True, help="dataset root")
-    p.add_argument("--domain", default="speed", help="default %(default)s")
-    p.add_argument("--level", default="source", help="default %(default)s")
-    p.add_argument("--target", default="",
-                   help="a few-shot config name: its few-shot set (default: the level's "
-                        "training set)")
+    add_model_arguments(p, level="source",
+                        checkpoint_help="a `duskill-mjx pretrain` run folder (DuSkill) or its "
+                                        "checkpoints folder",
+                        data_help="dataset root",
+                        target_help="a few-shot config name: its few-shot set (default: the "
+                                    "level's training set)")
     p.add_argument("--windows", type=int, default=2000, help="default %(default)s")
     p.add_argument("--sample-steps", type=int, nargs="+", default=[50, 10],
                    help="sampler steps, each a run (default 50 10; 50 is the config's DDPM)")
@@ -90,21 +96,11 @@ def main(argv=None) -> int:
     from duskill_mjx.data import to_device
     from duskill_mjx.duskill import make_duskill
     from duskill_mjx.probes import window_labels
-    from experts import suite
-    from experts.manifest import load_dataset
     from train.embeddings import sample_windows
-    from train.pretrain import load_pretrained
 
     split = "fewshot" if args.target else "train"
-    try:
-        suite.parse_level(args.level)
-        data = load_dataset(args.data, args.domain, args.level, split, args.target or None)
-    except (FileNotFoundError, ValueError, KeyError) as e:
-        p.error(f"--data {args.data!r} / --domain / --level / --target: {e}")
-    try:
-        method, params, meta = load_pretrained(args.checkpoint)
-    except (FileNotFoundError, ValueError) as e:
-        p.error(f"--checkpoint {args.checkpoint!r}: {e}")
+    data = load_dataset_of(p, args, split, args.target or None)
+    method, params, meta = load_checkpoint(p, args)
     if method.name != "DuSkill":
         p.error(f"--checkpoint {args.checkpoint!r}: a {method.name} run; the decoder measured "
                 "here is DuSkill's")

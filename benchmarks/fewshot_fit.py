@@ -35,7 +35,15 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
-from report import add_out_arguments, publish, refuse_overwrite, require_positive
+from report import (  # benchmarks/report.py
+    add_model_arguments,
+    add_out_arguments,
+    load_checkpoint,
+    load_dataset_of,
+    publish,
+    refuse_overwrite,
+    require_positive,
+)
 
 OUT_NAME = "fewshot_fit"
 FLOOR_MARGIN = 0.5  # log-std within this of the floor counts as at the floor
@@ -148,13 +156,11 @@ def summarize(curves: dict, ks, every: int) -> tuple[dict, list[str]]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", required=True,
-                   help="a `duskill-mjx pretrain` run folder or its checkpoints folder")
-    p.add_argument("--data", required=True, help="dataset root with the target's few-shot set")
-    p.add_argument("--domain", default="speed", help="default %(default)s")
-    p.add_argument("--level", default="level3", help="default %(default)s")
-    p.add_argument("--target", default="",
-                   help="few-shot config name (default: the level's first)")
+    add_model_arguments(p, level="level3",
+                        checkpoint_help="a `duskill-mjx pretrain` run folder or its "
+                                        "checkpoints folder",
+                        data_help="dataset root with the target's few-shot set",
+                        target_help="few-shot config name (default: the level's first)")
     p.add_argument("--trajectories", type=int, nargs="+", default=[1, 3],
                    help="k: fine-tune on the first k trajectories (default 1 3)")
     p.add_argument("--held-out", type=int, default=1,
@@ -175,23 +181,14 @@ def main(argv=None) -> int:
     from duskill_mjx.fewshot import FewShotConfig
     from experts import suite
     from experts.dataset_format import Trajectories
-    from experts.manifest import load_dataset
-    from train.pretrain import load_pretrained
 
-    try:
-        suite.parse_level(args.level)
-        target = args.target or suite.configs(args.level, "fewshot")[0].name
-        full = load_dataset(args.data, args.domain, args.level, "fewshot", target)
-    except (FileNotFoundError, ValueError, KeyError) as e:
-        p.error(f"--data {args.data!r} / --domain / --level / --target: {e}")
+    target = args.target or suite.configs(args.level, "fewshot")[0].name
+    full = load_dataset_of(p, args, "fewshot", target)
     n, need = full.num_trajectories, max(args.trajectories) + args.held_out
     if need > n:
         p.error(f"--trajectories {max(args.trajectories)} + --held-out {args.held_out} need "
                 f"{need} trajectories; {target}'s few-shot set in {args.data!r} has {n}")
-    try:
-        method, params, meta = load_pretrained(args.checkpoint)
-    except (FileNotFoundError, ValueError) as e:
-        p.error(f"--checkpoint {args.checkpoint!r}: {e}")
+    method, params, meta = load_checkpoint(p, args)
     if method.name.startswith("FIST"):
         p.error(f"--checkpoint {args.checkpoint!r}: a {method.name} run, whose policy needs "
                 "the source dataset's retrieval bank; this probe fits the others")

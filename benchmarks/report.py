@@ -1,7 +1,8 @@
 """Pieces shared by the benchmark scripts: the check of their count options, the output
-folder's options and the refusal to replace its files unasked, and the tail, the JSON
-record and the Markdown table of a run written atomically into the output folder and the
-table printed."""
+folder's options and the refusal to replace its files unasked, the options naming a
+pretraining run and a dataset and their loading with one-line errors, and the tail, the
+JSON record and the Markdown table of a run written atomically into the output folder and
+the table printed."""
 
 from __future__ import annotations
 
@@ -34,9 +35,10 @@ def refuse_overwrite(parser: argparse.ArgumentParser, args: argparse.Namespace,
                      *names: str, folder: str | None = None, option: str = "--out") -> None:
     """A usage error (``parser.error``) naming the first of ``names`` (file names in
     ``folder``, default ``args.out``) that exists, unless ``--overwrite`` was given;
-    ``option`` is the flag that chose ``folder``, which the error suggests changing. Scripts call it before
-    any work, so that a rerun into a folder of earlier records (``out/benchmarks`` by
-    default) neither replaces them unasked nor finds out only after the run."""
+    ``option`` is the flag that chose ``folder``, which the error suggests changing.
+    Scripts call it before any work, so that a rerun into a folder of earlier records
+    (``out/benchmarks`` by default) neither replaces them unasked nor finds out only after
+    the run."""
     if args.overwrite:
         return
     for name in names:
@@ -44,6 +46,45 @@ def refuse_overwrite(parser: argparse.ArgumentParser, args: argparse.Namespace,
         if os.path.exists(path):
             parser.error(f"{path} exists; pass --overwrite to replace it, or choose another "
                          f"{option}")
+
+
+def add_model_arguments(parser: argparse.ArgumentParser, *, level: str, data_help: str,
+                        target_help: str, checkpoint_help: str) -> None:
+    """``--checkpoint`` (a pretraining run), ``--data`` (a dataset root), ``--domain``
+    (default speed), ``--level`` (default ``level``) and ``--target`` (a few-shot config
+    name, default empty), which :func:`load_dataset_of` and :func:`load_checkpoint` read."""
+    from experts.suite import LEVELS
+
+    parser.add_argument("--checkpoint", required=True, help=checkpoint_help)
+    parser.add_argument("--data", required=True, help=data_help)
+    parser.add_argument("--domain", default="speed", help="default %(default)s")
+    parser.add_argument("--level", default=level, choices=LEVELS, help="default %(default)s")
+    parser.add_argument("--target", default="", help=target_help)
+
+
+def load_dataset_of(parser: argparse.ArgumentParser, args: argparse.Namespace, split: str,
+                    target=None):
+    """The Trajectories of ``args``' domain and level in split ``split`` (``target``: the
+    few-shot config's name); a usage error naming the options for a missing dataset or an
+    unknown target."""
+    from experts.manifest import load_dataset
+
+    try:
+        return load_dataset(args.data, args.domain, args.level, split, target)
+    except (FileNotFoundError, ValueError, KeyError) as e:
+        parser.error(f"--data {args.data!r} / --domain / --level / --target: {e}")
+
+
+def load_checkpoint(parser: argparse.ArgumentParser, args: argparse.Namespace):
+    """(method, params, meta) of ``--checkpoint``'s latest checkpoint
+    (``train.pretrain.load_pretrained``); a usage error naming it if it is missing or
+    fails its checks."""
+    from train.pretrain import load_pretrained
+
+    try:
+        return load_pretrained(args.checkpoint)
+    except (FileNotFoundError, ValueError) as e:
+        parser.error(f"--checkpoint {args.checkpoint!r}: {e}")
 
 
 def publish(out: str, name: str, record: dict, lines: list[str]) -> None:
