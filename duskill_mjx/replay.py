@@ -7,7 +7,7 @@ replacement, among the rows written so far only. All functions are pure and jitt
 vmap over a leading run axis (each run its own buffer).
 
 Shapes: C = capacity, n = rows inserted at once (n <= C), B = sample batch size, W = rows
-per window (:func:`sample_windows`).
+per window (:func:`sample_windows`; W = 1 draws single rows).
 """
 
 from __future__ import annotations
@@ -72,33 +72,22 @@ def insert(state: ReplayState, rows: Any) -> ReplayState:
                        size=jnp.minimum(state.size + n, cap).astype(jnp.int32))
 
 
-def sample(state: ReplayState, key: jax.Array, batch_size: int) -> Any:
-    """``batch_size`` rows drawn uniformly with replacement from the written rows.
-
-    Rows 0..size-1 are the written ones (writes start at 0 and wrap only once full). An
-    empty buffer returns copies of row 0 (zeros): callers start updates only after
-    enough rows are in (SAC's ``learning_starts``).
-    """
-    idx = _draw(state, key, batch_size)
-    return jax.tree.map(lambda buf: buf[idx], state.data)
-
-
-def _draw(state: ReplayState, key: jax.Array, batch_size: int) -> jax.Array:
-    """(B,) int32 indices drawn uniformly with replacement among the written rows."""
-    return jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
-
-
 def sample_windows(state: ReplayState, key: jax.Array, batch_size: int, window: int,
                    stride: int):
-    """``batch_size`` windows of ``window`` rows: a row drawn as :func:`sample` draws it (the
-    same rows for the same key), then the rows ``stride``, 2 ``stride``, ... inserts after
-    it (with ``stride`` rows inserted at once, one per env, the same env's next rows).
+    """``batch_size`` windows of ``window`` rows: a row drawn uniformly with replacement from
+    the written rows (the same rows for the same key, whatever the window), then the rows
+    ``stride``, 2 ``stride``, ... inserts after it (with ``stride`` rows inserted at once,
+    one per env, the same env's next rows).
 
-    Returns (rows: the pytree with (B, W, ...) leaves, column 0 :func:`sample`'s rows;
-    valid: (B, W) bool, row k written after column 0's and not yet overwritten; rows
-    not valid are copies of whatever the buffer holds there).
+    Rows 0..size-1 are the written ones (writes start at 0 and wrap only once full). An
+    empty buffer gives copies of row 0 (zeros): callers start updates only after enough
+    rows are in (SAC's ``learning_starts``).
+
+    Returns (rows: the pytree with (B, W, ...) leaves, column 0 the drawn rows; valid:
+    (B, W) bool, row k written after column 0's and not yet overwritten; rows not valid
+    are copies of whatever the buffer holds there).
     """
-    idx = _draw(state, key, batch_size)
+    idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
     cap = state.capacity
     offsets = stride * jnp.arange(window, dtype=jnp.int32)
     # insertion order: position 0 is the oldest row held (row 0 until the buffer wraps)
@@ -109,4 +98,4 @@ def sample_windows(state: ReplayState, key: jax.Array, batch_size: int, window: 
     return jax.tree.map(lambda buf: buf[rows], state.data), valid
 
 
-__all__ = ["ReplayState", "init", "insert", "sample", "sample_windows"]
+__all__ = ["ReplayState", "init", "insert", "sample_windows"]
