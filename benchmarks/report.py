@@ -77,14 +77,31 @@ def load_dataset_of(parser: argparse.ArgumentParser, args: argparse.Namespace, s
 
 def load_checkpoint(parser: argparse.ArgumentParser, args: argparse.Namespace):
     """(method, params, meta) of ``--checkpoint``'s latest checkpoint
-    (``train.pretrain.load_pretrained``); a usage error naming it if it is missing or
-    fails its checks."""
+    (``train.pretrain.load_pretrained``), params holding the seeds pretrained on
+    ``--domain`` / ``--level``'s training set: a run of several datasets (Table 2's
+    pretraining of each level, dataset-major) keeps that dataset's seeds, found by the
+    files its checkpoint records. A usage error naming the option if the checkpoint is
+    missing, fails its checks, or holds no run of that training set."""
+    import jax
+
     from train.pretrain import load_pretrained
 
     try:
-        return load_pretrained(args.checkpoint)
+        method, params, meta = load_pretrained(args.checkpoint)
     except (FileNotFoundError, ValueError) as e:
         parser.error(f"--checkpoint {args.checkpoint!r}: {e}")
+    datasets = int(meta.get("datasets", 1))
+    if datasets == 1:
+        return method, params, meta
+    files = list(meta.get("data") or {})
+    want = f"{args.domain}/{args.level}/train.npz"
+    if len(files) != datasets or want not in files:
+        parser.error(f"--checkpoint {args.checkpoint!r} holds runs of {datasets} datasets "
+                     f"({', '.join(files) or 'not named in its record'}), none of them "
+                     f"{want} (--domain {args.domain} --level {args.level})")
+    seeds = jax.tree.leaves(params)[0].shape[0] // datasets
+    i = files.index(want)
+    return method, jax.tree.map(lambda x: x[i * seeds:(i + 1) * seeds], params), meta
 
 
 def publish(out: str, name: str, record: dict, lines: list[str]) -> None:

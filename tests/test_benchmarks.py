@@ -187,3 +187,32 @@ def test_decoder_fit_reconstruction_reads_a_known_error_per_subtask():
     assert out[0]["mse"] == 0.0 and out[0]["ratio"] == 0.0
     np.testing.assert_allclose(out[2]["mse"], 0.04, rtol=0.05)
     np.testing.assert_allclose(out[2]["baseline"], 4 / 3, rtol=0.05)  # uniform(-1, 1): 1/3 each
+
+
+def test_load_checkpoint_keeps_the_seeds_of_the_level_asked_for(monkeypatch, capsys):
+    """A pretraining run of two datasets (Table 2's: Source then Level 3, 3 seeds each,
+    dataset-major) gives the probes the 3 seeds of --level's training set; a level the run
+    did not pretrain on, or a run whose record names no files, is a usage error."""
+    import numpy as np
+
+    import train.pretrain
+
+    params = {"w": np.arange(6.0)[:, None] * np.ones((6, 2))}
+    meta = {"datasets": 2, "data": {"speed/source/train.npz": "a",
+                                    "speed/level3/train.npz": "b"}}
+    monkeypatch.setattr(train.pretrain, "load_pretrained", lambda path: ("m", params, meta))
+    p = argparse.ArgumentParser(prog="bench")
+    report.add_model_arguments(p, level="source", data_help="", target_help="",
+                               checkpoint_help="")
+    args = lambda *a: p.parse_args(["--checkpoint", "ck", "--data", "d", *a])  # noqa: E731
+    _, kept, _ = report.load_checkpoint(p, args("--level", "level3"))
+    assert kept["w"][:, 0].tolist() == [3.0, 4.0, 5.0]
+    _, kept, _ = report.load_checkpoint(p, args())
+    assert kept["w"][:, 0].tolist() == [0.0, 1.0, 2.0]
+    with pytest.raises(SystemExit):
+        report.load_checkpoint(p, args("--level", "level2"))
+    assert "none of them speed/level2/train.npz" in capsys.readouterr().err
+    meta["data"] = {"arrays_sha256": "c"}
+    with pytest.raises(SystemExit):
+        report.load_checkpoint(p, args("--level", "level3"))
+    assert "holds runs of 2 datasets" in capsys.readouterr().err

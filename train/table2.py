@@ -37,7 +37,7 @@ from duskill_mjx.sac import sac_hyper
 from experts.manifest import load_dataset
 from train.cells import load_models
 from train.online import run_online
-from train.pretrain import PretrainConfig, pretrain
+from train.pretrain import PretrainConfig, data_identity, pretrain
 from train.table2_config import Table2Config, level_targets, sweep_variants
 from train.table2_report import load_records, summarize, table2_method, write_table2
 
@@ -62,7 +62,8 @@ def _pretrained(cfg: Table2Config, name: str, method: Method, log) -> Any:
     steps = cfg.pretrain_steps or method.config.num_steps
     log(f"[{method.name}] pretraining {len(data)} level(s) x {cfg.seeds} seed(s), {steps} steps")
     state, _ = pretrain(method, stack_datasets(data, method.horizon), pcfg,
-                        log=lambda m: log(f"[{method.name}] pretrain {m}"))
+                        log=lambda m: log(f"[{method.name}] pretrain {m}"),
+                        data_id=data_identity(cfg.data, cfg.domain, cfg.levels))
     return state.params
 
 
