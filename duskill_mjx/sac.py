@@ -40,12 +40,12 @@ row is the env's next m <= n decisions (:func:`nstep_transitions`: m stops early
 episode's end or the newest row): r = sum_{k<m} gamma^k r_k, g = gamma^m, and s', s'+ and
 terminal are the m-th decision's. The regularizer enters at the bootstrap only (the
 intermediate decisions' rewards are summed as they were collected). Why: with one-step
-targets the critics lag the returns they are trained towards, measured on an H200
-(DuSkill, speed Level 3, 12 runs, 1e5 env steps, ``benchmarks/critic_check.py``): mean Q
--0.07 to 0.10 on replayed rows whose realized discounted return was 0.70 to 0.83, and no
-ranking of latents at one state (within-state Spearman(Q, G) 0.06). A stage's +1 is some
-70 decisions away, and each decision of it reaches the critic through the Polyak
-target (tau 0.005) of one more backup.
+targets the critics lag the returns they are trained towards. A stage's +1 is some 70
+decisions away, and each decision of it reaches the critic through the Polyak target
+(tau 0.005) of one more backup. Measured on an H200 (DuSkill, speed Level 3, 1e5 env
+steps, ``benchmarks/critic_check.py``, docs/results/critic_check.md): on replayed rows
+whose realized discounted return was 0.79 to 1.02, mean Q was -0.00 to 0.16 with one-step
+targets and 0.51 to 0.70 with 30-step ones.
 
 Adam for all three, each with its own step size. The settings an update reads
 (:class:`SACHyper`: step sizes, c_target, the clamp, dense_reward) live in the learner
