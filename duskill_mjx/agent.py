@@ -57,6 +57,20 @@ the unsquashed latent, as SPiRL compares its prior on the unsquashed variable. T
 bound (centre and half-width) is among the trainer's warm-up metrics, so it is in the
 run's record.
 
+**The offset bound** (skill level, ``SACConfig.offset_bound`` = B, ours; 0: none). The
+latent bound spans the prior over all of a run's states, so at one state it admits latents
+many of that state's prior standard deviations away. A narrow prior makes that a wide
+region: DuSkill's residual went to KLs of 1e3 to 1e5 nats, past the clamp, and its score
+fell, while SPiRL-c's (a broad prior, a 10-dimensional latent) stayed at 16 to 35 nats and
+rose (docs/results/table2.md). With B > 0 the offset is bounded at each state,
+
+    x = b(s) + sigma_p(s) * B tanh(u / B),
+
+so the latent stays within B of that state's prior standard deviations of the warm-up's
+choice in every dimension: SPiRL's 2 tanh in the whitened coordinates of the prior at that
+state. Like the latent bound it is the identity to first order at u = 0, and c(s) stays
+the KL of the unbounded u.
+
 Shapes: B = batch, S = observation size, U = SAC action size (env action size A at the
 action level; latent size Z at the skill level), A = env action size.
 """
@@ -86,9 +100,11 @@ class Agent(NamedTuple):
       name: "action" or "skill".
       horizon: env steps per decision (1, or the skill length h).
       action_size: U, the SAC action's size.
-      bind(params, obs (N, S), valid (N,) bool) -> (frozen, metrics dict): what the
-        functions below read as ``frozen``, from the method's pretrained ``params`` and
-        states of the run (the skill level's latent bound is taken at the valid ones);
+      bind(params, obs (N, S), valid (N,) bool, offset_bound=0.0) -> (frozen, metrics
+        dict): what the functions below read as ``frozen``, from the method's pretrained
+        ``params`` and states of the run (the skill level's latent bound is taken at the
+        valid ones; ``offset_bound``, a () float that may be traced, is the skill level's
+        offset bound, ignored at the action level);
         metrics: arrays to record (the skill level's ``latent_center`` and
         ``latent_halfwidth``, (Z,) each; none at the action level).
       actor(policy, frozen, obs (N, S), key) -> (actor params, metrics dict of scalars):
@@ -151,7 +167,7 @@ def make_action_agent(actor: GaussianMLP, action_size: int) -> Agent:
     by the tanh. Its SAC settings (the target entropy among them) are
     :func:`duskill_mjx.sac.sac_hyper`'s."""
 
-    def bind(params, obs, valid):
+    def bind(params, obs, valid, offset_bound=0.0):
         return params, {}
 
     def init_actor(policy, frozen, obs, key):
@@ -217,11 +233,12 @@ class LatentBound:
 
 @struct.dataclass
 class SkillFrozen:
-    """What the skill agent reads as ``frozen``: the pretrained skill model's params and
-    the run's latent bound."""
+    """What the skill agent reads as ``frozen``: the pretrained skill model's params, the
+    run's latent bound and its offset bound (() float32, 0: none)."""
 
     params: Any
     bound: LatentBound
+    offset_bound: jax.Array
 
 
 # the least half-width of a bound (a prior that is a point in some dimension)
@@ -244,6 +261,14 @@ def latent_bound(mean: jax.Array, std: jax.Array, valid: jax.Array) -> LatentBou
 def squash(x: jax.Array, bound: LatentBound) -> jax.Array:
     """z (..., Z) inside the bound from the unsquashed latent x (..., Z)."""
     return bound.center + bound.halfwidth * jnp.tanh((x - bound.center) / bound.halfwidth)
+
+
+def bound_offset(u: jax.Array, limit: jax.Array) -> jax.Array:
+    """The offset u (..., Z) bounded to (-limit, limit) by limit * tanh(u / limit); u as it
+    is where the () ``limit`` is 0 (the module docstring's offset bound)."""
+    on = limit > 0
+    scale = jnp.where(on, limit, 1.0)
+    return jnp.where(on, scale * jnp.tanh(u / scale), u)
 
 
 def last_layer(params) -> tuple[str, str]:
@@ -271,11 +296,11 @@ def make_skill_agent(skill_model: SkillModel, hidden: int = 128, depth: int = 5)
     Z = skill_model.latent_size
     net = GaussianMLP(hidden, depth, Z, OFFSET_LOG_STD_MIN, OFFSET_LOG_STD_MAX)
 
-    def bind(params, obs, valid):
+    def bind(params, obs, valid, offset_bound=0.0):
         mean, std = skill_model.prior_moments(sg(params), obs)
         bound = latent_bound(mean, std, valid)
-        return SkillFrozen(params, bound), {"latent_center": bound.center,
-                                            "latent_halfwidth": bound.halfwidth}
+        frozen = SkillFrozen(params, bound, jnp.asarray(offset_bound, jnp.float32))
+        return frozen, {"latent_center": bound.center, "latent_halfwidth": bound.halfwidth}
 
     def init_actor(policy, frozen, obs, key):
         offset = zero_last_layer(net.init(key, obs[:1])["params"])
@@ -293,11 +318,12 @@ def make_skill_agent(skill_model: SkillModel, hidden: int = 128, depth: int = 5)
     def sample(actor, frozen, obs, key):
         b, std, d = parts(actor, frozen, obs)
         u = d.mean + jnp.exp(d.log_std) * jax.random.normal(key, d.mean.shape)
-        return squash(b + std * u, frozen.bound), kl_diag_gaussian(d.mean, d.log_std, 0.0, 0.0)
+        x = b + std * bound_offset(u, frozen.offset_bound)
+        return squash(x, frozen.bound), kl_diag_gaussian(d.mean, d.log_std, 0.0, 0.0)
 
     def mode(actor, frozen, obs):
         b, std, d = parts(actor, frozen, obs)
-        return squash(b + std * d.mean, frozen.bound)
+        return squash(b + std * bound_offset(d.mean, frozen.offset_bound), frozen.bound)
 
     def low_level(frozen, obs, z, k, key):
         return skill_model.decode(sg(frozen.params), obs, z, k, key)
@@ -305,6 +331,7 @@ def make_skill_agent(skill_model: SkillModel, hidden: int = 128, depth: int = 5)
     return Agent("skill", skill_model.horizon, Z, bind, init_actor, sample, mode, low_level)
 
 
-__all__ = ["Agent", "BOUND_STDS", "LatentBound", "SkillFrozen", "SkillModel", "last_layer",
-           "latent_bound", "make_action_agent", "make_skill_agent", "squash", "tanh_gaussian_actor",
-           "tanh_gaussian_log_prob", "tanh_gaussian_sample", "zero_last_layer"]
+__all__ = ["Agent", "BOUND_STDS", "LatentBound", "SkillFrozen", "SkillModel", "bound_offset",
+           "last_layer", "latent_bound", "make_action_agent", "make_skill_agent", "squash",
+           "tanh_gaussian_actor", "tanh_gaussian_log_prob", "tanh_gaussian_sample",
+           "zero_last_layer"]

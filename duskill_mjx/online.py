@@ -289,7 +289,8 @@ def make_train(config: OnlineConfig, env, method: Method, agent: Agent,
         lanes = reset_lanes(lane_reset_keys(k_reset, k_eval), run.env_params)
         # the evaluation lanes start finished: only the last call resets and runs them
         lanes = lanes.replace(t=jnp.where(jnp.arange(L) < E, lanes.t, max_steps))
-        frozen, bind_metrics = agent.bind(run.params, *bound_states(run, demos, lanes))
+        frozen, bind_metrics = agent.bind(run.params, *bound_states(run, demos, lanes),
+                                          offset_bound=hyper.offset_bound)
         warm_metrics.update(bind_metrics)
         # SAC's actor from the warmed-up policy, and from the one before the warm-up (its
         # evaluation group), the parts new to both from the same key; the metrics at the

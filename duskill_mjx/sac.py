@@ -101,6 +101,9 @@ class SACConfig:
     #   clamped to +-this, with zero gradient beyond (both levels)
     n_step: int = 1  # ours: decisions per critic target (1: SPiRL's one-step target; see the
     #   module docstring)
+    offset_bound: float = 0.0  # ours, skill level: the residual's offset bounded to +-this
+    #   many prior standard deviations per latent dimension by a tanh, at each state
+    #   (duskill_mjx.agent: the offset bound); 0, no such bound
     dense_reward: float = 1.0  # ours: weight of the env's shaping reward (its metric
     #   reward_dense) in a transition's reward, beside the +1 per completed stage
     #   (reward_stage); 1, the env's reward; 0, the completions alone (sparse, as SPiRL's
@@ -125,7 +128,7 @@ class SACConfig:
             v = getattr(self, name)
             if not is_number(v) or not 0.0 < v <= 1.0:
                 fail(name, "must be in (0, 1]")
-        for name in ("target_kl_per_dim", "dense_reward"):
+        for name in ("target_kl_per_dim", "dense_reward", "offset_bound"):
             if not is_number(getattr(self, name)) or getattr(self, name) < 0:
                 fail(name, "must be a finite number >= 0")
         if self.target_entropy is not None and not is_number(self.target_entropy):
@@ -201,7 +204,7 @@ def nstep_transitions(rows: Transition, valid: jax.Array, n) -> Transition:
 # SACConfig fields that SACHyper carries, so vmapped runs may differ in them (the others
 # set shapes or the program: sizes, batch, discount, tau).
 SWEEPABLE = ("lr", "actor_lr", "alpha_lr", "init_alpha", "target_kl_per_dim",
-             "target_entropy", "max_divergence", "n_step", "dense_reward")
+             "target_entropy", "max_divergence", "n_step", "dense_reward", "offset_bound")
 
 
 @struct.dataclass
@@ -218,6 +221,8 @@ class SACHyper:
         sampling, :func:`nstep_transitions`, not by the update).
       dense_reward: float32 weight of the env's shaping reward in the transitions' rewards
         (read by the online trainer's collection, not by the update).
+      offset_bound: float32 the skill level's offset bound (0: none; read by the online
+        trainer, which binds it into the agent's ``frozen``, not by the update).
     """
 
     init_alpha: jax.Array
@@ -228,6 +233,7 @@ class SACHyper:
     max_divergence: jax.Array
     n_step: jax.Array
     dense_reward: jax.Array
+    offset_bound: jax.Array
 
 
 def sac_hyper(agent: Agent, config: SACConfig) -> SACHyper:
@@ -245,7 +251,8 @@ def sac_hyper(agent: Agent, config: SACConfig) -> SACHyper:
         actor_lr=f32(config.lr if config.actor_lr is None else config.actor_lr),
         alpha_lr=f32(config.lr if config.alpha_lr is None else config.alpha_lr),
         cost_target=f32(cost), max_divergence=f32(config.max_divergence),
-        n_step=jnp.asarray(config.n_step, jnp.int32), dense_reward=f32(config.dense_reward))
+        n_step=jnp.asarray(config.n_step, jnp.int32), dense_reward=f32(config.dense_reward),
+        offset_bound=f32(config.offset_bound))
 
 
 def clamp_divergence(c: jax.Array, max_divergence) -> jax.Array:

@@ -125,6 +125,30 @@ def test_residual_kl_is_the_kl_to_the_prior_spread_about_the_base():
     assert float(c[0]) > 0.05
 
 
+def test_the_offset_bound_limits_the_latent_not_the_kl():
+    """With an offset bound B the residual's latents stay within B prior standard
+    deviations of the base's choice (mode and samples), its KL is that of the unbounded
+    offset, and a small offset passes unchanged to first order; B = 0 is no bound."""
+    model, init = toy_skill_model(obs_size=4, latent=2, horizon=2)
+    params = init(jax.random.PRNGKey(0))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (3, 4))
+    agent = make_skill_agent(model, hidden=16, depth=1)
+    free, _ = agent.bind(params, obs, jnp.ones((3,), bool))
+    bounded, _ = jax.jit(agent.bind)(params, obs, jnp.ones((3,), bool), jnp.float32(0.5))
+    actor = agent.actor(model.init_policy(params), free, obs, jax.random.PRNGKey(2))[0]
+    far = shift_offset(actor, 10.0)  # 10 prior standard deviations (sigma_p = 1 here)
+    np.testing.assert_allclose(agent.mode(far, bounded, obs), squash(jnp.full((3, 2), 0.5),
+                                                                     bounded.bound), rtol=1e-5)
+    np.testing.assert_allclose(agent.mode(far, free, obs), squash(jnp.full((3, 2), 10.0),
+                                                                  free.bound), rtol=1e-5)
+    z, c = agent.sample(far, bounded, obs, jax.random.PRNGKey(3))
+    assert bool(jnp.all(jnp.abs(_unsquash(z, bounded.bound)) <= 0.5 + 1e-4))
+    np.testing.assert_allclose(c, agent.sample(far, free, obs, jax.random.PRNGKey(3))[1])
+    near = shift_offset(actor, 0.001)
+    np.testing.assert_allclose(agent.mode(near, bounded, obs), agent.mode(near, free, obs),
+                               rtol=1e-3)
+
+
 def test_spirl_c_skill_model_decodes_bounded_actions():
     cfg = SPiRLConfig(hidden=16, depth=2, latent=4, horizon=3, obs_size=6, action_size=2)
     params = make_spirl(cfg, closed_loop=True).init(jax.random.PRNGKey(0))

@@ -327,6 +327,37 @@ def test_dense_reward_weighs_the_shaping_part_of_the_replayed_reward(skill_setup
         SACConfig(dense_reward=-1.0)
 
 
+def test_offset_bound_keeps_the_sampled_latents_near_the_warm_up_s_choice(skill_setup):
+    """Two runs on the same key and warm-up with the actor frozen, offset_bound 0 and 0.1:
+    the run's frozen state carries its bound, and the second run's replayed latents lie
+    within 0.1 of the prior's standard deviations of the warm-up's choice at their state in
+    every dimension, where the first run's do not."""
+    from duskill_mjx.agent import bound_offset
+    from duskill_mjx.methods.duskill import make_duskill_skill_model
+
+    trainer, params = skill_setup
+    state, _ = _two_frozen_runs(skill_setup, "offset_bound", (0.0, 0.1))
+    np.testing.assert_allclose(np.asarray(state.frozen.offset_bound), [0.0, 0.1])
+    n = int(np.asarray(state.replay.size)[0])
+    prior_moments = make_duskill_skill_model(TINY_SKILL).prior_moments
+    far = []
+    for r in (0, 1):
+        run = jax.tree.map(lambda x: x[r], state)
+        obs, z = run.replay.data.obs[:n], run.replay.data.action[:n]
+        std = prior_moments(params, obs)[1]
+        bound = run.frozen.bound
+        unsquash = lambda v: bound.center + bound.halfwidth * jnp.arctanh(  # noqa: E731
+            jnp.clip((v - bound.center) / bound.halfwidth, -1 + 1e-6, 1 - 1e-6))
+        b = unsquash(trainer.agent.mode(run.sac.actor, run.frozen, obs))  # offset mean 0
+        far.append(float(jnp.max(jnp.abs(unsquash(z) - b) / std)))
+    assert far[1] <= 0.1 + 1e-3 < far[0]
+    np.testing.assert_allclose(bound_offset(jnp.array([0.02, 50.0]), jnp.float32(0.1)),
+                               [0.1 * np.tanh(0.2), 0.1], rtol=1e-6)
+    np.testing.assert_array_equal(bound_offset(jnp.array([50.0]), jnp.float32(0.0)), [50.0])
+    with pytest.raises(ValueError, match="SACConfig.offset_bound"):
+        SACConfig(offset_bound=-1.0)
+
+
 def test_n_step_changes_the_critic_targets_alone(skill_setup):
     """Two runs on the same trajectories (the actor frozen) with n_step 1 and 3: the same
     replay, other critic targets (three decisions' rewards before the bootstrap); a run's

@@ -46,7 +46,7 @@ from train.pretrain import run_folder
 
 # The layout version of a checkpoint's state leaves and log rows; raised whenever
 # OnlineState, SACState, SACHyper or the chunk metrics change shape.
-CHUNK_PROGRAM = 17
+CHUNK_PROGRAM = 18
 
 
 def _log_step(row: dict) -> int:
