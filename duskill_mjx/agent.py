@@ -61,7 +61,7 @@ run's record.
 latent bound spans the prior over all of a run's states, so at one state it admits latents
 many of that state's prior standard deviations away. A narrow prior makes that a wide
 region: DuSkill's residual went to KLs of 1e3 to 1e5 nats, past the clamp, and its score
-fell, while SPiRL-c's (a broad prior, a 10-dimensional latent) stayed at 16 to 35 nats and
+fell, while SPiRL-c's (a broader prior, a 32-dimensional latent) stayed at 16 to 35 nats and
 rose (docs/results/table2.md). With B > 0 the offset is bounded at each state,
 
     x = b(s) + sigma_p(s) * B tanh(u / B),
