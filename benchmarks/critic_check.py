@@ -4,16 +4,22 @@ The actor follows the critics' gradient in u, so what matters is whether Q order
 actions *at one state* as their returns do; a correlation over rows of different states
 mostly measures whether Q knows which states are good. Two measures, per run:
 
-1. **Branches from saved states** (``within_g``, ``within_soft``): at each training env's
-   state when the run ended, K latents (the policy's mode, K/2 - 1 of its samples and K/2
-   samples of the policy before the warm-up: the prior, or BC's policy), each rolled out
-   in a copy of that env (the first decision with the latent, then the run's policy) to
-   the episode's end (or ``--decisions``); the realized discounted return G_i of each, and
-   Spearman(Q(s, s+, u_i), G_i) across the K latents at that state, averaged over states
-   (:func:`within_state_spearman`). ``g`` is the return of the replayed rewards, ``g_soft``
-   subtracts the policy's clamped, alpha-weighted KL at every later decision: the soft
-   return the critics are trained towards. No state value enters, so critics that know
-   V(s) but nothing of the latents score about 0.
+1. **Branches from saved states** (``within_g``, ``within_soft``): at each training
+   env's state when the run ended, K latents (the policy's mode, K/2 - 1 of its samples and
+   K/2 samples of the policy before the warm-up: the prior, or BC's policy), each rolled
+   out ``--rollouts`` M times in copies of that env (the first decision with the latent,
+   then the run's policy, sampled afresh in every rollout) to the episode's end (or
+   ``--decisions``); the mean realized discounted return G_i of each latent's M rollouts,
+   and Spearman(Q(s, s+, u_i), G_i) across the K latents at that state, averaged over
+   states (:func:`within_state_spearman`). ``g`` is the return of the replayed rewards,
+   ``g_soft`` subtracts the policy's clamped, alpha-weighted KL at every later decision:
+   the soft return the critics are trained towards. No state value enters, so critics
+   that know V(s) but nothing of the latents score about 0. **Its ceiling**
+   (``g_reliability``, :func:`rollout_reliability`): the later decisions' sampling makes
+   one rollout's G a noisy draw of E[G | s, u_i], so even exact critics score below 1; the
+   split-half reliability of the M-rollout means says how far G can rank the latents at
+   all (near 0: the returns cannot tell the latents apart, and measure 1 says nothing of
+   the critics).
 2. **Replayed rows** (``replay_adv``): for the rows whose episode truly terminated inside
    the buffer, Spearman(A, G - V(s)) with A = Q(s, s+, u_D) - V(s), V(s) the mean min-Q of
    ``--value-samples`` policy samples and G the row's realized discounted return. Taking
@@ -116,6 +122,29 @@ def within_state_spearman(q, g) -> dict:
                 states=int(ok.sum()), per_state=per)
 
 
+def rollout_reliability(g) -> dict:
+    """How well M-rollout mean returns can rank latents at one state at all.
+
+    Args:
+      g: (N, K, M) realized returns of M independent rollouts of each of K latents at N
+        states (M >= 2).
+    Returns ``split_half``: per state, Spearman across the K latents between the means of
+    the first M // 2 and of the other rollouts, averaged over the states where neither is
+    constant (``states`` of them); and ``reliability``: Spearman-Brown's 2r / (1 + r) of
+    it, the reliability of the mean of all M (an approximation for rank correlations).
+    A critic that knew every E[G | s, u_i] would reach a within-state Spearman of about
+    sqrt(reliability) against the M-rollout means. With M = 1, nan.
+    """
+    g = np.asarray(g, np.float64)
+    half = g.shape[-1] // 2
+    if half == 0:
+        return dict(split_half=float("nan"), reliability=float("nan"), states=0)
+    w = within_state_spearman(g[..., :half].mean(-1), g[..., half:].mean(-1))
+    r = w["mean"]
+    return dict(split_half=r, reliability=2 * r / (1 + r) if np.isfinite(r) and r > -1
+                else float("nan"), states=w["states"])
+
+
 def run_rows(state, run: int):
     """Run ``run``'s written replay rows as host arrays, oldest first (a buffer that
     wrapped, with ``OnlineConfig.replay_capacity`` under the run's transitions, starts
@@ -183,17 +212,19 @@ def branch_latents(trainer, state, k: int, key):
     return lane, u0.reshape(E * k, -1)
 
 
-def make_branches(trainer, k: int, decisions: int):
-    """A jitted ``branches(state, key) -> dict of (E, k) arrays``: the trainer's
-    ``branch_returns`` of one run's (unstacked) state from :func:`branch_latents`' latents
-    (compiled once for every run)."""
+def make_branches(trainer, k: int, decisions: int, rollouts: int = 1):
+    """A jitted ``branches(state, key) -> dict of (E, k, rollouts) arrays``: the trainer's
+    ``branch_returns`` of one run's (unstacked) state from :func:`branch_latents`' latents,
+    each rolled out ``rollouts`` times (every branch draws its own later decisions and
+    decoder noise; compiled once for every run)."""
 
     @jax.jit
     def branches(one, key):
         k_lat, k_run = jax.random.split(key)
         lane, u0 = branch_latents(trainer, one, k, k_lat)
+        lane, u0 = jnp.repeat(lane, rollouts), jnp.repeat(u0, rollouts, axis=0)
         out = trainer.branch_returns(one, lane, u0, k_run, decisions)
-        return jax.tree.map(lambda v: v.reshape(-1, k), out)
+        return jax.tree.map(lambda v: v.reshape(-1, k, rollouts), out)
 
     return branches
 
@@ -202,10 +233,15 @@ def branch_check(branches, state, run: int, key) -> dict:
     """Measure 1 of the module doc for run ``run`` of the loaded (stacked) state."""
     out = branches(jax.tree.map(lambda x: x[run], state), key)
     out = {name: np.asarray(v, np.float64) for name, v in out.items()}
-    k = out["q"].shape[1]
-    w_g = within_state_spearman(out["q"], out["g"])
-    w_soft = within_state_spearman(out["q"], out["g_soft"])
-    return dict(branches=int(out["q"].size), latents_per_state=k,
+    k, m = out["q"].shape[1:]
+    reliability = rollout_reliability(out["g"])
+    q = out["q"][..., 0]  # the same latent in every rollout
+    out = {name: v.mean(-1) for name, v in out.items()}
+    w_g = within_state_spearman(q, out["g"])
+    w_soft = within_state_spearman(q, out["g_soft"])
+    return dict(branches=int(out["q"].size * m), latents_per_state=k, rollouts=m,
+                g_split_half=reliability["split_half"],
+                g_reliability=reliability["reliability"],
                 within_g=w_g["mean"], within_g_states=w_g["states"],
                 within_soft=w_soft["mean"], within_soft_states=w_soft["states"],
                 branch_terminated=float(out["terminated"].mean()),
@@ -232,6 +268,9 @@ def load_run(argv: list[str]):
     o.add_argument("--check-out", required=True, help="folder for critic_check.json/.md")
     o.add_argument("--latents", type=int, default=8,
                    help="latents rolled out per saved state (default 8)")
+    o.add_argument("--rollouts", type=int, default=4,
+                   help="rollouts per latent, whose mean return ranks it, and whose halves "
+                        "give the ranking's reliability (default 4; 1: no reliability)")
     o.add_argument("--decisions", type=int, default=0,
                    help="decisions per branch (default: the episode cap's, to the end)")
     o.add_argument("--value-samples", type=int, default=8,
@@ -240,6 +279,7 @@ def load_run(argv: list[str]):
                    help="replace critic_check.json/.md in --check-out")
     args = p.parse_args(["online"] + argv)
     require_positive(o, args, "value_samples")
+    require_positive(o, args, "rollouts")
     if args.latents < 4:
         o.error(f"--latents must be >= 4, got {args.latents}")
     refuse_overwrite(o, argparse.Namespace(overwrite=args.check_overwrite),
@@ -279,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     trainer, state, record, args = load_run(argv)
     decisions = args.decisions or -(-trainer.schedule.max_steps // trainer.agent.horizon)
     values = make_values(trainer, args.value_samples)
-    branches = make_branches(trainer, args.latents, decisions)
+    branches = make_branches(trainer, args.latents, decisions, args.rollouts)
     runs = record["runs"]
     rows = []
     for r in range(len(runs)):
@@ -300,27 +340,29 @@ def main(argv: list[str] | None = None) -> int:
     summary = dict(device=jax.devices()[0].device_kind, method=record.get("method"),
                    level=args.level, run_folder=os.path.abspath(args.out),
                    discount=trainer.config.sac.discount, latents=args.latents,
-                   decisions=decisions, value_samples=args.value_samples,
+                   decisions=decisions, rollouts=args.rollouts,
+                   value_samples=args.value_samples,
                    commit=record.get("commit"), source=record.get("source"), runs=rows,
                    mean_within_g=mean("within_g"), mean_within_soft=mean("within_soft"),
-                   mean_replay_adv=mean("replay_adv"))
+                   mean_g_reliability=mean("g_reliability"), mean_replay_adv=mean("replay_adv"))
     lines = [f"{summary['method']} {args.level}, {len(rows)} runs of {summary['run_folder']}, "
              f"card {summary['device']}; discount {summary['discount']}; {args.latents} "
-             f"latents per saved state, branches of up to {decisions} decisions; V(s) from "
-             f"{args.value_samples} policy samples",
+             f"latents per saved state, each the mean of {args.rollouts} rollouts of up to "
+             f"{decisions} decisions; V(s) from {args.value_samples} policy samples",
              "", "| run | variant | seed | within-state Spearman(Q, G) (states) | soft G | "
-             "G spread | branch Q | replay Spearman(A, G - V) (complete rows) | "
-             "replay Spearman(Q, G) | replay mean Q | replay mean G |",
-             "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "G reliability | G spread | branch Q | replay Spearman(A, G - V) (complete rows) "
+             "| replay Spearman(Q, G) | replay mean Q | replay mean G |",
+             "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         lines.append(f"| {r['run']} | {r['variant'] or ''} | {r['seed']} | "
                      f"{r['within_g']:.2f} ({r['within_g_states']}) | {r['within_soft']:.2f} | "
-                     f"{r['g_spread']:.3f} | {r['mean_branch_q']:.3f} | "
+                     f"{r['g_reliability']:.2f} | {r['g_spread']:.3f} | {r['mean_branch_q']:.3f} | "
                      f"{r['replay_adv']:.2f} ({r['complete_rows']}) | {r['replay_q']:.2f} | "
                      f"{r['mean_q']:.2f} | {r['mean_g']:.2f} |")
     lines += ["", f"mean within-state Spearman(Q, G): {summary['mean_within_g']:.3f} (soft "
-              f"{summary['mean_within_soft']:.3f}); mean replay Spearman(A, G - V): "
-              f"{summary['mean_replay_adv']:.3f}"]
+              f"{summary['mean_within_soft']:.3f}; the returns' reliability "
+              f"{summary['mean_g_reliability']:.3f}, an exact critic's about its square root); "
+              f"mean replay Spearman(A, G - V): {summary['mean_replay_adv']:.3f}"]
     publish(args.check_out, "critic_check", summary, lines)
     return 0
 

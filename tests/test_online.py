@@ -567,3 +567,9 @@ def test_skill_level_sac_finds_the_best_latent_and_the_critics_rank_latents():
     within = critic_check.within_state_spearman(np.asarray(out["q"]).reshape(E, K),
                                                 np.asarray(out["g"]).reshape(E, K))
     assert within["states"] == E and within["mean"] > 0.8, within
+    # the script's own branches: 8 latents per state, 2 rollouts each; the bandit ends
+    # after one decision, so the rollouts agree (reliability 1) and Q ranks the latents
+    row = critic_check.branch_check(critic_check.make_branches(trainer, 8, 3, rollouts=2),
+                                    state, 0, jax.random.PRNGKey(5))
+    assert (row["rollouts"], row["branches"], row["g_reliability"]) == (2, E * 8 * 2, 1.0)
+    assert row["within_g_states"] > 0 and row["within_g"] > 0.5, row

@@ -407,6 +407,24 @@ def test_within_state_rank_correlation_measures_the_action_information():
     assert critic_check.within_state_spearman(q0, g0)["states"] == 290
 
 
+def test_rollout_reliability_says_how_far_noisy_returns_can_rank_latents():
+    """M rollouts per latent whose returns are the latent's true value plus the later
+    decisions' noise: with no noise the split-half reliability is 1, with noise swamping
+    the latents' spread it is about 0, and in between an exact critic's within-state
+    Spearman against the M-rollout means is about the reliability's square root."""
+    rng = np.random.default_rng(2)
+    true = rng.normal(0, 1, (400, 8, 1))
+    rel = {sd: critic_check.rollout_reliability(true + rng.normal(0, sd, (400, 8, 4)))
+           for sd in (0.0, 1.0, 30.0)}
+    assert rel[0.0]["reliability"] == 1.0 and rel[0.0]["states"] == 400
+    assert abs(rel[30.0]["reliability"]) < 0.1
+    g = true + rng.normal(0, 1.0, (400, 8, 4))
+    exact = critic_check.within_state_spearman(true[..., 0], g.mean(-1))["mean"]
+    assert 0.3 < rel[1.0]["reliability"] < 0.95
+    assert abs(exact - np.sqrt(rel[1.0]["reliability"])) < 0.1, (exact, rel[1.0])
+    assert np.isnan(critic_check.rollout_reliability(g[..., :1])["reliability"])
+
+
 def test_replay_advantage_correlation_is_blind_to_state_values():
     """Over replayed rows (one latent per state), Spearman(A, G - V(s)): about 0 for
     advantages that carry no action information but grow with the state's value (what the
