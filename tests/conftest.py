@@ -69,9 +69,37 @@ if _jaxlib_measured() and (os.environ.get("JAX_PLATFORMS", "").strip().lower() =
                           "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false")
 
 
+# The files that cost most, longest first (seconds of a cold run, `pytest -n 2 --dist
+# loadfile` on 2 cores: 450, 290, 140, 105); the rest follow, most tests first. Under
+# pytest-xdist's loadfile each file goes whole to the worker that asks next, in this order
+# (pytest_configure turns off xdist's own reordering by test count): the 2x2-processes run
+# of test_multiprocess.py (3 processes of its own) then starts at once and overlaps every
+# other file, instead of starting midway and running on alone at the end.
+HEAVY_FIRST = ("test_multiprocess.py", "test_experts.py", "test_cli.py", "test_evaluate.py")
+
+
+def pytest_configure(config):
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
+
+def _order_files(items):
+    files = {}
+    for item in items:
+        files.setdefault(item.nodeid.split("::")[0], []).append(item)
+
+    def rank(name):
+        base = os.path.basename(name)
+        first = HEAVY_FIRST.index(base) if base in HEAVY_FIRST else len(HEAVY_FIRST)
+        return first, -len(files[name])
+
+    items[:] = [item for name in sorted(files, key=rank) for item in files[name]]
+
+
 def pytest_collection_modifyitems(config, items):
     import jax
 
+    _order_files(items)
     if jax.default_backend() == "gpu":
         return
     skip = pytest.mark.skip(reason="needs a GPU")
@@ -118,8 +146,9 @@ def expert_collect(mjx_env):
     """The 150-step expert collector (tests/shared_programs.py), compiled once for LANES
     lanes. It is generate_suite's own cached collector for (mjx_env, COLLECTOR), so a suite
     generated with that env and config runs this very program too."""
-    from experts.datasets import cached_collector
     from shared_programs import COLLECTOR
+
+    from experts.datasets import cached_collector
 
     return cached_collector(mjx_env, COLLECTOR)
 

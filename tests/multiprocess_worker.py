@@ -187,9 +187,41 @@ def _point_demo(rng, t: int):
         lengths=jnp.full((1,), t, jnp.int32))
 
 
+def cache_every_process() -> None:
+    """Lets every process of the run write its compiles to JAX's persistent cache.
+
+    JAX writes entries from process 0 alone (jax/_src/compiler.py's ``_cache_write``),
+    and on a CPU the keys of a run of several processes differ by process (they hash the
+    compile options and the devices as that process sees them), so process 1 found none
+    and compiled every program of this worker in each run (about 150 CPU-s). Here the
+    other processes write their own entries too, under their own keys (no file is
+    written by two processes), and read them back in the next run as process 0 does.
+    """
+    from jax._src import compilation_cache, compiler
+    from jax._src import distributed as jax_distributed
+
+    write = getattr(compiler, "_cache_write", None)
+    if write is None or jax_distributed.global_state.process_id == 0:
+        return
+
+    def every_process(cache_key, compile_time_secs, module_name, backend, executable,
+                      host_callbacks):
+        import jax
+
+        if (host_callbacks or compile_time_secs
+                < jax.config.jax_persistent_cache_min_compile_time_secs):
+            return write(cache_key, compile_time_secs, module_name, backend, executable,
+                         host_callbacks)  # not written, for the reason process 0 logs
+        compilation_cache.put_executable_and_time(cache_key, module_name, executable,
+                                                  backend, int(compile_time_secs))
+
+    compiler._cache_write = every_process
+
+
 def main(out: str) -> None:
     written = audit_writes(out)
     joined = distributed.initialize_from_env()
+    cache_every_process()
     import jax
     import jax.numpy as jnp
     from shared_programs import COLLECTOR

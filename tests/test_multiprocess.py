@@ -2,15 +2,17 @@
 launcher, a run of 2 processes x 2 forced devices against 1 process x 4, a process that
 dies or never comes, and the tables command's files written once.
 
-The comparison (``slow``: about 3 minutes on a 2-core CPU with the persistent cache of
-tests/conftest.py filled, 5 cold) runs tests/multiprocess_worker.py both ways at once:
-the same 4-device programs, so the dataset files, the evaluations' final states, the pretrained, fine-tuned
-and online states and their logs must agree bit for bit, and process 0 alone writes.
-(Against 1 process x 1 device they agree in every discrete field and in floats up to
-what tests/test_sharding.py allows: a partitioned program is compiled differently from
-an unpartitioned one.) Process 1 compiles its programs itself each time: the persistent
-cache's keys of a CPU run of several processes differ by process, and JAX writes only
-process 0's.
+The comparison (``slow``) runs tests/multiprocess_worker.py both ways at once: the same
+4-device programs, so the dataset files, the evaluations' final states, the pretrained,
+fine-tuned and online states and their logs must agree bit for bit, and process 0 alone
+writes. (Against 1 process x 1 device they agree in every discrete field and in floats up
+to what tests/test_sharding.py allows: a partitioned program is compiled differently from
+an unpartitioned one.) The three processes compile their programs once each: the
+persistent cache's keys of a CPU run of several processes differ by process, and JAX
+writes only process 0's, so the worker has process 1 write its own
+(multiprocess_worker.cache_every_process); with the cache of tests/conftest.py filled no
+process compiles. Measured on a 2-core CPU, with the rest of the suite beside it: about 7
+minutes cold; warm, 140 s (250 s while process 1 compiled everything again).
 """
 
 import json
