@@ -84,6 +84,7 @@ def load_checkpoint(parser: argparse.ArgumentParser, args: argparse.Namespace):
     missing, fails its checks, or holds no run of that training set."""
     import jax
 
+    from experts.manifest import dataset_path
     from train.pretrain import load_pretrained
 
     try:
@@ -94,7 +95,7 @@ def load_checkpoint(parser: argparse.ArgumentParser, args: argparse.Namespace):
     if datasets == 1:
         return method, params, meta
     files = list(meta.get("data") or {})
-    want = f"{args.domain}/{args.level}/train.npz"
+    want = dataset_path(args.domain, args.level, "train")
     if len(files) != datasets or want not in files:
         parser.error(f"--checkpoint {args.checkpoint!r} holds runs of {datasets} datasets "
                      f"({', '.join(files) or 'not named in its record'}), none of them "
