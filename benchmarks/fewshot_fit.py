@@ -50,19 +50,18 @@ FLOOR_MARGIN = 0.5  # log-std within this of the floor counts as at the floor
 
 
 def duskill_log_std(method):
-    """For DuSkill: ``log_std(policy, obs (M, S)) -> (M, Z)``, the policy's per-dimension
-    log-std (pi_rho at s, pi_sigma at pi_rho's mean); None for another method."""
+    """For DuSkill: ``log_std(policy, params, obs (M, S)) -> (M, Z)``, the policy's
+    per-dimension log-std (pi_rho at s, pi_sigma at pi_rho's mean); None for another
+    method. The policy has the priors' layout, so these are the skill model's
+    ``prior_moments`` with the policy in the priors' place."""
     if method.name != "DuSkill":
         return None
-    from duskill_mjx.duskill import make_duskill
+    from duskill_mjx.methods.duskill import make_duskill_skill_model, merge_policy
 
-    mods = make_duskill(method.config).modules
-    rho, sigma = mods["prior_rho"], mods["prior_sigma"]
+    moments = make_duskill_skill_model(method.config).prior_moments
 
-    def log_std(policy, obs):
-        d_rho = rho.apply({"params": policy["pi_rho"]}, obs)
-        d_sigma = sigma.apply({"params": policy["pi_sigma"]}, d_rho.mean)
-        return jnp.concatenate([d_rho.log_std, d_sigma.log_std], axis=-1)
+    def log_std(policy, params, obs):
+        return jnp.log(moments(merge_policy(params, policy), obs)[1])
 
     return log_std
 
@@ -76,7 +75,7 @@ def make_probe(method, held, key, log_std=None, floor=None):
         loss, _ = method.fewshot_loss(policy, params, held, key)
         out = {"held_loss": loss}
         if log_std is not None:
-            ls = log_std(policy, held.obs[:, 0])
+            ls = log_std(policy, params, held.obs[:, 0])
             out["log_std_mean"] = jnp.mean(ls)
             out["log_std_at_floor"] = jnp.mean((ls <= floor + FLOOR_MARGIN).astype(jnp.float32))
         return out
